@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("uavguide.datasets.generate", "render a COCO-format RGB-D dataset"),
     "train": ("uavguide.training.train_detector", "train the car detector"),
     "evaluate": ("uavguide.training.evaluate", "score a detector (COCO AP, heading, centre)"),
-    "export": ("uavguide.training.export", "export a detector checkpoint to ONNX (with parity check)"),
+    "export": ("uavguide.training.export", "export a detector checkpoint to ONNX, parity-checked"),
     "predict": ("uavguide.training.predict", "run a detector on frames and draw the results"),
     "train-road": ("uavguide.training.train_road", "train the learned road segmenter"),
     "evaluate-road": ("uavguide.training.evaluate_road", "score the road segmenters side by side"),
