@@ -1,0 +1,539 @@
+"""Score a car detector: COCO AP, precision/recall, heading and car-centre errors.
+
+``score_detections`` is the one scoring function: the training loop calls it for
+validation and ``uavguide evaluate`` calls it for the learned detector (ONNX or a
+checkpoint) and for the seed's contour baselines alike.
+
+Metrics:
+- COCO AP (IoU 0.50:0.95), AP50, AP75 from pycocotools' COCOeval (bbox) over all results;
+- precision and recall at the operating threshold: results with score >= threshold,
+  matched greedily by score to the true box of highest IoU >= ``match_iou``;
+- on matched pairs: heading error [deg] (full-circle, or modulo 180 deg for methods that
+  only give an axis), car-centre error [px] and [m] (both centre pixels back-projected
+  with the depth at the true centre, falling back to the median depth of the car pixels);
+- the same per look (summer, winter) and per world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import io
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from uavguide.perception.camera import pixel_to_camera
+
+CATEGORY_ID = 1  # "ugv"
+SEM_CAR = 2  # semantic id of car pixels in the dataset masks (datasets/world.py)
+METHODS = ("learned", "seed-yolo-contour", "seed-contour")
+# Detections kept for AP: low enough that the PR curve reaches high recall.
+AP_SCORE_THRESHOLD = 0.01
+
+DepthLookup = Callable[[dict], "np.ndarray | None"]
+
+
+# ----------------------------------------------------------------------------- inputs
+def load_ground_truth(gt) -> tuple[dict, Path | None]:
+    """``gt`` (dict, annotations.json path or dataset folder) -> (COCO dict, dataset root)."""
+    if isinstance(gt, dict):
+        return gt, None
+    path = Path(gt)
+    if path.is_dir():
+        path = path / "annotations.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"ground truth {path} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"ground truth {path}: invalid JSON: {e}") from e
+    return data, path.parent
+
+
+def _complete_gt(gt: dict) -> dict:
+    """A copy of the COCO dict with the fields COCOeval needs (id, area, iscrowd)."""
+    for key in ("images", "annotations"):
+        if key not in gt:
+            raise ValueError(f"ground truth has no {key!r} list")
+    out = copy.deepcopy(gt)
+    out.setdefault("categories", [{"id": CATEGORY_ID, "name": "ugv"}])
+    for i, a in enumerate(out["annotations"]):
+        a.setdefault("id", i + 1)
+        a.setdefault("iscrowd", 0)
+        a.setdefault("category_id", CATEGORY_ID)
+        if "area" not in a:
+            a["area"] = float(a["bbox"][2] * a["bbox"][3])
+    return out
+
+
+def _read_depth(path: Path) -> np.ndarray:
+    from uavguide.datasets.coco import read_depth
+
+    return read_depth(path)
+
+
+def file_depth_lookup(root: Path | None) -> DepthLookup:
+    """Depth [m] of an image from its ``depth_file`` under the dataset ``root`` (cached)."""
+    cache: dict[int, np.ndarray | None] = {}
+
+    def lookup(image: dict) -> np.ndarray | None:
+        iid = image["id"]
+        if iid not in cache:
+            name = image.get("depth_file")
+            path = None if root is None or not name else root / name
+            cache[iid] = _read_depth(path) if path is not None and path.is_file() else None
+        return cache[iid]
+
+    return lookup
+
+
+def _mask_lookup(root: Path | None) -> Callable[[dict], np.ndarray | None]:
+    def lookup(image: dict) -> np.ndarray | None:
+        name = image.get("mask_file")
+        if root is None or not name or not (root / name).is_file():
+            return None
+        import cv2
+
+        return cv2.imread(str(root / name), cv2.IMREAD_UNCHANGED)
+
+    return lookup
+
+
+# ----------------------------------------------------------------------------- geometry
+def iou_xywh(a, b) -> float:
+    """IoU of two COCO boxes [x, y, w, h] (continuous pixel coordinates)."""
+    ax1, ay1, ax2, ay2 = a[0], a[1], a[0] + a[2], a[1] + a[3]
+    bx1, by1, bx2, by2 = b[0], b[1], b[0] + b[2], b[1] + b[3]
+    iw = max(0.0, min(ax2, bx2) - max(ax1, bx1))
+    ih = max(0.0, min(ay2, by2) - max(ay1, by1))
+    inter = iw * ih
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def heading_error_deg(pred: float, true: float, mod_180: bool = False) -> float:
+    """Absolute angle difference [deg] in [0, 180] (or [0, 90] modulo 180 deg)."""
+    d = abs(math.degrees(math.remainder(pred - true, 2.0 * math.pi)))
+    return min(d, 180.0 - d) if mod_180 else d
+
+
+def _center_of(det: dict) -> tuple[float, float]:
+    if det.get("center") is not None:
+        return float(det["center"][0]), float(det["center"][1])
+    x, y, w, h = det["bbox"]
+    return x + w / 2.0, y + h / 2.0
+
+
+def _true_center_depth(ann: dict, depth: np.ndarray, mask: np.ndarray | None) -> float | None:
+    """z-depth [m] at the true car centre; else the median depth of the car pixels."""
+    u, v = _center_of(ann)
+    h, w = depth.shape
+    col, row = int(math.floor(u)), int(math.floor(v))
+    if 0 <= row < h and 0 <= col < w and depth[row, col] > 0:
+        return float(depth[row, col])
+    if mask is not None and mask.shape == depth.shape:
+        car = depth[(mask == SEM_CAR) & (depth > 0)]
+    else:  # no mask: the returns inside the true box
+        x, y, bw, bh = ann["bbox"]
+        r0, r1 = max(0, int(y)), min(h, int(math.ceil(y + bh)))
+        c0, c1 = max(0, int(x)), min(w, int(math.ceil(x + bw)))
+        patch = depth[r0:r1, c0:c1]
+        car = patch[patch > 0]
+    return float(np.median(car)) if car.size else None
+
+
+def center_error_m(pred_uv, true_uv, z: float, K) -> float:
+    """Distance [m] between the two centre pixels back-projected at z-depth ``z``."""
+    K = np.asarray(K, dtype=float).reshape(3, 3)
+    p = pixel_to_camera(pred_uv[0], pred_uv[1], z, K)
+    t = pixel_to_camera(true_uv[0], true_uv[1], z, K)
+    return float(np.linalg.norm(p - t))
+
+
+# ----------------------------------------------------------------------------- matching
+def match_greedy(gts: list[dict], dets: list[dict], match_iou: float) -> list[tuple[int, int]]:
+    """Greedy by score: each detection takes the free true box of highest IoU >= match_iou.
+
+    Returns (det index, gt index) pairs; detections must be sorted by descending score.
+    """
+    taken: set[int] = set()
+    pairs = []
+    for di, d in enumerate(dets):
+        best, best_iou = -1, match_iou
+        for gi, g in enumerate(gts):
+            if gi in taken:
+                continue
+            iou = iou_xywh(d["bbox"], g["bbox"])
+            if iou >= best_iou:
+                best, best_iou = gi, iou
+        if best >= 0:
+            taken.add(best)
+            pairs.append((di, best))
+    return pairs
+
+
+def _stats(values: list[float], prefix: str) -> dict:
+    if not values:
+        return {f"{prefix}_mean": None, f"{prefix}_median": None, f"{prefix}_p95": None}
+    a = np.asarray(values, dtype=float)
+    return {
+        f"{prefix}_mean": float(a.mean()),
+        f"{prefix}_median": float(np.median(a)),
+        f"{prefix}_p95": float(np.percentile(a, 95)),
+    }
+
+
+# ----------------------------------------------------------------------------- COCO AP
+def _coco_objects(gt: dict):
+    from pycocotools.coco import COCO
+
+    coco = COCO()
+    coco.dataset = gt
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco.createIndex()
+    return coco
+
+
+def _coco_ap(coco_gt, results: list[dict], img_ids: list[int]) -> tuple[dict, dict | None]:
+    """AP, AP50, AP75 over ``img_ids`` and the PR curves at IoU 0.50 and 0.75."""
+    from pycocotools.cocoeval import COCOeval
+
+    n_gt = sum(len(coco_gt.getAnnIds(imgIds=[i])) for i in img_ids)
+    if n_gt == 0:
+        return {"AP": None, "AP50": None, "AP75": None}, None
+    ids = set(img_ids)
+    res = [copy.deepcopy(r) for r in results if r["image_id"] in ids]
+    if not res:
+        return {"AP": 0.0, "AP50": 0.0, "AP75": 0.0}, None
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_dt = coco_gt.loadRes(res)
+        ev = COCOeval(coco_gt, coco_dt, iouType="bbox")
+        ev.params.imgIds = sorted(ids)
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    ap = {"AP": float(ev.stats[0]), "AP50": float(ev.stats[1]), "AP75": float(ev.stats[2])}
+    ap = {k: (max(v, 0.0)) for k, v in ap.items()}  # COCOeval's -1 = "no detections"
+    # precision: (T iou thresholds, R recall points, K cats, A areas, M maxDets); -1 = none
+    prec = ev.eval["precision"]
+    curve = {
+        "recall": [float(r) for r in ev.params.recThrs],
+        "precision_iou50": [max(float(p), 0.0) for p in prec[0, :, 0, 0, -1]],
+        "precision_iou75": [max(float(p), 0.0) for p in prec[5, :, 0, 0, -1]],
+    }
+    return ap, curve
+
+
+# ----------------------------------------------------------------------------- scoring
+def _validate_results(results: list[dict], image_ids: set[int]) -> None:
+    for i, r in enumerate(results):
+        for key in ("image_id", "bbox", "score"):
+            if key not in r:
+                raise ValueError(f"result {i} has no {key!r} (COCO results format)")
+        if r["image_id"] not in image_ids:
+            raise ValueError(f"result {i}: image_id {r['image_id']} is not in the ground truth")
+        if len(r["bbox"]) != 4:
+            raise ValueError(f"result {i}: bbox must be [x, y, w, h], got {r['bbox']}")
+
+
+def _match_metrics(
+    gt: dict,
+    results: list[dict],
+    img_ids: list[int],
+    score_threshold: float,
+    match_iou: float,
+    heading_mod_180: bool,
+    depth_lookup: DepthLookup | None,
+    mask_lookup,
+) -> dict:
+    images = {im["id"]: im for im in gt["images"]}
+    gts_by_img: dict[int, list[dict]] = {i: [] for i in img_ids}
+    for a in gt["annotations"]:
+        if a["image_id"] in gts_by_img and a.get("category_id", CATEGORY_ID) == CATEGORY_ID:
+            gts_by_img[a["image_id"]].append(a)
+    dets_by_img: dict[int, list[dict]] = {i: [] for i in img_ids}
+    for r in results:
+        if r["image_id"] in dets_by_img and r["score"] >= score_threshold:
+            dets_by_img[r["image_id"]].append(r)
+    tp = fp = fn = 0
+    head, cpx, cm = [], [], []
+    for iid in img_ids:
+        g = gts_by_img[iid]
+        d = sorted(dets_by_img[iid], key=lambda r: -r["score"])
+        pairs = match_greedy(g, d, match_iou)
+        tp += len(pairs)
+        fp += len(d) - len(pairs)
+        fn += len(g) - len(pairs)
+        depth = depth_lookup(images[iid]) if (pairs and depth_lookup) else None
+        mask = mask_lookup(images[iid]) if (depth is not None and mask_lookup) else None
+        for di, gi in pairs:
+            det, ann = d[di], g[gi]
+            if det.get("heading") is not None and ann.get("heading") is not None:
+                head.append(heading_error_deg(det["heading"], ann["heading"], heading_mod_180))
+            p_uv, t_uv = _center_of(det), _center_of(ann)
+            cpx.append(math.hypot(p_uv[0] - t_uv[0], p_uv[1] - t_uv[1]))
+            K = images[iid].get("K")
+            z = _true_center_depth(ann, depth, mask) if depth is not None else None
+            if z is not None and K is not None:
+                cm.append(center_error_m(p_uv, t_uv, z, K))
+    n_gt, n_det = tp + fn, tp + fp
+    out = {
+        "precision": tp / n_det if n_det else (1.0 if n_gt == 0 else 0.0),
+        "recall": tp / n_gt if n_gt else None,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "n_images": len(img_ids),
+        "n_gt": n_gt,
+    }
+    out.update(_stats(head, "heading_error_deg"))
+    out.update(_stats(cpx, "center_error_px"))
+    out.update(_stats(cm, "center_error_m"))
+    out["n_center_m"] = len(cm)
+    return out
+
+
+def score_detections(
+    gt,
+    results: list[dict],
+    *,
+    score_threshold: float = 0.5,
+    match_iou: float = 0.5,
+    heading_mod_180: bool = False,
+    data_root: str | Path | None = None,
+    depth_lookup: DepthLookup | None = None,
+    breakdown: bool = True,
+) -> dict:
+    """Score COCO results against COCO ground truth.
+
+    gt: COCO dict, path to ``annotations.json`` or a dataset folder. results: COCO results
+    dicts ``{"image_id", "category_id": 1, "bbox": [x, y, w, h] frame px, "score",
+    "heading": rad, "center": [u, v]}``; pass every detection above a low score for AP,
+    ``score_threshold`` is the operating point for precision / recall and the errors.
+    Depth for the metric centre error comes from ``depth_lookup(image) -> (H, W) [m]``, by
+    default the image's ``depth_file`` under the dataset folder (``data_root`` or the
+    folder of the annotations file); without depth ``center_error_m_*`` are None.
+
+    Returns a JSON-safe dict: AP, AP50, AP75, precision, recall, tp, fp, fn,
+    heading_error_deg_{mean,median,p95}, center_error_px_*, center_error_m_*,
+    heading_mod_180, pr_curve and (with ``breakdown``) per_look / per_world.
+    """
+    gt_dict, root = load_ground_truth(gt)
+    root = Path(data_root) if data_root is not None else root
+    gt_dict = _complete_gt(gt_dict)
+    img_ids_all = [im["id"] for im in gt_dict["images"]]
+    _validate_results(results, set(img_ids_all))
+    if depth_lookup is None:
+        depth_lookup = file_depth_lookup(root)
+    mask_lookup = _mask_lookup(root)
+    coco_gt = _coco_objects(gt_dict)
+
+    def score(img_ids: list[int]) -> tuple[dict, dict | None]:
+        ap, curve = _coco_ap(coco_gt, results, img_ids)
+        m = dict(ap)
+        m.update(
+            _match_metrics(
+                gt_dict,
+                results,
+                img_ids,
+                score_threshold,
+                match_iou,
+                heading_mod_180,
+                depth_lookup,
+                mask_lookup,
+            )
+        )
+        return m, curve
+
+    metrics, curve = score(img_ids_all)
+    metrics["heading_mod_180"] = bool(heading_mod_180)
+    metrics["score_threshold"] = float(score_threshold)
+    metrics["match_iou"] = float(match_iou)
+    metrics["n_results"] = len(results)
+    metrics["pr_curve"] = curve
+    if breakdown:
+        for key, name in (("look", "per_look"), ("world", "per_world")):
+            groups: dict[str, list[int]] = {}
+            for im in gt_dict["images"]:
+                groups.setdefault(str(im.get(key, "unknown")), []).append(im["id"])
+            metrics[name] = {g: score(ids)[0] for g, ids in sorted(groups.items())}
+    return metrics
+
+
+# ----------------------------------------------------------------------------- plots
+def plot_pr_curve(curve: dict | None, path: str | Path, title: str, op_point=None) -> None:
+    """PR curves at IoU 0.50 and 0.75 (COCOeval's interpolated precision) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
+    if curve is not None:
+        ax.plot(curve["recall"], curve["precision_iou50"], label="IoU 0.50")
+        ax.plot(curve["recall"], curve["precision_iou75"], label="IoU 0.75")
+    if op_point is not None and None not in op_point:
+        ax.plot([op_point[0]], [op_point[1]], "ko", label="operating point")
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1.0)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    from uavguide.config import atomic_write_bytes
+
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# ----------------------------------------------------------------------------- the tool
+def run_method(
+    method: str,
+    data: Path,
+    model: str | Path | None,
+    threads: int = 1,
+    score_threshold: float | None = None,
+    nms_iou: float | None = None,
+    limit: int | None = None,
+) -> tuple[list[dict], float, float, dict]:
+    """Run ``method`` on every frame of the dataset folder ``data``.
+
+    Returns (COCO results, ms per frame, operating score threshold, info).
+    """
+    from uavguide.training.predict import iter_dataset_frames, make_frame_detector
+
+    det = make_frame_detector(
+        method, model, threads=threads, nms_iou=nms_iou, score_threshold=AP_SCORE_THRESHOLD
+    )
+    op_threshold = score_threshold if score_threshold is not None else det.default_threshold
+    results: list[dict] = []
+    elapsed = 0.0
+    n = 0
+    for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=det.needs):
+        t0 = time.perf_counter()
+        dets = det.detect(rgb=rgb, depth=depth)
+        elapsed += time.perf_counter() - t0
+        n += 1
+        results.extend(det.to_coco(dets, image["id"]))
+    ms = 1000.0 * elapsed / max(n, 1)
+    return results, ms, float(op_threshold), {"frames": n, "model": str(model) if model else None}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="uavguide evaluate", description=__doc__.split("\n")[0])
+    p.add_argument("--model", help="detector .onnx or .pt checkpoint (not for seed-contour)")
+    p.add_argument("--data", required=True, help="dataset folder (annotations.json, rgb/, depth/)")
+    p.add_argument("--out", required=True, help="output folder for metrics.json, results.json")
+    p.add_argument("--method", choices=METHODS, default="learned")
+    p.add_argument("--threads", type=int, default=1, help="inference threads (1 = deployed)")
+    p.add_argument(
+        "--score-threshold",
+        type=float,
+        default=None,
+        help="operating threshold (default: the model's)",
+    )
+    p.add_argument("--nms-iou", type=float, default=None)
+    p.add_argument("--match-iou", type=float, default=0.5)
+    p.add_argument("--limit", type=int, default=None, help="only the first N frames")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.method != "seed-contour" and not args.model:
+        print(f"uavguide evaluate: --method {args.method} needs --model", file=sys.stderr)
+        return 2
+    data, out = Path(args.data), Path(args.out)
+    try:
+        gt, _ = load_ground_truth(data)
+        results, ms, thr, info = run_method(
+            args.method,
+            data,
+            args.model,
+            args.threads,
+            args.score_threshold,
+            args.nms_iou,
+            args.limit,
+        )
+        if args.limit is not None:  # score only the frames that ran
+            keep = {im["id"] for im in gt["images"][: args.limit]}
+            gt = dict(
+                gt,
+                images=[im for im in gt["images"] if im["id"] in keep],
+                annotations=[a for a in gt["annotations"] if a["image_id"] in keep],
+            )
+        mod_180 = args.method != "learned"
+        metrics = score_detections(
+            gt,
+            results,
+            score_threshold=thr,
+            match_iou=args.match_iou,
+            heading_mod_180=mod_180,
+            data_root=data,
+        )
+    except (FileNotFoundError, ValueError) as e:
+        print(f"uavguide evaluate: {e}", file=sys.stderr)
+        return 1
+    from uavguide.config import atomic_write_json
+
+    curve = metrics.pop("pr_curve")
+    head = {
+        "method": args.method,
+        "model": info["model"],
+        "data": str(data),
+        "frames": info["frames"],
+        "threads": args.threads,
+        "ms_per_frame": ms,
+        "heading_mod_180": mod_180,
+        "note": (
+            "heading error is modulo 180 deg: minAreaRect gives an axis, not a heading"
+            if mod_180
+            else "heading error is full-circle (0-180 deg)"
+        ),
+    }
+    metrics = {**head, **metrics}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "results.json", results)
+    atomic_write_json(out / "metrics.json", metrics)
+    atomic_write_json(out / "pr_curve.json", curve)
+    plot_pr_curve(
+        curve,
+        out / "pr_curve.png",
+        f"{args.method}: AP50 {metrics['AP50']:.3f}, AP {metrics['AP']:.3f}",
+        (metrics["recall"], metrics["precision"]),
+    )
+    print(_summary(metrics))
+    return 0
+
+
+def _fmt(v, spec=".3f") -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def _summary(m: dict) -> str:
+    unit = "deg (mod 180: axis only)" if m["heading_mod_180"] else "deg"
+    return (
+        f"{m['method']}: AP {_fmt(m['AP'])}  AP50 {_fmt(m['AP50'])}  AP75 {_fmt(m['AP75'])}  "
+        f"P {_fmt(m['precision'])}  R {_fmt(m['recall'])} @ {m['score_threshold']:.2f}\n"
+        f"heading error mean {_fmt(m['heading_error_deg_mean'], '.2f')} / median "
+        f"{_fmt(m['heading_error_deg_median'], '.2f')} / p95 "
+        f"{_fmt(m['heading_error_deg_p95'], '.2f')} {unit}\n"
+        f"centre error {_fmt(m['center_error_px_mean'], '.2f')} px, "
+        f"{_fmt(m['center_error_m_mean'], '.3f')} m;  {m['ms_per_frame']:.2f} ms/frame "
+        f"({m['frames']} frames)"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
