@@ -1,0 +1,632 @@
+"""Open3D ray-casting renderer: z-depth, RGB and semantic mask of a world seen by the drone.
+
+The static scene (terrain, road, objects) is merged into ONE triangle mesh and put in a
+``RaycastingScene`` once per world, so a hit's ``primitive_id`` indexes flat per-triangle
+tables (albedo, shading, texture gain, normal, semantic id) with no per-geometry offset.
+The car lives in its own small scene, rebuilt by ``set_car``; its triangles sit after the
+static ones in the same tables, and its rays are cast only inside the car's projected
+bounding box. Per frame the numpy work is a handful of vectorised float32 gathers.
+
+Conventions (docs/ARCHITECTURE.md): depth is z-depth [m], float32, 0 = no return;
+``create_rays_pinhole`` casts pixel (u, v) through K^-1 [u + 0.5, v + 0.5, 1] with a
+camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes from
+``perception/camera.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from uavguide.perception import camera
+
+SEM_GROUND, SEM_ROAD, SEM_CAR, SEM_OBJECT = 0, 1, 2, 3  # the contract's ids (datasets/world.py)
+
+LOOKS = ("summer", "winter")
+NOISE_MODELS = ("none", "stereo")
+OUTPUTS = ("depth", "rgb", "mask")
+
+# Challenge facts for the Prius (docs/ARCHITECTURE.md), used to pose the car on the terrain.
+FRONT_AXLE_M = 1.41  # [m] ahead of the chassis centre
+REAR_AXLE_M = 1.45  # [m] behind the chassis centre
+TRACK_M = 1.56  # [m]
+
+_SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
+_TILE = 512  # texture tile side [cells]; power of two so indices wrap with a bit mask
+_NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
+
+
+def _check(cond: bool, name: str, value, what: str) -> None:
+    if not cond:
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Depth-sensor noise.
+
+    ``model="stereo"``: the standard stereo law, sigma_z = z^2 * subpixel_px / (f_px *
+    baseline_m), with f_px the focal length [px] of the physical sensor, ``sensor_width_px``
+    wide across the render's HFOV (554.25 px for 640 px at 60 deg). The noise per pixel is
+    therefore that of one sensor whatever resolution is rendered (a smaller render acts as
+    a subsampled view of it). Defaults: baseline 0.12 m, subpixel 0.01 px, so sigma_z =
+    z^2 * 1.50e-4 /m: 0.015 m at 10 m, 0.034 m at 15 m, 0.060 m at 20 m. Pixels whose
+    depth jumps by more than ``edge_threshold_m`` to a 4-neighbour (object and car
+    edges, holes) drop out (0) with probability ``edge_dropout``; depth is then rounded
+    to ``quantize_mm`` (0 = no rounding). ``model="none"`` gives the exact depth.
+    """
+
+    model: str = "stereo"
+    baseline_m: float = 0.12  # [m]
+    subpixel_px: float = 0.01  # [px] disparity error (1 sigma)
+    sensor_width_px: int = 640  # [px] width of the physical sensor the law refers to
+    edge_threshold_m: float = 0.25  # [m] depth jump that marks an edge pixel
+    edge_dropout: float = 0.5  # probability an edge pixel has no return
+    quantize_mm: float = 1.0  # [mm] depth step; 0 = none
+
+    def __post_init__(self):
+        _check(self.model in NOISE_MODELS, "noise.model", self.model, f"one of {NOISE_MODELS}")
+        _check(self.baseline_m > 0, "noise.baseline_m", self.baseline_m, "> 0")
+        _check(self.subpixel_px >= 0, "noise.subpixel_px", self.subpixel_px, ">= 0")
+        _check(self.sensor_width_px > 0, "noise.sensor_width_px", self.sensor_width_px, "> 0")
+        _check(self.edge_threshold_m > 0, "noise.edge_threshold_m", self.edge_threshold_m, "> 0")
+        _check(
+            0.0 <= self.edge_dropout <= 1.0, "noise.edge_dropout", self.edge_dropout, "in [0, 1]"
+        )
+        _check(self.quantize_mm >= 0, "noise.quantize_mm", self.quantize_mm, ">= 0")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Camera, look and noise of the rendered frames.
+
+    RGB = albedo * (ambient + (1 - ambient) * max(0, n . sun)) * (1 + texture * noise(p))
+    + sensor noise, where noise(p) is a value noise of the world hit point p (it sticks to
+    the ground as the camera moves) and the sensor noise is drawn per frame from the rng.
+    Winter: everything but the car is snow, white between ``snow_range`` with shading and
+    no texture; the car keeps its colour.
+    """
+
+    width: int = camera.DEFAULT_WIDTH  # [px]
+    height: int = camera.DEFAULT_HEIGHT  # [px]
+    hfov_deg: float = camera.DEFAULT_HFOV_DEG  # [deg]; other resolutions keep it
+    max_range_m: float = 100.0  # [m] depth past it is 0 (RGB and mask still see it)
+    look: str = "summer"
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    sun_direction: tuple[float, float, float] = (0.35, 0.25, 0.90)  # towards the sun, world
+    ambient: float = 0.45  # share of light that does not depend on the normal
+    texture_amplitude: float = 0.25  # relative albedo modulation of the world texture
+    texture_cell_m: float = 0.04  # [m] finest texture cell (~a pixel at 20 m)
+    texture_seed: int = 0
+    rgb_noise_sigma: float = 2.0  # [8-bit levels] per-pixel, per-channel sensor noise
+    snow_range: tuple[float, float] = (0.92, 0.97)  # winter white, darkest and brightest
+    seed: int = 0  # rng used when render() gets none
+
+    def __post_init__(self):
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            _check(isinstance(v, int) and v > 0, name, v, "a positive integer")
+        _check(1.0 < self.hfov_deg < 179.0, "hfov_deg", self.hfov_deg, "in (1, 179)")
+        _check(self.max_range_m > 0, "max_range_m", self.max_range_m, "> 0")
+        _check(self.look in LOOKS, "look", self.look, f"one of {LOOKS}")
+        _check(isinstance(self.noise, NoiseConfig), "noise", self.noise, "a NoiseConfig")
+        s = np.asarray(self.sun_direction, dtype=float)
+        _check(
+            s.shape == (3,) and np.all(np.isfinite(s)) and s[2] > 0,
+            "sun_direction",
+            self.sun_direction,
+            "3 finite numbers pointing up (z > 0)",
+        )
+        _check(0.0 <= self.ambient <= 1.0, "ambient", self.ambient, "in [0, 1]")
+        _check(
+            0.0 <= self.texture_amplitude < 1.0,
+            "texture_amplitude",
+            self.texture_amplitude,
+            "in [0, 1)",
+        )
+        _check(self.texture_cell_m > 0, "texture_cell_m", self.texture_cell_m, "> 0")
+        _check(self.rgb_noise_sigma >= 0, "rgb_noise_sigma", self.rgb_noise_sigma, ">= 0")
+        snow = tuple(self.snow_range)
+        _check(
+            len(snow) == 2 and 0.0 < snow[0] <= snow[1] <= 1.0,
+            "snow_range",
+            self.snow_range,
+            "(low, high) with 0 < low <= high <= 1",
+        )
+
+    @property
+    def intrinsics(self) -> camera.Intrinsics:
+        return camera.intrinsics_for(self.width, self.height, self.hfov_deg)
+
+
+@dataclass(frozen=True)
+class CarState:
+    """Car chassis-centre pose (truth): on the ground, [m] and [rad] (ZYX like camera.Pose)."""
+
+    x: float
+    y: float
+    z: float
+    roll: float
+    pitch: float
+    yaw: float
+
+    def world_from_body(self) -> np.ndarray:
+        """4x4 transform taking car body-frame points to the world."""
+        T = np.eye(4)
+        T[:3, :3] = camera.rotation_rpy(self.roll, self.pitch, self.yaw)
+        T[:3, 3] = (self.x, self.y, self.z)
+        return T
+
+
+@dataclass(frozen=True)
+class CarGeometry:
+    """What labels and posing need to know about the car body (body frame, [m])."""
+
+    length: float
+    width: float
+    center_height: float  # the labelled centre is this high above the chassis origin
+    front_point: tuple[float, float, float]  # front keypoint (bumper centre)
+    rear_point: tuple[float, float, float]
+    front_axle_m: float = FRONT_AXLE_M
+    rear_axle_m: float = REAR_AXLE_M
+    track_m: float = TRACK_M
+
+
+def default_car_geometry() -> CarGeometry:
+    """The Prius of ``datasets/meshes.py``."""
+    from uavguide.datasets import meshes  # lazy: meshes is a sibling that may import render
+
+    return CarGeometry(
+        length=float(meshes.CAR_LENGTH),
+        width=float(meshes.CAR_WIDTH),
+        center_height=float(meshes.CAR_CENTER_HEIGHT),
+        front_point=tuple(float(v) for v in meshes.CAR_FRONT_POINT),
+        rear_point=tuple(float(v) for v in meshes.CAR_REAR_POINT),
+        front_axle_m=float(meshes.CAR_FRONT_AXLE_X),
+        rear_axle_m=-float(meshes.CAR_REAR_AXLE_X),  # meshes gives it as a negative x
+        track_m=float(meshes.CAR_TRACK),
+    )
+
+
+@dataclass
+class Frame:
+    """One rendered frame; see docs/ARCHITECTURE.md."""
+
+    depth: np.ndarray  # (H, W) float32 [m], 0 = no return
+    rgb: np.ndarray | None  # (H, W, 3) uint8, RGB order
+    mask: np.ndarray | None  # (H, W) uint8 semantic ids
+    K: np.ndarray  # (3, 3)
+    pose: camera.Pose  # drone body pose
+    T_world_cam: np.ndarray  # (4, 4)
+    car: CarState | None  # truth, None when no car in the world
+    look: str
+    car_pixels_unoccluded: int = 0  # car pixels in the image were nothing in front of it
+
+
+def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(T, 3) float32 unit normals (right-handed winding); degenerate ones point up."""
+    v = vertices.astype(np.float32, copy=False)
+    n = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    bad = norm[:, 0] < 1e-12
+    n = n / np.where(bad[:, None], 1.0, norm)
+    n[bad] = (0.0, 0.0, 1.0)
+    return n.astype(np.float32)
+
+
+def _texture_tile(seed: int) -> np.ndarray:
+    """(_TILE, _TILE) float32 smooth value noise with zero mean and unit std, wrapping."""
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    t = gaussian_filter(rng.standard_normal((_TILE, _TILE)), sigma=1.0, mode="wrap")
+    return ((t - t.mean()) / t.std()).astype(np.float32)
+
+
+def _gauss_table(n: int) -> np.ndarray:
+    """Standard-normal quantiles at the centres of n equal-probability bins, float32."""
+    from scipy.special import ndtri
+
+    return ndtri((np.arange(n) + 0.5) / n).astype(np.float32)
+
+
+_GAUSS_U16 = None
+_GAUSS_U8 = None
+
+
+def _std_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
+    """float32 standard normals via a 65536-level inverse-CDF table (tails cut at 4.3 sigma).
+
+    ``rng.standard_normal(dtype=float32)`` costs ~4 ms for 640x480 on this machine; raw
+    bytes plus one table gather cost a fraction of that.
+    """
+    global _GAUSS_U16
+    if _GAUSS_U16 is None:
+        _GAUSS_U16 = _gauss_table(65536)
+    n = int(np.prod(shape))
+    idx = np.frombuffer(rng.bytes(2 * n), dtype=np.uint16)
+    return _GAUSS_U16[idx].reshape(shape)
+
+
+def _std_normal_u8(rng: np.random.Generator, shape) -> np.ndarray:
+    """Coarser (256-level, tails cut at 2.9 sigma) standard normals for RGB sensor noise."""
+    global _GAUSS_U8
+    if _GAUSS_U8 is None:
+        _GAUSS_U8 = _gauss_table(256)
+    n = int(np.prod(shape))
+    idx = np.frombuffer(rng.bytes(n), dtype=np.uint8)
+    return _GAUSS_U8[idx].reshape(shape)
+
+
+def _as_rng(rng) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    return np.random.default_rng(rng)
+
+
+class Renderer:
+    """Ray-cast depth, RGB and semantic mask of ``world`` (anything with ``meshes()`` and
+    ``ground_height(x, y)``) from drone poses.
+
+    ``car`` (a MeshPart in the body frame) and ``car_geometry`` default to the Prius of
+    ``datasets/meshes.py``.
+    """
+
+    def __init__(self, world, config: RenderConfig | None = None, car=None, car_geometry=None):
+        self.world = world
+        self.config = config = config if config is not None else RenderConfig()
+        self.intrinsics = config.intrinsics
+        self.K = self.intrinsics.K
+        self._K_o3d = o3d.core.Tensor(self.K)
+        self._rng = np.random.default_rng(config.seed)
+        sun = np.asarray(config.sun_direction, dtype=np.float32)
+        self._sun = sun / np.linalg.norm(sun)
+        self._tile = _texture_tile(config.texture_seed)
+        # Stereo law constant: sigma_z = z^2 * _stereo_k  [1/m]
+        nz = config.noise
+        f_sensor = camera.intrinsics_for(nz.sensor_width_px, nz.sensor_width_px, config.hfov_deg)
+        self._stereo_k = nz.subpixel_px / (f_sensor.fx * nz.baseline_m)
+
+        parts = list(world.meshes())
+        if not parts:
+            raise ValueError("world.meshes() returned no mesh parts")
+        if car is None or car_geometry is None:
+            from uavguide.datasets import meshes  # lazy, see default_car_geometry
+
+            car = car if car is not None else meshes.car_mesh()
+            car_geometry = car_geometry if car_geometry is not None else default_car_geometry()
+        self.car_geometry: CarGeometry = car_geometry
+        self._car_vertices = np.asarray(car.vertices, dtype=np.float32)
+        self._car_triangles = np.asarray(car.triangles, dtype=np.uint32)
+        self._car_normals_body = _triangle_normals(self._car_vertices, self._car_triangles)
+        self._car_corners = self._bbox_corners(self._car_vertices)  # (8, 3) body frame
+
+        self._build_static(parts)
+        self._build_tables(parts, car)
+        self._car_scene = None
+        self.car: CarState | None = None
+
+    # -- scene and per-triangle tables ---------------------------------------------------
+    def _build_static(self, parts) -> None:
+        verts, tris, base = [], [], 0
+        for p in parts:
+            v = np.asarray(p.vertices, dtype=np.float32)
+            t = np.asarray(p.triangles, dtype=np.int64)
+            if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3:
+                raise ValueError(f"mesh part {p.name!r}: vertices must be (V, 3), triangles (T, 3)")
+            verts.append(v)
+            tris.append(t + base)
+            base += len(v)
+        self._static_vertices = np.concatenate(verts)
+        self._static_triangles = np.concatenate(tris).astype(np.uint32)
+        self.n_static = len(self._static_triangles)
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(self._static_vertices), o3d.core.Tensor(self._static_triangles)
+        )
+
+    def _build_tables(self, parts, car) -> None:
+        """Flat per-triangle tables: static triangles, then the car's, then one 'sky' row."""
+        cfg = self.config
+        n_car = len(self._car_triangles)
+        n = self.n_static + n_car + 1
+        self._miss = n - 1
+        self._car_offset = self.n_static
+        # columns: r, g, b, ambient, texture gain
+        shade = np.empty((n, 5), dtype=np.float32)
+        sem = np.empty(n, dtype=np.uint8)
+        normals = np.empty((n, 3), dtype=np.float32)
+        normals[: self.n_static] = _triangle_normals(self._static_vertices, self._static_triangles)
+        parts_and_car = [*parts, car]
+        start = 0
+        lo, hi = cfg.snow_range
+        for p in parts_and_car:
+            k = len(p.triangles)
+            rows = slice(start, start + k)
+            is_car = p is car
+            sem[rows] = p.semantic
+            if cfg.look == "winter" and not is_car:
+                # plain snow: albedo hi, shading between lo and hi, no texture
+                shade[rows, :3] = hi
+                shade[rows, 3] = lo / hi
+                shade[rows, 4] = 0.0
+            else:
+                albedo = np.asarray(p.albedo, dtype=np.float32).reshape(-1, 3)
+                if len(albedo) == 1:
+                    albedo = np.repeat(albedo, k, axis=0)
+                if len(albedo) != k:
+                    raise ValueError(f"mesh part {p.name!r}: albedo must be (T, 3)")
+                shade[rows, :3] = np.clip(albedo, 0.0, 1.0)
+                shade[rows, 3] = cfg.ambient
+                shade[rows, 4] = 0.0 if is_car else cfg.texture_amplitude
+            start += k
+        shade[self._miss] = (*_SKY_RGB, 1.0, 0.0)
+        sem[self._miss] = SEM_GROUND
+        normals[self.n_static :] = (0.0, 0.0, 1.0)
+        self._shade, self._sem, self._normals = shade, sem, normals
+
+    @staticmethod
+    def _bbox_corners(v: np.ndarray) -> np.ndarray:
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        return np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
+
+    # -- car -----------------------------------------------------------------------------
+    def car_pose_on_ground(self, x: float, y: float, yaw: float) -> CarState:
+        """Chassis pose resting on the terrain: the plane through the four wheel contacts."""
+        g = self.car_geometry
+        c, s = math.cos(yaw), math.sin(yaw)
+        fwd = np.array([g.front_axle_m, g.front_axle_m, -g.rear_axle_m, -g.rear_axle_m])
+        left = np.array([1.0, -1.0, 1.0, -1.0]) * g.track_m / 2.0
+        wx = x + c * fwd - s * left
+        wy = y + s * fwd + c * left
+        h = np.asarray(self.world.ground_height(wx, wy), dtype=float).reshape(4)
+        if not np.all(np.isfinite(h)):
+            raise ValueError(f"ground height under the car at ({x:.2f}, {y:.2f}) is not finite")
+        h_front, h_rear = h[:2].mean(), h[2:].mean()
+        h_left, h_right = h[0::2].mean(), h[1::2].mean()
+        wheelbase = g.front_axle_m + g.rear_axle_m
+        pitch = math.atan2(h_rear - h_front, wheelbase)  # nose up is negative pitch (ZYX)
+        roll = math.atan2(h_left - h_right, g.track_m)  # left side up is positive roll
+        z = h_rear + (h_front - h_rear) * g.rear_axle_m / wheelbase
+        return CarState(float(x), float(y), float(z), roll, pitch, float(camera.wrap_angle(yaw)))
+
+    def set_car(self, x, y=None, yaw=None) -> CarState | None:
+        """Put the car at (x, y) [m], yaw [rad] on the terrain; ``set_car(None)`` removes it."""
+        if x is None:
+            self.car, self._car_scene = None, None
+            return None
+        if y is None or yaw is None:
+            raise ValueError("set_car needs x, y and yaw (or None to remove the car)")
+        state = self.car_pose_on_ground(float(x), float(y), float(yaw))
+        T = state.world_from_body()
+        v = camera.transform_points(T, self._car_vertices).astype(np.float32)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(self._car_triangles))
+        rot = T[:3, :3].astype(np.float32)
+        self._normals[self._car_offset : self._miss] = self._car_normals_body @ rot.T
+        self.car, self._car_scene = state, scene
+        return state
+
+    def _car_window(self, T_cam_world: np.ndarray) -> tuple[int, int, int, int] | None:
+        """Pixel rectangle (u0, u1, v0, v1) holding the car's projection, or None if off-image."""
+        W, H = self.config.width, self.config.height
+        corners = camera.transform_points(self.car.world_from_body(), self._car_corners)
+        uv, z = camera.project(corners, self.K, T_cam_world)
+        if np.any(z < _NEAR_M):
+            return (0, W, 0, H)  # the box straddles the camera plane: cast everything
+        u0 = max(int(math.floor(uv[:, 0].min())) - 1, 0)
+        u1 = min(int(math.ceil(uv[:, 0].max())) + 1, W)
+        v0 = max(int(math.floor(uv[:, 1].min())) - 1, 0)
+        v1 = min(int(math.ceil(uv[:, 1].max())) + 1, H)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return (u0, u1, v0, v1)
+
+    # -- rendering -----------------------------------------------------------------------
+    def render(self, pose: camera.Pose, rng=None, outputs=OUTPUTS) -> Frame:
+        """Render a frame from drone ``pose``. ``rng`` (Generator or seed; None: the
+        renderer's own, seeded by ``config.seed``) draws the depth and sensor noise.
+        ``outputs`` picks rgb and mask; depth is always returned."""
+        outputs = tuple(outputs)
+        bad = [o for o in outputs if o not in OUTPUTS]
+        if bad:
+            raise ValueError(f"outputs: unknown {bad[0]!r}; valid: {list(OUTPUTS)}")
+        rng = self._rng if rng is None else _as_rng(rng)
+        cfg = self.config
+        T_world_cam = camera.world_from_camera(pose)
+        T_cam_world = camera.invert_transform(T_world_cam)
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            intrinsic_matrix=self._K_o3d,
+            extrinsic_matrix=o3d.core.Tensor(T_cam_world),
+            width_px=cfg.width,
+            height_px=cfg.height,
+        )
+        hit = self._scene.cast_rays(rays)
+        t = hit["t_hit"].numpy()  # (H, W) float32 z-depth, inf = miss
+        tri = np.minimum(hit["primitive_ids"].numpy(), self._miss)  # (H, W) table rows
+        n_car = self._cast_car(rays, T_cam_world, t, tri)
+
+        finite = np.isfinite(t)
+        depth = np.where(t <= cfg.max_range_m, t, np.float32(0.0))  # inf > max_range too
+        depth = self._depth_noise(depth, rng)
+        mask = self._sem[tri] if "mask" in outputs else None
+        rgb = None
+        if "rgb" in outputs:
+            rgb = self._shade_rgb(rays.numpy(), t, finite, tri, rng)
+        return Frame(
+            depth=depth,
+            rgb=rgb,
+            mask=mask,
+            K=self.K.copy(),
+            pose=pose,
+            T_world_cam=T_world_cam,
+            car=self.car,
+            look=cfg.look,
+            car_pixels_unoccluded=n_car,
+        )
+
+    def _cast_car(self, rays, T_cam_world, t: np.ndarray, tri: np.ndarray) -> int:
+        """Cast the car's rays in its window and keep the nearer hit in ``t``/``tri`` (in place).
+
+        Returns the number of in-image car pixels that nothing would hide."""
+        if self._car_scene is None:
+            return 0
+        win = self._car_window(T_cam_world)
+        if win is None:
+            return 0
+        u0, u1, v0, v1 = win
+        sub = rays[v0:v1, u0:u1].contiguous()
+        hit = self._car_scene.cast_rays(sub)
+        tc = hit["t_hit"].numpy()
+        closer = tc < t[v0:v1, u0:u1]
+        t[v0:v1, u0:u1][closer] = tc[closer]
+        tri[v0:v1, u0:u1][closer] = hit["primitive_ids"].numpy()[closer] + self._car_offset
+        return int(np.count_nonzero(np.isfinite(tc)))
+
+    def _depth_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        nz = self.config.noise
+        if nz.model == "none":
+            return depth
+        valid = depth > 0
+        # edges on the clean depth: a jump to any 4-neighbour (holes count as jumps)
+        edge = np.zeros(depth.shape, dtype=bool)
+        jx = np.abs(np.diff(depth, axis=1)) > nz.edge_threshold_m
+        jy = np.abs(np.diff(depth, axis=0)) > nz.edge_threshold_m
+        edge[:, 1:] |= jx
+        edge[:, :-1] |= jx
+        edge[1:, :] |= jy
+        edge[:-1, :] |= jy
+        sigma = depth * depth * np.float32(self._stereo_k)
+        noisy = depth + sigma * _std_normal_u16(rng, depth.shape)
+        noisy = np.maximum(noisy, np.float32(0.0))
+        if nz.edge_dropout > 0:
+            idx = np.flatnonzero(edge & valid)
+            drop = idx[rng.random(len(idx)) < nz.edge_dropout]
+            noisy.reshape(-1)[drop] = 0.0
+        if nz.quantize_mm > 0:
+            q = np.float32(nz.quantize_mm * 1e-3)
+            noisy = np.round(noisy / q) * q
+        noisy[~valid] = 0.0
+        return noisy.astype(np.float32, copy=False)
+
+    def _shade_rgb(self, rays: np.ndarray, t, finite, tri, rng) -> np.ndarray:
+        """(H, W, 3) uint8: albedo * Lambert * world texture + sensor noise."""
+        cfg = self.config
+        d = rays[..., 3:]  # (H, W, 3) world ray directions (camera z = 1)
+        n = self._normals[tri]  # (H, W, 3)
+        row = self._shade[tri]  # (H, W, 5)
+        # two-sided: light the face the camera sees
+        facing = np.einsum("hwc,hwc->hw", n, d) < 0
+        ndots = n @ self._sun
+        lam = np.maximum(np.where(facing, ndots, -ndots), 0.0)
+        amb = row[..., 3]
+        gain = amb + (1.0 - amb) * lam  # (H, W)
+        # world-anchored texture of the hit point (misses have gain 0 in the table)
+        tt = np.where(finite, t, np.float32(0.0))
+        p = rays[..., :3] + d * tt[..., None]  # (H, W, 3) world hit points [m]
+        tex = self._texture(p)
+        gain = gain * (1.0 + row[..., 4] * tex)
+        rgb = row[..., :3] * (gain * np.float32(255.0))[..., None]
+        if cfg.rgb_noise_sigma > 0:
+            rgb += np.float32(cfg.rgb_noise_sigma) * _std_normal_u8(rng, rgb.shape)
+        return np.clip(rgb, 0.0, 255.0).astype(np.uint8)
+
+    def _texture(self, p: np.ndarray) -> np.ndarray:
+        """Two octaves of tiled value noise of world points (H, W, 3) -> (H, W) float32."""
+        cell = np.float32(self.config.texture_cell_m)
+        # mixing z in gives walls and trunks texture too; still a function of the point
+        a = (p[..., 0] + np.float32(0.37) * p[..., 2]) / cell
+        b = (p[..., 1] + np.float32(0.61) * p[..., 2]) / cell
+        m = _TILE - 1
+
+        def cells(x):  # floor, not truncation, so the texture does not mirror at 0
+            return np.floor(x).astype(np.int32) & m
+
+        fine = self._tile[cells(a), cells(b)]
+        k = np.float32(1.0 / 12.0)  # coarse octave: 12x larger cells, shifted
+        coarse = self._tile[cells(a * k + 97.0), cells(b * k + 31.0)]
+        return np.float32(0.5) * fine + np.float32(0.5) * coarse
+
+
+# -- labels --------------------------------------------------------------------------------
+def _polygon_fraction_inside(poly: np.ndarray, width: int, height: int) -> float:
+    """Share of a convex polygon's area (N, 2) inside the image [0, W] x [0, H]."""
+    import cv2
+
+    area = abs(cv2.contourArea(poly.astype(np.float32)))
+    if area <= 1e-9:
+        return 1.0
+    img = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float32)
+    inter, _ = cv2.intersectConvexConvex(poly.astype(np.float32), img)
+    return float(np.clip(inter / area, 0.0, 1.0))
+
+
+def car_labels(frame: Frame, geometry: CarGeometry | None = None) -> dict | None:
+    """Detection labels of the car in ``frame`` (needs its mask); None if no car pixel.
+
+    bbox: COCO [x, y, w, h] of the car pixels (continuous coordinates: x = min column,
+    w = max column + 1 - x). obb: [cx, cy, w, h, angle] of the body's length x width
+    rectangle at the centre height (w along the length [px], angle = heading). heading:
+    image angle atan2(-(vf - vr), uf - ur) of the projected front and rear keypoints
+    (full 360 deg, correct under roll and pitch). center: [u, v] of the centre.
+    keypoints: [uf, vf, 2|1, ur, vr, 2|1] (2 inside the image, 1 outside).
+    visible_fraction: car pixels / the unoccluded car's pixels, times the share of the
+    projected footprint inside the image (an estimate at the border). area: car pixels.
+    """
+    if frame.mask is None:
+        raise ValueError("car_labels needs a frame rendered with outputs including 'mask'")
+    if frame.car is None:
+        return None
+    ys, xs = np.nonzero(frame.mask == SEM_CAR)
+    if len(xs) == 0:
+        return None
+    g = geometry if geometry is not None else default_car_geometry()
+    h, w = frame.mask.shape
+    T_cam_world = camera.invert_transform(frame.T_world_cam)
+    hl, hw, hc = g.length / 2.0, g.width / 2.0, g.center_height
+    body = np.array(
+        [
+            [0.0, 0.0, hc],  # centre
+            g.front_point,
+            g.rear_point,
+            [hl, 0.0, hc],  # front and rear edge centres of the rectangle
+            [-hl, 0.0, hc],
+            [0.0, hw, hc],  # left and right
+            [0.0, -hw, hc],
+            [hl, hw, hc],  # rectangle corners, in order
+            [-hl, hw, hc],
+            [-hl, -hw, hc],
+            [hl, -hw, hc],
+        ]
+    )
+    pts = camera.transform_points(frame.car.world_from_body(), body)
+    uv, _ = camera.project(pts, frame.K, T_cam_world)
+    (uc, vc), (uf, vf), (ur, vr) = uv[0], uv[1], uv[2]
+    heading = camera.wrap_angle(math.atan2(-(vf - vr), uf - ur))
+    obb_w = float(np.linalg.norm(uv[3] - uv[4]))
+    obb_h = float(np.linalg.norm(uv[5] - uv[6]))
+
+    def vis(u, v):
+        return 2 if (0.0 <= u < w and 0.0 <= v < h) else 1
+
+    x0, y0 = int(xs.min()), int(ys.min())
+    area = int(len(xs))
+    inside = _polygon_fraction_inside(uv[7:11], w, h)
+    if frame.car_pixels_unoccluded > 0:
+        visible = min(1.0, area / frame.car_pixels_unoccluded) * inside
+    else:
+        visible = inside
+    return {
+        "bbox": [float(x0), float(y0), float(xs.max() + 1 - x0), float(ys.max() + 1 - y0)],
+        "obb": [float(uc), float(vc), obb_w, obb_h, float(heading)],
+        "heading": float(heading),
+        "center": [float(uc), float(vc)],
+        "keypoints": [float(uf), float(vf), vis(uf, vf), float(ur), float(vr), vis(ur, vr)],
+        "visible_fraction": float(visible),
+        "area": area,
+    }
