@@ -1,0 +1,217 @@
+"""Reports of a run: plots (matplotlib Agg), the drone-view video, CSV logs, terminal tables.
+
+Everything here only draws or writes what the loop measured; nothing feeds back into it.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from uavguide.config import atomic_write_bytes, atomic_write_text
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save_figure(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# -- tables and CSV ------------------------------------------------------------------------
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+def format_table(rows: list[dict], columns: list[str] | None = None) -> str:
+    """Fixed-width text table of ``rows`` (dicts), columns in first-seen order."""
+    if not rows:
+        return "(no rows)"
+    if columns is None:
+        columns = []
+        for r in rows:
+            columns += [c for c in r if c not in columns]
+    cells = [[_fmt(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
+    line = "  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True))
+    sep = "  ".join("-" * w for w in widths)
+    body = ["  ".join(x.rjust(w) for x, w in zip(row, widths, strict=True)) for row in cells]
+    return "\n".join([line, sep, *body])
+
+
+def write_csv(path: Path, columns: dict[str, np.ndarray]) -> None:
+    """Columns of equal length -> CSV with a header row (atomic)."""
+    names = list(columns)
+    arrays = [np.asarray(columns[n]) for n in names]
+    n = len(arrays[0]) if arrays else 0
+    if any(len(a) != n for a in arrays):
+        raise ValueError("write_csv: columns differ in length")
+    out = io.StringIO()
+    out.write(",".join(names) + "\n")
+    if n:
+        table = np.column_stack([a.astype(float) for a in arrays])
+        np.savetxt(out, table, delimiter=",", fmt="%.6g")
+    atomic_write_text(path, out.getvalue())
+
+
+# -- plots ---------------------------------------------------------------------------------
+def plot_trajectory(
+    path: Path,
+    true_centerline: np.ndarray,
+    map_centerline: np.ndarray,
+    car_xy: np.ndarray,
+    cross_track: np.ndarray,
+    title: str = "",
+    drone_xy: np.ndarray | None = None,
+) -> None:
+    """Top view: true road, map, the car's path coloured by |cross-track error| [m]."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 8))
+    ax.plot(
+        true_centerline[:, 0],
+        true_centerline[:, 1],
+        "-",
+        color="0.6",
+        lw=6,
+        alpha=0.35,
+        label="true road (centre line)",
+    )
+    ax.plot(map_centerline[:, 0], map_centerline[:, 1], "b--", lw=0.8, label="map centre line")
+    if drone_xy is not None and len(drone_xy):
+        ax.plot(
+            drone_xy[:, 0], drone_xy[:, 1], "-", color="tab:green", lw=0.6, alpha=0.6, label="drone"
+        )
+    if len(car_xy):
+        e = np.abs(np.asarray(cross_track))
+        sc = ax.scatter(
+            car_xy[:, 0],
+            car_xy[:, 1],
+            c=e,
+            s=3,
+            cmap="inferno_r",
+            vmin=0.0,
+            vmax=max(0.5, float(e.max()) if len(e) else 0.5),
+        )
+        fig.colorbar(sc, ax=ax, label="|cross-track error| [m]", shrink=0.8)
+        ax.plot(*car_xy[0], "go", ms=8, label="start")
+        ax.plot(*car_xy[-1], "rs", ms=8, label="car end")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (east) [m]")
+    ax.set_ylabel("y (north) [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    _save_figure(fig, path)
+    plt.close(fig)
+
+
+def plot_timeseries(path: Path, log: dict[str, np.ndarray], title: str = "") -> None:
+    """Speed vs profile, cross-track error, steering (and position error) over time."""
+    plt = _pyplot()
+    t = log["t"]
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    axes[0].plot(t, log["v_true"], label="car speed (true)")
+    axes[0].plot(t, log["v_ref"], "--", label="profile speed")
+    if "v_est" in log:
+        axes[0].plot(t, log["v_est"], ":", label="estimated speed")
+    axes[0].set_ylabel("speed [m/s]")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(t, log["cross_track"], label="true cross-track (chassis centre)")
+    axes[1].axhline(0.5, color="r", lw=0.5)
+    axes[1].axhline(-0.5, color="r", lw=0.5)
+    axes[1].set_ylabel("cross-track [m]")
+    axes[1].legend(fontsize=8)
+    axes[2].plot(t, np.degrees(log["steer"]))
+    axes[2].set_ylabel("steering [deg]")
+    axes[3].plot(t, log["pos_err"], label="estimate position error")
+    axes[3].plot(t, log["height_agl"] / 20.0, label="drone height above ground / 20 m")
+    axes[3].set_ylabel("[m] / [-]")
+    axes[3].set_xlabel("time [s]")
+    axes[3].legend(fontsize=8)
+    axes[0].set_title(title)
+    fig.tight_layout()
+    _save_figure(fig, path)
+    plt.close(fig)
+
+
+# -- video ---------------------------------------------------------------------------------
+def draw_overlay(
+    rgb: np.ndarray,
+    box=None,
+    center=None,
+    heading: float | None = None,
+    path_uv: np.ndarray | None = None,
+    estimate_uv=None,
+    text: str = "",
+) -> np.ndarray:
+    """Drone view (RGB) with the detection box, heading arrow, planned path and estimate."""
+    out = np.ascontiguousarray(rgb).copy()
+    if path_uv is not None and len(path_uv) > 1:
+        pts = np.round(path_uv).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(out, [pts], False, (40, 90, 255), 1, lineType=cv2.LINE_AA)
+    if box is not None:
+        x0, y0, x1, y1 = (int(round(float(b))) for b in box)
+        cv2.rectangle(out, (x0, y0), (x1, y1), (255, 220, 0), 1)
+    if center is not None:
+        cu, cv_ = float(center[0]), float(center[1])
+        if heading is not None and math.isfinite(heading):
+            length = 20.0
+            tip = (int(cu + length * math.cos(heading)), int(cv_ - length * math.sin(heading)))
+            cv2.arrowedLine(out, (int(cu), int(cv_)), tip, (0, 230, 255), 1, tipLength=0.3)
+    if estimate_uv is not None and np.all(np.isfinite(estimate_uv)):
+        cv2.drawMarker(
+            out, (int(estimate_uv[0]), int(estimate_uv[1])), (0, 200, 0), cv2.MARKER_CROSS, 8, 1
+        )
+    if text:
+        cv2.putText(out, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1, cv2.LINE_AA)
+    return out
+
+
+class VideoWriter:
+    """MP4 (mp4v) of RGB frames; written to a temporary name and moved into place on close,
+    so a crashed run leaves no half-written video under the final name."""
+
+    def __init__(self, path: Path, fps: float, size: tuple[int, int]):
+        self.path = Path(path)
+        self._tmp = self.path.with_name(f".{self.path.stem}.tmp.mp4")
+        self._writer = cv2.VideoWriter(
+            str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), tuple(size)
+        )
+        if not self._writer.isOpened():
+            raise RuntimeError(f"cannot open a video writer for {self._tmp}")
+        self.frames = 0
+
+    def write(self, rgb: np.ndarray) -> None:
+        self._writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._writer is None:
+            return
+        self._writer.release()
+        self._writer = None
+        self._tmp.replace(self.path)
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        self._tmp.unlink(missing_ok=True)
