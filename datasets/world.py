@@ -1,0 +1,640 @@
+"""Procedural mountain-road worlds: centre line, elevation, terrain heightfield, objects.
+
+Generation (all seeded, vectorised numpy):
+
+1. **Plan view.** The road's curvature over arc length kappa(s) [1/m] is a sequence of
+   segments: straights, sweeping bends (radius 8-90 m, 20-95 deg) and hairpins (150-180 deg
+   at ``hairpin_radius_m``, alternating in direction like switchbacks). The piecewise-constant
+   kappa is smoothed twice with a box filter (``transition_m``): curvature then ramps
+   linearly-to-quadratically like a clothoid and never exceeds the largest plateau, so the
+   minimum radius holds. Heading = cumulative integral of kappa, xy = integral of the
+   heading. After each segment the new part is checked against the road so far (parts more
+   than ``contact_window_m`` apart along the road must be ``road_width_m +
+   clearance_margin_m`` apart); a segment that fails is redrawn, and after repeated
+   failures the generator backs up a segment.
+2. **Elevation.** Grade g(s) = mean descent + smoothed noise, flattened on tight curves,
+   clipped to 0.95 ``max_grade``; z = integral of g. The mean is tuned so the total descent
+   matches the drawn ``descent_m``.
+3. **Terrain.** A regular heightfield (``terrain_res_m``) over the road's bounding box +
+   ``terrain_margin_m``. Per grid point the distance to the centre line (cKDTree) and the
+   side (left/right) give: the road height (3 cm under the separate road mesh) on the road
+   and a flat 0.75 m strip beside it, then a shoulder (bank, ditch or nearly flush,
+   varying in stretches), then the mountainside (rising on the uphill side, falling on the
+   other; the uphill side flips at each hairpin), large hills and mountains away from the
+   road, medium undulation and small bumps.
+4. **Objects.** Trees (3-10 m) and rocks (0.5-2 m) on the terrain, at least
+   ``object_clearance_m`` from the road edge.
+
+Conventions: SI units, world x east, y north, z up, yaw CCW from +x in (-pi, pi].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from uavguide.datasets.meshes import (  # noqa: F401 - SEM_* re-exported (contract)
+    SEM_CAR,
+    SEM_GROUND,
+    SEM_OBJECT,
+    SEM_ROAD,
+    MeshPart,
+    make_part,
+    rock_footprint_radius,
+    rocks_part,
+    tree_footprint_radius,
+    trees_part,
+)
+from uavguide.perception.camera import wrap_angle
+
+ROAD_SINK_M = 0.03  # [m] terrain under the road sits this far below the road mesh
+_MAX_TERRAIN_TRIANGLES = 2_300_000  # the terrain grid is coarsened beyond this
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Parameters of a procedural world; every random draw comes from ``seed``."""
+
+    seed: int = 0
+    length_min_m: float = 400.0  # [m] road length is drawn uniformly in [min, max]
+    length_max_m: float = 800.0  # [m]
+    road_width_m: float = 7.0  # [m]
+    min_radius_m: float = 5.0  # [m] no part of the centre line is tighter
+    hairpin_radius_min_m: float = 5.0  # [m] hairpin radius range (clipped to >= min_radius_m)
+    hairpin_radius_max_m: float = 12.0  # [m]
+    hairpin_prob: float = 0.2  # probability a drawn segment is a hairpin
+    bend_prob: float = 0.5  # probability a drawn segment is a bend (else a straight)
+    transition_m: float = 4.0  # [m] box-filter width of the curvature ramps (applied twice)
+    sample_spacing_m: float = 0.25  # [m] centre-line spacing
+    clearance_margin_m: float = 6.0  # [m] extra gap between non-adjacent road parts
+    contact_window_m: float = 40.0  # [m] parts further apart than this along the road
+    max_grade: float = 0.10  # [-] max |dz/ds|
+    descent_min_m: float = 15.0  # [m] total descent drawn uniformly in [min, max]
+    descent_max_m: float = 45.0  # [m]
+    terrain_res_m: float = 0.5  # [m] heightfield grid spacing
+    terrain_margin_m: float = 40.0  # [m] terrain beyond the road's bounding box
+    max_extent_m: float = 420.0  # [m] bound on the road's bounding-box side (triangle budget)
+    mountain_height_m: float = 40.0  # [m] tallest hills/mountains above the road
+    n_mountains: int = 10
+    bump_amplitude_m: float = 0.06  # [m] std of the small ground bumps
+    flush_fraction: float = 0.12  # fraction of shoulder stretches that are nearly flush
+    n_trees: int = 350
+    n_rocks: int = 250
+    object_clearance_m: float = 1.5  # [m] objects keep this far from the road edge
+
+    def __post_init__(self):
+        def need(ok: bool, field: str, why: str):
+            if not ok:
+                raise ValueError(f"WorldConfig.{field}={getattr(self, field)!r}: {why}")
+
+        need(self.road_width_m > 0, "road_width_m", "must be > 0")
+        need(self.min_radius_m >= 1.0, "min_radius_m", "must be >= 1 m")
+        need(
+            self.min_radius_m > self.road_width_m / 2,
+            "min_radius_m",
+            f"must exceed half the road width ({self.road_width_m / 2} m) or the inner edge folds",
+        )
+        need(self.length_min_m >= 50.0, "length_min_m", "must be >= 50 m")
+        need(self.length_max_m >= self.length_min_m, "length_max_m", "must be >= length_min_m")
+        need(self.length_max_m <= 5000.0, "length_max_m", "must be <= 5000 m")
+        need(self.hairpin_radius_max_m >= self.hairpin_radius_min_m, "hairpin_radius_max_m",
+             "must be >= hairpin_radius_min_m")  # fmt: skip
+        need(self.hairpin_radius_max_m >= self.min_radius_m, "hairpin_radius_max_m",
+             "must be >= min_radius_m")  # fmt: skip
+        need(0.0 <= self.hairpin_prob <= 1.0, "hairpin_prob", "must be in [0, 1]")
+        need(0.0 <= self.bend_prob <= 1.0 - self.hairpin_prob, "bend_prob",
+             "must be in [0, 1 - hairpin_prob]")  # fmt: skip
+        need(self.transition_m >= 0.0, "transition_m", "must be >= 0")
+        need(0.05 <= self.sample_spacing_m <= 0.5, "sample_spacing_m", "must be in [0.05, 0.5]")
+        need(self.clearance_margin_m >= 0.0, "clearance_margin_m", "must be >= 0")
+        need(self.contact_window_m > 0.0, "contact_window_m", "must be > 0")
+        need(0.0 <= self.max_grade <= 0.3, "max_grade", "must be in [0, 0.3]")
+        need(self.descent_min_m >= 0.0, "descent_min_m", "must be >= 0")
+        need(self.descent_max_m >= self.descent_min_m, "descent_max_m", "must be >= descent_min_m")
+        need(0.1 <= self.terrain_res_m <= 5.0, "terrain_res_m", "must be in [0.1, 5] m")
+        need(self.terrain_margin_m >= 5.0, "terrain_margin_m", "must be >= 5 m")
+        need(self.max_extent_m >= 100.0, "max_extent_m", "must be >= 100 m")
+        need(self.mountain_height_m >= 0.0, "mountain_height_m", "must be >= 0")
+        need(self.n_mountains >= 0, "n_mountains", "must be >= 0")
+        need(self.bump_amplitude_m >= 0.0, "bump_amplitude_m", "must be >= 0")
+        need(0.0 <= self.flush_fraction <= 1.0, "flush_fraction", "must be in [0, 1]")
+        need(self.n_trees >= 0, "n_trees", "must be >= 0")
+        need(self.n_rocks >= 0, "n_rocks", "must be >= 0")
+        need(self.object_clearance_m >= 0.0, "object_clearance_m", "must be >= 0")
+
+
+# Named worlds: fixed seeds picked by trying (see docs/WORLDS.md for their facts).
+NAMED_WORLDS: dict[str, WorldConfig] = {
+    "world1": WorldConfig(
+        seed=101, length_min_m=550.0, length_max_m=550.0, hairpin_radius_min_m=7.0,
+        hairpin_radius_max_m=12.0, descent_min_m=30.0, descent_max_m=30.0,
+    ),
+    "world2": WorldConfig(
+        seed=202, length_min_m=600.0, length_max_m=600.0, hairpin_radius_min_m=6.0,
+        hairpin_radius_max_m=10.0, descent_min_m=38.0, descent_max_m=38.0,
+    ),
+    "world3": WorldConfig(
+        seed=303, length_min_m=700.0, length_max_m=700.0, hairpin_radius_min_m=5.0,
+        hairpin_radius_max_m=6.0, hairpin_prob=0.3, bend_prob=0.45, descent_min_m=50.0,
+        descent_max_m=50.0,
+    ),
+}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- plan view
+
+
+def _box_smooth(x: np.ndarray, width: int) -> np.ndarray:
+    """Moving average of ``width`` samples (edge values held); keeps the integral."""
+    if width <= 1:
+        return x
+    return ndimage.uniform_filter1d(x, size=width, mode="nearest")
+
+
+def _integrate_plan(kappa: np.ndarray, ds: float, width: int, yaw0: float):
+    """Smoothed curvature (N,) -> (xy (N, 2), heading (N,), smoothed kappa (N,))."""
+    k = _box_smooth(_box_smooth(kappa, width), width)
+    # Heading at the samples: trapezoid integral of kappa; xy with the mid-step heading.
+    heading = yaw0 + np.concatenate([[0.0], np.cumsum(0.5 * (k[1:] + k[:-1]) * ds)])
+    mid = 0.5 * (heading[1:] + heading[:-1])
+    steps = ds * np.stack([np.cos(mid), np.sin(mid)], -1)
+    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+    return xy, heading, k
+
+
+def _contact_ok(xy: np.ndarray, s: np.ndarray, first_new: int, cfg: WorldConfig) -> bool:
+    """No point from ``first_new`` on is too close to an earlier, non-adjacent point."""
+    min_far = cfg.road_width_m + cfg.clearance_margin_m  # [m] beyond contact_window_m
+    min_near = cfg.road_width_m + 1.0  # [m] beyond half the window (edges never touch)
+    new = np.arange(first_new, len(xy), 2)  # every other sample is plenty at 0.25 m
+    old_mask = s < s[-1] - 0.5 * cfg.contact_window_m
+    old = np.flatnonzero(old_mask)[::2]
+    if len(new) == 0 or len(old) == 0:
+        return True
+    d = np.linalg.norm(xy[new][:, None, :] - xy[old][None, :, :], axis=-1)  # (n_new, n_old)
+    gap = s[new][:, None] - s[old][None, :]  # [m] along the road
+    bad_far = (gap > cfg.contact_window_m) & (d < min_far)
+    bad_near = (gap > 0.5 * cfg.contact_window_m) & (d < min_near)
+    return not (bad_far.any() or bad_near.any())
+
+
+def _draw_segment(rng: np.random.Generator, cfg: WorldConfig, hairpin_sign: float, prev: str):
+    """One plan-view segment: (kind, length [m], curvature [1/m])."""
+    r = rng.random()
+    if r < cfg.hairpin_prob and prev != "hairpin":
+        lo = max(cfg.hairpin_radius_min_m, cfg.min_radius_m)
+        radius = rng.uniform(lo, max(lo, cfg.hairpin_radius_max_m))
+        angle = math.radians(rng.uniform(150.0, 180.0))
+        return "hairpin", angle * radius, hairpin_sign / radius
+    if r < cfg.hairpin_prob + cfg.bend_prob:
+        lo = max(cfg.min_radius_m + 2.0, 8.0)
+        radius = math.exp(rng.uniform(math.log(lo), math.log(max(lo, 90.0))))
+        angle = math.radians(rng.uniform(20.0, 95.0))
+        return "bend", angle * radius, float(rng.choice([-1.0, 1.0])) / radius
+    return "straight", rng.uniform(15.0, 70.0), 0.0
+
+
+def _plan_view(cfg: WorldConfig, rng: np.random.Generator, length: float):
+    """Centre line in plan: (xy (N, 2), heading (N,), kappa (N,)), N = length/ds + 1."""
+    ds = cfg.sample_spacing_m
+    n_total = int(round(length / ds)) + 1
+    width = max(1, int(round(cfg.transition_m / ds)))
+    yaw0 = rng.uniform(-math.pi, math.pi)
+    for _restart in range(20):
+        segments: list[tuple[str, int, float]] = []  # (kind, samples, kappa)
+        hairpin_sign = float(rng.choice([-1.0, 1.0]))
+        fails = 0
+        while sum(n for _, n, _ in segments) < n_total:
+            prev = segments[-1][0] if segments else "straight"
+            kind, seg_len, k = _draw_segment(rng, cfg, hairpin_sign, prev)
+            if not segments:  # start on a straight so the start pose is well defined
+                kind, seg_len, k = "straight", rng.uniform(15.0, 30.0), 0.0
+            trial = segments + [(kind, max(1, int(round(seg_len / ds))), k)]
+            kappa = np.concatenate([np.full(n, kk) for _, n, kk in trial])[:n_total]
+            xy, heading, ks = _integrate_plan(kappa, ds, width, yaw0)
+            s = np.arange(len(xy)) * ds
+            first_new = max(0, sum(n for _, n, _ in segments) - 2 * width)
+            extent = xy.max(axis=0) - xy.min(axis=0)
+            if _contact_ok(xy, s, first_new, cfg) and extent.max() <= cfg.max_extent_m:
+                segments = trial
+                fails = 0
+                if kind == "hairpin":
+                    hairpin_sign = -hairpin_sign  # switchbacks alternate
+                continue
+            fails += 1
+            if fails > 12:  # stuck: back up one segment (never the first straight)
+                if len(segments) > 1:
+                    segments.pop()
+                fails = 0
+                if rng.random() < 0.05:
+                    break
+        else:
+            kappa = np.concatenate([np.full(n, kk) for _, n, kk in segments])[:n_total]
+            xy, heading, ks = _integrate_plan(kappa, ds, width, yaw0)
+            if _contact_ok(xy, np.arange(len(xy)) * ds, 0, cfg):
+                return xy, heading, ks
+    raise RuntimeError(f"world generation failed for seed {cfg.seed}: no self-clear road found")
+
+
+# ----------------------------------------------------------------------------- elevation
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, sigma_samples: float) -> np.ndarray:
+    """Zero-mean, unit-std smooth random signal of n samples."""
+    x = ndimage.gaussian_filter1d(rng.standard_normal(n), sigma_samples, mode="reflect")
+    return (x - x.mean()) / (x.std() + 1e-12)
+
+
+def _elevation(cfg: WorldConfig, rng: np.random.Generator, kappa: np.ndarray, descent: float):
+    """Centre-line z (N,) [m] descending by ~``descent`` with |grade| <= 0.95 max_grade."""
+    ds = cfg.sample_spacing_m
+    n = len(kappa)
+    length = (n - 1) * ds
+    noise = 0.035 * _smooth_noise(rng, n, 30.0 / ds)  # [-] grade wobble, ~30 m scale
+    # Tight curves are flatter (real hairpins are): up to half the grade at min radius.
+    curvy = np.clip(np.abs(kappa) * cfg.min_radius_m, 0.0, 1.0)
+    flatten = 1.0 - 0.5 * curvy
+    gmax = 0.95 * cfg.max_grade
+    mean = -descent / max(length, 1.0)
+    for _ in range(8):  # tune the mean so the clipped profile descends by `descent`
+        grade = np.clip((mean + noise) * flatten, -gmax, gmax)
+        got = -np.sum(0.5 * (grade[1:] + grade[:-1])) * ds
+        mean -= (descent - got) / max(length, 1.0) * 1.2
+    grade = np.clip((mean + noise) * flatten, -gmax, gmax)
+    z = np.concatenate([[0.0], np.cumsum(0.5 * (grade[1:] + grade[:-1]) * ds)])
+    return z - z.min()
+
+
+# ----------------------------------------------------------------------------- terrain
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _stretch_values(rng, n: int, ds: float, draw, lo_m=20.0, hi_m=80.0, blend_m=6.0):
+    """Per-sample parameters (n, k) constant over random stretches, blended at the joins."""
+    out, i = [], 0
+    while i < n:
+        m = int(rng.uniform(lo_m, hi_m) / ds)
+        out.append(np.tile(np.asarray(draw(), dtype=float), (m, 1)))
+        i += m
+    vals = np.concatenate(out)[:n]
+    return ndimage.uniform_filter1d(vals, size=max(1, int(blend_m / ds)), axis=0, mode="nearest")
+
+
+def _uphill_side(kinds_kappa: np.ndarray, cfg: WorldConfig, ds: float, rng) -> np.ndarray:
+    """+1 where the mountain rises to the left of the road, -1 to the right, per sample.
+
+    The road descends a mountainside in switchbacks: before a hairpin turning left the
+    inside (left) lies downhill, so uphill is right; after it uphill is left. The side
+    flips at each hairpin apex; before the first hairpin it is set to match it.
+    """
+    k = kinds_kappa
+    tight = np.abs(k) > 1.0 / (cfg.hairpin_radius_max_m * 1.05)
+    labels, n_lab = ndimage.label(tight)
+    side = np.zeros(len(k))
+    if n_lab == 0:
+        side[:] = float(rng.choice([-1.0, 1.0]))
+    else:
+        centres = [int(c[0]) for c in ndimage.center_of_mass(tight, labels, range(1, n_lab + 1))]
+        # Only turns of > 120 deg count as hairpins (a tight short bend is not a switchback).
+        hp = [
+            (c, np.sign(k[c]))
+            for c, j in zip(centres, range(1, n_lab + 1), strict=True)
+            if np.abs(k[labels == j]).sum() * ds > math.radians(120.0)
+        ]
+        if not hp:
+            side[:] = float(rng.choice([-1.0, 1.0]))
+        else:
+            side[: hp[0][0]] = -hp[0][1]
+            for (c, sg), nxt in zip(hp, hp[1:] + [(len(k), 0.0)], strict=True):
+                side[c : nxt[0]] = sg
+    return ndimage.uniform_filter1d(side, size=max(1, int(12.0 / ds)), mode="nearest")
+
+
+@dataclass
+class _Terrain:
+    x0: float  # [m] x of column 0
+    y0: float  # [m] y of row 0
+    res: float  # [m]
+    z: np.ndarray  # (ny, nx) [m]
+
+
+def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
+    half = cfg.road_width_m / 2.0
+    lo = centerline[:, :2].min(axis=0) - cfg.terrain_margin_m
+    hi = centerline[:, :2].max(axis=0) + cfg.terrain_margin_m
+    res = cfg.terrain_res_m
+    cells = np.prod((hi - lo) / res)
+    if 2.0 * cells > _MAX_TERRAIN_TRIANGLES:  # coarsen to stay in the triangle budget
+        res = math.ceil(math.sqrt(2.0 * np.prod(hi - lo) / _MAX_TERRAIN_TRIANGLES) / 0.05) * 0.05
+    nx = int(math.ceil((hi[0] - lo[0]) / res)) + 1
+    ny = int(math.ceil((hi[1] - lo[1]) / res)) + 1
+    gx = lo[0] + res * np.arange(nx)
+    gy = lo[1] + res * np.arange(ny)
+    px, py = np.meshgrid(gx, gy)  # (ny, nx)
+    pts = np.stack([px.ravel(), py.ravel()], -1)
+    dist, idx = tree.query(pts)
+    dist, idx = dist.reshape(ny, nx), idx.reshape(ny, nx)
+    c = centerline[idx]  # (ny, nx, 3)
+    th = heading[idx]
+    lateral_sign = np.sign(np.cos(th) * (py - c[..., 1]) - np.sin(th) * (px - c[..., 0]))
+    lateral_sign[lateral_sign == 0] = 1.0
+    n = len(centerline)
+
+    # Along-road parameters: uphill side, shoulder kinds per side, side slopes.
+    uphill = _uphill_side(kappa, cfg, ds, rng)  # (n,) +1 left uphill
+
+    def shoulder_draw():
+        out = []
+        for _side in range(2):
+            if rng.random() < cfg.flush_fraction:
+                out += [0.0, 0.0]  # nearly flush: no bank, no ditch
+            elif rng.random() < 0.5:
+                out += [rng.uniform(0.2, 1.0), 0.0]  # bank / kerb height [m]
+            else:
+                out += [0.0, rng.uniform(0.2, 0.8)]  # ditch depth [m]
+        return out
+
+    sh = _stretch_values(rng, n, ds, shoulder_draw)  # (n, 4): bankL, ditchL, bankR, ditchR
+    slopes = _stretch_values(
+        rng, n, ds, lambda: [rng.uniform(0.35, 0.8), rng.uniform(0.2, 0.5)], 40.0, 120.0, 20.0
+    )  # (n, 2): uphill slope, downhill slope [-]
+    left = lateral_sign > 0
+    bank = np.where(left, sh[idx, 0], sh[idx, 2])
+    ditch = np.where(left, sh[idx, 1], sh[idx, 3])
+    side_up = uphill[idx] * lateral_sign  # +1 on the uphill side, -1 downhill (blended)
+
+    flat = res * 1.5 + 0.05  # [m] strip beside the edge at road height (no poke-through)
+    e = dist - half - flat  # [m] distance beyond the flat strip
+    shoulder = bank * _smoothstep(e / 1.0) - ditch * np.exp(-(((e - 1.0) / 0.7) ** 2)) * (e > 0)
+    beyond = np.maximum(e - 2.5, 0.0)  # [m] mountainside starts past the shoulder
+    soft = np.sqrt(beyond**2 + 1.0) - 1.0  # smooth start of the slope
+    up_slope = slopes[idx, 0] * soft
+    down_slope = -slopes[idx, 1] * soft
+    w_up = 0.5 * (1.0 + side_up)
+    mountainside = w_up * up_slope + (1.0 - w_up) * down_slope
+
+    # Road height seen from the terrain; smoothed away from the road where two road parts
+    # meet (the nearest-point height jumps at the medial axis).
+    base = c[..., 2] + mountainside
+    base_s = ndimage.gaussian_filter(base, sigma=3.0 / res, mode="nearest")
+    w_s = _smoothstep((e - 4.0) / 6.0)
+    base = (1.0 - w_s) * base + w_s * base_s
+
+    # Hills and mountains: Gaussian bumps centred away from the road, mostly uphill.
+    far = _smoothstep((e - 3.0) / 12.0)  # 0 near the road, 1 from ~15 m beyond the edge
+    hills = np.zeros_like(base)
+    cand = rng.uniform(lo, hi, size=(cfg.n_mountains * 6, 2))
+    d_c, i_c = tree.query(cand)
+    th_c = heading[i_c]
+    rel = cand - centerline[i_c, :2]
+    lat_c = np.sign(np.cos(th_c) * rel[:, 1] - np.sin(th_c) * rel[:, 0])
+    ok = (d_c > half + 18.0) & ((lat_c * uphill[i_c] > 0) | (rng.random(len(cand)) < 0.25))
+    for cx, cy in cand[ok][: cfg.n_mountains]:
+        amp = cfg.mountain_height_m * rng.uniform(0.5, 1.0)
+        sig = rng.uniform(10.0, 25.0)
+        hills += amp * np.exp(-((px - cx) ** 2 + (py - cy) ** 2) / (2.0 * sig**2))
+
+    # Medium undulation (~1 m at ~10 m scale) and small bumps (cm-dm at ~1 m scale).
+    und = ndimage.gaussian_filter(rng.standard_normal((ny, nx)), 10.0 / res, mode="wrap")
+    und *= 1.0 / (und.std() + 1e-12)
+    bumps = ndimage.gaussian_filter(rng.standard_normal((ny, nx)), 0.7 / res, mode="wrap")
+    bumps *= cfg.bump_amplitude_m / (bumps.std() + 1e-12)
+    near = _smoothstep(e / 1.5)  # bumps start just past the flat strip
+    z = base + shoulder + far * (hills + und) + near * bumps
+
+    # On the road and the flat strip: exactly the road height, sunk under the road mesh.
+    road_z = c[..., 2] - ROAD_SINK_M
+    z = np.where(e <= 0.0, road_z, z)
+    return _Terrain(x0=float(gx[0]), y0=float(gy[0]), res=float(res), z=z.astype(np.float64))
+
+
+def _terrain_mesh(t: _Terrain, rng: np.random.Generator) -> MeshPart:
+    ny, nx = t.z.shape
+    gx = t.x0 + t.res * np.arange(nx)
+    gy = t.y0 + t.res * np.arange(ny)
+    px, py = np.meshgrid(gx, gy)
+    verts = np.stack([px.ravel(), py.ravel(), t.z.ravel()], -1)
+    i = np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]  # (ny-1, nx-1) corner
+    a, b, c, d = i, i + 1, i + nx + 1, i + nx  # CCW seen from above
+    tris = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)]).reshape(-1, 3)
+    # Summer ground: brown-green, about as bright as the road; steep faces more earthy.
+    tv = verts[tris]
+    nrm = np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])
+    up = np.abs(nrm[:, 2]) / (np.linalg.norm(nrm, axis=1) + 1e-12)
+    green = np.array([0.40, 0.43, 0.28])
+    earth = np.array([0.45, 0.40, 0.31])
+    mix = np.clip((0.9 - up) / 0.3, 0.0, 1.0)[:, None]
+    alb = (1.0 - mix) * green + mix * earth
+    alb = alb * rng.uniform(0.9, 1.1, size=(len(tris), 1)) + rng.normal(0, 0.01, (len(tris), 3))
+    return make_part("terrain", verts, tris, SEM_GROUND, alb)
+
+
+# ----------------------------------------------------------------------------- world
+
+
+class World:
+    """A generated mountain road with its terrain and objects (see module docstring)."""
+
+    def __init__(self, config: WorldConfig = WorldConfig(), name: str | None = None):
+        self.config = config
+        self.name = name if name is not None else f"seed:{config.seed}"
+        rng = np.random.default_rng(config.seed)
+        ds = config.sample_spacing_m
+        length = float(rng.uniform(config.length_min_m, config.length_max_m))
+        descent = float(rng.uniform(config.descent_min_m, config.descent_max_m))
+        xy, heading, kappa = _plan_view(config, rng, length)
+        z = _elevation(config, rng, kappa, descent)
+        self.centerline = np.column_stack([xy, z])  # (N, 3) [m]
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])  # (N,) [m]
+        self._heading = heading  # (N,) unwrapped yaw [rad]
+        self._kappa = kappa  # (N,) [1/m] design curvature
+        self.road_width = float(config.road_width_m)
+        self.length = float(self.s[-1])
+        self._tree = cKDTree(xy)
+        self.start_pose = self._pose_at(0)
+        self.end_pose = self._pose_at(len(xy) - 1)
+        self._terrain = _build_terrain(config, rng, self.centerline, heading, kappa, self._tree, ds)
+        self._objects_rng_state = rng.bit_generator.state
+        self._meshes: list[MeshPart] | None = None
+
+    def _pose_at(self, i: int) -> tuple[float, float, float, float]:
+        x, y, z = self.centerline[i]
+        return float(x), float(y), float(z), float(wrap_angle(self._heading[i]))
+
+    # ------------------------------------------------------------------ queries
+    def road_point(self, s):
+        """Centre-line point(s) at arc length ``s`` [m] (clipped to [0, length]):
+        (x, y, z, yaw), each shaped like ``s``."""
+        s_arr = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        x = np.interp(s_arr, self.s, self.centerline[:, 0])
+        y = np.interp(s_arr, self.s, self.centerline[:, 1])
+        z = np.interp(s_arr, self.s, self.centerline[:, 2])
+        yaw = wrap_angle(np.interp(s_arr, self.s, self._heading))
+        return x, y, z, yaw
+
+    def _project(self, x, y):
+        """Nearest point on the centre-line polyline: (s, lateral, dist, before, after)."""
+        p = np.stack(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)), -1)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 2)
+        n = len(self.s)
+        _, nearest = self._tree.query(p, k=4)  # (M, 4) candidate vertices
+        seg0 = np.clip(np.concatenate([nearest - 1, nearest], axis=1), 0, n - 2)  # (M, 8)
+        a = self.centerline[seg0, :2]  # (M, 8, 2)
+        b = self.centerline[seg0 + 1, :2]
+        ab = b - a
+        L2 = np.maximum((ab**2).sum(-1), 1e-12)
+        t_raw = ((p[:, None] - a) * ab).sum(-1) / L2
+        t = np.clip(t_raw, 0.0, 1.0)
+        foot = a + t[..., None] * ab
+        d2 = ((p[:, None] - foot) ** 2).sum(-1)
+        best = np.argmin(d2, axis=1)
+        rows = np.arange(len(p))
+        sg, tb, abb = seg0[rows, best], t[rows, best], ab[rows, best]
+        s = self.s[sg] + tb * np.sqrt(L2[rows, best])
+        rel = p - foot[rows, best]
+        tang = abb / np.sqrt(L2[rows, best])[:, None]
+        lateral = tang[:, 0] * rel[:, 1] - tang[:, 1] * rel[:, 0]
+        along = (rel * tang).sum(-1)
+        before = (sg == 0) & (tb <= 0.0) & (along < -1e-9)
+        after = (sg == n - 2) & (tb >= 1.0) & (along > 1e-9)
+        dist = np.sqrt(d2[rows, best])
+        return tuple(v.reshape(shape) for v in (s, lateral, dist, before, after))
+
+    def project_to_road(self, x, y):
+        """(s [m], lateral [m]) of the nearest centre-line point; lateral > 0 on the left."""
+        s, lateral, _, _, _ = self._project(x, y)
+        return s, lateral
+
+    def is_on_road(self, x, y) -> np.ndarray:
+        """True where (x, y) lies on the road surface (within half the width, between ends)."""
+        _, _, dist, before, after = self._project(x, y)
+        return (dist <= self.road_width / 2.0) & ~before & ~after
+
+    def ground_height(self, x, y) -> np.ndarray:
+        """Surface z [m] at (x, y): the road surface on the road, else bilinear terrain."""
+        x_arr, y_arr = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        t = self._terrain
+        col = (x_arr - t.x0) / t.res
+        row = (y_arr - t.y0) / t.res
+        z = ndimage.map_coordinates(t.z, [row.ravel(), col.ravel()], order=1, mode="nearest")
+        z = z.reshape(x_arr.shape)
+        s, _, dist, before, after = self._project(x_arr, y_arr)
+        on = (dist <= self.road_width / 2.0) & ~before & ~after
+        road_z = np.interp(s, self.s, self.centerline[:, 2])
+        return np.where(on, road_z, z)
+
+    # ------------------------------------------------------------------ meshes
+    def meshes(self) -> list[MeshPart]:
+        """Static scene: terrain, road, trees, rocks (cached)."""
+        if self._meshes is None:
+            rng = np.random.default_rng()
+            rng.bit_generator.state = self._objects_rng_state
+            self._meshes = [
+                _terrain_mesh(self._terrain, rng),
+                self._road_mesh(rng),
+                *self._object_meshes(rng),
+            ]
+        return self._meshes
+
+    def _road_mesh(self, rng: np.random.Generator) -> MeshPart:
+        half = self.road_width / 2.0
+        normal = np.stack([-np.sin(self._heading), np.cos(self._heading)], -1)  # (N, 2) left
+        c = self.centerline
+        left = np.column_stack([c[:, :2] + half * normal, c[:, 2]])
+        right = np.column_stack([c[:, :2] - half * normal, c[:, 2]])
+        n = len(c)
+        verts = np.concatenate([right, left])  # right i -> i, left i -> n + i
+        i = np.arange(n - 1)
+        tris = np.concatenate(
+            [np.stack([i, i + 1, n + i + 1], -1), np.stack([i, n + i + 1, n + i], -1)]
+        )  # CCW seen from above
+        base = np.array([0.44, 0.41, 0.37])  # grey-brown gravel/asphalt
+        alb = base * rng.uniform(0.93, 1.07, size=(len(tris), 1))
+        return make_part("road", verts, tris, SEM_ROAD, alb)
+
+    def _place_objects(self, rng, count: int, radius_of, size_lo: float, size_hi: float):
+        """Sizes (K,) and base points (K, 3) off the road, footprint clear of the edge."""
+        t = self._terrain
+        ny, nx = t.z.shape
+        lo = np.array([t.x0, t.y0])
+        hi = lo + t.res * np.array([nx - 1, ny - 1])
+        pts = rng.uniform(lo + 2.0, hi - 2.0, size=(count * 4, 2))
+        sizes = rng.uniform(size_lo, size_hi, size=len(pts))
+        dist, _ = self._tree.query(pts)
+        edge = dist - self.road_width / 2.0  # [m] beyond the road edge (polyline vertices)
+        need = self.config.object_clearance_m + radius_of(sizes) + 0.1
+        # Prefer objects near the road (what the camera sees): keep those within ~30 m.
+        ok = (edge >= need) & (edge < 30.0)
+        pts, sizes = pts[ok][:count], sizes[ok][:count]
+        z = self.ground_height(pts[:, 0], pts[:, 1])
+        return sizes, np.column_stack([pts, z])
+
+    def _object_meshes(self, rng: np.random.Generator) -> list[MeshPart]:
+        h, bases = self._place_objects(rng, self.config.n_trees, tree_footprint_radius, 3.0, 10.0)
+        sz, rocks = self._place_objects(rng, self.config.n_rocks, rock_footprint_radius, 0.5, 2.0)
+        return [trees_part(bases, h, rng), rocks_part(rocks, sz, rng)]
+
+    # ------------------------------------------------------------------ facts
+    def curvature_radius(self, baseline_m: float = 1.0) -> np.ndarray:
+        """Radius [m] of the circle through centre-line samples ``baseline_m`` apart (N - 2k,)."""
+        k = max(1, int(round(baseline_m / self.config.sample_spacing_m)))
+        p0, p1, p2 = (
+            self.centerline[: -2 * k, :2],
+            self.centerline[k:-k, :2],
+            self.centerline[2 * k :, :2],
+        )
+        a = np.linalg.norm(p1 - p0, axis=1)
+        b = np.linalg.norm(p2 - p1, axis=1)
+        c = np.linalg.norm(p2 - p0, axis=1)
+        cross = (p1 - p0)[:, 0] * (p2 - p0)[:, 1] - (p1 - p0)[:, 1] * (p2 - p0)[:, 0]
+        return a * b * c / np.maximum(2.0 * np.abs(cross), 1e-12)
+
+    def grade(self) -> np.ndarray:
+        """dz/ds [-] between consecutive centre-line samples (N - 1,)."""
+        return np.diff(self.centerline[:, 2]) / np.maximum(np.diff(self.s), 1e-12)
+
+    def summary(self) -> dict:
+        meshes = self.meshes()
+        z = self.centerline[:, 2]
+        return {
+            "name": self.name,
+            "seed": self.config.seed,
+            "length_m": round(self.length, 2),
+            "min_radius_m": round(float(self.curvature_radius().min()), 2),
+            "elevation_range_m": round(float(z.max() - z.min()), 2),
+            "descent_m": round(float(z[0] - z[-1]), 2),
+            "road_width_m": self.road_width,
+            "max_grade": round(float(np.abs(self.grade()).max()), 4),
+            "n_triangles": int(sum(m.n_triangles for m in meshes)),
+            "terrain_res_m": self._terrain.res,
+        }
+
+
+@functools.lru_cache(maxsize=8)
+def load_world(name: str) -> World:
+    """A named world ("world1", "world2", "world3") or "seed:N" with default settings."""
+    if not isinstance(name, str):
+        raise ValueError(f"world name must be a string, got {name!r}")
+    if name in NAMED_WORLDS:
+        return World(NAMED_WORLDS[name], name=name)
+    if name.startswith("seed:"):
+        try:
+            seed = int(name[5:])
+        except ValueError:
+            seed = -1
+        if seed >= 0:
+            return World(dataclasses.replace(WorldConfig(), seed=seed), name=name)
+    valid = ", ".join(NAMED_WORLDS)
+    raise ValueError(f"unknown world {name!r}: use one of {valid} or 'seed:N' (N >= 0 integer)")
