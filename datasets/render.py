@@ -217,13 +217,18 @@ def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
     return n.astype(np.float32)
 
 
-def _texture_tile(seed: int) -> np.ndarray:
-    """(_TILE, _TILE) float32 smooth value noise with zero mean and unit std, wrapping."""
+def _texture_tiles(seed: int) -> np.ndarray:
+    """(2, _TILE, _TILE) float32 wrapping value noise, zero mean and unit std: a fine tile
+    (blur 1 cell) and a smooth one (blur 8 cells) for patches, so no octave looks blocky
+    under nearest-cell lookup."""
     from scipy.ndimage import gaussian_filter
 
     rng = np.random.default_rng(seed)
-    t = gaussian_filter(rng.standard_normal((_TILE, _TILE)), sigma=1.0, mode="wrap")
-    return ((t - t.mean()) / t.std()).astype(np.float32)
+    tiles = []
+    for sigma in (1.0, 8.0):
+        t = gaussian_filter(rng.standard_normal((_TILE, _TILE)), sigma=sigma, mode="wrap")
+        tiles.append((t - t.mean()) / t.std())
+    return np.stack(tiles).astype(np.float32)
 
 
 def _gauss_table(n: int) -> np.ndarray:
@@ -284,7 +289,7 @@ class Renderer:
         self._rng = np.random.default_rng(config.seed)
         sun = np.asarray(config.sun_direction, dtype=np.float32)
         self._sun = sun / np.linalg.norm(sun)
-        self._tile = _texture_tile(config.texture_seed)
+        self._tiles = _texture_tiles(config.texture_seed)
         # Stereo law constant: sigma_z = z^2 * _stereo_k  [1/m]
         nz = config.noise
         f_sensor = camera.intrinsics_for(nz.sensor_width_px, nz.sensor_width_px, config.hfov_deg)
@@ -538,19 +543,21 @@ class Renderer:
 
     def _texture(self, p: np.ndarray) -> np.ndarray:
         """Two octaves of tiled value noise of world points (H, W, 3) -> (H, W) float32."""
-        cell = np.float32(self.config.texture_cell_m)
+        inv = np.float32(1.0 / self.config.texture_cell_m)
         # mixing z in gives walls and trunks texture too; still a function of the point
-        a = (p[..., 0] + np.float32(0.37) * p[..., 2]) / cell
-        b = (p[..., 1] + np.float32(0.61) * p[..., 2]) / cell
+        a = (p[..., 0] + np.float32(0.37) * p[..., 2]) * inv
+        b = (p[..., 1] + np.float32(0.61) * p[..., 2]) * inv
         m = _TILE - 1
 
         def cells(x):  # floor, not truncation, so the texture does not mirror at 0
             return np.floor(x).astype(np.int32) & m
 
-        fine = self._tile[cells(a), cells(b)]
-        k = np.float32(1.0 / 12.0)  # coarse octave: 12x larger cells, shifted
-        coarse = self._tile[cells(a * k + 97.0), cells(b * k + 31.0)]
-        return np.float32(0.5) * fine + np.float32(0.5) * coarse
+        fine = self._tiles[0][cells(a), cells(b)]
+        # patches: the smooth tile at 2.5x larger cells (~1 m blobs), shifted; the periods
+        # (20 m and 51 m with the default cell) do not line up
+        k = np.float32(0.4)
+        patches = self._tiles[1][cells(a * k + 97.0), cells(b * k + 31.0)]
+        return np.float32(0.45) * fine + np.float32(0.55) * patches
 
 
 # -- labels --------------------------------------------------------------------------------

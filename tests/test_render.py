@@ -1,0 +1,336 @@
+"""Renderer properties on tiny synthetic worlds with analytic answers."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from uavguide.datasets.render import (
+    SEM_CAR,
+    SEM_GROUND,
+    SEM_ROAD,
+    CarGeometry,
+    NoiseConfig,
+    RenderConfig,
+    Renderer,
+    car_labels,
+)
+from uavguide.perception import camera
+
+EXACT = NoiseConfig(model="none")
+CAR_L, CAR_W, CAR_H = 4.5, 1.8, 1.5  # [m] the test's box car
+GEOM = CarGeometry(
+    length=CAR_L,
+    width=CAR_W,
+    center_height=0.75,
+    front_point=(CAR_L / 2, 0.0, 0.75),
+    rear_point=(-CAR_L / 2, 0.0, 0.75),
+)
+
+
+@dataclass(frozen=True)
+class Part:  # duck-typed MeshPart
+    name: str
+    vertices: np.ndarray
+    triangles: np.ndarray
+    semantic: int
+    albedo: np.ndarray
+
+
+def grid_plane(z0, a=0.0, b=0.0, half=300.0, n=31, semantic=SEM_GROUND, name="terrain"):
+    """Plane z = z0 + a x + b y as an n x n vertex grid (CCW from above)."""
+    xs = np.linspace(-half, half, n)
+    X, Y = np.meshgrid(xs, xs)
+    V = np.stack([X.ravel(), Y.ravel(), (z0 + a * X + b * Y).ravel()], 1).astype(np.float32)
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1))
+    p = (j * n + i).ravel()
+    T = np.concatenate([np.stack([p, p + 1, p + n + 1], 1), np.stack([p, p + n + 1, p + n], 1)])
+    albedo = np.tile(np.float32([0.4, 0.5, 0.3]), (len(T), 1))
+    return Part(name, V, T.astype(np.int32), semantic, albedo)
+
+
+def box_car() -> Part:
+    """Closed box, body frame (origin at the chassis centre on the ground), outward CCW."""
+    hl, hw = CAR_L / 2, CAR_W / 2
+    V = np.array(
+        [[x, y, z] for x in (-hl, hl) for y in (-hw, hw) for z in (0.2, CAR_H)], dtype=np.float32
+    )
+    # vertex index = 4 * (x>0) + 2 * (y>0) + (z>0)
+    T = np.array(
+        [
+            [4, 6, 7], [4, 7, 5], [0, 1, 3], [0, 3, 2],  # front (+x), back (-x)
+            [2, 3, 7], [2, 7, 6], [0, 4, 5], [0, 5, 1],  # left (+y), right (-y)
+            [1, 5, 7], [1, 7, 3], [0, 2, 6], [0, 6, 4],  # top, bottom
+        ],
+        dtype=np.int32,
+    )  # fmt: skip
+    return Part("car", V, T, SEM_CAR, np.tile(np.float32([0.85, 0.06, 0.05]), (len(T), 1)))
+
+
+class PlaneWorld:
+    """Flat (or uniformly sloped) ground at z0 with a road strip 1 cm above it along x."""
+
+    def __init__(self, z0=100.0, a=0.0, b=0.0, road=False):
+        self.z0, self.a, self.b = z0, a, b
+        self.parts = [grid_plane(z0, a, b)]
+        if road:
+            road_part = grid_plane(z0 + 0.01, a, b, half=300.0, n=2, semantic=SEM_ROAD, name="road")
+            v = road_part.vertices.copy()
+            v[:, 1] = np.where(v[:, 1] > 0, 3.5, -3.5)
+            v[:, 2] = z0 + 0.01 + a * v[:, 0] + b * v[:, 1]
+            self.parts.append(replace(road_part, vertices=v))
+
+    def meshes(self):
+        return self.parts
+
+    def ground_height(self, x, y):
+        return self.z0 + self.a * np.asarray(x, float) + self.b * np.asarray(y, float)
+
+
+def renderer(world=None, **cfg) -> Renderer:
+    cfg.setdefault("noise", EXACT)
+    return Renderer(world or PlaneWorld(), RenderConfig(**cfg), car=box_car(), car_geometry=GEOM)
+
+
+def analytic_plane_depth(pose, K, w, h, z0, a=0.0, b=0.0):
+    """z-depth of the plane z = z0 + a x + b y along every pixel ray (camera z = 1)."""
+    T = camera.world_from_camera(pose)
+    d = camera.pixel_rays(K, w, h) @ T[:3, :3].T  # (H, W, 3) world directions
+    o = T[:3, 3]
+    return (z0 + a * o[0] + b * o[1] - o[2]) / (d[..., 2] - a * d[..., 0] - b * d[..., 1])
+
+
+@pytest.mark.parametrize(
+    "pose",
+    [
+        camera.Pose(3.0, -2.0, 118.0, 0.0, 0.0, 0.7),
+        camera.Pose(-5.0, 4.0, 115.0, 0.12, -0.08, -2.0),  # rolled and pitched
+    ],
+)
+def test_plane_depth_is_analytic(pose):
+    r = renderer(width=160, height=120)
+    f = r.render(pose, outputs=("depth",))
+    expect = analytic_plane_depth(pose, f.K, 160, 120, 100.0)
+    assert f.depth.dtype == np.float32 and f.depth.shape == (120, 160)
+    assert np.max(np.abs(f.depth - expect)) < 1e-3
+
+
+def test_sloped_plane_depth_and_backprojection():
+    world = PlaneWorld(z0=50.0, a=0.15, b=-0.1)
+    pose = camera.Pose(10.0, 20.0, 70.0, 0.05, 0.1, 1.0)
+    r = renderer(world, width=200, height=150)
+    f = r.render(pose, outputs=("depth",))
+    expect = analytic_plane_depth(pose, f.K, 200, 150, 50.0, 0.15, -0.1)
+    assert np.max(np.abs(f.depth - expect)) < 1e-3
+    # back-projection recovers world points on the plane
+    pts = camera.transform_points(f.T_world_cam, camera.backproject(f.depth, f.K))
+    resid = pts[..., 2] - world.ground_height(pts[..., 0], pts[..., 1])
+    assert np.max(np.abs(resid)) < 0.01
+
+
+def test_max_range_gives_zero():
+    r = renderer(width=80, height=60, max_range_m=15.0)
+    near = r.render(camera.Pose(0, 0, 114.0), outputs=("depth",)).depth
+    far = r.render(camera.Pose(0, 0, 120.0), outputs=("depth",)).depth
+    assert np.all(near > 0) and np.all(far == 0)
+    # a tilted view crosses the limit within one frame
+    r2 = renderer(width=80, height=60, max_range_m=15.5)
+    tilted = r2.render(camera.Pose(0, 0, 114.9, 0.3, 0.0, 0.0), outputs=("depth",)).depth
+    assert (tilted == 0).any() and (tilted > 0).any()
+
+
+def test_lower_resolution_keeps_the_field_of_view():
+    pose = camera.Pose(1.0, 2.0, 117.0, 0.0, 0.0, 0.4)
+    r_big = renderer(width=640, height=480)
+    r_small = renderer(width=320, height=240)
+    assert r_small.intrinsics.hfov_rad == pytest.approx(math.radians(60.0))
+    p = np.array([4.0, 1.0, 100.0])
+    uv_big, _ = camera.project(p, r_big.K, camera.camera_from_world(pose))
+    uv_small, _ = camera.project(p, r_small.K, camera.camera_from_world(pose))
+    assert np.allclose(uv_small, uv_big / 2.0, atol=0.5)
+    # and the rendered images agree: the car lands on half the pixel coordinates
+    for rr in (r_big, r_small):
+        rr.set_car(4.0, 1.0, 0.3)
+    lb = car_labels(r_big.render(pose), GEOM)
+    ls = car_labels(r_small.render(pose), GEOM)
+    assert np.allclose(np.array(ls["center"]), np.array(lb["center"]) / 2.0, atol=0.5)
+    assert np.allclose(np.array(ls["bbox"]), np.array(lb["bbox"]) / 2.0, atol=1.0)
+
+
+def test_car_mask_bbox_keypoints_heading():
+    r = renderer(world=PlaneWorld(road=True))
+    state = r.set_car(2.0, -1.0, 0.9)
+    assert state.z == pytest.approx(100.0) and state.roll == 0.0 and state.pitch == 0.0
+    pose = camera.Pose(0.0, 0.0, 117.0, 0.0, 0.0, 0.3)
+    f = r.render(pose)
+    lab = car_labels(f, GEOM)
+    ys, xs = np.nonzero(f.mask == SEM_CAR)
+    x0, y0 = xs.min(), ys.min()
+    assert np.allclose(lab["bbox"], [x0, y0, xs.max() + 1 - x0, ys.max() + 1 - y0], atol=1.0)
+    assert lab["area"] == len(xs)
+    # the mask holds road, ground and car
+    assert {SEM_GROUND, SEM_ROAD, SEM_CAR} <= set(np.unique(f.mask).tolist())
+    # keypoints: just inside the front and rear bumpers is car
+    uf, vf, visf, ur, vr, visr = lab["keypoints"]
+    assert visf == 2 and visr == 2
+    cu, cv = lab["center"]
+    for u, v in ((uf, vf), (ur, vr)):
+        ui = int(cu + 0.9 * (u - cu))
+        vi = int(cv + 0.9 * (v - cv))
+        assert f.mask[vi, ui] == SEM_CAR
+    expect = camera.image_heading(0.9, camera.camera_from_world(pose))
+    assert abs(camera.wrap_angle(lab["heading"] - expect)) < math.radians(1.0)
+    assert lab["obb"][4] == lab["heading"]
+    # obb: length along the car; a 4.5 x 1.8 m rectangle 16.25 m below: f * size / depth
+    fx = f.K[0, 0]
+    assert lab["obb"][2] == pytest.approx(fx * CAR_L / 16.25, rel=1e-3)
+    assert lab["obb"][3] == pytest.approx(fx * CAR_W / 16.25, rel=1e-3)
+    assert lab["visible_fraction"] == pytest.approx(1.0, abs=0.02)
+    # the car is nearer than the road: its top at 117 - 101.5 = 15.5 m
+    assert np.median(f.depth[f.mask == SEM_CAR]) == pytest.approx(15.5, abs=0.01)
+
+
+def test_car_on_slope_gets_roll_and_pitch():
+    a = 0.1  # ground rises to +x
+    r = renderer(world=PlaneWorld(z0=0.0, a=a))
+    s = r.set_car(5.0, 0.0, 0.0)  # facing uphill
+    assert s.pitch == pytest.approx(-math.atan(a), abs=1e-6) and s.roll == pytest.approx(0.0)
+    assert s.z == pytest.approx(a * 5.0, abs=1e-6)
+    s = r.set_car(5.0, 0.0, math.pi / 2)  # facing north: uphill to its right
+    assert s.roll == pytest.approx(-math.atan(a), abs=1e-6)
+    assert s.pitch == pytest.approx(0.0, abs=1e-6)
+    # the heading from keypoints still matches for the rolled car
+    pose = camera.Pose(5.0, 0.0, 18.0)
+    lab = car_labels(r.render(pose), GEOM)
+    expect = camera.image_heading(math.pi / 2, camera.camera_from_world(pose))
+    assert abs(camera.wrap_angle(lab["heading"] - expect)) < math.radians(1.0)
+
+
+def test_car_removed_and_out_of_view():
+    r = renderer(width=160, height=120)
+    pose = camera.Pose(0.0, 0.0, 117.0)
+    r.set_car(0.0, 0.0, 0.0)
+    assert car_labels(r.render(pose), GEOM) is not None
+    assert r.set_car(None) is None
+    f = r.render(pose)
+    assert f.car is None and not (f.mask == SEM_CAR).any() and car_labels(f, GEOM) is None
+    r.set_car(200.0, 0.0, 0.0)
+    assert car_labels(r.render(pose), GEOM) is None
+    # half out of the image, across the right border (drone yaw 0: world -y is image right):
+    # the rear keypoint is outside (visibility 1), the front inside, about half visible
+    y_edge = -(160 - r.K[0, 2]) / r.K[0, 0] * 16.25  # image border at the centre height
+    r.set_car(0.0, y_edge, math.pi / 2)
+    lab = car_labels(r.render(pose), GEOM)
+    assert lab is not None and 0.35 < lab["visible_fraction"] < 0.65
+    assert lab["keypoints"][2] == 2 and lab["keypoints"][5] == 1
+
+
+def test_winter_is_white_except_the_car():
+    r = renderer(look="winter", world=PlaneWorld(road=True), width=160, height=120)
+    r.set_car(0.0, 0.0, 0.5)
+    f = r.render(camera.Pose(0.0, 0.0, 116.0), rng=0)
+    car = f.mask == SEM_CAR
+    assert car.sum() > 100
+    snow = f.rgb[~car].astype(float) / 255.0
+    assert snow.min() > 0.88 and snow.max() <= 1.0
+    assert np.abs(snow - snow.mean(axis=1, keepdims=True)).max() < 0.05  # grey, not coloured
+    car_rgb = f.rgb[car].astype(float).mean(axis=0)
+    assert car_rgb[0] > 2 * car_rgb[1]  # still red
+
+
+def test_summer_texture_sticks_to_the_world():
+    r = renderer(width=160, height=120, rgb_noise_sigma=0.0)
+    a = r.render(camera.Pose(0.0, 0.0, 117.0), outputs=("rgb",)).rgb.astype(int)
+    assert a.std() > 3.0  # textured
+    # moving the drone by a whole number of pixels shifts the image by as many pixels
+    px = 17.0 / r.K[0, 0]  # [m] footprint of a pixel at 17 m
+    b = r.render(camera.Pose(10 * px, 0.0, 117.0), outputs=("rgb",)).rgb.astype(int)
+    # drone yaw 0: +x (forward) is image up, so the scene moves down by 10 rows
+    diff = np.abs(b[10:, :] - a[:-10, :]).mean()
+    assert diff < 0.25 * np.abs(b - a).mean()
+
+
+def test_stereo_noise_follows_the_law_and_is_seeded():
+    noise = NoiseConfig(model="stereo", quantize_mm=0.0, edge_dropout=0.0)
+    r = renderer(noise=noise, width=320, height=240)
+    pose = camera.Pose(0.0, 0.0, 120.0)  # 20 m above the plane
+    clean = renderer(width=320, height=240).render(pose, outputs=("depth",)).depth
+    d1 = r.render(pose, rng=np.random.default_rng(5), outputs=("depth",)).depth
+    d2 = r.render(pose, rng=np.random.default_rng(5), outputs=("depth",)).depth
+    d3 = r.render(pose, rng=np.random.default_rng(6), outputs=("depth",)).depth
+    assert np.array_equal(d1, d2) and not np.array_equal(d1, d3)
+    rel = (d1 - clean) / clean**2  # sigma_z / z^2 is constant under the law
+    f640 = camera.intrinsics_for(640, 480, 60.0).fx  # the physical sensor's focal length
+    expect = noise.subpixel_px / (f640 * noise.baseline_m)
+    assert rel.std() == pytest.approx(expect, rel=0.2)
+    assert abs(rel.mean()) < 0.05 * expect
+    # about 0.06 m at 20 m with the defaults
+    assert 0.04 < expect * 400 < 0.08
+
+
+def test_edge_dropout_and_quantisation():
+    r = renderer(noise=NoiseConfig(model="stereo", edge_dropout=1.0), width=320, height=240)
+    r.set_car(0.0, 0.0, 0.0)
+    f = r.render(camera.Pose(0.0, 0.0, 117.0), rng=1)
+    car = f.mask == SEM_CAR
+    edge = car ^ np.roll(car, 1, axis=1)
+    assert (f.depth[edge] == 0).all()
+    valid = f.depth[f.depth > 0].astype(np.float64)
+    assert np.abs(valid * 1000 - np.round(valid * 1000)).max() < 5e-3  # whole mm (float32)
+    assert (f.depth > 0).mean() > 0.95
+
+
+def test_determinism_of_full_frames():
+    r = renderer(noise=NoiseConfig(), width=160, height=120)
+    r.set_car(0.0, 0.0, 1.0)
+    pose = camera.Pose(0.5, 0.5, 116.0, 0.02, 0.0, 0.1)
+    f1, f2 = r.render(pose, rng=3), r.render(pose, rng=3)
+    for k in ("depth", "rgb", "mask"):
+        assert np.array_equal(getattr(f1, k), getattr(f2, k))
+    assert not np.array_equal(r.render(pose, rng=4).rgb, f1.rgb)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"width": 0}, "width"),
+        ({"height": 2.5}, "height"),
+        ({"hfov_deg": 180.0}, "hfov_deg"),
+        ({"max_range_m": -1.0}, "max_range_m"),
+        ({"look": "autumn"}, "look"),
+        ({"sun_direction": (0.0, 0.0, -1.0)}, "sun_direction"),
+        ({"ambient": 1.5}, "ambient"),
+        ({"texture_amplitude": 1.0}, "texture_amplitude"),
+        ({"rgb_noise_sigma": -1.0}, "rgb_noise_sigma"),
+        ({"snow_range": (0.97, 0.92)}, "snow_range"),
+    ],
+)
+def test_bad_config_names_the_field(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        RenderConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"model": "lidar"}, "noise.model"),
+        ({"baseline_m": 0.0}, "noise.baseline_m"),
+        ({"edge_dropout": 2.0}, "noise.edge_dropout"),
+        ({"quantize_mm": -1.0}, "noise.quantize_mm"),
+    ],
+)
+def test_bad_noise_config_names_the_field(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        NoiseConfig(**kwargs)
+
+
+def test_bad_outputs_and_missing_mask():
+    r = renderer(width=40, height=30)
+    with pytest.raises(ValueError, match="outputs"):
+        r.render(camera.Pose(0, 0, 110.0), outputs=("depth", "normals"))
+    r.set_car(0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="mask"):
+        car_labels(r.render(camera.Pose(0, 0, 110.0), outputs=("depth",)), GEOM)
