@@ -99,9 +99,9 @@ def _mask_lookup(root: Path | None) -> Callable[[dict], np.ndarray | None]:
         name = image.get("mask_file")
         if root is None or not name or not (root / name).is_file():
             return None
-        import cv2
+        from uavguide.datasets.coco import read_mask
 
-        return cv2.imread(str(root / name), cv2.IMREAD_UNCHANGED)
+        return read_mask(root / name)
 
     return lookup
 
@@ -411,21 +411,24 @@ def run_method(
 
     Returns (COCO results, ms per frame, operating score threshold, info).
     """
+    from uavguide.perception.decode import to_coco_results
     from uavguide.training.predict import iter_dataset_frames, make_frame_detector
 
+    # decode at a low threshold so that AP sees the whole PR curve
     det = make_frame_detector(
         method, model, threads=threads, nms_iou=nms_iou, score_threshold=AP_SCORE_THRESHOLD
     )
-    op_threshold = score_threshold if score_threshold is not None else det.default_threshold
+    op_threshold = score_threshold if score_threshold is not None else det.default_score_threshold
     results: list[dict] = []
     elapsed = 0.0
     n = 0
-    for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=det.needs):
+    need = (det.needs_rgb, det.needs_depth)
+    for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=need):
         t0 = time.perf_counter()
         dets = det.detect(rgb=rgb, depth=depth)
         elapsed += time.perf_counter() - t0
         n += 1
-        results.extend(det.to_coco(dets, image["id"]))
+        results.extend(to_coco_results(dets, image["id"]))
     ms = 1000.0 * elapsed / max(n, 1)
     return results, ms, float(op_threshold), {"frames": n, "model": str(model) if model else None}
 
@@ -482,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
             heading_mod_180=mod_180,
             data_root=data,
         )
-    except (FileNotFoundError, ValueError) as e:
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"uavguide evaluate: {e}", file=sys.stderr)
         return 1
     from uavguide.config import atomic_write_json

@@ -1,0 +1,279 @@
+"""Run an exported detector with ONNX Runtime, its preprocessing read from the model file.
+
+The ``.onnx`` written by ``training/export.py`` is self-describing: its metadata_props
+(``META_*`` keys below, each a JSON string) hold the input channels, input size,
+normalisation (``preprocess.PREPROCESS_META``), strides, class names, output layout,
+decode defaults and the configs the model was trained with. ``OnnxDetector`` reads them,
+refuses a model whose preprocessing it does not know, and maps detections back to frame
+pixels. Decoding is ``perception.decode.decode``, the same as for PyTorch.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .decode import Detections, decode
+from .preprocess import PREPROCESS_META, input_scale, make_input
+
+MODEL_FORMAT = "uavguide-detector-onnx"
+MODEL_FORMAT_VERSION = 1
+INPUT_NAME = "images"
+
+# metadata_props keys; every value is JSON text
+META_FORMAT = "format"  # MODEL_FORMAT
+META_VERSION = "format_version"  # MODEL_FORMAT_VERSION
+META_INPUT_NAME = "input_name"  # "images"
+META_INPUT_LAYOUT = "input_layout"  # "NCHW"
+META_CHANNELS = "channels"  # "depth" | "rgb" | "rgbd"
+META_IN_CHANNELS = "in_channels"  # C
+META_INPUT_SIZE = "input_size"  # [W, H] [px]
+META_PREPROCESS = "preprocess"  # preprocess.PREPROCESS_META
+META_STRIDES = "strides"  # [8, 16]
+META_OUTPUT_NAMES = "output_names"  # ["p8", "p16"]
+META_OUTPUT_LAYOUT = "output_layout"  # {"shape": ..., "channels": decode.OUTPUT_CHANNELS}
+META_CLASS_NAMES = "class_names"  # ["ugv"]
+META_SCORE_THRESHOLD = "score_threshold"  # default operating threshold
+META_NMS_IOU = "nms_iou"
+META_MAX_DETECTIONS = "max_detections"
+META_MODEL_CONFIG = "model_config"  # DetectorConfig.to_dict()
+META_TRAIN_CONFIG = "train_config"  # from the checkpoint (or null)
+META_DATASET_CONFIG = "dataset_config"  # from the checkpoint (or null)
+REQUIRED_META = (
+    META_FORMAT,
+    META_CHANNELS,
+    META_IN_CHANNELS,
+    META_INPUT_SIZE,
+    META_PREPROCESS,
+    META_STRIDES,
+    META_OUTPUT_NAMES,
+    META_SCORE_THRESHOLD,
+    META_NMS_IOU,
+)
+# The parts of PREPROCESS_META that change the numbers fed to the network: a model made
+# with other values would be fed wrong inputs, so they must match this code's.
+_PREPROCESS_CHECKED = ("version", "rgb_scale", "height_scale_m", "height_clip_m", "resize")
+
+
+class ModelError(ValueError):
+    """A model file is missing, corrupt or not a uavguide detector, or an input does not fit."""
+
+
+def read_metadata(model_proto_or_session) -> dict:
+    """metadata_props of an onnx ModelProto or an ORT session -> dict of decoded JSON."""
+    if hasattr(model_proto_or_session, "get_modelmeta"):
+        raw = model_proto_or_session.get_modelmeta().custom_metadata_map
+    else:
+        raw = {p.key: p.value for p in model_proto_or_session.metadata_props}
+    out = {}
+    for k, v in raw.items():
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def check_frame(rgb, depth, channels: str, name: str) -> tuple[int, int]:
+    """Check one frame against a model's ``channels``; returns the frame size (W, H).
+
+    RGB must be (H, W, 3) uint8, depth (H, W) float [m]; what the channels do not use
+    is ignored. ``ModelError`` names the model and what was expected and given.
+    """
+    needs_rgb, needs_depth = channels in ("rgb", "rgbd"), channels in ("depth", "rgbd")
+    if needs_rgb and rgb is None:
+        raise ModelError(f"model {name} (channels {channels!r}) needs an RGB image, got none")
+    if needs_depth and depth is None:
+        raise ModelError(f"model {name} (channels {channels!r}) needs a depth image, got none")
+    size = None
+    if needs_rgb:
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ModelError(f"model {name}: rgb must be (H, W, 3), got shape {rgb.shape}")
+        if rgb.dtype != np.uint8:
+            raise ModelError(f"model {name}: rgb must be uint8, got {rgb.dtype}")
+        size = (rgb.shape[1], rgb.shape[0])
+    if needs_depth:
+        depth = np.asarray(depth)
+        if depth.ndim != 2:
+            raise ModelError(f"model {name}: depth must be (H, W) [m], got shape {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise ModelError(
+                f"model {name}: depth must be float metres, got {depth.dtype} "
+                "(dataset PNGs are uint16 mm: read them with datasets.coco.read_depth)"
+            )
+        dsize = (depth.shape[1], depth.shape[0])
+        if size is not None and dsize != size:
+            raise ModelError(f"model {name}: rgb {size} and depth {dsize} sizes differ")
+        size = dsize
+    return size
+
+
+class OnnxDetector:
+    """An exported car detector on ONNX Runtime (CPU).
+
+    ``detect(rgb, depth)`` takes one frame at any resolution (RGB (H, W, 3) uint8, depth
+    (H, W) float [m]; what the model's channels need) and returns ``Detections`` in
+    frame pixels.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        threads: int = 1,
+        score_threshold: float | None = None,
+        nms_iou: float | None = None,
+        max_detections: int | None = None,
+    ):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ModelError(f"model file {self.path} does not exist")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3  # errors only
+        try:
+            self.session = ort.InferenceSession(
+                str(self.path), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as e:  # ORT raises its own Fail/InvalidProtobuf types
+            raise ModelError(f"model file {self.path} is corrupt or not ONNX: {e}") from e
+        self.metadata = read_metadata(self.session)
+        self._check_metadata()
+        m = self.metadata
+        self.channels: str = m[META_CHANNELS]
+        self.in_channels: int = int(m[META_IN_CHANNELS])
+        self.input_size: tuple[int, int] = (int(m[META_INPUT_SIZE][0]), int(m[META_INPUT_SIZE][1]))
+        self.strides: tuple[int, ...] = tuple(int(s) for s in m[META_STRIDES])
+        self.output_names: list[str] = list(m[META_OUTPUT_NAMES])
+        self.class_names: list[str] = list(m.get(META_CLASS_NAMES, ["ugv"]))
+        self.default_score_threshold = float(m[META_SCORE_THRESHOLD])  # the exported one
+        self.score_threshold = float(
+            m[META_SCORE_THRESHOLD] if score_threshold is None else score_threshold
+        )
+        self.nms_iou = float(m[META_NMS_IOU] if nms_iou is None else nms_iou)
+        self.max_detections = int(
+            m.get(META_MAX_DETECTIONS, 10) if max_detections is None else max_detections
+        )
+        self._check_graph()
+
+    # -------------------------------------------------------------- validation
+    def _check_metadata(self) -> None:
+        m = self.metadata
+        missing = [k for k in REQUIRED_META if k not in m]
+        if missing:
+            raise ModelError(
+                f"model file {self.path} is not a uavguide detector export: metadata lacks "
+                f"{missing} (re-export with `uavguide export`)"
+            )
+        if m[META_FORMAT] != MODEL_FORMAT:
+            raise ModelError(
+                f"model file {self.path}: format {m[META_FORMAT]!r}, expected {MODEL_FORMAT!r}"
+            )
+        if m.get(META_INPUT_LAYOUT, "NCHW") != "NCHW":
+            raise ModelError(
+                f"model file {self.path}: input layout {m[META_INPUT_LAYOUT]!r}, "
+                "this runtime feeds NCHW"
+            )
+        pre = m[META_PREPROCESS]
+        for k in _PREPROCESS_CHECKED:
+            if pre.get(k) != PREPROCESS_META.get(k):
+                raise ModelError(
+                    f"model file {self.path}: preprocessing {k} = {pre.get(k)!r}, this code "
+                    f"has {PREPROCESS_META.get(k)!r}; the model needs the preprocessing it "
+                    "was trained with"
+                )
+
+    def _check_graph(self) -> None:
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1:
+            raise ModelError(f"model file {self.path}: expected 1 input, has {len(inputs)}")
+        self.input_name = inputs[0].name
+        shape = inputs[0].shape  # e.g. ["batch", 1, 240, 320]
+        w, h = self.input_size
+        expected = [self.in_channels, h, w]
+        if len(shape) != 4 or [int(s) if isinstance(s, int) else s for s in shape[1:]] != expected:
+            raise ModelError(
+                f"model file {self.path}: graph input {shape} does not match the metadata "
+                f"(B, {self.in_channels}, {h}, {w})"
+            )
+        names = [o.name for o in self.session.get_outputs()]
+        if names != self.output_names:
+            raise ModelError(
+                f"model file {self.path}: outputs {names}, metadata says {self.output_names}"
+            )
+
+    # -------------------------------------------------------------- inference
+    @property
+    def needs_rgb(self) -> bool:
+        return self.channels in ("rgb", "rgbd")
+
+    @property
+    def needs_depth(self) -> bool:
+        return self.channels in ("depth", "rgbd")
+
+    def run_raw(self, batch: np.ndarray) -> list[np.ndarray]:
+        """(B, C, H, W) float32 preprocessed inputs -> raw outputs per stride (B, 9, h, w)."""
+        w, h = self.input_size
+        if not isinstance(batch, np.ndarray) or batch.dtype != np.float32:
+            got = batch.dtype if isinstance(batch, np.ndarray) else type(batch).__name__
+            raise ModelError(f"model {self.path.name}: input must be float32, got {got}")
+        if batch.ndim != 4 or batch.shape[1:] != (self.in_channels, h, w):
+            raise ModelError(
+                f"model {self.path.name}: input must be (B, {self.in_channels}, {h}, {w}) "
+                f"({self.channels}), got {tuple(batch.shape)}"
+            )
+        return self.session.run(self.output_names, {self.input_name: batch})
+
+    def _frame_size(self, rgb, depth) -> tuple[int, int]:
+        return check_frame(rgb, depth, self.channels, self.path.name)
+
+    def preprocess(self, rgb=None, depth=None) -> tuple[np.ndarray, tuple[float, float]]:
+        """One frame -> model input (C, H, W) float32 and (sx, sy) input -> frame scale."""
+        size = self._frame_size(rgb, depth)
+        x = make_input(
+            rgb if self.needs_rgb else None,
+            depth if self.needs_depth else None,
+            self.channels,
+            self.input_size,
+        )
+        return x, input_scale(size, self.input_size)
+
+    def detect(self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None) -> Detections:
+        """One frame -> detections in frame pixels."""
+        x, (sx, sy) = self.preprocess(rgb, depth)
+        return self._decode(self.run_raw(x[None]))[0].scaled(sx, sy)
+
+    def detect_batch(
+        self,
+        rgbs: Sequence[np.ndarray] | None = None,
+        depths: Sequence[np.ndarray] | None = None,
+    ) -> list[Detections]:
+        """Several frames in one ORT call -> detections per frame in frame pixels."""
+        n = len(rgbs) if rgbs is not None else len(depths) if depths is not None else 0
+        if n == 0:
+            return []
+        rgbs = list(rgbs) if rgbs is not None else [None] * n
+        depths = list(depths) if depths is not None else [None] * n
+        if len(rgbs) != n or len(depths) != n:
+            raise ModelError(f"got {len(rgbs)} rgb and {len(depths)} depth frames")
+        prepped = [self.preprocess(r, d) for r, d in zip(rgbs, depths, strict=True)]
+        batch = np.stack([x for x, _ in prepped])  # (B, C, H, W)
+        dets = self._decode(self.run_raw(batch))
+        return [d.scaled(*s) for d, (_, s) in zip(dets, prepped, strict=True)]
+
+    def _decode(self, outputs: list[np.ndarray]) -> list[Detections]:
+        return decode(
+            outputs,
+            self.strides,
+            score_threshold=self.score_threshold,
+            nms_iou=self.nms_iou,
+            max_detections=self.max_detections,
+        )
