@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -57,15 +58,31 @@ class SpeedProfile:
     v: np.ndarray  # (M,) [m/s]
     kind: str = "physical"
 
+    def __post_init__(self):
+        s, v = np.asarray(self.s, dtype=float), np.asarray(self.v, dtype=float)
+        if s.ndim != 1 or s.shape != v.shape or len(s) < 2:
+            raise ValueError(f"SpeedProfile.s: s and v must be equal 1-D arrays, got {s.shape}")
+        if np.any(np.diff(s) <= 0.0):
+            raise ValueError("SpeedProfile.s: must be strictly increasing")
+        if np.any(v < 0.0) or not np.all(np.isfinite(v)):
+            raise ValueError("SpeedProfile.v: must be finite and >= 0")
+
+    @cached_property
+    def _v2(self) -> np.ndarray:
+        return np.asarray(self.v, dtype=float) ** 2
+
+    @cached_property
+    def _a_seg(self) -> np.ndarray:
+        return 0.5 * np.diff(self._v2) / np.diff(self.s)  # (M - 1,) [m/s^2]
+
     def speed(self, s):
         """Profile speed [m/s] at ``s`` (linear in v^2 between samples)."""
-        return np.sqrt(np.interp(s, self.s, self.v**2))
+        return np.sqrt(np.interp(s, self.s, self._v2))
 
     def accel(self, s):
         """Profile acceleration dv/dt = d(v^2)/ds / 2 [m/s^2] at ``s`` (piecewise constant)."""
-        a_seg = 0.5 * np.diff(self.v**2) / np.diff(self.s)  # (M - 1,)
-        i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(a_seg) - 1)
-        return a_seg[i]
+        i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self._a_seg) - 1)
+        return self._a_seg[i]
 
     @property
     def time_s(self) -> float:
