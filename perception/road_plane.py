@@ -1,0 +1,643 @@
+"""Road segmentation from one depth image: road plane (Open3D RANSAC), mask, edges.
+
+In summer the road and the ground look alike in RGB, so the mapping drone finds the road
+in depth alone: the road is the locally flat, nearly level surface below the drone.
+
+    from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+    seg = RoadPlaneSegmenter(RoadPlaneConfig()).segment(frame.depth, frame.K, frame.T_world_cam)
+    if seg.ok:
+        left, right = seg.edges_world     # (M, 3) each, world frame [m], paired by index
+        seg.center_world                  # (M, 3) midpoints, ordered along seg.direction_world
+
+``segment`` never raises on bad depth: a frame without a road (all depth invalid, a cliff
+face, random depth, too few inliers) comes back with ``ok=False`` and a ``reason``.
+
+Steps (camera frame; depth pixel (u, v) lies on the ray through (u + 0.5, v + 0.5)):
+1. Back-project depth with ``camera.pixel_rays`` (cached per K and size; keeps pixel order).
+2. A strided cloud (``fit_points`` points) goes to Open3D ``segment_plane``. Planes are
+   extracted one after another (up to ``max_planes``); the road is the nearly level one
+   (tilt <= ``max_tilt_deg`` from world up, or from the camera's -z without a pose)
+   with the most inliers in a window around the image centre, i.e. below the drone,
+   so a large plane of terrain beside the road does not win. Least squares on its
+   inliers refines it.
+3. Mask: pixels whose height above the plane is inside a band that widens with the
+   stereo noise (sigma ~ z^2), whose local normal agrees with the plane normal (cross
+   product of neighbour differences of the back-projected points, smoothed over in-band
+   pixels only so that a raised bank does not tilt the road's normals at its foot),
+   opened and closed morphologically, then the connected component below the drone.
+   A final least-squares fit on the mask gives the reported plane.
+4. Edges: the mask's principal direction (PCA) sets cross-section lines; from the one
+   through the image centre the road is traced outwards run by run (overlap with the
+   previous section, so a hairpin's other arm is not taken), then every section is
+   re-cut perpendicular to the local direction of the traced centre chain. The first and
+   last mask pixels of each cut give the left and right edges (sub-pixel: the boundary
+   between the pixel in and the pixel out); cuts that reach the image border are dropped.
+   Edge pixels are back-projected by intersecting their ray with the road plane (not the
+   noisy depth), then moved to the world with ``T_world_cam``.
+
+What depth alone cannot do: a shoulder flush with the road and coplanar with it is road
+to this method (the mask and widths grow there); a flush shoulder tilted by more than
+``normal_max_angle_deg`` is rejected by the normal test, one tilted less is taken as road
+within ``band / tan(tilt)`` of the road edge.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from uavguide.perception import camera
+
+log = logging.getLogger(__name__)
+
+REASON_OK = "ok"
+REASON_NO_DEPTH = "no valid depth"
+REASON_NO_PLANE = "no plane"
+REASON_TOO_FEW = "too few inliers"
+REASON_NOT_BELOW = "no road below drone"
+REASON_NO_EDGES = "no road edges"
+
+
+@dataclass(frozen=True)
+class RoadPlaneConfig:
+    """Knobs of the depth road segmenter (pixel sizes are for any resolution)."""
+
+    # depth
+    min_depth_m: float = 0.3  # returns nearer than this are ignored [m]
+    depth_trunc_m: float = 60.0  # returns farther than this are ignored [m]
+    min_valid_share: float = 0.02  # fewer valid pixels -> "no valid depth"
+    # plane fit (Open3D segment_plane on a strided cloud, then least squares)
+    fit_points: int = 6000  # target size of the strided fit cloud
+    distance_threshold_m: float = 0.10  # RANSAC inlier distance [m]
+    ransac_n: int = 3
+    num_iterations: int = 100
+    probability: float = 0.9999  # RANSAC early stop once this confident
+    seed: int = 0  # Open3D RNG seed, set before every fit (repeatable frames)
+    max_planes: int = 3  # planes extracted one after another when the first is not the road
+    max_tilt_deg: float = 20.0  # road plane normal vs up (grade 10 % = 5.7 deg + attitude)
+    center_window: float = 0.3  # side of the central window, fraction of image W and H
+    center_accept_share: float = 0.5  # first plane accepted at once above this window share
+    min_plane_share: float = 0.05  # a plane needs this share of the central window
+    # mask
+    band_m: float = 0.10  # coarse height band around the plane, per pixel [m]
+    band_sigmas: float = 3.0  # ... or this many depth-noise sigmas, whichever is larger
+    fine_band_m: float = 0.03  # band on the height smoothed over coarse-band neighbours [m]
+    height_window_px: int = 5  # box filter of that smoothing (noise / window) [px]
+    noise_sigma_ref_m: float = 0.05  # stereo depth noise sigma at noise_ref_depth_m [m]
+    noise_ref_depth_m: float = 20.0  # sigma grows as (z / ref)^2
+    normal_grid_width: int = 320  # normals on a grid of at most this many columns (speed)
+    normal_window_px: int = 7  # box filter over in-band points before differencing [grid px]
+    normal_step_px: int = 3  # neighbour offset of the differences [grid px]
+    normal_max_angle_deg: float = 12.0  # local normal vs plane normal
+    morph_kernel_px: int = 5  # open then close, elliptic kernel
+    min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few
+    # edges
+    trace_step_px: float = 16.0  # spacing of the coarse sections that trace the road [px]
+    edge_step_px: float = 6.0  # spacing of the final cross sections along the road [px]
+    tangent_halfwin: int = 3  # centre-chain neighbours each side for the local direction
+
+    def __post_init__(self):
+        if self.ransac_n < 3:
+            raise ValueError(f"ransac_n must be >= 3, got {self.ransac_n}")
+        if min(self.distance_threshold_m, self.band_m, self.fine_band_m) <= 0:
+            raise ValueError("distance_threshold_m, band_m and fine_band_m must be positive")
+        if not 0.0 < self.center_window <= 1.0:
+            raise ValueError(f"center_window must be in (0, 1], got {self.center_window}")
+        if min(self.normal_window_px, self.normal_step_px, self.normal_grid_width) < 1:
+            raise ValueError("normal_window_px, normal_step_px, normal_grid_width must be >= 1")
+        if self.edge_step_px <= 0 or self.trace_step_px <= 0:
+            raise ValueError("edge_step_px and trace_step_px must be positive")
+
+
+def _empty2() -> np.ndarray:
+    return np.zeros((0, 2))
+
+
+def _empty3() -> np.ndarray:
+    return np.zeros((0, 3))
+
+
+@dataclass
+class RoadSegmentation:
+    """One frame's road. Edge arrays are paired by index and ordered along the road.
+
+    ``plane`` (a, b, c, d): a x + b y + c z + d = 0 in the camera frame, unit normal
+    pointing to the camera side (d > 0 is the camera's height above the plane [m]).
+    World fields are None when no ``T_world_cam`` was given. Left/right are as seen
+    facing ``direction_*``, which points to the image top's half (the drone's forward).
+    """
+
+    ok: bool
+    reason: str
+    mask: np.ndarray  # (H, W) bool, road pixels
+    height_above_plane: np.ndarray  # (H, W) float32 [m], NaN where depth is invalid
+    plane: tuple[float, float, float, float] | None = None
+    inlier_share: float = 0.0  # road pixels / valid pixels
+    edges_px: tuple[np.ndarray, np.ndarray] = field(default_factory=lambda: (_empty2(), _empty2()))
+    edges_cam: tuple[np.ndarray, np.ndarray] = field(default_factory=lambda: (_empty3(), _empty3()))
+    center_px: np.ndarray = field(default_factory=_empty2)  # (M, 2) continuous (u, v)
+    center_cam: np.ndarray = field(default_factory=_empty3)  # (M, 3) [m]
+    direction_px: np.ndarray | None = None  # (2,) unit (du, dv)
+    edges_world: tuple[np.ndarray, np.ndarray] | None = None  # (M, 3) each [m]
+    center_world: np.ndarray | None = None  # (M, 3) [m]
+    direction_world: np.ndarray | None = None  # (2,) unit xy
+    T_world_cam: np.ndarray | None = None  # (4, 4) the pose the world fields used
+    time_ms: float = 0.0
+
+    @property
+    def widths(self) -> np.ndarray:
+        """(M,) road width of each cross section [m] (left-right distance)."""
+        left, right = self.edges_cam
+        return np.linalg.norm(left - right, axis=1)
+
+
+def orient_plane(plane, up) -> np.ndarray:
+    """Unit normal, sign chosen so that the camera (origin) is on the positive side."""
+    p = np.asarray(plane, dtype=float)
+    p = p / np.linalg.norm(p[:3])
+    if p[3] < 0 or (p[3] == 0 and p[:3] @ up < 0):
+        p = -p
+    return p
+
+
+def fit_plane_lsq(points: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Total least-squares plane (a, b, c, d) through points (N, 3), unit normal."""
+    p = np.asarray(points, dtype=float)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=float)
+    c = (w[:, None] * p).sum(0) / w.sum()
+    q = (p - c) * np.sqrt(w)[:, None]
+    _, vecs = np.linalg.eigh(q.T @ q)  # ascending eigenvalues: smallest = normal
+    n = vecs[:, 0]
+    return np.array([n[0], n[1], n[2], -n @ c])
+
+
+def ransac_plane(points: np.ndarray, config: RoadPlaneConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D RANSAC on points (N, 3) -> (plane (4,), inlier indices). Seeded, repeatable."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    o3d.utility.random.seed(config.seed)
+    plane, inliers = pcd.segment_plane(
+        distance_threshold=config.distance_threshold_m,
+        ransac_n=config.ransac_n,
+        num_iterations=config.num_iterations,
+        probability=config.probability,
+    )
+    return np.asarray(plane, dtype=float), np.asarray(inliers, dtype=np.int64)
+
+
+def fit_plane(points: np.ndarray, config: RoadPlaneConfig = RoadPlaneConfig()) -> np.ndarray:
+    """RANSAC, then least squares on the RANSAC inliers: plane (a, b, c, d), unit normal."""
+    plane, inliers = ransac_plane(points, config)
+    if len(inliers) >= 3:
+        plane = fit_plane_lsq(np.asarray(points)[inliers])
+    return plane / np.linalg.norm(plane[:3])
+
+
+class RoadPlaneSegmenter:
+    """``segment(depth, K, T_world_cam=None) -> RoadSegmentation``; see the module doc."""
+
+    def __init__(self, config: RoadPlaneConfig = RoadPlaneConfig()):
+        self.config = config
+        self._rays_key = None
+        self._rays = None  # (H, W, 3) float32 camera rays with z = 1 through pixel centres
+        r = config.morph_kernel_px
+        self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r)) if r > 1 else None
+
+    # ---------------------------------------------------------------- helpers
+    def _rays_for(self, K: np.ndarray, h: int, w: int) -> np.ndarray:
+        key = (h, w, K.tobytes())
+        if key != self._rays_key:
+            self._rays = camera.pixel_rays(K, w, h).astype(np.float32)
+            self._rays_key = key
+        return self._rays
+
+    def _in_band(self, height: np.ndarray, z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """(H, W) bool: pixel on the plane within the stereo noise.
+
+        Coarse test per pixel: |height| < max(band_m, band_sigmas * sigma(z)), sigma ~ z^2.
+        Fine test: the height box-filtered over coarse-band pixels only (a bank outside the
+        band does not lift the road next to it) within max(fine_band_m, band_sigmas *
+        sigma(z) / window), which separates kerbs lower than the coarse band.
+        """
+        c = self.config
+        k = np.float32(c.band_sigmas * c.noise_sigma_ref_m / c.noise_ref_depth_m**2)
+        kz2 = k * z * z
+        coarse = valid & (np.abs(height) < np.maximum(np.float32(c.band_m), kz2))
+        win = c.height_window_px
+        if win <= 1:
+            return coarse
+        wgt = coarse.astype(np.float32)
+        num = cv2.blur(np.where(coarse, height, np.float32(0.0)), (win, win))
+        hs = num / np.maximum(cv2.blur(wgt, (win, win)), np.float32(1e-6))
+        return coarse & (np.abs(hs) < np.maximum(np.float32(c.fine_band_m), kz2 / win))
+
+    def _choose_plane(self, pts: np.ndarray, weight: np.ndarray, up: np.ndarray):
+        """The road plane of the fit cloud pts (N, 3), camera frame.
+
+        Candidates: RANSAC on the central points (weight > 0.6), then planes extracted one
+        after another from the whole cloud. Among the level ones (tilt <= max_tilt_deg)
+        the one with most support near the image centre wins (weight: Gaussian of the
+        pixel's distance from the centre). Returns (plane (4,) or None, support share).
+        """
+        c = self.config
+        cos_tilt = math.cos(math.radians(c.max_tilt_deg))
+        wsum = float(weight.sum())
+        best, best_share = None, 0.0
+
+        def consider(plane):
+            nonlocal best, best_share
+            plane = orient_plane(plane, up)
+            if plane[:3] @ up < cos_tilt:
+                return 0.0
+            near = np.abs(pts @ plane[:3] + plane[3]) < c.distance_threshold_m
+            share = float(weight[near].sum()) / wsum
+            if share > best_share:
+                best, best_share = plane, share
+            return share
+
+        central = weight > 0.6
+        if central.sum() >= 100:
+            plane, inl = ransac_plane(pts[central], c)
+            if len(inl) >= c.ransac_n and consider(plane) >= c.center_accept_share:
+                return self._refine(pts, best, up), best_share
+        remaining = np.arange(len(pts))
+        for _ in range(c.max_planes):
+            if len(remaining) < 50:
+                break
+            plane, inl = ransac_plane(pts[remaining], c)
+            if len(inl) < c.ransac_n:
+                break
+            if consider(plane) >= c.center_accept_share:
+                break
+            remaining = np.delete(remaining, inl)
+        if best is None or best_share < c.min_plane_share:
+            return None, best_share
+        return self._refine(pts, best, up), best_share
+
+    def _refine(self, pts, plane, up):
+        """Least squares on the plane's inliers, weighted by the stereo noise (1 / z^4)."""
+        inl = np.abs(pts @ plane[:3] + plane[3]) < self.config.distance_threshold_m
+        if inl.sum() < 3:
+            return plane
+        z = pts[inl, 2]
+        return orient_plane(fit_plane_lsq(pts[inl], 1.0 / np.maximum(z, 1.0) ** 4), up)
+
+    def _normals_agree(self, P: np.ndarray, inband: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """(h, w) bool: local surface normal within normal_max_angle_deg of the plane's n.
+
+        P (h, w, 3) camera points, inband (h, w) bool. Points are box-filtered over in-band
+        pixels only (normalised convolution), so a bank outside the band does not tilt the
+        road's normals next to it; the normal is the cross product of the central
+        differences ``normal_step_px`` apart along u and v.
+        """
+        c = self.config
+        k, s = c.normal_window_px, c.normal_step_px
+        h, w = inband.shape
+        if h <= 2 * s or w <= 2 * s:
+            return np.ones_like(inband)
+        wgt = inband.astype(np.float32)
+        num = cv2.blur(P * wgt[..., None], (k, k))  # (h, w, 3)
+        den = np.maximum(cv2.blur(wgt, (k, k)), 1e-6)
+        X, Y, Z = (np.ascontiguousarray(num[..., i]) / den for i in range(3))  # (h, w) each
+
+        def diffs(A):  # central differences on the interior (h - 2s, w - 2s)
+            return A[s:-s, 2 * s :] - A[s:-s, : -2 * s], A[2 * s :, s:-s] - A[: -2 * s, s:-s]
+
+        (xu, xv), (yu, yv), (zu, zv) = diffs(X), diffs(Y), diffs(Z)
+        nx = yu * zv - zu * yv
+        ny = zu * xv - xu * zv
+        nz = xu * yv - yu * xv
+        dot = nx * n[0] + ny * n[1] + nz * n[2]
+        cos2 = np.float32(math.cos(math.radians(c.normal_max_angle_deg)) ** 2)
+        agree = dot * dot >= cos2 * (nx * nx + ny * ny + nz * nz)
+        return np.pad(agree, s, mode="edge")
+
+    def _road_component(self, raw: np.ndarray) -> np.ndarray | None:
+        """Open and close the raw mask, keep the connected part with most pixels in the
+        central window (the road below the drone)."""
+        c = self.config
+        m = raw.view(np.uint8)
+        if self._kernel is not None:
+            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, self._kernel)
+            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, self._kernel)
+        n_lab, labels = cv2.connectedComponents(m, connectivity=4)
+        if n_lab < 2:
+            return None
+        h, w = m.shape
+        ch, cw = max(1, int(h * c.center_window / 2)), max(1, int(w * c.center_window / 2))
+        win = labels[h // 2 - ch : h // 2 + ch, w // 2 - cw : w // 2 + cw]
+        counts = np.bincount(win.ravel(), minlength=n_lab)
+        counts[0] = 0
+        if counts.max() == 0:
+            return None
+        return labels == int(counts.argmax())
+
+    def _fail(self, reason, shape, t0, height=None, plane=None, share=0.0, T=None):
+        if height is None:
+            height = np.full(shape, np.nan, np.float32)
+        log.debug("road plane: %s", reason)
+        return RoadSegmentation(
+            ok=False,
+            reason=reason,
+            mask=np.zeros(shape, bool),
+            height_above_plane=height,
+            plane=None if plane is None else tuple(float(x) for x in plane),
+            inlier_share=share,
+            T_world_cam=T,
+            time_ms=(time.perf_counter() - t0) * 1e3,
+        )
+
+    # ---------------------------------------------------------------- main
+    def segment(self, depth, K, T_world_cam=None) -> RoadSegmentation:
+        """Road of one depth frame (H, W) [m] (0 = no return) with intrinsics K (3, 3).
+
+        ``T_world_cam`` (4, 4) is optional: it gives the world fields, and the true 'up'
+        for the plane's tilt test (without it the camera's -z stands for up: nadir view).
+        """
+        t0 = time.perf_counter()
+        c = self.config
+        depth = np.asarray(depth, dtype=np.float32)
+        if depth.ndim != 2:
+            raise ValueError(f"depth must be (H, W), got shape {depth.shape}")
+        K = np.asarray(K, dtype=float).reshape(3, 3)
+        T = None if T_world_cam is None else np.asarray(T_world_cam, dtype=float).reshape(4, 4)
+        h, w = depth.shape
+        with np.errstate(invalid="ignore"):
+            valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
+        n_valid = int(valid.sum())
+        if n_valid < max(c.min_valid_share * h * w, 50):
+            return self._fail(REASON_NO_DEPTH, (h, w), t0, T=T)
+        z = np.where(valid, depth, np.float32(0.0))
+        rays = self._rays_for(K, h, w)
+        up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
+
+        # Strided fit cloud; pixels weighted by closeness to the image centre.
+        stride = max(1, int(round(math.sqrt(n_valid / c.fit_points))))
+        sub = valid[::stride, ::stride]
+        vv, uu = np.nonzero(sub)
+        pts = (rays[::stride, ::stride][sub] * z[::stride, ::stride][sub][:, None]).astype(float)
+        sig = c.center_window / 2.0
+        du = (uu * stride + 0.5 - w / 2) / (w * sig)
+        dv = (vv * stride + 0.5 - h / 2) / (h * sig)
+        plane, window_share = self._choose_plane(pts, np.exp(-0.5 * (du * du + dv * dv)), up)
+        if plane is None:
+            return self._fail(REASON_NO_PLANE, (h, w), t0, T=T)
+
+        height = self._height(rays, z, plane)  # (H, W) [m] above the plane
+        inband = self._in_band(height, z, valid)
+        raw = inband & self._agree_full(rays, z, inband, plane[:3].astype(np.float32))
+        mask = self._road_component(raw)
+        share = 0.0 if mask is None else float(mask.sum()) / n_valid
+        if mask is None or share < c.min_inlier_share:
+            height[~valid] = np.nan
+            reason = REASON_NOT_BELOW if mask is None else REASON_TOO_FEW
+            return self._fail(reason, (h, w), t0, height, plane, share, T=T)
+
+        # Report the plane of the road pixels themselves (strided least squares).
+        m_sub = mask[::stride, ::stride] & sub
+        if m_sub.sum() >= 3:
+            p_road = rays[::stride, ::stride][m_sub] * z[::stride, ::stride][m_sub][:, None]
+            zz = p_road[:, 2].astype(float)
+            plane = orient_plane(fit_plane_lsq(p_road, 1.0 / np.maximum(zz, 1.0) ** 4), up)
+            height = self._height(rays, z, plane)
+        height[~valid] = np.nan
+        log.debug(
+            "road plane %s, centre support %.2f, inlier share %.3f",
+            np.round(plane, 4).tolist(),
+            window_share,
+            share,
+        )
+        seg = RoadSegmentation(
+            ok=True,
+            reason=REASON_OK,
+            mask=mask,
+            height_above_plane=height,
+            plane=tuple(float(x) for x in plane),
+            inlier_share=share,
+            T_world_cam=T,
+        )
+        self._edges(seg, K, T)
+        if len(seg.center_px) == 0:
+            seg.ok, seg.reason = False, REASON_NO_EDGES
+        seg.time_ms = (time.perf_counter() - t0) * 1e3
+        return seg
+
+    @staticmethod
+    def _height(rays, z, plane) -> np.ndarray:
+        """Signed distance [m] of every pixel's point from the plane, (H, W) float32."""
+        n = plane[:3].astype(np.float32)
+        # point = z * ray (ray z = 1): n . point + d = z * (n . ray) + d
+        return z * (rays[..., 0] * n[0] + rays[..., 1] * n[1] + n[2]) + np.float32(plane[3])
+
+    def _agree_full(self, rays, z, inband, n) -> np.ndarray:
+        """Normal test at full size, computed on a grid of at most normal_grid_width columns."""
+        h, w = z.shape
+        g = max(1, int(round(w / self.config.normal_grid_width)))
+        zg, ig = z[::g, ::g], inband[::g, ::g]
+        agree = self._normals_agree(rays[::g, ::g] * zg[..., None], ig, n)
+        if g == 1:
+            return agree
+        return np.repeat(np.repeat(agree, g, axis=0), g, axis=1)[:h, :w]
+
+    # ---------------------------------------------------------------- edges
+    def _edges(self, seg: RoadSegmentation, K: np.ndarray, T: np.ndarray | None) -> None:
+        c = self.config
+        e1 = _principal_direction(seg.mask)
+        if e1 is None:
+            return
+        seg.direction_px = e1
+        chain = _trace(seg.mask, e1, c.trace_step_px)
+        if len(chain) == 0:
+            return
+        chain = _resample(chain, c.edge_step_px)
+        left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, c.tangent_halfwin)
+        plane = np.asarray(seg.plane)
+        lc, ok_l = _ray_plane(left_px, K, plane)
+        rc, ok_r = _ray_plane(right_px, K, plane)
+        ok = ok_l & ok_r
+        left_px, right_px, lc, rc = left_px[ok], right_px[ok], lc[ok], rc[ok]
+        seg.edges_px = (left_px, right_px)
+        seg.edges_cam = (lc, rc)
+        seg.center_px = 0.5 * (left_px + right_px)
+        seg.center_cam = 0.5 * (lc + rc)
+        if T is None or len(lc) == 0:
+            return
+        lw, rw = camera.transform_points(T, lc), camera.transform_points(T, rc)
+        seg.edges_world = (lw, rw)
+        seg.center_world = 0.5 * (lw + rw)
+        seg.direction_world = _chain_direction(seg.center_world[:, :2])
+
+
+def _chain_direction(xy: np.ndarray) -> np.ndarray | None:
+    """Unit principal direction of ordered points (M, 2), signed from first to last."""
+    if len(xy) < 2:
+        return None
+    X = xy - xy.mean(0)
+    _, vecs = np.linalg.eigh(X.T @ X)
+    d = vecs[:, 1]
+    return d if (xy[-1] - xy[0]) @ d >= 0 else -d
+
+
+def _principal_direction(mask: np.ndarray) -> np.ndarray | None:
+    """Unit (du, dv) of the mask's major axis (PCA of its pixels), pointing image-up."""
+    vv, uu = np.nonzero(mask[::2, ::2])
+    if len(uu) < 3:
+        return None
+    X = np.stack([uu, vv], 1).astype(float)
+    X -= X.mean(0)
+    _, vecs = np.linalg.eigh(X.T @ X)
+    e1 = vecs[:, 1]
+    if e1[1] > 0 or (e1[1] == 0 and e1[0] < 0):
+        e1 = -e1
+    return e1
+
+
+def _remap(img: np.ndarray, pts: np.ndarray, interpolation: int) -> np.ndarray:
+    """img sampled at continuous points (..., 2): pixel centres sit at (u + 0.5, v + 0.5)."""
+    mx = np.ascontiguousarray(pts[..., 0] - 0.5, dtype=np.float32)
+    my = np.ascontiguousarray(pts[..., 1] - 0.5, dtype=np.float32)
+    return cv2.remap(img, mx, my, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _trace(mask: np.ndarray, e1: np.ndarray, step: float) -> np.ndarray:
+    """Coarse centre chain (S, 2) [px] along +e1 of the road through the image centre.
+
+    Sections perpendicular to e1 every ``step`` px; from the one through the centre the
+    road is followed outwards, taking in each section the run that overlaps the previous
+    one most, so that a second road arm in view (hairpin) is not jumped to.
+    """
+    h, w = mask.shape
+    e2 = np.array([e1[1], -e1[0]])
+    o = np.array([w / 2.0, h / 2.0])
+    L = int(math.ceil(math.hypot(w, h) / 2.0)) + 1
+    ns = int(L / step)
+    t = np.arange(-ns, ns + 1) * step  # (S,) along e1 [px]
+    r = np.arange(-L, L + 1, dtype=float)  # (R,) along e2 [px]
+    pts = o + t[:, None, None] * e1 + r[None, :, None] * e2  # (S, R, 2)
+    vals = _remap(mask.view(np.uint8), pts, cv2.INTER_NEAREST)  # (S, R)
+    pad = np.zeros((len(t), len(r) + 2), np.int8)
+    pad[:, 1:-1] = vals
+    d = np.diff(pad, axis=1)
+    rows, starts = np.nonzero(d == 1)
+    ends = np.nonzero(d == -1)[1] - 1  # same row-major order as the starts
+    bounds = np.searchsorted(rows, np.arange(len(t) + 1))
+
+    k0, j0 = ns, L  # section through the centre, index of r = 0
+    a, b = starts[bounds[k0] : bounds[k0 + 1]], ends[bounds[k0] : bounds[k0 + 1]]
+    if len(a) == 0:
+        return _empty2()
+    gap = np.where((a <= j0) & (j0 <= b), 0, np.minimum(np.abs(a - j0), np.abs(b - j0)))
+    first = (int(a[gap.argmin()]), int(b[gap.argmin()]))
+    chosen = {k0: first}
+    for direction in (1, -1):
+        prev, k = first, k0 + direction
+        while 0 <= k < len(t):
+            a, b = starts[bounds[k] : bounds[k + 1]], ends[bounds[k] : bounds[k + 1]]
+            overlap = np.minimum(b, prev[1]) - np.maximum(a, prev[0]) + 1
+            if len(a) == 0 or overlap.max() <= 0:
+                break
+            i = int(overlap.argmax())
+            prev = chosen[k] = (int(a[i]), int(b[i]))
+            k += direction
+    ks = np.array(sorted(chosen))
+    mid = np.array([(chosen[k][0] + chosen[k][1]) / 2.0 for k in ks]) - j0
+    return o + t[ks, None] * e1 + mid[:, None] * e2
+
+
+def _resample(chain: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` px along a polyline (S, 2)."""
+    if len(chain) < 2:
+        return chain
+    seg = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+    s = np.concatenate(([0.0], np.cumsum(seg)))
+    q = np.arange(0.0, s[-1] + 1e-9, step)
+    return np.stack([np.interp(q, s, chain[:, 0]), np.interp(q, s, chain[:, 1])], 1)
+
+
+def _cut_perpendicular(mask, centres, e1, halfwin):
+    """Cut the mask perpendicular to the local chain direction at each centre (S, 2).
+
+    Along each cut, the mask is sampled bilinearly (1 px steps) outwards both ways; the
+    edge is where it crosses 0.5, linearly interpolated (sub-pixel for straight edges).
+    Cuts whose edge is outside the image or that miss the road are dropped.
+    Returns left, right (M, 2) [px], left as seen facing along the chain.
+    """
+    h, w = mask.shape
+    n = len(centres)
+    if n >= 2:
+        idx = np.arange(n)
+        tan = centres[np.minimum(idx + halfwin, n - 1)] - centres[np.maximum(idx - halfwin, 0)]
+    else:
+        tan = e1[None, :].copy()
+    norm = np.linalg.norm(tan, axis=1)
+    tan = np.where(norm[:, None] > 1e-9, tan / np.maximum(norm, 1e-9)[:, None], e1)
+    left_n = np.stack([tan[:, 1], -tan[:, 0]], 1)  # (S, 2): image up -> left is -u
+    R = int(math.hypot(w, h)) + 2
+    r = np.arange(0, R, dtype=float)
+    mf = mask.astype(np.float32)
+    rows = np.arange(n)
+    out = []
+    for sign in (1.0, -1.0):
+        pts = centres[:, None, :] + sign * r[None, :, None] * left_n[:, None, :]  # (S, R, 2)
+        vals = _remap(mf, pts, cv2.INTER_LINEAR)  # (S, R) in [0, 1]
+        road = vals >= 0.5
+        j = np.argmin(road, axis=1)  # first sample off the road (0: centre off the road)
+        pj = pts[rows, j]
+        inside = (pj[:, 0] >= 0) & (pj[:, 0] < w) & (pj[:, 1] >= 0) & (pj[:, 1] < h)
+        good = (j > 0) & inside & road[rows, j - 1]
+        v0, v1 = vals[rows, j - 1], vals[rows, j]
+        frac = np.clip((v0 - 0.5) / np.maximum(v0 - v1, 1e-6), 0.0, 1.0)
+        edge = (j - 1) + frac  # [px] from the centre
+        out.append((centres + sign * edge[:, None] * left_n, good))
+    (left, gl), (right, gr) = out
+    good = gl & gr
+    return left[good], right[good]
+
+
+def _ray_plane(px: np.ndarray, K: np.ndarray, plane: np.ndarray):
+    """Continuous pixels (M, 2) -> camera points (M, 3) on the plane, and a valid flag."""
+    rays = camera.pixel_to_camera(px[:, 0], px[:, 1], 1.0, K)  # (M, 3), z = 1
+    den = rays @ plane[:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -plane[3] / den
+    ok = np.isfinite(t) & (t > 0)
+    return rays * np.where(ok, t, 0.0)[:, None], ok
+
+
+def bench(frames, config: RoadPlaneConfig = RoadPlaneConfig(), repeats: int = 1) -> dict:
+    """Time ``segment`` on frames: objects with .depth, .K, .T_world_cam or tuples
+    (depth, K[, T_world_cam]). Returns ms statistics, ok share and resolution."""
+    seg = RoadPlaneSegmenter(config)
+    items = []
+    for f in frames:
+        if isinstance(f, (tuple, list)):
+            items.append((f[0], f[1], f[2] if len(f) > 2 else None))
+        else:
+            items.append((f.depth, f.K, getattr(f, "T_world_cam", None)))
+    if not items:
+        raise ValueError("bench needs at least one frame")
+    seg.segment(*items[0])  # warm-up: ray cache, Open3D start-up
+    times, oks = [], []
+    for _ in range(max(1, repeats)):
+        for depth, K, T in items:
+            t0 = time.perf_counter()
+            r = seg.segment(depth, K, T)
+            times.append((time.perf_counter() - t0) * 1e3)
+            oks.append(r.ok)
+    ts = np.asarray(times)
+    h, w = np.asarray(items[0][0]).shape
+    return {
+        "frames": len(items),
+        "runs": len(ts),
+        "resolution": f"{w}x{h}",
+        "mean_ms": float(ts.mean()),
+        "median_ms": float(np.median(ts)),
+        "p95_ms": float(np.percentile(ts, 95)),
+        "max_ms": float(ts.max()),
+        "ok_share": float(np.mean(oks)),
+    }
