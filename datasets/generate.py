@@ -1,0 +1,589 @@
+"""``uavguide dataset``: render a COCO-format RGB-D car-detection dataset.
+
+    uavguide dataset --out data/train --frames 4000 --seed 0 --split train --workers 2
+
+Frames are drawn the way the missions see the car: a world of the split, the car on the
+road (random arc length, lateral offset within the lane, heading = road direction +-
+``heading_noise_deg``, a share at random headings), the drone ``altitude_m`` above the
+ground below it, offset so the car lands anywhere in the image (a share cut by the
+border), random yaw, small roll/pitch; a share of negatives (drone over the road, no car).
+
+Reproducible and resumable: frame i's random draws come from
+``np.random.default_rng([seed, split_code, i, attempt])`` only, so the output does not
+depend on the worker count; each file is written atomically and a frame's JSON sidecar
+(``labels/NNNNNN.json``) is written last, so a frame with its sidecar is complete and a
+re-run skips it. ``annotations.json`` is assembled from the sidecars at the end.
+Format and seed ranges: docs/DATASET.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from uavguide import config as cfgmod
+from uavguide.datasets import coco
+from uavguide.datasets.render import NoiseConfig
+from uavguide.perception import camera
+
+GENERATOR_VERSION = 1
+SPLITS = ("train", "val", "test")
+SPLIT_CODE = {"train": 0, "val": 1, "test": 2}
+# Procedural world seeds per split: base + (seed % 1000) * 1000 + k, k < 1000. The ranges
+# are disjoint, so no dataset seed ever trains on a val or test world.
+WORLD_SEED_BASE = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
+MAX_WORLDS_PER_SPLIT = 1000
+LOOK_CHOICES = ("summer", "winter", "mixed")
+KINDS = ("car", "border", "negative")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What a dataset's frames look like (defaults: configs/dataset.yaml documents them)."""
+
+    width: int = camera.DEFAULT_WIDTH  # [px] (challenge camera 640x480; e.g. 320x240 too)
+    height: int = camera.DEFAULT_HEIGHT  # [px]
+    hfov_deg: float = camera.DEFAULT_HFOV_DEG  # [deg]
+    max_range_m: float = 100.0  # [m] depth beyond is 0 (no return)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)  # depth noise (render.py)
+    look: str = "mixed"  # "summer" | "winter" | "mixed"
+    winter_share: float = 0.5  # share of winter frames when look = "mixed"
+    altitude_m: tuple[float, float] = (10.0, 20.0)  # [m] drone above the ground below it
+    roll_pitch_max_deg: float = 5.0  # [deg] drone roll and pitch drawn in +-this
+    car_lateral_max_m: float = 2.4  # [m] |car centre offset| from the centre line (lane)
+    heading_noise_deg: float = 20.0  # [deg] car yaw = road yaw + U(+-this)
+    random_heading_share: float = 0.10  # share of cars at a uniformly random yaw
+    road_end_margin_m: float = 5.0  # [m] cars and negatives keep this far from the road ends
+    negative_share: float = 0.10  # frames with no car
+    negative_offset_m: float = 4.0  # [m] negatives: drone within this of the road centre
+    border_cut_share: float = 0.15  # cars whose centre is placed across an image edge
+    # Border cuts: signed distance of the car centre inside the edge, in projected car
+    # lengths (negative = outside the image).
+    border_cut_range: tuple[float, float] = (-0.4, 0.3)
+    interior_margin: float = 0.5  # other cars: centre >= this many car lengths from edges
+    min_car_pixels: int = 30  # fewer car pixels: the frame is re-drawn (sliver rule)
+    max_attempts: int = 20  # re-draws before a frame falls back to a negative
+    worlds_train: int = 16  # procedural worlds per split (seed ranges: docs/DATASET.md)
+    worlds_val: int = 4
+    worlds_test: int = 4
+    test_named_worlds: tuple[str, ...] = ("world1", "world2", "world3")
+    worlds: tuple[str, ...] = ()  # non-empty: use exactly these worlds (any split)
+
+    def __post_init__(self):
+        def need(ok: bool, what: str):
+            if not ok:
+                raise ValueError(what)
+
+        need(self.width > 0 and self.height > 0, "width and height must be positive")
+        need(self.look in LOOK_CHOICES, f"look must be one of {LOOK_CHOICES}, got {self.look!r}")
+        lo, hi = self.altitude_m
+        need(2.0 < lo <= hi, f"altitude_m must be (low, high) with 2 < low <= high, got {lo, hi}")
+        for name in ("winter_share", "random_heading_share", "negative_share", "border_cut_share"):
+            need(0.0 <= getattr(self, name) <= 1.0, f"{name} must be in [0, 1]")
+        need(self.negative_share + self.border_cut_share <= 1.0, "negative + border shares > 1")
+        b0, b1 = self.border_cut_range
+        need(-1.0 <= b0 <= b1 <= 1.0, "border_cut_range must be (low, high) within [-1, 1]")
+        need(0 <= self.roll_pitch_max_deg < 45.0, "roll_pitch_max_deg must be in [0, 45)")
+        need(self.min_car_pixels >= 1 and self.max_attempts >= 1, "min_car_pixels, max_attempts")
+        for n in ("worlds_train", "worlds_val", "worlds_test"):
+            need(0 <= getattr(self, n) <= MAX_WORLDS_PER_SPLIT, f"{n} must be in [0, 1000]")
+
+
+def split_worlds(cfg: DatasetConfig, split: str, seed: int) -> list[str]:
+    """World names of a split (see docs/DATASET.md for the seed ranges)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if cfg.worlds:
+        return list(cfg.worlds)
+    n = {"train": cfg.worlds_train, "val": cfg.worlds_val, "test": cfg.worlds_test}[split]
+    base = WORLD_SEED_BASE[split] + (seed % 1000) * 1000
+    names = [f"seed:{base + k}" for k in range(n)]
+    if split == "test":
+        names += list(cfg.test_named_worlds)
+    if not names:
+        raise ValueError(f"split {split!r} has no worlds (worlds_{split} = 0)")
+    return names
+
+
+# ---------------------------------------------------------------------------- sampling
+def _road_sample(world, rng: np.random.Generator, margin: float) -> tuple[float, ...]:
+    lo, hi = margin, max(margin, world.length - margin)
+    s = float(rng.uniform(lo, hi))
+    x, y, z, yaw = (float(v) for v in world.road_point(s))
+    return x, y, z, yaw
+
+
+def _angles(rng: np.random.Generator, cfg: DatasetConfig) -> tuple[float, float, float]:
+    rp = math.radians(cfg.roll_pitch_max_deg)
+    roll, pitch = (float(v) for v in rng.uniform(-rp, rp, size=2))
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    return roll, pitch, yaw
+
+
+def _target_pixel(rng, cfg: DatasetConfig, kind: str, car_len_px: float) -> tuple[float, float]:
+    """Where the car centre should land in the image (continuous pixel coordinates)."""
+    w, h = cfg.width, cfg.height
+    if kind == "border":
+        edge = int(rng.integers(4))  # 0 left, 1 right, 2 top, 3 bottom
+        inside = float(rng.uniform(*cfg.border_cut_range)) * car_len_px
+        along = float(rng.uniform(0.0, w if edge >= 2 else h))
+        if edge == 0:
+            return inside, along
+        if edge == 1:
+            return w - inside, along
+        if edge == 2:
+            return along, inside
+        return along, h - inside
+    m = cfg.interior_margin * car_len_px
+    mu, mv = min(m, w / 2.0), min(m, h / 2.0)
+    return float(rng.uniform(mu, w - mu)), float(rng.uniform(mv, h - mv))
+
+
+def _drone_over_point(
+    world, p_world: np.ndarray, uv, angles, altitude: float, K: np.ndarray
+) -> camera.Pose:
+    """Drone pose with ``angles`` (roll, pitch, yaw) that sees ``p_world`` at pixel ``uv``
+    while ``altitude`` above the ground below it (fixed-point iteration on the ground)."""
+    roll, pitch, yaw = angles
+    R = camera.world_from_camera(camera.Pose(0.0, 0.0, 0.0, roll, pitch, yaw))[:3, :3]
+    ray = R @ np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])
+    c = p_world + ray * altitude  # first guess; ray z < 0 looking down
+    for _ in range(4):
+        g = float(np.asarray(world.ground_height(c[0], c[1])))
+        t = (p_world[2] - (g + altitude)) / ray[2]  # z-depth of the point [m]
+        c = p_world - t * ray
+    return camera.Pose(float(c[0]), float(c[1]), float(c[2]), roll, pitch, yaw)
+
+
+def sample_frame(world, renderer, cfg: DatasetConfig, rng: np.random.Generator, kind: str):
+    """Place the car (or remove it) in ``renderer`` and return the drone pose."""
+    roll, pitch, yaw = _angles(rng, cfg)
+    altitude = float(rng.uniform(*cfg.altitude_m))
+    if kind == "negative":
+        x, y, _, road_yaw = _road_sample(world, rng, cfg.road_end_margin_m)
+        r = float(rng.uniform(0.0, cfg.negative_offset_m))
+        a = float(rng.uniform(-math.pi, math.pi))
+        x, y = x + r * math.cos(a), y + r * math.sin(a)
+        renderer.set_car(None)
+        g = float(np.asarray(world.ground_height(x, y)))
+        return camera.Pose(x, y, g + altitude, roll, pitch, yaw), None
+    x, y, _, road_yaw = _road_sample(world, rng, cfg.road_end_margin_m)
+    lat_max = max(0.0, min(cfg.car_lateral_max_m, world.road_width / 2.0 - 0.9))
+    lat = float(rng.uniform(-lat_max, lat_max))
+    cx, cy = x - math.sin(road_yaw) * lat, y + math.cos(road_yaw) * lat
+    if rng.random() < cfg.random_heading_share:
+        car_yaw = float(rng.uniform(-math.pi, math.pi))
+    else:
+        noise = math.radians(cfg.heading_noise_deg)
+        car_yaw = camera.wrap_angle(road_yaw + float(rng.uniform(-noise, noise)))
+    state = renderer.set_car(cx, cy, car_yaw)
+    geo = renderer.car_geometry
+    centre = camera.transform_points(
+        state.world_from_body(), np.array([0.0, 0.0, geo.center_height])
+    )
+    K = renderer.K
+    car_len_px = K[0, 0] * geo.length / max(altitude - geo.center_height, 1.0)
+    uv = _target_pixel(rng, cfg, kind, car_len_px)
+    pose = _drone_over_point(world, centre, uv, (roll, pitch, yaw), altitude, K)
+    return pose, (cx, cy, car_yaw)
+
+
+def frame_kind(cfg: DatasetConfig, rng: np.random.Generator) -> str:
+    u = rng.random()
+    if u < cfg.negative_share:
+        return "negative"
+    if u < cfg.negative_share + cfg.border_cut_share:
+        return "border"
+    return "car"
+
+
+def frame_look(cfg: DatasetConfig, rng: np.random.Generator) -> str:
+    if cfg.look != "mixed":
+        return cfg.look
+    return "winter" if rng.random() < cfg.winter_share else "summer"
+
+
+# ---------------------------------------------------------------------------- records
+def _r(x, nd: int = 6):
+    """Round floats (recursively) so the JSON is short and stable."""
+    if isinstance(x, float):
+        v = round(x, nd)
+        return 0.0 if v == 0 else v  # no "-0.0"
+    if isinstance(x, (list, tuple)):
+        return [_r(v, nd) for v in x]
+    if isinstance(x, dict):
+        return {k: _r(v, nd) for k, v in x.items()}
+    if isinstance(x, (np.floating,)):
+        return _r(float(x), nd)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def _pose_dict(p) -> dict:
+    return {k: float(getattr(p, k)) for k in coco.POSE_KEYS}
+
+
+def frame_name(index: int) -> str:
+    return f"{index:06d}.png"
+
+
+def sidecar_path(root: Path, index: int) -> Path:
+    return root / "labels" / f"{index:06d}.json"
+
+
+def image_record(index: int, frame, world: str, split: str, kind: str, altitude: float) -> dict:
+    name = frame_name(index)
+    h, w = frame.depth.shape
+    return _r(
+        {
+            "id": index + 1,
+            "file_name": f"rgb/{name}",
+            "width": int(w),
+            "height": int(h),
+            "depth_file": f"depth/{name}",
+            "mask_file": f"mask/{name}",
+            "K": np.asarray(frame.K, dtype=float).tolist(),
+            "camera_pose": _pose_dict(frame.pose),
+            "T_world_cam": np.asarray(frame.T_world_cam, dtype=float).tolist(),
+            "world": world,
+            "look": frame.look,
+            "split": split,
+            "frame_index": index,
+            "kind": kind,
+            "altitude_m": altitude,
+        }
+    )
+
+
+def annotation_record(index: int, labels: dict, car_state) -> dict:
+    kps = labels["keypoints"]
+    return _r(
+        {
+            "id": index + 1,
+            "image_id": index + 1,
+            "category_id": coco.CATEGORY_UGV,
+            "bbox": [float(v) for v in labels["bbox"]],
+            "area": float(labels["area"]),
+            "iscrowd": 0,
+            "obb": [float(v) for v in labels["obb"]],
+            "heading": float(labels["heading"]),
+            "center": [float(v) for v in labels["center"]],
+            "keypoints": [float(kps[0]), float(kps[1]), int(kps[2])]
+            + [float(kps[3]), float(kps[4]), int(kps[5])],
+            "num_keypoints": int(sum(1 for v in kps[2::3] if v > 0)),
+            "car_pose": _pose_dict(car_state),
+            "visible_fraction": float(labels["visible_fraction"]),
+        }
+    )
+
+
+# ---------------------------------------------------------------------------- rendering
+class FrameRenderer:
+    """Renders frames of one dataset; holds one world (and its two looks) at a time."""
+
+    def __init__(self, cfg: DatasetConfig, seed: int, split: str, root: Path, key: str):
+        self.cfg, self.seed, self.split, self.root, self.key = cfg, seed, split, root, key
+        self.worlds = split_worlds(cfg, split, seed)
+        self._world_name: str | None = None
+        self._world = None
+        self._renderers: dict[str, object] = {}
+
+    def _renderer(self, world_name: str, look: str):
+        from uavguide.datasets.render import RenderConfig, Renderer
+        from uavguide.datasets.world import load_world
+
+        if world_name != self._world_name:
+            self._renderers.clear()
+            self._world = load_world(world_name)
+            self._world_name = world_name
+        if look not in self._renderers:
+            c = self.cfg
+            rc = RenderConfig(
+                width=c.width,
+                height=c.height,
+                hfov_deg=c.hfov_deg,
+                max_range_m=c.max_range_m,
+                look=look,
+                noise=c.noise,
+            )
+            self._renderers[look] = Renderer(self._world, rc)
+        return self._world, self._renderers[look]
+
+    def world_of(self, index: int) -> str:
+        return self.worlds[index % len(self.worlds)]
+
+    def render(self, index: int):
+        """(frame, labels | None, kind, altitude) of frame ``index`` (deterministic)."""
+        from uavguide.datasets.render import car_labels
+
+        cfg = self.cfg
+        world_name = self.world_of(index)
+        for attempt in range(cfg.max_attempts):
+            rng = np.random.default_rng([self.seed, SPLIT_CODE[self.split], index, attempt])
+            look = frame_look(cfg, rng)
+            kind = frame_kind(cfg, rng)
+            if attempt == cfg.max_attempts - 1:
+                kind = "negative"  # last resort: a clean negative always exists
+            world, renderer = self._renderer(world_name, look)
+            pose, _ = sample_frame(world, renderer, cfg, rng, kind)
+            altitude = pose.z - float(np.asarray(world.ground_height(pose.x, pose.y)))
+            frame = renderer.render(pose, rng=rng, outputs=("depth", "rgb", "mask"))
+            n_car = int(np.count_nonzero(frame.mask == 2))
+            if kind == "negative":
+                if n_car == 0:
+                    return frame, None, kind, altitude
+                continue
+            if n_car < cfg.min_car_pixels:
+                continue  # sliver or hidden: re-draw (docs/DATASET.md, sliver rule)
+            labels = car_labels(frame)
+            if labels is not None:
+                return frame, labels, kind, altitude
+        raise RuntimeError(f"frame {index}: no valid frame in {cfg.max_attempts} attempts")
+
+    def write(self, index: int) -> None:
+        frame, labels, kind, altitude = self.render(index)
+        name = frame_name(index)
+        coco.write_rgb(self.root / "rgb" / name, frame.rgb)
+        coco.write_depth(self.root / "depth" / name, frame.depth)
+        coco.write_mask(self.root / "mask" / name, frame.mask)
+        image = image_record(index, frame, self.world_of(index), self.split, kind, altitude)
+        anns = [annotation_record(index, labels, frame.car)] if labels is not None else []
+        side = {"key": self.key, "image": image, "annotations": anns}
+        cfgmod.atomic_write_text(sidecar_path(self.root, index), coco.dumps_json(side) + "\n")
+
+
+def read_sidecar(root: Path, index: int, key: str) -> dict | None:
+    """The frame's sidecar if the frame is complete (sidecar + all three PNGs), else None."""
+    path = sidecar_path(root, index)
+    if not path.is_file():
+        return None
+    try:
+        side = json.loads(path.read_text())
+    except ValueError:
+        return None
+    if not isinstance(side, dict) or side.get("key") != key:
+        return None
+    name = frame_name(index)
+    for sub in ("rgb", "depth", "mask"):
+        try:
+            coco.png_header(root / sub / name)
+        except coco.DatasetError:
+            return None
+    return side
+
+
+# Worker process state (spawned workers build it once from the initializer's arguments).
+_WORKER: FrameRenderer | None = None
+
+
+def _init_worker(cfg_dict: dict, seed: int, split: str, root: str, key: str) -> None:
+    global _WORKER
+    import cv2
+
+    cv2.setNumThreads(1)
+    cfg = cfgmod.from_dict(DatasetConfig, cfg_dict)
+    _WORKER = FrameRenderer(cfg, seed, split, Path(root), key)
+
+
+def _render_chunk(indices: list[int]) -> int:
+    for i in indices:
+        _WORKER.write(i)
+    return len(indices)
+
+
+def _chunks(indices: list[int], worlds: list[str], workers: int) -> list[list[int]]:
+    """Frame indices grouped by world (a worker loads each world once), in chunks."""
+    by_world: dict[int, list[int]] = {}
+    for i in indices:
+        by_world.setdefault(i % len(worlds), []).append(i)
+    size = max(1, min(16, math.ceil(len(indices) / max(1, 4 * workers))))
+    out = []
+    for k in sorted(by_world):
+        idx = by_world[k]
+        out += [idx[j : j + size] for j in range(0, len(idx), size)]
+    return out
+
+
+# ---------------------------------------------------------------------------- driver
+def identity(cfg: DatasetConfig, seed: int, split: str) -> dict:
+    """What fixes every frame's content (not the frame count nor the worker count)."""
+    return {
+        "version": GENERATOR_VERSION,
+        "format_version": coco.FORMAT_VERSION,
+        "seed": int(seed),
+        "split": split,
+        "config": cfgmod.to_dict(cfg),
+    }
+
+
+def identity_key(ident: dict) -> str:
+    return hashlib.sha256(coco.dumps_json(ident).encode()).hexdigest()[:16]
+
+
+def _clean_tmp(root: Path) -> None:
+    """Remove half-written temporaries an interrupted run left behind."""
+    for sub in ("rgb", "depth", "mask", "labels", "."):
+        d = root / sub
+        if d.is_dir():
+            for p in d.glob(".*.tmp"):
+                p.unlink(missing_ok=True)
+
+
+def generate(
+    out: str | Path,
+    frames: int,
+    seed: int = 0,
+    split: str = "train",
+    cfg: DatasetConfig | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict:
+    """Render (or finish) a dataset in ``out``; returns a summary dict."""
+    cfg = cfg or DatasetConfig()
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    worlds = split_worlds(cfg, split, seed)
+    root = Path(out)
+    ident = identity(cfg, seed, split)
+    key = identity_key(ident)
+    meta_path = root / coco.CONFIG_FILE
+    if meta_path.is_file():
+        import yaml
+
+        old = yaml.safe_load(meta_path.read_text()) or {}
+        if old.get("key") != key:
+            raise coco.DatasetError(
+                f"{meta_path}: {root} holds a dataset made with another config, seed or split "
+                f"(key {old.get('key')} != {key}); use a new --out"
+            )
+    meta = {"key": key, **ident, "frames": int(frames), "worlds": worlds}
+    cfgmod.save_yaml(meta_path, meta)
+    _clean_tmp(root)
+    todo = [i for i in range(frames) if read_sidecar(root, i, key) is None]
+    t0 = time.perf_counter()
+    _run(cfg, seed, split, root, key, todo, worlds, workers, frames, progress)
+    elapsed = time.perf_counter() - t0
+    return _assemble(root, frames, key, meta, len(todo), elapsed)
+
+
+def _run(cfg, seed, split, root, key, todo, worlds, workers, frames, progress) -> None:
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=frames,
+        initial=frames - len(todo),
+        unit="frame",
+        disable=not progress,
+        file=sys.stderr,
+        desc=f"dataset {split}",
+    )
+    try:
+        if not todo:
+            return
+        if workers <= 1:
+            fr = FrameRenderer(cfg, seed, split, root, key)
+            for i in todo:
+                fr.write(i)
+                bar.update(1)
+            return
+        ctx = mp.get_context("spawn")
+        args = (cfgmod.to_dict(cfg), seed, split, str(root), key)
+        with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+            for n in pool.imap_unordered(_render_chunk, _chunks(todo, worlds, workers)):
+                bar.update(n)
+    finally:
+        bar.close()
+
+
+def _assemble(root: Path, frames: int, key: str, meta: dict, rendered: int, elapsed: float):
+    images, anns = [], []
+    kinds = dict.fromkeys(KINDS, 0)
+    for i in range(frames):
+        side = read_sidecar(root, i, key)
+        if side is None:
+            raise coco.DatasetError(f"{sidecar_path(root, i)}: frame {i} is incomplete")
+        images.append(side["image"])
+        anns += side["annotations"]
+        kinds[side["image"].get("kind", "car")] += 1
+    info = {
+        "description": "uavguide car detection dataset",
+        "version": GENERATOR_VERSION,
+        "format_version": coco.FORMAT_VERSION,
+        "seed": meta["seed"],
+        "split": meta["split"],
+        "key": key,
+        "frames": frames,
+    }
+    ann_path = root / coco.ANNOTATIONS_FILE
+    coco.write_annotations(ann_path, images, anns, info)
+    coco.check_pycocotools(ann_path)
+    coco.load_dataset(root)  # validates every record and file header
+    return {
+        "frames": frames,
+        "rendered": rendered,
+        "seconds": round(elapsed, 2),
+        "fps": round(rendered / elapsed, 2) if rendered and elapsed > 0 else None,
+        "annotations": len(anns),
+        **kinds,
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uavguide dataset",
+        description="Render a COCO-format RGB-D car-detection dataset (docs/DATASET.md).",
+    )
+    p.add_argument("--out", required=True, help="dataset folder (created; re-runs resume)")
+    p.add_argument("--frames", type=int, required=True, help="number of frames")
+    p.add_argument("--seed", type=int, default=0, help="dataset seed (frames and worlds)")
+    p.add_argument("--split", choices=SPLITS, default="train", help="which worlds to use")
+    p.add_argument("--workers", type=int, default=1, help="rendering processes")
+    p.add_argument("--config", default=None, help="YAML DatasetConfig (configs/dataset.yaml)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set width=320 --set height=240",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = cfgmod.load_config(DatasetConfig, args.config, args.overrides)
+        summary = generate(
+            args.out,
+            args.frames,
+            seed=args.seed,
+            split=args.split,
+            cfg=cfg,
+            workers=args.workers,
+            progress=not args.quiet,
+        )
+    except (cfgmod.ConfigError, coco.DatasetError, ValueError) as e:
+        print(f"uavguide dataset: error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"{args.out}: {summary['frames']} frames ({summary['car']} car, {summary['border']} "
+        f"border-cut, {summary['negative']} negative), {summary['rendered']} rendered in "
+        f"{summary['seconds']} s ({summary['fps']} frames/s)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
