@@ -15,6 +15,7 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -36,6 +37,8 @@ TRACK_M = 1.56  # [m]
 
 _SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
 _TILE = 512  # texture tile side [cells]; power of two so indices wrap with a bit mask
+_CELL_BIAS = 65536.0  # [cells] added before truncating (a multiple of _TILE; float32 keeps
+# 1/128 cell there); texture coordinates below -_CELL_BIAS (-2.6 km) would mirror
 _NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
 
 
@@ -218,9 +221,9 @@ def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
 
 
 def _texture_tiles(seed: int) -> np.ndarray:
-    """(2, _TILE, _TILE) float32 wrapping value noise, zero mean and unit std: a fine tile
-    (blur 1 cell) and a smooth one (blur 8 cells) for patches, so no octave looks blocky
-    under nearest-cell lookup."""
+    """(2, _TILE * _TILE) float32 flat (row-major) wrapping value-noise tiles, zero mean and
+    unit std: a fine one (blur 1 cell) and a smooth one (blur 8 cells) for patches, so no
+    octave looks blocky under nearest-cell lookup."""
     from scipy.ndimage import gaussian_filter
 
     rng = np.random.default_rng(seed)
@@ -228,18 +231,15 @@ def _texture_tiles(seed: int) -> np.ndarray:
     for sigma in (1.0, 8.0):
         t = gaussian_filter(rng.standard_normal((_TILE, _TILE)), sigma=sigma, mode="wrap")
         tiles.append((t - t.mean()) / t.std())
-    return np.stack(tiles).astype(np.float32)
+    return np.stack(tiles).astype(np.float32).reshape(2, -1)
 
 
+@functools.cache
 def _gauss_table(n: int) -> np.ndarray:
     """Standard-normal quantiles at the centres of n equal-probability bins, float32."""
     from scipy.special import ndtri
 
     return ndtri((np.arange(n) + 0.5) / n).astype(np.float32)
-
-
-_GAUSS_U16 = None
-_GAUSS_U8 = None
 
 
 def _std_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
@@ -248,22 +248,14 @@ def _std_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
     ``rng.standard_normal(dtype=float32)`` costs ~4 ms for 640x480 on this machine; raw
     bytes plus one table gather cost a fraction of that.
     """
-    global _GAUSS_U16
-    if _GAUSS_U16 is None:
-        _GAUSS_U16 = _gauss_table(65536)
     n = int(np.prod(shape))
     idx = np.frombuffer(rng.bytes(2 * n), dtype=np.uint16)
-    return _GAUSS_U16[idx].reshape(shape)
+    return np.take(_gauss_table(65536), idx).reshape(shape)
 
 
-def _std_normal_u8(rng: np.random.Generator, shape) -> np.ndarray:
-    """Coarser (256-level, tails cut at 2.9 sigma) standard normals for RGB sensor noise."""
-    global _GAUSS_U8
-    if _GAUSS_U8 is None:
-        _GAUSS_U8 = _gauss_table(256)
-    n = int(np.prod(shape))
-    idx = np.frombuffer(rng.bytes(n), dtype=np.uint8)
-    return _GAUSS_U8[idx].reshape(shape)
+def _uniform_u8(rng: np.random.Generator, shape) -> np.ndarray:
+    """Uniform uint8 indices, cheap enough for one per pixel and channel."""
+    return np.frombuffer(rng.bytes(int(np.prod(shape))), dtype=np.uint8).reshape(shape)
 
 
 def _as_rng(rng) -> np.random.Generator:
@@ -290,6 +282,8 @@ class Renderer:
         sun = np.asarray(config.sun_direction, dtype=np.float32)
         self._sun = sun / np.linalg.norm(sun)
         self._tiles = _texture_tiles(config.texture_seed)
+        # RGB sensor noise: a 256-level normal table (tails cut at 2.9 sigma) [8-bit levels]
+        self._rgb_noise_table = np.float32(config.rgb_noise_sigma) * _gauss_table(256)
         # Stereo law constant: sigma_z = z^2 * _stereo_k  [1/m]
         nz = config.noise
         f_sensor = camera.intrinsics_for(nz.sensor_width_px, nz.sensor_width_px, config.hfov_deg)
@@ -334,44 +328,61 @@ class Renderer:
         )
 
     def _build_tables(self, parts, car) -> None:
-        """Flat per-triangle tables: static triangles, then the car's, then one 'sky' row."""
+        """Per-triangle tables, static triangles first, then the car's, then one 'sky' row
+        for misses: ``_colour`` (N, 3) float32, the shaded colour in 8-bit units plus 0.5
+        (so truncation rounds); ``_gain`` (N,) float32 texture gain; ``_sem`` (N,) uint8
+        semantic ids. Frames gather them with ``np.take`` (~5x faster than fancy indexing).
+
+        Lambert shading is flat per triangle and the sun is fixed, so it is computed here
+        once and a frame only gathers it. The lit side is known: terrain and road are
+        height fields seen from above (their normals are turned up), objects and the car
+        are closed meshes wound CCW from outside (datasets/meshes.py), so the side the
+        camera sees is the outward one."""
         cfg = self.config
-        n_car = len(self._car_triangles)
-        n = self.n_static + n_car + 1
+        n = self.n_static + len(self._car_triangles) + 1
         self._miss = n - 1
         self._car_offset = self.n_static
-        # columns: r, g, b, ambient, texture gain
-        shade = np.empty((n, 5), dtype=np.float32)
+        colour = np.zeros((n, 3), dtype=np.float32)
+        gain = np.zeros(n, dtype=np.float32)
         sem = np.empty(n, dtype=np.uint8)
-        normals = np.empty((n, 3), dtype=np.float32)
-        normals[: self.n_static] = _triangle_normals(self._static_vertices, self._static_triangles)
-        parts_and_car = [*parts, car]
+        normals = _triangle_normals(self._static_vertices, self._static_triangles)
+        textured = cfg.look == "summer" and cfg.texture_amplitude > 0
         start = 0
-        lo, hi = cfg.snow_range
-        for p in parts_and_car:
+        for p in [*parts, car]:
             k = len(p.triangles)
             rows = slice(start, start + k)
-            is_car = p is car
             sem[rows] = p.semantic
-            if cfg.look == "winter" and not is_car:
-                # plain snow: albedo hi, shading between lo and hi, no texture
-                shade[rows, :3] = hi
-                shade[rows, 3] = lo / hi
-                shade[rows, 4] = 0.0
+            albedo = np.asarray(p.albedo, dtype=np.float32).reshape(-1, 3)
+            if len(albedo) == 1:
+                albedo = np.repeat(albedo, k, axis=0)
+            if len(albedo) != k:
+                raise ValueError(f"mesh part {p.name!r}: albedo must be (T, 3), got {albedo.shape}")
+            albedo = np.clip(albedo, 0.0, 1.0)
+            if p is car:
+                self._car_albedo = albedo
+                colour[rows, :3] = self._shaded(albedo, self._car_normals_body, snow=False)
             else:
-                albedo = np.asarray(p.albedo, dtype=np.float32).reshape(-1, 3)
-                if len(albedo) == 1:
-                    albedo = np.repeat(albedo, k, axis=0)
-                if len(albedo) != k:
-                    raise ValueError(f"mesh part {p.name!r}: albedo must be (T, 3)")
-                shade[rows, :3] = np.clip(albedo, 0.0, 1.0)
-                shade[rows, 3] = cfg.ambient
-                shade[rows, 4] = 0.0 if is_car else cfg.texture_amplitude
+                nrm = normals[rows]
+                if p.semantic in (SEM_GROUND, SEM_ROAD):
+                    nrm = np.where(nrm[:, 2:3] < 0, -nrm, nrm)
+                colour[rows, :3] = self._shaded(albedo, nrm, snow=cfg.look == "winter")
+                gain[rows] = cfg.texture_amplitude if textured else 0.0
             start += k
-        shade[self._miss] = (*_SKY_RGB, 1.0, 0.0)
+        colour[self._miss] = 255.0 * np.array(_SKY_RGB) + 0.5
         sem[self._miss] = SEM_GROUND
-        normals[self.n_static :] = (0.0, 0.0, 1.0)
-        self._shade, self._sem, self._normals = shade, sem, normals
+        self._colour, self._gain, self._sem = colour, gain, sem
+        self._textured = textured
+
+    def _shaded(self, albedo: np.ndarray, normals: np.ndarray, snow: bool) -> np.ndarray:
+        """(k, 3) float32 colour [8-bit units] of triangles with albedo and unit normals (k, 3)."""
+        cfg = self.config
+        lam = np.maximum(normals @ self._sun, 0.0)[:, None]  # (k, 1) Lambert term
+        if snow:  # plain white between snow_range's ends, whatever the summer albedo
+            lo, hi = cfg.snow_range
+            c = np.broadcast_to(lo + (hi - lo) * lam, albedo.shape)
+        else:
+            c = albedo * (cfg.ambient + (1.0 - cfg.ambient) * lam)
+        return (255.0 * c + 0.5).astype(np.float32)  # + 0.5: uint8 truncation then rounds
 
     @staticmethod
     def _bbox_corners(v: np.ndarray) -> np.ndarray:
@@ -412,8 +423,10 @@ class Renderer:
         v = camera.transform_points(T, self._car_vertices).astype(np.float32)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(self._car_triangles))
-        rot = T[:3, :3].astype(np.float32)
-        self._normals[self._car_offset : self._miss] = self._car_normals_body @ rot.T
+        normals = self._car_normals_body @ T[:3, :3].T.astype(np.float32)
+        self._colour[self._car_offset : self._miss] = self._shaded(
+            self._car_albedo, normals, snow=False
+        )
         self.car, self._car_scene = state, scene
         return state
 
@@ -459,7 +472,7 @@ class Renderer:
         finite = np.isfinite(t)
         depth = np.where(t <= cfg.max_range_m, t, np.float32(0.0))  # inf > max_range too
         depth = self._depth_noise(depth, rng)
-        mask = self._sem[tri] if "mask" in outputs else None
+        mask = np.take(self._sem, tri) if "mask" in outputs else None
         rgb = None
         if "rgb" in outputs:
             rgb = self._shade_rgb(rays.numpy(), t, finite, tri, rng)
@@ -520,43 +533,43 @@ class Renderer:
         return noisy.astype(np.float32, copy=False)
 
     def _shade_rgb(self, rays: np.ndarray, t, finite, tri, rng) -> np.ndarray:
-        """(H, W, 3) uint8: albedo * Lambert * world texture + sensor noise."""
+        """(H, W, 3) uint8: shaded colour of the hit triangle * world texture + sensor noise."""
         cfg = self.config
-        d = rays[..., 3:]  # (H, W, 3) world ray directions (camera z = 1)
-        n = self._normals[tri]  # (H, W, 3)
-        row = self._shade[tri]  # (H, W, 5)
-        # two-sided: light the face the camera sees
-        facing = np.einsum("hwc,hwc->hw", n, d) < 0
-        ndots = n @ self._sun
-        lam = np.maximum(np.where(facing, ndots, -ndots), 0.0)
-        amb = row[..., 3]
-        gain = amb + (1.0 - amb) * lam  # (H, W)
-        # world-anchored texture of the hit point (misses have gain 0 in the table)
-        tt = np.where(finite, t, np.float32(0.0))
-        p = rays[..., :3] + d * tt[..., None]  # (H, W, 3) world hit points [m]
-        tex = self._texture(p)
-        gain = gain * (1.0 + row[..., 4] * tex)
-        rgb = row[..., :3] * (gain * np.float32(255.0))[..., None]
+        rgb = np.take(self._colour, tri, axis=0)  # (H, W, 3) [8-bit units + 0.5]
+        if self._textured:
+            tt = np.where(finite, t, np.float32(0.0))  # misses have gain 0: any point will do
+            tex = self._texture(rays, tt)  # (H, W)
+            tex *= np.take(self._gain, tri)
+            tex += np.float32(1.0)
+            rgb *= tex[..., None]
         if cfg.rgb_noise_sigma > 0:
-            rgb += np.float32(cfg.rgb_noise_sigma) * _std_normal_u8(rng, rgb.shape)
-        return np.clip(rgb, 0.0, 255.0).astype(np.uint8)
+            rgb += np.take(self._rgb_noise_table, _uniform_u8(rng, rgb.shape))
+        return np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)  # truncation rounds
 
-    def _texture(self, p: np.ndarray) -> np.ndarray:
-        """Two octaves of tiled value noise of world points (H, W, 3) -> (H, W) float32."""
+    def _texture(self, rays: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Two octaves of tiled value noise of the hit points -> (H, W) float32.
+
+        rays: (H, W, 6) origin and direction, t: (H, W) hit distance (direction units)."""
         inv = np.float32(1.0 / self.config.texture_cell_m)
-        # mixing z in gives walls and trunks texture too; still a function of the point
-        a = (p[..., 0] + np.float32(0.37) * p[..., 2]) * inv
-        b = (p[..., 1] + np.float32(0.61) * p[..., 2]) * inv
+        o = rays[0, 0, :3]  # pinhole: one origin
+        d = rays[..., 3:]
+        # texture coordinates [cells] of p = o + t d; mixing z in gives walls and trunks
+        # texture too, and it stays a function of the world point
+        a = (o[0] + 0.37 * o[2]) * inv + t * ((d[..., 0] + np.float32(0.37) * d[..., 2]) * inv)
+        b = (o[1] + 0.61 * o[2]) * inv + t * ((d[..., 1] + np.float32(0.61) * d[..., 2]) * inv)
         m = _TILE - 1
+        bias = np.float32(_CELL_BIAS)  # keeps coordinates positive: truncation = floor
 
-        def cells(x):  # floor, not truncation, so the texture does not mirror at 0
-            return np.floor(x).astype(np.int32) & m
+        def lookup(tile, x, y):
+            ix = (x + bias).astype(np.int32) & m
+            iy = (y + bias).astype(np.int32) & m
+            return np.take(tile, ix * _TILE + iy)
 
-        fine = self._tiles[0][cells(a), cells(b)]
+        fine = lookup(self._tiles[0], a, b)
         # patches: the smooth tile at 2.5x larger cells (~1 m blobs), shifted; the periods
         # (20 m and 51 m with the default cell) do not line up
         k = np.float32(0.4)
-        patches = self._tiles[1][cells(a * k + 97.0), cells(b * k + 31.0)]
+        patches = lookup(self._tiles[1], a * k + np.float32(97.0), b * k + np.float32(31.0))
         return np.float32(0.45) * fine + np.float32(0.55) * patches
 
 

@@ -334,3 +334,28 @@ def test_bad_outputs_and_missing_mask():
     r.set_car(0.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="mask"):
         car_labels(r.render(camera.Pose(0, 0, 110.0), outputs=("depth",)), GEOM)
+
+
+def test_world1_with_the_prius():
+    """Integration: a real world and car mesh give a labelled car on the road."""
+    from uavguide.datasets.world import SEM_OBJECT, load_world
+
+    world = load_world("world1")
+    r = Renderer(world, RenderConfig(width=320, height=240))
+    x, y, z, yaw = (float(np.ravel(v)[0]) for v in world.road_point(np.array([150.0])))
+    state = r.set_car(x, y, yaw)
+    assert abs(state.z - float(world.ground_height(np.array([x]), np.array([y]))[0])) < 0.05
+    pose = camera.Pose(x + 1.0, y - 1.0, z + 17.0, yaw=yaw + 0.3)
+    f = r.render(pose, rng=0)
+    lab = car_labels(f)
+    assert lab is not None and lab["visible_fraction"] > 0.95
+    expect = camera.image_heading(yaw, camera.camera_from_world(pose))
+    assert abs(camera.wrap_angle(lab["heading"] - expect)) < math.radians(3.0)
+    assert set(np.unique(f.mask).tolist()) <= {SEM_GROUND, SEM_ROAD, SEM_CAR, SEM_OBJECT}
+    # the car stands on the road: the pixels around its box are road
+    bx, by, bw, bh = (int(v) for v in lab["bbox"])
+    ring = f.mask[max(by - 3, 0) : by + bh + 3, max(bx - 3, 0) : bx + bw + 3]
+    assert (ring == SEM_ROAD).mean() > 0.3
+    # car depth: its roof 1.5 m above the ground, seen from 17 m above the road
+    car_depth = f.depth[(f.mask == SEM_CAR) & (f.depth > 0)]
+    assert 15.0 < np.percentile(car_depth, 5) < 16.0
