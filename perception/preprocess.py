@@ -29,11 +29,15 @@ CHANNELS: dict[str, tuple[str, ...]] = {
     "rgbd": ("r", "g", "b", "height"),
 }
 
-# Ground fit: samples on a strided grid (about GRID_SAMPLES of them), trimmed refits.
+# Ground fit: samples on a strided grid (about GRID_SAMPLES of them); RANSAC picks the
+# dominant plane (over a road: the road, so a car gets its height above the road, not
+# above a plane averaged with the mountainside); least-squares refits on its inliers.
 GRID_SAMPLES = 1200
-FIT_ITERATIONS = 4
-FIT_MIN_INLIER_M = 0.10  # [m] the trimming band never gets narrower than this
-FIT_SIGMAS = 2.5  # trimming band = max(FIT_MIN_INLIER_M, FIT_SIGMAS * robust sigma)
+RANSAC_HYPOTHESES = 128  # 40 % inliers: P(no clean triple) = (1 - 0.4^3)^128 ~ 2e-4
+RANSAC_BAND_M = 0.15  # [m] inlier band of a hypothesis (stereo noise is ~0.06 m at 20 m)
+REFIT_ITERATIONS = 2
+FIT_MIN_INLIER_M = 0.10  # [m] the refit band never gets narrower than this
+FIT_SIGMAS = 2.5  # refit band = max(FIT_MIN_INLIER_M, FIT_SIGMAS * robust sigma)
 
 # What the ONNX export stores as metadata (JSON-serialisable) and the runtime checks.
 PREPROCESS_META: dict = {
@@ -60,6 +64,7 @@ def _fit_inverse_depth_plane(depth: np.ndarray) -> np.ndarray | None:
 
     A plane under perspective has exactly this form, so the fit is the ground plane seen
     by the camera without knowing K. u, v are pixel centres normalised to [-1, 1].
+    Deterministic: the RANSAC triples come from a fixed seed.
     """
     h, w = depth.shape
     stride = max(1, int(round(np.sqrt(h * w / GRID_SAMPLES))))
@@ -73,9 +78,9 @@ def _fit_inverse_depth_plane(depth: np.ndarray) -> np.ndarray | None:
     z = z[valid]
     A = np.stack([uu[valid], vv[valid], np.ones_like(z)], axis=1)  # (N, 3)
     inv = 1.0 / z
-    keep = np.ones(len(z), dtype=bool)
+    keep = _ransac_inliers(A, inv, z)
     coef = None
-    for _ in range(FIT_ITERATIONS):
+    for _ in range(REFIT_ITERATIONS + 1):
         if keep.sum() < 3:
             break
         Ak = A[keep]
@@ -92,9 +97,39 @@ def _fit_inverse_depth_plane(depth: np.ndarray) -> np.ndarray | None:
         height = 1.0 / pred - z  # [m] along the optical axis, + above the ground
         r = height[keep]
         sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
-        band = max(FIT_MIN_INLIER_M, FIT_SIGMAS * sigma)
-        keep = np.abs(height) < band
+        keep = np.abs(height) < max(FIT_MIN_INLIER_M, FIT_SIGMAS * sigma)
     return coef
+
+
+RANSAC_SCORE_SAMPLES = 256  # hypotheses are scored on this many of the samples
+
+_TRIPLES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _ransac_inliers(A: np.ndarray, inv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Inliers (N,) bool of the plane hypothesis (from 3 samples) with the most support."""
+    n = len(z)
+    if n < 6:
+        return np.ones(n, dtype=bool)
+    if n not in _TRIPLES:
+        rng = np.random.default_rng(0)
+        tri = np.stack([rng.choice(n, size=3, replace=False) for _ in range(RANSAC_HYPOTHESES)])
+        score = np.sort(rng.choice(n, size=min(n, RANSAC_SCORE_SAMPLES), replace=False))
+        _TRIPLES[n] = (tri, score)
+    tri, score = _TRIPLES[n]  # (M, 3), (S,) sample indices
+    M3 = A[tri]  # (M, 3, 3)
+    ok = np.abs(np.linalg.det(M3)) > 1e-12
+    if not ok.any():
+        return np.ones(n, dtype=bool)
+    coefs = np.linalg.solve(M3[ok], inv[tri[ok]][..., None])[..., 0]  # (M', 3)
+    # |height| ~ |1/z - pred| * z^2 to first order: no division per hypothesis.
+    zs = z[score]
+    resid = np.abs((A[score] @ coefs.T) - inv[score][:, None]) * (zs * zs)[:, None]  # (S, M')
+    best = coefs[int(np.argmax((resid < RANSAC_BAND_M).sum(axis=0)))]
+    pred = A @ best
+    with np.errstate(divide="ignore", invalid="ignore"):
+        height = np.where(pred > 0, 1.0 / pred - z, np.inf)
+    return np.abs(height) < RANSAC_BAND_M
 
 
 def _norm_coords(idx: np.ndarray, n: int) -> np.ndarray:
