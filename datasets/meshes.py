@@ -112,9 +112,9 @@ def loft(sections: np.ndarray, cap: bool = True) -> tuple[np.ndarray, np.ndarray
         i0, i1 = len(verts), len(verts) + 1
         verts = np.concatenate([verts, c0[None], c1[None]])
         jj = np.arange(p)
-        cap0 = np.stack([np.full(p, i0), (jj + 1) % p, jj], -1)  # faces backwards
+        cap0 = np.stack([np.full(p, i0), jj, (jj + 1) % p], -1)  # winding matches the sides
         last = (s - 1) * p
-        cap1 = np.stack([np.full(p, i1), last + jj, last + (jj + 1) % p], -1)  # faces forwards
+        cap1 = np.stack([np.full(p, i1), last + (jj + 1) % p, last + jj], -1)
         tris = np.concatenate([tris, cap0, cap1])
         # Orientation depends on the rings' winding: make it outward (positive volume).
         if signed_volume(verts, tris) < 0.0:

@@ -271,6 +271,24 @@ def _elevation(cfg: WorldConfig, rng: np.random.Generator, kappa: np.ndarray, de
     return z - z.min()
 
 
+def _road(cfg: WorldConfig, rng: np.random.Generator):
+    """Centre line (N, 3) [m], heading (N,) [rad, unwrapped], design curvature (N,) [1/m]."""
+    length = float(rng.uniform(cfg.length_min_m, cfg.length_max_m))
+    descent = float(rng.uniform(cfg.descent_min_m, cfg.descent_max_m))
+    xy, heading, kappa = _plan_view(cfg, rng, length)
+    z = _elevation(cfg, rng, kappa, descent)
+    return np.column_stack([xy, z]), heading, kappa
+
+
+def road_centerline(config: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The road of ``config`` alone (no terrain), cheap: (centre line (N, 3) [m], yaw (N,)).
+
+    Identical to ``World(config).centerline``; for tests and quick looks at many seeds.
+    """
+    centerline, heading, _ = _road(config, np.random.default_rng(config.seed))
+    return centerline, wrap_angle(heading)
+
+
 # ----------------------------------------------------------------------------- terrain
 
 
@@ -346,8 +364,15 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     dist, idx = dist.reshape(ny, nx), idx.reshape(ny, nx)
     c = centerline[idx]  # (ny, nx, 3)
     th = heading[idx]
-    lateral_sign = np.sign(np.cos(th) * (py - c[..., 1]) - np.sin(th) * (px - c[..., 0]))
-    lateral_sign[lateral_sign == 0] = 1.0
+    lateral = np.cos(th) * (py - c[..., 1]) - np.sin(th) * (px - c[..., 0])  # [m] +left
+    along = np.cos(th) * (px - c[..., 0]) + np.sin(th) * (py - c[..., 1])  # [m] forward
+    lateral_sign = np.where(lateral >= 0.0, 1.0, -1.0)
+    # Beyond the road's ends the side flips across the extended centre line: a soft sign
+    # (sine of the angle off that line) keeps the mountainside continuous there.
+    n_c = len(centerline)
+    beyond = np.where(idx == 0, np.maximum(-along, 0.0), 0.0)
+    beyond = np.where(idx == n_c - 1, np.maximum(along, 0.0), beyond)
+    soft_sign = lateral / np.sqrt(lateral**2 + beyond**2 + 1e-6)
     n = len(centerline)
 
     # Along-road parameters: uphill side, shoulder kinds per side, side slopes.
@@ -371,7 +396,7 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     left = lateral_sign > 0
     bank = np.where(left, sh[idx, 0], sh[idx, 2])
     ditch = np.where(left, sh[idx, 1], sh[idx, 3])
-    side_up = uphill[idx] * lateral_sign  # +1 on the uphill side, -1 downhill (blended)
+    side_up = uphill[idx] * soft_sign  # +1 on the uphill side, -1 downhill (blended)
 
     flat = res * 1.5 + 0.05  # [m] strip beside the edge at road height (no poke-through)
     e = dist - half - flat  # [m] distance beyond the flat strip
@@ -383,11 +408,18 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     w_up = 0.5 * (1.0 + side_up)
     mountainside = w_up * up_slope + (1.0 - w_up) * down_slope
 
-    # Road height seen from the terrain; smoothed away from the road where two road parts
-    # meet (the nearest-point height jumps at the medial axis).
-    base = c[..., 2] + mountainside
-    base_s = ndimage.gaussian_filter(base, sigma=3.0 / res, mode="nearest")
-    w_s = _smoothstep((e - 4.0) / 6.0)
+    # Road height seen from the terrain. Where the nearest road part switches (the medial
+    # axis between two parts far apart along the road) this jumps: blur it there, and a
+    # little everywhere away from the road, so the terrain has no cliffs from the seams.
+    base = c[..., 2] + mountainside + shoulder
+    base_s = ndimage.gaussian_filter(base, sigma=4.0 / res, mode="nearest")
+    jump = 3.0 / ds  # [samples] a seam: neighbours whose nearest points are > 3 m apart
+    seam = np.zeros((ny, nx), dtype=bool)
+    seam[:, 1:] |= np.abs(np.diff(idx, axis=1)) > jump
+    seam[1:, :] |= np.abs(np.diff(idx, axis=0)) > jump
+    to_seam = ndimage.distance_transform_edt(~seam) * res  # [m]
+    w_s = np.maximum(1.0 - _smoothstep(to_seam / 8.0), 0.5 * _smoothstep((e - 4.0) / 6.0))
+    w_s *= _smoothstep((e - 0.2) / 1.5)  # never on the road and its flat strip
     base = (1.0 - w_s) * base + w_s * base_s
 
     # Hills and mountains: Gaussian bumps centred away from the road, mostly uphill.
@@ -410,7 +442,7 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     bumps = ndimage.gaussian_filter(rng.standard_normal((ny, nx)), 0.7 / res, mode="wrap")
     bumps *= cfg.bump_amplitude_m / (bumps.std() + 1e-12)
     near = _smoothstep(e / 1.5)  # bumps start just past the flat strip
-    z = base + shoulder + far * (hills + und) + near * bumps
+    z = base + far * (hills + und) + near * bumps
 
     # On the road and the flat strip: exactly the road height, sunk under the road mesh.
     road_z = c[..., 2] - ROAD_SINK_M
@@ -450,11 +482,8 @@ class World:
         self.name = name if name is not None else f"seed:{config.seed}"
         rng = np.random.default_rng(config.seed)
         ds = config.sample_spacing_m
-        length = float(rng.uniform(config.length_min_m, config.length_max_m))
-        descent = float(rng.uniform(config.descent_min_m, config.descent_max_m))
-        xy, heading, kappa = _plan_view(config, rng, length)
-        z = _elevation(config, rng, kappa, descent)
-        self.centerline = np.column_stack([xy, z])  # (N, 3) [m]
+        self.centerline, heading, kappa = _road(config, rng)  # (N, 3) [m], (N,), (N,)
+        xy = self.centerline[:, :2]
         seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])  # (N,) [m]
         self._heading = heading  # (N,) unwrapped yaw [rad]
