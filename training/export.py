@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.perception import onnx_runtime as ort_meta
-from uavguide.perception.decode import OUTPUT_CHANNELS, decode
+from uavguide.perception.decode import OUTPUT_CHANNELS, decode, decode_dense, flatten_outputs
 from uavguide.perception.preprocess import PREPROCESS_META, make_input
 
 OPSET = 17
@@ -215,6 +215,11 @@ def check_parity(
     if not worst <= atol:  # also catches NaN
         raise ExportError(f"ORT and PyTorch raw outputs differ: max abs {diffs} > {atol:g}")
     strides = config.strides
+    # Every cell decoded (no threshold, no NMS): boxes must agree even where nothing fires.
+    dense = [decode_dense(*flatten_outputs(o, strides)) for o in (ort_out, pt_out)]
+    dense_box_diff = float(np.abs(dense[0][1] - dense[1][1]).max())
+    if not dense_box_diff <= box_tol:
+        raise ExportError(f"decoded boxes of all cells differ by {dense_box_diff:.3g} px")
     n_dets = {}
     # The operating threshold, and a low one so that the check is not vacuous.
     for thr in sorted({float(decode_params["score_threshold"]), 0.05}):
@@ -228,7 +233,12 @@ def check_parity(
         if why is not None:
             raise ExportError(f"decoded detections differ at score threshold {thr}: {why}")
         n_dets[str(thr)] = int(sum(len(d) for d in d_ort))
-    return {"frames": len(frames), "max_abs_diff": diffs, "detections": n_dets}
+    return {
+        "frames": len(frames),
+        "max_abs_diff": diffs,
+        "dense_box_max_diff_px": dense_box_diff,
+        "detections": n_dets,
+    }
 
 
 # ----------------------------------------------------------------------------- export
@@ -308,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"wrote {report['out']} ({report['bytes'] / 1e6:.2f} MB, {report['exporter']} "
         f"exporter, opset {report['opset']}); parity on {report['frames']} frames "
-        f"({report['parity_frames_from']}): max abs {diffs}, detections identical "
+        f"({report['parity_frames_from']}): max abs {diffs}; all-cell boxes within "
+        f"{report['dense_box_max_diff_px']:.1e} px; detections identical "
         f"{report['detections']}"
     )
     return 0
