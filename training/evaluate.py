@@ -421,16 +421,17 @@ def run_method(
     op_threshold = score_threshold if score_threshold is not None else det.default_score_threshold
     results: list[dict] = []
     elapsed = 0.0
-    n = 0
+    ran: list[int] = []
     need = (det.needs_rgb, det.needs_depth)
     for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=need):
         t0 = time.perf_counter()
         dets = det.detect(rgb=rgb, depth=depth)
         elapsed += time.perf_counter() - t0
-        n += 1
+        ran.append(int(image["id"]))
         results.extend(to_coco_results(dets, image["id"]))
-    ms = 1000.0 * elapsed / max(n, 1)
-    return results, ms, float(op_threshold), {"frames": n, "model": str(model) if model else None}
+    ms = 1000.0 * elapsed / max(len(ran), 1)
+    info = {"frames": len(ran), "image_ids": ran, "model": str(model) if model else None}
+    return results, ms, float(op_threshold), info
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -470,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
             args.limit,
         )
         if args.limit is not None:  # score only the frames that ran
-            keep = {im["id"] for im in gt["images"][: args.limit]}
+            keep = set(info["image_ids"])
             gt = dict(
                 gt,
                 images=[im for im in gt["images"] if im["id"] in keep],
