@@ -34,12 +34,18 @@ class LossConfig:
     l1: float = 1.0  # weight of the L1 error of the box distances [strides]
     obj: float = 1.0  # weight of the objectness BCE
     iou_aware: bool = True  # objectness target of a positive = IoU of its box (detached)
-    heading: float = 2.0  # weight of 1 - cos(heading error)
+    heading: float = 2.0  # weight of the heading loss
+    # "l2": 0.5 |(sin, cos)_raw - (sin h, cos h)|^2 (= 1 - cos(error) on the unit circle,
+    # and pulls the raw vector to unit length, which learns faster than "cos");
+    # "cos": 1 - cos(error) of the normalised raw vector
+    heading_type: str = "l2"
     center: float = 1.0  # weight of the L1 error of the car centre offset [strides]
 
     def __post_init__(self):
         if self.box_type not in ("giou", "ciou"):
             raise ValueError(f"box_type {self.box_type!r} is not 'giou' or 'ciou'")
+        if self.heading_type not in ("l2", "cos"):
+            raise ValueError(f"heading_type {self.heading_type!r} is not 'l2' or 'cos'")
 
 
 def flatten_outputs(outputs: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -81,6 +87,15 @@ def box_iou_terms(pred: torch.Tensor, true: torch.Tensor, kind: str = "giou") ->
     with torch.no_grad():
         alpha = v / (1 - iou + v + eps)
     return iou, iou - d2 / c2 - alpha * v
+
+
+def heading_loss(head_vec: torch.Tensor, heading: torch.Tensor, config: LossConfig):
+    """Raw (sin, cos) vectors (P, 2) and true image headings (P,) [rad] -> (P,) losses."""
+    target = torch.stack([torch.sin(heading), torch.cos(heading)], 1)  # (P, 2)
+    if config.heading_type == "l2":
+        return 0.5 * (head_vec - target).pow(2).sum(1)
+    unit = head_vec / head_vec.norm(dim=1, keepdim=True).clamp(min=1e-6)
+    return 1.0 - (unit * target).sum(1)  # 1 - cos(error)
 
 
 def _targets_to(targets: Sequence[dict], device) -> list[dict]:
@@ -136,10 +151,7 @@ def compute_losses(
         gt_dist = torch.cat([c - gt_boxes[:, :2], gt_boxes[:, 2:] - c], 1)  # (P, 4) [px]
         pred_dist = torch.cat([c - boxes[:, :2], boxes[:, 2:] - c], 1)
         losses["l1"] = config.l1 * ((pred_dist - gt_dist).abs() / s[:, None]).sum() / n_pos
-        # 1 - cos(error) = 1 - <pred unit vector, (sin h, cos h)>
-        unit = head_vec / head_vec.norm(dim=1, keepdim=True).clamp(min=1e-6)
-        cos_err = unit[:, 0] * torch.sin(gt_head) + unit[:, 1] * torch.cos(gt_head)
-        losses["heading"] = config.heading * (1.0 - cos_err).sum() / n_pos
+        losses["heading"] = config.heading * heading_loss(head_vec, gt_head, config).sum() / n_pos
         losses["center"] = config.center * ((car_ctr - gt_ctr).abs() / s[:, None]).sum() / n_pos
         obj_target[img_idx, cell_idx] = iou.detach().clamp(min=0.0) if config.iou_aware else 1.0
     bce = F.binary_cross_entropy_with_logits(raw[..., OBJ], obj_target, reduction="sum")
