@@ -209,7 +209,9 @@ def _coco_ap(coco_gt, results: list[dict], img_ids: list[int]) -> tuple[dict, di
     if n_gt == 0:
         return {"AP": None, "AP50": None, "AP75": None}, None
     ids = set(img_ids)
-    res = [copy.deepcopy(r) for r in results if r["image_id"] in ids]
+    res = [
+        {"category_id": CATEGORY_ID, **copy.deepcopy(r)} for r in results if r["image_id"] in ids
+    ]
     if not res:
         return {"AP": 0.0, "AP50": 0.0, "AP75": 0.0}, None
     with contextlib.redirect_stdout(io.StringIO()):
