@@ -135,6 +135,8 @@ def to_dict(cfg) -> dict:
     def conv(v):
         if dataclasses.is_dataclass(v):
             return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, dict):
+            return {str(k): conv(x) for k, x in v.items()}
         if isinstance(v, (list, tuple)):
             return [conv(x) for x in v]
         if isinstance(v, Path):
@@ -231,5 +233,5 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2)
 
 
 def save_yaml(path: str | os.PathLike, cfg_or_dict: Any) -> None:
-    data = to_dict(cfg_or_dict) if dataclasses.is_dataclass(cfg_or_dict) else cfg_or_dict
+    data = to_dict(cfg_or_dict)
     atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
