@@ -17,7 +17,10 @@ from uavguide.datasets.render import RenderConfig, Renderer
 from uavguide.datasets.world import NAMED_WORLDS, World, load_world
 from uavguide.perception.camera import Pose
 
-NOTE = "Open3D ray casting (all cores) plus numpy shading; mean over frames along the road."
+NOTE = (
+    "Open3D ray casting (all cores) plus numpy shading; median over frames along the road "
+    "(best frame beside it: the machine is shared, and the best is the least disturbed)."
+)
 
 RESOLUTIONS = ((640, 480), (320, 240))
 OUTPUT_SETS = (("depth", "rgb", "mask"), ("depth",))
@@ -38,8 +41,8 @@ def _poses(world, n: int, rng: np.random.Generator):
         yield float(x), float(y), float(yaw), Pose(x + dx, y + dy, z + 17.0, yaw=float(yaw))
 
 
-def bench_renderer(renderer: Renderer, world, outputs, n_frames: int, seed: int = 0) -> float:
-    """Mean ms a frame (set_car + render), after two warm-up frames."""
+def bench_renderer(renderer: Renderer, world, outputs, n_frames: int, seed: int = 0):
+    """(median, best) ms a frame (set_car + render), after two warm-up frames."""
     rng = np.random.default_rng(seed)
     items = list(_poses(world, n_frames + 2, rng))
     times = []
@@ -49,7 +52,7 @@ def bench_renderer(renderer: Renderer, world, outputs, n_frames: int, seed: int 
         renderer.render(pose, rng=rng, outputs=outputs)
         if i >= 2:
             times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.mean(times))
+    return 1e3 * float(np.median(times)), 1e3 * float(np.min(times))
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -62,7 +65,7 @@ def run(quick: bool = False) -> list[dict]:
             r = Renderer(world, RenderConfig(width=width, height=height))
             build_ms = 1e3 * (time.perf_counter() - t0)
             for outputs in OUTPUT_SETS:
-                ms = bench_renderer(r, world, outputs, n_frames)
+                ms, best = bench_renderer(r, world, outputs, n_frames)
                 rows.append(
                     {
                         "world": world_name,
@@ -71,6 +74,7 @@ def run(quick: bool = False) -> list[dict]:
                         "outputs": "+".join(outputs),
                         "ms/frame": ms,
                         "fps": 1e3 / ms,
+                        "best ms": best,
                         "build ms": build_ms,
                     }
                 )

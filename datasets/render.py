@@ -36,7 +36,8 @@ REAR_AXLE_M = 1.45  # [m] behind the chassis centre
 TRACK_M = 1.56  # [m]
 
 _SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
-_TILE = 512  # texture tile side [cells]; power of two so indices wrap with a bit mask
+_TILE = 1024  # texture tile side [cells]; power of two so indices wrap with a bit mask
+_TILE_BITS = 10
 _CELL_BIAS = 65536.0  # [cells] added before truncating (a multiple of _TILE; float32 keeps
 # 1/128 cell there); texture coordinates below -_CELL_BIAS (-2.6 km) would mirror
 _NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
@@ -220,18 +221,20 @@ def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
     return n.astype(np.float32)
 
 
-def _texture_tiles(seed: int) -> np.ndarray:
-    """(2, _TILE * _TILE) float32 flat (row-major) wrapping value-noise tiles, zero mean and
-    unit std: a fine one (blur 1 cell) and a smooth one (blur 8 cells) for patches, so no
-    octave looks blocky under nearest-cell lookup."""
-    from scipy.ndimage import gaussian_filter
-
+@functools.cache
+def _texture_tile(seed: int) -> np.ndarray:
+    """(_TILE * _TILE,) float32 flat (row-major) wrapping value noise, std ~0.7: fine grain
+    (blur 1 cell) plus patches (blur 20 cells, ~1 m at the default cell), both made
+    periodic by filtering in the Fourier domain. One lookup a pixel gives both octaves.
+    Cached per seed and shared: treat as read-only."""
     rng = np.random.default_rng(seed)
-    tiles = []
-    for sigma in (1.0, 8.0):
-        t = gaussian_filter(rng.standard_normal((_TILE, _TILE)), sigma=sigma, mode="wrap")
-        tiles.append((t - t.mean()) / t.std())
-    return np.stack(tiles).astype(np.float32).reshape(2, -1)
+    f = np.fft.fftfreq(_TILE)[:, None] ** 2 + np.fft.rfftfreq(_TILE)[None, :] ** 2
+    tile = np.zeros((_TILE, _TILE))
+    for sigma, weight in ((1.0, 0.45), (20.0, 0.55)):
+        spectrum = np.fft.rfft2(rng.standard_normal((_TILE, _TILE)))
+        t = np.fft.irfft2(spectrum * np.exp(-2.0 * (np.pi * sigma) ** 2 * f), s=(_TILE, _TILE))
+        tile += weight * (t - t.mean()) / t.std()
+    return tile.astype(np.float32).reshape(-1)
 
 
 @functools.cache
@@ -281,7 +284,7 @@ class Renderer:
         self._rng = np.random.default_rng(config.seed)
         sun = np.asarray(config.sun_direction, dtype=np.float32)
         self._sun = sun / np.linalg.norm(sun)
-        self._tiles = _texture_tiles(config.texture_seed)
+        self._tile = _texture_tile(config.texture_seed)
         # RGB sensor noise: a 256-level normal table (tails cut at 2.9 sigma) [8-bit levels]
         self._rgb_noise_table = np.float32(config.rgb_noise_sigma) * _gauss_table(256)
         # Stereo law constant: sigma_z = z^2 * _stereo_k  [1/m]
@@ -303,13 +306,15 @@ class Renderer:
         self._car_normals_body = _triangle_normals(self._car_vertices, self._car_triangles)
         self._car_corners = self._bbox_corners(self._car_vertices)  # (8, 3) body frame
 
-        self._build_static(parts)
-        self._build_tables(parts, car)
+        vertices, triangles = self._build_static(parts)
+        self._build_tables(parts, car, _triangle_normals(vertices, triangles))
         self._car_scene = None
         self.car: CarState | None = None
 
     # -- scene and per-triangle tables ---------------------------------------------------
-    def _build_static(self, parts) -> None:
+    def _build_static(self, parts) -> tuple[np.ndarray, np.ndarray]:
+        """One merged mesh of all static parts in one scene: a hit's primitive id is then
+        its row in the per-triangle tables. Returns the merged (V, 3) and (T, 3) arrays."""
         verts, tris, base = [], [], 0
         for p in parts:
             v = np.asarray(p.vertices, dtype=np.float32)
@@ -319,15 +324,14 @@ class Renderer:
             verts.append(v)
             tris.append(t + base)
             base += len(v)
-        self._static_vertices = np.concatenate(verts)
-        self._static_triangles = np.concatenate(tris).astype(np.uint32)
-        self.n_static = len(self._static_triangles)
+        vertices = np.concatenate(verts)
+        triangles = np.concatenate(tris).astype(np.uint32)
+        self.n_static = len(triangles)
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor(self._static_vertices), o3d.core.Tensor(self._static_triangles)
-        )
+        self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        return vertices, triangles
 
-    def _build_tables(self, parts, car) -> None:
+    def _build_tables(self, parts, car, normals: np.ndarray) -> None:
         """Per-triangle tables, static triangles first, then the car's, then one 'sky' row
         for misses: ``_colour`` (N, 3) float32, the shaded colour in 8-bit units plus 0.5
         (so truncation rounds); ``_gain`` (N,) float32 texture gain; ``_sem`` (N,) uint8
@@ -345,7 +349,6 @@ class Renderer:
         colour = np.zeros((n, 3), dtype=np.float32)
         gain = np.zeros(n, dtype=np.float32)
         sem = np.empty(n, dtype=np.uint8)
-        normals = _triangle_normals(self._static_vertices, self._static_triangles)
         textured = cfg.look == "summer" and cfg.texture_amplitude > 0
         start = 0
         for p in [*parts, car]:
@@ -547,7 +550,7 @@ class Renderer:
         return np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)  # truncation rounds
 
     def _texture(self, rays: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Two octaves of tiled value noise of the hit points -> (H, W) float32.
+        """Tiled value noise (both octaves in one tile) of the hit points -> (H, W) float32.
 
         rays: (H, W, 6) origin and direction, t: (H, W) hit distance (direction units)."""
         inv = np.float32(1.0 / self.config.texture_cell_m)
@@ -559,18 +562,9 @@ class Renderer:
         b = (o[1] + 0.61 * o[2]) * inv + t * ((d[..., 1] + np.float32(0.61) * d[..., 2]) * inv)
         m = _TILE - 1
         bias = np.float32(_CELL_BIAS)  # keeps coordinates positive: truncation = floor
-
-        def lookup(tile, x, y):
-            ix = (x + bias).astype(np.int32) & m
-            iy = (y + bias).astype(np.int32) & m
-            return np.take(tile, ix * _TILE + iy)
-
-        fine = lookup(self._tiles[0], a, b)
-        # patches: the smooth tile at 2.5x larger cells (~1 m blobs), shifted; the periods
-        # (20 m and 51 m with the default cell) do not line up
-        k = np.float32(0.4)
-        patches = lookup(self._tiles[1], a * k + np.float32(97.0), b * k + np.float32(31.0))
-        return np.float32(0.45) * fine + np.float32(0.55) * patches
+        ix = (a + bias).astype(np.int32) & m
+        iy = (b + bias).astype(np.int32) & m
+        return np.take(self._tile, (ix << _TILE_BITS) | iy)
 
 
 # -- labels --------------------------------------------------------------------------------
