@@ -346,6 +346,67 @@ class _Terrain:
     z: np.ndarray  # (ny, nx) [m]
 
 
+@dataclass(frozen=True)
+class _RoadSide:
+    """Along-road terrain parameters, one row per centre-line sample."""
+
+    centerline: np.ndarray  # (n, 3) [m]
+    heading: np.ndarray  # (n,) [rad]
+    uphill: np.ndarray  # (n,) +1 where the mountain rises on the left, -1 right (blended)
+    shoulder: np.ndarray  # (n, 4) bank height L, ditch depth L, bank R, ditch R [m]
+    slopes: np.ndarray  # (n, 2) uphill slope, downhill slope [-]
+    half: float  # [m] half the road width
+    flat: float  # [m] strip beside the edge kept at road height
+
+
+def _road_side(cfg, rng, centerline, heading, kappa, ds, flat) -> _RoadSide:
+    n = len(centerline)
+    uphill = _uphill_side(kappa, cfg, ds, rng)
+
+    def shoulder_draw():
+        out = []
+        for _side in range(2):
+            if rng.random() < cfg.flush_fraction:
+                out += [0.0, 0.0]  # nearly flush: no bank, no ditch
+            elif rng.random() < 0.5:
+                out += [rng.uniform(0.2, 1.0), 0.0]  # bank / kerb height [m]
+            else:
+                out += [0.0, rng.uniform(0.2, 0.8)]  # ditch depth [m]
+        return out
+
+    sh = _stretch_values(rng, n, ds, shoulder_draw)
+    slopes = _stretch_values(
+        rng, n, ds, lambda: [rng.uniform(0.35, 0.8), rng.uniform(0.2, 0.5)], 40.0, 120.0, 20.0
+    )
+    return _RoadSide(centerline, heading, uphill, sh, slopes, cfg.road_width_m / 2.0, flat)
+
+
+def _road_relative_height(rs: _RoadSide, px, py, dist, idx):
+    """Terrain height from the nearest road point alone (road z + shoulder + mountainside)
+    and the distance beyond the flat strip e [m]; all arrays shaped like ``px``."""
+    c = rs.centerline[idx]  # (..., 3)
+    th = rs.heading[idx]
+    dx, dy = px - c[..., 0], py - c[..., 1]
+    lateral = np.cos(th) * dy - np.sin(th) * dx  # [m] +left
+    along = np.cos(th) * dx + np.sin(th) * dy  # [m] forward
+    # Beyond the road's ends the side flips across the extended centre line: a soft sign
+    # (sine of the angle off that line) keeps the mountainside continuous there.
+    last = len(rs.centerline) - 1
+    beyond_end = np.where(idx == 0, np.maximum(-along, 0.0), 0.0)
+    beyond_end = np.where(idx == last, np.maximum(along, 0.0), beyond_end)
+    soft_sign = lateral / np.sqrt(lateral**2 + beyond_end**2 + 1e-6)
+    left = lateral >= 0.0
+    bank = np.where(left, rs.shoulder[idx, 0], rs.shoulder[idx, 2])
+    ditch = np.where(left, rs.shoulder[idx, 1], rs.shoulder[idx, 3])
+    e = dist - rs.half - rs.flat  # [m] distance beyond the flat strip
+    shoulder = bank * _smoothstep(e / 1.0) - ditch * np.exp(-(((e - 1.0) / 0.7) ** 2)) * (e > 0)
+    past = np.maximum(e - 2.5, 0.0)  # [m] the mountainside starts past the shoulder
+    soft = np.sqrt(past**2 + 1.0) - 1.0  # smooth start of the slope
+    w_up = 0.5 * (1.0 + rs.uphill[idx] * soft_sign)  # 1 on the uphill side, 0 downhill
+    mountainside = soft * (w_up * rs.slopes[idx, 0] - (1.0 - w_up) * rs.slopes[idx, 1])
+    return c[..., 2] + shoulder + mountainside, e
+
+
 def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     half = cfg.road_width_m / 2.0
     lo = centerline[:, :2].min(axis=0) - cfg.terrain_margin_m
@@ -359,59 +420,34 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     gx = lo[0] + res * np.arange(nx)
     gy = lo[1] + res * np.arange(ny)
     px, py = np.meshgrid(gx, gy)  # (ny, nx)
-    pts = np.stack([px.ravel(), py.ravel()], -1)
-    dist, idx = tree.query(pts)
-    dist, idx = dist.reshape(ny, nx), idx.reshape(ny, nx)
-    c = centerline[idx]  # (ny, nx, 3)
-    th = heading[idx]
-    lateral = np.cos(th) * (py - c[..., 1]) - np.sin(th) * (px - c[..., 0])  # [m] +left
-    along = np.cos(th) * (px - c[..., 0]) + np.sin(th) * (py - c[..., 1])  # [m] forward
-    lateral_sign = np.where(lateral >= 0.0, 1.0, -1.0)
-    # Beyond the road's ends the side flips across the extended centre line: a soft sign
-    # (sine of the angle off that line) keeps the mountainside continuous there.
-    n_c = len(centerline)
-    beyond = np.where(idx == 0, np.maximum(-along, 0.0), 0.0)
-    beyond = np.where(idx == n_c - 1, np.maximum(along, 0.0), beyond)
-    soft_sign = lateral / np.sqrt(lateral**2 + beyond**2 + 1e-6)
-    n = len(centerline)
-
-    # Along-road parameters: uphill side, shoulder kinds per side, side slopes.
-    uphill = _uphill_side(kappa, cfg, ds, rng)  # (n,) +1 left uphill
-
-    def shoulder_draw():
-        out = []
-        for _side in range(2):
-            if rng.random() < cfg.flush_fraction:
-                out += [0.0, 0.0]  # nearly flush: no bank, no ditch
-            elif rng.random() < 0.5:
-                out += [rng.uniform(0.2, 1.0), 0.0]  # bank / kerb height [m]
-            else:
-                out += [0.0, rng.uniform(0.2, 0.8)]  # ditch depth [m]
-        return out
-
-    sh = _stretch_values(rng, n, ds, shoulder_draw)  # (n, 4): bankL, ditchL, bankR, ditchR
-    slopes = _stretch_values(
-        rng, n, ds, lambda: [rng.uniform(0.35, 0.8), rng.uniform(0.2, 0.5)], 40.0, 120.0, 20.0
-    )  # (n, 2): uphill slope, downhill slope [-]
-    left = lateral_sign > 0
-    bank = np.where(left, sh[idx, 0], sh[idx, 2])
-    ditch = np.where(left, sh[idx, 1], sh[idx, 3])
-    side_up = uphill[idx] * soft_sign  # +1 on the uphill side, -1 downhill (blended)
-
     flat = res * 1.5 + 0.05  # [m] strip beside the edge at road height (no poke-through)
-    e = dist - half - flat  # [m] distance beyond the flat strip
-    shoulder = bank * _smoothstep(e / 1.0) - ditch * np.exp(-(((e - 1.0) / 0.7) ** 2)) * (e > 0)
-    beyond = np.maximum(e - 2.5, 0.0)  # [m] mountainside starts past the shoulder
-    soft = np.sqrt(beyond**2 + 1.0) - 1.0  # smooth start of the slope
-    up_slope = slopes[idx, 0] * soft
-    down_slope = -slopes[idx, 1] * soft
-    w_up = 0.5 * (1.0 + side_up)
-    mountainside = w_up * up_slope + (1.0 - w_up) * down_slope
+    rs = _road_side(cfg, rng, centerline, heading, kappa, ds, flat)
 
-    # Road height seen from the terrain. Where the nearest road part switches (the medial
-    # axis between two parts far apart along the road) this jumps: blur it there, and a
-    # little everywhere away from the road, so the terrain has no cliffs from the seams.
-    base = c[..., 2] + mountainside + shoulder
+    # Nearest centre-line point: exact (cKDTree) near the road, where the shoulders are;
+    # farther out the road-relative height is smooth, so a 4x coarser grid interpolated
+    # bilinearly is enough (the cKDTree query over every cell would dominate the time).
+    f = 4
+    ncx, ncy = (nx - 1) // f + 2, (ny - 1) // f + 2
+    cxg, cyg = np.meshgrid(gx[0] + f * res * np.arange(ncx), gy[0] + f * res * np.arange(ncy))
+    d_c, i_c = tree.query(np.stack([cxg.ravel(), cyg.ravel()], -1))
+    d_c, i_c = d_c.reshape(ncy, ncx), i_c.reshape(ncy, ncx)
+    base_c, _ = _road_relative_height(rs, cxg, cyg, d_c, i_c)
+    fine_rc = [np.arange(ny)[:, None] / f + 0.0 * px, np.arange(nx)[None, :] / f + 0.0 * px]
+    dist = ndimage.map_coordinates(d_c, fine_rc, order=1, mode="nearest")
+    base = ndimage.map_coordinates(base_c, fine_rc, order=1, mode="nearest")
+    idx = i_c[np.rint(fine_rc[0]).astype(int), np.rint(fine_rc[1]).astype(int)]
+    blend_lo, blend_hi = 8.0, 12.0  # [m] beyond the flat strip: exact -> interpolated
+    near = dist < half + flat + blend_hi + f * res  # interpolated distance errs < f * res
+    d_n, i_n = tree.query(np.stack([px[near], py[near]], -1))
+    base_n, e_n = _road_relative_height(rs, px[near], py[near], d_n, i_n)
+    w_n = _smoothstep((e_n - blend_lo) / (blend_hi - blend_lo))
+    base[near] = (1.0 - w_n) * base_n + w_n * base[near]
+    dist[near], idx[near] = d_n, i_n
+    e = dist - half - flat  # [m] distance beyond the flat strip
+
+    # Where the nearest road part switches (the medial axis between two parts far apart
+    # along the road) the road-relative height jumps: blur it there, and a little
+    # everywhere away from the road, so the terrain has no cliffs from the seams.
     base_s = ndimage.gaussian_filter(base, sigma=4.0 / res, mode="nearest")
     jump = 3.0 / ds  # [samples] a seam: neighbours whose nearest points are > 3 m apart
     seam = np.zeros((ny, nx), dtype=bool)
@@ -426,26 +462,26 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     far = _smoothstep((e - 3.0) / 12.0)  # 0 near the road, 1 from ~15 m beyond the edge
     hills = np.zeros_like(base)
     cand = rng.uniform(lo, hi, size=(cfg.n_mountains * 6, 2))
-    d_c, i_c = tree.query(cand)
-    th_c = heading[i_c]
-    rel = cand - centerline[i_c, :2]
-    lat_c = np.sign(np.cos(th_c) * rel[:, 1] - np.sin(th_c) * rel[:, 0])
-    ok = (d_c > half + 18.0) & ((lat_c * uphill[i_c] > 0) | (rng.random(len(cand)) < 0.25))
-    for cx, cy in cand[ok][: cfg.n_mountains]:
+    d_m, i_m = tree.query(cand)
+    th_m = heading[i_m]
+    rel = cand - centerline[i_m, :2]
+    lat_m = np.sign(np.cos(th_m) * rel[:, 1] - np.sin(th_m) * rel[:, 0])
+    ok = (d_m > half + 18.0) & ((lat_m * rs.uphill[i_m] > 0) | (rng.random(len(cand)) < 0.25))
+    for mx, my in cand[ok][: cfg.n_mountains]:
         amp = cfg.mountain_height_m * rng.uniform(0.5, 1.0)
         sig = rng.uniform(10.0, 25.0)
-        hills += amp * np.exp(-((px - cx) ** 2 + (py - cy) ** 2) / (2.0 * sig**2))
+        hills += amp * np.exp(-((px - mx) ** 2 + (py - my) ** 2) / (2.0 * sig**2))
 
-    # Medium undulation (~1 m at ~10 m scale) and small bumps (cm-dm at ~1 m scale).
-    und = ndimage.gaussian_filter(rng.standard_normal((ny, nx)), 10.0 / res, mode="wrap")
-    und *= 1.0 / (und.std() + 1e-12)
+    # Medium undulation (~1 m at ~10 m scale, made on the coarse grid) and small bumps
+    # (cm-dm at ~1 m scale).
+    und_c = ndimage.gaussian_filter(rng.standard_normal((ncy, ncx)), 10.0 / (f * res))
+    und = ndimage.map_coordinates(und_c / (und_c.std() + 1e-12), fine_rc, order=1)
     bumps = ndimage.gaussian_filter(rng.standard_normal((ny, nx)), 0.7 / res, mode="wrap")
     bumps *= cfg.bump_amplitude_m / (bumps.std() + 1e-12)
-    near = _smoothstep(e / 1.5)  # bumps start just past the flat strip
-    z = base + far * (hills + und) + near * bumps
+    z = base + far * (hills + und) + _smoothstep(e / 1.5) * bumps
 
     # On the road and the flat strip: exactly the road height, sunk under the road mesh.
-    road_z = c[..., 2] - ROAD_SINK_M
+    road_z = centerline[idx, 2] - ROAD_SINK_M
     z = np.where(e <= 0.0, road_z, z)
     return _Terrain(x0=float(gx[0]), y0=float(gy[0]), res=float(res), z=z.astype(np.float64))
 
@@ -459,15 +495,18 @@ def _terrain_mesh(t: _Terrain, rng: np.random.Generator) -> MeshPart:
     i = np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]  # (ny-1, nx-1) corner
     a, b, c, d = i, i + 1, i + nx + 1, i + nx  # CCW seen from above
     tris = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)]).reshape(-1, 3)
-    # Summer ground: brown-green, about as bright as the road; steep faces more earthy.
-    tv = verts[tris]
-    nrm = np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])
-    up = np.abs(nrm[:, 2]) / (np.linalg.norm(nrm, axis=1) + 1e-12)
-    green = np.array([0.40, 0.43, 0.28])
-    earth = np.array([0.45, 0.40, 0.31])
-    mix = np.clip((0.9 - up) / 0.3, 0.0, 1.0)[:, None]
-    alb = (1.0 - mix) * green + mix * earth
-    alb = alb * rng.uniform(0.9, 1.1, size=(len(tris), 1)) + rng.normal(0, 0.01, (len(tris), 3))
+    # Summer ground: brown-green, about as bright as the road; steep cells more earthy.
+    # Per cell: cos(slope) = 1 / sqrt(1 + |grad z|^2), shared by its two triangles.
+    zc = t.z
+    gx_ = np.diff(zc, axis=1)[:-1] + np.diff(zc, axis=1)[1:]  # (ny-1, nx-1) 2 x dz/dcol
+    gy_ = np.diff(zc, axis=0)[:, :-1] + np.diff(zc, axis=0)[:, 1:]
+    up = 1.0 / np.sqrt(1.0 + (gx_**2 + gy_**2) / (2.0 * t.res) ** 2)
+    up = np.concatenate([up.ravel(), up.ravel()])  # (T,) in the order of `tris`
+    green = np.array([0.40, 0.43, 0.28], dtype=np.float32)
+    earth = np.array([0.45, 0.40, 0.31], dtype=np.float32)
+    mix = np.clip((0.9 - up) / 0.3, 0.0, 1.0).astype(np.float32)[:, None]
+    shade = rng.uniform(0.9, 1.1, size=(len(tris), 1)).astype(np.float32)
+    alb = ((1.0 - mix) * green + mix * earth) * shade
     return make_part("terrain", verts, tris, SEM_GROUND, alb)
 
 
