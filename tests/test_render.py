@@ -359,3 +359,15 @@ def test_world1_with_the_prius():
     # car depth: its roof 1.5 m above the ground, seen from 17 m above the road
     car_depth = f.depth[(f.mask == SEM_CAR) & (f.depth > 0)]
     assert 15.0 < np.percentile(car_depth, 5) < 16.0
+
+
+def test_config_round_trips_through_uavguide_config():
+    from uavguide.config import ConfigError, apply_overrides, from_dict, to_dict
+
+    cfg = from_dict(RenderConfig, {"look": "winter", "noise": {"model": "none"}})
+    assert cfg.look == "winter" and cfg.noise == NoiseConfig(model="none")
+    cfg = apply_overrides(cfg, ["noise.baseline_m=0.2", "width=320", "sun_direction=[0, 0, 1]"])
+    assert cfg.noise.baseline_m == 0.2 and cfg.width == 320 and cfg.sun_direction == (0, 0, 1)
+    assert from_dict(RenderConfig, to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match="noise.model"):
+        apply_overrides(cfg, ["noise.model=sonar"])
