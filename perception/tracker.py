@@ -51,12 +51,13 @@ class TrackerConfig:
     pos_std_m: float = 0.1  # [m] measurement noise of x and y
     yaw_std_rad: float = 0.05  # [rad] measurement noise of yaw
     accel_std: float = 3.0  # [m/s^2] process noise: longitudinal acceleration (brake 4)
-    yaw_accel_std: float = 2.0  # [rad/s^2] process noise: yaw acceleration (hairpin entry)
+    input_accel_std: float = 1.0  # [m/s^2] the same when the commanded accel is given
+    yaw_accel_std: float = 3.0  # [rad/s^2] process noise: yaw acceleration (hairpin entry)
     init_speed: float = 0.0  # [m/s] speed assumed by a new track
     init_speed_std: float = 3.0  # [m/s]
     init_yaw_std_rad: float = 3.14  # [rad] yaw uncertainty of a track started without yaw
     init_yaw_rate_std: float = 0.5  # [rad/s]
-    gate_probability: float = 0.999  # chi-square gate of the Mahalanobis test
+    gate_probability: float = 0.9999  # chi-square gate of the Mahalanobis test
     lost_after_s: float = 2.0  # [s] without an accepted measurement -> lost
     reinit_after_rejects: int = 3  # consecutive gate failures that restart the track
     fix_yaw_flips: bool = True  # turn a measured yaw ~pi off the estimate by pi
@@ -67,6 +68,7 @@ class TrackerConfig:
             "pos_std_m",
             "yaw_std_rad",
             "accel_std",
+            "input_accel_std",
             "yaw_accel_std",
             "init_speed_std",
             "init_yaw_std_rad",
@@ -113,9 +115,11 @@ class TrackEstimate:
         return math.sqrt(0.5 * (self.cov[0, 0] + self.cov[1, 1]))
 
 
-def ctrv_predict(state: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(state after dt, Jacobian F (5, 5)) of the CTRV motion model."""
-    x, y, yaw, v, w = state
+def ctrv_predict(state: np.ndarray, dt: float, accel: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(state after dt, Jacobian F (5, 5)) of the CTRV motion model; ``accel`` [m/s^2] is a
+    known longitudinal input (the speed command sent to the car), 0 = constant velocity."""
+    x, y, yaw, v0, w = state
+    v = max(0.0, v0 + 0.5 * accel * dt)  # [m/s] mean speed over the step
     yaw_new = yaw + w * dt
     s0, c0, s1, c1 = math.sin(yaw), math.cos(yaw), math.sin(yaw_new), math.cos(yaw_new)
     f = np.eye(5)
@@ -139,7 +143,7 @@ def ctrv_predict(state: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         f[1, 2] = v * dt * cm
         f[1, 3] = dt * sm
         f[1, 4] = 0.5 * v * dt * dt * cm
-    return np.array([x_new, y_new, _wrap(yaw_new), v, w]), f
+    return np.array([x_new, y_new, _wrap(yaw_new), max(0.0, v0 + accel * dt), w]), f
 
 
 class CarTracker:
@@ -192,15 +196,16 @@ class CarTracker:
     def _initialize(self, x: float, y: float, yaw: float | None) -> None:
         c = self.config
         lr = c.rear_axle_m
-        # a re-initialised track keeps its speed (with the initial uncertainty)
+        # a re-initialised track keeps its speed and yaw rate (with the initial uncertainty)
         v0 = float(self._x[3]) if self._initialized else c.init_speed
+        w0 = float(self._x[4]) if self._initialized else 0.0
         if yaw is None:  # heading unknown: the rear axle is somewhere l_r around the centre
-            self._x = np.array([x, y, 0.0, v0, 0.0])
+            self._x = np.array([x, y, 0.0, v0, w0])
             pos_var = c.pos_std_m**2 + 0.5 * lr * lr
             yaw_std = c.init_yaw_std_rad
         else:
             yaw = _wrap(yaw)
-            self._x = np.array([x - lr * math.cos(yaw), y - lr * math.sin(yaw), yaw, v0, 0.0])
+            self._x = np.array([x - lr * math.cos(yaw), y - lr * math.sin(yaw), yaw, v0, w0])
             pos_var = c.pos_std_m**2 + (lr * c.yaw_std_rad) ** 2
             yaw_std = c.yaw_std_rad
         self._p = np.diag(
@@ -210,23 +215,28 @@ class CarTracker:
         self._since_update = 0.0
         self._rejects_in_row = 0
 
-    def predict(self, dt: float) -> TrackEstimate:
-        """Carry the estimate ``dt`` [s] forward (also through frames without a detection)."""
-        self._predict(dt)
+    def predict(self, dt: float, accel: float | None = None) -> TrackEstimate:
+        """Carry the estimate ``dt`` [s] forward (also through frames without a detection).
+
+        ``accel`` [m/s^2]: the acceleration commanded to the car over the step, if known
+        (removes the speed lag of a constant-velocity model when braking).
+        """
+        self._predict(dt, accel)
         return self.state
 
-    def _predict(self, dt: float) -> None:
+    def _predict(self, dt: float, accel: float | None = None) -> None:
         if not dt >= 0.0:
             raise ValueError(f"dt: must be >= 0, got {dt}")
         if not self._initialized:
             return
         c = self.config
-        x_new, f = ctrv_predict(self._x, dt)
+        x_new, f = ctrv_predict(self._x, dt, 0.0 if accel is None else float(accel))
         yaw = self._x[2]
         # how the noise inputs (longitudinal accel, yaw accel) enter the state over dt
         g_acc = np.array([0.5 * dt * dt * math.cos(yaw), 0.5 * dt * dt * math.sin(yaw), 0, dt, 0])
         g_yaw = np.array([0.0, 0.0, 0.5 * dt * dt, 0.0, dt])
-        q = c.accel_std**2 * np.outer(g_acc, g_acc) + c.yaw_accel_std**2 * np.outer(g_yaw, g_yaw)
+        accel_std = c.accel_std if accel is None else c.input_accel_std  # [m/s^2]
+        q = accel_std**2 * np.outer(g_acc, g_acc) + c.yaw_accel_std**2 * np.outer(g_yaw, g_yaw)
         self._x = x_new
         self._x[3] = max(self._x[3], 0.0)  # the car does not reverse
         self._p = f @ self._p @ f.T + q
@@ -307,9 +317,10 @@ class CarTracker:
         self.n_accepted += 1
         return True
 
-    def step(self, dt: float, measurement=None) -> TrackEstimate:
-        """Predict by ``dt`` [s], then fuse ``measurement`` = (x, y, yaw | None) if given."""
-        self._predict(dt)
+    def step(self, dt: float, measurement=None, accel: float | None = None) -> TrackEstimate:
+        """Predict by ``dt`` [s] (with the known ``accel`` input, if given), then fuse
+        ``measurement`` = (x, y, yaw | None) if given."""
+        self._predict(dt, accel)
         if measurement is not None:
             x, y, *rest = measurement
             self.update(x, y, rest[0] if rest else None)
