@@ -1,11 +1,14 @@
 """Open3D ray-casting renderer: z-depth, RGB and semantic mask of a world seen by the drone.
 
 The static scene (terrain, road, objects) is merged into ONE triangle mesh and put in a
-``RaycastingScene`` once per world, so a hit's ``primitive_id`` indexes flat per-triangle
-tables (albedo, shading, texture gain, normal, semantic id) with no per-geometry offset.
-The car lives in its own small scene, rebuilt by ``set_car``; its triangles sit after the
-static ones in the same tables, and its rays are cast only inside the car's projected
-bounding box. Per frame the numpy work is a handful of vectorised float32 gathers.
+``RaycastingScene`` once per world, so a hit's ``primitive_id`` is directly its row in
+flat per-triangle tables (Lambert-shaded colour, texture gain, semantic id); only
+``t_hit`` and ``primitive_ids`` are read from Open3D. The car lives in its own small
+scene, rebuilt by ``set_car``; its rows follow the static ones, and its rays are cast
+only inside the car's projected bounding box, keeping the nearer hit. Per frame the
+numpy work is a few vectorised float32 ``np.take`` gathers and elementwise ops.
+
+Depth is always returned (the cast is needed anyway); ``outputs`` selects RGB and mask.
 
 Conventions (docs/ARCHITECTURE.md): depth is z-depth [m], float32, 0 = no return;
 ``create_rays_pinhole`` casts pixel (u, v) through K^-1 [u + 0.5, v + 0.5, 1] with a
