@@ -33,6 +33,7 @@ import numpy as np
 from uavguide import config as cfgmod
 from uavguide.datasets import coco
 from uavguide.datasets.render import NoiseConfig
+from uavguide.datasets.world import SEM_CAR
 from uavguide.perception import camera
 
 GENERATOR_VERSION = 1
@@ -77,6 +78,9 @@ class DatasetConfig:
     worlds_test: int = 4
     test_named_worlds: tuple[str, ...] = ("world1", "world2", "world3")
     worlds: tuple[str, ...] = ()  # non-empty: use exactly these worlds (any split)
+    # key=value overrides of WorldConfig for the procedural ("seed:N") worlds, e.g.
+    # ["length_min_m=120", "length_max_m=150"] for quick sets; named worlds ignore them.
+    world_overrides: tuple[str, ...] = ()
 
     def __post_init__(self):
         def need(ok: bool, what: str):
@@ -112,6 +116,33 @@ def split_worlds(cfg: DatasetConfig, split: str, seed: int) -> list[str]:
     if not names:
         raise ValueError(f"split {split!r} has no worlds (worlds_{split} = 0)")
     return names
+
+
+_WORLD_CACHE: dict[tuple, object] = {}
+
+
+def build_world(name: str, overrides: tuple[str, ...] = ()):
+    """``load_world(name)``, or for "seed:N" with ``overrides`` a World with those
+    WorldConfig changes (cached: one world per process)."""
+    from uavguide.datasets import world as wmod
+
+    if not overrides or not name.startswith("seed:"):
+        return wmod.load_world(name)
+    key = (name, tuple(overrides))
+    if key not in _WORLD_CACHE:
+        seed = int(name[5:])
+        wcfg = cfgmod.apply_overrides(wmod.WorldConfig(seed=seed), list(overrides))
+        _WORLD_CACHE.clear()
+        _WORLD_CACHE[key] = wmod.World(wcfg, name=name)
+    return _WORLD_CACHE[key]
+
+
+def check_world_overrides(overrides: tuple[str, ...]) -> None:
+    """Raise ConfigError now (not in a worker) if an override is not a WorldConfig key."""
+    if overrides:
+        from uavguide.datasets import world as wmod
+
+        cfgmod.apply_overrides(wmod.WorldConfig(), list(overrides))
 
 
 # ---------------------------------------------------------------------------- sampling
@@ -152,15 +183,26 @@ def _drone_over_point(
     world, p_world: np.ndarray, uv, angles, altitude: float, K: np.ndarray
 ) -> camera.Pose:
     """Drone pose with ``angles`` (roll, pitch, yaw) that sees ``p_world`` at pixel ``uv``
-    while ``altitude`` above the ground below it (fixed-point iteration on the ground)."""
+    while ``altitude`` above the ground below it.
+
+    The camera sits at C(t) = p - t * ray (t = the point's z-depth); the nearest t with
+    C.z - ground(C.xy) = altitude is found by three rounds of a 64-point grid search
+    (robust on steep slopes, where a fixed-point iteration diverges)."""
     roll, pitch, yaw = angles
     R = camera.world_from_camera(camera.Pose(0.0, 0.0, 0.0, roll, pitch, yaw))[:3, :3]
     ray = R @ np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])
-    c = p_world + ray * altitude  # first guess; ray z < 0 looking down
-    for _ in range(4):
-        g = float(np.asarray(world.ground_height(c[0], c[1])))
-        t = (p_world[2] - (g + altitude)) / ray[2]  # z-depth of the point [m]
-        c = p_world - t * ray
+    lo, hi = 0.0, (altitude + 200.0) / max(-ray[2], 1e-3)  # [m] z-depth bracket
+    for _ in range(3):
+        t = np.linspace(lo, hi, 64)
+        c = p_world[None, :] - t[:, None] * ray[None, :]  # (64, 3)
+        excess = c[:, 2] - np.asarray(world.ground_height(c[:, 0], c[:, 1])) - altitude
+        above = np.flatnonzero(excess >= 0.0)
+        if len(above) == 0:
+            break  # never high enough in the bracket: keep the top of it
+        k = int(above[0])
+        lo, hi = (t[k - 1], t[k]) if k > 0 else (t[0], t[0])
+    t_best = hi
+    c = p_world - t_best * ray
     return camera.Pose(float(c[0]), float(c[1]), float(c[2]), roll, pitch, yaw)
 
 
@@ -300,11 +342,10 @@ class FrameRenderer:
 
     def _renderer(self, world_name: str, look: str):
         from uavguide.datasets.render import RenderConfig, Renderer
-        from uavguide.datasets.world import load_world
 
         if world_name != self._world_name:
             self._renderers.clear()
-            self._world = load_world(world_name)
+            self._world = build_world(world_name, self.cfg.world_overrides)
             self._world_name = world_name
         if look not in self._renderers:
             c = self.cfg
@@ -328,17 +369,21 @@ class FrameRenderer:
 
         cfg = self.cfg
         world_name = self.world_of(index)
+        code = SPLIT_CODE[self.split]
+        # The frame's look and kind are drawn once; each attempt re-draws the poses only,
+        # so the kind shares hold whatever the re-draw rate.
+        rng = np.random.default_rng([self.seed, code, index])
+        look = frame_look(cfg, rng)
+        kind = frame_kind(cfg, rng)
         for attempt in range(cfg.max_attempts):
-            rng = np.random.default_rng([self.seed, SPLIT_CODE[self.split], index, attempt])
-            look = frame_look(cfg, rng)
-            kind = frame_kind(cfg, rng)
+            rng = np.random.default_rng([self.seed, code, index, attempt + 1])
             if attempt == cfg.max_attempts - 1:
                 kind = "negative"  # last resort: a clean negative always exists
             world, renderer = self._renderer(world_name, look)
             pose, _ = sample_frame(world, renderer, cfg, rng, kind)
             altitude = pose.z - float(np.asarray(world.ground_height(pose.x, pose.y)))
             frame = renderer.render(pose, rng=rng, outputs=("depth", "rgb", "mask"))
-            n_car = int(np.count_nonzero(frame.mask == 2))
+            n_car = int(np.count_nonzero(frame.mask == SEM_CAR))
             if kind == "negative":
                 if n_car == 0:
                     return frame, None, kind, altitude
@@ -453,6 +498,7 @@ def generate(
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
     worlds = split_worlds(cfg, split, seed)
+    check_world_overrides(cfg.world_overrides)
     root = Path(out)
     ident = identity(cfg, seed, split)
     key = identity_key(ident)
