@@ -238,3 +238,36 @@ def localize_detections(
         config,
         score=float(np.asarray(detections.scores)[i]),
     )
+
+
+def ground_below_camera(
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    exclude_box=None,
+    window_frac: float = 0.5,
+    stride: int = 8,
+    min_points: int = 10,
+) -> float | None:
+    """Ground height [m] (world z) below the camera from its depth image, or None.
+
+    The median world z of valid depth pixels sampled every ``stride`` px in the central
+    ``window_frac`` of the image, leaving out ``exclude_box`` (xyxy [px], the car). A
+    median, not a low percentile: the drone must stay within 20 m of the GROUND, so
+    trees and rocks should not lift the estimate (at 15-20 m they are far below).
+    """
+    h, w = depth.shape
+    r0, r1 = int(h * (1 - window_frac) / 2), int(h * (1 + window_frac) / 2)
+    c0, c1 = int(w * (1 - window_frac) / 2), int(w * (1 + window_frac) / 2)
+    rows = np.arange(r0 + stride // 2, r1, stride)
+    cols = np.arange(c0 + stride // 2, c1, stride)
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    z = depth[rr, cc]
+    keep = z > 0
+    if exclude_box is not None:
+        x0, y0, x1, y1 = (float(b) for b in exclude_box)
+        keep &= ~((cc + 0.5 >= x0) & (cc + 0.5 <= x1) & (rr + 0.5 >= y0) & (rr + 0.5 <= y1))
+    if keep.sum() < min_points:
+        return None
+    pts = pixel_to_world(cc[keep] + 0.5, rr[keep] + 0.5, z[keep], K, T_world_cam)
+    return float(np.median(pts[:, 2]))

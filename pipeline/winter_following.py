@@ -1,0 +1,684 @@
+"""Winter following: the drone watches the sensorless car and drives it along the map.
+
+``uavguide follow --world W --map RUN/map.json --out RUN2 [--state perception|truth]
+[--video] [--config configs/following.yaml] [--set key=value ...]``
+
+The closed loop, each control tick (20 Hz by default):
+
+1. camera tick: render the snow world at the drone's TRUE pose (depth, plus RGB when the
+   detector or the video needs it), detect the car (ONNX), localise it
+   (``perception.localize``: centre pixel + ground plane from depth -> chassis centre and
+   heading in the world) and fuse it in the tracker (``perception.tracker``, EKF over
+   x, y, yaw, v, yaw rate). With ``state="truth"`` the measurement is the true car pose
+   instead (a reference for control, no perception).
+2. control: Stanley steering and P speed control on the map's centre line
+   (``control.trajectory`` spline) with a curvature-based speed profile, all from the
+   ESTIMATED car state; the drone's PD follower stays above the estimate, its height
+   above the ground measured from the depth image.
+3. physics: car (kinematic bicycle) and drone integrated at ``physics_hz``.
+
+The run ends when the estimated car reaches the map's end (or ``max_distance_m``), on a
+safe stop (track lost for ``lost_timeout_s``: the car brakes to a standstill, latched),
+or at ``max_time_s``. Ground truth (world centre line, car pose, labels) is used only to
+score, after the loop or in code that never feeds back.
+
+Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
+- ``completed``: ended at the map's end with the true car within ``end_tolerance_m``
+  (along the true road) of the goal and never off the road.
+- ``time_s``: sim time to the goal; ``time_min_s``: physical minimum time over the same
+  stretch of the TRUE centre line with the reference limits (cap 9.72 m/s, a_lat 4.0,
+  accel 2.5, brake 4.0, ``control.speed_profile``); ``time_ratio`` = time_s / time_min_s.
+- ``cross_track_rms_m``/``_max_m``: true chassis centre vs the true centre line
+  (``world.project_to_road``), over control ticks.
+- ``heading_error_rms_deg``: true car yaw vs the true road's heading at its projection.
+- ``detection_rate``: share of camera ticks with a measurement the tracker accepted.
+- ``in_view_rate``: share of camera ticks with the whole true car (its 8 box corners)
+  inside the image.
+- ``min_altitude_margin_m``: 20 m minus the largest true height of the drone above the
+  ground below it (``world.ground_height``); >= 0 means the 20 m rule always held.
+- ``realtime_factor``: sim seconds / wall seconds of the loop (world and renderer setup
+  excluded, reported as ``setup_s``); ``tick_ms``: the split per control tick.
+- ``position_error_mean_m``/``_max_m``, ``heading_estimate_error_rms_deg``,
+  ``speed_error_rms_mps``: the estimate vs the true car.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from uavguide.config import ConfigError, atomic_write_json, load_config, save_yaml
+from uavguide.control.drone import (
+    CameraView,
+    DroneLimits,
+    DroneModel,
+    FollowerGains,
+    follow_command,
+)
+from uavguide.control.longitudinal import SpeedGains, speed_command
+from uavguide.control.speed_profile import (
+    REFERENCE_LIMITS,
+    SpeedLimits,
+    physical_profile,
+    profile_time,
+    seed_profile,
+)
+from uavguide.control.stanley import SEED_GAINS, StanleyController, StanleyGains
+from uavguide.control.trajectory import PathProgress, Trajectory
+from uavguide.control.vehicle import BicycleModel, VehicleParams
+from uavguide.perception import camera
+from uavguide.perception.localize import (
+    LocalizeConfig,
+    ground_below_camera,
+    localize,
+    select_detection,
+)
+from uavguide.perception.tracker import CarTracker, TrackerConfig
+
+MAX_HEIGHT_M = 20.0  # [m] challenge rule: the drone stays within this of the ground below
+DEFAULT_CONFIG = Path("configs/following.yaml")
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    """Everything a following run depends on (saved as RUN2/config.yaml)."""
+
+    world: str = "world1"
+    state: str = "perception"  # "perception" (detector in the loop) | "truth" (true pose)
+    detector: str = "models/detector.onnx"  # ONNX detector (perception mode)
+    detector_threads: int = 1
+    min_score: float = 0.3  # detections below this confidence are ignored
+    # clocks
+    camera_hz: float = 20.0
+    control_hz: float = 20.0
+    physics_hz: float = 100.0
+    # camera: the detector's input size, the challenge camera's field of view
+    width: int = 320  # [px]
+    height: int = 240  # [px]
+    hfov_deg: float = 60.0
+    noise_model: str = "stereo"  # depth noise: "stereo" | "none"
+    # car control
+    speed_profile: str = "physical"  # "physical" | "seed"
+    gains: str = "default"  # "default" (``stanley`` below) | "seed" (the seed's gains)
+    speed_cap: float = 9.72  # [m/s] 35 km/h
+    a_lat_max: float = 4.0  # [m/s^2] lateral-acceleration limit of the profile
+    a_accel: float = 2.5  # [m/s^2]
+    a_brake: float = 4.0  # [m/s^2]
+    seed_v_min: float = 1.0  # [m/s] floor of the seed's law (as written it stops on hairpins)
+    path_smoothing: float = 3.0  # lam of the map spline smoothing (0: interpolate the map)
+    stanley: StanleyGains = field(default_factory=StanleyGains)
+    speed: SpeedGains = field(default_factory=SpeedGains)
+    # perception
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    lost_timeout_s: float = 1.0  # [s] without an accepted measurement -> safe stop
+    acquire_timeout_s: float = 3.0  # [s] no first fix by then -> abort
+    stop_decel: float = 4.0  # [m/s^2] braking of the safe stop
+    # drone
+    drone_height_m: float = 17.0  # [m] target height above the ground below (<= 20)
+    follower: FollowerGains = field(default_factory=FollowerGains)
+    # run
+    seed: int = 0
+    video: bool = False
+    max_time_s: float = 600.0  # [s] sim time limit
+    max_distance_m: float = 0.0  # [m] stop after this much of the map (0: the whole road)
+    end_tolerance_m: float = 2.0  # [m] true car within this of the goal counts as arrived
+    drop_detections_after_s: float = -1.0  # fault injection: no measurement after t (< 0 off)
+
+    def __post_init__(self):
+        def need(ok: bool, name: str, why: str):
+            if not ok:
+                raise ValueError(f"FollowConfig.{name}={getattr(self, name)!r}: {why}")
+
+        need(self.state in ("perception", "truth"), "state", "must be 'perception' or 'truth'")
+        need(self.speed_profile in ("physical", "seed"), "speed_profile",
+             "must be 'physical' or 'seed'")  # fmt: skip
+        need(self.gains in ("default", "seed"), "gains", "must be 'default' or 'seed'")
+        need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
+        for name in ("camera_hz", "control_hz", "physics_hz", "speed_cap", "a_lat_max",
+                     "a_accel", "a_brake", "lost_timeout_s", "stop_decel", "max_time_s",
+                     "acquire_timeout_s"):  # fmt: skip
+            need(getattr(self, name) > 0, name, "must be > 0")
+        need(self.physics_hz >= self.control_hz, "physics_hz", "must be >= control_hz")
+        need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
+        need(0 < self.drone_height_m <= MAX_HEIGHT_M, "drone_height_m", "must be in (0, 20] m")
+        need(self.max_distance_m >= 0, "max_distance_m", "must be >= 0")
+
+
+@dataclass
+class CenterlineMap:
+    """The least a road map must give following: a centre line (N, 3) [m] start -> end.
+
+    ``perception.mapping.RoadMap`` duck-types as this; ``fixture_map`` builds one from a
+    world's true centre line for TESTS only (the product path is the summer map).
+    """
+
+    centerline: np.ndarray  # (N, 3) [m]
+    width: float = 7.0  # [m]
+
+
+def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 0.5):
+    """TEST FIXTURE, not the product path: the true centre line every ``spacing_m`` with
+    smooth lateral noise of ``noise_m`` std, standing in for a summer map."""
+    rng = np.random.default_rng(seed)
+    s = np.arange(0.0, world.length, spacing_m)
+    s = np.append(s, world.length)
+    x, y, z, yaw = world.road_point(s)
+    k = np.ones(9) / 9.0  # smooth the noise over ~4 m, like a fitted map's error
+    e = np.convolve(rng.normal(0.0, noise_m * 3.0, len(s) + 8), k, mode="valid")
+    pts = np.column_stack([x - np.sin(yaw) * e, y + np.cos(yaw) * e, z])
+    return CenterlineMap(centerline=pts, width=float(world.road_width))
+
+
+def load_road_map(path: str | Path):
+    """``perception.mapping.load_map`` (validated); imported lazily (another module)."""
+    from uavguide.perception.mapping import load_map
+
+    return load_map(path)
+
+
+def _stanley_gains(cfg: FollowConfig) -> StanleyGains:
+    return SEED_GAINS if cfg.gains == "seed" else cfg.stanley
+
+
+def _profile(cfg: FollowConfig, path: Trajectory):
+    limits = SpeedLimits(cap=cfg.speed_cap, a_lat_max=cfg.a_lat_max, a_accel=cfg.a_accel,
+                         a_brake=cfg.a_brake)  # fmt: skip
+    if cfg.speed_profile == "seed":
+        return seed_profile(path, limits, v_min=cfg.seed_v_min)
+    return physical_profile(path, limits)
+
+
+def _car_box_corners() -> np.ndarray:
+    from uavguide.datasets import meshes
+
+    hl, hw, h = meshes.CAR_LENGTH / 2, meshes.CAR_WIDTH / 2, meshes.CAR_HEIGHT
+    return np.array([[sx * hl, sy * hw, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0, h)])
+
+
+class _Timer:
+    """Accumulated wall time per named part of a tick."""
+
+    def __init__(self):
+        self.total: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        t = time.perf_counter()
+        self.total[name] = self.total.get(name, 0.0) + (t - self._t)
+        self._t = t
+
+
+@dataclass
+class _Measurement:
+    """What perception produced on one camera tick."""
+
+    xyyaw: tuple | None = None  # (x, y, yaw) for the tracker
+    box: np.ndarray | None = None
+    center: np.ndarray | None = None
+    heading_image: float | None = None
+    n_detections: int = 0
+
+
+class FollowLoop:
+    """One following run's state; ``run()`` drives it to the end and returns the log."""
+
+    def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None):
+        from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer
+
+        self.world, self.cfg = world, cfg
+        self.dt = 1.0 / cfg.control_hz
+        self.map_xyz = np.asarray(road_map.centerline, dtype=float)
+        self.path = Trajectory(self.map_xyz[:, :2], smoothing=cfg.path_smoothing)
+        self.profile = _profile(cfg, self.path)
+        self.goal_s = self.path.length if cfg.max_distance_m <= 0 else min(
+            self.path.length, cfg.max_distance_m)  # fmt: skip
+        self.vehicle = dataclasses.replace(VehicleParams(), max_substep_s=1.0 / cfg.physics_hz)
+        self.drone_limits = dataclasses.replace(DroneLimits(), max_substep_s=1.0 / cfg.physics_hz)
+        self.follower = dataclasses.replace(cfg.follower, target_height_m=cfg.drone_height_m)
+        self.view = CameraView(hfov_deg=cfg.hfov_deg, width=cfg.width, height=cfg.height)
+        self.detector = detector
+        self.video = video
+        rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
+                          look="winter", noise=NoiseConfig(model=cfg.noise_model),
+                          seed=cfg.seed)  # fmt: skip
+        self.renderer = Renderer(world, rc)
+        self.K = self.renderer.K
+        outputs = ["depth"]
+        if video is not None or (detector is not None and detector.needs_rgb):
+            outputs.append("rgb")
+        self.outputs = tuple(outputs)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.corners_body = _car_box_corners()
+
+        x0, y0, z0, yaw0 = world.start_pose  # the simulator places the car (truth)
+        self.car = BicycleModel(self.vehicle, x0, y0, yaw0, 0.0)
+        g0 = float(world.ground_height(x0, y0))
+        self.drone = DroneModel(self.drone_limits, x0, y0, g0 + cfg.drone_height_m, yaw0)
+        self.stanley = StanleyController(self.path, _stanley_gains(cfg), self.vehicle)
+        self.progress = PathProgress(self.path, s0=None)
+        tracker_cfg = dataclasses.replace(cfg.tracker, lost_after_s=cfg.lost_timeout_s)
+        self.tracker = CarTracker(tracker_cfg)
+        self.dead_reckoning = BicycleModel(self.vehicle)  # reset at every fresh estimate
+        self.timer = _Timer()
+        self.last_car_z: float | None = None  # [m] ground height at the last fix
+
+    # ---------------------------------------------------------------- per tick
+    def _render(self, t: float):
+        car = self.car.state
+        self.renderer.set_car(car.x, car.y, car.yaw)
+        d = self.drone.state
+        pose = camera.Pose(d.x, d.y, d.z, 0.0, 0.0, d.yaw)
+        return self.renderer.render(pose, rng=self.rng, outputs=self.outputs)
+
+    def _measure(self, frame, t: float, predicted) -> _Measurement:
+        cfg = self.cfg
+        if 0 <= cfg.drop_detections_after_s <= t:
+            return _Measurement()
+        if cfg.state == "truth":
+            c = self.car.state
+            return _Measurement(xyyaw=(c.x, c.y, c.yaw), n_detections=1)
+        dets = self.detector.detect(rgb=frame.rgb, depth=frame.depth)
+        self.timer.lap("detect")
+        pred_uv = None
+        if predicted is not None and predicted.initialized and self.last_car_z is not None:
+            p = np.array([predicted.x, predicted.y, self.last_car_z + cfg.localize.center_height_m])
+            pred_uv, _ = camera.project(p, self.K, camera.invert_transform(frame.T_world_cam))
+        i = select_detection(dets, pred_uv, cfg.min_score)
+        if i is None:
+            return _Measurement(n_detections=len(dets))
+        box, center = dets.boxes[i], dets.centers[i]
+        heading = float(dets.headings[i])
+        fix = localize(box, center, heading, frame.depth, self.K, frame.T_world_cam,
+                       cfg.localize, score=float(dets.scores[i]))  # fmt: skip
+        self.timer.lap("localize")
+        m = _Measurement(box=box, center=center, heading_image=heading, n_detections=len(dets))
+        if fix.ok:
+            self.last_car_z = fix.z
+            m.xyyaw = (fix.x, fix.y, fix.yaw if math.isfinite(fix.yaw) else None)
+        return m
+
+    def _in_view(self, frame) -> bool:
+        T = frame.car.world_from_body() if frame.car is not None else None
+        if T is None:
+            return False
+        pts = camera.transform_points(T, self.corners_body)
+        uv, z = camera.project(pts, self.K, camera.invert_transform(frame.T_world_cam))
+        w, h = self.cfg.width, self.cfg.height
+        return bool(np.all(z > 0) and np.all((uv[:, 0] >= 0) & (uv[:, 0] <= w)
+                                             & (uv[:, 1] >= 0) & (uv[:, 1] <= h)))  # fmt: skip
+
+    def _estimate(self, meas, t: float):
+        """Fuse this tick's measurement: (estimate or None, accepted, lost).
+
+        A fresh estimate (perception: the tracker right after an accepted update; truth:
+        the true pose) also resets the dead-reckoning model, a bicycle model driven by
+        the commands the car was sent (the car is sensorless, but what it was told to do
+        is known). Without a fresh measurement the estimate is that model's prediction,
+        so a safe stop still steers along the map.
+        """
+        cfg = self.cfg
+        accepted = meas is not None and meas.xyyaw is not None
+        if accepted and cfg.state == "perception":
+            accepted = self.tracker.update(*meas.xyyaw)
+        if accepted:
+            est = self.tracker.state if cfg.state == "perception" else self.car.state
+            self._last_fix_t = t
+            self.dead_reckoning.reset(est.x, est.y, est.yaw, max(0.0, est.v),
+                                      self.dead_reckoning.state.steer)  # fmt: skip
+            fresh = est
+        elif self._last_fix_t is None:
+            return None, False, True
+        else:
+            fresh = self.dead_reckoning.state
+        lost = t - self._last_fix_t > cfg.lost_timeout_s
+        return fresh, accepted, lost
+
+    def _camera_tick(self, t: float, predicted):
+        frame = self._render(t)
+        self.timer.lap("render")
+        meas = self._measure(frame, t, predicted)
+        return frame, meas
+
+    def _sense(self, t: float):
+        """Camera tick (when due) and fusion: (estimate or None, lost)."""
+        cfg = self.cfg
+        frame = meas = None
+        if cfg.state == "perception" and self._ticked:
+            self.tracker.predict(self.dt)
+        if t + 1e-9 >= self._next_cam:
+            self._next_cam += 1.0 / cfg.camera_hz
+            predicted = self.tracker.state if cfg.state == "perception" else None
+            frame, meas = self._camera_tick(t, predicted)
+        estimate, accepted, lost = self._estimate(meas, t)
+        self._ticked = True
+        if frame is not None:
+            self.cam_rows.append((t, accepted, self._in_view(frame), meas.n_detections))
+            g = ground_below_camera(frame.depth, self.K, frame.T_world_cam, meas.box)
+            self.height_meas = None if g is None else self.drone.state.z - g
+            if self.video is not None:
+                self._video_frame(frame, meas, estimate, t)
+        self.timer.lap("track")
+        return estimate, lost
+
+    def _decide(self, t: float, estimate, lost: bool) -> str | None:
+        """Car commands for this tick: follow, wait for the first fix, or stop safely.
+
+        Returns a stop reason when the run ends here, else None.
+        """
+        cfg = self.cfg
+        if not lost:
+            self.acquired = True
+        elif not self.acquired and t > cfg.acquire_timeout_s:
+            return "no_initial_fix"
+        if self.acquired and lost and not self.stopping:
+            self.stopping = True  # latched
+        if not self.acquired:
+            self.accel_cmd, self.v_ref = -cfg.stop_decel, 0.0  # stand still until the first fix
+            return None
+        sc = self.stanley(estimate, self.dt)
+        s_est, _ = self.progress.update(estimate.x, estimate.y)
+        self.steer_cmd = sc.steer
+        if self.stopping:
+            # brake to a standstill, still steering along the map on the dead-reckoned car
+            self.accel_cmd, self.v_ref = -cfg.stop_decel, 0.0
+            # the car's own drive knows when it stands still (no perception needed)
+            return "lost_track" if self.car.state.v <= 0.0 else None
+        spd = speed_command(estimate, s_est, self.profile, cfg.speed, self.vehicle)
+        self.accel_cmd, self.v_ref = spd.accel, spd.v_des
+        return None
+
+    def run(self) -> dict:
+        """Drive the loop to its end; returns the raw log (see ``LOG_COLUMNS``)."""
+        cfg = self.cfg
+        rows = []
+        self.cam_rows = []  # per camera tick: (t, accepted, in view, n detections)
+        self._ticked, self._last_fix_t = False, None
+        self._next_cam = 0.0
+        self.acquired, self.stopping = False, False
+        self.steer_cmd, self.accel_cmd, self.v_ref = 0.0, 0.0, 0.0
+        self.height_meas = None
+        stop_reason = "time_limit"
+        t = 0.0
+        self.timer = _Timer()
+        wall0 = time.perf_counter()
+        for tick in range(int(math.ceil(cfg.max_time_s / self.dt))):
+            t = tick * self.dt
+            estimate, lost = self._sense(t)
+            reason = self._decide(t, estimate, lost)
+            self.timer.lap("control")
+            if reason is not None and reason != "lost_track":
+                stop_reason = reason
+                break
+            d = self.drone.state
+            target = estimate  # while stopping: the dead-reckoned car
+            if target is None:
+                target = _Hold(d.x, d.y, d.yaw)  # no fix yet: hover
+            dcmd = follow_command(d, target, self.follower, self.drone_limits,
+                                  self.height_meas, self.view)  # fmt: skip
+            rows.append(self._row(t, self.car.state, estimate, lost))
+            if reason is not None:
+                stop_reason = reason
+                break
+            if not self.stopping and self.acquired and self.progress.progress >= self.goal_s:
+                stop_reason = "goal"
+                break
+            self.car.step(self.steer_cmd, self.accel_cmd, self.dt)
+            self.dead_reckoning.step(self.steer_cmd, self.accel_cmd, self.dt)
+            self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
+            self.timer.lap("physics")
+        wall = time.perf_counter() - wall0
+        return {
+            "rows": np.array(rows, dtype=float).reshape(-1, len(LOG_COLUMNS)),
+            "cam": np.array(self.cam_rows, dtype=float).reshape(-1, 4),
+            "stop_reason": stop_reason,
+            "wall_s": wall,
+            "sim_s": t,
+            "timer": dict(self.timer.total),
+        }
+
+    def _row(self, t, car, est, lost):
+        d = self.drone.state
+        v_ref, steer_cmd, accel_cmd, height_meas = (
+            self.v_ref,
+            self.steer_cmd,
+            self.accel_cmd,
+            self.height_meas,
+        )
+        nan = math.nan
+        ex, ey, eyaw, ev = (nan,) * 4 if est is None else (est.x, est.y, est.yaw, est.v)
+        return (t, car.x, car.y, car.yaw, car.v, car.steer, ex, ey, eyaw, ev, v_ref,
+                steer_cmd, accel_cmd, d.x, d.y, d.z, d.yaw,
+                nan if height_meas is None else height_meas, float(lost))  # fmt: skip
+
+    def _video_frame(self, frame, meas, estimate, t):
+        from uavguide.pipeline.report import draw_overlay
+
+        T_cw = camera.invert_transform(frame.T_world_cam)
+        s0 = self.progress.s or 0.0
+        s = np.linspace(s0, min(self.path.length, s0 + 40.0), 60)
+        xy = self.path.position(s)
+        z = np.interp(s, np.linspace(0, self.path.length, len(self.map_xyz)), self.map_xyz[:, 2])
+        uv, zc = camera.project(np.column_stack([xy, z]), self.K, T_cw)
+        uv = uv[zc > 0]
+        est_uv = None
+        if estimate is not None:
+            p = np.array([estimate.x, estimate.y, float(np.interp(0, [0], [z[0]])) + 0.75])
+            est_uv = camera.project(p, self.K, T_cw)[0]
+        rgb = frame.rgb if frame.rgb is not None else np.zeros((*frame.depth.shape, 3), np.uint8)
+        img = draw_overlay(rgb, None if meas is None else meas.box,
+                           None if meas is None else meas.center,
+                           None if meas is None else meas.heading_image, uv, est_uv,
+                           f"t={t:5.1f}s v={self.car.state.v:4.1f}m/s")  # fmt: skip
+        self.video.write(img)
+
+
+LOG_COLUMNS = (
+    "t", "x", "y", "yaw", "v_true", "steer", "x_est", "y_est", "yaw_est", "v_est", "v_ref",
+    "steer_cmd", "accel_cmd", "drone_x", "drone_y", "drone_z", "drone_yaw", "height_meas",
+    "lost",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Hold:
+    """A still target for the drone follower (hover, or wait where the track was lost)."""
+
+    x: float
+    y: float
+    yaw: float
+    v: float = 0.0
+    yaw_rate: float = 0.0
+
+
+# ------------------------------------------------------------------------------ scoring
+def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
+    """Metrics (see the module doc) and the per-tick log columns, from truth after the loop."""
+    cfg = loop.cfg
+    r = raw["rows"]
+    log = {name: r[:, i] for i, name in enumerate(LOG_COLUMNS)}
+    n = len(r)
+    s_true, lateral = world.project_to_road(log["x"], log["y"]) if n else (np.zeros(0),) * 2
+    s_true, lateral = np.atleast_1d(s_true), np.atleast_1d(lateral)
+    road_yaw = np.atleast_1d(world.road_point(s_true)[3]) if n else np.zeros(0)
+    heading_err = np.atleast_1d(camera.wrap_angle(log["yaw"] - road_yaw)) if n else np.zeros(0)
+    pos_err = np.hypot(log["x_est"] - log["x"], log["y_est"] - log["y"])
+    yaw_est_err = np.atleast_1d(camera.wrap_angle(log["yaw_est"] - log["yaw"])) if n else pos_err
+    ground = world.ground_height(log["drone_x"], log["drone_y"]) if n else np.zeros(0)
+    height_agl = log["drone_z"] - ground
+    log.update(s_true=s_true, cross_track=lateral, heading_err=heading_err, pos_err=pos_err,
+               height_agl=height_agl)  # fmt: skip
+
+    # the goal on the true road: where the map's goal point projects
+    gx, gy = loop.path.position(loop.goal_s)
+    goal_true = float(world.project_to_road(gx, gy)[0])
+    true_path = Trajectory(world.centerline[:, :2])
+    ref = physical_profile(true_path, REFERENCE_LIMITS, ds=0.1, v_start=0.0)
+    keep = ref.s <= goal_true
+    time_min = profile_time(np.append(ref.s[keep], goal_true),
+                            np.append(ref.v[keep], ref.speed(goal_true)))  # fmt: skip
+    off_road = bool(n and np.any(np.abs(lateral) > world.road_width / 2.0))
+    reached = bool(n and s_true[-1] >= goal_true - cfg.end_tolerance_m)
+    completed = raw["stop_reason"] == "goal" and reached and not off_road
+    time_s = float(raw["sim_s"])
+    cam = raw["cam"]
+    valid = np.isfinite(pos_err)
+    ticks = max(1, n)
+    tick_ms = {k: 1e3 * v / ticks for k, v in raw["timer"].items()}
+    tick_ms["total"] = 1e3 * raw["wall_s"] / ticks
+
+    def rms(a):
+        a = a[np.isfinite(a)]
+        return float(np.sqrt(np.mean(a * a))) if len(a) else math.nan
+
+    def amax(a):
+        a = a[np.isfinite(a)]
+        return float(np.max(np.abs(a))) if len(a) else math.nan
+
+    metrics = {
+        "world": world.name,
+        "state": cfg.state,
+        "speed_profile": cfg.speed_profile,
+        "gains": cfg.gains,
+        "completed": bool(completed),
+        "stop_reason": raw["stop_reason"],
+        "time_s": time_s,
+        "time_min_s": float(time_min),
+        "time_ratio": time_s / time_min if time_min > 0 else math.nan,
+        "distance_m": float(s_true[-1]) if n else 0.0,
+        "goal_m": goal_true,
+        "cross_track_rms_m": rms(lateral),
+        "cross_track_max_m": amax(lateral),
+        "heading_error_rms_deg": math.degrees(rms(heading_err)),
+        "detection_rate": float(cam[:, 1].mean()) if len(cam) else 0.0,
+        "in_view_rate": float(cam[:, 2].mean()) if len(cam) else 0.0,
+        "min_altitude_margin_m": MAX_HEIGHT_M - float(np.max(height_agl)) if n else math.nan,
+        "max_height_agl_m": float(np.max(height_agl)) if n else math.nan,
+        "mean_height_agl_m": float(np.mean(height_agl)) if n else math.nan,
+        "position_error_mean_m": float(np.mean(pos_err[valid])) if valid.any() else math.nan,
+        "position_error_max_m": float(np.max(pos_err[valid])) if valid.any() else math.nan,
+        "heading_estimate_error_rms_deg": math.degrees(rms(yaw_est_err)),
+        "speed_error_rms_mps": rms(log["v_est"] - log["v_true"]),
+        "max_speed_mps": float(np.max(log["v_true"])) if n else 0.0,
+        "realtime_factor": time_s / raw["wall_s"] if raw["wall_s"] > 0 else math.nan,
+        "wall_s": float(raw["wall_s"]),
+        "ticks": n,
+        "camera_frames": len(cam),
+        "tick_ms": {k: round(v, 3) for k, v in tick_ms.items()},
+    }
+    return metrics, log
+
+
+# ------------------------------------------------------------------------------ runs
+def make_detector(cfg: FollowConfig):
+    """The ONNX detector of perception mode (clear error if the model is missing)."""
+    if cfg.state != "perception":
+        return None
+    from uavguide.perception.onnx_runtime import OnnxDetector
+
+    path = Path(cfg.detector)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"detector model {path} does not exist: train and export one (`uavguide train`, "
+            "`uavguide export`) or run with --state truth"
+        )
+    return OnnxDetector(path, threads=cfg.detector_threads)
+
+
+def run_following(world, road_map, config: FollowConfig, out_dir, detector=None) -> dict:
+    """One following run on ``road_map``; writes RUN2/{metrics.json, log.csv, config.yaml,
+    trajectory.png, timeseries.png[, video.mp4]} and returns the metrics."""
+    from uavguide.pipeline import report
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if detector is None:
+        detector = make_detector(config)
+    video = None
+    if config.video:
+        video = report.VideoWriter(
+            out / "video.mp4", config.camera_hz, (config.width, config.height)
+        )
+    try:
+        loop = FollowLoop(world, road_map, config, detector=detector, video=video)
+        setup_s = time.perf_counter() - t0
+        raw = loop.run()
+    except BaseException:
+        if video is not None:
+            video.abort()
+        raise
+    if video is not None:
+        video.close()
+    metrics, log = score_run(world, loop, raw)
+    metrics["setup_s"] = setup_s
+    save_yaml(out / "config.yaml", config)
+    report.write_csv(out / "log.csv", log)
+    status = "completed" if metrics["completed"] else f"NOT completed ({raw['stop_reason']})"
+    title = (
+        f"{world.name} ({config.state}): {status} in {metrics['time_s']:.1f} s, cross-track "
+        f"rms {metrics['cross_track_rms_m']:.3f} m max {metrics['cross_track_max_m']:.3f} m"
+    )
+    car_xy = np.column_stack([log["x"], log["y"]])
+    report.plot_trajectory(out / "trajectory.png", world.centerline, loop.map_xyz, car_xy,
+                           log["cross_track"], title,
+                           np.column_stack([log["drone_x"], log["drone_y"]]))  # fmt: skip
+    report.plot_timeseries(out / "timeseries.png", log, title)
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="uavguide follow", description="Winter following: drive the car on a summer map."
+    )
+    parser.add_argument("--world", help="world name (world1..3, seed:N); default from config")
+    parser.add_argument("--map", required=True, help="RUN/map.json from `uavguide map`")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
+    parser.add_argument("--video", action="store_true", help="write video.mp4 of the drone view")
+    parser.add_argument("--config", default=None,
+                        help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="config override (repeatable)")  # fmt: skip
+    args = parser.parse_args(argv)
+    overrides = list(args.overrides)
+    if args.world:
+        overrides.append(f"world={args.world}")
+    if args.state:
+        overrides.append(f"state={args.state}")
+    if args.video:
+        overrides.append("video=true")
+    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    try:
+        cfg = load_config(FollowConfig, path, overrides)
+    except ConfigError as e:
+        print(f"uavguide follow: {e}", file=sys.stderr)
+        return 2
+    from uavguide.datasets.world import load_world
+    from uavguide.pipeline.report import format_table
+
+    world = load_world(cfg.world)
+    road_map = load_road_map(args.map)
+    metrics = run_following(world, road_map, cfg, args.out)
+    print(format_table([summary_row(metrics)]))
+    print(f"wrote {args.out}/metrics.json")
+    return 0 if metrics["completed"] else 1
+
+
+SUMMARY_KEYS = (
+    "world", "state", "completed", "time_s", "time_ratio", "cross_track_rms_m",
+    "cross_track_max_m", "heading_error_rms_deg", "detection_rate", "in_view_rate",
+    "min_altitude_margin_m", "position_error_mean_m", "realtime_factor",
+)  # fmt: skip
+
+
+def summary_row(metrics: dict) -> dict:
+    return {k: metrics.get(k, "") for k in SUMMARY_KEYS}
