@@ -210,7 +210,10 @@ def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
 
 
 def test_ddp_two_processes_gloo(tmp_path):
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    # fork: workers start in milliseconds (spawn re-imports torch, ~10 s on 2 cores)
+    mp.start_processes(
+        _ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, start_method="fork"
+    )
     ckpt = load_checkpoint(tmp_path / "last.pt")
     assert ckpt["epoch"] == 1
     assert (tmp_path / "results.csv").is_file() and (tmp_path / "best.pt").is_file()
