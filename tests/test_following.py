@@ -1,0 +1,107 @@
+"""Winter following closed loops on a short generated road (error bounds, safe stop, outputs).
+
+The map here is ``fixture_map``: the world's TRUE centre line plus smooth noise, a test
+fixture standing in for a summer map (the product path maps the road from depth).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uavguide.config import ConfigError, apply_overrides
+from uavguide.datasets.world import World, WorldConfig
+from uavguide.pipeline.winter_following import (
+    LOG_COLUMNS,
+    FollowConfig,
+    fixture_map,
+    run_following,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+MODEL = REPO / "models" / "detector.onnx"
+
+METRIC_KEYS = (
+    "completed", "time_s", "time_min_s", "time_ratio", "cross_track_rms_m", "cross_track_max_m",
+    "heading_error_rms_deg", "detection_rate", "in_view_rate", "min_altitude_margin_m",
+    "realtime_factor", "position_error_mean_m", "tick_ms",
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def short_world():
+    """A 160 m road with bends and a hairpin chance, small terrain, few objects."""
+    cfg = WorldConfig(seed=7, length_min_m=160.0, length_max_m=160.0, descent_min_m=8.0,
+                      descent_max_m=8.0, n_trees=40, n_rocks=30)  # fmt: skip
+    return World(cfg, name="test-short")
+
+
+def _cfg(**kw) -> FollowConfig:
+    return FollowConfig(world="test-short", state="truth", **kw)
+
+
+def test_truth_closed_loop_meets_error_bounds(short_world, tmp_path):
+    m = run_following(short_world, fixture_map(short_world), _cfg(), tmp_path)
+    assert m["completed"], m["stop_reason"]
+    assert m["cross_track_max_m"] <= 0.5
+    assert m["cross_track_rms_m"] <= 0.15
+    assert m["time_ratio"] <= 1.10
+    assert m["in_view_rate"] == 1.0
+    assert m["min_altitude_margin_m"] >= 0.0
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert all(k in saved for k in METRIC_KEYS)
+    for name in ("trajectory.png", "timeseries.png", "log.csv", "config.yaml"):
+        assert (tmp_path / name).stat().st_size > 0
+    header = (tmp_path / "log.csv").read_text().splitlines()[0].split(",")
+    assert set(LOG_COLUMNS) <= set(header) and "cross_track" in header
+
+
+def test_lost_track_brakes_to_a_safe_stop_on_the_road(short_world, tmp_path):
+    """Measurements stop at 3 s: after the 1 s timeout the car brakes to a standstill,
+    steering on the command-driven dead reckoning, and stays on the road."""
+    cfg = _cfg(drop_detections_after_s=3.0, video=True)
+    m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
+    assert not m["completed"] and m["stop_reason"] == "lost_track"
+    log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
+    assert log["v_true"][-1] == pytest.approx(0.0, abs=1e-6)
+    assert log["t"][-1] < 3.0 + 1.0 + 10.0 / 4.0 + 0.5  # timeout + braking from <= 10 m/s
+    assert m["cross_track_max_m"] < short_world.road_width / 2.0
+    assert (tmp_path / "video.mp4").stat().st_size > 1000
+
+
+def test_no_first_fix_aborts_without_moving(short_world, tmp_path):
+    m = run_following(short_world, fixture_map(short_world),
+                      _cfg(drop_detections_after_s=0.0), tmp_path)  # fmt: skip
+    assert m["stop_reason"] == "no_initial_fix" and not m["completed"]
+    assert m["distance_m"] < 0.1
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="models/detector.onnx not shipped yet "
+                    "(trained and exported by the lead); perception mode needs it")  # fmt: skip
+def test_perception_in_the_loop_short_run(short_world, tmp_path):
+    cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
+                       max_distance_m=100.0)  # fmt: skip
+    m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
+    assert m["completed"], m["stop_reason"]
+    assert m["detection_rate"] >= 0.9
+    assert m["position_error_mean_m"] <= 0.3
+    assert m["cross_track_max_m"] <= 0.5
+
+
+def test_missing_model_is_a_clear_error(short_world, tmp_path):
+    cfg = FollowConfig(world="test-short", state="perception", detector="no/such.onnx")
+    with pytest.raises(FileNotFoundError, match="no/such.onnx"):
+        run_following(short_world, fixture_map(short_world), cfg, tmp_path)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="statee"):
+        apply_overrides(FollowConfig(), ["statee=truth"])
+    with pytest.raises(ConfigError, match="state"):
+        apply_overrides(FollowConfig(), ["state=magic"])
+    with pytest.raises(ConfigError, match="drone_height_m"):
+        apply_overrides(FollowConfig(), ["drone_height_m=25"])
+    assert apply_overrides(FollowConfig(), ["stanley.k_e=2.5"]).stanley.k_e == 2.5
