@@ -29,10 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def _wrap(a: float) -> float:
-    a = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return a + 2.0 * math.pi if a <= -math.pi else a
+from .trajectory import wrap_angle
 
 
 def _check(cls_name: str, obj, names: tuple[str, ...], strict: bool = True) -> None:
@@ -142,7 +139,7 @@ class DroneModel:
     def reset(self, x: float, y: float, z: float, yaw: float) -> None:
         self._p = [float(x), float(y), float(z)]
         self._v = [0.0, 0.0, 0.0]
-        self._yaw = _wrap(float(yaw))
+        self._yaw = wrap_angle(float(yaw))
         self._yaw_rate = 0.0
 
     @property
@@ -163,7 +160,7 @@ class DroneModel:
         self._v = [v_old[0] + dvx, v_old[1] + dvy, v_old[2] + dvz]
         for i in range(3):
             self._p[i] += 0.5 * (v_old[i] + self._v[i]) * h
-        self._yaw = _wrap(self._yaw + self._yaw_rate * h)
+        self._yaw = wrap_angle(self._yaw + self._yaw_rate * h)
 
     def step(self, velocity_cmd, yaw_rate_cmd: float, dt: float) -> DroneState:
         """Hold the world-frame velocity command [m/s] and yaw-rate command [rad/s] for dt [s]."""
@@ -238,7 +235,7 @@ def follow_command(
     vx = gains.k1 * e_pos_x + gains.k2 * e_vel_x + car_vx + acc_ff_x
     vy = gains.k1 * e_pos_y + gains.k2 * e_vel_y + car_vy + acc_ff_y
 
-    yaw_error = _wrap(car_yaw - drone.yaw)
+    yaw_error = wrap_angle(car_yaw - drone.yaw)
     yaw_rate = max(-limits.yaw_rate_max, min(limits.yaw_rate_max, gains.k3 * yaw_error))
 
     h_target = min(gains.target_height_m, limits.max_height_m)  # [m]

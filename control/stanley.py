@@ -32,7 +32,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from .trajectory import Trajectory
+from .trajectory import Trajectory, wrap_angle
 from .vehicle import PRIUS, VehicleParams
 
 
@@ -72,12 +72,6 @@ class StanleyGains:
 SEED_GAINS = StanleyGains(
     k_e=6.0, k_s=8.0, feedforward=False, preview_s=0.0, reference="front_axle", schedule="seed"
 )
-
-
-def _wrap(a: float) -> float:
-    """Scalar wrap to (-pi, pi] (math only: the per-tick path)."""
-    a = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return a + 2.0 * math.pi if a <= -math.pi else a
 
 
 def seed_gain_schedule(v: float) -> tuple[float, float]:
@@ -146,7 +140,7 @@ def stanley_steer(
     kappa_c = path.frame_scalar(s_f - vehicle.front_axle)[3]
 
     k_e, k_s = seed_gain_schedule(v) if gains.schedule == "seed" else (gains.k_e, gains.k_s)
-    heading_error = _wrap(yaw_path - yaw)
+    heading_error = wrap_angle(yaw_path - yaw)
     cross_track_ref = front_axle_offset(kappa_c, vehicle, gains.reference)
     cross_track_term = -math.atan(k_e * (cross_track - cross_track_ref) / (k_s + v))
     heading_term = heading_error

@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .trajectory import wrap_angle
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -88,11 +90,6 @@ def front_axle_position(x: float, y: float, yaw: float, params: VehicleParams = 
     return x + params.front_axle * math.cos(yaw), y + params.front_axle * math.sin(yaw)
 
 
-def _wrap(a: float) -> float:
-    a = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return a + 2.0 * math.pi if a <= -math.pi else a
-
-
 class BicycleModel:
     """Kinematic bicycle; ``step(cmd_steer, cmd_accel, dt)`` advances it (sub-steps <= 10 ms)."""
 
@@ -113,7 +110,7 @@ class BicycleModel:
         p = self.params
         if v < 0.0:
             raise ValueError(f"v: must be >= 0 (no reversing), got {v}")
-        self._yaw = _wrap(float(yaw))
+        self._yaw = wrap_angle(float(yaw))
         self._xr = float(x) - p.rear_axle * math.cos(self._yaw)
         self._yr = float(y) - p.rear_axle * math.sin(self._yaw)
         self._v = float(v)
@@ -172,7 +169,7 @@ class BicycleModel:
         else:
             self._xr += dist_r * math.cos(yaw0 + 0.5 * dyaw)
             self._yr += dist_r * math.sin(yaw0 + 0.5 * dyaw)
-        self._yaw = _wrap(yaw0 + dyaw)
+        self._yaw = wrap_angle(yaw0 + dyaw)
 
     def step(self, cmd_steer: float, cmd_accel: float, dt: float) -> VehicleState:
         """Advance by ``dt`` [s] holding the commands; returns the new state."""
