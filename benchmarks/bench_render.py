@@ -12,14 +12,17 @@ import dataclasses
 import time
 
 import numpy as np
+import open3d as o3d
 
 from uavguide.datasets.render import RenderConfig, Renderer
 from uavguide.datasets.world import NAMED_WORLDS, World, load_world
-from uavguide.perception.camera import Pose
+from uavguide.perception.camera import Pose, camera_from_world
 
 NOTE = (
-    "Open3D ray casting (all cores) plus numpy shading; median over frames along the road "
-    "(best frame beside it: the machine is shared, and the best is the least disturbed)."
+    "Open3D ray casting (all cores) plus numpy shading; median over frames along the road, "
+    "the best frame beside it, and 'bare cast ms': Open3D alone (rays + one cast of the "
+    "static scene) for the same frames, interleaved, so the renderer's own cost "
+    "(ms/frame - bare cast ms) reads true even on a busy machine."
 )
 
 RESOLUTIONS = ((640, 480), (320, 240))
@@ -41,18 +44,42 @@ def _poses(world, n: int, rng: np.random.Generator):
         yield float(x), float(y), float(yaw), Pose(x + dx, y + dy, z + 17.0, yaw=float(yaw))
 
 
-def bench_renderer(renderer: Renderer, world, outputs, n_frames: int, seed: int = 0):
-    """(median, best) ms a frame (set_car + render), after two warm-up frames."""
+def _bare_cast_s(renderer: Renderer, pose: Pose) -> float:
+    """Seconds for Open3D alone: rays and one cast of the static scene (the floor)."""
+    cfg = renderer.config
+    t0 = time.perf_counter()
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        intrinsic_matrix=o3d.core.Tensor(renderer.K),
+        extrinsic_matrix=o3d.core.Tensor(camera_from_world(pose)),
+        width_px=cfg.width,
+        height_px=cfg.height,
+    )
+    renderer._scene.cast_rays(rays)
+    return time.perf_counter() - t0
+
+
+def bench_renderer(renderer: Renderer, world, outputs, n_frames: int, seed: int = 0) -> dict:
+    """ms a frame (set_car + render; median and best, after two warm-up frames) and the
+    median of a bare Open3D cast of the same frames, interleaved so load hits both alike."""
     rng = np.random.default_rng(seed)
     items = list(_poses(world, n_frames + 2, rng))
-    times = []
+    times, bare = [], []
     for i, (x, y, yaw, pose) in enumerate(items):
         t0 = time.perf_counter()
         renderer.set_car(x, y, yaw)
         renderer.render(pose, rng=rng, outputs=outputs)
+        dt = time.perf_counter() - t0
+        b = _bare_cast_s(renderer, pose)
         if i >= 2:
-            times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times)), 1e3 * float(np.min(times))
+            times.append(dt)
+            bare.append(b)
+    ms = 1e3 * float(np.median(times))
+    return {
+        "ms/frame": ms,
+        "fps": 1e3 / ms,
+        "best ms": 1e3 * float(np.min(times)),
+        "bare cast ms": 1e3 * float(np.median(bare)),
+    }
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -65,16 +92,14 @@ def run(quick: bool = False) -> list[dict]:
             r = Renderer(world, RenderConfig(width=width, height=height))
             build_ms = 1e3 * (time.perf_counter() - t0)
             for outputs in OUTPUT_SETS:
-                ms, best = bench_renderer(r, world, outputs, n_frames)
+                timing = bench_renderer(r, world, outputs, n_frames)
                 rows.append(
                     {
                         "world": world_name,
                         "triangles": n_tri,
                         "resolution": f"{width}x{height}",
                         "outputs": "+".join(outputs),
-                        "ms/frame": ms,
-                        "fps": 1e3 / ms,
-                        "best ms": best,
+                        **timing,
                         "build ms": build_ms,
                     }
                 )
