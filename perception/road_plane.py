@@ -74,7 +74,8 @@ class RoadPlaneConfig:
     min_valid_share: float = 0.02  # fewer valid pixels -> "no valid depth"
     # plane fit (Open3D segment_plane on a strided cloud, then least squares)
     fit_points: int = 6000  # target size of the strided fit cloud
-    distance_threshold_m: float = 0.10  # RANSAC inlier distance [m]
+    fit_smooth_px: int = 7  # box filter of the depth for the fit cloud (noise / 7) [px]
+    distance_threshold_m: float = 0.05  # RANSAC inlier distance, smoothed cloud [m]
     ransac_n: int = 3
     num_iterations: int = 100
     probability: float = 0.9999  # RANSAC early stop once this confident
@@ -85,12 +86,16 @@ class RoadPlaneConfig:
     center_accept_share: float = 0.5  # first plane accepted at once above this window share
     min_plane_share: float = 0.05  # a plane needs this share of the central window
     # mask
-    band_m: float = 0.10  # coarse height band around the plane, per pixel [m]
+    surface_iters: int = 4  # growth fits of the along-road correction (0: a plain plane)
+    surface_band_m: float = 0.02  # growth inliers: within this or band_sigmas smoothed sigmas
+    band_m: float = 0.10  # coarse height band around the surface, per pixel [m]
     band_sigmas: float = 3.0  # ... or this many depth-noise sigmas, whichever is larger
-    fine_band_m: float = 0.03  # band on the height smoothed over coarse-band neighbours [m]
-    height_window_px: int = 5  # box filter of that smoothing (noise / window) [px]
-    noise_sigma_ref_m: float = 0.05  # stereo depth noise sigma at noise_ref_depth_m [m]
-    noise_ref_depth_m: float = 20.0  # sigma grows as (z / ref)^2
+    fine_band_m: float = 0.012  # smoothed height vs the road's local height [m]
+    fine_sigmas: float = 2.5  # ... or this many sigmas of that smoothed height
+    height_window_px: int = 9  # box filter of that smoothing (noise / window); 1 = no fine
+    core_erode_m: float = 1.2  # coarse road minus this margin = core (no ground strip) [m]
+    ref_window_m: float = 3.0  # window of the core's local mean height [m]
+    noise_sigma_coeff: float = 1.5e-4  # [1/m] stereo noise sigma = coeff * z^2 (6 cm at 20 m)
     normal_grid_width: int = 320  # normals on a grid of at most this many columns (speed)
     normal_window_px: int = 7  # box filter over in-band points before differencing [grid px]
     normal_step_px: int = 3  # neighbour offset of the differences [grid px]
@@ -138,6 +143,7 @@ class RoadSegmentation:
     mask: np.ndarray  # (H, W) bool, road pixels
     height_above_plane: np.ndarray  # (H, W) float32 [m], NaN where depth is invalid
     plane: tuple[float, float, float, float] | None = None
+    surface: RoadSurface | None = None  # plane + along-road correction (edges lie on it)
     inlier_share: float = 0.0  # road pixels / valid pixels
     edges_px: tuple[np.ndarray, np.ndarray] = field(default_factory=lambda: (_empty2(), _empty2()))
     edges_cam: tuple[np.ndarray, np.ndarray] = field(default_factory=lambda: (_empty3(), _empty3()))
@@ -198,6 +204,153 @@ def fit_plane(points: np.ndarray, config: RoadPlaneConfig = RoadPlaneConfig()) -
     return plane / np.linalg.norm(plane[:3])
 
 
+_SCALE = 0.1  # [1/m] basis scaling: keeps the normal equations well conditioned
+# Correction terms a^i b^j (a along the road, b across) and their degree. No pure b^2, b^3:
+# a road is level across, so a bank beside it cannot bend the surface up to it.
+_TERMS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (3, 0), (2, 1), (1, 2))
+_N_BY_DEGREE = {1: 3, 2: 5, 3: 8}  # number of leading terms up to each degree
+
+
+def _basis(a: np.ndarray, b: np.ndarray, n_terms: int = len(_TERMS)) -> np.ndarray:
+    """Correction basis (..., n_terms) of a^i b^j in scaled coordinates."""
+    a, b = a * _SCALE, b * _SCALE
+    return np.stack([a**i * b**j for i, j in _TERMS[:n_terms]], -1)
+
+
+@dataclass(frozen=True)
+class RoadSurface:
+    """Road surface in the camera frame: a plane plus a small correction along the road.
+
+    height(p) = n . p + d - q(a, b) [m], with a = ea . p - a0 along the road, b = eb . p - b0
+    across it, and q a cubic in a with terms a b, a^2 b, a b^2 (``_TERMS``). A graded bend
+    is no plane: the road is level across while its height follows the arc, a helicoid,
+    whose edges leave a plane by ~0.1-0.2 m within 10 m at 8 % grade and 12 m radius;
+    a^2 is the vertical curvature, a b the twist (cross slope changing along the road).
+    """
+
+    plane: np.ndarray  # (4,) a, b, c, d: unit normal towards the camera
+    ea: np.ndarray  # (3,) unit, in the plane, along the road
+    eb: np.ndarray  # (3,) unit, n x ea
+    origin: np.ndarray  # (2,) a0, b0 [m]
+    coef: np.ndarray  # (len(_TERMS),) correction coefficients (scaled basis)
+
+    @staticmethod
+    def flat(plane: np.ndarray) -> RoadSurface:
+        n = np.asarray(plane[:3], dtype=float)
+        ea = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        ea /= np.linalg.norm(ea)
+        coef = np.zeros(len(_TERMS))
+        return RoadSurface(np.asarray(plane, float), ea, np.cross(n, ea), np.zeros(2), coef)
+
+    def correction(self, p: np.ndarray) -> np.ndarray:
+        """q at points (..., 3) [m]."""
+        return _basis(p @ self.ea - self.origin[0], p @ self.eb - self.origin[1]) @ self.coef
+
+    def height(self, p: np.ndarray) -> np.ndarray:
+        """Height [m] of points (..., 3) above the surface (positive towards the camera)."""
+        return p @ self.plane[:3] + self.plane[3] - self.correction(p)
+
+    def height_image(self, rays: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Height (H, W) float32 of the pixel points z * ray (rays (H, W, 3), z = 1)."""
+        rx, ry = rays[..., 0], rays[..., 1]
+        f32 = np.float32
+
+        def dot(v):  # v . (z * ray) per pixel, (H, W) float32
+            return z * (rx * f32(v[0]) + ry * f32(v[1]) + f32(v[2]))
+
+        h = dot(self.plane[:3]) + f32(self.plane[3])
+        if not self.coef.any():
+            return h
+        a = (dot(self.ea) - f32(self.origin[0])) * f32(_SCALE)
+        b = (dot(self.eb) - f32(self.origin[1])) * f32(_SCALE)
+        powers_a, powers_b = {0: None, 1: a}, {0: None, 1: b}
+        for k in (2, 3):
+            powers_a[k] = powers_a[k - 1] * a
+            powers_b[k] = powers_b[k - 1] * b if k < 3 else None
+        for (i, j), c in zip(_TERMS, self.coef, strict=True):
+            if c == 0.0:
+                continue
+            term = f32(c)
+            if i:
+                term = term * powers_a[i]
+            if j:
+                term = term * powers_b[j]
+            h = h - term
+        return h
+
+    def intersect(self, rays: np.ndarray, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+        """Points (M, 3) where rays (M, 3) (from the camera centre) meet the surface; ok (M,)."""
+        n, d = self.plane[:3], self.plane[3]
+        den = rays @ n
+        ok = np.abs(den) > 1e-9
+        t = np.zeros(len(rays))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for _ in range(iterations + 1):  # fixed point: n . (t r) + d = q(t r)
+                q = self.correction(rays * t[:, None]) if t.any() else 0.0
+                t = np.where(ok, (q - d) / np.where(ok, den, 1.0), 0.0)
+        ok &= np.isfinite(t) & (t > 0)
+        return rays * np.where(ok, t, 0.0)[:, None], ok
+
+
+def _road_axes(pts: np.ndarray, w: np.ndarray, n: np.ndarray):
+    """In-plane principal axes of points (N, 3), weights (N,) -> (ea, eb, origin, elongation)."""
+    q = pts - np.outer(pts @ n, n)  # projections onto the plane through the camera
+    mean = (w[:, None] * q).sum(0) / w.sum()
+    qc = q - mean
+    vals, vecs = np.linalg.eigh((qc * w[:, None]).T @ qc)  # ascending; vals[0] ~ 0 (normal)
+    ea = vecs[:, 2] - (vecs[:, 2] @ n) * n
+    ea /= np.linalg.norm(ea)
+    eb = np.cross(n, ea)
+    return ea, eb, np.array([mean @ ea, mean @ eb]), float(vals[2] / max(vals[1], 1e-12))
+
+
+def fit_surface(
+    pts: np.ndarray,
+    plane: np.ndarray,
+    weights: list[np.ndarray],
+    threshold: np.ndarray | None = None,
+    min_elongation: float = 1.5,
+    max_degree: int = 3,
+    start_degree: int = 1,
+) -> RoadSurface:
+    """Grow a RoadSurface from ``plane`` over points (N, 3) (camera frame).
+
+    One weighted least-squares fit per entry of ``weights`` (N,) each (e.g. widening around
+    the image centre, times 1 / sigma^2), fit k (from 0) of degree min(k + start_degree,
+    max_degree):
+    inliers are the points within ``threshold`` (N,) [m] of the current surface (all
+    points if None), so the surface grows out along a curved, graded road. The along-road
+    axis ea is the principal direction of the inliers; while they are not elongated
+    (eigenvalue ratio < ``min_elongation``) the road's direction is unknown and only the
+    plane is corrected (with a wrong axis, a^2 and a b contain b^2 and would bend the
+    surface into a shoulder).
+    """
+    surf = RoadSurface.flat(plane)
+    n, d = surf.plane[:3], surf.plane[3]
+    everything = threshold is None
+    inl = np.ones(len(pts), bool) if everything else np.abs(surf.height(pts)) < threshold
+    h0 = pts @ n + d
+    for k, wgt in enumerate(weights):
+        if inl.sum() < 20:
+            break
+        w = wgt[inl]
+        ea, eb, origin, elongation = _road_axes(pts[inl], w, n)
+        degree = 1 if elongation < min_elongation else min(k + start_degree, max_degree)
+        m = _N_BY_DEGREE[degree]
+        A = _basis(pts @ ea - origin[0], pts @ eb - origin[1], m)  # (N, m)
+        Ai = A[inl]
+        normal = (Ai * w[:, None]).T @ Ai  # (m, m) normal equations: much cheaper than lstsq
+        coef = np.zeros(len(_TERMS))
+        try:
+            coef[:m] = np.linalg.solve(normal + 1e-9 * np.eye(m), (Ai * w[:, None]).T @ h0[inl])
+        except np.linalg.LinAlgError:
+            break
+        surf = RoadSurface(surf.plane, ea, eb, origin, coef)
+        if not everything:
+            inl = np.abs(h0 - A @ coef[:m]) < threshold
+    return surf
+
+
 class RoadPlaneSegmenter:
     """``segment(depth, K, T_world_cam=None) -> RoadSegmentation``; see the module doc."""
 
@@ -216,25 +369,39 @@ class RoadPlaneSegmenter:
             self._rays_key = key
         return self._rays
 
-    def _in_band(self, height: np.ndarray, z: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        """(H, W) bool: pixel on the plane within the stereo noise.
+    def _sigma(self, z):
+        """Stereo depth noise sigma [m] at depth z [m] (sigma = noise_sigma_coeff * z^2)."""
+        return self.config.noise_sigma_coeff * z * z
 
-        Coarse test per pixel: |height| < max(band_m, band_sigmas * sigma(z)), sigma ~ z^2.
-        Fine test: the height box-filtered over coarse-band pixels only (a bank outside the
-        band does not lift the road next to it) within max(fine_band_m, band_sigmas *
-        sigma(z) / window), which separates kerbs lower than the coarse band.
+    def _fine_band(self, height, sz, coarse, mask, z_med, K) -> np.ndarray:
+        """(H, W) bool: smoothed height within the fine band of the road's local height.
+
+        The coarse band (several noise sigmas per pixel) cannot see the few-cm step from
+        the road down to the ground beside it. Smoothed over ``height_window_px`` (coarse
+        pixels only, so a bank does not lift the road next to it) the noise shrinks by the
+        window's side; the reference is the local mean height of the road's core (the
+        coarse road eroded by ``core_erode_m``, so it holds no ground strip) over
+        ``ref_window_m``. A local reference, not the fitted surface: graded bends twist
+        the road by more than the fine band even where the surface fit is good.
         """
         c = self.config
-        k = np.float32(c.band_sigmas * c.noise_sigma_ref_m / c.noise_ref_depth_m**2)
-        kz2 = k * z * z
-        coarse = valid & (np.abs(height) < np.maximum(np.float32(c.band_m), kz2))
+        f32 = np.float32
         win = c.height_window_px
-        if win <= 1:
+        px_per_m = K[0, 0] / max(z_med, 1e-3)
+        r_core = max(1, int(round(c.core_erode_m * px_per_m)))
+        core = cv2.erode(mask.view(np.uint8), np.ones((2 * r_core + 1, 2 * r_core + 1), np.uint8))
+        if not core.any():
             return coarse
-        wgt = coarse.astype(np.float32)
-        num = cv2.blur(np.where(coarse, height, np.float32(0.0)), (win, win))
-        hs = num / np.maximum(cv2.blur(wgt, (win, win)), np.float32(1e-6))
-        return coarse & (np.abs(hs) < np.maximum(np.float32(c.fine_band_m), kz2 / win))
+        k_ref = max(3, int(round(c.ref_window_m * px_per_m)) | 1)
+        wc = core.astype(f32)
+        ref = cv2.blur(height * wc, (k_ref, k_ref))
+        den_ref = cv2.blur(wc, (k_ref, k_ref))
+        ref /= np.maximum(den_ref, f32(1e-6))
+        wgt = coarse.astype(f32)
+        hs = cv2.blur(np.where(coarse, height, f32(0.0)), (win, win))
+        hs /= np.maximum(cv2.blur(wgt, (win, win)), f32(1e-6))
+        band = np.maximum(f32(c.fine_band_m), f32(c.fine_sigmas / win) * sz)
+        return (den_ref > 0.05) & (np.abs(hs - ref) < band)
 
     def _choose_plane(self, pts: np.ndarray, weight: np.ndarray, up: np.ndarray):
         """The road plane of the fit cloud pts (N, 3), camera frame.
@@ -376,11 +543,18 @@ class RoadPlaneSegmenter:
         rays = self._rays_for(K, h, w)
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
 
-        # Strided fit cloud; pixels weighted by closeness to the image centre.
+        # Strided fit cloud from the box-filtered depth (noise / fit_smooth_px): per pixel
+        # the stereo noise (6 cm at 20 m) hides 10-20 cm kerbs from RANSAC and the growth.
         stride = max(1, int(round(math.sqrt(n_valid / c.fit_points))))
-        sub = valid[::stride, ::stride]
+        zf, vf = z, valid
+        if c.fit_smooth_px > 1:
+            k = (c.fit_smooth_px, c.fit_smooth_px)
+            cnt = cv2.blur(valid.astype(np.float32), k)
+            zf = cv2.blur(z, k) / np.maximum(cnt, np.float32(1e-6))
+            vf = valid & (cnt > 0.5)
+        sub = vf[::stride, ::stride]
         vv, uu = np.nonzero(sub)
-        pts = (rays[::stride, ::stride][sub] * z[::stride, ::stride][sub][:, None]).astype(float)
+        pts = (rays[::stride, ::stride][sub] * zf[::stride, ::stride][sub][:, None]).astype(float)
         sig = c.center_window / 2.0
         du = (uu * stride + 0.5 - w / 2) / (w * sig)
         dv = (vv * stride + 0.5 - h / 2) / (h * sig)
@@ -388,23 +562,38 @@ class RoadPlaneSegmenter:
         if plane is None:
             return self._fail(REASON_NO_PLANE, (h, w), t0, T=T)
 
-        height = self._height(rays, z, plane)  # (H, W) [m] above the plane
-        inband = self._in_band(height, z, valid)
-        raw = inband & self._agree_full(rays, z, inband, plane[:3].astype(np.float32))
+        # Plane -> road surface grown out from the centre (graded bends are no plane).
+        sig_p = self._sigma(pts[:, 2]) / max(c.fit_smooth_px, 1)
+        thr = np.maximum(c.surface_band_m, c.band_sigmas * sig_p)
+        noise_w = 1.0 / np.maximum(sig_p, 1e-3) ** 2
+        rho2 = du * du + dv * dv  # (distance from the centre / (window / 2))^2
+        weights = [np.exp(-0.5 * rho2 / 4.0**k) * noise_w for k in range(c.surface_iters)]
+        surf = fit_surface(pts, plane, weights, thr) if weights else RoadSurface.flat(plane)
+
+        height = surf.height_image(rays, z)  # (H, W) [m] above the road surface
+        sz = self._sigma(z).astype(np.float32)  # (H, W) per-pixel noise [m]
+        coarse = valid & (np.abs(height) < np.maximum(np.float32(c.band_m), c.band_sigmas * sz))
+        raw = coarse & self._agree_full(rays, z, coarse, plane[:3].astype(np.float32))
         mask = self._road_component(raw)
+        if mask is not None and c.height_window_px > 1:
+            fine = raw & self._fine_band(height, sz, coarse, mask, float(np.median(z[mask])), K)
+            mask = self._road_component(fine)
         share = 0.0 if mask is None else float(mask.sum()) / n_valid
         if mask is None or share < c.min_inlier_share:
             height[~valid] = np.nan
             reason = REASON_NOT_BELOW if mask is None else REASON_TOO_FEW
             return self._fail(reason, (h, w), t0, height, plane, share, T=T)
 
-        # Report the plane of the road pixels themselves (strided least squares).
-        m_sub = mask[::stride, ::stride] & sub
-        if m_sub.sum() >= 3:
-            p_road = rays[::stride, ::stride][m_sub] * z[::stride, ::stride][m_sub][:, None]
-            zz = p_road[:, 2].astype(float)
-            plane = orient_plane(fit_plane_lsq(p_road, 1.0 / np.maximum(zz, 1.0) ** 4), up)
-            height = self._height(rays, z, plane)
+        # Refit plane and surface on the road pixels themselves (strided least squares).
+        m_sub = mask[::stride, ::stride][sub]
+        if m_sub.sum() >= 10:
+            w_road = noise_w[m_sub]
+            plane = orient_plane(fit_plane_lsq(pts[m_sub], w_road), up)
+            if c.surface_iters:
+                surf = fit_surface(pts[m_sub], plane, [w_road], start_degree=3)
+            else:
+                surf = RoadSurface.flat(plane)
+            height = surf.height_image(rays, z)
         height[~valid] = np.nan
         log.debug(
             "road plane %s, centre support %.2f, inlier share %.3f",
@@ -418,6 +607,7 @@ class RoadPlaneSegmenter:
             mask=mask,
             height_above_plane=height,
             plane=tuple(float(x) for x in plane),
+            surface=surf,
             inlier_share=share,
             T_world_cam=T,
         )
@@ -426,13 +616,6 @@ class RoadPlaneSegmenter:
             seg.ok, seg.reason = False, REASON_NO_EDGES
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
-
-    @staticmethod
-    def _height(rays, z, plane) -> np.ndarray:
-        """Signed distance [m] of every pixel's point from the plane, (H, W) float32."""
-        n = plane[:3].astype(np.float32)
-        # point = z * ray (ray z = 1): n . point + d = z * (n . ray) + d
-        return z * (rays[..., 0] * n[0] + rays[..., 1] * n[1] + n[2]) + np.float32(plane[3])
 
     def _agree_full(self, rays, z, inband, n) -> np.ndarray:
         """Normal test at full size, computed on a grid of at most normal_grid_width columns."""
@@ -456,9 +639,8 @@ class RoadPlaneSegmenter:
             return
         chain = _resample(chain, c.edge_step_px)
         left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, c.tangent_halfwin)
-        plane = np.asarray(seg.plane)
-        lc, ok_l = _ray_plane(left_px, K, plane)
-        rc, ok_r = _ray_plane(right_px, K, plane)
+        lc, ok_l = _on_surface(left_px, K, seg.surface)
+        rc, ok_r = _on_surface(right_px, K, seg.surface)
         ok = ok_l & ok_r
         left_px, right_px, lc, rc = left_px[ok], right_px[ok], lc[ok], rc[ok]
         seg.edges_px = (left_px, right_px)
@@ -599,14 +781,9 @@ def _cut_perpendicular(mask, centres, e1, halfwin):
     return left[good], right[good]
 
 
-def _ray_plane(px: np.ndarray, K: np.ndarray, plane: np.ndarray):
-    """Continuous pixels (M, 2) -> camera points (M, 3) on the plane, and a valid flag."""
-    rays = camera.pixel_to_camera(px[:, 0], px[:, 1], 1.0, K)  # (M, 3), z = 1
-    den = rays @ plane[:3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = -plane[3] / den
-    ok = np.isfinite(t) & (t > 0)
-    return rays * np.where(ok, t, 0.0)[:, None], ok
+def _on_surface(px: np.ndarray, K: np.ndarray, surface: RoadSurface):
+    """Continuous pixels (M, 2) -> camera points (M, 3) on the road surface, valid (M,)."""
+    return surface.intersect(camera.pixel_to_camera(px[:, 0], px[:, 1], 1.0, K))
 
 
 def bench(frames, config: RoadPlaneConfig = RoadPlaneConfig(), repeats: int = 1) -> dict:
