@@ -78,6 +78,7 @@ from uavguide.perception.localize import (
     LocalizeConfig,
     ground_below_camera,
     localize,
+    resolve_axis,
     select_detection,
 )
 from uavguide.perception.tracker import CarTracker, TrackerConfig
@@ -93,6 +94,7 @@ class FollowConfig:
     world: str = "world1"
     state: str = "perception"  # "perception" (detector in the loop) | "truth" (true pose)
     detector: str = "models/detector.onnx"  # ONNX detector (perception mode)
+    method: str = "learned"  # "learned" | "seed-contour" | "seed-yolo-contour" (baselines)
     detector_threads: int = 1
     min_score: float = 0.3  # detections below this confidence are ignored
     # clocks
@@ -141,6 +143,8 @@ class FollowConfig:
         need(self.speed_profile in ("physical", "seed"), "speed_profile",
              "must be 'physical' or 'seed'")  # fmt: skip
         need(self.gains in ("default", "seed"), "gains", "must be 'default' or 'seed'")
+        need(self.method in ("learned", "seed-contour", "seed-yolo-contour"), "method",
+             "must be 'learned', 'seed-contour' or 'seed-yolo-contour'")  # fmt: skip
         need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
         for name in ("camera_hz", "control_hz", "physics_hz", "speed_cap", "a_lat_max",
                      "a_accel", "a_brake", "lost_timeout_s", "stop_decel", "max_time_s",
@@ -302,8 +306,21 @@ class FollowLoop:
         m = _Measurement(box=box, center=center, heading_image=heading, n_detections=len(dets))
         if fix.ok:
             self.last_car_z = fix.z
-            m.xyyaw = (fix.x, fix.y, fix.yaw if math.isfinite(fix.yaw) else None)
+            yaw = fix.yaw if math.isfinite(fix.yaw) else None
+            if yaw is not None and getattr(self.detector, "heading_is_axis", False):
+                yaw = resolve_axis(yaw, self._reference_yaw(predicted, fix))
+                if predicted is None or not predicted.initialized:
+                    m.heading_image = None  # not drawn before it is resolved
+            m.xyyaw = (fix.x, fix.y, yaw)
         return m
+
+    def _reference_yaw(self, predicted, fix) -> float:
+        """Heading an axis-only detection is resolved against: the track's, or before the
+        first fix the map's direction of travel where the car is (it drives forward)."""
+        if predicted is not None and predicted.initialized:
+            return predicted.yaw
+        s, _ = self.path.project(fix.x, fix.y)
+        return float(self.path.yaw(s))
 
     def _in_view(self, frame) -> bool:
         T = frame.car.world_from_body() if frame.car is not None else None
@@ -352,7 +369,9 @@ class FollowLoop:
         cfg = self.cfg
         frame = meas = None
         if cfg.state == "perception" and self._ticked:
-            self.tracker.predict(self.dt)
+            # the acceleration the car was commanded over the last step is known
+            vp = self.vehicle
+            self.tracker.predict(self.dt, max(-vp.brake_max, min(vp.accel_max, self.accel_cmd)))
         if t + 1e-9 >= self._next_cam:
             self._next_cam += 1.0 / cfg.camera_hz
             predicted = self.tracker.state if cfg.state == "perception" else None
@@ -408,7 +427,7 @@ class FollowLoop:
         stop_reason = "time_limit"
         t = 0.0
         self.timer = _Timer()
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         for tick in range(int(math.ceil(cfg.max_time_s / self.dt))):
             t = tick * self.dt
             estimate, lost = self._sense(t)
@@ -434,8 +453,9 @@ class FollowLoop:
             self.dead_reckoning.step(self.steer_cmd, self.accel_cmd, self.dt)
             self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
             self.timer.lap("physics")
-        wall = time.perf_counter() - wall0
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         return {
+            "cpu_s": cpu,
             "rows": np.array(rows, dtype=float).reshape(-1, len(LOG_COLUMNS)),
             "cam": np.array(self.cam_rows, dtype=float).reshape(-1, 4),
             "stop_reason": stop_reason,
@@ -569,6 +589,10 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
         "max_speed_mps": float(np.max(log["v_true"])) if n else 0.0,
         "realtime_factor": time_s / raw["wall_s"] if raw["wall_s"] > 0 else math.nan,
         "wall_s": float(raw["wall_s"]),
+        # CPU seconds of this process (all its threads): on a shared machine wall time
+        # also counts other people's work
+        "cpu_s": float(raw["cpu_s"]),
+        "realtime_factor_cpu": time_s / raw["cpu_s"] if raw["cpu_s"] > 0 else math.nan,
         "ticks": n,
         "camera_frames": len(cam),
         "tick_ms": {k: round(v, 3) for k, v in tick_ms.items()},
@@ -578,18 +602,21 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
 
 # ------------------------------------------------------------------------------ runs
 def make_detector(cfg: FollowConfig):
-    """The ONNX detector of perception mode (clear error if the model is missing)."""
+    """The frame detector of perception mode (clear error if the model is missing):
+    the ONNX model, or a seed baseline (``method``; axis-only headings)."""
     if cfg.state != "perception":
         return None
-    from uavguide.perception.onnx_runtime import OnnxDetector
+    from uavguide.training.predict import make_frame_detector
 
+    if cfg.method == "seed-contour":
+        return make_frame_detector("seed-contour", None)
     path = Path(cfg.detector)
     if not path.is_file():
         raise FileNotFoundError(
             f"detector model {path} does not exist: train and export one (`uavguide train`, "
-            "`uavguide export`) or run with --state truth"
+            "`uavguide export`), use --set method=seed-contour, or run with --state truth"
         )
-    return OnnxDetector(path, threads=cfg.detector_threads)
+    return make_frame_detector(cfg.method, path, threads=cfg.detector_threads)
 
 
 def run_following(world, road_map, config: FollowConfig, out_dir, detector=None) -> dict:

@@ -1,0 +1,205 @@
+"""The whole mission: summer mapping, then winter following on that map.
+
+``uavguide mission --world W --out RUN [--state perception|truth] [--video]
+[--map existing/map.json] [--set key=value ...] [--map-set key=value ...]``
+
+- ``RUN/mapping/``: the summer flight (``pipeline.summer_mapping.run_mapping``):
+  ``map.json``, its metrics and plots. With ``--map`` an existing map is used instead.
+- ``RUN/following/``: winter following on that map (``pipeline.winter_following``).
+- ``RUN/metrics.json``: ``{"world", "mapping": {...}, "following": {...},
+  "realtime_factor", "sim_s", "wall_s"}``; the realtime factor is the whole mission's
+  simulated seconds (mapping flight + following) over its wall seconds, setup included.
+
+``--worlds world1,world2,seed:1..20`` runs a batch, one mission per world in
+``RUN/<world>/``, and writes ``RUN/summary.json`` (one row per world + an aggregate row);
+the table is printed too. ``--set`` overrides the following config (FollowConfig),
+``--map-set`` the mapping config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from uavguide.config import ConfigError, apply_overrides, atomic_write_json, load_config
+from uavguide.pipeline.report import format_table
+from uavguide.pipeline.winter_following import (
+    DEFAULT_CONFIG,
+    FollowConfig,
+    load_road_map,
+    run_following,
+)
+
+ROW_KEYS = (
+    "world", "completed", "map_error_mean_m", "time_s", "time_ratio", "cross_track_rms_m",
+    "cross_track_max_m", "detection_rate", "in_view_rate", "min_altitude_margin_m",
+    "position_error_mean_m", "realtime_factor",
+)  # fmt: skip
+
+
+def expand_worlds(text: str) -> list[str]:
+    """``"world1,seed:1..3"`` -> ["world1", "seed:1", "seed:2", "seed:3"]."""
+    names = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        m = re.fullmatch(r"seed:(\d+)\.\.(\d+)", part)
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if hi < lo:
+                raise ValueError(f"world range {part!r}: end before start")
+            names += [f"seed:{i}" for i in range(lo, hi + 1)]
+        else:
+            names.append(part)
+    if not names:
+        raise ValueError(f"no world in {text!r}")
+    return names
+
+
+def _mapping_module():
+    try:
+        from uavguide.pipeline import summer_mapping
+    except ImportError as e:
+        raise RuntimeError(
+            "summer mapping (pipeline/summer_mapping.py) is not available: pass --map with "
+            f"an existing map.json ({e})"
+        ) from e
+    return summer_mapping
+
+
+def mapping_config(overrides: list[str] | None):
+    """The summer mapping's config with ``--map-set`` overrides."""
+    sm = _mapping_module()
+    return apply_overrides(sm.MappingConfig(), overrides)
+
+
+def _sim_seconds(metrics: dict) -> float:
+    for key in ("sim_time_s", "sim_s", "time_s", "flight_time_s"):
+        v = metrics.get(key)
+        if isinstance(v, (int, float)) and math.isfinite(v):
+            return float(v)
+    return 0.0
+
+
+def run_mission(
+    world_name: str,
+    out_dir,
+    follow_config: FollowConfig,
+    map_config=None,
+    map_path: str | Path | None = None,
+    detector=None,
+) -> dict:
+    """Mapping (or ``map_path``), then following; writes RUN/metrics.json, returns it."""
+    from uavguide.datasets.world import load_world
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wall0 = time.perf_counter()
+    world = load_world(world_name)
+    if map_path is None:
+        sm = _mapping_module()
+        cfg = map_config if map_config is not None else sm.MappingConfig()
+        mapping = dict(sm.run_mapping(world_name, out / "mapping", cfg))
+        map_path = out / "mapping" / "map.json"
+    else:
+        mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
+    road_map = load_road_map(map_path)
+    follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
+    following = run_following(world, road_map, follow_cfg, out / "following", detector=detector)
+    wall = time.perf_counter() - wall0
+    sim = _sim_seconds(mapping) + float(following["time_s"])
+    metrics = {
+        "world": world_name,
+        "mapping": mapping,
+        "following": following,
+        "completed": bool(following["completed"]),
+        "sim_s": sim,
+        "wall_s": wall,
+        "realtime_factor": sim / wall if wall > 0 else math.nan,
+    }
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def mission_row(m: dict) -> dict:
+    f, mp = m["following"], m["mapping"]
+    row = {k: f.get(k, "") for k in ROW_KEYS}
+    row["world"] = m["world"]
+    row["map_error_mean_m"] = mp.get("centerline_error_mean_m", mp.get("error_mean_m", ""))
+    row["realtime_factor"] = m["realtime_factor"]
+    return row
+
+
+def aggregate_row(rows: list[dict]) -> dict:
+    """Completed count; means of the rates and errors; worst of the maxima."""
+    agg: dict = {"world": f"all ({len(rows)})"}
+    agg["completed"] = f"{sum(bool(r['completed']) for r in rows)}/{len(rows)}"
+    for k in ROW_KEYS[2:]:
+        vals = np.array([r[k] for r in rows if isinstance(r.get(k), (int, float))], float)
+        vals = vals[np.isfinite(vals)]
+        if not len(vals):
+            agg[k] = ""
+        elif k in ("cross_track_max_m", "time_ratio"):
+            agg[k] = float(vals.max())
+        elif k in ("min_altitude_margin_m", "in_view_rate", "detection_rate", "realtime_factor"):
+            agg[k] = float(vals.min())
+        else:
+            agg[k] = float(vals.mean())
+    return agg
+
+
+def _safe_name(world: str) -> str:
+    return world.replace(":", "_")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="uavguide mission", description=__doc__.split("\n")[0])
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--world", help="one world (world1..3, seed:N)")
+    where.add_argument("--worlds", help="a batch, e.g. world1,world2,world3,seed:1..20")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
+    parser.add_argument("--video", action="store_true", help="drone-view video of following")
+    parser.add_argument("--map", help="use this map.json instead of a mapping flight")
+    parser.add_argument("--config", help=f"following YAML (default {DEFAULT_CONFIG})")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="following config override")  # fmt: skip
+    parser.add_argument("--map-set", dest="map_overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="mapping config override")  # fmt: skip
+    args = parser.parse_args(argv)
+    overrides = list(args.overrides)
+    if args.state:
+        overrides.append(f"state={args.state}")
+    if args.video:
+        overrides.append("video=true")
+    try:
+        worlds = [args.world] if args.world else expand_worlds(args.worlds)
+        path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+        follow_cfg = load_config(FollowConfig, path, overrides)
+        map_cfg = None if args.map else mapping_config(args.map_overrides)
+    except (ConfigError, ValueError, RuntimeError) as e:
+        print(f"uavguide mission: {e}", file=sys.stderr)
+        return 2
+    from uavguide.pipeline.winter_following import make_detector
+
+    detector = make_detector(follow_cfg)  # loaded once for the whole batch
+    out = Path(args.out)
+    rows = []
+    for name in worlds:
+        run_dir = out if args.world else out / _safe_name(name)
+        print(f"== mission {name} -> {run_dir}", flush=True)
+        m = run_mission(name, run_dir, follow_cfg, map_cfg, args.map, detector=detector)
+        rows.append(mission_row(m))
+        print(format_table([rows[-1]]), flush=True)
+    if len(rows) > 1:
+        table = [*rows, aggregate_row(rows)]
+        atomic_write_json(out / "summary.json", {"rows": table})
+        print(format_table(table))
+    print(f"wrote {out}")
+    return 0 if all(r["completed"] for r in rows) else 1
