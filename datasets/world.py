@@ -36,7 +36,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, sparse
+from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from uavguide.datasets.meshes import (  # noqa: F401 - SEM_* re-exported (contract)
@@ -132,15 +133,15 @@ class WorldConfig:
 # Named worlds: fixed seeds picked by trying (see docs/WORLDS.md for their facts).
 NAMED_WORLDS: dict[str, WorldConfig] = {
     "world1": WorldConfig(
-        seed=101, length_min_m=550.0, length_max_m=550.0, hairpin_radius_min_m=7.0,
+        seed=5, length_min_m=550.0, length_max_m=550.0, hairpin_radius_min_m=7.0,
         hairpin_radius_max_m=12.0, descent_min_m=30.0, descent_max_m=30.0,
     ),
     "world2": WorldConfig(
-        seed=202, length_min_m=600.0, length_max_m=600.0, hairpin_radius_min_m=6.0,
+        seed=19, length_min_m=600.0, length_max_m=600.0, hairpin_radius_min_m=6.0,
         hairpin_radius_max_m=10.0, descent_min_m=38.0, descent_max_m=38.0,
     ),
     "world3": WorldConfig(
-        seed=303, length_min_m=700.0, length_max_m=700.0, hairpin_radius_min_m=5.0,
+        seed=13, length_min_m=700.0, length_max_m=700.0, hairpin_radius_min_m=5.0,
         hairpin_radius_max_m=6.0, hairpin_prob=0.3, bend_prob=0.45, descent_min_m=50.0,
         descent_max_m=50.0,
     ),
@@ -308,36 +309,6 @@ def _stretch_values(rng, n: int, ds: float, draw, lo_m=20.0, hi_m=80.0, blend_m=
     return ndimage.uniform_filter1d(vals, size=max(1, int(blend_m / ds)), axis=0, mode="nearest")
 
 
-def _uphill_side(kinds_kappa: np.ndarray, cfg: WorldConfig, ds: float, rng) -> np.ndarray:
-    """+1 where the mountain rises to the left of the road, -1 to the right, per sample.
-
-    The road descends a mountainside in switchbacks: before a hairpin turning left the
-    inside (left) lies downhill, so uphill is right; after it uphill is left. The side
-    flips at each hairpin apex; before the first hairpin it is set to match it.
-    """
-    k = kinds_kappa
-    tight = np.abs(k) > 1.0 / (cfg.hairpin_radius_max_m * 1.05)
-    labels, n_lab = ndimage.label(tight)
-    side = np.zeros(len(k))
-    if n_lab == 0:
-        side[:] = float(rng.choice([-1.0, 1.0]))
-    else:
-        centres = [int(c[0]) for c in ndimage.center_of_mass(tight, labels, range(1, n_lab + 1))]
-        # Only turns of > 120 deg count as hairpins (a tight short bend is not a switchback).
-        hp = [
-            (c, np.sign(k[c]))
-            for c, j in zip(centres, range(1, n_lab + 1), strict=True)
-            if np.abs(k[labels == j]).sum() * ds > math.radians(120.0)
-        ]
-        if not hp:
-            side[:] = float(rng.choice([-1.0, 1.0]))
-        else:
-            side[: hp[0][0]] = -hp[0][1]
-            for (c, sg), nxt in zip(hp, hp[1:] + [(len(k), 0.0)], strict=True):
-                side[c : nxt[0]] = sg
-    return ndimage.uniform_filter1d(side, size=max(1, int(12.0 / ds)), mode="nearest")
-
-
 @dataclass
 class _Terrain:
     x0: float  # [m] x of column 0
@@ -352,17 +323,12 @@ class _RoadSide:
 
     centerline: np.ndarray  # (n, 3) [m]
     heading: np.ndarray  # (n,) [rad]
-    uphill: np.ndarray  # (n,) +1 where the mountain rises on the left, -1 right (blended)
     shoulder: np.ndarray  # (n, 4) bank height L, ditch depth L, bank R, ditch R [m]
-    slopes: np.ndarray  # (n, 2) uphill slope, downhill slope [-]
     half: float  # [m] half the road width
     flat: float  # [m] strip beside the edge kept at road height
 
 
-def _road_side(cfg, rng, centerline, heading, kappa, ds, flat) -> _RoadSide:
-    n = len(centerline)
-    uphill = _uphill_side(kappa, cfg, ds, rng)
-
+def _road_side(cfg, rng, centerline, heading, ds, flat) -> _RoadSide:
     def shoulder_draw():
         out = []
         for _side in range(2):
@@ -374,40 +340,86 @@ def _road_side(cfg, rng, centerline, heading, kappa, ds, flat) -> _RoadSide:
                 out += [0.0, rng.uniform(0.2, 0.8)]  # ditch depth [m]
         return out
 
-    sh = _stretch_values(rng, n, ds, shoulder_draw)
-    slopes = _stretch_values(
-        rng, n, ds, lambda: [rng.uniform(0.35, 0.8), rng.uniform(0.2, 0.5)], 40.0, 120.0, 20.0
-    )
-    return _RoadSide(centerline, heading, uphill, sh, slopes, cfg.road_width_m / 2.0, flat)
+    sh = _stretch_values(rng, len(centerline), ds, shoulder_draw)
+    return _RoadSide(centerline, heading, sh, cfg.road_width_m / 2.0, flat)
 
 
-def _road_relative_height(rs: _RoadSide, px, py, dist, idx):
-    """Terrain height from the nearest road point alone (road z + shoulder + mountainside)
-    and the distance beyond the flat strip e [m]; all arrays shaped like ``px``."""
+def _near_road_height(rs: _RoadSide, px, py, dist, idx):
+    """Terrain from the nearest road point alone (road z + shoulder) and the distance
+    beyond the flat strip e [m]; all arrays shaped like ``px``."""
     c = rs.centerline[idx]  # (..., 3)
     th = rs.heading[idx]
     dx, dy = px - c[..., 0], py - c[..., 1]
     lateral = np.cos(th) * dy - np.sin(th) * dx  # [m] +left
     along = np.cos(th) * dx + np.sin(th) * dy  # [m] forward
-    # Beyond the road's ends the side flips across the extended centre line: a soft sign
-    # (sine of the angle off that line) keeps the mountainside continuous there.
+    # Beyond the road's ends left and right meet across the extended centre line: blend
+    # their shoulders by the sine of the angle off that line so nothing steps there.
     last = len(rs.centerline) - 1
     beyond_end = np.where(idx == 0, np.maximum(-along, 0.0), 0.0)
     beyond_end = np.where(idx == last, np.maximum(along, 0.0), beyond_end)
-    soft_sign = lateral / np.sqrt(lateral**2 + beyond_end**2 + 1e-6)
-    left = lateral >= 0.0
-    bank = np.where(left, rs.shoulder[idx, 0], rs.shoulder[idx, 2])
-    ditch = np.where(left, rs.shoulder[idx, 1], rs.shoulder[idx, 3])
+    w_left = 0.5 * (1.0 + lateral / np.sqrt(lateral**2 + beyond_end**2 + 1e-6))
+    bank = w_left * rs.shoulder[idx, 0] + (1.0 - w_left) * rs.shoulder[idx, 2]
+    ditch = w_left * rs.shoulder[idx, 1] + (1.0 - w_left) * rs.shoulder[idx, 3]
     e = dist - rs.half - rs.flat  # [m] distance beyond the flat strip
     shoulder = bank * _smoothstep(e / 1.0) - ditch * np.exp(-(((e - 1.0) / 0.7) ** 2)) * (e > 0)
-    past = np.maximum(e - 2.5, 0.0)  # [m] the mountainside starts past the shoulder
-    soft = np.sqrt(past**2 + 1.0) - 1.0  # smooth start of the slope
-    w_up = 0.5 * (1.0 + rs.uphill[idx] * soft_sign)  # 1 on the uphill side, 0 downhill
-    mountainside = soft * (w_up * rs.slopes[idx, 0] - (1.0 - w_up) * rs.slopes[idx, 1])
-    return c[..., 2] + shoulder + mountainside, e
+    return c[..., 2] + shoulder, e
 
 
-def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
+def _harmonic_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Solve Laplace's equation on a grid (ny, nx): ``values`` where ``known``, harmonic
+    (the smoothest membrane) elsewhere, zero-gradient at the grid's border."""
+    ny, nx = values.shape
+    n = ny * nx
+    ids = np.arange(n).reshape(ny, nx)
+    pairs = [(ids[:, :-1].ravel(), ids[:, 1:].ravel()), (ids[:-1, :].ravel(), ids[1:, :].ravel())]
+    i = np.concatenate([p[0] for p in pairs] + [p[1] for p in pairs])
+    j = np.concatenate([p[1] for p in pairs] + [p[0] for p in pairs])
+    adj = sparse.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
+    lap = sparse.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj  # graph Laplacian
+    k = known.ravel()
+    free = ~k
+    out = values.ravel().astype(float).copy()
+    rhs = -lap[free][:, k] @ out[k]
+    out[free] = spsolve(lap[free][:, free].tocsc(), rhs)
+    return out.reshape(ny, nx)
+
+
+def _natural_terrain(cfg, rng, centerline, tree, gx, gy, res):
+    """Mountainside the road is cut into, on the fine grid (ny, nx) [m], and its uphill
+    direction.
+
+    The road's heights are explained as a tilted plane (slope ``k`` uphill along ``u``,
+    the direction the road climbs overall) plus a residual r = z - k u.p. The residual is
+    spread over the grid as a harmonic membrane pinned to the road (continuous, no seams
+    between road parts, linear-like between parallel legs), and the plane added back: so
+    the ground rises on the uphill side of every road part and falls on the other, and
+    between two parts it runs smoothly from one to the other.
+    """
+    xy, z = centerline[:, :2], centerline[:, 2]
+    fit, *_ = np.linalg.lstsq(np.column_stack([xy, np.ones(len(z))]), z, rcond=None)
+    grad = fit[:2]
+    if np.linalg.norm(grad) < 1e-6:
+        ang = rng.uniform(0.0, 2.0 * np.pi)
+        grad = np.array([np.cos(ang), np.sin(ang)])
+    u = grad / np.linalg.norm(grad)  # uphill direction of the whole road
+    k = rng.uniform(0.3, 0.6)  # [-] mountainside slope
+    f = 8  # the membrane on an 8x coarser grid (~4 m): smooth, bilinear upsampling is enough
+    h = f * res
+    ncx, ncy = (len(gx) - 1) // f + 2, (len(gy) - 1) // f + 2
+    hx, hy = np.meshgrid(gx[0] + h * np.arange(ncx), gy[0] + h * np.arange(ncy))
+    d, i = tree.query(np.stack([hx.ravel(), hy.ravel()], -1))
+    d, i = d.reshape(ncy, ncx), i.reshape(ncy, ncx)
+    resid = z - k * (xy @ u)  # (n,) [m]
+    known = d < 0.75 * h
+    membrane = _harmonic_fill(np.where(known, resid[i], 0.0), known)
+    rows = np.arange(len(gy))[:, None] / f + np.zeros((1, len(gx)))
+    cols = np.arange(len(gx))[None, :] / f + np.zeros((len(gy), 1))
+    fine = ndimage.map_coordinates(membrane, [rows, cols], order=1, mode="nearest")
+    px, py = np.meshgrid(gx, gy)
+    return fine + k * (u[0] * px + u[1] * py), u
+
+
+def _build_terrain(cfg, rng, centerline, heading, tree, ds) -> _Terrain:
     half = cfg.road_width_m / 2.0
     lo = centerline[:, :2].min(axis=0) - cfg.terrain_margin_m
     hi = centerline[:, :2].max(axis=0) + cfg.terrain_margin_m
@@ -421,56 +433,59 @@ def _build_terrain(cfg, rng, centerline, heading, kappa, tree, ds) -> _Terrain:
     gy = lo[1] + res * np.arange(ny)
     px, py = np.meshgrid(gx, gy)  # (ny, nx)
     flat = res * 1.5 + 0.05  # [m] strip beside the edge at road height (no poke-through)
-    rs = _road_side(cfg, rng, centerline, heading, kappa, ds, flat)
+    rs = _road_side(cfg, rng, centerline, heading, ds, flat)
+    natural, _uphill = _natural_terrain(cfg, rng, centerline, tree, gx, gy, res)
 
     # Nearest centre-line point: exact (cKDTree) near the road, where the shoulders are;
-    # farther out the road-relative height is smooth, so a 4x coarser grid interpolated
-    # bilinearly is enough (the cKDTree query over every cell would dominate the time).
+    # farther out a 4x coarser grid is enough (querying every cell would dominate the time).
     f = 4
     ncx, ncy = (nx - 1) // f + 2, (ny - 1) // f + 2
     cxg, cyg = np.meshgrid(gx[0] + f * res * np.arange(ncx), gy[0] + f * res * np.arange(ncy))
     d_c, i_c = tree.query(np.stack([cxg.ravel(), cyg.ravel()], -1))
     d_c, i_c = d_c.reshape(ncy, ncx), i_c.reshape(ncy, ncx)
-    base_c, _ = _road_relative_height(rs, cxg, cyg, d_c, i_c)
     fine_rc = [np.arange(ny)[:, None] / f + 0.0 * px, np.arange(nx)[None, :] / f + 0.0 * px]
     dist = ndimage.map_coordinates(d_c, fine_rc, order=1, mode="nearest")
-    base = ndimage.map_coordinates(base_c, fine_rc, order=1, mode="nearest")
     idx = i_c[np.rint(fine_rc[0]).astype(int), np.rint(fine_rc[1]).astype(int)]
-    blend_lo, blend_hi = 8.0, 12.0  # [m] beyond the flat strip: exact -> interpolated
+    blend_lo, blend_hi = 2.5, 10.5  # [m] beyond the flat strip: road-relative -> natural
     near = dist < half + flat + blend_hi + f * res  # interpolated distance errs < f * res
     d_n, i_n = tree.query(np.stack([px[near], py[near]], -1))
-    base_n, e_n = _road_relative_height(rs, px[near], py[near], d_n, i_n)
-    w_n = _smoothstep((e_n - blend_lo) / (blend_hi - blend_lo))
-    base[near] = (1.0 - w_n) * base_n + w_n * base[near]
     dist[near], idx[near] = d_n, i_n
+    base = natural.copy()
+    base_n, e_n = _near_road_height(rs, px[near], py[near], d_n, i_n)
+    w_n = _smoothstep((e_n - blend_lo) / (blend_hi - blend_lo))
+    base[near] = (1.0 - w_n) * base_n + w_n * natural[near]
     e = dist - half - flat  # [m] distance beyond the flat strip
 
-    # Where the nearest road part switches (the medial axis between two parts far apart
-    # along the road) the road-relative height jumps: blur it there, and a little
-    # everywhere away from the road, so the terrain has no cliffs from the seams.
-    base_s = ndimage.gaussian_filter(base, sigma=4.0 / res, mode="nearest")
+    # Where the nearest road part switches (the medial axis between two parts close
+    # beside each other) the road-relative height can jump: blur it there.
+    base_s = ndimage.gaussian_filter(base, sigma=2.0 / res, mode="nearest")
     jump = 3.0 / ds  # [samples] a seam: neighbours whose nearest points are > 3 m apart
     seam = np.zeros((ny, nx), dtype=bool)
     seam[:, 1:] |= np.abs(np.diff(idx, axis=1)) > jump
     seam[1:, :] |= np.abs(np.diff(idx, axis=0)) > jump
+    seam &= e < blend_hi + 2.0
     to_seam = ndimage.distance_transform_edt(~seam) * res  # [m]
-    w_s = np.maximum(1.0 - _smoothstep(to_seam / 8.0), 0.5 * _smoothstep((e - 4.0) / 6.0))
-    w_s *= _smoothstep((e - 0.2) / 1.5)  # never on the road and its flat strip
+    w_s = (1.0 - _smoothstep(to_seam / 5.0)) * _smoothstep((e - 0.2) / 1.5)  # not on the road
     base = (1.0 - w_s) * base + w_s * base_s
 
     # Hills and mountains: Gaussian bumps centred away from the road, mostly uphill.
-    far = _smoothstep((e - 3.0) / 12.0)  # 0 near the road, 1 from ~15 m beyond the edge
+    far = _smoothstep((e - 3.0) / 20.0)  # 0 near the road, 1 from ~24 m beyond the edge
     hills = np.zeros_like(base)
     cand = rng.uniform(lo, hi, size=(cfg.n_mountains * 6, 2))
     d_m, i_m = tree.query(cand)
-    th_m = heading[i_m]
-    rel = cand - centerline[i_m, :2]
-    lat_m = np.sign(np.cos(th_m) * rel[:, 1] - np.sin(th_m) * rel[:, 0])
-    ok = (d_m > half + 18.0) & ((lat_m * rs.uphill[i_m] > 0) | (rng.random(len(cand)) < 0.25))
-    for mx, my in cand[ok][: cfg.n_mountains]:
+    rc = [(cand[:, 1] - gy[0]) / res, (cand[:, 0] - gx[0]) / res]
+    rise = ndimage.map_coordinates(natural, rc, order=1, mode="nearest") - centerline[i_m, 2]
+    ok = (d_m > half + 25.0) & ((rise > 0.0) | (rng.random(len(cand)) < 0.25))
+    chosen: list[np.ndarray] = []
+    for m in cand[ok]:  # greedy: mountains at least 40 m apart, so they do not pile up
+        if len(chosen) < cfg.n_mountains and all(np.hypot(*(m - q)) > 40.0 for q in chosen):
+            chosen.append(m)
+    for mx, my in chosen:
         amp = cfg.mountain_height_m * rng.uniform(0.5, 1.0)
-        sig = rng.uniform(10.0, 25.0)
+        sig = rng.uniform(12.0, 30.0)  # [m]
         hills += amp * np.exp(-((px - mx) ** 2 + (py - my) ** 2) / (2.0 * sig**2))
+    cap = 1.2 * cfg.mountain_height_m + 1e-6  # [m] overlapping flanks saturate softly
+    hills = cap * np.tanh(hills / cap)
 
     # Medium undulation (~1 m at ~10 m scale, made on the coarse grid) and small bumps
     # (cm-dm at ~1 m scale).
@@ -532,7 +547,7 @@ class World:
         self._tree = cKDTree(xy)
         self.start_pose = self._pose_at(0)
         self.end_pose = self._pose_at(len(xy) - 1)
-        self._terrain = _build_terrain(config, rng, self.centerline, heading, kappa, self._tree, ds)
+        self._terrain = _build_terrain(config, rng, self.centerline, heading, self._tree, ds)
         self._objects_rng_state = rng.bit_generator.state
         self._meshes: list[MeshPart] | None = None
 

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from uavguide.datasets.world import (
@@ -150,9 +151,33 @@ def test_on_road_and_ground_height():
     # the terrain under the road mesh sits a few cm below it, never above
     t = w._terrain
     col, row = (x - t.x0) / t.res, (y - t.y0) / t.res
-    under = t.z[np.round(row).astype(int), np.round(col).astype(int)]
-    assert np.all(under <= z + 1e-6) and np.all(under >= z - 0.1)
+    under = ndimage.map_coordinates(t.z, [row, col], order=1)  # the terrain mesh's surface
+    assert np.all(under <= z - 0.01) and np.all(under >= z - 0.06)
     assert w.ground_height(np.zeros((3, 4)), np.zeros((3, 4))).shape == (3, 4)
+
+
+def _terrain_mesh_z(t, x, y):
+    """z of the terrain triangle mesh (cells split a-b-c / a-c-d, see world._terrain_mesh)."""
+    col, row = (x - t.x0) / t.res, (y - t.y0) / t.res
+    c0, r0 = np.floor(col).astype(int), np.floor(row).astype(int)
+    fx, fy = col - c0, row - r0
+    za, zb = t.z[r0, c0], t.z[r0, c0 + 1]
+    zc, zd = t.z[r0 + 1, c0 + 1], t.z[r0 + 1, c0]
+    lower = za + fx * (zb - za) + fy * (zc - zb)
+    upper = za + fy * (zd - za) + fx * (zc - zd)
+    return np.where(fx >= fy, lower, upper)
+
+
+@pytest.mark.parametrize("name", ["world1", "world3"])
+def test_terrain_never_pokes_through_road(name):
+    w = load_world(name)
+    half = w.road_width / 2.0
+    s, lat = np.meshgrid(np.arange(0.0, w.length, 0.37), np.linspace(-half, half, 15))
+    x, y, z, yaw = w.road_point(s.ravel())
+    lat = lat.ravel() * (1.0 - 1e-3)
+    px, py = x - np.sin(yaw) * lat, y + np.cos(yaw) * lat
+    terrain = _terrain_mesh_z(w._terrain, px, py)
+    assert np.all(terrain <= z - 0.005)  # the road mesh (flat across at z) is on top
 
 
 def test_terrain_character():
