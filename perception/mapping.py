@@ -1,0 +1,551 @@
+"""Road map from per-frame road observations: stitched, cleaned, smoothed centre line.
+
+    from uavguide.perception.mapping import RoadMapper, MapperConfig, save_map, load_map
+    mapper = RoadMapper(MapperConfig(), world="world1")
+    for frame in flight:                                  # in flight order
+        seg = segmenter.segment(frame.depth, frame.K, frame.T_world_cam)
+        mapper.add(seg, frame.T_world_cam)                # or a camera.Pose of the drone
+    road_map = mapper.build()                             # RoadMap: centre line every 0.5 m
+    save_map("runs/map/map.json", road_map)               # atomic JSON (docs/MAP.md)
+    centerline_errors(road_map.centerline, world.centerline)   # scoring against the truth
+
+``add`` takes a ``RoadSegmentation`` (perception/road_plane.py: paired left/right edge
+points in the camera frame) and the pose the frame was taken from; frames with
+``ok=False`` are counted and skipped.
+
+``build``:
+1. Cross sections whose width (left-right distance) is implausible (outside
+   [min_width_m, max_width_m], or off the median width by more than width_tolerance) are
+   dropped: an edge cut short by a hole in the mask, or a cut along a bend.
+2. Ordering. Frames come in flight order, so the road is ordered along a *backbone*: per
+   frame, the centre point nearest the drone's nadir (the road below the drone), kept only
+   where it moves on consistently with the drone (not onto another arm of a hairpin),
+   thinned to ``backbone_step_m``. Every centre point is projected onto the backbone, but
+   only onto the part within ``window_m`` of its own frame's place on it: at a hairpin,
+   parts of the road 10-20 m apart in space are far apart along the backbone, so pure
+   nearest-neighbour chaining cannot mix them up. The projection gives each point an arc
+   length s.
+3. Fit. Points are binned along s (``bin_m``); bin medians (robust to outliers) are fitted
+   by smoothing splines x(s), y(s), z(s) (scipy ``UnivariateSpline``, weights from the
+   point noise sigma and the bin counts, smoothing = number of bins, i.e. residuals of
+   the expected size); sigma is estimated from the residuals (median |r| / 0.6745) unless
+   ``noise_sigma_m`` is set; points farther than ``residual_sigmas`` sigmas from the curve
+   are dropped and the fit is repeated.
+4. Sampling. The curve is resampled every ``spacing_m`` of xy arc length with a width per
+   sample (running median of section widths) and the overall median width.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import UnivariateSpline
+from scipy.ndimage import median_filter
+from scipy.spatial import cKDTree
+
+from uavguide.perception import camera
+
+log = logging.getLogger(__name__)
+
+MAP_FORMAT = "uavguide-road-map"
+MAP_VERSION = 1
+
+
+class MapError(ValueError):
+    """A map file is missing, unreadable or invalid; the message names the file and field."""
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Knobs of the map builder (lengths in metres)."""
+
+    spacing_m: float = 0.5  # centre-line sample spacing along the road (xy arc length)
+    bin_m: float = 0.5  # along-road bins whose medians the spline fits
+    min_bin_points: int = 2  # bins with fewer points are left out of the fit
+    min_width_m: float = 2.0  # sections narrower / wider than this are dropped outright
+    max_width_m: float = 20.0
+    width_tolerance_m: float = 0.8  # ... and those off the median width by more than
+    width_tolerance_frac: float = 0.12  # max(tolerance_m, frac * median)
+    max_nadir_offset_m: float = 10.0  # an anchor farther from the drone's nadir is not used
+    anchor_jump_m: float = 3.0  # anchor offset from the nadir may change this much (median)
+    backbone_step_m: float = 1.0  # backbone vertices at least this far apart
+    window_m: float = 40.0  # points project onto the backbone within this of their frame
+    max_backbone_distance_m: float = 15.0  # points farther from the backbone are dropped
+    noise_sigma_m: float = 0.0  # centre-point noise; 0 = estimated from the residuals
+    residual_sigmas: float = 3.5  # points off the curve by more than this many sigmas ...
+    min_residual_m: float = 0.3  # ... (and more than this) are outliers
+    outlier_iterations: int = 2
+    width_window_m: float = 5.0  # running median of the widths along the road
+
+    def __post_init__(self):
+        for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"MapperConfig.{name} must be positive")
+        if not 0 < self.min_width_m < self.max_width_m:
+            raise ValueError("MapperConfig needs 0 < min_width_m < max_width_m")
+
+
+@dataclass
+class RoadMap:
+    """Centre line sampled every ``spacing_m`` with road widths (world frame, metres)."""
+
+    centerline: np.ndarray  # (N, 3) [m]
+    s: np.ndarray  # (N,) xy arc length from the first sample [m]
+    width: float  # median road width [m]
+    widths: np.ndarray  # (N,) road width per sample [m]
+    world: str = ""
+    settings: dict = field(default_factory=dict)
+    version: int = MAP_VERSION
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1]) if len(self.s) else 0.0
+
+
+@dataclass
+class _Frame:
+    index: int
+    center: np.ndarray  # (M, 3) world [m]
+    width: np.ndarray  # (M,) [m]
+    nadir: np.ndarray  # (2,) drone camera xy [m]
+
+
+def _as_T(pose_or_T) -> np.ndarray:
+    if isinstance(pose_or_T, camera.Pose):
+        return camera.world_from_camera(pose_or_T)
+    T = np.asarray(pose_or_T, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"expected a camera.Pose or a (4, 4) T_world_cam, got shape {T.shape}")
+    return T
+
+
+class RoadMapper:
+    """Accumulates road observations frame by frame (``add``), then ``build``s a RoadMap."""
+
+    def __init__(self, config: MapperConfig = MapperConfig(), world: str = ""):
+        self.config = config
+        self.world = world
+        self._frames: list[_Frame] = []
+        self._next_index = 0
+        self.n_skipped = 0  # frames without a usable road
+
+    @property
+    def n_frames(self) -> int:
+        return len(self._frames)
+
+    @property
+    def n_points(self) -> int:
+        return sum(len(f.center) for f in self._frames)
+
+    def add(self, segmentation, pose_or_T=None, frame_index: int | None = None) -> int:
+        """Add one frame's RoadSegmentation; returns the number of cross sections taken.
+
+        ``pose_or_T``: the drone ``camera.Pose`` or the (4, 4) T_world_cam of the frame;
+        None uses ``segmentation.T_world_cam``. Frame indices count up by themselves
+        (frames must come in flight order); pass ``frame_index`` to number them yourself.
+        """
+        index = self._next_index if frame_index is None else int(frame_index)
+        self._next_index = index + 1
+        left, right = segmentation.edges_cam
+        if not segmentation.ok or len(left) == 0:
+            self.n_skipped += 1
+            return 0
+        if pose_or_T is None:
+            pose_or_T = segmentation.T_world_cam
+        if pose_or_T is None:
+            raise ValueError("RoadMapper.add needs the frame's pose (no T_world_cam given)")
+        T = _as_T(pose_or_T)
+        lw = camera.transform_points(T, left)
+        rw = camera.transform_points(T, right)
+        self._frames.append(
+            _Frame(index, 0.5 * (lw + rw), np.linalg.norm(lw - rw, axis=1), T[:2, 3].copy())
+        )
+        return len(left)
+
+    # ------------------------------------------------------------------ build
+    def build(self) -> RoadMap:
+        """Stitch, clean and fit all observations (see the module docstring)."""
+        c = self.config
+        if not self._frames:
+            raise ValueError("RoadMapper.build: no road observations were added")
+        frames = sorted(self._frames, key=lambda f: f.index)
+        width_all = np.concatenate([f.width for f in frames])
+        sane = (width_all >= c.min_width_m) & (width_all <= c.max_width_m)
+        if sane.sum() < 10:
+            raise ValueError(f"RoadMapper.build: only {int(sane.sum())} plausible sections")
+        w_med = float(np.median(width_all[sane]))
+        tol = max(c.width_tolerance_m, c.width_tolerance_frac * w_med)
+        keep_frames = []
+        for f in frames:
+            k = np.abs(f.width - w_med) <= tol
+            if k.any():
+                keep_frames.append(_Frame(f.index, f.center[k], f.width[k], f.nadir))
+        n_width_rejected = int(len(width_all) - sum(len(f.width) for f in keep_frames))
+
+        bb, bb_s, frame_s = self._backbone(keep_frames)
+        pts, wid, s = self._project(keep_frames, bb, bb_s, frame_s)
+        n_far = int(sum(len(f.center) for f in keep_frames) - len(pts))
+        if len(pts) < 10:
+            raise ValueError("RoadMapper.build: too few points near the backbone")
+        order = np.argsort(s, kind="stable")
+        pts, wid, s = pts[order], wid[order], s[order]
+
+        keep = np.ones(len(pts), bool)
+        sigma = c.noise_sigma_m if c.noise_sigma_m > 0 else 0.1
+        for _ in range(max(1, c.outlier_iterations + 1)):
+            curve = self._fit(pts[keep], s[keep], sigma)
+            resid = np.linalg.norm(pts[:, :2] - curve(s)[:, :2], axis=1)  # (P,) xy [m]
+            mad = float(np.median(resid[keep]))
+            if c.noise_sigma_m <= 0:
+                sigma = max(mad / 0.6745, 0.01)  # robust sigma: median |r| = 0.6745 sigma
+            new_keep = resid <= max(c.min_residual_m, c.residual_sigmas * sigma)
+            if np.array_equal(new_keep, keep):
+                break
+            keep = new_keep
+        curve = self._fit(pts[keep], s[keep], sigma)
+        centerline, s_out, s_param = self._resample(curve, s[keep])
+        widths = self._widths(s[keep], wid[keep], s_param, w_med)
+        width = float(np.median(wid[keep]))
+        stats = {
+            "n_frames": len(frames),
+            "n_frames_skipped": self.n_skipped,
+            "n_sections": int(len(width_all)),
+            "n_width_rejected": n_width_rejected,
+            "n_far_rejected": n_far,
+            "n_outliers": int((~keep).sum()),
+            "noise_sigma_m": round(float(sigma), 4),
+            "backbone_vertices": int(len(bb)),
+        }
+        log.info("road map: %.1f m, width %.2f m, %s", s_out[-1], width, stats)
+        return RoadMap(
+            centerline=centerline,
+            s=s_out,
+            width=width,
+            widths=widths,
+            world=self.world,
+            settings={"mapper": dataclasses.asdict(c), "stats": stats},
+        )
+
+    def _backbone(self, frames: list[_Frame]):
+        """Backbone polyline (B, 2), its arc length (B,), and every frame's s on it (F,)."""
+        c = self.config
+        anchors = np.full((len(frames), 2), np.nan)
+        for i, f in enumerate(frames):
+            d = np.linalg.norm(f.center[:, :2] - f.nadir, axis=1)
+            j = int(np.argmin(d))
+            if d[j] <= c.max_nadir_offset_m:
+                anchors[i] = f.center[j, :2]
+        nadir = np.array([f.nadir for f in frames])
+        offset = anchors - nadir  # (F, 2) smooth along the flight unless an arm is mixed up
+        good = np.isfinite(offset[:, 0])
+        if good.sum() < 2:
+            raise ValueError("RoadMapper.build: no frame sees the road below the drone")
+        med = np.empty_like(offset)
+        gi = np.nonzero(good)[0]
+        for k in range(2):  # running median (5 good frames) of the offset
+            med[:, k] = np.interp(
+                np.arange(len(frames)), gi, median_filter(offset[gi, k], size=5, mode="nearest")
+            )
+        good &= np.linalg.norm(offset - med, axis=1) <= c.anchor_jump_m
+        vertices, owner = [], []
+        for i in np.nonzero(good)[0]:
+            if not vertices or np.linalg.norm(anchors[i] - vertices[-1]) >= c.backbone_step_m:
+                vertices.append(anchors[i])
+                owner.append(i)
+        if len(vertices) < 2:
+            vertices.append(anchors[np.nonzero(good)[0][-1]] + 1e-3)
+            owner.append(int(np.nonzero(good)[0][-1]))
+        bb = np.array(vertices)
+        bb_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(bb, axis=0), axis=1))])
+        # Every frame's place on the backbone: its own vertex, or interpolated by frame order.
+        frame_s = np.interp(np.arange(len(frames)), np.array(owner, float), bb_s)
+        return bb, bb_s, frame_s
+
+    def _project(self, frames, bb, bb_s, frame_s):
+        """Points, widths and backbone arc length s of every point (near its frame's part)."""
+        c = self.config
+        a, b = bb[:-1], bb[1:]  # (S, 2) segments
+        ab = b - a
+        len2 = np.maximum((ab**2).sum(1), 1e-12)
+        seg_s = bb_s[:-1]
+        pts_all, wid_all, s_all = [], [], []
+        for f, sf in zip(frames, frame_s, strict=True):
+            sel = np.nonzero((bb_s[1:] >= sf - c.window_m) & (seg_s <= sf + c.window_m))[0]
+            if len(sel) == 0:
+                continue
+            p = f.center[:, :2]
+            t = ((p[:, None, :] - a[sel][None]) * ab[sel][None]).sum(-1) / len2[sel][None]
+            t = np.clip(t, 0.0, 1.0)  # (M, S')
+            foot = a[sel][None] + t[..., None] * ab[sel][None]
+            d2 = ((p[:, None, :] - foot) ** 2).sum(-1)
+            j = np.argmin(d2, axis=1)
+            near = d2[np.arange(len(p)), j] <= c.max_backbone_distance_m**2
+            rows = np.arange(len(p))[near]
+            jj = j[near]
+            s = seg_s[sel][jj] + t[rows, jj] * np.sqrt(len2[sel][jj])
+            pts_all.append(f.center[near])
+            wid_all.append(f.width[near])
+            s_all.append(s)
+        if not pts_all:
+            return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+        return np.concatenate(pts_all), np.concatenate(wid_all), np.concatenate(s_all)
+
+    def _fit(self, pts: np.ndarray, s: np.ndarray, sigma: float):
+        """Smoothing splines x(s), y(s), z(s) through bin medians; returns curve(s) -> (.., 3)."""
+        c = self.config
+        edges = np.floor((s - s[0]) / c.bin_m).astype(np.int64)
+        starts = np.concatenate([[0], np.nonzero(np.diff(edges))[0] + 1])
+        counts = np.diff(np.concatenate([starts, [len(s)]]))
+        ok = counts >= c.min_bin_points
+        if ok.sum() < 4:
+            ok = counts >= 1
+        bs, bp, bw = [], [], []
+        for st, n in zip(starts[ok], counts[ok], strict=True):
+            bs.append(np.median(s[st : st + n]))
+            bp.append(np.median(pts[st : st + n], axis=0))
+            bw.append(math.sqrt(n))
+        bs, bp, bw = np.array(bs), np.array(bp), np.array(bw)
+        # The median of n points has ~1.25 sigma / sqrt(n) noise: weights = 1 / that.
+        wts = bw / (1.25 * sigma)
+        splines = []
+        for k in range(3):
+            k_deg = min(3, len(bs) - 1)
+            splines.append(UnivariateSpline(bs, bp[:, k], w=wts, k=k_deg, s=len(bs)))
+
+        def curve(q):
+            q = np.asarray(q, dtype=float)
+            return np.stack([sp(q) for sp in splines], -1)
+
+        curve.s_range = (float(bs[0]), float(bs[-1]))
+        return curve
+
+    def _resample(self, curve, s_pts):
+        """Curve samples every spacing_m of xy arc length: (N, 3), s (N,), parameter (N,)."""
+        lo, hi = curve.s_range
+        q = np.linspace(lo, hi, max(2, int(math.ceil((hi - lo) / 0.05)) + 1))
+        dense = curve(q)
+        arc = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(dense[:, :2], axis=0), axis=1))]
+        )
+        s_out = np.arange(0.0, arc[-1] + 1e-9, self.config.spacing_m)
+        if arc[-1] - s_out[-1] > 1e-6:
+            s_out = np.append(s_out, arc[-1])  # keep the observed end
+        param = np.interp(s_out, arc, q)
+        return curve(param), s_out, param
+
+    def _widths(self, s_pts, wid, param, w_med):
+        """Width per sample: running median of the section widths along s."""
+        c = self.config
+        if len(s_pts) == 0:
+            return np.full(len(param), w_med)
+        nbin = max(1, int(round(c.width_window_m / c.bin_m)))
+        edges = np.floor((s_pts - s_pts[0]) / c.bin_m).astype(np.int64)
+        grid = np.arange(edges.max() + 1)
+        sums = np.bincount(edges, minlength=len(grid))
+        med = np.full(len(grid), np.nan)
+        starts = np.concatenate([[0], np.nonzero(np.diff(edges))[0] + 1])
+        for st, n in zip(starts, np.diff(np.concatenate([starts, [len(edges)]])), strict=True):
+            med[edges[st]] = np.median(wid[st : st + n])
+        have = sums > 0
+        filled = np.interp(grid, grid[have], med[have])
+        smooth = median_filter(filled, size=nbin, mode="nearest")
+        centres = s_pts[0] + (grid + 0.5) * c.bin_m
+        return np.interp(param, centres, smooth)
+
+
+# ---------------------------------------------------------------------- files
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def map_to_dict(road_map: RoadMap) -> dict:
+    """The JSON document of a map (docs/MAP.md)."""
+    return {
+        "format": MAP_FORMAT,
+        "version": MAP_VERSION,
+        "world": road_map.world,
+        "units": "m",
+        "spacing_m": float(np.median(np.diff(road_map.s))) if len(road_map.s) > 1 else 0.0,
+        "length_m": road_map.length,
+        "width": float(road_map.width),
+        "centerline": [[round(float(v), 6) for v in p] for p in road_map.centerline],
+        "s": [round(float(v), 6) for v in road_map.s],
+        "widths": [round(float(v), 6) for v in road_map.widths],
+        "settings": _jsonable(road_map.settings),
+    }
+
+
+def save_map(path, road_map: RoadMap) -> Path:
+    """Write the map as JSON atomically (temp file in the same folder, fsync, os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = json.dumps(map_to_dict(road_map), indent=1).encode("utf-8")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    return path
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _field(doc: dict, name: str, key: str, what: str, check) -> object:
+    if key not in doc:
+        raise MapError(f"{name}: missing field '{key}' ({what})")
+    value = doc[key]
+    if not check(value):
+        raise MapError(f"{name}: field '{key}' must be {what}")
+    return value
+
+
+def map_from_dict(doc, name: str = "map") -> RoadMap:
+    """Validate a map document; errors name ``name`` (the file) and the field."""
+    if not isinstance(doc, dict):
+        raise MapError(f"{name}: a map file holds a JSON object, got {type(doc).__name__}")
+    fmt = doc.get("format", MAP_FORMAT)
+    if fmt != MAP_FORMAT:
+        raise MapError(f"{name}: field 'format' must be {MAP_FORMAT!r}, got {fmt!r}")
+    version = _field(
+        doc, name, "version", "an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)
+    )
+    if version > MAP_VERSION or version < 1:
+        raise MapError(f"{name}: field 'version' is {version}; this reader knows 1..{MAP_VERSION}")
+    pts = _field(
+        doc,
+        name,
+        "centerline",
+        "a list of [x, y, z] points (at least 2)",
+        lambda v: (
+            isinstance(v, list)
+            and len(v) >= 2
+            and all(isinstance(p, list) and len(p) == 3 and all(_is_num(x) for x in p) for p in v)
+        ),
+    )
+    n = len(pts)
+    s = _field(
+        doc,
+        name,
+        "s",
+        f"a list of {n} non-decreasing numbers (one per centre-line point)",
+        lambda v: (
+            isinstance(v, list)
+            and len(v) == n
+            and all(_is_num(x) for x in v)
+            and bool(np.all(np.diff(np.asarray(v, float)) >= 0))
+        ),
+    )
+    widths = _field(
+        doc,
+        name,
+        "widths",
+        f"a list of {n} positive numbers (one per centre-line point)",
+        lambda v: isinstance(v, list) and len(v) == n and all(_is_num(x) and x > 0 for x in v),
+    )
+    width = _field(doc, name, "width", "a positive number [m]", lambda v: _is_num(v) and v > 0)
+    world = _field(doc, name, "world", "a string", lambda v: isinstance(v, str))
+    settings = _field(doc, name, "settings", "an object", lambda v: isinstance(v, dict))
+    return RoadMap(
+        centerline=np.asarray(pts, dtype=float),
+        s=np.asarray(s, dtype=float),
+        width=float(width),
+        widths=np.asarray(widths, dtype=float),
+        world=world,
+        settings=settings,
+        version=version,
+    )
+
+
+def load_map(path) -> RoadMap:
+    """Read and validate a map file; a MapError names the file and the bad field."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise MapError(f"{path}: cannot read map file ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise MapError(f"{path}: not a text (UTF-8 JSON) file") from e
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise MapError(
+            f"{path}: not valid JSON (truncated or corrupt?) at line {e.lineno} "
+            f"column {e.colno}: {e.msg}"
+        ) from e
+    return map_from_dict(doc, str(path))
+
+
+# ---------------------------------------------------------------------- scoring
+def _densify(poly: np.ndarray, step: float) -> np.ndarray:
+    """Polyline (N, 2) with extra vertices so that no segment is longer than step."""
+    if len(poly) < 2:
+        return poly
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.union1d(s, np.arange(0.0, s[-1], step))
+    return np.stack([np.interp(q, s, poly[:, 0]), np.interp(q, s, poly[:, 1])], -1)
+
+
+def centerline_errors(map_points, true_points, radius_m: float = 1.0) -> dict:
+    """Symmetric xy distances between a map's centre line and the true one [m].
+
+    ``map_to_truth_*``: each map sample to the true polyline; ``truth_to_map_*``: points
+    every 0.1 m along the true line to the map polyline (this catches missing parts);
+    ``mean``/``rms`` over both sets together, ``max`` over both. ``coverage``: share of the
+    true line (by length) within ``radius_m`` of the map. Polylines are densified to
+    2 cm, so distances to the segments are exact to ~1 cm.
+    """
+    m = np.asarray(map_points, dtype=float)[:, :2]
+    t = np.asarray(true_points, dtype=float)[:, :2]
+    if len(m) < 2 or len(t) < 2:
+        raise ValueError("centerline_errors needs at least 2 points in each line")
+    m_dense, t_dense = _densify(m, 0.02), _densify(t, 0.02)
+    d_mt = cKDTree(t_dense).query(m)[0]
+    t_samples = _densify(t, 0.1)
+    d_tm = cKDTree(m_dense).query(t_samples)[0]
+    both = np.concatenate([d_mt, d_tm])
+    return {
+        "map_to_truth_mean": float(d_mt.mean()),
+        "map_to_truth_max": float(d_mt.max()),
+        "map_to_truth_rms": float(np.sqrt((d_mt**2).mean())),
+        "truth_to_map_mean": float(d_tm.mean()),
+        "truth_to_map_max": float(d_tm.max()),
+        "truth_to_map_rms": float(np.sqrt((d_tm**2).mean())),
+        "mean": float(both.mean()),
+        "max": float(both.max()),
+        "rms": float(np.sqrt((both**2).mean())),
+        "coverage": float(np.mean(d_tm <= radius_m)),
+    }
