@@ -42,13 +42,14 @@ class LocalizeConfig:
     ring_margin_px: float = 4.0  # [px] gap between the box and the ground ring
     ring_width_frac: float = 0.35  # ring width as a fraction of the box's larger side
     ring_min_width_px: float = 6.0  # [px]
-    ring_max_points: int = 400  # ring pixels used for the plane fit (strided sample)
+    ring_max_points: int = 300  # ring pixels used for the plane fit (strided sample)
     min_ground_points: int = 12  # fewer valid ring returns -> top-surface fallback
     outlier_m: float = 0.25  # [m] plane residual beyond which a ring point is dropped
     max_tilt_deg: float = 25.0  # a steeper fitted plane is rejected (fallback)
     top_fraction: float = 0.3  # nearest fraction of box depths taken as the car's top
     top_height_m: float = 1.40  # [m] height of that top surface above the ground
     min_box_points: int = 8  # fewer valid depths in the box -> no fix
+    heading_step_px: float = 10.0  # [px] second point along the image heading
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,11 @@ def fit_ground_plane(points: np.ndarray, cfg: LocalizeConfig):
     p = points
     for _ in range(2):
         a = np.column_stack([p[:, 0] - p[:, 0].mean(), p[:, 1] - p[:, 1].mean(), np.ones(len(p))])
-        coef, *_ = np.linalg.lstsq(a, p[:, 2], rcond=None)
+        # normal equations (3x3): centred columns keep them well conditioned
+        ata = a.T @ a
+        if abs(np.linalg.det(ata)) < 1e-9:
+            return None  # points on a line: no plane
+        coef = np.linalg.solve(ata, a.T @ p[:, 2])
         resid = p[:, 2] - a @ coef
         keep = np.abs(resid - np.median(resid)) < cfg.outlier_m
         if keep.all() or keep.sum() < cfg.min_ground_points:
@@ -141,24 +146,36 @@ def localize(
     if valid.sum() >= config.min_ground_points:
         pts = pixel_to_world(cols[valid] + 0.5, rows[valid] + 0.5, z_ring[valid], K, T_world_cam)
         plane = fit_ground_plane(pts, config)
-    origin, direction = _ray(u, v, K, T_world_cam)
     yaw = math.nan if heading_image is None else world_heading(heading_image, T_world_cam)
     if plane is not None:
         n, d = plane
-        denom = float(n @ direction)
-        if denom < -1e-6:  # the ray comes down onto the plane
-            t = (d + config.center_height_m - float(n @ origin)) / denom
-            if t > 0:
-                ground = origin + t * direction - config.center_height_m * n
-                return CarFix(
-                    True,
-                    *(float(c) for c in ground),
-                    yaw,
-                    "ground_plane",
-                    tuple(float(c) for c in n),
-                    score=score,
-                )
+        d_center = d + config.center_height_m  # the car's axis lies in this plane
+        p0 = _ray_plane(u, v, K, T_world_cam, n, d_center)
+        if p0 is not None:
+            if heading_image is not None:
+                # Back-project a second point of the image heading line onto the same
+                # plane: exact under perspective and a tilted car, unlike the nadir
+                # conversion of the image angle (off by ~1 deg on 10 % grades).
+                step = config.heading_step_px
+                p1 = _ray_plane(u + step * math.cos(heading_image),
+                                v - step * math.sin(heading_image), K, T_world_cam, n,
+                                d_center)  # fmt: skip
+                if p1 is not None:
+                    yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
+            ground = p0 - config.center_height_m * n
+            return CarFix(True, *(float(c) for c in ground), yaw, "ground_plane",
+                          tuple(float(c) for c in n), score=score)  # fmt: skip
     return _top_surface_fix(box, u, v, yaw, depth, K, T_world_cam, config, score)
+
+
+def _ray_plane(u: float, v: float, K, T_world_cam, n: np.ndarray, d: float):
+    """World point (3,) where pixel (u, v)'s ray meets the plane n . p = d, or None."""
+    origin, direction = _ray(u, v, K, T_world_cam)
+    denom = float(n @ direction)
+    if denom > -1e-6:  # the ray must come down onto the plane
+        return None
+    t = (d - float(n @ origin)) / denom
+    return origin + t * direction if t > 0 else None
 
 
 def _top_surface_fix(box, u, v, yaw, depth, K, T_world_cam, cfg: LocalizeConfig, score):

@@ -79,6 +79,19 @@ def test_no_first_fix_aborts_without_moving(short_world, tmp_path):
     assert m["distance_m"] < 0.1
 
 
+def test_perception_in_the_loop_with_the_seed_contour_detector(short_world, tmp_path):
+    """Render -> seed-contour detector (no learned model; axis resolved against the track)
+    -> localise -> track -> control: the whole perception path, bounded errors."""
+    cfg = FollowConfig(world="test-short", state="perception", method="seed-contour",
+                       max_distance_m=80.0)  # fmt: skip
+    m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
+    assert m["completed"], m["stop_reason"]
+    assert m["detection_rate"] >= 0.95
+    assert m["position_error_mean_m"] <= 0.15
+    assert m["cross_track_max_m"] <= 0.5
+    assert m["in_view_rate"] == 1.0
+
+
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/detector.onnx not shipped yet "
                     "(trained and exported by the lead); perception mode needs it")  # fmt: skip
 def test_perception_in_the_loop_short_run(short_world, tmp_path):

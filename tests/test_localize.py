@@ -143,3 +143,33 @@ def test_localize_detections_picks_nearest_prediction_and_handles_empty():
     empty = _Dets(np.zeros((0, 4)), [], [], np.zeros((0, 2)))
     none = localize_detections(empty, depth, K, cam.world_from_camera(pose))
     assert isinstance(none, CarFix) and not none.ok
+
+
+def test_localize_rendered_frames_from_label_detections():
+    """Rendered winter frames (stereo depth noise, slopes, random drone offsets/yaw): a
+    detection made from the truth labels (box, centre pixel, image heading) localises the
+    car chassis centre within 0.1 m and its heading within 1 deg."""
+    from uavguide.datasets.render import RenderConfig, Renderer, car_labels
+    from uavguide.datasets.world import World, WorldConfig
+
+    world = World(WorldConfig(seed=5, length_min_m=120.0, length_max_m=120.0, n_trees=60,
+                              n_rocks=40, descent_min_m=10.0, descent_max_m=12.0))  # fmt: skip
+    renderer = Renderer(world, RenderConfig(width=W, height=H, look="winter"))
+    rng = np.random.default_rng(1)
+    pos_err, yaw_err = [], []
+    for s in np.linspace(5.0, world.length - 5.0, 12):
+        x, y, z, yaw = (float(a) for a in world.road_point(s))
+        car = renderer.set_car(x + rng.normal(0, 1.0), y + rng.normal(0, 1.0),
+                               yaw + rng.normal(0, 0.3))  # fmt: skip
+        pose = cam.Pose(car.x + rng.normal(0, 2.5), car.y + rng.normal(0, 2.5),
+                        z + rng.uniform(15, 19), yaw=yaw + rng.normal(0, 0.5))  # fmt: skip
+        frame = renderer.render(pose, rng=rng)
+        label = car_labels(frame)
+        bx, by, bw, bh = label["bbox"]
+        fix = localize([bx, by, bx + bw, by + bh], label["center"], label["heading"],
+                       frame.depth, frame.K, frame.T_world_cam)  # fmt: skip
+        assert fix.ok
+        pos_err.append(math.hypot(fix.x - car.x, fix.y - car.y))
+        yaw_err.append(abs(math.degrees(cam.wrap_angle(fix.yaw - car.yaw))))
+    assert max(pos_err) < 0.1, pos_err
+    assert max(yaw_err) < 1.0, yaw_err
