@@ -2,7 +2,7 @@
 
 Layout of a dataset folder (docs/DATASET.md has every field):
     annotations.json   COCO: images, annotations, categories (one: "ugv")
-    rgb/NNNNNN.png     8-bit colour (written BGR by OpenCV, read back as RGB)
+    rgb/NNNNNN.png     8-bit colour (a standard RGB PNG; ``read_rgb`` returns RGB order)
     depth/NNNNNN.png   16-bit z-depth [mm], 0 = no return
     mask/NNNNNN.png    8-bit semantic ids (0 ground, 1 road, 2 car, 3 object)
     dataset.yaml       the full generation config, seed, split and version
@@ -220,7 +220,8 @@ def write_annotations(
 
 
 def encode_png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    # Level 1: noisy RGB and depth barely compress further, and level 3 costs ~1.3x the time.
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise DatasetError(f"cannot encode a PNG of shape {img.shape} dtype {img.dtype}")
     return buf.tobytes()

@@ -59,6 +59,9 @@ class DatasetConfig:
     look: str = "mixed"  # "summer" | "winter" | "mixed"
     winter_share: float = 0.5  # share of winter frames when look = "mixed"
     altitude_m: tuple[float, float] = (10.0, 20.0)  # [m] drone above the ground below it
+    # ... and above the car's chassis within altitude_m +- this, else re-drawn: a drone over
+    # a steep mountainside would otherwise see the road car 50 m below.
+    car_altitude_slack_m: float = 3.0  # [m]
     roll_pitch_max_deg: float = 5.0  # [deg] drone roll and pitch drawn in +-this
     car_lateral_max_m: float = 2.4  # [m] |car centre offset| from the centre line (lane)
     heading_noise_deg: float = 20.0  # [deg] car yaw = road yaw + U(+-this)
@@ -381,6 +384,11 @@ class FrameRenderer:
                 kind = "negative"  # last resort: a clean negative always exists
             world, renderer = self._renderer(world_name, look)
             pose, _ = sample_frame(world, renderer, cfg, rng, kind)
+            if renderer.car is not None:
+                above_car = pose.z - renderer.car.z  # [m]
+                lo, hi = cfg.altitude_m
+                if not lo - cfg.car_altitude_slack_m <= above_car <= hi + cfg.car_altitude_slack_m:
+                    continue
             altitude = pose.z - float(np.asarray(world.ground_height(pose.x, pose.y)))
             frame = renderer.render(pose, rng=rng, outputs=("depth", "rgb", "mask"))
             n_car = int(np.count_nonzero(frame.mask == SEM_CAR))

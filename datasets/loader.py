@@ -181,7 +181,8 @@ class DetectionDataset(Dataset):
         return _derive_seed(self.seed, self.epoch, index)
 
     def load_planes(self, index: int):
-        """(rgb01 (H, W, 3) | None, height [m] (H, W) | None, labels) at the input size."""
+        """(rgb01 (H, W, 3) | None, height [m] (H, W) | None, labels, scale) at the input
+        size; labels hold float64 numpy arrays in input pixels."""
         img = self.data.images[index]
         size = self.input_size
         rgb01 = height = None

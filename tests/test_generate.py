@@ -88,6 +88,7 @@ def test_labels_match_the_mask_and_sampling_ranges(base):
             assert not anns and not car.any()
             continue
         (a,) = anns
+        assert 7.0 <= p["z"] - a["car_pose"]["z"] <= 23.0  # altitude_m +- car_altitude_slack_m
         ys, xs = np.nonzero(car)
         assert len(xs) >= 30 and a["area"] == len(xs)  # sliver rule: >= min_car_pixels
         tight = [xs.min(), ys.min(), xs.max() + 1 - xs.min(), ys.max() + 1 - ys.min()]
@@ -201,3 +202,20 @@ def test_loader_reads_rendered_frames(base):
                     assert np.median(height[v - 1 : v + 2, u - 1 : u + 2]) > 0.5
                     hits += 1
     assert hits >= 8
+
+
+def test_default_config_file_matches_the_defaults():
+    path = Path(__file__).resolve().parents[1] / "configs" / "dataset.yaml"
+    assert cfgmod.load_config(generate.DatasetConfig, path) == generate.DatasetConfig()
+
+
+def test_cli_rejects_bad_settings(tmp_path, capsys):
+    out = tmp_path / "x"
+    assert generate.main(["--out", str(out), "--frames", "2", "--set", "altitud_m=3"]) == 2
+    assert "altitud_m" in capsys.readouterr().err
+    assert generate.main(["--out", str(out), "--frames", "2", "--set", "look=spring"]) == 2
+    assert "look must be one of" in capsys.readouterr().err
+    bad = ["--out", str(out), "--frames", "2", "--set", "world_overrides=[lenght_m=3]"]
+    assert generate.main(bad) == 2
+    assert "lenght_m" in capsys.readouterr().err
+    assert not (out / coco.ANNOTATIONS_FILE).exists()
