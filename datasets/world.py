@@ -695,7 +695,8 @@ class World:
             "name": self.name,
             "seed": self.config.seed,
             "length_m": round(self.length, 2),
-            "min_radius_m": round(float(self.curvature_radius().min()), 2),
+            # [m] a road without curves reports 10 km (JSON has no infinity)
+            "min_radius_m": round(min(float(self.curvature_radius().min()), 1e4), 2),
             "elevation_range_m": round(float(z.max() - z.min()), 2),
             "descent_m": round(float(z[0] - z[-1]), 2),
             "road_width_m": self.road_width,
