@@ -156,29 +156,25 @@ class FollowConfig:
         need(self.max_distance_m >= 0, "max_distance_m", "must be >= 0")
 
 
-@dataclass
-class CenterlineMap:
-    """The least a road map must give following: a centre line (N, 3) [m] start -> end.
-
-    ``perception.mapping.RoadMap`` duck-types as this; ``fixture_map`` builds one from a
-    world's true centre line for TESTS only (the product path is the summer map).
-    """
-
-    centerline: np.ndarray  # (N, 3) [m]
-    width: float = 7.0  # [m]
-
-
 def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 0.5):
-    """TEST FIXTURE, not the product path: the true centre line every ``spacing_m`` with
-    smooth lateral noise of ``noise_m`` std, standing in for a summer map."""
+    """TEST FIXTURE, not the product path: a ``RoadMap`` of the world's TRUE centre line
+    every ``spacing_m`` with smooth lateral noise of about ``noise_m`` std, standing in for
+    a summer map (the product maps the road from depth: ``pipeline.summer_mapping``).
+
+    Following needs only ``.centerline`` (N, 3) of a map."""
+    from uavguide.perception.mapping import RoadMap
+
     rng = np.random.default_rng(seed)
-    s = np.arange(0.0, world.length, spacing_m)
-    s = np.append(s, world.length)
+    s = np.append(np.arange(0.0, world.length, spacing_m), world.length)
     x, y, z, yaw = world.road_point(s)
     k = np.ones(9) / 9.0  # smooth the noise over ~4 m, like a fitted map's error
     e = np.convolve(rng.normal(0.0, noise_m * 3.0, len(s) + 8), k, mode="valid")
     pts = np.column_stack([x - np.sin(yaw) * e, y + np.cos(yaw) * e, z])
-    return CenterlineMap(centerline=pts, width=float(world.road_width))
+    s_map = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts[:, :2], axis=0).T))])
+    return RoadMap(centerline=pts, s=s_map, width=float(world.road_width),
+                   widths=np.full(len(s), float(world.road_width)), world=world.name,
+                   settings={"source": "TEST FIXTURE: true centre line + noise",
+                             "noise_m": noise_m, "seed": seed})  # fmt: skip
 
 
 def load_road_map(path: str | Path):

@@ -118,3 +118,21 @@ def test_config_rejects_bad_values():
     with pytest.raises(ConfigError, match="drone_height_m"):
         apply_overrides(FollowConfig(), ["drone_height_m=25"])
     assert apply_overrides(FollowConfig(), ["stanley.k_e=2.5"]).stanley.k_e == 2.5
+
+
+def test_follow_command_line_on_a_saved_map(short_world, tmp_path, monkeypatch):
+    """``uavguide follow`` end to end: a saved (validated) map, --state truth, --set."""
+    from uavguide.datasets import world as world_module
+    from uavguide.perception.mapping import save_map
+    from uavguide.pipeline import winter_following
+
+    save_map(tmp_path / "map.json", fixture_map(short_world))
+    monkeypatch.setattr(world_module, "load_world", lambda name: short_world)
+    out = tmp_path / "run2"
+    rc = winter_following.main(["--world", "test-short", "--map", str(tmp_path / "map.json"),
+                                "--out", str(out), "--state", "truth",
+                                "--set", "max_distance_m=40"])  # fmt: skip
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["completed"] and m["goal_m"] == pytest.approx(40.0, abs=1.0)
+    assert winter_following.main(["--map", "x.json", "--out", str(out), "--set", "bad=1"]) == 2

@@ -1,0 +1,99 @@
+"""Closed-loop missions: perception vs true state, the seed's speed law and gains vs ours.
+
+``run(quick=False) -> list[dict]``: one row per (world, variant). Maps come from the
+summer mapping flight (``pipeline.summer_mapping.run_mapping``) when it is available,
+else from ``fixture_map`` (true centre line + noise), and the row says which. The
+perception rows use the shipped ``models/detector.onnx``; without it the seed-contour
+detector stands in (labelled ``seed-contour``).
+
+Run: ``.venv/bin/python -m benchmarks.run --only bench_mission [--quick]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+
+from uavguide.pipeline.winter_following import FollowConfig, fixture_map, run_following
+
+NOTE = (
+    "Following over the whole road at 20 Hz camera and control, 100 Hz physics, 320x240 "
+    "render. time_ratio is against the physical minimum on the TRUE centre line (cap 9.72 m/s, "
+    "a_lat 4, accel 2.5, brake 4). realtime = sim s / wall s of the loop; realtime_cpu = sim s "
+    "/ CPU s of the process (the machine is shared: wall time counts others' work too). "
+    "ms columns: mean wall time per control tick. Bars: xt_rms <= 0.15 m, xt_max <= 0.5 m, "
+    "time_ratio <= 1.10, in_view 1.0, realtime >= 5."
+)
+
+MODEL = Path("models/detector.onnx")
+
+
+def _variants(quick: bool) -> list[tuple[str, dict]]:
+    method = "learned" if MODEL.is_file() else "seed-contour"
+    perception = {"state": "perception", "method": method}
+    rows = [("perception/" + method, perception), ("truth", {"state": "truth"})]
+    if not quick:
+        rows += [
+            ("truth, seed speed law", {"state": "truth", "speed_profile": "seed"}),
+            ("truth, seed gains", {"state": "truth", "gains": "seed"}),
+            (
+                "perception, seed law + gains",
+                {**perception, "speed_profile": "seed", "gains": "seed"},
+            ),  # fmt: skip
+        ]
+    return rows
+
+
+def _road_map(world_name: str, world, out: Path):
+    try:
+        from uavguide.perception.mapping import load_map
+        from uavguide.pipeline import summer_mapping
+    except ImportError:
+        return fixture_map(world), "fixture"
+    summer_mapping.run_mapping(world_name, out / "mapping", summer_mapping.MappingConfig())
+    return load_map(out / "mapping" / "map.json"), "summer"
+
+
+def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
+    from uavguide.datasets.world import load_world
+
+    worlds = ["world1"] if quick else ["world1", "world2", "world3"]
+    base = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="bench_mission_"))
+    rows = []
+    for name in worlds:
+        world = load_world(name)
+        road_map, source = _road_map(name, world, base / name.replace(":", "_"))
+        for label, changes in _variants(quick):
+            cfg = dataclasses.replace(FollowConfig(world=name), **changes)
+            out = base / name.replace(":", "_") / label.replace("/", "_").replace(", ", "_")
+            m = run_following(world, road_map, cfg, out)
+            ms = m["tick_ms"]
+            rows.append({
+                "world": name,
+                "variant": label,
+                "map": source,
+                "completed": m["completed"],
+                "time_s": m["time_s"],
+                "time_ratio": m["time_ratio"],
+                "xt_rms_m": m["cross_track_rms_m"],
+                "xt_max_m": m["cross_track_max_m"],
+                "pos_err_m": m["position_error_mean_m"],
+                "det_rate": m["detection_rate"],
+                "in_view": m["in_view_rate"],
+                "alt_margin_m": m["min_altitude_margin_m"],
+                "realtime": m["realtime_factor"],
+                "realtime_cpu": m["realtime_factor_cpu"],
+                "render_ms": ms.get("render", 0.0),
+                "detect_ms": ms.get("detect", 0.0),
+                "localize_ms": ms.get("localize", 0.0),
+                "other_ms": ms["total"] - sum(ms.get(k, 0.0) for k in
+                                              ("render", "detect", "localize")),
+            })  # fmt: skip
+    return rows
+
+
+if __name__ == "__main__":
+    from uavguide.pipeline.report import format_table
+
+    print(format_table(run(quick=True)))
