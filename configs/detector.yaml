@@ -12,8 +12,8 @@ model:
   prior_prob: 0.01
 assign:
   center_radius: 2.5
-  size_bounds: [40.0]
-  overlap: 8.0
+  size_bounds: [64.0]
+  overlap: 16.0
 loss:
   box: 5.0
   box_type: giou
@@ -34,6 +34,7 @@ ema_decay: 0.999
 ema_tau: 300.0
 grad_clip: 10.0
 augment: true
+cache: true
 num_workers: 2
 threads: 0
 seed: 0

@@ -4,7 +4,7 @@ The network computes layers only: raw outputs at strides 8 and 16, each
 ``(B, 9, H / s, W / s)`` with the channel layout ``perception.decode.OUTPUT_CHANNELS``.
 Label assignment, losses (``training/``) and decoding (``perception/decode.py``) are
 separate functions. Only ops that export cleanly to ONNX: Conv-BN-LeakyReLU, channel
-split, concat, max-pool, nearest upsample.
+split, concat, max-pool (also stride-1 5x5 in SPPF), nearest upsample.
 
 Checkpoints are plain dicts (``torch.load(weights_only=True)`` safe) that hold the model
 config, so ``build_from_checkpoint`` rebuilds the network from the file alone.
@@ -117,6 +117,25 @@ class CSPTiny(nn.Module):
         return torch.cat([x0, y], 1)  # (B, 2c, H, W)
 
 
+class SPPF(nn.Module):
+    """YOLOv5's fast spatial pyramid pooling: 1x1 conv, three chained 5x5 max-pools (stride
+    1), concat, 1x1 conv. Widens the receptive field of the stride-16 level cheaply, for the
+    largest cars (~150 px). (B, c_in, H, W) -> (B, c_out, H, W)."""
+
+    def __init__(self, c_in: int, c_out: int, slope: float = 0.1):
+        super().__init__()
+        c = c_in // 4
+        self.reduce = ConvBNAct(c_in, c, 1, slope=slope)
+        self.pool = nn.MaxPool2d(5, 1, 2)
+        self.fuse = ConvBNAct(4 * c, c_out, 1, slope=slope)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.reduce(x)
+        y1 = self.pool(x)
+        y2 = self.pool(y1)
+        return self.fuse(torch.cat([x, y1, y2, self.pool(y2)], 1))
+
+
 class Head(nn.Module):
     """3x3 conv then a 1x1 predictor: (B, c_in, H, W) -> (B, 9, H, W) raw outputs."""
 
@@ -152,7 +171,7 @@ class Detector(nn.Module):
         self.stage2 = CSPTiny(2 * c1, c2, n, a)  # /8 -> 2 c2 (P3)
         self.stage3 = CSPTiny(2 * c2, c3, n, a)  # /16 -> 2 c3
         self.pool = nn.MaxPool2d(2, 2)
-        self.lateral4 = ConvBNAct(2 * c3, c3, 1, slope=a)  # P4 feature
+        self.sppf = SPPF(2 * c3, c3, a)  # P4 feature
         self.reduce4 = ConvBNAct(c3, c2 // 2, 1, slope=a)  # to be upsampled onto P3
         self.up = nn.Upsample(scale_factor=2, mode="nearest")
         self.head3 = Head(2 * c2 + c2 // 2, hc, config.prior_prob, a)
@@ -162,7 +181,7 @@ class Detector(nn.Module):
         x = self.stem(x)  # (B, c1, H/4, W/4)
         x = self.pool(self.stage1(x))  # (B, 2 c1, H/8, W/8)
         p3 = self.stage2(x)  # (B, 2 c2, H/8, W/8)
-        p4 = self.lateral4(self.stage3(self.pool(p3)))  # (B, c3, H/16, W/16)
+        p4 = self.sppf(self.stage3(self.pool(p3)))  # (B, c3, H/16, W/16)
         p3 = torch.cat([p3, self.up(self.reduce4(p4))], 1)  # (B, 2 c2 + c2/2, H/8, W/8)
         return self.head3(p3), self.head4(p4)
 

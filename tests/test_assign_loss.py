@@ -46,14 +46,14 @@ def test_small_box_gets_stride8_cells_inside_and_near_centre(grid):
 
 
 def test_large_box_gets_stride16_cells(grid):
-    box = (10.0, 10.0, 90.0, 70.0)  # 80 x 60 px -> stride 16
+    box = (10.0, 10.0, 106.0, 70.0)  # 96 x 60 px -> stride 16
     c, s = positives(box, grid)
     assert torch.all(s == 16) and len(c) == 15  # 5 columns x 3 rows
     assert float(c[:, 0].min()) == 24.0 and float(c[:, 0].max()) == 88.0
 
 
 def test_boundary_sizes_go_to_both_levels(grid):
-    c, s = positives((100.0, 100.0, 142.0, 136.0), grid)  # 42 px, within 8 px of 40
+    c, s = positives((100.0, 100.0, 170.0, 150.0), grid)  # 70 px, within 16 px of 64
     assert set(s.tolist()) == {8.0, 16.0}
 
 

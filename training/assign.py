@@ -22,8 +22,10 @@ import torch
 @dataclass(frozen=True)
 class AssignConfig:
     center_radius: float = 2.5  # [strides] around the box centre
-    size_bounds: tuple[float, ...] = (40.0,)  # [input px] level k: bounds[k-1] <= size < bounds[k]
-    overlap: float = 8.0  # [input px] sizes within this of a bound go to both levels
+    # [input px] level k takes boxes whose longer side is in [bounds[k-1], bounds[k]);
+    # 64: cars up to ~80 px (drone high) at stride 8, larger ones (drone low) at 16
+    size_bounds: tuple[float, ...] = (64.0,)
+    overlap: float = 16.0  # [input px] sizes within this of a bound go to both levels
 
 
 def make_grid(

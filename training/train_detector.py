@@ -76,6 +76,10 @@ class TrainConfig:
     ema_tau: float = 300.0  # [iterations] EMA decay ramp: decay * (1 - exp(-n / tau))
     grad_clip: float = 10.0  # max gradient norm; 0 = off
     augment: bool = True
+    # keep each frame's decoded, preprocessed planes in memory (float16; ~150 KB a depth
+    # frame at 320x240): PNG decoding and the ground fit (~10 ms a frame) happen once, so
+    # an epoch costs only augmentation (~3 ms a frame)
+    cache: bool = True
     num_workers: int = 2  # DataLoader processes per training process
     threads: int = 0  # torch threads per process; 0 = available cores / processes
     seed: int = 0
@@ -155,6 +159,68 @@ def _worker_init(_worker_id: int) -> None:
 def collate(batch):
     """[(image (C, H, W), target)] -> (images (B, C, H, W), [target])."""
     return torch.stack([b[0] for b in batch]), [b[1] for b in batch]
+
+
+class _PlaneReader(torch.utils.data.Dataset):
+    """Index -> (index, ``dataset.load_planes(index)``), for filling the cache in workers."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int):
+        return i, _pack_planes(self.dataset.load_planes(i))
+
+
+def _identity(x):
+    return x
+
+
+def _pack_planes(planes):
+    """float32 image planes -> float16 (half the memory); labels stay float64."""
+    rgb, height, labels, scale = planes
+    f16 = None if rgb is None else rgb.astype(np.float16)
+    h16 = None if height is None else height.astype(np.float16)
+    return f16, h16, labels, scale
+
+
+def _unpack_planes(packed):
+    rgb, height, labels, scale = packed
+    rgb = None if rgb is None else rgb.astype(np.float32)
+    height = None if height is None else height.astype(np.float32)
+    return rgb, height, {k: v.copy() for k, v in labels.items()}, scale
+
+
+def cache_planes(dataset, num_workers: int) -> bool:
+    """Decode every frame once and serve ``dataset.load_planes`` from memory.
+
+    Works with any dataset that exposes ``load_planes(index)`` (``DetectionDataset``);
+    returns False (and changes nothing) for others. The cache lives in this process;
+    DataLoader workers started by fork share it copy-on-write.
+    """
+    if not hasattr(dataset, "load_planes"):
+        return False
+    loader = DataLoader(
+        _PlaneReader(dataset),
+        batch_size=None,
+        num_workers=num_workers,
+        collate_fn=_identity,
+        worker_init_fn=_worker_init,
+    )
+    dataset.load_planes = _CachedPlanes(dict(loader))  # shadows the method
+    return True
+
+
+class _CachedPlanes:
+    """``load_planes`` from memory (a class, not a lambda, so it pickles under spawn)."""
+
+    def __init__(self, store: dict):
+        self.store = store
+
+    def __call__(self, index: int):
+        return _unpack_planes(self.store[index])
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -512,6 +578,12 @@ def train(
     cfg, out = config, Path(out_dir)
     info, device = setup_distributed(cfg.device)
     torch.set_num_threads(cfg.threads or max(1, available_cores() // info.world_size))
+    if cfg.cache:
+        t0 = time.perf_counter()
+        todo = [train_set] + ([val_set] if val_set is not None and info.is_main else [])
+        cached = [cache_planes(d, cfg.num_workers) for d in todo]
+        if any(cached) and info.is_main:
+            print(f"cached the decoded frames in {time.perf_counter() - t0:.1f} s", flush=True)
     seed_everything(cfg.seed)  # the same initial weights on every process
     model = Detector(cfg.model).to(device)
     per_rank_batch = max(1, cfg.batch_size // info.world_size)
