@@ -550,6 +550,9 @@ class World:
         self._terrain = _build_terrain(config, rng, self.centerline, heading, self._tree, ds)
         self._objects_rng_state = rng.bit_generator.state
         self._meshes: list[MeshPart] | None = None
+        # load_world caches worlds, so callers share these arrays: keep them read-only.
+        for arr in (self.centerline, self.s, self._heading, self._kappa, self._terrain.z):
+            arr.setflags(write=False)
 
     def _pose_at(self, i: int) -> tuple[float, float, float, float]:
         x, y, z = self.centerline[i]

@@ -74,6 +74,19 @@ def test_named_world_invariants(name):
     assert w.length == pytest.approx(w.s[-1])
 
 
+def test_no_touching_near_parts():
+    # Parts more than 20 m apart along the road never come within width + 1 m (edges
+    # never touch, even across a hairpin).
+    for name in sorted(NAMED_WORLDS):
+        w = load_world(name)
+        pairs = cKDTree(w.centerline[:, :2]).query_pairs(w.road_width + 1.0 - 0.01)
+        pairs = np.array(sorted(pairs))
+        assert np.abs(w.s[pairs[:, 0]] - w.s[pairs[:, 1]]).max() <= 20.0 + 0.5, name
+    w = load_world("world1")
+    with pytest.raises(ValueError):
+        w.centerline[0, 2] = 1.0  # shared through the cache: read-only
+
+
 def test_named_world_facts():
     target = {"world1": 550.0, "world2": 600.0, "world3": 700.0}
     sums = {n: load_world(n).summary() for n in target}
