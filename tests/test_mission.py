@@ -1,0 +1,95 @@
+"""Mission runner: world lists, batch tables, metrics layout, mapping -> following."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+
+from uavguide.datasets.world import World, WorldConfig
+from uavguide.pipeline import mission
+from uavguide.pipeline.winter_following import FollowConfig, fixture_map
+
+HAS_MAPPING = importlib.util.find_spec("uavguide.pipeline.summer_mapping") is not None
+
+
+@pytest.fixture(scope="module")
+def tiny_world():
+    cfg = WorldConfig(seed=11, length_min_m=100.0, length_max_m=100.0, descent_min_m=5.0,
+                      descent_max_m=5.0, n_trees=20, n_rocks=20)  # fmt: skip
+    return World(cfg, name="test-tiny")
+
+
+@pytest.fixture
+def patched_worlds(tiny_world, monkeypatch):
+    from uavguide.datasets import world as world_module
+
+    monkeypatch.setattr(world_module, "load_world", lambda name: tiny_world)
+    return tiny_world
+
+
+def test_expand_worlds():
+    assert mission.expand_worlds("world1, seed:3..5,world2") == [
+        "world1", "seed:3", "seed:4", "seed:5", "world2"]  # fmt: skip
+    with pytest.raises(ValueError):
+        mission.expand_worlds("seed:5..3")
+    with pytest.raises(ValueError):
+        mission.expand_worlds(" , ")
+
+
+def test_aggregate_row():
+    rows = [
+        {"world": "a", "completed": True, "time_ratio": 1.02, "cross_track_max_m": 0.2,
+         "cross_track_rms_m": 0.05, "in_view_rate": 1.0, "realtime_factor": 6.0},
+        {"world": "b", "completed": False, "time_ratio": 1.08, "cross_track_max_m": 0.4,
+         "cross_track_rms_m": 0.07, "in_view_rate": 0.98, "realtime_factor": 5.0},
+    ]  # fmt: skip
+    agg = mission.aggregate_row(rows)
+    assert agg["completed"] == "1/2"
+    assert agg["time_ratio"] == 1.08 and agg["cross_track_max_m"] == 0.4
+    assert agg["cross_track_rms_m"] == pytest.approx(0.06)
+    assert agg["in_view_rate"] == 0.98 and agg["realtime_factor"] == 5.0
+
+
+def test_mission_on_an_existing_map_writes_both_sections(patched_worlds, tmp_path):
+    from uavguide.perception.mapping import save_map
+
+    save_map(tmp_path / "map.json", fixture_map(patched_worlds))
+    cfg = FollowConfig(state="truth", max_distance_m=40.0)
+    m = mission.run_mission("test-tiny", tmp_path / "run", cfg, map_path=tmp_path / "map.json")
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert set(saved) >= {"mapping", "following", "realtime_factor", "completed"}
+    assert saved["following"]["completed"] and m["completed"]
+    assert saved["following"]["cross_track_max_m"] <= 0.5
+    assert (tmp_path / "run" / "following" / "trajectory.png").is_file()
+
+
+def test_mission_batch_command_line(patched_worlds, tmp_path, capsys):
+    from uavguide.perception.mapping import save_map
+
+    save_map(tmp_path / "map.json", fixture_map(patched_worlds))
+    rc = mission.main(["--worlds", "seed:1..2", "--out", str(tmp_path / "batch"), "--map",
+                       str(tmp_path / "map.json"), "--state", "truth",
+                       "--set", "max_distance_m=25"])  # fmt: skip
+    assert rc == 0
+    summary = json.loads((tmp_path / "batch" / "summary.json").read_text())
+    assert [r["world"] for r in summary["rows"]] == ["seed:1", "seed:2", "all (2)"]
+    assert summary["rows"][-1]["completed"] == "2/2"
+    assert "all (2)" in capsys.readouterr().out
+    assert (tmp_path / "batch" / "seed_1" / "metrics.json").is_file()
+
+
+def test_mission_reports_bad_options(tmp_path, capsys):
+    assert mission.main(["--world", "w", "--out", str(tmp_path), "--map", "m.json",
+                         "--set", "nope=1"]) == 2  # fmt: skip
+    assert "nope" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not HAS_MAPPING, reason="pipeline/summer_mapping.py has not landed yet")
+def test_mission_maps_then_follows(patched_worlds, tmp_path):
+    cfg = FollowConfig(state="truth", max_distance_m=40.0)
+    m = mission.run_mission("test-tiny", tmp_path / "run", cfg, mission.mapping_config([]))
+    assert (tmp_path / "run" / "mapping" / "map.json").is_file()
+    assert m["following"]["completed"]
+    assert m["following"]["cross_track_max_m"] <= 0.5
