@@ -3,11 +3,11 @@
 Generation (all seeded, vectorised numpy):
 
 1. **Plan view.** The road's curvature over arc length kappa(s) [1/m] is a sequence of
-   segments: straights, sweeping bends (radius 8-90 m, 20-95 deg) and hairpins (150-180 deg
-   at ``hairpin_radius_m``, alternating in direction like switchbacks). The piecewise-constant
-   kappa is smoothed twice with a box filter (``transition_m``): curvature then ramps
-   linearly-to-quadratically like a clothoid and never exceeds the largest plateau, so the
-   minimum radius holds. Heading = cumulative integral of kappa, xy = integral of the
+   segments: straights, sweeping bends (radius 8-90 m, 20-95 deg) and hairpins (150-180
+   deg at ``hairpin_radius_min_m``..``hairpin_radius_max_m``, alternating in direction like
+   switchbacks). The piecewise-constant kappa is smoothed twice with a box filter
+   (``transition_m``): curvature then ramps like a clothoid and never exceeds the largest
+   plateau, so the minimum radius holds. Heading = integral of kappa, xy = integral of the
    heading. After each segment the new part is checked against the road so far (parts more
    than ``contact_window_m`` apart along the road must be ``road_width_m +
    clearance_margin_m`` apart); a segment that fails is redrawn, and after repeated
@@ -16,12 +16,13 @@ Generation (all seeded, vectorised numpy):
    clipped to 0.95 ``max_grade``; z = integral of g. The mean is tuned so the total descent
    matches the drawn ``descent_m``.
 3. **Terrain.** A regular heightfield (``terrain_res_m``) over the road's bounding box +
-   ``terrain_margin_m``. Per grid point the distance to the centre line (cKDTree) and the
-   side (left/right) give: the road height (3 cm under the separate road mesh) on the road
-   and a flat 0.75 m strip beside it, then a shoulder (bank, ditch or nearly flush,
-   varying in stretches), then the mountainside (rising on the uphill side, falling on the
-   other; the uphill side flips at each hairpin), large hills and mountains away from the
-   road, medium undulation and small bumps.
+   ``terrain_margin_m``. Far from the road: a mountainside, i.e. a plane rising along the
+   road's overall uphill direction plus a harmonic membrane pinned to the road (ground
+   rises on the uphill side of every road part, falls on the other, and runs smoothly
+   between parts). Near the road (distance to the centre line from a cKDTree): the road
+   height (3 cm under the separate road mesh) on the road and a flat 0.8 m strip beside
+   it, then a shoulder (bank, ditch or nearly flush, varying in stretches), blended into
+   the mountainside. On top: mountains away from the road, undulation and small bumps.
 4. **Objects.** Trees (3-10 m) and rocks (0.5-2 m) on the terrain, at least
    ``object_clearance_m`` from the road edge.
 
