@@ -204,16 +204,18 @@ def _car_box_corners() -> np.ndarray:
 
 
 class _Timer:
-    """Accumulated wall time per named part of a tick."""
+    """Accumulated wall and CPU time (this process, all threads) per named part of a tick."""
 
     def __init__(self):
         self.total: dict[str, float] = {}
-        self._t = time.perf_counter()
+        self.cpu: dict[str, float] = {}
+        self._t, self._c = time.perf_counter(), time.process_time()
 
     def lap(self, name: str) -> None:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         self.total[name] = self.total.get(name, 0.0) + (t - self._t)
-        self._t = t
+        self.cpu[name] = self.cpu.get(name, 0.0) + (c - self._c)
+        self._t, self._c = t, c
 
 
 @dataclass
@@ -458,6 +460,7 @@ class FollowLoop:
             "wall_s": wall,
             "sim_s": t,
             "timer": dict(self.timer.total),
+            "timer_cpu": dict(self.timer.cpu),
         }
 
     def _row(self, t, car, est, lost):
@@ -549,6 +552,8 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
     ticks = max(1, n)
     tick_ms = {k: 1e3 * v / ticks for k, v in raw["timer"].items()}
     tick_ms["total"] = 1e3 * raw["wall_s"] / ticks
+    tick_cpu_ms = {k: 1e3 * v / ticks for k, v in raw["timer_cpu"].items()}
+    tick_cpu_ms["total"] = 1e3 * raw["cpu_s"] / ticks
 
     def rms(a):
         a = a[np.isfinite(a)]
@@ -592,6 +597,7 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
         "ticks": n,
         "camera_frames": len(cam),
         "tick_ms": {k: round(v, 3) for k, v in tick_ms.items()},
+        "tick_cpu_ms": {k: round(v, 3) for k, v in tick_cpu_ms.items()},
     }
     return metrics, log
 
