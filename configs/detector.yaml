@@ -4,10 +4,10 @@ model:
   channels: depth
   input_size: [320, 240]
   strides: [8, 16]
-  width_mult: 0.5
+  width_mult: 0.25
   depth_mult: 1.0
   stage_channels: [32, 64, 128, 256]
-  head_channels: 64
+  head_channels: 32
   leaky_slope: 0.1
   prior_prob: 0.01
 assign:

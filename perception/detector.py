@@ -39,10 +39,12 @@ class DetectorConfig:
     channels: str = "depth"  # "depth" | "rgb" | "rgbd" (perception.preprocess.make_input)
     input_size: tuple[int, int] = (320, 240)  # (W, H) [px]
     strides: tuple[int, ...] = (8, 16)
-    width_mult: float = 0.5  # scales stage_channels
+    # 0.25: 0.14 M parameters, 0.2 GFLOPs at 320x240 (~2 ms a frame in ONNX Runtime, 1
+    # thread), and fast enough to train on 2 CPU cores; 0.5 is ~4x the compute
+    width_mult: float = 0.25  # scales stage_channels
     depth_mult: float = 1.0  # scales the inner 3x3 convs of each CSP block (2 at 1.0)
     stage_channels: tuple[int, int, int, int] = (32, 64, 128, 256)  # at width_mult 1.0
-    head_channels: int = 64
+    head_channels: int = 32
     leaky_slope: float = 0.1
     prior_prob: float = 0.01  # initial objectness probability (bias init)
 

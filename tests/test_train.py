@@ -217,3 +217,37 @@ def test_ddp_two_processes_gloo(tmp_path):
     ckpt = load_checkpoint(tmp_path / "last.pt")
     assert ckpt["epoch"] == 1
     assert (tmp_path / "results.csv").is_file() and (tmp_path / "best.pt").is_file()
+
+
+class PlaneFrames(torch.utils.data.Dataset):
+    """Like DetectionDataset: ``__getitem__`` builds the item from ``load_planes``."""
+
+    def __init__(self, n: int):
+        self.items = SyntheticCars(n, seed=3).items
+        self.reads = 0
+
+    def __len__(self):
+        return len(self.items)
+
+    def load_planes(self, i):
+        self.reads += 1
+        image, t = self.items[i]
+        labels = {"boxes": t["boxes"].numpy().astype(np.float64)}
+        return None, image[0].numpy(), labels, (1.0, 1.0)
+
+    def __getitem__(self, i):
+        _, height, labels, _ = self.load_planes(i)
+        return torch.from_numpy(height)[None], labels
+
+
+def test_frame_cache_serves_planes_from_memory():
+    ds = PlaneFrames(6)
+    before = [ds[i] for i in range(6)]
+    assert td.cache_planes(ds, num_workers=0)
+    reads = ds.reads
+    after = [ds[i] for i in range(6)]
+    assert ds.reads == reads  # no new decode: served from the cache
+    for (a, la), (b, lb) in zip(before, after, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)  # float16 storage
+        np.testing.assert_array_equal(la["boxes"], lb["boxes"])
+    assert not td.cache_planes(SyntheticCars(2), num_workers=0)  # no load_planes: no-op
