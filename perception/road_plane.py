@@ -73,7 +73,7 @@ class RoadPlaneConfig:
     depth_trunc_m: float = 60.0  # returns farther than this are ignored [m]
     min_valid_share: float = 0.02  # fewer valid pixels -> "no valid depth"
     # plane fit (Open3D segment_plane on a strided cloud, then least squares)
-    fit_points: int = 6000  # target size of the strided fit cloud
+    fit_points: int = 4000  # target size of the strided fit cloud
     fit_smooth_px: int = 7  # box filter of the depth for the fit cloud (noise / 7) [px]
     distance_threshold_m: float = 0.05  # RANSAC inlier distance, smoothed cloud [m]
     ransac_n: int = 3
@@ -93,13 +93,13 @@ class RoadPlaneConfig:
     fine_band_m: float = 0.012  # smoothed height vs the road's local height [m]
     fine_sigmas: float = 2.5  # ... or this many sigmas of that smoothed height
     height_window_px: int = 9  # box filter of that smoothing (noise / window); 1 = no fine
-    core_erode_m: float = 1.2  # coarse road minus this margin = core (no ground strip) [m]
-    ref_window_m: float = 3.0  # window of the core's local mean height [m]
+    core_erode_m: float = 1.0  # coarse road minus this margin = core (no ground strip) [m]
+    ref_window_m: float = 2.5  # window of the core's local mean height [m]
     noise_sigma_coeff: float = 1.5e-4  # [1/m] stereo noise sigma = coeff * z^2 (6 cm at 20 m)
     normal_grid_width: int = 320  # normals on a grid of at most this many columns (speed)
     normal_window_px: int = 7  # box filter over in-band points before differencing [grid px]
     normal_step_px: int = 3  # neighbour offset of the differences [grid px]
-    normal_max_angle_deg: float = 12.0  # local normal vs plane normal
+    normal_max_angle_deg: float = 12.0  # local normal vs plane normal; 0 = no normal test
     morph_kernel_px: int = 5  # open then close, elliptic kernel
     min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few
     # edges
@@ -250,33 +250,28 @@ class RoadSurface:
         """Height [m] of points (..., 3) above the surface (positive towards the camera)."""
         return p @ self.plane[:3] + self.plane[3] - self.correction(p)
 
-    def height_image(self, rays: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Height (H, W) float32 of the pixel points z * ray (rays (H, W, 3), z = 1)."""
-        rx, ry = rays[..., 0], rays[..., 1]
+    def height_image(self, rays: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """Height (H, W) float32 of the pixel points z * ray (rays (H, W, 3) with z = 1)."""
         f32 = np.float32
-
-        def dot(v):  # v . (z * ray) per pixel, (H, W) float32
-            return z * (rx * f32(v[0]) + ry * f32(v[1]) + f32(v[2]))
-
-        h = dot(self.plane[:3]) + f32(self.plane[3])
-        if not self.coef.any():
-            return h
-        a = (dot(self.ea) - f32(self.origin[0])) * f32(_SCALE)
-        b = (dot(self.eb) - f32(self.origin[1])) * f32(_SCALE)
-        powers_a, powers_b = {0: None, 1: a}, {0: None, 1: b}
-        for k in (2, 3):
-            powers_a[k] = powers_a[k - 1] * a
-            powers_b[k] = powers_b[k - 1] * b if k < 3 else None
-        for (i, j), c in zip(_TERMS, self.coef, strict=True):
-            if c == 0.0:
-                continue
-            term = f32(c)
-            if i:
-                term = term * powers_a[i]
-            if j:
-                term = term * powers_b[j]
-            h = h - term
+        n = self.plane[:3]
+        h = z * (rays[..., 0] * f32(n[0]) + rays[..., 1] * f32(n[1]) + f32(n[2]))
+        h += f32(self.plane[3])
+        if self.coef.any():
+            h -= self.correction_image(K, *z.shape)
         return h
+
+    def correction_image(self, K: np.ndarray, h: int, w: int, grid: int = 8) -> np.ndarray:
+        """q (H, W) float32 where each pixel's ray meets the plane: smooth, so it is
+        evaluated on a grid of every ``grid`` pixels and interpolated bilinearly."""
+        hs, ws = -(-h // grid), -(-w // grid)
+        uu, vv = np.meshgrid(np.arange(ws) * grid + grid / 2.0, np.arange(hs) * grid + grid / 2.0)
+        rays = camera.pixel_to_camera(uu, vv, 1.0, K)  # (hs, ws, 3), z = 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -self.plane[3] / (rays @ self.plane[:3])
+        t = np.where(np.isfinite(t) & (t > 0), t, 0.0)
+        q = self.correction(rays * t[..., None]).astype(np.float32)  # (hs, ws)
+        big = cv2.resize(q, (ws * grid, hs * grid), interpolation=cv2.INTER_LINEAR)
+        return big[:h, :w]
 
     def intersect(self, rays: np.ndarray, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
         """Points (M, 3) where rays (M, 3) (from the camera centre) meet the surface; ok (M,)."""
@@ -373,14 +368,15 @@ class RoadPlaneSegmenter:
         """Stereo depth noise sigma [m] at depth z [m] (sigma = noise_sigma_coeff * z^2)."""
         return self.config.noise_sigma_coeff * z * z
 
-    def _fine_band(self, height, sz, coarse, mask, z_med, K) -> np.ndarray:
+    def _fine_band(self, height, sz, support, mask, z_med, K) -> np.ndarray:
         """(H, W) bool: smoothed height within the fine band of the road's local height.
 
         The coarse band (several noise sigmas per pixel) cannot see the few-cm step from
-        the road down to the ground beside it. Smoothed over ``height_window_px`` (coarse
-        pixels only, so a bank does not lift the road next to it) the noise shrinks by the
-        window's side; the reference is the local mean height of the road's core (the
-        coarse road eroded by ``core_erode_m``, so it holds no ground strip) over
+        the road down to the ground beside it. Smoothed over ``height_window_px`` (support
+        pixels only: coarse band and normals agreeing, so neither a bank nor its face lifts
+        the road next to it) the noise shrinks by the window's side; the reference is the
+        local mean height of the road's core (the coarse road eroded by ``core_erode_m``,
+        so it holds no ground strip) over
         ``ref_window_m``. A local reference, not the fitted surface: graded bends twist
         the road by more than the fine band even where the surface fit is good.
         """
@@ -391,17 +387,18 @@ class RoadPlaneSegmenter:
         r_core = max(1, int(round(c.core_erode_m * px_per_m)))
         core = cv2.erode(mask.view(np.uint8), np.ones((2 * r_core + 1, 2 * r_core + 1), np.uint8))
         if not core.any():
-            return coarse
+            return support
         k_ref = max(3, int(round(c.ref_window_m * px_per_m)) | 1)
-        wc = core.astype(f32)
+        wc = (core.view(bool) & support).astype(f32)  # valid depth only
         ref = cv2.blur(height * wc, (k_ref, k_ref))
         den_ref = cv2.blur(wc, (k_ref, k_ref))
         ref /= np.maximum(den_ref, f32(1e-6))
-        wgt = coarse.astype(f32)
-        hs = cv2.blur(np.where(coarse, height, f32(0.0)), (win, win))
+        wgt = support.astype(f32)
+        hs = cv2.blur(np.where(support, height, f32(0.0)), (win, win))
         hs /= np.maximum(cv2.blur(wgt, (win, win)), f32(1e-6))
         band = np.maximum(f32(c.fine_band_m), f32(c.fine_sigmas / win) * sz)
-        return (den_ref > 0.05) & (np.abs(hs - ref) < band)
+        near_core = den_ref * f32(k_ref * k_ref) >= f32(20.0)  # >= 20 core pixels in reach
+        return near_core & (np.abs(hs - ref) < band)
 
     def _choose_plane(self, pts: np.ndarray, weight: np.ndarray, up: np.ndarray):
         """The road plane of the fit cloud pts (N, 3), camera frame.
@@ -570,13 +567,15 @@ class RoadPlaneSegmenter:
         weights = [np.exp(-0.5 * rho2 / 4.0**k) * noise_w for k in range(c.surface_iters)]
         surf = fit_surface(pts, plane, weights, thr) if weights else RoadSurface.flat(plane)
 
-        height = surf.height_image(rays, z)  # (H, W) [m] above the road surface
+        height = surf.height_image(rays, z, K)  # (H, W) [m] above the road surface
         sz = self._sigma(z).astype(np.float32)  # (H, W) per-pixel noise [m]
         coarse = valid & (np.abs(height) < np.maximum(np.float32(c.band_m), c.band_sigmas * sz))
-        raw = coarse & self._agree_full(rays, z, coarse, plane[:3].astype(np.float32))
+        raw = coarse
+        if c.normal_max_angle_deg > 0:
+            raw = coarse & self._agree_full(rays, z, coarse, plane[:3].astype(np.float32))
         mask = self._road_component(raw)
         if mask is not None and c.height_window_px > 1:
-            fine = raw & self._fine_band(height, sz, coarse, mask, float(np.median(z[mask])), K)
+            fine = raw & self._fine_band(height, sz, raw, mask, float(np.median(z[mask])), K)
             mask = self._road_component(fine)
         share = 0.0 if mask is None else float(mask.sum()) / n_valid
         if mask is None or share < c.min_inlier_share:
@@ -593,7 +592,7 @@ class RoadPlaneSegmenter:
                 surf = fit_surface(pts[m_sub], plane, [w_road], start_degree=3)
             else:
                 surf = RoadSurface.flat(plane)
-            height = surf.height_image(rays, z)
+            height = surf.height_image(rays, z, K)
         height[~valid] = np.nan
         log.debug(
             "road plane %s, centre support %.2f, inlier share %.3f",
@@ -637,7 +636,7 @@ class RoadPlaneSegmenter:
         chain = _trace(seg.mask, e1, c.trace_step_px)
         if len(chain) == 0:
             return
-        chain = _resample(chain, c.edge_step_px)
+        chain = _extend(_resample(chain, c.edge_step_px), c.trace_step_px, c.edge_step_px)
         left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, c.tangent_halfwin)
         lc, ok_l = _on_surface(left_px, K, seg.surface)
         rc, ok_r = _on_surface(right_px, K, seg.surface)
@@ -739,6 +738,23 @@ def _resample(chain: np.ndarray, step: float) -> np.ndarray:
     s = np.concatenate(([0.0], np.cumsum(seg)))
     q = np.arange(0.0, s[-1] + 1e-9, step)
     return np.stack([np.interp(q, s, chain[:, 0]), np.interp(q, s, chain[:, 1])], 1)
+
+
+def _extend(chain: np.ndarray, length: float, step: float) -> np.ndarray:
+    """Chain (S, 2) continued straight by ``length`` px at both ends (points ``step`` apart).
+
+    The coarse trace stops up to one trace step short of where the road leaves the mask
+    (a road end, the image border); cuts from the extra points that miss the road are
+    dropped later.
+    """
+    if len(chain) < 2:
+        return chain
+    k = np.arange(1, int(math.ceil(length / step)) + 1)[:, None] * step
+    i = min(3, len(chain) - 1)
+    t0 = chain[0] - chain[i]
+    t1 = chain[-1] - chain[-1 - i]
+    t0, t1 = t0 / max(np.linalg.norm(t0), 1e-9), t1 / max(np.linalg.norm(t1), 1e-9)
+    return np.concatenate([chain[0] + k[::-1] * t0, chain, chain[-1] + k * t1])
 
 
 def _cut_perpendicular(mask, centres, e1, halfwin):
