@@ -88,6 +88,7 @@ class RoadPlaneConfig:
     # mask
     surface_iters: int = 4  # growth fits of the along-road correction (0: a plain plane)
     surface_band_m: float = 0.02  # growth inliers: within this or band_sigmas smoothed sigmas
+    coarse_refits: int = 1  # refits of the surface on the coarse road before the fine band
     band_m: float = 0.10  # coarse height band around the surface, per pixel [m]
     band_sigmas: float = 3.0  # ... or this many depth-noise sigmas, whichever is larger
     fine_band_m: float = 0.012  # smoothed height vs the road's local height [m]
@@ -368,6 +369,20 @@ class RoadPlaneSegmenter:
         """Stereo depth noise sigma [m] at depth z [m] (sigma = noise_sigma_coeff * z^2)."""
         return self.config.noise_sigma_coeff * z * z
 
+    def _refit(self, mask, plane, surf, height, pts, noise_w, stride, sub, rays, z, K, up):
+        """Plane and cubic surface by least squares on the fit-cloud points in ``mask``;
+        returns (plane, surface, height image), unchanged if the mask holds too few."""
+        m_sub = mask[::stride, ::stride][sub]
+        if m_sub.sum() < 20:
+            return plane, surf, height
+        w_road = noise_w[m_sub]
+        plane = orient_plane(fit_plane_lsq(pts[m_sub], w_road), up)
+        if self.config.surface_iters:
+            surf = fit_surface(pts[m_sub], plane, [w_road], start_degree=3)
+        else:
+            surf = RoadSurface.flat(plane)
+        return plane, surf, surf.height_image(rays, z, K)
+
     def _fine_band(self, height, sz, support, mask, z_med, K) -> np.ndarray:
         """(H, W) bool: smoothed height within the fine band of the road's local height.
 
@@ -569,11 +584,18 @@ class RoadPlaneSegmenter:
 
         height = surf.height_image(rays, z, K)  # (H, W) [m] above the road surface
         sz = self._sigma(z).astype(np.float32)  # (H, W) per-pixel noise [m]
-        coarse = valid & (np.abs(height) < np.maximum(np.float32(c.band_m), c.band_sigmas * sz))
-        raw = coarse
-        if c.normal_max_angle_deg > 0:
-            raw = coarse & self._agree_full(rays, z, coarse, plane[:3].astype(np.float32))
-        mask = self._road_component(raw)
+        band = np.maximum(np.float32(c.band_m), c.band_sigmas * sz)
+        road_fit = (pts, noise_w, stride, sub, rays, z, K, up)
+        for k in range(c.coarse_refits + 1):
+            coarse = valid & (np.abs(height) < band)
+            raw = coarse
+            if c.normal_max_angle_deg > 0 and k == c.coarse_refits:
+                raw = coarse & self._agree_full(rays, z, coarse, plane[:3].astype(np.float32))
+            mask = self._road_component(raw)
+            if mask is None or k == c.coarse_refits:
+                break
+            # The coarse road follows a bend better than the growth: refit on it, redo.
+            plane, surf, height = self._refit(mask, plane, surf, height, *road_fit)
         if mask is not None and c.height_window_px > 1:
             fine = raw & self._fine_band(height, sz, raw, mask, float(np.median(z[mask])), K)
             mask = self._road_component(fine)
@@ -582,17 +604,8 @@ class RoadPlaneSegmenter:
             height[~valid] = np.nan
             reason = REASON_NOT_BELOW if mask is None else REASON_TOO_FEW
             return self._fail(reason, (h, w), t0, height, plane, share, T=T)
-
-        # Refit plane and surface on the road pixels themselves (strided least squares).
-        m_sub = mask[::stride, ::stride][sub]
-        if m_sub.sum() >= 10:
-            w_road = noise_w[m_sub]
-            plane = orient_plane(fit_plane_lsq(pts[m_sub], w_road), up)
-            if c.surface_iters:
-                surf = fit_surface(pts[m_sub], plane, [w_road], start_degree=3)
-            else:
-                surf = RoadSurface.flat(plane)
-            height = surf.height_image(rays, z, K)
+        # Report plane and surface of the road pixels themselves.
+        plane, surf, height = self._refit(mask, plane, surf, height, *road_fit)
         height[~valid] = np.nan
         log.debug(
             "road plane %s, centre support %.2f, inlier share %.3f",

@@ -77,7 +77,7 @@ def strip_frame(yaw_road=0.35, grade=0.06, width=7.0, bank=0.3, ground_step=None
     for sgn in (1.0, -1.0):  # vertical faces up to the bank tops
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (sgn * bank_at - o @ n_left) / (rays @ n_left)
-        p = o + rays * np.where(t > 0, t, 0.0)[:, None]
+        p = o + rays * np.where(np.isfinite(t) & (t > 0), t, 0.0)[:, None]
         rel = p[:, 2] - grade * (p @ t_dir)
         t_all.append(np.where((t > 0) & (rel >= base) & (rel <= bank), t, np.inf))
     t = np.min(t_all, axis=0)
