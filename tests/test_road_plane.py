@@ -36,8 +36,11 @@ def plane_depth(n_cam, d) -> np.ndarray:
     return np.where(np.isfinite(t) & (t > 0), t, 0.0).astype(np.float32)
 
 
+DRONE = camera.Pose(0.6, -0.4, 18.0, 0.02, -0.015, 0.15)
+
+
 def strip_frame(yaw_road=0.35, grade=0.06, width=7.0, bank=0.3, ground_step=None, strip=0.8,
-                pose=camera.Pose(0.6, -0.4, 18.0, 0.02, -0.015, 0.15)):  # fmt: skip
+                pose=DRONE):  # fmt: skip
     """Analytic ray casting of a straight graded road through the origin.
 
     Road surface z = grade * a (a along the road, lateral l left of it), |l| <= width / 2.
