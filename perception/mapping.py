@@ -79,7 +79,7 @@ class MapperConfig:
     anchor_jump_m: float = 3.0  # anchor offset from the nadir may change this much (median)
     backbone_step_m: float = 1.0  # backbone vertices at least this far apart
     window_m: float = 40.0  # points project onto the backbone within this of their frame
-    max_backbone_distance_m: float = 15.0  # points farther from the backbone are dropped
+    max_backbone_distance_m: float = 4.0  # points farther from the backbone are dropped
     noise_sigma_m: float = 0.0  # centre-point noise; 0 = estimated from the residuals
     residual_sigmas: float = 3.5  # points off the curve by more than this many sigmas ...
     min_residual_m: float = 0.3  # ... (and more than this) are outliers
@@ -284,7 +284,10 @@ class RoadMapper:
                 continue
             p = f.center[:, :2]
             t = ((p[:, None, :] - a[sel][None]) * ab[sel][None]).sum(-1) / len2[sel][None]
-            t = np.clip(t, 0.0, 1.0)  # (M, S')
+            # (M, S') clipped to the segment, except beyond the backbone's two ends
+            lo = np.where(sel == 0, -np.inf, 0.0)
+            hi = np.where(sel == len(a) - 1, np.inf, 1.0)
+            t = np.clip(t, lo[None], hi[None])
             foot = a[sel][None] + t[..., None] * ab[sel][None]
             d2 = ((p[:, None, :] - foot) ** 2).sum(-1)
             j = np.argmin(d2, axis=1)
@@ -325,7 +328,8 @@ class RoadMapper:
             q = np.asarray(q, dtype=float)
             return np.stack([sp(q) for sp in splines], -1)
 
-        curve.s_range = (float(bs[0]), float(bs[-1]))
+        # Out to the outermost points (a half bin beyond the outer medians).
+        curve.s_range = (float(s[0]), float(s[-1]))
         return curve
 
     def _resample(self, curve, s_pts):
