@@ -86,7 +86,7 @@ class RoadPlaneConfig:
     center_accept_share: float = 0.5  # first plane accepted at once above this window share
     min_plane_share: float = 0.05  # a plane needs this share of the central window
     # mask
-    surface_iters: int = 4  # growth fits of the along-road correction (0: a plain plane)
+    surface_iters: int = 3  # growth fits of the along-road correction (0: a plain plane)
     surface_band_m: float = 0.02  # growth inliers: within this or band_sigmas smoothed sigmas
     coarse_refits: int = 1  # refits of the surface on the coarse road before the fine band
     band_m: float = 0.10  # coarse height band around the surface, per pixel [m]
@@ -97,9 +97,9 @@ class RoadPlaneConfig:
     core_erode_m: float = 1.0  # coarse road minus this margin = core (no ground strip) [m]
     ref_window_m: float = 2.5  # window of the core's local mean height [m]
     noise_sigma_coeff: float = 1.5e-4  # [1/m] stereo noise sigma = coeff * z^2 (6 cm at 20 m)
-    normal_grid_width: int = 320  # normals on a grid of at most this many columns (speed)
-    normal_window_px: int = 7  # box filter over in-band points before differencing [grid px]
-    normal_step_px: int = 3  # neighbour offset of the differences [grid px]
+    normal_grid_width: int = 160  # normals on a grid of at most this many columns (speed)
+    normal_window_px: int = 5  # box filter over in-band points before differencing [grid px]
+    normal_step_px: int = 2  # neighbour offset of the differences [grid px]
     normal_max_angle_deg: float = 12.0  # local normal vs plane normal; 0 = no normal test
     morph_kernel_px: int = 5  # open then close, elliptic kernel
     min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few
@@ -215,7 +215,10 @@ _N_BY_DEGREE = {1: 3, 2: 5, 3: 8}  # number of leading terms up to each degree
 def _basis(a: np.ndarray, b: np.ndarray, n_terms: int = len(_TERMS)) -> np.ndarray:
     """Correction basis (..., n_terms) of a^i b^j in scaled coordinates."""
     a, b = a * _SCALE, b * _SCALE
-    return np.stack([a**i * b**j for i, j in _TERMS[:n_terms]], -1)
+    pa, pb = [np.ones_like(a), a, a * a], [None, b, b * b]
+    pa.append(pa[2] * a)
+    cols = [pa[i] if j == 0 else pa[i] * pb[j] for i, j in _TERMS[:n_terms]]
+    return np.stack(cols, -1)
 
 
 @dataclass(frozen=True)
