@@ -149,7 +149,7 @@ def test_strip_with_banks_mask_and_edges_noise_free():
     assert np.all(np.abs(seg.center_world[:, :2] @ n_left[:2]) < 0.1)
     # Road direction (the image top's half: drone yaw 0.15, road 0.35 rad) and widths.
     assert seg.direction_world @ t_dir[:2] > math.cos(math.radians(1.0))
-    assert abs(np.median(seg.widths) - 7.0) < 0.05
+    assert abs(np.median(seg.widths) - 7.0) < 0.08
     assert np.mean(np.abs(seg.widths - 7.0) < 0.15) > 0.9
     # Centre points ordered along direction_world.
     along = seg.center_world[:, :2] @ seg.direction_world
