@@ -124,28 +124,32 @@ def plot_trajectory(
 
 
 def plot_timeseries(path: Path, log: dict[str, np.ndarray], title: str = "") -> None:
-    """Speed vs profile, cross-track error, steering (and position error) over time."""
+    """Speed vs profile, cross-track error, steering, estimate error, drone height."""
     plt = _pyplot()
     t = log["t"]
-    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    fig, axes = plt.subplots(5, 1, figsize=(10, 11), sharex=True)
     axes[0].plot(t, log["v_true"], label="car speed (true)")
     axes[0].plot(t, log["v_ref"], "--", label="profile speed")
     if "v_est" in log:
         axes[0].plot(t, log["v_est"], ":", label="estimated speed")
     axes[0].set_ylabel("speed [m/s]")
-    axes[0].legend(fontsize=8)
     axes[1].plot(t, log["cross_track"], label="true cross-track (chassis centre)")
-    axes[1].axhline(0.5, color="r", lw=0.5)
-    axes[1].axhline(-0.5, color="r", lw=0.5)
+    for lim in (-0.5, 0.5):
+        axes[1].axhline(lim, color="r", lw=0.5)
     axes[1].set_ylabel("cross-track [m]")
-    axes[1].legend(fontsize=8)
-    axes[2].plot(t, np.degrees(log["steer"]))
+    axes[2].plot(t, np.degrees(log["steer"]), label="road-wheel angle")
+    axes[2].plot(t, np.degrees(log["steer_cmd"]), ":", label="command")
     axes[2].set_ylabel("steering [deg]")
-    axes[3].plot(t, log["pos_err"], label="estimate position error")
-    axes[3].plot(t, log["height_agl"] / 20.0, label="drone height above ground / 20 m")
-    axes[3].set_ylabel("[m] / [-]")
-    axes[3].set_xlabel("time [s]")
-    axes[3].legend(fontsize=8)
+    axes[3].plot(t, log["pos_err"], label="position error of the estimate")
+    axes[3].set_ylabel("[m]")
+    axes[4].plot(t, log["height_agl"], label="drone height above ground (true)")
+    axes[4].plot(t, log["height_meas"], ":", label="measured from depth")
+    axes[4].axhline(20.0, color="r", lw=0.5, label="20 m rule")
+    axes[4].set_ylabel("height [m]")
+    axes[4].set_xlabel("time [s]")
+    for ax in axes:
+        ax.legend(fontsize=8, loc="best")
+        ax.grid(alpha=0.3)
     axes[0].set_title(title)
     fig.tight_layout()
     _save_figure(fig, path)

@@ -125,7 +125,9 @@ class FollowConfig:
     stop_decel: float = 4.0  # [m/s^2] braking of the safe stop
     # drone
     drone_height_m: float = 17.0  # [m] target height above the ground below (<= 20)
-    follower: FollowerGains = field(default_factory=FollowerGains)
+    # No lead: the default 0.3 s lead swings the aim point round hairpins and left the
+    # car 5 m off the image centre at hairpin exits (world3); centred, it stays < 1 m.
+    follower: FollowerGains = field(default_factory=lambda: FollowerGains(lead_s=0.0))
     # run
     seed: int = 0
     video: bool = False
@@ -532,6 +534,14 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
     yaw_est_err = np.atleast_1d(camera.wrap_angle(log["yaw_est"] - log["yaw"])) if n else pos_err
     ground = world.ground_height(log["drone_x"], log["drone_y"]) if n else np.zeros(0)
     height_agl = log["drone_z"] - ground
+    # camera-tick columns joined on time (NaN on control ticks without a frame)
+    cam = raw["cam"]
+    idx = np.searchsorted(log["t"], cam[:, 0] - 1e-9) if n else np.zeros(0, int)
+    ok = idx < n
+    for j, name in ((1, "accepted"), (2, "in_view"), (3, "n_detections")):
+        col = np.full(n, np.nan)
+        col[idx[ok]] = cam[ok, j]
+        log[name] = col
     log.update(s_true=s_true, cross_track=lateral, heading_err=heading_err, pos_err=pos_err,
                height_agl=height_agl)  # fmt: skip
 
@@ -547,7 +557,6 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
     reached = bool(n and s_true[-1] >= goal_true - cfg.end_tolerance_m)
     completed = raw["stop_reason"] == "goal" and reached and not off_road
     time_s = float(raw["sim_s"])
-    cam = raw["cam"]
     valid = np.isfinite(pos_err)
     ticks = max(1, n)
     tick_ms = {k: 1e3 * v / ticks for k, v in raw["timer"].items()}
