@@ -1,0 +1,442 @@
+"""Learned road segmenter: a tiny encoder-decoder on the height map, run with ONNX Runtime.
+
+The network sees one channel, the depth frame as height above the fitted ground
+(``preprocess.make_input(None, depth, "depth", input_size)``: the detector's depth
+preprocessing, so altitude does not change the input), and predicts a road logit at
+``out_stride`` (4) of its input. ``RoadModelSegmenter`` resizes the logits to the frame
+(bilinear, ``cv2.INTER_LINEAR``), thresholds them and then computes everything else
+exactly as the plane segmenter does, with its own functions:
+
+    from uavguide.perception.road_model import RoadModelSegmenter
+    seg = RoadModelSegmenter("models/road_segmenter.onnx").segment(depth, K, T_world_cam)
+    seg.mask, seg.edges_world, seg.center_world   # a road_plane.RoadSegmentation
+
+1. Mask = logit > ``threshold`` (from the model's metadata), valid depth only. The car is
+   labelled road in training (it occupies the road surface), so the mask runs under it
+   and the road's edges are not cut at a car.
+2. Plane: least squares (``road_plane.fit_plane_lsq``, stereo-noise weights 1 / z^4) on a
+   strided cloud of mask pixels, refit on the pixels within ``plane_band_m`` of it (the car
+   and mask errors are not road surface), then ``road_plane.fit_surface`` (the along-road
+   correction of graded bends), as the plane segmenter's final refit.
+3. Edges, centre line and world points: ``RoadPlaneSegmenter._edges`` (cross sections,
+   sub-pixel edges, back-projection onto the surface) on the learned mask.
+
+Errors: a missing, corrupt or foreign model file raises ``ModelError`` (from
+``perception.onnx_runtime``) naming the file; a depth frame that is not (H, W) float
+metres raises ``ModelError`` too. A frame without road comes back ``ok=False`` with a
+reason, as from the plane segmenter.
+
+The network definition needs torch; the runtime does not (``build_model`` imports it
+when called), so a flight that only runs the ONNX model never loads torch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .onnx_runtime import (
+    _PREPROCESS_CHECKED,  # the preprocessing fields that change the network's input
+    META_CHANNELS,
+    META_FORMAT,
+    META_IN_CHANNELS,
+    META_INPUT_LAYOUT,
+    META_INPUT_SIZE,
+    META_OUTPUT_NAMES,
+    META_PREPROCESS,
+    ModelError,
+    check_frame,
+    read_metadata,
+)
+from .preprocess import PREPROCESS_META, make_input
+from .road_plane import (
+    REASON_NO_DEPTH,
+    REASON_NO_EDGES,
+    REASON_OK,
+    REASON_TOO_FEW,
+    RoadPlaneConfig,
+    RoadPlaneSegmenter,
+    RoadSegmentation,
+    RoadSurface,
+    fit_plane_lsq,
+    fit_surface,
+    orient_plane,
+)
+
+MODEL_FORMAT = "uavguide-road-segmenter-onnx"
+MODEL_FORMAT_VERSION = 1
+DEFAULT_MODEL = "models/road_segmenter.onnx"
+# road-specific metadata_props keys (the shared ones are onnx_runtime.META_*)
+META_OUTPUT_STRIDE = "output_stride"  # input px per output px
+META_THRESHOLD = "threshold"  # logit threshold of the mask (0 = probability 0.5)
+META_OUTPUT_LAYOUT = "output_layout"
+META_LABELS = "labels"  # what the network was trained to call road
+REQUIRED_META = (
+    META_FORMAT,
+    META_CHANNELS,
+    META_IN_CHANNELS,
+    META_INPUT_SIZE,
+    META_PREPROCESS,
+    META_OUTPUT_NAMES,
+    META_OUTPUT_STRIDE,
+    META_THRESHOLD,
+)
+REASON_NO_ROAD = "no road in the mask"
+
+
+# ----------------------------------------------------------------------------- network
+@dataclass(frozen=True)
+class RoadNetConfig:
+    """Hyperparameters of the road network; checkpoints and ONNX metadata store them."""
+
+    channels: str = "depth"  # preprocess.make_input channels (only "depth": height map)
+    input_size: tuple[int, int] = (320, 240)  # (W, H) [px]; multiples of 16
+    widths: tuple[int, int, int, int] = (16, 24, 32, 64)  # encoder at strides 2, 4, 8, 16
+    context_dilations: tuple[int, ...] = (2, 4)  # extra 3x3 convs at stride 16 (context)
+    out_stride: int = 4  # the logits' stride: 4 (decoder to stride 4) or 2
+
+    def __post_init__(self):
+        if self.channels != "depth":
+            raise ValueError(f"channels must be 'depth' (height map), got {self.channels!r}")
+        w, h = self.input_size
+        if w <= 0 or h <= 0 or w % 16 or h % 16:
+            raise ValueError(f"input_size {self.input_size} must be positive multiples of 16")
+        if len(self.widths) != 4 or min(self.widths) < 1:
+            raise ValueError(f"widths must be 4 positive channel counts, got {self.widths}")
+        if self.out_stride not in (2, 4):
+            raise ValueError(f"out_stride must be 2 or 4, got {self.out_stride}")
+
+    @property
+    def in_channels(self) -> int:
+        return 1
+
+    @property
+    def strides(self) -> tuple[int]:
+        """The one output's stride (``training/export.py`` names outputs p<stride>)."""
+        return (self.out_stride,)
+
+    def to_dict(self) -> dict:
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> RoadNetConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown RoadNetConfig key {unknown[0]!r}; valid: {sorted(names)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+@functools.cache
+def _network_class():
+    """The RoadNet nn.Module class (defined on first use: torch is imported only here)."""
+    import torch
+    from torch import nn
+
+    def cbr(c_in: int, c_out: int, s: int = 1, d: int = 1) -> nn.Sequential:
+        """3x3 conv (no bias) -> BatchNorm -> ReLU; BatchNorm folds into the conv on export."""
+        return nn.Sequential(
+            nn.Conv2d(c_in, c_out, 3, s, padding=d, dilation=d, bias=False),
+            nn.BatchNorm2d(c_out),
+            nn.ReLU(inplace=True),
+        )
+
+    class RoadNet(nn.Module):
+        """(B, 1, H, W) height channel -> (B, 1, H / s, W / s) road logits, s = out_stride.
+
+        Encoder: a stride-2 3x3 conv per level (channels ``widths`` at strides 2, 4, 8, 16),
+        one more 3x3 conv at 8 and dilated 3x3 convs at 16 (a receptive field of ~300 input
+        px: a whole road cross-section and what is beside it). Decoder (FPN-like, cheap at
+        high resolution): 1x1 conv of the coarser level, bilinear x2 upsampling, added to
+        the encoder level, one 3x3 conv; down to ``out_stride``; a 1x1 conv to the logit.
+        """
+
+        def __init__(self, config: RoadNetConfig = RoadNetConfig()):
+            super().__init__()
+            self.config = config
+            c2, c4, c8, c16 = config.widths
+            self.e2 = cbr(1, c2, s=2)  # (B, c2, H/2, W/2)
+            self.e4 = cbr(c2, c4, s=2)  # (B, c4, H/4, W/4)
+            self.e8 = nn.Sequential(cbr(c4, c8, s=2), cbr(c8, c8))  # (B, c8, H/8, W/8)
+            self.e16 = nn.Sequential(
+                cbr(c8, c16, s=2), *(cbr(c16, c16, d=d) for d in config.context_dilations)
+            )  # (B, c16, H/16, W/16)
+            self.up = nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False)
+            self.lat8, self.d8 = nn.Conv2d(c16, c8, 1), cbr(c8, c8)
+            self.lat4, self.d4 = nn.Conv2d(c8, c4, 1), cbr(c4, c4)
+            if config.out_stride == 2:
+                self.lat2, self.d2 = nn.Conv2d(c4, c2, 1), cbr(c2, c2)
+            self.head = nn.Conv2d(c2 if config.out_stride == 2 else c4, 1, 1)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            f2 = self.e2(x)
+            f4 = self.e4(f2)
+            f8 = self.e8(f4)
+            y = self.e16(f8)
+            y = self.d8(self.up(self.lat8(y)) + f8)  # (B, c8, H/8, W/8)
+            y = self.d4(self.up(self.lat4(y)) + f4)  # (B, c4, H/4, W/4)
+            if self.config.out_stride == 2:
+                y = self.d2(self.up(self.lat2(y)) + f2)  # (B, c2, H/2, W/2)
+            return self.head(y)  # (B, 1, H/s, W/s) logits
+
+    return RoadNet
+
+
+def build_model(config: RoadNetConfig = RoadNetConfig()):
+    """A freshly initialised ``RoadNet`` (torch ``nn.Module``) for ``config``."""
+    return _network_class()(config)
+
+
+def model_info(model, config: RoadNetConfig) -> dict:
+    """Parameter count and multiply-accumulates of one input frame (conv layers)."""
+    import torch
+    from torch import nn
+
+    macs = []
+
+    def hook(mod, _inp, out):
+        macs.append(mod.weight[0].numel() * out.numel())  # (c_in / groups) kh kw per output
+
+    w, h = config.input_size
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            model(torch.zeros(1, config.in_channels, h, w))
+    finally:
+        model.train(was_training)
+        for hnd in handles:
+            hnd.remove()
+    params = sum(p.numel() for p in model.parameters())
+    return {"params": int(params), "gmacs": sum(macs) / 1e9, "input_size": [w, h]}
+
+
+# ----------------------------------------------------------------------------- runtime
+def resolve_model_path(path: str | Path) -> Path:
+    """``path`` as given if it exists; a relative one is also looked up in the repository
+    root (so the default works from any working directory of a source checkout)."""
+    p = Path(path)
+    if p.is_file() or p.is_absolute():
+        return p
+    repo = Path(__file__).resolve().parents[1] / p
+    return repo if repo.is_file() else p
+
+
+def _session(path: Path, threads: int):
+    """ORT CPU session with the detector's settings (sequential, ``threads`` intra-op)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3  # errors only
+    try:
+        return ort.InferenceSession(
+            str(path), sess_options=opts, providers=["CPUExecutionProvider"]
+        )
+    except Exception as e:  # ORT raises its own Fail/InvalidProtobuf types
+        raise ModelError(f"model file {path} is corrupt or not ONNX: {e}") from e
+
+
+@dataclass(frozen=True)
+class RoadModelGeometry:
+    """Knobs of the geometry after the network (plane refit; the edges are road_plane's)."""
+
+    fit_points: int = 3000  # strided mask pixels in the plane fit
+    plane_band_m: float = 0.15  # refit on mask pixels this close to the first plane [m]
+    plane_band_sigmas: float = 3.0  # ... or this many stereo-noise sigmas, if larger
+    min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few
+
+
+class RoadModelSegmenter:
+    """``segment(depth, K, T_world_cam=None) -> RoadSegmentation`` from the learned mask.
+
+    ``path``: the exported ONNX model (``uavguide train-road --export``); preprocessing,
+    input size, output stride and threshold come from its metadata. ``threshold``
+    overrides the logit threshold. ``plane_config`` sets the depth limits, stereo-noise
+    law and edge tracing shared with the plane segmenter.
+    """
+
+    def __init__(
+        self,
+        path: str | Path = DEFAULT_MODEL,
+        threads: int = 1,
+        threshold: float | None = None,
+        plane_config: RoadPlaneConfig | None = None,
+        geometry: RoadModelGeometry = RoadModelGeometry(),
+    ):
+        self.path = resolve_model_path(path)
+        if not self.path.is_file():
+            raise ModelError(
+                f"road model file {self.path} does not exist (train and export one with "
+                "`uavguide train-road ... --export models/road_segmenter.onnx`)"
+            )
+        self.session = _session(self.path, threads)
+        self.metadata = read_metadata(self.session)
+        self._check_metadata()
+        m = self.metadata
+        self.input_size = (int(m[META_INPUT_SIZE][0]), int(m[META_INPUT_SIZE][1]))
+        self.channels: str = m[META_CHANNELS]
+        self.out_stride = int(m[META_OUTPUT_STRIDE])
+        self.default_threshold = float(m[META_THRESHOLD])
+        self.threshold = self.default_threshold if threshold is None else float(threshold)
+        self.output_names: list[str] = list(m[META_OUTPUT_NAMES])
+        self._check_graph()
+        self.geometry = geometry
+        # The plane segmenter lends its ray cache, noise law and edge tracing.
+        self._plane = RoadPlaneSegmenter(plane_config or RoadPlaneConfig())
+
+    # -------------------------------------------------------------- validation
+    def _check_metadata(self) -> None:
+        m, p = self.metadata, self.path
+        missing = [k for k in REQUIRED_META if k not in m]
+        if missing:
+            raise ModelError(
+                f"model file {p} is not a uavguide road segmenter export: metadata lacks "
+                f"{missing} (export it with `uavguide train-road --export ...`)"
+            )
+        if m[META_FORMAT] != MODEL_FORMAT:
+            raise ModelError(
+                f"model file {p}: format {m[META_FORMAT]!r}, expected {MODEL_FORMAT!r}"
+            )
+        if m.get(META_INPUT_LAYOUT, "NCHW") != "NCHW":
+            raise ModelError(f"model file {p}: input layout {m[META_INPUT_LAYOUT]!r}, not NCHW")
+        if m[META_CHANNELS] != "depth" or int(m[META_IN_CHANNELS]) != 1:
+            raise ModelError(f"model file {p}: channels {m[META_CHANNELS]!r}, expected 'depth'")
+        pre = m[META_PREPROCESS]
+        for k in _PREPROCESS_CHECKED:
+            if not isinstance(pre, dict) or pre.get(k) != PREPROCESS_META.get(k):
+                got = pre.get(k) if isinstance(pre, dict) else pre
+                raise ModelError(
+                    f"model file {p}: preprocessing {k} = {got!r}, this code has "
+                    f"{PREPROCESS_META.get(k)!r}; the model needs the preprocessing it was "
+                    "trained with"
+                )
+
+    def _check_graph(self) -> None:
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1:
+            raise ModelError(f"model file {self.path}: expected 1 input, has {len(inputs)}")
+        self.input_name = inputs[0].name
+        w, h = self.input_size
+        shape = list(inputs[0].shape)
+        if len(shape) != 4 or shape[1:] != [1, h, w]:
+            raise ModelError(
+                f"model file {self.path}: graph input {shape} does not match the metadata "
+                f"(B, 1, {h}, {w})"
+            )
+        names = [o.name for o in self.session.get_outputs()]
+        if names != self.output_names or len(names) != 1:
+            raise ModelError(
+                f"model file {self.path}: outputs {names}, metadata says {self.output_names}"
+            )
+
+    # -------------------------------------------------------------- network
+    def preprocess(self, depth: np.ndarray) -> np.ndarray:
+        """Depth (H, W) float [m] -> network input (1, h, w) float32 (metadata input size)."""
+        check_frame(None, depth, self.channels, self.path.name)
+        return make_input(None, depth, self.channels, self.input_size)
+
+    def run_raw(self, batch: np.ndarray) -> np.ndarray:
+        """(B, 1, h, w) float32 inputs -> (B, 1, h / s, w / s) float32 logits."""
+        w, h = self.input_size
+        if not isinstance(batch, np.ndarray) or batch.dtype != np.float32:
+            got = batch.dtype if isinstance(batch, np.ndarray) else type(batch).__name__
+            raise ModelError(f"model {self.path.name}: input must be float32, got {got}")
+        if batch.ndim != 4 or batch.shape[1:] != (1, h, w):
+            raise ModelError(
+                f"model {self.path.name}: input must be (B, 1, {h}, {w}), got {batch.shape}"
+            )
+        return self.session.run(self.output_names, {self.input_name: batch})[0]
+
+    def logits(self, depth: np.ndarray) -> np.ndarray:
+        """Depth (H, W) [m] -> road logits (H, W) float32 at the frame's resolution."""
+        x = self.preprocess(depth)
+        out = self.run_raw(x[None])[0, 0]  # (h / s, w / s)
+        hh, ww = np.asarray(depth).shape
+        # INTER_LINEAR with half-pixel centres = torch bilinear, align_corners=False (training)
+        return cv2.resize(out, (ww, hh), interpolation=cv2.INTER_LINEAR)
+
+    def predict_mask(self, depth: np.ndarray) -> np.ndarray:
+        """Depth (H, W) [m] -> (H, W) bool road mask of the network alone (no geometry)."""
+        return self.logits(depth) > self.threshold
+
+    # -------------------------------------------------------------- segment
+    def segment(self, depth, K, T_world_cam=None) -> RoadSegmentation:
+        """Road of one depth frame (H, W) [m] (0 = no return), intrinsics K (3, 3) and an
+        optional camera pose (4, 4) for the world fields; see the module doc."""
+        t0 = time.perf_counter()
+        c = self._plane.config
+        logits = self.logits(depth)  # checks the frame
+        depth = np.asarray(depth, dtype=np.float32)
+        K = np.asarray(K, dtype=float).reshape(3, 3)
+        T = None if T_world_cam is None else np.asarray(T_world_cam, dtype=float).reshape(4, 4)
+        h, w = depth.shape
+        with np.errstate(invalid="ignore"):
+            valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
+        n_valid = int(valid.sum())
+        if n_valid < max(c.min_valid_share * h * w, 50):
+            return self._plane._fail(REASON_NO_DEPTH, (h, w), t0, T=T)
+        mask = (logits > self.threshold) & valid
+        share = float(mask.sum()) / n_valid
+        if share < self.geometry.min_inlier_share:
+            reason = REASON_NO_ROAD if not mask.any() else REASON_TOO_FEW
+            return self._plane._fail(reason, (h, w), t0, share=share, T=T)
+
+        rays = self._plane._rays_for(K, h, w)  # (H, W, 3) float32, z = 1
+        up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
+        plane, surface = self._fit_surface(rays, depth, mask, up)
+        n = plane[:3].astype(np.float32)
+        height = depth * (rays[..., 0] * n[0] + rays[..., 1] * n[1] + n[2]) + np.float32(plane[3])
+        height[~valid] = np.nan
+        seg = RoadSegmentation(
+            ok=True,
+            reason=REASON_OK,
+            mask=mask,
+            height_above_plane=height,
+            plane=tuple(float(x) for x in plane),
+            surface=surface,
+            inlier_share=share,
+            T_world_cam=T,
+        )
+        self._plane._edges(seg, K, T)  # road_plane's cross sections and back-projection
+        if len(seg.center_px) == 0:
+            seg.ok, seg.reason = False, REASON_NO_EDGES
+        seg.time_ms = (time.perf_counter() - t0) * 1e3
+        return seg
+
+    def _fit_surface(self, rays, depth, mask, up) -> tuple[np.ndarray, RoadSurface]:
+        """Plane and road surface (camera frame) of the mask's points; see the module doc."""
+        g = self.geometry
+        stride = max(1, int(round(math.sqrt(mask.sum() / g.fit_points))))
+        sub = mask[::stride, ::stride]
+        z = depth[::stride, ::stride][sub].astype(float)  # (N,)
+        pts = rays[::stride, ::stride][sub].astype(float) * z[:, None]  # (N, 3)
+        sigma = self._plane._sigma(z)  # (N,) stereo noise [m]
+        wgt = 1.0 / np.maximum(sigma, 1e-3) ** 2
+        plane = orient_plane(fit_plane_lsq(pts, wgt), up)
+        for _ in range(2):  # drop the car (1.5 m up) and stray mask pixels, refit
+            band = np.maximum(g.plane_band_m, g.plane_band_sigmas * sigma)
+            inl = np.abs(pts @ plane[:3] + plane[3]) < band
+            if inl.sum() < 10:
+                break
+            plane = orient_plane(fit_plane_lsq(pts[inl], wgt[inl]), up)
+        band = np.maximum(g.plane_band_m, g.plane_band_sigmas * sigma)
+        inl = np.abs(pts @ plane[:3] + plane[3]) < band
+        if self._plane.config.surface_iters and inl.sum() >= 20:
+            surface = fit_surface(pts[inl], plane, [wgt[inl]], start_degree=3)
+        else:
+            surface = RoadSurface.flat(plane)
+        return plane, surface
