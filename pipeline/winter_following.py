@@ -124,7 +124,7 @@ class FollowConfig:
     acquire_timeout_s: float = 3.0  # [s] no first fix by then -> abort
     stop_decel: float = 4.0  # [m/s^2] braking of the safe stop
     # drone
-    drone_height_m: float = 17.0  # [m] target height above the ground below (<= 20)
+    drone_height_m: float = 17.0  # [m] above the ground below (<= 20; sets the follower target)
     # No lead: the default 0.3 s lead swings the aim point round hairpins and left the
     # car 5 m off the image centre at hairpin exits (world3); centred, it stays < 1 m.
     follower: FollowerGains = field(default_factory=lambda: FollowerGains(lead_s=0.0))
@@ -309,8 +309,9 @@ class FollowLoop:
             yaw = fix.yaw if math.isfinite(fix.yaw) else None
             if yaw is not None and getattr(self.detector, "heading_is_axis", False):
                 yaw = resolve_axis(yaw, self._reference_yaw(predicted, fix))
-                if predicted is None or not predicted.initialized:
-                    m.heading_image = None  # not drawn before it is resolved
+                m.heading_image = camera.image_heading(  # the resolved heading, for drawing
+                    yaw, camera.invert_transform(frame.T_world_cam)
+                )
             m.xyyaw = (fix.x, fix.y, yaw)
         return m
 
