@@ -16,6 +16,7 @@ noise_model: stereo          # depth noise: stereo | none
 speed_profile: physical      # physical (curvature + accel/brake passes) | seed
 gains: default               # default (stanley: below) | seed (the seed's gains)
 speed_cap: 9.72              # [m/s] 35 km/h
+cap_margin: 0.05             # [m/s] profile below the cap (speed-estimate noise)
 a_lat_max: 4.0               # [m/s^2]
 a_accel: 2.5                 # [m/s^2]
 a_brake: 4.0                 # [m/s^2]

@@ -110,6 +110,8 @@ class FollowConfig:
     speed_profile: str = "physical"  # "physical" | "seed"
     gains: str = "default"  # "default" (``stanley`` below) | "seed" (the seed's gains)
     speed_cap: float = 9.72  # [m/s] 35 km/h
+    cap_margin: float = 0.05  # [m/s] the profile stays this far below the cap: the speed
+    # estimate's noise would otherwise let the true speed overshoot it by ~0.02 m/s
     a_lat_max: float = 4.0  # [m/s^2] lateral-acceleration limit of the profile
     a_accel: float = 2.5  # [m/s^2]
     a_brake: float = 4.0  # [m/s^2]
@@ -156,6 +158,7 @@ class FollowConfig:
         need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
         need(0 < self.drone_height_m <= MAX_HEIGHT_M, "drone_height_m", "must be in (0, 20] m")
         need(self.max_distance_m >= 0, "max_distance_m", "must be >= 0")
+        need(0 <= self.cap_margin < self.speed_cap, "cap_margin", "must be in [0, speed_cap)")
 
 
 def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 0.5):
@@ -191,8 +194,12 @@ def _stanley_gains(cfg: FollowConfig) -> StanleyGains:
 
 
 def _profile(cfg: FollowConfig, path: Trajectory):
-    limits = SpeedLimits(cap=cfg.speed_cap, a_lat_max=cfg.a_lat_max, a_accel=cfg.a_accel,
-                         a_brake=cfg.a_brake)  # fmt: skip
+    limits = SpeedLimits(
+        cap=cfg.speed_cap - cfg.cap_margin,
+        a_lat_max=cfg.a_lat_max,
+        a_accel=cfg.a_accel,
+        a_brake=cfg.a_brake,
+    )
     if cfg.speed_profile == "seed":
         return seed_profile(path, limits, v_min=cfg.seed_v_min)
     return physical_profile(path, limits)
