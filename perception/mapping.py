@@ -85,6 +85,8 @@ class MapperConfig:
     min_residual_m: float = 0.3  # ... (and more than this) are outliers
     outlier_iterations: int = 2
     width_window_m: float = 5.0  # running median of the widths along the road
+    end_extend_m: float = 3.0  # at most this far straight on to narrow road seen at the ends
+    end_margin_m: float = 0.5  # ... stopping this much short of the farthest such point
 
     def __post_init__(self):
         for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
@@ -184,15 +186,20 @@ class RoadMapper:
             raise ValueError(f"RoadMapper.build: only {int(sane.sum())} plausible sections")
         w_med = float(np.median(width_all[sane]))
         tol = max(c.width_tolerance_m, c.width_tolerance_frac * w_med)
-        keep_frames = []
+        keep_frames, narrow_frames = [], []
         for f in frames:
             k = np.abs(f.width - w_med) <= tol
-            if k.any():
-                keep_frames.append(_Frame(f.index, f.center[k], f.width[k], f.nadir))
+            keep_frames.append(_Frame(f.index, f.center[k], f.width[k], f.nadir))
+            narrow = ~k & (f.width < w_med) & (f.width >= 0.5)
+            narrow_frames.append(_Frame(f.index, f.center[narrow], f.width[narrow], f.nadir))
+        has = [len(f.center) > 0 for f in keep_frames]
+        keep_frames = [f for f, h in zip(keep_frames, has, strict=True) if h]
+        narrow_frames = [f for f, h in zip(narrow_frames, has, strict=True) if h]
         n_width_rejected = int(len(width_all) - sum(len(f.width) for f in keep_frames))
 
         bb, bb_s, frame_s = self._backbone(keep_frames)
         pts, wid, s = self._project(keep_frames, bb, bb_s, frame_s)
+        narrow_pts, _, narrow_s = self._project(narrow_frames, bb, bb_s, frame_s)
         n_far = int(sum(len(f.center) for f in keep_frames) - len(pts))
         if len(pts) < 10:
             raise ValueError("RoadMapper.build: too few points near the backbone")
@@ -214,6 +221,12 @@ class RoadMapper:
         curve = self._fit(pts[keep], s[keep], sigma)
         centerline, s_out, s_param = self._resample(curve, s[keep])
         widths = self._widths(s[keep], wid[keep], s_param, w_med)
+        centerline, widths, ext = self._extend_ends(
+            centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
+        )
+        s_out = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(centerline[:, :2], axis=0), axis=1))]
+        )
         width = float(np.median(wid[keep]))
         stats = {
             "n_frames": len(frames),
@@ -224,6 +237,7 @@ class RoadMapper:
             "n_outliers": int((~keep).sum()),
             "noise_sigma_m": round(float(sigma), 4),
             "backbone_vertices": int(len(bb)),
+            "end_extension_m": [round(float(e), 3) for e in ext],
         }
         log.info("road map: %.1f m, width %.2f m, %s", s_out[-1], width, stats)
         return RoadMap(
@@ -345,6 +359,52 @@ class RoadMapper:
             s_out = np.append(s_out, arc[-1])  # keep the observed end
         param = np.interp(s_out, arc, q)
         return curve(param), s_out, param
+
+    def _extend_ends(self, centerline, widths, s_range, narrow_pts, narrow_s, w_med):
+        """Continue the line straight to where the road was still seen at its two ends.
+
+        Near a road end (or wherever the view of the road stops) the cuts run into the
+        mask's ragged end and come out too narrow, so the width filter drops them; their
+        centre points still lie on the road. The line is extended along its end tangent
+        to the farthest such point (at most ``end_extend_m``) that lies within half a road
+        width of that tangent, less ``end_margin_m``: at a road's end the mask takes in
+        part of the flat ground strip around it. Returns the line, widths and the two
+        extensions [m].
+        """
+        c = self.config
+        step = c.spacing_m
+        ext = [0.0, 0.0]
+        if len(centerline) < 3 or len(narrow_pts) == 0 or c.end_extend_m <= 0:
+            return centerline, widths, ext
+        parts_line, parts_w = [centerline], [widths]
+        for end in (0, 1):
+            p0 = centerline[0] if end == 0 else centerline[-1]
+            p1 = centerline[min(4, len(centerline) - 1)] if end == 0 else centerline[-5]
+            tan = p0[:2] - p1[:2]
+            tan /= max(np.linalg.norm(tan), 1e-9)
+            beyond = narrow_s < s_range[0] if end == 0 else narrow_s > s_range[1]
+            rel = narrow_pts[beyond, :2] - p0[:2]
+            along = rel @ tan
+            lateral = np.abs(rel @ np.array([-tan[1], tan[0]]))
+            ok = (along > 0) & (along <= c.end_extend_m) & (lateral <= w_med / 2)
+            if not ok.any():
+                continue
+            ext[end] = max(0.0, float(along[ok].max()) - c.end_margin_m)
+            if ext[end] <= 0:
+                continue
+            k = np.arange(1, int(ext[end] / step) + 1) * step
+            if ext[end] - (k[-1] if len(k) else 0.0) > 1e-3:
+                k = np.append(k, ext[end])
+            dz = (p0[2] - p1[2]) / max(np.linalg.norm(p0[:2] - p1[:2]), 1e-9)
+            new = np.column_stack([p0[:2] + k[:, None] * tan, p0[2] + dz * k])
+            w_end = widths[0] if end == 0 else widths[-1]
+            if end == 0:
+                parts_line.insert(0, new[::-1])
+                parts_w.insert(0, np.full(len(k), w_end))
+            else:
+                parts_line.append(new)
+                parts_w.append(np.full(len(k), w_end))
+        return np.concatenate(parts_line), np.concatenate(parts_w), ext
 
     def _widths(self, s_pts, wid, param, w_med):
         """Width per sample: running median of the section widths along s."""

@@ -116,7 +116,7 @@ def test_winding_road_with_hairpins_is_rebuilt(built):
 def test_samples_every_half_metre_in_road_order(built):
     road_map, line, _ = built
     steps = np.linalg.norm(np.diff(road_map.centerline[:, :2], axis=0), axis=1)
-    assert np.allclose(np.diff(road_map.s)[:-1], 0.5)
+    assert np.allclose(np.diff(road_map.s)[:-1], 0.5, atol=1e-3)
     assert np.all(np.abs(steps[:-1] - 0.5) < 0.02)
     assert abs(road_map.length - (len(line) - 1) * 0.1) < 1.0
     # In road order: the samples follow the truth's arc length monotonically, also
