@@ -37,9 +37,9 @@ from uavguide.pipeline.winter_following import (
 )
 
 ROW_KEYS = (
-    "world", "completed", "map_error_mean_m", "time_s", "time_ratio", "cross_track_rms_m",
-    "cross_track_max_m", "detection_rate", "in_view_rate", "min_altitude_margin_m",
-    "position_error_mean_m", "realtime_factor",
+    "world", "completed", "map_error_mean_m", "map_error_max_m", "time_s", "time_ratio",
+    "cross_track_rms_m", "cross_track_max_m", "detection_rate", "in_view_rate",
+    "min_altitude_margin_m", "position_error_mean_m", "realtime_factor",
 )  # fmt: skip
 
 
@@ -80,7 +80,7 @@ def mapping_config(overrides: list[str] | None):
 
 
 def _sim_seconds(metrics: dict) -> float:
-    for key in ("sim_time_s", "sim_s", "time_s", "flight_time_s"):
+    for key in ("flight_time_s", "sim_time_s", "sim_s"):
         v = metrics.get(key)
         if isinstance(v, (int, float)) and math.isfinite(v):
             return float(v)
@@ -105,20 +105,24 @@ def run_mission(
     if map_path is None:
         sm = _mapping_module()
         cfg = map_config if map_config is not None else sm.MappingConfig()
-        mapping = dict(sm.run_mapping(world_name, out / "mapping", cfg))
+        mapping = dict(sm.run_mapping(world, out / "mapping", cfg))
         map_path = out / "mapping" / "map.json"
     else:
         mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
-    road_map = load_road_map(map_path)
-    follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
-    following = run_following(world, road_map, follow_cfg, out / "following", detector=detector)
+    if Path(map_path).is_file():
+        road_map = load_road_map(map_path)
+        follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
+        following = run_following(world, road_map, follow_cfg, out / "following",
+                                  detector=detector)  # fmt: skip
+    else:  # the mapping flight built no map: nothing to follow
+        following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
     wall = time.perf_counter() - wall0
     sim = _sim_seconds(mapping) + float(following["time_s"])
     metrics = {
         "world": world_name,
         "mapping": mapping,
         "following": following,
-        "completed": bool(following["completed"]),
+        "completed": bool(following["completed"]) and mapping.get("map_error", "") == "",
         "sim_s": sim,
         "wall_s": wall,
         "realtime_factor": sim / wall if wall > 0 else math.nan,
@@ -131,7 +135,9 @@ def mission_row(m: dict) -> dict:
     f, mp = m["following"], m["mapping"]
     row = {k: f.get(k, "") for k in ROW_KEYS}
     row["world"] = m["world"]
-    row["map_error_mean_m"] = mp.get("centerline_error_mean_m", mp.get("error_mean_m", ""))
+    row["map_error_mean_m"] = mp.get("centerline_error_mean_m", "")
+    row["map_error_max_m"] = mp.get("centerline_error_max_m", "")
+    row["completed"] = m["completed"]
     row["realtime_factor"] = m["realtime_factor"]
     return row
 
@@ -145,7 +151,7 @@ def aggregate_row(rows: list[dict]) -> dict:
         vals = vals[np.isfinite(vals)]
         if not len(vals):
             agg[k] = ""
-        elif k in ("cross_track_max_m", "time_ratio"):
+        elif k in ("cross_track_max_m", "time_ratio", "map_error_max_m"):
             agg[k] = float(vals.max())
         elif k in ("min_altitude_margin_m", "in_view_rate", "detection_rate", "realtime_factor"):
             agg[k] = float(vals.min())

@@ -49,6 +49,7 @@ def test_truth_closed_loop_meets_error_bounds(short_world, tmp_path):
     assert m["cross_track_max_m"] <= 0.5
     assert m["cross_track_rms_m"] <= 0.15
     assert m["time_ratio"] <= 1.10
+    assert m["max_speed_mps"] <= 9.72  # the challenge's speed rule
     assert m["in_view_rate"] == 1.0
     assert m["min_altitude_margin_m"] >= 0.0
     saved = json.loads((tmp_path / "metrics.json").read_text())
