@@ -18,9 +18,12 @@ The closed loop, each control tick (20 Hz by default):
 3. physics: car (kinematic bicycle) and drone integrated at ``physics_hz``.
 
 The run ends when the estimated car reaches the map's end (or ``max_distance_m``), on a
-safe stop (track lost for ``lost_timeout_s``: the car brakes to a standstill, latched),
-or at ``max_time_s``. Ground truth (world centre line, car pose, labels) is used only to
-score, after the loop or in code that never feeds back.
+safe stop, or at ``max_time_s``. Safe stop (latched): no accepted measurement for
+``lost_timeout_s`` -> the car brakes to a standstill at ``stop_decel`` while Stanley keeps
+steering it along the map on dead reckoning (a bicycle model driven by the commands sent,
+reset at every fresh estimate); the drone follows that dead-reckoned car. Ground truth
+(world centre line, car pose, labels) is used only to score, after the loop or in code
+that never feeds back.
 
 Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
 - ``completed``: ended at the map's end with the true car within ``end_tolerance_m``
@@ -247,6 +250,9 @@ class FollowLoop:
         self.world, self.cfg = world, cfg
         self.dt = 1.0 / cfg.control_hz
         self.map_xyz = np.asarray(road_map.centerline, dtype=float)
+        self.map_s = np.concatenate(
+            [[0.0], np.cumsum(np.hypot(*np.diff(self.map_xyz[:, :2], axis=0).T))]
+        )  # (N,) [m] xy arc length of the map samples
         self.path = Trajectory(self.map_xyz[:, :2], smoothing=cfg.path_smoothing)
         self.profile = _profile(cfg, self.path)
         self.goal_s = self.path.length if cfg.max_distance_m <= 0 else min(
@@ -269,7 +275,9 @@ class FollowLoop:
         self.rng = np.random.default_rng(cfg.seed)
         self.corners_body = _car_box_corners()
 
-        x0, y0, z0, yaw0 = world.start_pose  # the simulator places the car (truth)
+        # The simulator places the car at the road's start and launches the drone above it
+        # (truth, as a launch pad would); from here on the loop sees only its sensors.
+        x0, y0, z0, yaw0 = world.start_pose
         self.car = BicycleModel(self.vehicle, x0, y0, yaw0, 0.0)
         g0 = float(world.ground_height(x0, y0))
         self.drone = DroneModel(self.drone_limits, x0, y0, g0 + cfg.drone_height_m, yaw0)
@@ -494,12 +502,13 @@ class FollowLoop:
         s0 = self.progress.s or 0.0
         s = np.linspace(s0, min(self.path.length, s0 + 40.0), 60)
         xy = self.path.position(s)
-        z = np.interp(s, np.linspace(0, self.path.length, len(self.map_xyz)), self.map_xyz[:, 2])
+        z = np.interp(s, self.map_s, self.map_xyz[:, 2])  # map heights (spline s ~ map s)
         uv, zc = camera.project(np.column_stack([xy, z]), self.K, T_cw)
         uv = uv[zc > 0]
         est_uv = None
         if estimate is not None:
-            p = np.array([estimate.x, estimate.y, float(np.interp(0, [0], [z[0]])) + 0.75])
+            z_car = self.last_car_z if self.last_car_z is not None else float(z[0])
+            p = np.array([estimate.x, estimate.y, z_car + self.cfg.localize.center_height_m])
             est_uv = camera.project(p, self.K, T_cw)[0]
         rgb = frame.rgb if frame.rgb is not None else np.zeros((*frame.depth.shape, 3), np.uint8)
         img = draw_overlay(rgb, None if meas is None else meas.box,
