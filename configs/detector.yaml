@@ -23,7 +23,7 @@ loss:
   heading: 2.0
   heading_type: l2
   center: 1.0
-epochs: 40
+epochs: 35                  # ~4400 iterations on a 4000-frame set: ~45 min on 2 CPU cores
 batch_size: 32
 lr: 0.003
 weight_decay: 0.05
@@ -38,7 +38,7 @@ cache: true
 num_workers: 2
 threads: 0
 seed: 0
-eval_interval: 1
+eval_interval: 2
 score_threshold: 0.5
 nms_iou: 0.5
 max_iters_per_epoch: 0

@@ -65,7 +65,9 @@ class TrainConfig:
     model: DetectorConfig = field(default_factory=DetectorConfig)
     assign: AssignConfig = field(default_factory=AssignConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    epochs: int = 40
+    # 35 epochs of a 4000-frame set (~4400 iterations of batch 32) is the ~45-minute
+    # budget on 2 CPU cores at ~0.6 s an iteration; scale epochs with the set's size
+    epochs: int = 35
     batch_size: int = 32  # global batch (split over DDP processes)
     lr: float = 3e-3  # AdamW peak learning rate
     weight_decay: float = 0.05  # on conv weights only (not BN, biases)
@@ -83,7 +85,7 @@ class TrainConfig:
     num_workers: int = 2  # DataLoader processes per training process
     threads: int = 0  # torch threads per process; 0 = available cores / processes
     seed: int = 0
-    eval_interval: int = 1  # validate every N epochs (and after the last)
+    eval_interval: int = 2  # validate every N epochs (and after the last)
     score_threshold: float = 0.5  # operating point for precision, recall, heading error
     nms_iou: float = 0.5
     max_iters_per_epoch: int = 0  # 0 = the whole training set (smaller for smoke tests)
@@ -707,7 +709,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             resume=args.resume,
             collate_fn=collate_detection,
         )
-    except (ConfigError, CheckpointError, FileExistsError, NonFiniteLossError, ValueError) as e:
+    except (ConfigError, CheckpointError, OSError, NonFiniteLossError, ValueError) as e:
         print(f"uavguide train: error: {e}", file=sys.stderr)
         return 1
     finally:
