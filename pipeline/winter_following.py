@@ -33,7 +33,9 @@ Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
   accel 2.5, brake 4.0, ``control.speed_profile``); ``time_ratio`` = time_s / time_min_s.
 - ``cross_track_rms_m``/``_max_m``: true chassis centre vs the true centre line
   (``world.project_to_road``), over control ticks.
-- ``heading_error_rms_deg``: true car yaw vs the true road's heading at its projection.
+- ``heading_error_rms_deg``: true car yaw vs the true road's heading at its projection
+  (includes the kinematic side-slip of the body in bends, ~15 deg on a 5 m hairpin);
+  ``course_error_rms_deg``: the chassis centre's direction of travel (yaw + slip) instead.
 - ``detection_rate``: share of camera ticks with a measurement the tracker accepted.
 - ``in_view_rate``: share of camera ticks with the whole true car (its 8 box corners)
   inside the image.
@@ -547,6 +549,9 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
     s_true, lateral = np.atleast_1d(s_true), np.atleast_1d(lateral)
     road_yaw = np.atleast_1d(world.road_point(s_true)[3]) if n else np.zeros(0)
     heading_err = np.atleast_1d(camera.wrap_angle(log["yaw"] - road_yaw)) if n else np.zeros(0)
+    vp = loop.vehicle
+    slip = np.arctan(vp.rear_axle * np.tan(log["steer"]) / vp.wheelbase)  # [rad] at the centre
+    course_err = np.atleast_1d(camera.wrap_angle(heading_err + slip)) if n else np.zeros(0)
     pos_err = np.hypot(log["x_est"] - log["x"], log["y_est"] - log["y"])
     yaw_est_err = np.atleast_1d(camera.wrap_angle(log["yaw_est"] - log["yaw"])) if n else pos_err
     ground = world.ground_height(log["drone_x"], log["drone_y"]) if n else np.zeros(0)
@@ -604,6 +609,7 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
         "cross_track_rms_m": rms(lateral),
         "cross_track_max_m": amax(lateral),
         "heading_error_rms_deg": math.degrees(rms(heading_err)),
+        "course_error_rms_deg": math.degrees(rms(course_err)),
         "detection_rate": float(cam[:, 1].mean()) if len(cam) else 0.0,
         "in_view_rate": float(cam[:, 2].mean()) if len(cam) else 0.0,
         "min_altitude_margin_m": MAX_HEIGHT_M - float(np.max(height_agl)) if n else math.nan,
