@@ -1,0 +1,62 @@
+# Summer mapping flight (uavguide map / mission): the defaults of
+# pipeline/summer_mapping.py MappingConfig, written out. Override any key on the command
+# line with --set key=value; nested configs too: --set road.fit_points=3000 (RoadPlaneConfig,
+# perception/road_plane.py), --set mapper.bin_m=1.0 (MapperConfig, perception/mapping.py),
+# --set drone.speed_max=10 (DroneLimits, control/drone.py). Their defaults live in their
+# modules and are not repeated here.
+world: world1
+segmenter: plane             # plane (depth plane fit) | learned (perception/road_model.py)
+learned_model: models/road_segmenter.onnx
+camera_hz: 10.0              # camera and control tick [Hz]
+width: 320                   # render size [px]; same 60 deg HFOV as the 640x480 camera
+height: 240
+hfov_deg: 60.0
+noise_model: stereo          # depth noise: stereo | none
+# altitude (the rule: at most 20 m above the ground below)
+target_height_m: 17.0        # [m] above the ground below (median depth of the image centre)
+max_height_m: 19.5           # [m] measured cap
+k_z: 0.8                     # [1/s]
+clearance_m: 6.0             # [m] something this much nearer than the ground below -> climb
+clearance_percentile: 2.0    # [%] of the depth image taken as "the nearest thing in view"
+center_window: 0.1           # side of the central depth window, fraction of W and H
+# road geometry: the centre line is the ridge of the mask's distance transform
+grid_px: 4
+ridge_min_m: 1.5
+ridge_tol_cells: 1.5
+# guidance
+near_m: 3.0                  # [m] circle that gives the way on (steering)
+far_m: 6.0                   # [m] look-ahead circle (yaw, speed), shrunk to the view
+annulus_m: 0.6
+bin_deg: 6.0
+max_turn_deg: 100.0
+visited_m: 2.0               # [m] a crossing this near the path flown is behind
+acquire_m: 3.0               # [m] centre line farther than this from the drone -> acquire
+speed_max: 6.0               # [m/s]
+speed_min: 1.5
+speed_no_far: 3.0
+a_lat: 2.0                   # [m/s^2] v = sqrt(a_lat / kappa)
+k_lat: 1.0                   # [1/s]
+lat_speed_max: 2.0
+k_yaw: 2.0                   # [1/s]
+launch_m: 4.0                # [m] flown along the launch pad's yaw first
+launch_speed: 2.0
+# road end and recovery
+end_ticks: 5
+end_slow_m: 6.0
+lost_grace_ticks: 3
+lost_slow_s: 1.0
+lost_climb_s: 3.0
+search_speed: 3.0
+search_spacing_m: 6.0
+search_yaw_rate: 0.4
+lost_timeout_s: 60.0
+# pose estimate: true pose + noise (the map is built with the noisy pose)
+pose_sigma_xy_m: 0.0
+pose_sigma_yaw_deg: 0.0
+pose_noise_tau_s: 0.0        # [s] 0 = white
+# run and scoring
+seed: 0
+max_time_s: 600.0
+iou_every: 5                 # truth mask every 5th frame for road_iou_mean (scoring only)
+progress: true
+plot: true

@@ -1,0 +1,1106 @@
+"""Summer mapping flight: the drone follows the road from depth alone and maps it.
+
+``uavguide map --world W --out RUN [--worlds world1,world2,seed:1..20]
+[--segmenter plane|learned] [--config configs/mapping.yaml] [--set key=value ...]``
+
+The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
+
+1. **Sense.** Render depth at the drone's TRUE pose (320x240, the challenge camera's
+   60 deg field of view). The drone's own pose comes from the simulator, standing in for
+   GPS/IMU, optionally with noise (``pose_sigma_xy_m``, ``pose_sigma_yaw_deg``, white
+   or Gauss-Markov with ``pose_noise_tau_s``); everything below uses that ESTIMATED pose.
+2. **Segment** the road (``perception.road_plane`` by default, or the learned
+   segmenter) and feed the frame to ``perception.mapping.RoadMapper`` (only frames taken
+   while tracking the road, see below).
+3. **Road geometry for guidance.** The road mask, on a grid of ``grid_px`` pixels, goes
+   through a distance transform; its ridge (the medial axis, where the distance to the
+   road edge is locally largest) is the road's centre line in view, back-projected onto
+   the fitted road plane into the world. Around the drone, circles of radius
+   ``near_m`` and ``far_m`` cross that centre line in a few places (runs of angle bins):
+   behind, ahead, and at a hairpin possibly on the other arm. The way on is the run
+   closest to the direction of travel that is not near the path already flown
+   (``visited_m``); the far run must continue the near one. A thin centre line, not the
+   whole mask, is what makes this work in 5 m hairpins: a circle around a point of a
+   7 m wide road only leaves the road beyond the road's half width, but it crosses the
+   centre line at any radius.
+4. **Guidance.** Velocity along the chord from the nearest centre point to the near run
+   (anticipates bends) plus a lateral pull towards the centre line (``k_lat``); yaw
+   towards the far run; speed from the curvature the two runs imply (``a_lat``:
+   v = sqrt(a_lat / kappa), within [``speed_min``, ``speed_max``]), lower when the far run
+   is missing or the road's end is in view. ``control.drone.DroneModel`` flies it.
+5. **Altitude.** The height above the ground below is the median depth of the image
+   centre; the drone holds ``target_height_m`` and climbs (never above ``max_height_m``
+   measured, under the 20 m rule) when a low percentile of the depth image is much nearer
+   than the ground below (``clearance_m``: a mountainside, a tall tree).
+
+States: ``launch`` (the first ``launch_m`` along the launch pad's yaw: at the road's very
+start the part of the image below the drone is half the flat ground beyond the road's
+end, so neither guidance nor the map use those frames) -> ``track`` <-> ``acquire`` (road
+in view but not below: fly to it) / ``lost`` (no road ahead: coast slowly for
+``lost_slow_s``, then hover and climb for ``lost_climb_s``, then fly a spiral around the
+last place the road was seen, sweeping the yaw; give up after ``lost_timeout_s``) ->
+``end``: no centre line ahead for ``end_ticks`` ticks while the mask, marched along the
+road's direction, ends inside the image (the road stops in view, it does not run out of
+it). Transitions are logged (python logging and ``RUN/log.txt``).
+
+Ground truth (the world's centre line, the rendered semantic mask, the terrain height)
+is used only to score, in code that never feeds back; the one exception is the start
+pose (the launch pad above the road's start).
+
+Outputs in RUN: ``map.json`` (``perception.mapping.save_map``), ``metrics.json``,
+``map.png`` (the map over the true road, coloured by error, and the drone's path),
+``flight.csv``, ``config.yaml``, ``log.txt``. Metrics: ``centerline_error_mean_m`` /
+``_max_m`` / ``_rms_m`` and ``coverage`` (``perception.mapping.centerline_errors`` against
+the true centre line), ``road_iou_mean`` (segmentation vs the rendered truth mask every
+``iou_every``-th frame), ``flight_time_s`` (simulated), ``realtime_factor`` (simulated s per
+wall s of the loop; setup and map building are ``setup_s``/``build_s``), ``frames``,
+``lost_events``, ``segmenter``, ``completed`` (the end was recognised), ``end_error_m``
+(drone's final distance along the road to the true end), ``max_height_above_ground_m``
+(true, the rule is 20 m), ``tick_ms`` / ``tick_cpu_ms`` (split per tick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from uavguide.config import (
+    ConfigError,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    load_config,
+    save_yaml,
+)
+from uavguide.control.drone import DroneLimits, DroneModel
+from uavguide.perception import camera
+from uavguide.perception.mapping import MapperConfig, RoadMapper, centerline_errors, save_map
+from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONFIG = Path("configs/mapping.yaml")
+MAX_HEIGHT_M = 20.0  # [m] challenge rule: at most this above the ground below
+SEGMENTERS = ("plane", "learned")
+STATES = ("launch", "track", "acquire", "lost", "end", "abort")
+STATE_ID = {s: i for i, s in enumerate(STATES)}
+TICK_PARTS = ("render", "segment", "map", "control", "score")
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Everything a mapping flight depends on (saved as RUN/config.yaml)."""
+
+    world: str = "world1"
+    segmenter: str = "plane"  # "plane" (depth plane fit) | "learned" (perception.road_model)
+    learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
+    # camera: 10-20 Hz, rendered small (same 60 deg field of view) for speed
+    camera_hz: float = 10.0
+    width: int = 320  # [px]
+    height: int = 240  # [px]
+    hfov_deg: float = 60.0
+    noise_model: str = "stereo"  # depth noise: "stereo" | "none"
+    # altitude
+    target_height_m: float = 17.0  # [m] above the ground below
+    max_height_m: float = 19.5  # [m] measured cap (the rule is 20 m; margin for noise)
+    k_z: float = 0.8  # [1/s] height error -> climb rate
+    clearance_m: float = 6.0  # [m] depth this much nearer than the ground below -> climb
+    clearance_percentile: float = 2.0  # [%] of the valid depth: "the nearest thing in view"
+    center_window: float = 0.1  # [-] side of the central depth window (fraction of W, H)
+    # road geometry from the mask
+    grid_px: int = 4  # [px] mask cell for the distance transform
+    ridge_min_m: float = 1.5  # [m] centre-line cells are at least this far from an edge
+    ridge_tol_cells: float = 1.5  # [cells] a ridge cell is within this of the local max
+    # guidance
+    near_m: float = 3.0  # [m] radius of the circle that gives the way on (steering)
+    far_m: float = 6.0  # [m] radius of the look-ahead circle (yaw, speed); shrunk to view
+    annulus_m: float = 0.6  # [m] half width of the circles' annuli
+    bin_deg: float = 6.0  # [deg] angle bins of the circle crossings
+    max_turn_deg: float = 100.0  # [deg] the way on is within this of the direction of travel
+    visited_m: float = 2.0  # [m] a crossing this near the path flown is behind
+    acquire_m: float = 3.0  # [m] nearest centre point farther than this -> acquire
+    speed_max: float = 6.0  # [m/s]
+    speed_min: float = 1.5  # [m/s]
+    speed_no_far: float = 3.0  # [m/s] cap when the look-ahead circle finds nothing
+    a_lat: float = 2.0  # [m/s^2] speed from the estimated curvature: v = sqrt(a_lat / kappa)
+    k_lat: float = 1.0  # [1/s] lateral pull towards the centre line
+    lat_speed_max: float = 2.0  # [m/s]
+    k_yaw: float = 2.0  # [1/s] yaw error -> yaw rate
+    launch_m: float = 4.0  # [m] flown along the launch pad's yaw before guidance takes over
+    launch_speed: float = 2.0  # [m/s]
+    # road end and recovery
+    end_ticks: int = 5  # consecutive ticks "no way on, the road ends in view" -> end
+    end_slow_m: float = 6.0  # [m] slow down when the road's end in view is nearer than this
+    lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
+    lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
+    lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
+    search_speed: float = 3.0  # [m/s] ... then a spiral around the last road point
+    search_spacing_m: float = 6.0  # [m] between the spiral's turns
+    search_yaw_rate: float = 0.4  # [rad/s] yaw sweep while searching
+    lost_timeout_s: float = 60.0  # [s] lost this long -> abort the flight
+    # pose estimate (GPS/IMU stand-in): true pose + noise
+    pose_sigma_xy_m: float = 0.0  # [m] per axis
+    pose_sigma_yaw_deg: float = 0.0  # [deg]
+    pose_noise_tau_s: float = 0.0  # [s] Gauss-Markov correlation time; 0 = white
+    # run and scoring
+    seed: int = 0
+    max_time_s: float = 600.0  # [s] simulated
+    iou_every: int = 5  # render the truth mask every Nth frame for road_iou_mean; 0 = never
+    progress: bool = True  # tqdm bar over the road length
+    plot: bool = True  # RUN/map.png
+    road: RoadPlaneConfig = field(default_factory=RoadPlaneConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    drone: DroneLimits = field(default_factory=DroneLimits)
+
+    def __post_init__(self):
+        def need(ok: bool, name: str, why: str):
+            if not ok:
+                raise ValueError(f"MappingConfig.{name}={getattr(self, name)!r}: {why}")
+
+        need(self.segmenter in SEGMENTERS, "segmenter", f"must be one of {SEGMENTERS}")
+        need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
+        need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
+        need(1.0 <= self.camera_hz <= 50.0, "camera_hz", "must be in [1, 50] Hz")
+        need(0 < self.target_height_m <= self.max_height_m, "target_height_m",
+             "must be in (0, max_height_m]")  # fmt: skip
+        need(self.max_height_m <= MAX_HEIGHT_M, "max_height_m", "must be <= 20 m (the rule)")
+        need(0 < self.near_m < self.far_m, "near_m", "must be in (0, far_m)")
+        need(0 < self.speed_min <= self.speed_max, "speed_min", "must be in (0, speed_max]")
+        for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
+                     "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
+                     "max_time_s", "speed_no_far", "ridge_min_m"):  # fmt: skip
+            need(getattr(self, name) > 0, name, "must be > 0")
+        for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
+                     "lost_slow_s", "lost_climb_s", "k_lat", "iou_every", "lost_grace_ticks"):  # fmt: skip
+            need(getattr(self, name) >= 0, name, "must be >= 0")
+        need(self.grid_px >= 1, "grid_px", "must be >= 1")
+        need(self.end_ticks >= 1, "end_ticks", "must be >= 1")
+        need(0 < self.center_window <= 1, "center_window", "must be in (0, 1]")
+
+
+# ---------------------------------------------------------------------- segmenters
+def make_segmenter(cfg: MappingConfig):
+    """The road segmenter named by ``cfg.segmenter``; ``learned`` is imported lazily."""
+    if cfg.segmenter == "plane":
+        return RoadPlaneSegmenter(cfg.road)
+    try:
+        from uavguide.perception.road_model import RoadModelSegmenter
+    except ImportError as e:
+        raise RuntimeError(
+            "segmenter 'learned' needs perception/road_model.py (RoadModelSegmenter), which "
+            f"is not available ({e}); use --segmenter plane"
+        ) from e
+    path = Path(cfg.learned_model)
+    if not path.is_file():
+        raise RuntimeError(
+            f"segmenter 'learned': model file {path} does not exist (set learned_model=...)"
+        )
+    return RoadModelSegmenter(str(path))
+
+
+# ---------------------------------------------------------------------- road geometry
+@dataclass
+class RoadView:
+    """What guidance needs from one frame, in the world frame of the ESTIMATED pose."""
+
+    ridge: np.ndarray  # (n, 2) centre-line points in view [m]
+    height_m: float | None  # measured height above the ground below [m]
+    nearest_m: float | None  # low percentile of the depth image [m]
+    ground_z: float | None  # estimated ground z below the drone [m]
+    mask: np.ndarray | None = None  # (H, W) bool road mask (None: no road)
+    T_cam_world: np.ndarray | None = None  # (4, 4) from the estimated pose
+
+
+def measure_height(depth: np.ndarray, window: float, percentile: float):
+    """(median depth of the central window, low percentile of all valid depth) [m].
+
+    The camera looks straight down, so the central depth is the height above the
+    ground below; None where there is no valid return.
+    """
+    h, w = depth.shape
+    ch, cw = max(1, int(h * window / 2)), max(1, int(w * window / 2))
+    win = depth[h // 2 - ch : h // 2 + ch, w // 2 - cw : w // 2 + cw]
+    v = win[win > 0]
+    height = float(np.median(v)) if v.size >= 4 else None
+    sub = depth[::4, ::4]
+    sv = sub[sub > 0]
+    nearest = float(np.percentile(sv, percentile)) if sv.size >= 20 else None
+    return height, nearest
+
+
+def _rays_on_plane(px: np.ndarray, K: np.ndarray, plane, depth: np.ndarray) -> np.ndarray:
+    """Camera points (n, 3) of continuous pixels px (n, 2): on the road plane when there is
+    one (no depth noise), else at the pixel's depth (0 where there is none)."""
+    rays = camera.pixel_to_camera(px[:, 0], px[:, 1], 1.0, K)  # (n, 3), z = 1
+    if plane is not None:
+        n = np.asarray(plane[:3], float)
+        denom = rays @ n
+        t = np.where(np.abs(denom) > 1e-6, -float(plane[3]) / np.where(denom == 0, 1, denom), 0)
+        t = np.where(t > 0, t, 0.0)
+    else:
+        h, w = depth.shape
+        u = np.clip(px[:, 0].astype(int), 0, w - 1)
+        v = np.clip(px[:, 1].astype(int), 0, h - 1)
+        t = depth[v, u].astype(float)
+    return rays * t[:, None]
+
+
+def _fill_holes(cells: np.ndarray, max_cells: float) -> np.ndarray:
+    """Fill non-road blobs (h, w) bool that do not touch the border and are small."""
+    lab_n, labels, stats, _ = cv2.connectedComponentsWithStats((~cells).view(np.uint8), 4)
+    if lab_n <= 1:
+        return cells
+    h, w = cells.shape
+    x, y, bw, bh, area = (stats[:, i] for i in range(5))
+    hole = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area <= max_cells)
+    hole[0] = False  # label 0 is the road itself (the zeros of ~cells)
+    if not hole.any():
+        return cells
+    return cells | hole[labels]
+
+
+def centre_ridge(mask: np.ndarray, grid_px: int, min_m: float, tol_cells: float,
+                 m_per_px: float, max_hole_m2: float = 4.0) -> np.ndarray:  # fmt: skip
+    """Centre-line cells of a road mask (H, W): (n, 2) continuous pixel coordinates.
+
+    The mask on a grid of ``grid_px`` pixels, holes of up to ``max_hole_m2`` inside the
+    road filled (depth dropouts; nothing stands on the road) -> L2 distance to the nearest non-road cell
+    (the image border is not an edge: the road goes on beyond it) -> cells within
+    ``tol_cells`` of the local maximum (5x5) and at least ``min_m`` from an edge.
+    """
+    h, w = mask.shape
+    gh, gw = max(1, h // grid_px), max(1, w // grid_px)
+    cells = cv2.resize(mask.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA) > 0.5
+    if not cells.any():
+        return np.zeros((0, 2))
+    cells = _fill_holes(cells, max_hole_m2 / max(m_per_px * grid_px, 1e-6) ** 2)
+    dt = cv2.distanceTransform(cells.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    local_max = cv2.dilate(dt, np.ones((5, 5), np.uint8))
+    min_cells = min_m / max(m_per_px * grid_px, 1e-6)
+    rr, cc = np.nonzero((dt >= local_max - tol_cells) & (dt >= min_cells))
+    sx, sy = w / gw, h / gh  # [px per cell]
+    return np.stack([(cc + 0.5) * sx, (rr + 0.5) * sy], axis=1)
+
+
+def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
+    """Centre line in view (world xy, estimated pose) and the height measurements."""
+    height, nearest = measure_height(depth, cfg.center_window, cfg.clearance_percentile)
+    T_cam_world = camera.invert_transform(T_world_cam_est)
+    cam_z = float(T_world_cam_est[2, 3])
+    ground_z = None if height is None else cam_z - height
+    if not seg.ok or not seg.mask.any():
+        return RoadView(np.zeros((0, 2)), height, nearest, ground_z, None, T_cam_world)
+    plane = seg.plane
+    ref = float(plane[3]) if plane is not None else (height or cfg.target_height_m)
+    m_per_px = ref / float(K[0, 0])
+    px = centre_ridge(seg.mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells, m_per_px)
+    if len(px) == 0:
+        return RoadView(np.zeros((0, 2)), height, nearest, ground_z, seg.mask, T_cam_world)
+    pc = _rays_on_plane(px, K, plane, depth)
+    pc = pc[pc[:, 2] > 0]
+    pw = camera.transform_points(T_world_cam_est, pc)
+    if ground_z is None and len(pw):
+        ground_z = float(np.median(pw[:, 2]))
+    return RoadView(pw[:, :2], height, nearest, ground_z, seg.mask, T_cam_world)
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Where a circle around the drone crosses the centre line."""
+
+    angle: float  # [rad] world direction from the drone
+    point: np.ndarray  # (2,) mean of the centre points in the run [m]
+
+
+def circle_crossings(points: np.ndarray, centre, radius: float, half_width: float,
+                     bin_deg: float) -> list[Crossing]:  # fmt: skip
+    """Runs of angle bins where centre-line points (n, 2) lie within ``half_width`` of
+    the circle of ``radius`` around ``centre``; gaps of one bin are bridged."""
+    if len(points) == 0:
+        return []
+    d = points - np.asarray(centre, float)
+    r = np.hypot(d[:, 0], d[:, 1])
+    sel = np.abs(r - radius) <= half_width
+    if sel.sum() == 0:
+        return []
+    p, ds = points[sel], d[sel]
+    ang = np.arctan2(ds[:, 1], ds[:, 0])
+    nb = max(8, int(round(360.0 / bin_deg)))
+    b = np.floor((ang + math.pi) / (2 * math.pi) * nb).astype(int) % nb
+    occ = np.bincount(b, minlength=nb) > 0
+    occ = occ | (np.roll(occ, 1) & np.roll(occ, -1))  # bridge one-bin gaps
+    if occ.all():
+        return []  # the whole circle is centre line: no structure (should not happen)
+    start = int(np.argmin(occ))  # an empty bin: runs do not wrap past it
+    order = (np.arange(nb) + start) % nb
+    runs, cur = [], []
+    for k in order:
+        if occ[k]:
+            cur.append(k)
+        elif cur:
+            runs.append(cur)
+            cur = []
+    if cur:
+        runs.append(cur)
+    out = []
+    for run in runs:
+        inside = np.isin(b, run)
+        if inside.sum() == 0:
+            continue
+        q = p[inside].mean(axis=0)
+        dq = q - np.asarray(centre, float)
+        out.append(Crossing(float(math.atan2(dq[1], dq[0])), q))
+    return out
+
+
+def _angle_diff(a: float, b: float) -> float:
+    return abs(camera.wrap_angle(a - b))
+
+
+# ---------------------------------------------------------------------- guidance
+@dataclass
+class Command:
+    vx: float  # [m/s] world frame
+    vy: float
+    vz: float
+    yaw_rate: float  # [rad/s]
+    state: str
+    note: str = ""
+
+
+class Guidance:
+    """Waypoint choice, speed, yaw, altitude and the recovery state machine.
+
+    Everything it sees is in the estimated pose's world frame; it never sees the truth.
+    """
+
+    def __init__(self, cfg: MappingConfig, x0: float, y0: float, yaw0: float):
+        self.cfg = cfg
+        self.state = "launch"
+        self.heading = float(yaw0)  # [rad] direction of travel along the road
+        self.launch_from = np.array([x0, y0], float)
+        self._hist = np.zeros((1024, 2))  # (cap, 2) path flown (est.), every >= 0.3 m
+        self._hist_s = np.zeros(1024)  # (cap,) path length at each point [m]
+        self._hist[0] = self.launch_from
+        self._n_hist = 1
+        self.path_length = 0.0  # [m] flown (est.)
+        self.lost_since: float | None = None
+        self.lost_events = 0
+        self.end_count = 0
+        self.last_good = self.launch_from.copy()  # last centre point below the drone
+        self.search_theta = 0.0
+        self.on_road = False  # this frame may go into the map
+        self.speed = 0.0  # [m/s] commanded along the road (for logs)
+        self.end_distance: float | None = None  # [m] road end ahead in view
+        self.misses = 0  # consecutive tracking ticks without a way on
+        self.last_v = (0.0, 0.0)  # [m/s] last tracking velocity command
+
+    # ---------------------------------------------------------------- helpers
+    def _remember(self, xy: np.ndarray) -> None:
+        n = self._n_hist
+        step = float(np.linalg.norm(xy - self._hist[n - 1]))
+        if step < 0.3:
+            return
+        if n == len(self._hist):
+            self._hist = np.concatenate([self._hist, np.zeros_like(self._hist)])
+            self._hist_s = np.concatenate([self._hist_s, np.zeros_like(self._hist_s)])
+        self.path_length += step
+        self._hist[n], self._hist_s[n] = xy, self.path_length
+        self._n_hist = n + 1
+
+    @property
+    def history(self) -> np.ndarray:
+        """(H, 2) the path flown (estimated positions) [m]."""
+        return self._hist[: self._n_hist]
+
+    def _visited(self, point: np.ndarray, recent_m: float = 1.0) -> bool:
+        """Near the path flown, leaving out its last ``recent_m``."""
+        n_old = int(np.searchsorted(self._hist_s[: self._n_hist], self.path_length - recent_m))
+        if n_old == 0:
+            return False
+        d = self._hist[:n_old] - point
+        return bool(np.min(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < self.cfg.visited_m**2)
+
+    def _pick_near(self, crossings: list[Crossing]) -> Crossing | None:
+        lim = math.radians(self.cfg.max_turn_deg)
+        ok = [c for c in crossings if _angle_diff(c.angle, self.heading) <= lim]
+        fresh = [c for c in ok if not self._visited(c.point)]
+        pool = fresh or [c for c in ok if _angle_diff(c.angle, self.heading) <= math.pi / 4]
+        if not pool:
+            return None
+        return min(pool, key=lambda c: _angle_diff(c.angle, self.heading))
+
+    def _pick_far(self, crossings, near: Crossing, xy) -> Crossing | None:
+        """The far crossing that continues from the drone through the near one."""
+        d_near = near.point - xy
+        a_near = math.atan2(d_near[1], d_near[0])
+        best, best_cost = None, math.radians(80.0)
+        for c in crossings:
+            d = c.point - near.point
+            if np.linalg.norm(d) < 1e-6 or self._visited(c.point):
+                continue
+            cost = _angle_diff(math.atan2(d[1], d[0]), a_near)
+            if cost < best_cost:
+                best, best_cost = c, cost
+        return best
+
+    def _road_end_ahead(self, view: RoadView, start: np.ndarray, direction: np.ndarray):
+        """March along ``direction`` from ``start`` on the mask: the distance [m] where the
+        road ends inside the image, or None (it leaves the image, or no mask)."""
+        if view.mask is None or view.ground_z is None:
+            return None
+        d = np.arange(0.0, 15.0, 0.25)
+        xy = start[None, :] + d[:, None] * direction[None, :]
+        pts = np.column_stack([xy, np.full(len(d), view.ground_z)])
+        uv, z = camera.project(pts, self._K, view.T_cam_world)
+        h, w = view.mask.shape
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        ui = np.clip(uv[:, 0].astype(int), 0, w - 1)
+        vi = np.clip(uv[:, 1].astype(int), 0, h - 1)
+        road = view.mask[vi, ui] & inside
+        for i in range(len(d) - 2):
+            if not inside[i]:
+                return None  # left the image while still on the road
+            if not road[i] and not road[i + 1] and inside[i + 1]:
+                return float(d[i])
+        return None
+
+    def _altitude(self, view: RoadView, climb: bool = False) -> float:
+        cfg = self.cfg
+        if view.height_m is None:
+            return 0.0
+        target = cfg.target_height_m
+        near = view.nearest_m
+        if climb or (near is not None and near < view.height_m - cfg.clearance_m):
+            target = cfg.max_height_m
+        vz = cfg.k_z * (target - view.height_m)
+        if view.height_m > cfg.max_height_m:
+            vz = min(vz, -0.5)  # never linger above the measured cap
+        return vz
+
+    def _yaw_rate(self, yaw: float, yaw_des: float) -> float:
+        return self.cfg.k_yaw * camera.wrap_angle(yaw_des - yaw)
+
+    def _set_state(self, new: str, t: float, note: str) -> None:
+        if new == self.state:
+            return
+        if new in ("lost", "acquire") and self.state == "track":
+            self.lost_events += 1
+            log.warning("t=%.1f s: road %s (%s)", t, "lost" if new == "lost" else
+                        "off below the drone", note)  # fmt: skip
+        elif new == "track" and self.state in ("lost", "acquire"):
+            lost_for = t - self.lost_since if self.lost_since is not None else 0.0
+            log.info("t=%.1f s: road found again after %.1f s (%s)", t, lost_for, note)
+        else:
+            log.info("t=%.1f s: %s -> %s (%s)", t, self.state, new, note)
+        if new in ("lost", "acquire") and self.lost_since is None:
+            self.lost_since = t
+        if new == "track":
+            self.lost_since = None
+        if new == "lost":
+            self.search_theta = 0.0
+        self.state = new
+
+    # ---------------------------------------------------------------- the tick
+    def step(self, t: float, xy: np.ndarray, yaw: float, view: RoadView, K) -> Command:
+        """One tick's command from the estimated position ``xy`` (2,) and yaw [rad]."""
+        self._K = K
+        self._remember(xy)
+        self.on_road = False
+        if self.state == "launch":
+            if float(np.linalg.norm(xy - self.launch_from)) < self.cfg.launch_m:
+                v = self.cfg.launch_speed
+                vz = self._altitude(view)
+                c, s = math.cos(self.heading), math.sin(self.heading)
+                return Command(v * c, v * s, vz, self._yaw_rate(yaw, self.heading), "launch")
+            self._set_state("track", t, f"launched {self.cfg.launch_m:.1f} m")
+        cmd = self._track(t, xy, yaw, view)
+        if cmd is not None:
+            return cmd
+        return self._recover(t, xy, yaw, view)
+
+    def _track(self, t, xy, yaw, view: RoadView) -> Command | None:
+        """Follow the centre line; None when the road is not usable this tick."""
+        cfg = self.cfg
+        ridge = view.ridge
+        if len(ridge) < 3:
+            self._set_state("lost", t, "no road in view")
+            return None
+        dist = np.linalg.norm(ridge - xy, axis=1)
+        i_near = int(np.argmin(dist))
+        p_near = ridge[i_near]
+        if dist[i_near] > cfg.acquire_m:
+            return self._acquire(t, xy, yaw, view, dist)
+        h = view.height_m or cfg.target_height_m
+        half_fwd = h * math.tan(math.radians(cfg.hfov_deg) / 2) * cfg.height / cfg.width
+        far_r = max(cfg.near_m + 1.0, min(cfg.far_m, 0.85 * half_fwd))
+        near = None
+        for r in (cfg.near_m, cfg.near_m + 1.5, cfg.near_m - 1.0):  # a ridge gap on one circle
+            if near is None and r > 1.0:
+                near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
+        direction = np.array([math.cos(self.heading), math.sin(self.heading)])
+        end_d = self._road_end_ahead(view, p_near, direction)
+        self.end_distance = end_d
+        if near is None:
+            if end_d is not None:
+                self.end_count += 1
+                if self.end_count >= cfg.end_ticks:
+                    self._set_state("end", t, f"road ends {end_d:.1f} m ahead in view")
+                    return Command(0.0, 0.0, 0.0, 0.0, "end")
+                self.on_road = True
+                vz = self._altitude(view)
+                return Command(0.0, 0.0, vz, 0.0, "track", "end in view?")
+            self.misses += 1
+            if self.misses <= cfg.lost_grace_ticks and self.state == "track":
+                # a frame or two without a way on (ragged mask): hold the last velocity
+                self.on_road = True
+                return Command(*self.last_v, self._altitude(view), 0.0, "track", "hold")
+            self._set_state("lost", t, "no way on ahead, road not ending in view")
+            return None
+        self.end_count = 0
+        self.misses = 0
+        far = self._pick_far(
+            circle_crossings(ridge, xy, far_r, cfg.annulus_m, cfg.bin_deg), near, xy
+        )
+        if self.state != "track":
+            self._set_state("track", t, f"centre line {dist[i_near]:.1f} m away")
+        self.on_road = True
+        self.last_good = p_near.copy()
+
+        chord = near.point - p_near
+        tang = chord / max(float(np.linalg.norm(chord)), 1e-6)  # (2,) along the road
+        self.heading = math.atan2(tang[1], tang[0])
+        lat = p_near - xy
+        lat -= tang * float(lat @ tang)  # perpendicular part only
+        lat_v = cfg.k_lat * lat
+        n_lat = float(np.linalg.norm(lat_v))
+        if n_lat > cfg.lat_speed_max:
+            lat_v *= cfg.lat_speed_max / n_lat
+
+        speed = cfg.speed_max
+        if far is not None:
+            to_far = far.point - xy
+            chord_len = float(np.linalg.norm(to_far))
+            turn = _angle_diff(math.atan2(to_far[1], to_far[0]), self.heading)
+            kappa = 2.0 * math.sin(min(turn, math.pi / 2)) / max(chord_len, 1e-3)  # [1/m]
+            speed = min(speed, math.sqrt(cfg.a_lat / max(kappa, 1e-6)))
+            yaw_des = math.atan2(to_far[1], to_far[0])
+        else:
+            speed = min(speed, cfg.speed_no_far)
+            yaw_des = near.angle
+        if end_d is not None and end_d < cfg.end_slow_m:
+            speed = min(speed, max(0.5, end_d - 2.0))
+        speed = max(cfg.speed_min, speed) if end_d is None else max(0.3, speed)
+        self.speed = speed
+        v = speed * tang + lat_v
+        self.last_v = (float(v[0]), float(v[1]))
+        return Command(float(v[0]), float(v[1]), self._altitude(view),
+                       self._yaw_rate(yaw, yaw_des), "track")  # fmt: skip
+
+    def _acquire(self, t, xy, yaw, view: RoadView, dist: np.ndarray) -> Command:
+        """Road in view but not below: fly to its nearest centre point not flown over."""
+        cfg = self.cfg
+        order = np.argsort(dist)
+        target = view.ridge[order[0]]
+        for i in order[:: max(1, len(order) // 50)]:
+            if not self._visited(view.ridge[i]):
+                target = view.ridge[i]
+                break
+        self._set_state("acquire", t, f"centre line {dist[order[0]]:.1f} m away")
+        if self._timed_out(t):
+            return Command(0.0, 0.0, 0.0, 0.0, "abort")
+        d = target - xy
+        n = max(float(np.linalg.norm(d)), 1e-6)
+        v = min(cfg.search_speed, 0.8 * n) * d / n
+        return Command(float(v[0]), float(v[1]), self._altitude(view),
+                       self._yaw_rate(yaw, self.heading), "acquire")  # fmt: skip
+
+    def _timed_out(self, t: float) -> bool:
+        if self.lost_since is not None and t - self.lost_since > self.cfg.lost_timeout_s:
+            self._set_state("abort", t, f"road not found for {self.cfg.lost_timeout_s:.0f} s")
+            return True
+        return False
+
+    def _recover(self, t, xy, yaw, view: RoadView) -> Command:
+        """Lost: coast slowly, then hover and climb, then spiral around the last road point."""
+        cfg = self.cfg
+        if self._timed_out(t):
+            return Command(0.0, 0.0, 0.0, 0.0, "abort")
+        lost_for = t - (self.lost_since if self.lost_since is not None else t)
+        if lost_for < cfg.lost_slow_s:
+            c, s = math.cos(self.heading), math.sin(self.heading)
+            v = cfg.speed_min
+            return Command(v * c, v * s, self._altitude(view), 0.0, "lost", "coast")
+        if lost_for < cfg.lost_slow_s + cfg.lost_climb_s:
+            return Command(0.0, 0.0, self._altitude(view, climb=True), 0.0, "lost", "climb")
+        b = cfg.search_spacing_m / (2 * math.pi)  # [m/rad] spiral r = b * theta
+        r = max(b * self.search_theta, 1.0)
+        self.search_theta += cfg.search_speed / r / cfg.camera_hz
+        r = b * self.search_theta
+        target = self.last_good + r * np.array([math.cos(self.search_theta),
+                                                math.sin(self.search_theta)])  # fmt: skip
+        d = target - xy
+        v = cfg.k_lat * 2.0 * d
+        n = float(np.linalg.norm(v))
+        if n > cfg.search_speed * 1.5:
+            v *= cfg.search_speed * 1.5 / n
+        vz = self._altitude(view, climb=True)
+        return Command(float(v[0]), float(v[1]), vz, cfg.search_yaw_rate, "lost", "search")
+
+
+# ---------------------------------------------------------------------- the flight
+class _Timer:
+    """Accumulated wall and CPU time per named part of a tick."""
+
+    def __init__(self):
+        self.total = dict.fromkeys(TICK_PARTS, 0.0)
+        self.cpu = dict.fromkeys(TICK_PARTS, 0.0)
+        self._t, self._c = time.perf_counter(), time.process_time()
+
+    def reset(self) -> None:
+        self._t, self._c = time.perf_counter(), time.process_time()
+
+    def lap(self, name: str) -> None:
+        t, c = time.perf_counter(), time.process_time()
+        self.total[name] += t - self._t
+        self.cpu[name] += c - self._c
+        self._t, self._c = t, c
+
+
+class _PoseNoise:
+    """Estimated pose = true pose + Gauss-Markov noise (white when tau = 0)."""
+
+    def __init__(self, cfg: MappingConfig, rng: np.random.Generator):
+        self.sig = np.array([cfg.pose_sigma_xy_m, cfg.pose_sigma_xy_m,
+                             math.radians(cfg.pose_sigma_yaw_deg)])  # fmt: skip
+        dt = 1.0 / cfg.camera_hz
+        self.a = math.exp(-dt / cfg.pose_noise_tau_s) if cfg.pose_noise_tau_s > 0 else 0.0
+        self.rng = rng
+        self.e = self.sig * rng.standard_normal(3) if self.sig.any() else np.zeros(3)
+
+    def estimate(self, x, y, z, yaw) -> camera.Pose:
+        if self.sig.any():
+            w = self.rng.standard_normal(3)
+            self.e = self.a * self.e + math.sqrt(1.0 - self.a**2) * self.sig * w
+        ex, ey, eyaw = self.e
+        return camera.Pose(x + ex, y + ey, z, 0.0, 0.0, camera.wrap_angle(yaw + eyaw))
+
+
+def _world(world_or_name):
+    if isinstance(world_or_name, str):
+        from uavguide.datasets import world as world_module  # looked up at call time
+
+        return world_module.load_world(world_or_name)
+    return world_or_name
+
+
+def _iou(pred: np.ndarray, truth: np.ndarray) -> float | None:
+    union = int((pred | truth).sum())
+    if union == 0:
+        return None
+    return float((pred & truth).sum()) / union
+
+
+class _RunLog:
+    """Attach a FileHandler (RUN/log.txt) to the uavguide loggers for one run."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.handler = None
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.handler = logging.FileHandler(self.path, mode="w", encoding="utf-8")
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: "
+                                                    "%(message)s"))  # fmt: skip
+        self.handler.setLevel(logging.INFO)
+        root = logging.getLogger("uavguide")
+        self._old_level = root.level
+        if root.getEffectiveLevel() > logging.INFO:
+            root.setLevel(logging.INFO)
+        root.addHandler(self.handler)
+        return self
+
+    def __exit__(self, *exc):
+        root = logging.getLogger("uavguide")
+        root.removeHandler(self.handler)
+        root.setLevel(self._old_level)
+        self.handler.close()
+        return False
+
+
+def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> dict:
+    """Fly the mapping loop over ``world``; returns the raw results (mapper, log, timing).
+
+    ``start_offset`` (forward, left) [m] moves the drone off the launch pad (tests of
+    the recovery); the guidance still believes the pad's yaw.
+    """
+    from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer
+    from uavguide.datasets.world import SEM_ROAD
+
+    t_setup = time.perf_counter()
+    seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
+    rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
+                      look="summer", noise=NoiseConfig(model=cfg.noise_model),
+                      seed=cfg.seed)  # fmt: skip
+    renderer = Renderer(world, rc)
+    K = renderer.K
+    rng = np.random.default_rng(cfg.seed)
+    pose_noise = _PoseNoise(cfg, np.random.default_rng([cfg.seed, 1]))
+    x0, y0, z0, yaw0 = (float(v) for v in world.start_pose)  # the launch pad (allowed)
+    fwd, left = start_offset
+    x0 += fwd * math.cos(yaw0) - left * math.sin(yaw0)
+    y0 += fwd * math.sin(yaw0) + left * math.cos(yaw0)
+    limits = dataclasses.replace(cfg.drone, max_height_m=MAX_HEIGHT_M)
+    drone = DroneModel(limits, x0, y0, z0 + cfg.target_height_m, yaw0)
+    guidance = Guidance(cfg, x0, y0, yaw0)
+    mapper = RoadMapper(cfg.mapper, world=world.name)
+    dt = 1.0 / cfg.camera_hz
+    setup_s = time.perf_counter() - t_setup
+
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(round(world.length)), unit="m", desc=f"map {world.name}",
+                   leave=False, file=sys.stderr)  # fmt: skip
+    rows, ious = [], []
+    timer = _Timer()
+    t, k = 0.0, 0
+    final_state = "abort"
+    wall0 = time.perf_counter()
+    try:
+        while t < cfg.max_time_s:
+            timer.reset()
+            st = drone.state
+            pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
+            score_iou = cfg.iou_every > 0 and k % cfg.iou_every == 0
+            outputs = ("depth", "mask") if score_iou else ("depth",)
+            frame = renderer.render(pose_true, rng=rng, outputs=outputs)
+            timer.lap("render")
+            pose_est = pose_noise.estimate(st.x, st.y, st.z, st.yaw)
+            T_est = camera.world_from_camera(pose_est)
+            seg = seg_model.segment(frame.depth, K, T_est)
+            timer.lap("segment")
+            view = road_view(seg, frame.depth, K, T_est, cfg)
+            xy_est = np.array([pose_est.x, pose_est.y])
+            cmd = guidance.step(t, xy_est, pose_est.yaw, view, K)
+            timer.lap("control")
+            if guidance.on_road and seg.ok:
+                mapper.add(seg, T_est, frame_index=k)
+            timer.lap("map")
+            if score_iou and frame.mask is not None:
+                iou = _iou(seg.mask, frame.mask == SEM_ROAD)
+                if iou is not None:
+                    ious.append(iou)
+            true_h = float(st.z - world.ground_height(st.x, st.y))
+            rows.append((t, st.x, st.y, st.z, st.yaw, pose_est.x, pose_est.y, STATE_ID[cmd.state],
+                         view.height_m if view.height_m is not None else math.nan, true_h,
+                         guidance.speed, float(seg.ok)))  # fmt: skip
+            timer.lap("score")
+            if cmd.state in ("end", "abort"):
+                final_state = cmd.state
+                break
+            drone.step((cmd.vx, cmd.vy, cmd.vz), cmd.yaw_rate, dt)
+            timer.lap("control")
+            t += dt
+            k += 1
+            if bar is not None:
+                bar.n = min(bar.total, int(guidance.path_length))
+                bar.refresh() if k % 10 == 0 else None
+        else:
+            log.warning("flight stopped at max_time_s=%.0f s without reaching the end", t)
+            final_state = "timeout"
+    finally:
+        if bar is not None:
+            bar.close()
+    loop_wall = time.perf_counter() - wall0
+    return {
+        "mapper": mapper,
+        "rows": np.array(rows, dtype=float).reshape(-1, 12),
+        "ious": ious,
+        "timer": timer,
+        "frames": k + 1,
+        "flight_time_s": t,
+        "loop_wall_s": loop_wall,
+        "setup_s": setup_s,
+        "final_state": final_state,
+        "lost_events": guidance.lost_events,
+        "path_length_m": guidance.path_length,
+    }
+
+
+FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
+                  "height_true", "speed_cmd", "seg_ok")  # fmt: skip
+
+
+def _map_errors(map_xy: np.ndarray, world) -> np.ndarray:
+    """Each map sample's xy distance [m] to the true centre line (densified to 5 cm)."""
+    from scipy.spatial import cKDTree
+
+    s = np.arange(0.0, world.length + 1e-9, 0.05)
+    x, y, _, _ = world.road_point(s)
+    return cKDTree(np.column_stack([x, y])).query(map_xy)[0]
+
+
+def plot_map(path: Path, world, road_map, drone_xy: np.ndarray, title: str = "") -> None:
+    """The map's centre line over the true road, coloured by error, and the drone's path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    c = world.centerline
+    x, y, _, yaw = world.road_point(world.s)
+    half = world.road_width / 2
+    nx, ny = -np.sin(yaw), np.cos(yaw)
+    for sgn in (-1, 1):
+        ax.plot(x + sgn * half * nx, y + sgn * half * ny, color="0.7", lw=0.8)
+    ax.plot(c[:, 0], c[:, 1], color="0.45", lw=0.8, ls="--", label="true centre line")
+    if len(drone_xy):
+        ax.plot(drone_xy[:, 0], drone_xy[:, 1], color="tab:blue", lw=0.8, alpha=0.7,
+                label="drone path")  # fmt: skip
+    if road_map is not None:
+        m = road_map.centerline
+        err = _map_errors(m[:, :2], world)
+        sc = ax.scatter(m[:, 0], m[:, 1], c=err, s=4, cmap="plasma", vmin=0.0,
+                        vmax=max(0.3, float(err.max())), label="map", zorder=3)  # fmt: skip
+        fig.colorbar(sc, ax=ax, shrink=0.7, label="map error [m]")
+    ax.plot(*c[0, :2], "go", label="start")
+    ax.plot(*c[-1, :2], "rs", label="end")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _write_flight_csv(path: Path, rows: np.ndarray) -> None:
+    out = io.StringIO()
+    out.write(",".join(FLIGHT_COLUMNS) + "\n")
+    if len(rows):
+        np.savetxt(out, rows, delimiter=",", fmt="%.6g")
+    atomic_write_text(path, out.getvalue())
+
+
+def _end_error(world, rows: np.ndarray) -> float | None:
+    if not len(rows):
+        return None
+    s_end, _ = world.project_to_road(rows[-1, 1], rows[-1, 2])
+    return float(world.length - float(s_end))
+
+
+def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = None,
+                segmenter=None, start_offset=(0.0, 0.0)) -> dict:  # fmt: skip
+    """Fly, build and save the map, score it; writes RUN/* and returns the metrics."""
+    cfg = config if config is not None else MappingConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wall0 = time.perf_counter()
+    with _RunLog(out / "log.txt"):
+        world = _world(world_name_or_world)
+        if isinstance(world_name_or_world, str):
+            cfg = dataclasses.replace(cfg, world=world_name_or_world)
+        else:
+            cfg = dataclasses.replace(cfg, world=world.name)
+        save_yaml(out / "config.yaml", cfg)
+        log.info("mapping flight over %s (%.0f m), segmenter %s", world.name, world.length,
+                 cfg.segmenter)  # fmt: skip
+        t_world = time.perf_counter() - wall0
+        res = fly(world, cfg, segmenter=segmenter, start_offset=start_offset)
+        t0 = time.perf_counter()
+        road_map, build_error = None, ""
+        try:
+            road_map = res["mapper"].build()
+            save_map(out / "map.json", road_map)
+        except ValueError as e:
+            build_error = str(e)
+            log.error("no map: %s", e)
+        build_s = time.perf_counter() - t0
+        metrics = _metrics(world, cfg, res, road_map, build_error, build_s, t_world)
+        rows = res["rows"]
+        _write_flight_csv(out / "flight.csv", rows)
+        if cfg.plot:
+            title = (f"{world.name}: map error mean {_fmt(metrics['centerline_error_mean_m'])} m,"
+                     f" max {_fmt(metrics['centerline_error_max_m'])} m, coverage "
+                     f"{_fmt(metrics['coverage'])}")  # fmt: skip
+            plot_map(out / "map.png", world, road_map, rows[:, 1:3] if len(rows) else rows,
+                     title)  # fmt: skip
+        metrics["total_wall_s"] = time.perf_counter() - wall0
+        atomic_write_json(out / "metrics.json", metrics)
+        log.info("metrics: %s", {k: metrics[k] for k in SUMMARY_KEYS if k in metrics})
+    return metrics
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
+    timer, frames = res["timer"], max(1, res["frames"])
+    rows = res["rows"]
+    err = {"mean": None, "max": None, "rms": None, "coverage": 0.0}
+    if road_map is not None:
+        err = centerline_errors(road_map.centerline, world.centerline)
+    sim, wall = res["flight_time_s"], res["loop_wall_s"]
+    cpu = sum(timer.cpu.values())
+    heights = rows[:, 9] if len(rows) else np.zeros(0)
+    return {
+        "world": world.name,
+        "segmenter": cfg.segmenter,
+        "completed": res["final_state"] == "end",
+        "final_state": res["final_state"],
+        "road_length_m": float(world.length),
+        "map_length_m": float(road_map.length) if road_map is not None else 0.0,
+        "centerline_error_mean_m": err["mean"],
+        "centerline_error_max_m": err["max"],
+        "centerline_error_rms_m": err["rms"],
+        "coverage": err["coverage"],
+        "road_iou_mean": float(np.mean(res["ious"])) if res["ious"] else None,
+        "iou_frames": len(res["ious"]),
+        "flight_time_s": sim,
+        "realtime_factor": sim / wall if wall > 0 else None,
+        "realtime_factor_cpu": sim / cpu if cpu > 0 else None,
+        "frames": res["frames"],
+        "frames_mapped": res["mapper"].n_frames,
+        "lost_events": res["lost_events"],
+        "end_error_m": _end_error(world, rows),
+        "path_length_m": res["path_length_m"],
+        "max_height_above_ground_m": float(heights.max()) if len(heights) else None,
+        "min_height_above_ground_m": float(heights.min()) if len(heights) else None,
+        "tick_ms": {k: 1e3 * v / frames for k, v in timer.total.items()},
+        "tick_cpu_ms": {k: 1e3 * v / frames for k, v in timer.cpu.items()},
+        "loop_wall_s": wall,
+        "setup_s": res["setup_s"] + t_world,
+        "build_s": build_s,
+        "map_error": build_error,
+        "pose_noise": {"sigma_xy_m": cfg.pose_sigma_xy_m, "sigma_yaw_deg": cfg.pose_sigma_yaw_deg,
+                       "tau_s": cfg.pose_noise_tau_s},  # fmt: skip
+    }
+
+
+# ---------------------------------------------------------------------- command line
+SUMMARY_KEYS = ("world", "road_length_m", "completed", "centerline_error_mean_m",
+                "centerline_error_max_m", "coverage", "road_iou_mean", "lost_events",
+                "flight_time_s", "realtime_factor")  # fmt: skip
+_SHORT = {"road_length_m": "length_m", "centerline_error_mean_m": "err_mean_m",
+          "centerline_error_max_m": "err_max_m", "road_iou_mean": "iou",
+          "flight_time_s": "flight_s", "realtime_factor": "realtime"}  # fmt: skip
+
+
+def summary_row(metrics: dict) -> dict:
+    return {_SHORT.get(k, k): metrics.get(k, "") for k in SUMMARY_KEYS}
+
+
+def aggregate_row(rows: list[dict]) -> dict:
+    """Completed count; means of the errors and IoU; worst max error, coverage, realtime."""
+    agg: dict = {"world": f"all ({len(rows)})"}
+
+    def vals(k):
+        v = np.array([r[k] for r in rows if isinstance(r.get(k), (int, float))
+                      and not isinstance(r.get(k), bool)], float)  # fmt: skip
+        return v[np.isfinite(v)]
+
+    agg["length_m"] = float(vals("length_m").mean()) if len(vals("length_m")) else ""
+    agg["completed"] = f"{sum(bool(r['completed']) for r in rows)}/{len(rows)}"
+    for k, how in (("err_mean_m", np.mean), ("err_max_m", np.max), ("coverage", np.min),
+                   ("iou", np.mean), ("lost_events", np.sum), ("flight_s", np.mean),
+                   ("realtime", np.min)):  # fmt: skip
+        v = vals(k)
+        agg[k] = float(how(v)) if len(v) else ""
+    return agg
+
+
+def _safe_name(world: str) -> str:
+    return world.replace(":", "_")
+
+
+def run_batch(worlds: list[str], out_dir, cfg: MappingConfig) -> dict:
+    """One flight per world in RUN/<world>/; RUN/summary.json with a row each + aggregate."""
+    from uavguide.pipeline.report import format_table
+
+    out = Path(out_dir)
+    rows = []
+    for name in worlds:
+        print(f"== map {name} -> {out / _safe_name(name)}", flush=True)
+        try:
+            m = run_mapping(name, out / _safe_name(name), cfg)
+            rows.append(summary_row(m))
+        except Exception as e:  # one bad world must not lose the batch's other rows
+            log.exception("mapping %s failed", name)
+            rows.append({"world": name, "completed": False, "error": str(e)})
+        print(format_table([rows[-1]]), flush=True)
+    agg = aggregate_row(rows)
+    summary = {"rows": [*rows, agg], "config": dataclasses.asdict(cfg)}
+    atomic_write_json(out / "summary.json", summary)
+    print()
+    print(format_table([*rows, agg]))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="uavguide map", description="Summer mapping flight: map a road from depth."
+    )
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--world", help="world name (world1..3, seed:N); default from config")
+    where.add_argument("--worlds", help="a batch, e.g. world1,world2,world3,seed:1..20")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--segmenter", choices=SEGMENTERS, help="road segmenter")
+    parser.add_argument("--config", default=None,
+                        help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="config override (repeatable)")  # fmt: skip
+    args = parser.parse_args(argv)
+    overrides = list(args.overrides)
+    if args.world:
+        overrides.append(f"world={args.world}")
+    if args.segmenter:
+        overrides.append(f"segmenter={args.segmenter}")
+    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    try:
+        cfg = load_config(MappingConfig, path, overrides)
+        worlds = None
+        if args.worlds:
+            from uavguide.pipeline.mission import expand_worlds
+
+            worlds = expand_worlds(args.worlds)
+            cfg = dataclasses.replace(cfg, progress=False)
+        make_segmenter(cfg)  # fail now, with a clear message, not inside the loop
+    except (ConfigError, ValueError, RuntimeError) as e:
+        print(f"uavguide map: {e}", file=sys.stderr)
+        return 2
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if worlds is not None:
+        summary = run_batch(worlds, args.out, cfg)
+        print(f"wrote {Path(args.out) / 'summary.json'}")
+        return 0 if all(r.get("completed") is True for r in summary["rows"][:-1]) else 1
+    from uavguide.pipeline.report import format_table
+
+    metrics = run_mapping(cfg.world, args.out, cfg)
+    print(format_table([summary_row(metrics)]))
+    t = metrics["tick_ms"]
+    print("tick ms: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
+    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    return 0 if metrics["completed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
