@@ -88,12 +88,16 @@ class RoadPlaneConfig:
     # mask
     surface_iters: int = 3  # growth fits of the along-road correction (0: a plain plane)
     surface_band_m: float = 0.02  # growth inliers: within this or band_sigmas smoothed sigmas
-    coarse_refits: int = 1  # refits of the surface on the coarse road before the fine band
     band_m: float = 0.10  # coarse height band around the surface, per pixel [m]
-    band_sigmas: float = 3.0  # ... or this many depth-noise sigmas, whichever is larger
+    band_sigmas: float = 2.5  # ... or this many depth-noise sigmas, whichever is larger
     fine_band_m: float = 0.012  # smoothed height vs the road's local height [m]
     fine_sigmas: float = 2.5  # ... or this many sigmas of that smoothed height
     height_window_px: int = 9  # box filter of that smoothing (noise / window); 1 = no fine
+    grow_iters: int = 12  # local-plane growth steps on a coarse grid (0 = global surface only)
+    grow_grid_width: int = 80  # columns of that grid
+    grow_window_m: float = 2.5  # local plane window [m]
+    grow_seed_m: float = 3.0  # growth starts from the coarse road this near the centre [m]
+    grow_band_m: float = 0.01  # growth band floor on the smoothed height [m]
     core_erode_m: float = 1.0  # coarse road minus this margin = core (no ground strip) [m]
     ref_window_m: float = 2.5  # window of the core's local mean height [m]
     noise_sigma_coeff: float = 1.5e-4  # [1/m] stereo noise sigma = coeff * z^2 (6 cm at 20 m)
@@ -205,6 +209,13 @@ def fit_plane(points: np.ndarray, config: RoadPlaneConfig = RoadPlaneConfig()) -
     return plane / np.linalg.norm(plane[:3])
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross is slow for single vectors)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 _SCALE = 0.1  # [1/m] basis scaling: keeps the normal equations well conditioned
 # Correction terms a^i b^j (a along the road, b across) and their degree. No pure b^2, b^3:
 # a road is level across, so a bank beside it cannot bend the surface up to it.
@@ -241,10 +252,10 @@ class RoadSurface:
     @staticmethod
     def flat(plane: np.ndarray) -> RoadSurface:
         n = np.asarray(plane[:3], dtype=float)
-        ea = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        ea = _cross(n, np.array([1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0]))
         ea /= np.linalg.norm(ea)
         coef = np.zeros(len(_TERMS))
-        return RoadSurface(np.asarray(plane, float), ea, np.cross(n, ea), np.zeros(2), coef)
+        return RoadSurface(np.asarray(plane, float), ea, _cross(n, ea), np.zeros(2), coef)
 
     def correction(self, p: np.ndarray) -> np.ndarray:
         """q at points (..., 3) [m]."""
@@ -299,7 +310,7 @@ def _road_axes(pts: np.ndarray, w: np.ndarray, n: np.ndarray):
     vals, vecs = np.linalg.eigh((qc * w[:, None]).T @ qc)  # ascending; vals[0] ~ 0 (normal)
     ea = vecs[:, 2] - (vecs[:, 2] @ n) * n
     ea /= np.linalg.norm(ea)
-    eb = np.cross(n, ea)
+    eb = _cross(n, ea)
     return ea, eb, np.array([mean @ ea, mean @ eb]), float(vals[2] / max(vals[1], 1e-12))
 
 
@@ -372,6 +383,33 @@ class RoadPlaneSegmenter:
         """Stereo depth noise sigma [m] at depth z [m] (sigma = noise_sigma_coeff * z^2)."""
         return self.config.noise_sigma_coeff * z * z
 
+    def _road_mask(self, height, valid, z, zf, vf, rays, K, plane, surf) -> np.ndarray | None:
+        """Coarse band -> growth with local planes -> normals -> fine band; each step keeps
+        the connected part below the drone. None when no road is below the drone."""
+        c = self.config
+        sz = self._sigma(z).astype(np.float32)  # (H, W) per-pixel noise [m]
+        band = np.maximum(np.float32(c.band_m), c.band_sigmas * sz)
+        n32 = plane[:3].astype(np.float32)
+        coarse = valid & (np.abs(height) < band)
+        raw = coarse
+        if c.normal_max_angle_deg > 0 and not c.grow_iters:
+            raw = coarse & self._agree_full(rays, z, coarse, n32)
+        mask = self._road_component(raw)
+        if mask is not None and c.grow_iters > 0:
+            # Local planes follow a hairpin's helicoid where the global surface cannot.
+            grown = self._grow(mask, surf, rays, zf, vf, K)
+            if grown is not None:
+                local_ref, reach = grown
+                coarse = valid & reach & (np.abs(height - local_ref) < band)
+                raw = coarse
+                if c.normal_max_angle_deg > 0:
+                    raw = coarse & self._agree_full(rays, z, coarse, n32)
+                mask = self._road_component(raw)
+        if mask is not None and c.height_window_px > 1:
+            fine = self._fine_band(height, sz, raw, mask, float(np.median(z[mask])), K)
+            mask = self._road_component(raw & fine)
+        return mask
+
     def _refit(self, mask, plane, surf, height, pts, noise_w, stride, sub, rays, z, K, up):
         """Plane and cubic surface by least squares on the fit-cloud points in ``mask``;
         returns (plane, surface, height image), unchanged if the mask holds too few."""
@@ -385,6 +423,60 @@ class RoadPlaneSegmenter:
         else:
             surf = RoadSurface.flat(plane)
         return plane, surf, surf.height_image(rays, z, K)
+
+    def _grow(self, mask, surf, rays, zf, vf, K):
+        """Region growing with local planes on a coarse grid of the smoothed depth.
+
+        Grid of ~``grow_grid_width`` columns (block means of the box-filtered depth:
+        noise ~ sigma / fit_smooth_px); heights above ``surf``. From the coarse road
+        within ``grow_seed_m`` of the image centre, each step fits a plane per grid pixel
+        to the road so far within ``grow_window_m`` (box-filtered moments) and takes in the
+        pixels within max(grow_band_m, band_sigmas smoothed sigmas) of it, connected to
+        the road. Returns (reference height (H, W) float32 to subtract, reach (H, W)
+        bool: grid cells of the grown road and their neighbours), or None.
+        """
+        c = self.config
+        f32 = np.float32
+        H, W = mask.shape
+        g = max(1, int(round(W / c.grow_grid_width)))
+        hg_n, wg_n = -(-H // g), -(-W // g)
+        pad = ((0, hg_n * g - H), (0, wg_n * g - W))
+        zz = np.pad(np.where(vf, zf, f32(0.0)), pad, mode="edge")
+        vv = np.pad(vf.astype(f32), pad, mode="edge")
+        cnt = cv2.resize(vv, (wg_n, hg_n), interpolation=cv2.INTER_AREA)
+        zg = cv2.resize(zz, (wg_n, hg_n), interpolation=cv2.INTER_AREA) / np.maximum(cnt, 1e-6)
+        valid_g = cnt > 0.5
+        uu, vv_ = np.meshgrid(np.arange(wg_n) * g + g / 2.0, np.arange(hg_n) * g + g / 2.0)
+        pg = camera.pixel_to_camera(uu, vv_, 1.0, K) * zg[..., None]  # (hg, wg, 3) [m]
+        hgt = surf.height(pg).astype(f32)
+        ag, bg = (pg @ surf.ea).astype(f32), (pg @ surf.eb).astype(f32)
+        z_med = float(np.median(zg[valid_g])) if valid_g.any() else 20.0
+        cell = z_med * g / K[0, 0]  # [m] grid cell size
+        band = np.maximum(
+            f32(c.grow_band_m), f32(c.band_sigmas / max(c.fit_smooth_px, 1)) * self._sigma(zg)
+        ).astype(f32)
+        # Seed: the coarse road near the centre (where the global surface is right).
+        road = cv2.resize(mask.view(np.uint8), (wg_n, hg_n), interpolation=cv2.INTER_NEAREST)
+        ii, jj = np.mgrid[0:hg_n, 0:wg_n]
+        r_seed = c.grow_seed_m / cell
+        road = (road > 0) & valid_g & (((ii - hg_n / 2) ** 2 + (jj - wg_n / 2) ** 2) <= r_seed**2)
+        if road.sum() < 10:
+            return None
+        k = max(3, int(round(c.grow_window_m / cell)) | 1)
+        ref = hgt
+        for _ in range(c.grow_iters):
+            ref, ok = _local_plane(road, ag, bg, hgt, k)
+            new = valid_g & ok & (np.abs(hgt - ref) < band)
+            grown = self._road_component(new | road, clean=False)
+            if grown is None or grown.sum() <= road.sum():
+                break
+            road = grown
+        ref, ok = _local_plane(road, ag, bg, hgt, k)
+        ref = np.where(ok, ref, f32(0.0))
+        reach = cv2.dilate(road.view(np.uint8), np.ones((3, 3), np.uint8))
+        up_ref = cv2.resize(ref, (wg_n * g, hg_n * g), interpolation=cv2.INTER_LINEAR)[:H, :W]
+        up_reach = np.repeat(np.repeat(reach, g, axis=0), g, axis=1)[:H, :W].view(bool)
+        return up_ref, up_reach
 
     def _fine_band(self, height, sz, support, mask, z_med, K) -> np.ndarray:
         """(H, W) bool: smoothed height within the fine band of the road's local height.
@@ -404,10 +496,13 @@ class RoadPlaneSegmenter:
         px_per_m = K[0, 0] / max(z_med, 1e-3)
         r_core = max(1, int(round(c.core_erode_m * px_per_m)))
         core = cv2.erode(mask.view(np.uint8), np.ones((2 * r_core + 1, 2 * r_core + 1), np.uint8))
-        if not core.any():
+        # Only the core's part below the drone: the erosion cuts thin bridges to flush
+        # ground, which then has no core within reach and fails below.
+        core = self._road_component(core.view(bool), clean=False)
+        if core is None:
             return support
         k_ref = max(3, int(round(c.ref_window_m * px_per_m)) | 1)
-        wc = (core.view(bool) & support).astype(f32)  # valid depth only
+        wc = (core & support).astype(f32)  # valid depth only
         ref = cv2.blur(height * wc, (k_ref, k_ref))
         den_ref = cv2.blur(wc, (k_ref, k_ref))
         ref /= np.maximum(den_ref, f32(1e-6))
@@ -499,12 +594,12 @@ class RoadPlaneSegmenter:
         agree = dot * dot >= cos2 * (nx * nx + ny * ny + nz * nz)
         return np.pad(agree, s, mode="edge")
 
-    def _road_component(self, raw: np.ndarray) -> np.ndarray | None:
+    def _road_component(self, raw: np.ndarray, clean: bool = True) -> np.ndarray | None:
         """Open and close the raw mask, keep the connected part with most pixels in the
         central window (the road below the drone)."""
         c = self.config
         m = raw.view(np.uint8)
-        if self._kernel is not None:
+        if clean and self._kernel is not None:
             m = cv2.morphologyEx(m, cv2.MORPH_OPEN, self._kernel)
             m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, self._kernel)
         n_lab, labels = cv2.connectedComponents(m, connectivity=4)
@@ -573,7 +668,8 @@ class RoadPlaneSegmenter:
         sig = c.center_window / 2.0
         du = (uu * stride + 0.5 - w / 2) / (w * sig)
         dv = (vv * stride + 0.5 - h / 2) / (h * sig)
-        plane, window_share = self._choose_plane(pts, np.exp(-0.5 * (du * du + dv * dv)), up)
+        rho2 = du * du + dv * dv  # (distance from the centre / (window / 2))^2
+        plane, window_share = self._choose_plane(pts, np.exp(-0.5 * rho2), up)
         if plane is None:
             return self._fail(REASON_NO_PLANE, (h, w), t0, T=T)
 
@@ -581,34 +677,18 @@ class RoadPlaneSegmenter:
         sig_p = self._sigma(pts[:, 2]) / max(c.fit_smooth_px, 1)
         thr = np.maximum(c.surface_band_m, c.band_sigmas * sig_p)
         noise_w = 1.0 / np.maximum(sig_p, 1e-3) ** 2
-        rho2 = du * du + dv * dv  # (distance from the centre / (window / 2))^2
         weights = [np.exp(-0.5 * rho2 / 4.0**k) * noise_w for k in range(c.surface_iters)]
         surf = fit_surface(pts, plane, weights, thr) if weights else RoadSurface.flat(plane)
-
         height = surf.height_image(rays, z, K)  # (H, W) [m] above the road surface
-        sz = self._sigma(z).astype(np.float32)  # (H, W) per-pixel noise [m]
-        band = np.maximum(np.float32(c.band_m), c.band_sigmas * sz)
-        road_fit = (pts, noise_w, stride, sub, rays, z, K, up)
-        for k in range(c.coarse_refits + 1):
-            coarse = valid & (np.abs(height) < band)
-            raw = coarse
-            if c.normal_max_angle_deg > 0 and k == c.coarse_refits:
-                raw = coarse & self._agree_full(rays, z, coarse, plane[:3].astype(np.float32))
-            mask = self._road_component(raw)
-            if mask is None or k == c.coarse_refits:
-                break
-            # The coarse road follows a bend better than the growth: refit on it, redo.
-            plane, surf, height = self._refit(mask, plane, surf, height, *road_fit)
-        if mask is not None and c.height_window_px > 1:
-            fine = raw & self._fine_band(height, sz, raw, mask, float(np.median(z[mask])), K)
-            mask = self._road_component(fine)
+        mask = self._road_mask(height, valid, z, zf, vf, rays, K, plane, surf)
         share = 0.0 if mask is None else float(mask.sum()) / n_valid
         if mask is None or share < c.min_inlier_share:
             height[~valid] = np.nan
             reason = REASON_NOT_BELOW if mask is None else REASON_TOO_FEW
             return self._fail(reason, (h, w), t0, height, plane, share, T=T)
         # Report plane and surface of the road pixels themselves.
-        plane, surf, height = self._refit(mask, plane, surf, height, *road_fit)
+        plane, surf, height = self._refit(mask, plane, surf, height, pts, noise_w, stride, sub,
+                                          rays, z, K, up)  # fmt: skip
         height[~valid] = np.nan
         log.debug(
             "road plane %s, centre support %.2f, inlier share %.3f",
@@ -649,11 +729,12 @@ class RoadPlaneSegmenter:
         if e1 is None:
             return
         seg.direction_px = e1
-        chain = _trace(seg.mask, e1, c.trace_step_px)
+        chain, longest = _trace(seg.mask, e1, c.trace_step_px)
         if len(chain) == 0:
             return
         chain = _extend(_resample(chain, c.edge_step_px), c.trace_step_px, c.edge_step_px)
-        left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, c.tangent_halfwin)
+        reach = longest + 2 * c.trace_step_px  # cuts need not be longer than the runs [px]
+        left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, c.tangent_halfwin, reach)
         lc, ok_l = _on_surface(left_px, K, seg.surface)
         rc, ok_r = _on_surface(right_px, K, seg.surface)
         ok = ok_l & ok_r
@@ -668,6 +749,33 @@ class RoadPlaneSegmenter:
         seg.edges_world = (lw, rw)
         seg.center_world = 0.5 * (lw + rw)
         seg.direction_world = _chain_direction(seg.center_world[:, :2])
+
+
+def _local_plane(region, a, b, h, k, max_slope=0.3):
+    """Per pixel, the plane h ~ a, b fitted over ``region`` pixels in a k x k box (moments
+    by box filters) and evaluated at the pixel: (reference (h, w) float32, ok (h, w))."""
+    f32 = np.float32
+    w = region.astype(f32)
+
+    def box(x):
+        return cv2.blur(x, (k, k))
+
+    s0 = box(w)
+    ok = s0 * f32(k * k) >= f32(6.0)
+    inv = 1.0 / np.maximum(s0, f32(1e-6))
+    ma, mb, mh = box(w * a) * inv, box(w * b) * inv, box(w * h) * inv
+    caa = box(w * a * a) * inv - ma * ma
+    cbb = box(w * b * b) * inv - mb * mb
+    cab = box(w * a * b) * inv - ma * mb
+    cah = box(w * a * h) * inv - ma * mh
+    cbh = box(w * b * h) * inv - mb * mh
+    det = caa * cbb - cab * cab
+    good = det > f32(1e-4) * (caa + cbb + f32(1e-9)) ** 2  # not all points on a line
+    safe = np.where(good, det, f32(1.0))
+    sa = np.where(good, (cah * cbb - cbh * cab) / safe, f32(0.0))
+    sb = np.where(good, (cbh * caa - cah * cab) / safe, f32(0.0))
+    sa, sb = np.clip(sa, -max_slope, max_slope), np.clip(sb, -max_slope, max_slope)
+    return mh + sa * (a - ma) + sb * (b - mb), ok
 
 
 def _chain_direction(xy: np.ndarray) -> np.ndarray | None:
@@ -727,7 +835,7 @@ def _trace(mask: np.ndarray, e1: np.ndarray, step: float) -> np.ndarray:
     k0, j0 = ns, L  # section through the centre, index of r = 0
     a, b = starts[bounds[k0] : bounds[k0 + 1]], ends[bounds[k0] : bounds[k0 + 1]]
     if len(a) == 0:
-        return _empty2()
+        return _empty2(), 0.0
     gap = np.where((a <= j0) & (j0 <= b), 0, np.minimum(np.abs(a - j0), np.abs(b - j0)))
     first = (int(a[gap.argmin()]), int(b[gap.argmin()]))
     chosen = {k0: first}
@@ -743,7 +851,8 @@ def _trace(mask: np.ndarray, e1: np.ndarray, step: float) -> np.ndarray:
             k += direction
     ks = np.array(sorted(chosen))
     mid = np.array([(chosen[k][0] + chosen[k][1]) / 2.0 for k in ks]) - j0
-    return o + t[ks, None] * e1 + mid[:, None] * e2
+    longest = max(chosen[k][1] - chosen[k][0] + 1 for k in ks)
+    return o + t[ks, None] * e1 + mid[:, None] * e2, float(longest)
 
 
 def _resample(chain: np.ndarray, step: float) -> np.ndarray:
@@ -773,7 +882,7 @@ def _extend(chain: np.ndarray, length: float, step: float) -> np.ndarray:
     return np.concatenate([chain[0] + k[::-1] * t0, chain, chain[-1] + k * t1])
 
 
-def _cut_perpendicular(mask, centres, e1, halfwin):
+def _cut_perpendicular(mask, centres, e1, halfwin, reach=None):
     """Cut the mask perpendicular to the local chain direction at each centre (S, 2).
 
     Along each cut, the mask is sampled bilinearly (1 px steps) outwards both ways; the
@@ -791,7 +900,7 @@ def _cut_perpendicular(mask, centres, e1, halfwin):
     norm = np.linalg.norm(tan, axis=1)
     tan = np.where(norm[:, None] > 1e-9, tan / np.maximum(norm, 1e-9)[:, None], e1)
     left_n = np.stack([tan[:, 1], -tan[:, 0]], 1)  # (S, 2): image up -> left is -u
-    R = int(math.hypot(w, h)) + 2
+    R = int(math.hypot(w, h)) + 2 if reach is None else int(min(reach, math.hypot(w, h))) + 2
     r = np.arange(0, R, dtype=float)
     mf = mask.astype(np.float32)
     rows = np.arange(n)
