@@ -55,7 +55,7 @@ from .onnx_runtime import (
     check_frame,
     read_metadata,
 )
-from .preprocess import PREPROCESS_META, make_input
+from .preprocess import PREPROCESS_META, make_input, resize_to_input
 from .road_plane import (
     REASON_NO_DEPTH,
     REASON_NO_EDGES,
@@ -78,6 +78,8 @@ META_OUTPUT_STRIDE = "output_stride"  # input px per output px
 META_THRESHOLD = "threshold"  # logit threshold of the mask (0 = probability 0.5)
 META_OUTPUT_LAYOUT = "output_layout"
 META_LABELS = "labels"  # what the network was trained to call road
+META_INPUTS = "inputs"  # RoadNetConfig.inputs, the planes in channel order
+META_ROAD_PREPROCESS = "road_preprocess"  # ROAD_PREPROCESS_META
 REQUIRED_META = (
     META_FORMAT,
     META_CHANNELS,
@@ -87,8 +89,89 @@ REQUIRED_META = (
     META_OUTPUT_NAMES,
     META_OUTPUT_STRIDE,
     META_THRESHOLD,
+    META_INPUTS,
+    META_ROAD_PREPROCESS,
 )
 REASON_NO_ROAD = "no road in the mask"
+
+# ----------------------------------------------------------------------------- input
+# Input planes (frame resolution, then resized to the input size with INTER_AREA):
+# - "height": preprocess's depth channel, height above the fitted ground / HEIGHT_SCALE_M
+#   (clipped): steps, banks, ditches, the car; the same numbers the detector sees.
+# - "tilt": sin of the local surface normal's angle to the optical axis, in [0, 1]. The
+#   height map alone cannot tell a slope in metres per metre (its pixels have no metric
+#   size without the altitude); with K and the depth this plane can: a level road is
+#   ~0 (grade <= 10 %, drone attitude <= 5 deg), a mountainside 0.3-0.5, a bank's face
+#   and tree crowns near 1. Depth is box-filtered (normalised over valid pixels, noise /
+#   TILT_SMOOTH_PX) before central differences TILT_STEP_PX apart; pixels with too little
+#   valid depth around get 1 (steep: no road evidence).
+ROAD_INPUTS = ("height", "tilt")
+ROAD_PREPROCESS_VERSION = 1
+TILT_SMOOTH_PX = 7  # [frame px] box filter of the depth before differencing
+TILT_STEP_PX = 3  # [frame px] half the central-difference baseline
+TILT_MIN_VALID = 0.5  # share of valid depth in the box below which tilt = 1
+ROAD_PREPROCESS_META: dict = {
+    "version": ROAD_PREPROCESS_VERSION,
+    "height": "preprocess.make_input(None, depth, 'depth', input_size)[0] (see 'preprocess')",
+    "tilt": "sin(angle of the surface normal to the optical axis) in [0, 1], K from segment()",
+    "tilt_smooth_px": TILT_SMOOTH_PX,
+    "tilt_step_px": TILT_STEP_PX,
+    "tilt_min_valid": TILT_MIN_VALID,
+    "tilt_invalid": 1.0,
+    "resize": "cv2.INTER_AREA, frame -> input_size (each plane at frame resolution first)",
+}
+
+
+def surface_tilt(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) float32 sin of the surface normal's angle to the optical axis (module notes).
+
+    With P = z r(u, v), r = ((u - cx) / fx, (v - cy) / fy, 1): the normal dP/du x dP/dv is
+    parallel to (-p, -q, 1 + p x + q y), p = fx z_u / z, q = fy z_v / z (exact pinhole).
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    h, w = depth.shape
+    valid = (depth > 0).astype(np.float32)  # NaN compares False
+    z = np.where(valid > 0, depth, np.float32(0.0))
+    k, s = (TILT_SMOOTH_PX, TILT_SMOOTH_PX), TILT_STEP_PX
+    share = cv2.blur(valid, k)
+    zs = cv2.blur(z, k) / np.maximum(share, np.float32(1e-6))  # (H, W) smoothed depth [m]
+    inv = 1.0 / np.maximum(zs, np.float32(1e-3))
+    p = np.zeros_like(zs)
+    q = np.zeros_like(zs)
+    if w > 2 * s:
+        p[:, s:-s] = (zs[:, 2 * s :] - zs[:, : -2 * s]) * np.float32(K[0, 0] / (2 * s))
+    if h > 2 * s:
+        q[s:-s, :] = (zs[2 * s :, :] - zs[: -2 * s, :]) * np.float32(K[1, 1] / (2 * s))
+    p *= inv
+    q *= inv
+    x = (np.arange(w, dtype=np.float32) + 0.5 - np.float32(K[0, 2])) / np.float32(K[0, 0])
+    y = (np.arange(h, dtype=np.float32) + 0.5 - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    nz = 1.0 + p * x[None, :] + q * y[:, None]
+    g2 = p * p + q * q
+    tilt = np.sqrt(g2 / np.maximum(g2 + nz * nz, np.float32(1e-12)))
+    tilt[share < TILT_MIN_VALID] = 1.0
+    return tilt
+
+
+def road_input(
+    depth: np.ndarray,
+    K: np.ndarray,
+    inputs: tuple[str, ...] = ROAD_INPUTS,
+    input_size: tuple[int, int] = (320, 240),
+) -> np.ndarray:
+    """Depth (H, W) [m] and K (3, 3) -> network input (C, h, w) float32, planes ``inputs``.
+
+    The one definition used by training, export parity and ``RoadModelSegmenter``.
+    """
+    planes = []
+    for name in inputs:
+        if name == "height":
+            planes.append(make_input(None, depth, "depth", input_size)[0])
+        elif name == "tilt":
+            planes.append(resize_to_input(surface_tilt(depth, K), input_size))
+        else:
+            raise ValueError(f"unknown road input {name!r}; valid: {ROAD_INPUTS}")
+    return np.ascontiguousarray(np.stack(planes), dtype=np.float32)
 
 
 # ----------------------------------------------------------------------------- network
@@ -96,15 +179,18 @@ REASON_NO_ROAD = "no road in the mask"
 class RoadNetConfig:
     """Hyperparameters of the road network; checkpoints and ONNX metadata store them."""
 
-    channels: str = "depth"  # preprocess.make_input channels (only "depth": height map)
+    inputs: tuple[str, ...] = ("height", "tilt")  # input planes, in order (ROAD_INPUTS)
     input_size: tuple[int, int] = (320, 240)  # (W, H) [px]; multiples of 16
     widths: tuple[int, int, int, int] = (16, 24, 32, 64)  # encoder at strides 2, 4, 8, 16
     context_dilations: tuple[int, ...] = (2, 4)  # extra 3x3 convs at stride 16 (context)
     out_stride: int = 4  # the logits' stride: 4 (decoder to stride 4) or 2
 
     def __post_init__(self):
-        if self.channels != "depth":
-            raise ValueError(f"channels must be 'depth' (height map), got {self.channels!r}")
+        bad = [c for c in self.inputs if c not in ROAD_INPUTS] or len(set(self.inputs)) < len(
+            self.inputs
+        )
+        if not self.inputs or bad:
+            raise ValueError(f"inputs {self.inputs} must be distinct names from {ROAD_INPUTS}")
         w, h = self.input_size
         if w <= 0 or h <= 0 or w % 16 or h % 16:
             raise ValueError(f"input_size {self.input_size} must be positive multiples of 16")
@@ -115,7 +201,7 @@ class RoadNetConfig:
 
     @property
     def in_channels(self) -> int:
-        return 1
+        return len(self.inputs)
 
     @property
     def strides(self) -> tuple[int]:
@@ -151,7 +237,7 @@ def _network_class():
         )
 
     class RoadNet(nn.Module):
-        """(B, 1, H, W) height channel -> (B, 1, H / s, W / s) road logits, s = out_stride.
+        """(B, C, H, W) input planes -> (B, 1, H / s, W / s) road logits, s = out_stride.
 
         Encoder: a stride-2 3x3 conv per level (channels ``widths`` at strides 2, 4, 8, 16),
         one more 3x3 conv at 8 and dilated 3x3 convs at 16 (a receptive field of ~300 input
@@ -164,7 +250,7 @@ def _network_class():
             super().__init__()
             self.config = config
             c2, c4, c8, c16 = config.widths
-            self.e2 = cbr(1, c2, s=2)  # (B, c2, H/2, W/2)
+            self.e2 = cbr(config.in_channels, c2, s=2)  # (B, c2, H/2, W/2)
             self.e4 = cbr(c2, c4, s=2)  # (B, c4, H/4, W/4)
             self.e8 = nn.Sequential(cbr(c4, c8, s=2), cbr(c8, c8))  # (B, c8, H/8, W/8)
             self.e16 = nn.Sequential(
@@ -288,7 +374,9 @@ class RoadModelSegmenter:
         self._check_metadata()
         m = self.metadata
         self.input_size = (int(m[META_INPUT_SIZE][0]), int(m[META_INPUT_SIZE][1]))
-        self.channels: str = m[META_CHANNELS]
+        self.channels: str = m[META_CHANNELS]  # what the frame must provide: "depth"
+        self.inputs: tuple[str, ...] = tuple(m[META_INPUTS])
+        self.in_channels = len(self.inputs)
         self.out_stride = int(m[META_OUTPUT_STRIDE])
         self.default_threshold = float(m[META_THRESHOLD])
         self.threshold = self.default_threshold if threshold is None else float(threshold)
@@ -313,8 +401,28 @@ class RoadModelSegmenter:
             )
         if m.get(META_INPUT_LAYOUT, "NCHW") != "NCHW":
             raise ModelError(f"model file {p}: input layout {m[META_INPUT_LAYOUT]!r}, not NCHW")
-        if m[META_CHANNELS] != "depth" or int(m[META_IN_CHANNELS]) != 1:
+        if m[META_CHANNELS] != "depth":
             raise ModelError(f"model file {p}: channels {m[META_CHANNELS]!r}, expected 'depth'")
+        inputs = m[META_INPUTS]
+        if (
+            not isinstance(inputs, list)
+            or not inputs
+            or any(c not in ROAD_INPUTS for c in inputs)
+            or int(m[META_IN_CHANNELS]) != len(inputs)
+        ):
+            raise ModelError(
+                f"model file {p}: inputs {inputs!r} ({m[META_IN_CHANNELS]} channels) are not "
+                f"planes of {ROAD_INPUTS}"
+            )
+        road_pre = m[META_ROAD_PREPROCESS]
+        if road_pre != ROAD_PREPROCESS_META:
+            got = road_pre if isinstance(road_pre, dict) else {}
+            keys = set(ROAD_PREPROCESS_META) | set(got)
+            diff = sorted(k for k in keys if got.get(k) != ROAD_PREPROCESS_META.get(k))
+            raise ModelError(
+                f"model file {p}: road preprocessing differs from this code's in {diff}; the "
+                "model needs the preprocessing it was trained with"
+            )
         pre = m[META_PREPROCESS]
         for k in _PREPROCESS_CHECKED:
             if not isinstance(pre, dict) or pre.get(k) != PREPROCESS_META.get(k):
@@ -332,10 +440,10 @@ class RoadModelSegmenter:
         self.input_name = inputs[0].name
         w, h = self.input_size
         shape = list(inputs[0].shape)
-        if len(shape) != 4 or shape[1:] != [1, h, w]:
+        if len(shape) != 4 or shape[1:] != [self.in_channels, h, w]:
             raise ModelError(
                 f"model file {self.path}: graph input {shape} does not match the metadata "
-                f"(B, 1, {h}, {w})"
+                f"(B, {self.in_channels}, {h}, {w})"
             )
         names = [o.name for o in self.session.get_outputs()]
         if names != self.output_names or len(names) != 1:
@@ -344,34 +452,38 @@ class RoadModelSegmenter:
             )
 
     # -------------------------------------------------------------- network
-    def preprocess(self, depth: np.ndarray) -> np.ndarray:
-        """Depth (H, W) float [m] -> network input (1, h, w) float32 (metadata input size)."""
+    def preprocess(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """Depth (H, W) float [m], K (3, 3) -> network input (C, h, w) float32."""
         check_frame(None, depth, self.channels, self.path.name)
-        return make_input(None, depth, self.channels, self.input_size)
+        K = np.asarray(K, dtype=float)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ModelError(f"model {self.path.name}: K must be a (3, 3) intrinsic matrix")
+        return road_input(depth, K, self.inputs, self.input_size)
 
     def run_raw(self, batch: np.ndarray) -> np.ndarray:
-        """(B, 1, h, w) float32 inputs -> (B, 1, h / s, w / s) float32 logits."""
+        """(B, C, h, w) float32 inputs -> (B, 1, h / s, w / s) float32 logits."""
         w, h = self.input_size
+        c = self.in_channels
         if not isinstance(batch, np.ndarray) or batch.dtype != np.float32:
             got = batch.dtype if isinstance(batch, np.ndarray) else type(batch).__name__
             raise ModelError(f"model {self.path.name}: input must be float32, got {got}")
-        if batch.ndim != 4 or batch.shape[1:] != (1, h, w):
+        if batch.ndim != 4 or batch.shape[1:] != (c, h, w):
             raise ModelError(
-                f"model {self.path.name}: input must be (B, 1, {h}, {w}), got {batch.shape}"
+                f"model {self.path.name}: input must be (B, {c}, {h}, {w}), got {batch.shape}"
             )
         return self.session.run(self.output_names, {self.input_name: batch})[0]
 
-    def logits(self, depth: np.ndarray) -> np.ndarray:
-        """Depth (H, W) [m] -> road logits (H, W) float32 at the frame's resolution."""
-        x = self.preprocess(depth)
+    def logits(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """Depth (H, W) [m], K -> road logits (H, W) float32 at the frame's resolution."""
+        x = self.preprocess(depth, K)
         out = self.run_raw(x[None])[0, 0]  # (h / s, w / s)
         hh, ww = np.asarray(depth).shape
         # INTER_LINEAR with half-pixel centres = torch bilinear, align_corners=False (training)
         return cv2.resize(out, (ww, hh), interpolation=cv2.INTER_LINEAR)
 
-    def predict_mask(self, depth: np.ndarray) -> np.ndarray:
-        """Depth (H, W) [m] -> (H, W) bool road mask of the network alone (no geometry)."""
-        return self.logits(depth) > self.threshold
+    def predict_mask(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """Depth (H, W) [m], K -> (H, W) bool road mask of the network alone (no geometry)."""
+        return self.logits(depth, K) > self.threshold
 
     # -------------------------------------------------------------- segment
     def segment(self, depth, K, T_world_cam=None) -> RoadSegmentation:
@@ -379,7 +491,7 @@ class RoadModelSegmenter:
         optional camera pose (4, 4) for the world fields; see the module doc."""
         t0 = time.perf_counter()
         c = self._plane.config
-        logits = self.logits(depth)  # checks the frame
+        logits = self.logits(depth, K)  # checks the frame and K
         depth = np.asarray(depth, dtype=np.float32)
         K = np.asarray(K, dtype=float).reshape(3, 3)
         T = None if T_world_cam is None else np.asarray(T_world_cam, dtype=float).reshape(4, 4)

@@ -1,8 +1,8 @@
 """Train the learned road segmenter: ``uavguide train-road --data DIR --val DIR --out RUN``.
 
-Data: every frame's depth goes through ``preprocess.make_input(None, depth, "depth",
-input_size)`` (the height map the ONNX runtime feeds too) once and is kept in memory
-(float16, ~150 KB a 320x240 frame); the target is ``evaluate_road.road_truth`` (road and
+Data: every frame's depth and K go through ``road_model.road_input`` (height above the
+fitted ground and surface tilt, what the ONNX runtime feeds too) once and are kept in
+memory (float16, ~300 KB a 320x240 frame); the target is ``evaluate_road.road_truth`` (road and
 car pixels, ``car_is_road``). Training samples random ``crop_size`` crops (the network is
 fully convolutional; a crop costs a quarter of a frame) flipped at random (a mirrored
 height map is a valid scene: the camera looks straight down); validation runs on whole
@@ -53,8 +53,9 @@ from uavguide.config import (
 )
 from uavguide.perception import onnx_runtime as ort_meta
 from uavguide.perception import road_model as rm
+from uavguide.perception.camera import intrinsics_for
 from uavguide.perception.detector import CheckpointError, clean_state_dict
-from uavguide.perception.preprocess import PREPROCESS_META, make_input
+from uavguide.perception.preprocess import PREPROCESS_META
 
 from .evaluate_road import iou_f1, road_truth
 from .export import ATOL, OPSET, ExportError, _torch_export, _write_metadata, rendered_frames
@@ -113,7 +114,7 @@ class RoadTrainConfig:
 # ----------------------------------------------------------------------------- data
 @dataclass
 class RoadFrames:
-    """Preprocessed frames in memory: inputs (N, 1, H, W) float16, targets (N, H, W) uint8."""
+    """Preprocessed frames in memory: inputs (N, C, H, W) float16, targets (N, H, W) uint8."""
 
     x: np.ndarray
     y: np.ndarray
@@ -123,8 +124,8 @@ class RoadFrames:
         return len(self.x)
 
 
-def _prepare(ds, img, input_size, car_is_road) -> tuple[np.ndarray, np.ndarray]:
-    x = make_input(None, ds.depth(img), "depth", input_size)  # (1, H, W) float32
+def _prepare(ds, img, inputs, input_size, car_is_road) -> tuple[np.ndarray, np.ndarray]:
+    x = rm.road_input(ds.depth(img), np.asarray(img["K"], float), inputs, input_size)  # (C, H, W)
     truth = road_truth(ds.mask(img), car_is_road)
     w, h = input_size
     if truth.shape != (h, w):  # area share of road per input pixel, then majority
@@ -133,7 +134,7 @@ def _prepare(ds, img, input_size, car_is_road) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_frames(
-    root: str | Path, input_size=(320, 240), car_is_road=True, limit=0, workers=2
+    root: str | Path, model: rm.RoadNetConfig, car_is_road=True, limit=0, workers=2
 ) -> RoadFrames:
     """Read and preprocess the first ``limit`` frames (0 = all) of a dataset folder."""
     from uavguide.datasets.coco import load_dataset
@@ -144,14 +145,15 @@ def load_frames(
         raise ValueError(f"dataset {root} has no frames")
     # PNG decoding and the ground fit release the GIL in OpenCV / numpy: threads suffice
     with ThreadPoolExecutor(max(1, workers)) as pool:
-        items = list(pool.map(lambda im: _prepare(ds, im, input_size, car_is_road), images))
+        args = (model.inputs, model.input_size, car_is_road)
+        items = list(pool.map(lambda im: _prepare(ds, im, *args), images))
     x = np.stack([a for a, _ in items])
     y = np.stack([b for _, b in items])
     return RoadFrames(x, y, str(root))
 
 
 def sample_batch(frames: RoadFrames, idx, crop, augment, rng) -> tuple[torch.Tensor, ...]:
-    """Frames ``idx`` -> (inputs (B, 1, h, w) float32, targets (B, 1, h, w) float32)."""
+    """Frames ``idx`` -> (inputs (B, C, h, w) float32, targets (B, 1, h, w) float32)."""
     _, _, H, W = frames.x.shape
     cw, ch = crop if crop != (0, 0) else (W, H)
     xs, ys = [], []
@@ -376,7 +378,9 @@ def build_metadata(ckpt: dict, config: rm.RoadNetConfig) -> dict:
         ort_meta.META_VERSION: rm.MODEL_FORMAT_VERSION,
         ort_meta.META_INPUT_NAME: ort_meta.INPUT_NAME,
         ort_meta.META_INPUT_LAYOUT: "NCHW",
-        ort_meta.META_CHANNELS: config.channels,
+        ort_meta.META_CHANNELS: "depth",  # what a frame must provide
+        rm.META_INPUTS: list(config.inputs),
+        rm.META_ROAD_PREPROCESS: rm.ROAD_PREPROCESS_META,
         ort_meta.META_IN_CHANNELS: config.in_channels,
         ort_meta.META_INPUT_SIZE: [int(w), int(h)],
         ort_meta.META_PREPROCESS: PREPROCESS_META,
@@ -402,22 +406,25 @@ def build_metadata(ckpt: dict, config: rm.RoadNetConfig) -> dict:
     }
 
 
-def _parity_depths(data: str | Path | None, ckpt: dict, n: int) -> tuple[list, str]:
+def _parity_frames(data: str | Path | None, ckpt: dict, n: int) -> tuple[list, str]:
+    """(depth, K) of real frames for the parity check, and where they came from."""
     from uavguide.datasets.coco import load_dataset
 
     dcfg = ckpt.get("data_config") or {}
     for root in (data, dcfg.get("val"), dcfg.get("train")):
         if root and (Path(root) / "annotations.json").is_file():
             ds = load_dataset(root)
-            return [ds.depth(img) for img in ds.images[:n]], str(root)
-    return [d for _, d in rendered_frames(n)], "rendered (no dataset found)"
+            frames = [(ds.depth(img), np.asarray(img["K"], float)) for img in ds.images[:n]]
+            return frames, str(root)
+    frames = [(d, intrinsics_for(d.shape[1], d.shape[0]).K) for _, d in rendered_frames(n)]
+    return frames, "rendered (no dataset found)"
 
 
-def check_parity(onnx_path: Path, model, depths, atol: float = ATOL) -> dict:
+def check_parity(onnx_path: Path, model, frames, atol: float = ATOL) -> dict:
     """ORT vs PyTorch logits on real frames (one batch: proves the dynamic batch axis) and
     the masks at the metadata threshold; raises ExportError on a mismatch."""
     seg = rm.RoadModelSegmenter(onnx_path, threads=1)
-    batch = np.stack([seg.preprocess(d) for d in depths])  # (B, 1, H, W)
+    batch = np.stack([seg.preprocess(d, K) for d, K in frames])  # (B, C, H, W)
     ort_out = seg.run_raw(batch)
     with torch.inference_mode():
         pt_out = model(torch.from_numpy(batch)).numpy()
@@ -432,7 +439,7 @@ def check_parity(onnx_path: Path, model, depths, atol: float = ATOL) -> dict:
     flips &= np.abs(pt_out - thr) > atol
     if flips.any():
         raise ExportError(f"ORT and PyTorch masks differ in {int(flips.sum())} pixels")
-    return {"frames": len(depths), "max_abs_diff": diff, "road_share": float((pt_out > thr).mean())}
+    return {"frames": len(frames), "max_abs_diff": diff, "road_share": float((pt_out > thr).mean())}
 
 
 def export_onnx(
@@ -452,7 +459,7 @@ def export_onnx(
     t0 = time.perf_counter()
     out = Path(out)
     model, config, ckpt = build_from_checkpoint(checkpoint)
-    depths, source = _parity_depths(data, ckpt, n_frames)
+    frames, source = _parity_frames(data, ckpt, n_frames)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
     os.close(fd)
@@ -463,7 +470,7 @@ def export_onnx(
         proto = onnx.load(str(tmp))
         proto.doc_string = "uavguide road segmenter; see metadata_props for preprocessing"
         onnx.save(proto, str(tmp))
-        parity = check_parity(tmp, model, depths, atol)
+        parity = check_parity(tmp, model, frames, atol)
         os.replace(tmp, out)
     finally:
         if tmp.exists():
@@ -500,9 +507,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.export_only:
             cv2.setNumThreads(1)
             t0 = time.perf_counter()
-            size, car = cfg.model.input_size, cfg.car_is_road
-            train_frames = load_frames(args.data, size, car, cfg.max_frames)
-            val_frames = load_frames(args.val, size, car, cfg.val_frames) if args.val else None
+            m, car = cfg.model, cfg.car_is_road
+            train_frames = load_frames(args.data, m, car, cfg.max_frames)
+            val_frames = load_frames(args.val, m, car, cfg.val_frames) if args.val else None
             print(
                 f"loaded {len(train_frames)} training and "
                 f"{len(val_frames) if val_frames else 0} validation frames in "

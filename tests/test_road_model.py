@@ -1,0 +1,245 @@
+"""Learned road segmenter: network shapes, a tiny training run with export parity, the ONNX
+runtime's RoadSegmentation and errors, and evaluate-road on a tiny rendered set."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from uavguide.datasets import generate
+from uavguide.datasets.coco import load_dataset
+from uavguide.perception.onnx_runtime import ModelError
+from uavguide.perception.road_model import (
+    DEFAULT_MODEL,
+    RoadModelSegmenter,
+    RoadNetConfig,
+    build_model,
+    model_info,
+    resolve_model_path,
+)
+from uavguide.perception.road_plane import RoadSegmentation
+from uavguide.training import evaluate_road, train_road
+
+FRAMES = 6
+SETTINGS = [
+    "width=320",
+    "height=240",
+    "worlds_train=1",  # one short world keeps the test fast
+    "world_overrides=[length_min_m=120, length_max_m=150]",
+    "negative_share=0.0",
+    "border_cut_share=0.0",
+    "look=summer",
+]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("road") / "data"
+    args = ["--out", str(out), "--frames", str(FRAMES), "--seed", "3", "--split", "train"]
+    args += ["--workers", "1", "--quiet"]
+    for s in SETTINGS:
+        args += ["--set", s]
+    assert generate.main(args) == 0
+    return out
+
+
+def tiny_config(**kw) -> train_road.RoadTrainConfig:
+    base = dict(
+        epochs=3,
+        batch_size=4,
+        lr=1e-2,
+        warmup_epochs=0.0,
+        crop_size=(64, 64),
+        max_iters_per_epoch=8,
+        threads=1,
+        progress=False,
+    )
+    base.update(kw)
+    return train_road.RoadTrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def run(data, tmp_path_factory) -> dict:
+    """A tiny training run on the rendered set, exported with parity."""
+    cfg = tiny_config()
+    frames = train_road.load_frames(data, cfg.model, cfg.car_is_road)
+    torch.manual_seed(cfg.seed)  # the same initial weights as train() draws
+    train_road.seed_everything(cfg.seed)
+    loss0 = train_road.evaluate(build_model(cfg.model), frames, cfg)["loss"]
+    out = tmp_path_factory.mktemp("run")
+    best = train_road.train(cfg, frames, out, val_frames=frames, data_config={"train": str(data)})
+    onnx_path = out / "road.onnx"
+    report = train_road.export_onnx(out / "best.pt", onnx_path, data=data, n_frames=3)
+    return {"out": out, "loss0": loss0, "best": best, "onnx": onnx_path, "report": report}
+
+
+# ----------------------------------------------------------------------------- network
+def test_forward_shapes_and_size():
+    torch.manual_seed(0)
+    for stride in (4, 2):
+        cfg = RoadNetConfig(input_size=(96, 64), out_stride=stride)
+        out = build_model(cfg).eval()(torch.zeros(2, cfg.in_channels, 64, 96))
+        assert out.shape == (2, 1, 64 // stride, 96 // stride)
+    info = model_info(build_model(RoadNetConfig()), RoadNetConfig())
+    assert 50_000 <= info["params"] <= 150_000
+    assert info["gmacs"] < 0.15  # at 320x240: a few ms in ONNX Runtime on one thread
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="multiples of 16"):
+        RoadNetConfig(input_size=(100, 64))
+    with pytest.raises(ValueError, match="inputs"):
+        RoadNetConfig(inputs=("height", "rgb"))
+    with pytest.raises(ValueError, match="out_stride"):
+        RoadNetConfig(out_stride=8)
+    with pytest.raises(ValueError, match="unknown RoadNetConfig key"):
+        RoadNetConfig.from_dict({"widht": 3})
+    with pytest.raises(ValueError, match="crop_size"):
+        train_road.RoadTrainConfig(crop_size=(60, 64))
+    assert RoadNetConfig.from_dict(RoadNetConfig().to_dict()) == RoadNetConfig()
+
+
+def test_default_recipe_matches_yaml():
+    from uavguide.config import load_config
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(train_road.RoadTrainConfig, root / "configs" / "road.yaml")
+    assert cfg.model == RoadNetConfig()
+    assert cfg.car_is_road
+
+
+# ----------------------------------------------------------------------------- training
+def test_tiny_run_lowers_loss_and_exports_with_parity(run):
+    out = run["out"]
+    assert run["best"]["metrics"]["loss"] < run["loss0"]
+    rows = (out / "results.csv").read_text().splitlines()
+    assert rows[0].startswith("epoch,lr,time_s,train_loss") and len(rows) == 4
+    ckpt = torch.load(out / "best.pt", map_location="cpu", weights_only=True)
+    assert ckpt["format"] == train_road.CHECKPOINT_FORMAT and ckpt["train_config"]["epochs"] == 3
+    rep = run["report"]
+    assert rep["max_abs_diff"] <= 1e-4 and rep["frames"] == 3
+    meta = RoadModelSegmenter(run["onnx"]).metadata
+    assert meta["input_layout"] == "NCHW" and meta["input_size"] == [320, 240]
+    assert meta["preprocess"]["height_scale_m"] > 0 and meta["output_stride"] == 4
+    assert meta["train_config"]["crop_size"] == [64, 64]
+    assert meta["labels"]["car_is_road"] is True
+
+
+def test_export_failure_leaves_no_file(run, tmp_path):
+    target = tmp_path / "m.onnx"
+    with pytest.raises(train_road.ExportError):
+        train_road.export_onnx(run["out"] / "best.pt", target, atol=-1.0)  # nothing passes
+    assert not target.exists() and not list(tmp_path.glob(".m.onnx.*"))
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "best.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(train_road.CheckpointError, match="corrupt"):
+        train_road.load_checkpoint(bad)
+    assert train_road.main(["--data", "x", "--out", str(tmp_path), "--set", "epocs=2"]) == 1
+
+
+# ----------------------------------------------------------------------------- runtime
+def test_segment_returns_road_segmentation(run, data):
+    ds = load_dataset(data)
+    img = ds.images[0]
+    seg = RoadModelSegmenter(run["onnx"])
+    depth, K, T = ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"])
+    r = seg.segment(depth, K, T)
+    assert isinstance(r, RoadSegmentation)
+    assert r.mask.shape == depth.shape and r.mask.dtype == bool
+    assert r.height_above_plane.shape == depth.shape
+    if r.ok:
+        left, right = r.edges_world
+        assert left.shape == right.shape and left.shape[1] == 3
+        assert r.center_world.shape == left.shape
+    no_pose = seg.segment(depth, K)
+    assert no_pose.edges_world is None and np.array_equal(no_pose.mask, r.mask)
+
+
+def test_shipped_model_finds_the_road(data):
+    path = resolve_model_path(DEFAULT_MODEL)
+    if not path.is_file():
+        pytest.skip(f"{DEFAULT_MODEL} is not shipped in this checkout")
+    ds = load_dataset(data)
+    seg = RoadModelSegmenter(path)
+    ious = []
+    for img in ds.images:
+        r = seg.segment(ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"]))
+        ious.append(evaluate_road.iou_f1(r.mask, evaluate_road.road_truth(ds.mask(img)))[0])
+        if r.ok:
+            w = r.widths
+            assert 4.0 < np.median(w) < 10.0  # the road is 7 m wide
+    assert np.mean(ious) > 0.8, ious
+
+
+def test_missing_and_corrupt_model_errors(tmp_path, run):
+    with pytest.raises(ModelError, match="does not exist"):
+        RoadModelSegmenter(tmp_path / "nope.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(ModelError, match="corrupt or not ONNX"):
+        RoadModelSegmenter(junk)
+    bare = onnx.load(str(run["onnx"]))
+    del bare.metadata_props[:]
+    onnx.save(bare, str(tmp_path / "bare.onnx"))
+    with pytest.raises(ModelError, match="not a uavguide road segmenter"):
+        RoadModelSegmenter(tmp_path / "bare.onnx")
+    other = onnx.load(str(run["onnx"]))
+    for p in other.metadata_props:
+        if p.key == "preprocess":
+            pre = json.loads(p.value)
+            pre["height_scale_m"] = 9.0
+            p.value = json.dumps(pre)
+    onnx.save(other, str(tmp_path / "other.onnx"))
+    with pytest.raises(ModelError, match="height_scale_m"):
+        RoadModelSegmenter(tmp_path / "other.onnx")
+
+
+def test_wrong_input_errors(run):
+    seg = RoadModelSegmenter(run["onnx"])
+    K = np.eye(3)
+    with pytest.raises(ModelError, match=r"\(H, W\)"):
+        seg.segment(np.zeros((240, 320, 3), np.float32), K)
+    with pytest.raises(ModelError, match="float metres"):
+        seg.segment(np.zeros((240, 320), np.uint16), K)
+    with pytest.raises(ModelError, match="input must be"):
+        seg.run_raw(np.zeros((1, 2, 100, 100), np.float32))
+    with pytest.raises(ModelError, match="K must be"):
+        seg.segment(np.ones((240, 320), np.float32), np.zeros((3, 3)))
+    empty = seg.segment(np.zeros((240, 320), np.float32), K)  # no return at all
+    assert not empty.ok and not empty.mask.any()
+
+
+# ----------------------------------------------------------------------------- evaluation
+def test_metrics_on_known_masks():
+    truth = np.zeros((40, 60), bool)
+    truth[:, 20:40] = True
+    iou, f1, _, _ = evaluate_road.iou_f1(truth, truth)
+    assert iou == f1 == 1.0 and evaluate_road.boundary_error(truth, truth) == 0.0
+    shifted = np.roll(truth, 2, axis=1)  # both edges 2 px off
+    assert evaluate_road.boundary_error(shifted, truth) == pytest.approx(2.0)
+    assert evaluate_road.iou_f1(shifted, truth)[0] == pytest.approx(18 / 22)
+    assert np.isnan(evaluate_road.boundary_error(np.zeros_like(truth), truth))
+    mask = np.array([[0, 1, 2, 3]], np.uint8)
+    assert evaluate_road.road_truth(mask).tolist() == [[False, True, True, False]]
+    assert evaluate_road.road_truth(mask, car_is_road=False).tolist() == [[0, 1, 0, 0]]
+
+
+def test_evaluate_road_cli_scores_both(run, data, tmp_path, capsys):
+    out = tmp_path / "eval"
+    args = ["--data", str(data), "--out", str(out), "--limit", "3", "--model", str(run["onnx"])]
+    assert evaluate_road.main(args) == 0
+    rep = json.loads((out / "metrics.json").read_text())
+    assert set(rep["metrics"]) == {"plane", "learned"} and rep["frames"] == 3
+    for m in rep["metrics"].values():
+        a = m["all"]
+        assert a["frames"] == 3 and 0.0 <= a["iou_mean"] <= 1.0 and a["ms_mean"] > 0
+    assert "learned" in capsys.readouterr().out
+    assert evaluate_road.main(["--data", str(tmp_path / "none")]) == 1
