@@ -174,8 +174,14 @@ class RoadMapper:
         return len(left)
 
     # ------------------------------------------------------------------ build
-    def build(self) -> RoadMap:
-        """Stitch, clean and fit all observations (see the module docstring)."""
+    def build(self, start=None, end=None) -> RoadMap:
+        """Stitch, clean and fit all observations (see the module docstring).
+
+        ``start`` / ``end``: optional xy [m] where the road is known to begin / end, e.g.
+        the drone's position at take-off above the road's start (the drone's own pose,
+        not ground truth). The line is cut at their feet on it, so ground beyond a road
+        end that a frame took for road does not lengthen the map.
+        """
         c = self.config
         if not self._frames:
             raise ValueError("RoadMapper.build: no road observations were added")
@@ -224,9 +230,9 @@ class RoadMapper:
         centerline, widths, ext = self._extend_ends(
             centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
         )
-        s_out = np.concatenate(
-            [[0.0], np.cumsum(np.linalg.norm(np.diff(centerline[:, :2], axis=0), axis=1))]
-        )
+        if start is not None or end is not None:
+            centerline, widths = _trim(centerline, widths, start, end)
+        centerline, widths, s_out = _even(centerline, widths, c.spacing_m)
         width = float(np.median(wid[keep]))
         stats = {
             "n_frames": len(frames),
@@ -379,7 +385,11 @@ class RoadMapper:
         parts_line, parts_w = [centerline], [widths]
         for end in (0, 1):
             p0 = centerline[0] if end == 0 else centerline[-1]
-            p1 = centerline[min(4, len(centerline) - 1)] if end == 0 else centerline[-5]
+            p1 = (
+                centerline[min(10, len(centerline) - 1)]
+                if end == 0
+                else centerline[max(-11, -len(centerline))]
+            )
             tan = p0[:2] - p1[:2]
             tan /= max(np.linalg.norm(tan), 1e-9)
             beyond = narrow_s < s_range[0] if end == 0 else narrow_s > s_range[1]
@@ -424,6 +434,48 @@ class RoadMapper:
         smooth = median_filter(filled, size=nbin, mode="nearest")
         centres = s_pts[0] + (grid + 0.5) * c.bin_m
         return np.interp(param, centres, smooth)
+
+
+def _even(line: np.ndarray, widths: np.ndarray, spacing: float):
+    """Polyline (N, 3) resampled every ``spacing`` of xy arc length (the last step may be
+    shorter), with its widths: (line, widths, s). The input is already dense and smooth
+    (or straight where extended), so linear interpolation loses nothing that matters."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1))])
+    s = np.arange(0.0, arc[-1] + 1e-9, spacing)
+    if arc[-1] - s[-1] > 1e-6:
+        s = np.append(s, arc[-1])
+    out = np.stack([np.interp(s, arc, line[:, k]) for k in range(3)], 1)
+    return out, np.interp(s, arc, widths), s
+
+
+def _foot(line: np.ndarray, xy) -> tuple[int, float]:
+    """Segment index i and fraction t of the point of polyline (N, 2+) nearest to xy."""
+    a, b = line[:-1, :2], line[1:, :2]
+    ab = b - a
+    t = np.clip(((np.asarray(xy, float)[:2] - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12),
+                0.0, 1.0)  # fmt: skip
+    d = np.linalg.norm(a + t[:, None] * ab - np.asarray(xy, float)[:2], axis=1)
+    i = int(np.argmin(d))
+    return i, float(t[i])
+
+
+def _trim(line: np.ndarray, widths: np.ndarray, start, end):
+    """Cut the line (N, 3) and widths (N,) at the feet of ``start`` and ``end`` (xy)."""
+    if start is None and end is None or len(line) < 2:
+        return line, widths
+    i0, t0 = _foot(line, start) if start is not None else (0, 0.0)
+    i1, t1 = _foot(line, end) if end is not None else (len(line) - 2, 1.0)
+    if (i1, t1) <= (i0, t0):
+        log.warning("road map: end lies before start on the line; not trimmed")
+        return line, widths
+    p0 = line[i0] + t0 * (line[i0 + 1] - line[i0])
+    p1 = line[i1] + t1 * (line[i1 + 1] - line[i1])
+    inner = line[i0 + 1 : i1 + 1]
+    w_inner = widths[i0 + 1 : i1 + 1]
+    new_line = np.vstack([p0, inner, p1])
+    new_w = np.concatenate([[widths[i0]], w_inner, [widths[min(i1 + 1, len(widths) - 1)]]])
+    keep = np.r_[True, np.linalg.norm(np.diff(new_line[:, :2], axis=0), axis=1) > 1e-6]
+    return new_line[keep], new_w[keep]
 
 
 # ---------------------------------------------------------------------- files

@@ -251,3 +251,14 @@ def test_centerline_errors_symmetric_and_coverage():
     assert half["coverage"] == pytest.approx(0.52, abs=0.02)
     with pytest.raises(ValueError):
         centerline_errors(truth[:1], truth)
+
+
+def test_build_trims_to_known_start_and_end(built):
+    road_map, line, mapper = built
+    start, end = line[50, :2], line[-80, :2]  # 5 m in, 8 m before the end
+    trimmed = mapper.build(start=start, end=end)
+    assert np.linalg.norm(trimmed.centerline[0, :2] - start) < 0.1
+    assert np.linalg.norm(trimmed.centerline[-1, :2] - end) < 0.1
+    assert trimmed.length == pytest.approx(road_map.length - 13.0, abs=0.5)
+    assert np.allclose(np.diff(trimmed.s)[:-1], 0.5, atol=1e-6)
+    assert len(trimmed.widths) == len(trimmed.centerline) == len(trimmed.s)
