@@ -35,11 +35,16 @@ speed_max: 6.0               # [m/s]
 speed_min: 1.5
 speed_no_far: 3.0
 a_lat: 2.0                   # [m/s^2] v = sqrt(a_lat / kappa)
+speed_up_rate: 1.5           # [m/s^2] the commanded speed rises at most this fast
 k_lat: 1.0                   # [1/s]
 lat_speed_max: 2.0
 k_yaw: 2.0                   # [1/s]
 launch_m: 4.0                # [m] flown along the launch pad's yaw first
 launch_speed: 2.0
+# which cross sections go into the map
+filter_sections: true        # drop sections whose midpoint is off the mask's medial axis
+section_tol_cells: 1.2
+start_clip_m: 30.0           # [m] flown within which sections behind the launch pad go
 # road end and recovery
 end_ticks: 5
 end_slow_m: 6.0
@@ -49,6 +54,7 @@ lost_climb_s: 3.0
 search_speed: 3.0
 search_spacing_m: 6.0
 search_yaw_rate: 0.4
+seen_memory_s: 5.0          # [s] lost again while acquiring: fly on to the road seen
 lost_timeout_s: 60.0
 # pose estimate: true pose + noise (the map is built with the noisy pose)
 pose_sigma_xy_m: 0.0

@@ -73,6 +73,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from uavguide.config import (
     ConfigError,
@@ -133,11 +134,16 @@ class MappingConfig:
     speed_min: float = 1.5  # [m/s]
     speed_no_far: float = 3.0  # [m/s] cap when the look-ahead circle finds nothing
     a_lat: float = 2.0  # [m/s^2] speed from the estimated curvature: v = sqrt(a_lat / kappa)
+    speed_up_rate: float = 1.5  # [m/s^2] the commanded speed rises at most this fast
     k_lat: float = 1.0  # [1/s] lateral pull towards the centre line
     lat_speed_max: float = 2.0  # [m/s]
     k_yaw: float = 2.0  # [1/s] yaw error -> yaw rate
     launch_m: float = 4.0  # [m] flown along the launch pad's yaw before guidance takes over
     launch_speed: float = 2.0  # [m/s]
+    # which cross sections go into the map
+    filter_sections: bool = True  # drop sections whose midpoint is off the medial axis
+    section_tol_cells: float = 1.2  # [grid cells] ... by more than about this
+    start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
     # road end and recovery
     end_ticks: int = 5  # consecutive ticks "no way on, the road ends in view" -> end
     end_slow_m: float = 6.0  # [m] slow down when the road's end in view is nearer than this
@@ -147,6 +153,7 @@ class MappingConfig:
     search_speed: float = 3.0  # [m/s] ... then a spiral around the last road point
     search_spacing_m: float = 6.0  # [m] between the spiral's turns
     search_yaw_rate: float = 0.4  # [rad/s] yaw sweep while searching
+    seen_memory_s: float = 5.0  # [s] lost again while acquiring: fly on to the road seen
     lost_timeout_s: float = 60.0  # [s] lost this long -> abort the flight
     # pose estimate (GPS/IMU stand-in): true pose + noise
     pose_sigma_xy_m: float = 0.0  # [m] per axis
@@ -178,10 +185,12 @@ class MappingConfig:
         need(0 < self.speed_min <= self.speed_max, "speed_min", "must be in (0, speed_max]")
         for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
-                     "max_time_s", "speed_no_far", "ridge_min_m"):  # fmt: skip
+                     "speed_up_rate", "max_time_s", "speed_no_far", "ridge_min_m"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
-                     "lost_slow_s", "lost_climb_s", "k_lat", "iou_every", "lost_grace_ticks"):  # fmt: skip
+                     "lost_slow_s", "lost_climb_s", "k_lat", "iou_every",
+                     "lost_grace_ticks", "section_tol_cells", "start_clip_m",
+                     "seen_memory_s"):  # fmt: skip
             need(getattr(self, name) >= 0, name, "must be >= 0")
         need(self.grid_px >= 1, "grid_px", "must be >= 1")
         need(self.end_ticks >= 1, "end_ticks", "must be >= 1")
@@ -219,6 +228,7 @@ class RoadView:
     ground_z: float | None  # estimated ground z below the drone [m]
     mask: np.ndarray | None = None  # (H, W) bool road mask (None: no road)
     T_cam_world: np.ndarray | None = None  # (4, 4) from the estimated pose
+    distance: MaskDistance | None = None  # the mask's distance transform
 
 
 def measure_height(depth: np.ndarray, window: float, percentile: float):
@@ -269,27 +279,66 @@ def _fill_holes(cells: np.ndarray, max_cells: float) -> np.ndarray:
     return cells | hole[labels]
 
 
+@dataclass
+class MaskDistance:
+    """Distance transform of a road mask on a coarse grid (see ``centre_ridge``)."""
+
+    dt: np.ndarray  # (gh, gw) float32 distance to the nearest non-road cell [cells]
+    px_per_cell: tuple[float, float]  # (x, y) image pixels per cell
+
+    def sample(self, px: np.ndarray) -> np.ndarray:
+        """Bilinear dt [cells] at continuous pixels (n, 2); 0 outside the grid."""
+        sx, sy = self.px_per_cell
+        x = px[:, 0] / sx - 0.5
+        y = px[:, 1] / sy - 0.5
+        return ndimage.map_coordinates(self.dt, [y, x], order=1, mode="constant", cval=0.0)
+
+
 def centre_ridge(mask: np.ndarray, grid_px: int, min_m: float, tol_cells: float,
-                 m_per_px: float, max_hole_m2: float = 4.0) -> np.ndarray:  # fmt: skip
-    """Centre-line cells of a road mask (H, W): (n, 2) continuous pixel coordinates.
+                 m_per_px: float, max_hole_m2: float = 4.0):  # fmt: skip
+    """Centre-line cells of a road mask (H, W): ((n, 2) continuous pixels, MaskDistance).
 
     The mask on a grid of ``grid_px`` pixels, holes of up to ``max_hole_m2`` inside the
-    road filled (depth dropouts; nothing stands on the road) -> L2 distance to the nearest non-road cell
-    (the image border is not an edge: the road goes on beyond it) -> cells within
-    ``tol_cells`` of the local maximum (5x5) and at least ``min_m`` from an edge.
+    road filled (depth dropouts; nothing stands on the road) -> L2 distance to the nearest
+    non-road cell (the image border is not an edge: the road goes on beyond it) -> cells
+    within ``tol_cells`` of the local maximum (5x5) and at least ``min_m`` from an edge.
     """
     h, w = mask.shape
     gh, gw = max(1, h // grid_px), max(1, w // grid_px)
     cells = cv2.resize(mask.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA) > 0.5
+    sx, sy = w / gw, h / gh  # [px per cell]
     if not cells.any():
-        return np.zeros((0, 2))
+        return np.zeros((0, 2)), MaskDistance(np.zeros((gh, gw), np.float32), (sx, sy))
     cells = _fill_holes(cells, max_hole_m2 / max(m_per_px * grid_px, 1e-6) ** 2)
     dt = cv2.distanceTransform(cells.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     local_max = cv2.dilate(dt, np.ones((5, 5), np.uint8))
     min_cells = min_m / max(m_per_px * grid_px, 1e-6)
     rr, cc = np.nonzero((dt >= local_max - tol_cells) & (dt >= min_cells))
-    sx, sy = w / gw, h / gh  # [px per cell]
-    return np.stack([(cc + 0.5) * sx, (rr + 0.5) * sy], axis=1)
+    return np.stack([(cc + 0.5) * sx, (rr + 0.5) * sy], axis=1), MaskDistance(dt, (sx, sy))
+
+
+def section_on_axis(seg, dist: MaskDistance, step_cells: float = 2.0,
+                    tol_cells: float = 1.2) -> np.ndarray:  # fmt: skip
+    """(M,) bool: the segmenter's cross sections whose midpoint is on the mask's medial axis
+    along the section, i.e. not nearer one edge than the other.
+
+    Across a road the distance to the edge peaks at the centre line; at a section's midpoint
+    C with unit direction u the distance at C +- step u must not exceed the one at C by
+    more than ``tol_cells`` (the midpoint is then within ~tol of the axis). Near the
+    road's end, where the end edge is the nearest, the three are equal and pass; a cut
+    across a hairpin's two arms or its bend, or cut short by a hole, fails.
+    """
+    left, right = seg.edges_px
+    if len(left) == 0:
+        return np.zeros(0, bool)
+    c = 0.5 * (left + right)
+    u = right - left
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
+    step = step_cells * np.asarray(dist.px_per_cell)[None, :]
+    d0 = dist.sample(c)
+    d1 = dist.sample(c + step * u)
+    d2 = dist.sample(c - step * u)
+    return (d0 > 0) & (np.maximum(d1, d2) <= d0 + tol_cells)
 
 
 def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
@@ -303,15 +352,16 @@ def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
     plane = seg.plane
     ref = float(plane[3]) if plane is not None else (height or cfg.target_height_m)
     m_per_px = ref / float(K[0, 0])
-    px = centre_ridge(seg.mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells, m_per_px)
+    px, dist = centre_ridge(seg.mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells,
+                            m_per_px)  # fmt: skip
     if len(px) == 0:
-        return RoadView(np.zeros((0, 2)), height, nearest, ground_z, seg.mask, T_cam_world)
+        return RoadView(np.zeros((0, 2)), height, nearest, ground_z, seg.mask, T_cam_world, dist)
     pc = _rays_on_plane(px, K, plane, depth)
     pc = pc[pc[:, 2] > 0]
     pw = camera.transform_points(T_world_cam_est, pc)
     if ground_z is None and len(pw):
         ground_z = float(np.median(pw[:, 2]))
-    return RoadView(pw[:, :2], height, nearest, ground_z, seg.mask, T_cam_world)
+    return RoadView(pw[:, :2], height, nearest, ground_z, seg.mask, T_cam_world, dist)
 
 
 @dataclass(frozen=True)
@@ -389,6 +439,7 @@ class Guidance:
         self.state = "launch"
         self.heading = float(yaw0)  # [rad] direction of travel along the road
         self.launch_from = np.array([x0, y0], float)
+        self.launch_yaw = float(yaw0)
         self._hist = np.zeros((1024, 2))  # (cap, 2) path flown (est.), every >= 0.3 m
         self._hist_s = np.zeros(1024)  # (cap,) path length at each point [m]
         self._hist[0] = self.launch_from
@@ -403,6 +454,8 @@ class Guidance:
         self.speed = 0.0  # [m/s] commanded along the road (for logs)
         self.end_distance: float | None = None  # [m] road end ahead in view
         self.misses = 0  # consecutive tracking ticks without a way on
+        self.seen: np.ndarray | None = None  # (2,) road centre last seen while acquiring
+        self.seen_t = -math.inf  # [s] when
         self.last_v = (0.0, 0.0)  # [m/s] last tracking velocity command
 
     # ---------------------------------------------------------------- helpers
@@ -507,8 +560,8 @@ class Guidance:
             self.lost_since = t
         if new == "track":
             self.lost_since = None
-        if new == "lost":
-            self.search_theta = 0.0
+        if new == "lost" and self.state in ("track", "launch"):
+            self.search_theta = 0.0  # a fresh search; from "acquire" the spiral goes on
         self.state = new
 
     # ---------------------------------------------------------------- the tick
@@ -541,9 +594,6 @@ class Guidance:
         p_near = ridge[i_near]
         if dist[i_near] > cfg.acquire_m:
             return self._acquire(t, xy, yaw, view, dist)
-        h = view.height_m or cfg.target_height_m
-        half_fwd = h * math.tan(math.radians(cfg.hfov_deg) / 2) * cfg.height / cfg.width
-        far_r = max(cfg.near_m + 1.0, min(cfg.far_m, 0.85 * half_fwd))
         near = None
         for r in (cfg.near_m, cfg.near_m + 1.5, cfg.near_m - 1.0):  # a ridge gap on one circle
             if near is None and r > 1.0:
@@ -552,23 +602,12 @@ class Guidance:
         end_d = self._road_end_ahead(view, p_near, direction)
         self.end_distance = end_d
         if near is None:
-            if end_d is not None:
-                self.end_count += 1
-                if self.end_count >= cfg.end_ticks:
-                    self._set_state("end", t, f"road ends {end_d:.1f} m ahead in view")
-                    return Command(0.0, 0.0, 0.0, 0.0, "end")
-                self.on_road = True
-                vz = self._altitude(view)
-                return Command(0.0, 0.0, vz, 0.0, "track", "end in view?")
-            self.misses += 1
-            if self.misses <= cfg.lost_grace_ticks and self.state == "track":
-                # a frame or two without a way on (ragged mask): hold the last velocity
-                self.on_road = True
-                return Command(*self.last_v, self._altitude(view), 0.0, "track", "hold")
-            self._set_state("lost", t, "no way on ahead, road not ending in view")
-            return None
+            return self._no_way_on(t, view, end_d)
         self.end_count = 0
         self.misses = 0
+        h = view.height_m or cfg.target_height_m
+        half_fwd = h * math.tan(math.radians(cfg.hfov_deg) / 2) * cfg.height / cfg.width
+        far_r = max(cfg.near_m + 1.0, min(cfg.far_m, 0.85 * half_fwd))  # inside the view
         far = self._pick_far(
             circle_crossings(ridge, xy, far_r, cfg.annulus_m, cfg.bin_deg), near, xy
         )
@@ -586,7 +625,36 @@ class Guidance:
         n_lat = float(np.linalg.norm(lat_v))
         if n_lat > cfg.lat_speed_max:
             lat_v *= cfg.lat_speed_max / n_lat
+        speed, yaw_des = self._speed_and_yaw(xy, near, far, end_d)
+        v = speed * tang + lat_v
+        self.last_v = (float(v[0]), float(v[1]))
+        return Command(float(v[0]), float(v[1]), self._altitude(view),
+                       self._yaw_rate(yaw, yaw_des), "track")  # fmt: skip
 
+    def _no_way_on(self, t, view: RoadView, end_d: float | None) -> Command | None:
+        """No crossing ahead: the road's end (it stops in view), a ragged frame, or lost."""
+        cfg = self.cfg
+        if end_d is not None:
+            self.end_count += 1
+            if self.end_count >= cfg.end_ticks:
+                self._set_state("end", t, f"road ends {end_d:.1f} m ahead in view")
+                return Command(0.0, 0.0, 0.0, 0.0, "end")
+            self.on_road = True
+            return Command(0.0, 0.0, self._altitude(view), 0.0, "track", "end in view?")
+        self.misses += 1
+        if self.misses <= cfg.lost_grace_ticks and self.state == "track":
+            # a frame or two without a way on (ragged mask): hold the last velocity
+            self.on_road = True
+            return Command(*self.last_v, self._altitude(view), 0.0, "track", "hold")
+        self._set_state("lost", t, "no way on ahead, road not ending in view")
+        return None
+
+    def _speed_and_yaw(self, xy, near: Crossing, far: Crossing | None, end_d: float | None):
+        """Speed [m/s] from the curvature the crossings imply; yaw [rad] towards the far one.
+
+        A circle's chord of length L at angle a from the tangent has curvature 2 sin(a) / L.
+        """
+        cfg = self.cfg
         speed = cfg.speed_max
         if far is not None:
             to_far = far.point - xy
@@ -599,13 +667,12 @@ class Guidance:
             speed = min(speed, cfg.speed_no_far)
             yaw_des = near.angle
         if end_d is not None and end_d < cfg.end_slow_m:
-            speed = min(speed, max(0.5, end_d - 2.0))
+            speed = min(speed, max(0.5, end_d - 2.0))  # creep up to the road's end
         speed = max(cfg.speed_min, speed) if end_d is None else max(0.3, speed)
+        # slow down at once, speed up gently: the curvature estimate is noisy
+        speed = min(speed, self.speed + cfg.speed_up_rate / cfg.camera_hz)
         self.speed = speed
-        v = speed * tang + lat_v
-        self.last_v = (float(v[0]), float(v[1]))
-        return Command(float(v[0]), float(v[1]), self._altitude(view),
-                       self._yaw_rate(yaw, yaw_des), "track")  # fmt: skip
+        return speed, yaw_des
 
     def _acquire(self, t, xy, yaw, view: RoadView, dist: np.ndarray) -> Command:
         """Road in view but not below: fly to its nearest centre point not flown over."""
@@ -617,6 +684,7 @@ class Guidance:
                 target = view.ridge[i]
                 break
         self._set_state("acquire", t, f"centre line {dist[order[0]]:.1f} m away")
+        self.seen, self.seen_t = target.copy(), t
         if self._timed_out(t):
             return Command(0.0, 0.0, 0.0, 0.0, "abort")
         d = target - xy
@@ -641,8 +709,15 @@ class Guidance:
             c, s = math.cos(self.heading), math.sin(self.heading)
             v = cfg.speed_min
             return Command(v * c, v * s, self._altitude(view), 0.0, "lost", "coast")
+        vz = self._altitude(view, climb=True)
+        if self.seen is not None and t - self.seen_t <= cfg.seen_memory_s:
+            d = self.seen - xy  # the road was seen there a moment ago (acquire)
+            n = float(np.linalg.norm(d))
+            if n > 1.0:
+                v = min(cfg.search_speed, 0.8 * n) * d / n
+                return Command(float(v[0]), float(v[1]), vz, 0.0, "lost", "to the road seen")
         if lost_for < cfg.lost_slow_s + cfg.lost_climb_s:
-            return Command(0.0, 0.0, self._altitude(view, climb=True), 0.0, "lost", "climb")
+            return Command(0.0, 0.0, vz, 0.0, "lost", "climb")
         b = cfg.search_spacing_m / (2 * math.pi)  # [m/rad] spiral r = b * theta
         r = max(b * self.search_theta, 1.0)
         self.search_theta += cfg.search_speed / r / cfg.camera_hz
@@ -654,8 +729,38 @@ class Guidance:
         n = float(np.linalg.norm(v))
         if n > cfg.search_speed * 1.5:
             v *= cfg.search_speed * 1.5 / n
-        vz = self._altitude(view, climb=True)
         return Command(float(v[0]), float(v[1]), vz, cfg.search_yaw_rate, "lost", "search")
+
+
+def mappable(seg, view: RoadView, T_world_cam: np.ndarray, guidance: Guidance, cfg):
+    """The segmentation with only the cross sections the map should take.
+
+    Dropped: sections whose midpoint is off the mask's medial axis (``section_on_axis``:
+    the segmenter's cuts across a hairpin), and, over the first ``start_clip_m`` of the
+    flight, sections behind the launch pad (the drone starts above the road's start, and
+    the flat ground just beyond a road's end joins the mask there).
+    """
+    left, right = seg.edges_cam
+    if len(left) == 0:
+        return seg
+    keep = np.ones(len(left), bool)
+    if cfg.filter_sections and view.distance is not None:
+        keep &= section_on_axis(seg, view.distance, tol_cells=cfg.section_tol_cells)
+    if guidance.path_length < cfg.start_clip_m:
+        c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
+        yaw0 = guidance.launch_yaw
+        keep &= (c - guidance.launch_from) @ np.array([math.cos(yaw0), math.sin(yaw0)]) >= 0
+    if keep.all():
+        return seg
+    return dataclasses.replace(
+        seg,
+        edges_px=(seg.edges_px[0][keep], seg.edges_px[1][keep]),
+        edges_cam=(left[keep], right[keep]),
+        center_px=seg.center_px[keep],
+        center_cam=seg.center_cam[keep],
+        edges_world=None,
+        center_world=None,
+    )
 
 
 # ---------------------------------------------------------------------- the flight
@@ -797,7 +902,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             cmd = guidance.step(t, xy_est, pose_est.yaw, view, K)
             timer.lap("control")
             if guidance.on_road and seg.ok:
-                mapper.add(seg, T_est, frame_index=k)
+                mapper.add(mappable(seg, view, T_est, guidance, cfg), T_est, frame_index=k)
             timer.lap("map")
             if score_iou and frame.mask is not None:
                 iou = _iou(seg.mask, frame.mask == SEM_ROAD)
@@ -990,8 +1095,11 @@ def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
         "setup_s": res["setup_s"] + t_world,
         "build_s": build_s,
         "map_error": build_error,
-        "pose_noise": {"sigma_xy_m": cfg.pose_sigma_xy_m, "sigma_yaw_deg": cfg.pose_sigma_yaw_deg,
-                       "tau_s": cfg.pose_noise_tau_s},  # fmt: skip
+        "pose_noise": {
+            "sigma_xy_m": cfg.pose_sigma_xy_m,
+            "sigma_yaw_deg": cfg.pose_sigma_yaw_deg,
+            "tau_s": cfg.pose_noise_tau_s,
+        },  # fmt: skip
     }
 
 
@@ -1086,8 +1194,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError, RuntimeError) as e:
         print(f"uavguide map: {e}", file=sys.stderr)
         return 2
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if not logging.getLogger().handlers:  # the console shows warnings; RUN/log.txt all
+        console = logging.StreamHandler()
+        console.setLevel(logging.WARNING)
+        console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+        logging.getLogger().addHandler(console)
     if worlds is not None:
         summary = run_batch(worlds, args.out, cfg)
         print(f"wrote {Path(args.out) / 'summary.json'}")

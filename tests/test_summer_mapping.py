@@ -1,0 +1,144 @@
+"""Summer mapping: road geometry helpers, config, CLI, and closed-loop flights with bounds.
+
+The closed-loop flights use a short generated road (150 m, a 5.4 m hairpin at s = 133 m)
+so that they stay well under a minute on two shared cores.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from uavguide.config import ConfigError, apply_overrides, load_config
+from uavguide.datasets.world import World, WorldConfig
+from uavguide.perception.mapping import load_map
+from uavguide.pipeline import summer_mapping as sm
+
+METRIC_KEYS = (
+    "centerline_error_mean_m", "centerline_error_max_m", "centerline_error_rms_m", "coverage",
+    "road_iou_mean", "flight_time_s", "realtime_factor", "frames", "lost_events", "segmenter",
+    "completed", "tick_ms", "max_height_above_ground_m",
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def short_world():
+    cfg = WorldConfig(seed=9, length_min_m=150.0, length_max_m=150.0, descent_min_m=8.0,
+                      descent_max_m=8.0, n_trees=40, n_rocks=30)  # fmt: skip
+    return World(cfg, name="test-hairpin")
+
+
+@pytest.fixture(scope="module")
+def flight(short_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("map")
+    cfg = sm.MappingConfig(progress=False)
+    return out, sm.run_mapping(short_world, out, cfg)
+
+
+# ---------------------------------------------------------------- geometry helpers
+def test_centre_ridge_of_a_strip_is_its_middle():
+    mask = np.zeros((240, 320), bool)
+    mask[:, 100:212] = True  # a vertical road 112 px wide, centre at u = 156
+    mask[100:106, 150:160] = False  # a depth dropout inside the road
+    px, dist = sm.centre_ridge(mask, grid_px=4, min_m=1.5, tol_cells=1.0, m_per_px=0.06)
+    assert len(px) > 50
+    assert np.all(np.abs(px[:, 0] - 156.0) <= 6.0)  # within ~1.5 cells of the middle
+    assert px[:, 1].min() < 10 and px[:, 1].max() > 230  # runs to the image border
+    assert dist.sample(np.array([[156.0, 120.0]]))[0] == pytest.approx(14.0, abs=1.0)
+
+
+def test_circle_crossings_of_a_line_and_a_hairpin():
+    s = np.linspace(-10, 10, 201)
+    line = np.column_stack([s, np.zeros_like(s)])  # centre line along +x
+    cr = sm.circle_crossings(line, (0.0, 0.0), 3.0, 0.6, 6.0)
+    angles = sorted(round(math.degrees(c.angle)) % 360 for c in cr)
+    assert len(cr) == 2 and abs(angles[0] - 0) <= 4 and abs(angles[1] - 180) <= 4
+    # hairpin of radius 5 around the origin: entry arm x = 5 (going +y), exit arm x = -5
+    t = np.linspace(0, math.pi, 100)
+    arm = np.linspace(-20, 0, 80)
+    pts = np.concatenate([np.column_stack([np.full(80, 5.0), arm]),
+                          np.column_stack([5 * np.cos(t), 5 * np.sin(t)]),
+                          np.column_stack([np.full(80, -5.0), arm[::-1]])])  # fmt: skip
+    g = sm.Guidance(sm.MappingConfig(), 5.0, -12.0, math.pi / 2)
+    for y in np.arange(-12.0, 0.01, 0.5):  # fly the entry arm up to the bend
+        g._remember(np.array([5.0, y]))
+    near = g._pick_near(sm.circle_crossings(pts, (5.0, 0.0), 3.0, 0.6, 6.0))
+    assert near is not None and near.point[1] > 0.5  # on into the bend, not back down
+
+
+def test_config_file_matches_defaults_and_rejects_unknown_keys():
+    assert load_config(sm.MappingConfig, "configs/mapping.yaml") == sm.MappingConfig()
+    with pytest.raises(ConfigError, match="nope"):
+        apply_overrides(sm.MappingConfig(), ["nope=1"])
+    with pytest.raises(ConfigError):
+        apply_overrides(sm.MappingConfig(), ["max_height_m=25"])  # the 20 m rule
+    cfg = apply_overrides(sm.MappingConfig(), ["road.fit_points=3000", "mapper.bin_m=1.0"])
+    assert cfg.road.fit_points == 3000 and cfg.mapper.bin_m == 1.0
+
+
+def test_cli_errors_are_clear(tmp_path, capsys, monkeypatch):
+    assert sm.main(["--world", "world1", "--out", str(tmp_path), "--set", "nope=1"]) == 2
+    assert "nope" in capsys.readouterr().err
+    monkeypatch.setitem(__import__("sys").modules, "uavguide.perception.road_model", None)
+    rc = sm.main(["--world", "world1", "--out", str(tmp_path), "--segmenter", "learned"])
+    assert rc == 2
+    assert "road_model" in capsys.readouterr().err
+
+
+def test_batch_writes_rows_and_aggregate(tmp_path, monkeypatch, capsys):
+    def fake(name, out, cfg):
+        return {"world": name, "road_length_m": 100.0, "completed": name != "seed:2",
+                "centerline_error_mean_m": 0.1, "centerline_error_max_m": 0.3 + 0.1 * len(name),
+                "coverage": 0.99, "road_iou_mean": 0.9, "lost_events": 1, "flight_time_s": 20.0,
+                "realtime_factor": 6.0}  # fmt: skip
+
+    monkeypatch.setattr(sm, "run_mapping", fake)
+    rc = sm.main(["--worlds", "world1,seed:1..2", "--out", str(tmp_path)])
+    assert rc == 1  # seed:2 did not finish
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert [r["world"] for r in rows] == ["world1", "seed:1", "seed:2", "all (3)"]
+    assert rows[-1]["completed"] == "2/3" and rows[-1]["lost_events"] == 3
+    assert rows[-1]["err_max_m"] == pytest.approx(0.9)
+    assert "all (3)" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- closed loop
+def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
+    out, m = flight
+    assert m["completed"], m["final_state"]
+    assert m["coverage"] >= 0.95
+    assert m["centerline_error_mean_m"] <= 0.3
+    assert m["centerline_error_max_m"] <= 1.5
+    assert abs(m["end_error_m"]) <= 8.0  # stopped with the road's end in view
+    assert m["max_height_above_ground_m"] <= 20.0
+    assert m["lost_events"] <= 2
+
+
+def test_flight_outputs(flight, short_world):
+    out, m = flight
+    saved = json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(saved)
+    assert set(saved["tick_ms"]) == set(sm.TICK_PARTS)
+    assert saved["segmenter"] == "plane" and saved["frames"] > 100
+    road_map = load_map(out / "map.json")  # validated on load
+    assert road_map.world == "test-hairpin"
+    assert len(road_map.centerline) > 200 and road_map.length == pytest.approx(150.0, abs=5.0)
+    for name in ("map.png", "config.yaml", "log.txt", "flight.csv"):
+        assert (out / name).stat().st_size > 0
+    assert "road ends" in (out / "log.txt").read_text()
+    assert load_config(sm.MappingConfig, out / "config.yaml").world == "test-hairpin"
+
+
+def test_recovery_from_an_offset_start(short_world, tmp_path):
+    """Launched 9 m beside the road: no road below, so the drone climbs and searches; it
+    must find the road and map some of it, and say so in the log, without crashing."""
+    cfg = sm.MappingConfig(progress=False, plot=False, max_time_s=25.0, iou_every=0)
+    m = sm.run_mapping(short_world, tmp_path, cfg, start_offset=(0.0, 9.0))
+    text = (tmp_path / "log.txt").read_text()
+    assert "lost" in text or "off below" in text
+    assert "found again" in text or "-> track" in text
+    assert m["frames_mapped"] > 20
+    assert (tmp_path / "metrics.json").is_file()
