@@ -23,6 +23,7 @@ a_brake: 4.0                 # [m/s^2]
 seed_v_min: 1.0              # [m/s] floor of the seed's law (as written it stalls on hairpins)
 path_smoothing: 3.0          # smoothing lam of the map's centre-line spline
 lost_timeout_s: 1.0          # [s] without an accepted measurement -> safe stop
+map_gate_m: 4.0              # [m] fixes farther than this from the map centre line are rejected
 acquire_timeout_s: 3.0       # [s]
 stop_decel: 4.0              # [m/s^2]
 drone_height_m: 17.0         # [m] above the ground below (rule: <= 20 m)

@@ -128,6 +128,7 @@ class FollowConfig:
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     lost_timeout_s: float = 1.0  # [s] without an accepted measurement -> safe stop
+    map_gate_m: float = 4.0  # [m] fixes farther than this from the map's centre are rejected
     acquire_timeout_s: float = 3.0  # [s] no first fix by then -> abort
     stop_decel: float = 4.0  # [m/s^2] braking of the safe stop
     # drone
@@ -241,6 +242,7 @@ class _Measurement:
     center: np.ndarray | None = None
     heading_image: float | None = None
     n_detections: int = 0
+    off_map: bool = False  # a fix was made but lay off the map (rejected)
 
 
 class FollowLoop:
@@ -321,7 +323,9 @@ class FollowLoop:
                        cfg.localize, score=float(dets.scores[i]))  # fmt: skip
         self.timer.lap("localize")
         m = _Measurement(box=box, center=center, heading_image=heading, n_detections=len(dets))
-        if fix.ok:
+        if fix.ok and not self._on_map(fix):
+            m.off_map = True  # the car is on the road: a fix far off the map is wrong
+        elif fix.ok:
             self.last_car_z = fix.z
             yaw = fix.yaw if math.isfinite(fix.yaw) else None
             if yaw is not None and getattr(self.detector, "heading_is_axis", False):
@@ -331,6 +335,16 @@ class FollowLoop:
                 )
             m.xyyaw = (fix.x, fix.y, yaw)
         return m
+
+    def _on_map(self, fix) -> bool:
+        """Whether a fix lies within ``map_gate_m`` of the map's centre line (near the
+        car's progress once it is known, anywhere on the map before)."""
+        if self.progress.s is None:
+            _, lateral = self.path.project(fix.x, fix.y)
+        else:
+            _, lateral = self.path.project(fix.x, fix.y, s_hint=self.progress.s,
+                                           window=(10.0, 20.0))  # fmt: skip
+        return abs(lateral) <= self.cfg.map_gate_m
 
     def _reference_yaw(self, predicted, fix) -> float:
         """Heading an axis-only detection is resolved against: the track's, or before the

@@ -137,3 +137,26 @@ def test_follow_command_line_on_a_saved_map(short_world, tmp_path, monkeypatch):
     m = json.loads((out / "metrics.json").read_text())
     assert m["completed"] and m["goal_m"] == pytest.approx(40.0, abs=1.0)
     assert winter_following.main(["--map", "x.json", "--out", str(out), "--set", "bad=1"]) == 2
+
+
+class _WrongPlaceDetector:
+    """Test double: a confident detection 9 m to the drone's side (off the road)."""
+
+    needs_rgb, needs_depth = False, True
+
+    def detect(self, rgb=None, depth=None):
+        from uavguide.perception.decode import Detections
+
+        h, w = depth.shape
+        box = np.array([[2.0, h / 2 - 10, 22.0, h / 2 + 10]], np.float32)
+        return Detections(boxes=box, scores=np.array([0.99], np.float32),
+                          headings=np.array([np.pi / 2], np.float32),
+                          centers=np.array([[12.0, h / 2]], np.float32))  # fmt: skip
+
+
+def test_detections_off_the_map_are_rejected_and_the_car_never_moves(short_world, tmp_path):
+    cfg = FollowConfig(world="test-short", state="perception")
+    m = run_following(short_world, fixture_map(short_world), cfg, tmp_path,
+                      detector=_WrongPlaceDetector())  # fmt: skip
+    assert m["stop_reason"] == "no_initial_fix" and not m["completed"]
+    assert m["detection_rate"] == 0.0 and m["distance_m"] < 0.1
