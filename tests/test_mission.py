@@ -87,9 +87,27 @@ def test_mission_reports_bad_options(tmp_path, capsys):
 
 
 @pytest.mark.skipif(not HAS_MAPPING, reason="pipeline/summer_mapping.py has not landed yet")
-def test_mission_maps_then_follows(patched_worlds, tmp_path):
-    cfg = FollowConfig(state="truth", max_distance_m=40.0)
-    m = mission.run_mission("test-tiny", tmp_path / "run", cfg, mission.mapping_config([]))
+def test_mission_maps_then_follows(tmp_path, monkeypatch):
+    """The product path on a 60 m road: summer mapping flight -> map.json -> following."""
+    from uavguide.datasets import world as world_module
+
+    short = World(
+        WorldConfig(
+            seed=12,
+            length_min_m=60.0,
+            length_max_m=60.0,
+            descent_min_m=3.0,
+            descent_max_m=3.0,
+            n_trees=10,
+            n_rocks=10,
+        ),
+        name="test-60m",
+    )
+    monkeypatch.setattr(world_module, "load_world", lambda name: short)
+    cfg = FollowConfig(state="truth")
+    m = mission.run_mission(
+        "test-60m", tmp_path / "run", cfg, mission.mapping_config(["progress=false", "plot=false"])
+    )
     assert (tmp_path / "run" / "mapping" / "map.json").is_file()
     assert m["following"]["completed"]
     assert m["following"]["cross_track_max_m"] <= 0.5
