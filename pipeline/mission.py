@@ -194,7 +194,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from uavguide.pipeline.winter_following import make_detector
 
-    detector = make_detector(follow_cfg)  # loaded once for the whole batch
+    try:
+        detector = make_detector(follow_cfg)  # loaded once for the whole batch
+        if args.map:
+            load_road_map(args.map)  # fail now, not after the first world
+    except (ValueError, OSError) as e:
+        print(f"uavguide mission: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     rows = []
     for name in worlds:

@@ -740,9 +740,14 @@ def main(argv: list[str] | None = None) -> int:
     from uavguide.datasets.world import load_world
     from uavguide.pipeline.report import format_table
 
-    world = load_world(cfg.world)
-    road_map = load_road_map(args.map)
-    metrics = run_following(world, road_map, cfg, args.out)
+    try:
+        world = load_world(cfg.world)
+        road_map = load_road_map(args.map)
+        detector = make_detector(cfg)
+    except (ValueError, OSError) as e:  # MapError is a ValueError; a missing model an OSError
+        print(f"uavguide follow: {e}", file=sys.stderr)
+        return 2
+    metrics = run_following(world, road_map, cfg, args.out, detector=detector)
     print(format_table([summary_row(metrics)]))
     print(f"wrote {args.out}/metrics.json")
     return 0 if metrics["completed"] else 1
