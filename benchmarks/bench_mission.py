@@ -22,8 +22,8 @@ NOTE = (
     "render. time_ratio is against the physical minimum on the TRUE centre line (cap 9.72 m/s, "
     "a_lat 4, accel 2.5, brake 4). realtime = sim s / wall s of the loop; realtime_cpu = sim s "
     "/ CPU s of the process (the machine is shared: wall time counts others' work too). "
-    "ms columns: mean wall time per control tick. Bars: xt_rms <= 0.15 m, xt_max <= 0.5 m, "
-    "time_ratio <= 1.10, in_view 1.0, realtime >= 5."
+    "ms columns: mean wall time per control tick (cpu_ms: CPU). Bars: xt_rms <= 0.15 m, "
+    "xt_max <= 0.5 m, time_ratio <= 1.10, in_view 1.0, realtime >= 5."
 )
 
 MODEL = Path("models/detector.onnx")
@@ -32,7 +32,11 @@ MODEL = Path("models/detector.onnx")
 def _variants(quick: bool) -> list[tuple[str, dict]]:
     method = "learned" if MODEL.is_file() else "seed-contour"
     perception = {"state": "perception", "method": method}
-    rows = [("perception/" + method, perception), ("truth", {"state": "truth"})]
+    rows = [
+        ("perception/" + method, perception),
+        ("perception/" + method + ", camera 10 Hz", {**perception, "camera_hz": 10.0}),
+        ("truth", {"state": "truth"}),
+    ]
     if not quick:
         rows += [
             ("truth, seed speed law", {"state": "truth", "speed_profile": "seed"}),
@@ -84,6 +88,7 @@ def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
                 "alt_margin_m": m["min_altitude_margin_m"],
                 "realtime": m["realtime_factor"],
                 "realtime_cpu": m["realtime_factor_cpu"],
+                "cpu_ms": m["tick_cpu_ms"]["total"],
                 "render_ms": ms.get("render", 0.0),
                 "detect_ms": ms.get("detect", 0.0),
                 "localize_ms": ms.get("localize", 0.0),
