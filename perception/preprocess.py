@@ -137,6 +137,9 @@ def _norm_coords(idx: np.ndarray, n: int) -> np.ndarray:
     return (idx + 0.5) * (2.0 / n) - 1.0
 
 
+MAX_HEIGHT_M = 1000.0  # [m] larger |height| means the ground fit does not reach the pixel
+
+
 def height_above_ground(depth: np.ndarray) -> np.ndarray:
     """Height above the fitted ground plane (H, W) float32 [m]; invalid pixels -> 0.
 
@@ -160,8 +163,9 @@ def height_above_ground(depth: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         height = np.reciprocal(inv_ground, out=inv_ground)  # ground z-depth [m]
         height -= depth
-    # No return (0), NaN, or a ground plane that does not reach the pixel -> 0.
-    height[~((depth > 0) & (height < 1e6) & (height > -1e6))] = 0.0
+    # No return (0), NaN, or a ground plane that does not reach the pixel (|height| of
+    # kilometres: the fitted plane is nearly parallel to the ray) -> 0.
+    height[~((depth > 0) & (height < MAX_HEIGHT_M) & (height > -MAX_HEIGHT_M))] = 0.0
     return height
 
 

@@ -184,7 +184,8 @@ def _pack_planes(planes):
     """float32 image planes -> float16 (half the memory); labels stay float64."""
     rgb, height, labels, scale = planes
     f16 = None if rgb is None else rgb.astype(np.float16)
-    h16 = None if height is None else height.astype(np.float16)
+    # Clip into float16's range first: an overflow would become inf, then NaN in augmentation.
+    h16 = None if height is None else np.clip(height, -6e4, 6e4).astype(np.float16)
     return f16, h16, labels, scale
 
 
