@@ -99,14 +99,17 @@ class RoadPlaneConfig:
     grow_seed_m: float = 3.0  # growth starts from the coarse road this near the centre [m]
     grow_band_m: float = 0.01  # growth band floor on the smoothed height [m]
     core_erode_m: float = 1.0  # coarse road minus this margin = core (no ground strip) [m]
-    ref_window_m: float = 2.5  # window of the core's local mean height [m]
+    ref_window_m: float = 2.5  # window of the core's local plane [m]
+    fine_grid_width: int = 160  # that plane is fitted on a grid of this many columns
     noise_sigma_coeff: float = 1.5e-4  # [1/m] stereo noise sigma = coeff * z^2 (6 cm at 20 m)
     normal_grid_width: int = 160  # normals on a grid of at most this many columns (speed)
     normal_window_px: int = 5  # box filter over in-band points before differencing [grid px]
     normal_step_px: int = 2  # neighbour offset of the differences [grid px]
     normal_max_angle_deg: float = 12.0  # local normal vs plane normal; 0 = no normal test
     morph_kernel_px: int = 5  # open then close, elliptic kernel
+    max_hole_m2: float = 0.0  # fill holes in the road up to this size [m^2] (0: keep)
     min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few
+    max_inlier_share: float = 0.9  # above this the view is one surface: no road edges
     # edges
     trace_step_px: float = 16.0  # spacing of the coarse sections that trace the road [px]
     edge_step_px: float = 6.0  # spacing of the final cross sections along the road [px]
@@ -408,6 +411,9 @@ class RoadPlaneSegmenter:
         if mask is not None and c.height_window_px > 1:
             fine = self._fine_band(height, sz, raw, mask, float(np.median(z[mask])), K)
             mask = self._road_component(raw & fine)
+        if mask is not None and c.max_hole_m2 > 0:
+            px_per_m = K[0, 0] / max(float(np.median(z[mask])), 1e-3)
+            mask = _fill_holes(mask, c.max_hole_m2 * px_per_m**2)
         return mask
 
     def _refit(self, mask, plane, surf, height, pts, noise_w, stride, sub, rays, z, K, up):
@@ -501,16 +507,37 @@ class RoadPlaneSegmenter:
         core = self._road_component(core.view(bool), clean=False)
         if core is None:
             return support
-        k_ref = max(3, int(round(c.ref_window_m * px_per_m)) | 1)
-        wc = (core & support).astype(f32)  # valid depth only
-        ref = cv2.blur(height * wc, (k_ref, k_ref))
-        den_ref = cv2.blur(wc, (k_ref, k_ref))
-        ref /= np.maximum(den_ref, f32(1e-6))
         wgt = support.astype(f32)
         hs = cv2.blur(np.where(support, height, f32(0.0)), (win, win))
         hs /= np.maximum(cv2.blur(wgt, (win, win)), f32(1e-6))
+        # Local plane (pixel coordinates) of the core's heights, on a coarser grid:
+        # near a hairpin's inner edge the road is steep across a window (a mean is not).
+        H, W = height.shape
+        g = max(1, int(round(W / c.fine_grid_width)))
+        hg, wg = -(-H // g), -(-W // g)
+        pad = ((0, hg * g - H), (0, wg * g - W))
+        in_core = core & support  # valid depth only
+        wc = np.pad(in_core.astype(f32), pad)
+        cnt = cv2.resize(wc, (wg, hg), interpolation=cv2.INTER_AREA)
+        h_core = cv2.resize(np.pad(np.where(in_core, height, f32(0.0)), pad), (wg, hg),
+                            interpolation=cv2.INTER_AREA) / np.maximum(cnt, f32(1e-6))  # fmt: skip
+        uu, vv = np.meshgrid(np.arange(wg, dtype=f32), np.arange(hg, dtype=f32))
+        k_ref = max(3, int(round(c.ref_window_m * px_per_m / g)) | 1)
+        plane_g, mean_g, ok_g, spread = _local_plane(
+            cnt > 0.5, uu, vv, h_core, k_ref, max_slope=1e3, with_mean=True
+        )
         band = np.maximum(f32(c.fine_band_m), f32(c.fine_sigmas / win) * sz)
-        near_core = den_ref * f32(k_ref * k_ref) >= f32(20.0)  # >= 20 core pixels in reach
+        # The mean is the steadier reference unless the plane departs from it by more than
+        # its own extrapolation noise (one-sided windows at the edges): then the road is
+        # really sloped across the window (a hairpin's inner edge) and the plane is used.
+        sz_g = np.pad(sz, pad, mode="edge")
+        sig_cell = cv2.resize(sz_g, (wg, hg), interpolation=cv2.INTER_AREA) / f32(g)
+        band_g = cv2.resize(np.pad(band, pad, mode="edge"), (wg, hg), interpolation=cv2.INTER_AREA)
+        sloped = np.abs(plane_g - mean_g) > np.maximum(band_g, f32(3.0) * sig_cell * spread)
+        ref_g = np.where(sloped, plane_g, mean_g)
+        ref = cv2.resize(np.where(ok_g, ref_g, f32(0.0)), (wg * g, hg * g),
+                         interpolation=cv2.INTER_LINEAR)[:H, :W]  # fmt: skip
+        near_core = np.repeat(np.repeat(ok_g, g, axis=0), g, axis=1)[:H, :W]
         return near_core & (np.abs(hs - ref) < band)
 
     def _choose_plane(self, pts: np.ndarray, weight: np.ndarray, up: np.ndarray):
@@ -682,6 +709,11 @@ class RoadPlaneSegmenter:
         height = surf.height_image(rays, z, K)  # (H, W) [m] above the road surface
         mask = self._road_mask(height, valid, z, zf, vf, rays, K, plane, surf)
         share = 0.0 if mask is None else float(mask.sum()) / n_valid
+        if mask is not None and share > c.max_inlier_share:  # a 7 m road in a 20 m view
+            height[~valid] = np.nan
+            seg = self._fail(REASON_NO_EDGES, (h, w), t0, height, plane, share, T=T)
+            seg.mask = mask
+            return seg
         if mask is None or share < c.min_inlier_share:
             height[~valid] = np.nan
             reason = REASON_NOT_BELOW if mask is None else REASON_TOO_FEW
@@ -751,9 +783,21 @@ class RoadPlaneSegmenter:
         seg.direction_world = _chain_direction(seg.center_world[:, :2])
 
 
-def _local_plane(region, a, b, h, k, max_slope=0.3):
+def _fill_holes(mask: np.ndarray, max_area_px: float) -> np.ndarray:
+    """The mask with its small enclosed holes (not touching the image border) filled."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
+    h, w = mask.shape
+    x, y, bw, bh, area = (stats[:, i] for i in range(5))
+    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area <= max_area_px)
+    inner[0] = False  # label 0: the mask itself
+    return mask | inner[labels]
+
+
+def _local_plane(region, a, b, h, k, max_slope=0.3, with_mean=False):
     """Per pixel, the plane h ~ a, b fitted over ``region`` pixels in a k x k box (moments
-    by box filters) and evaluated at the pixel: (reference (h, w) float32, ok (h, w))."""
+    by box filters) and evaluated at the pixel: (reference (h, w) float32, ok (h, w));
+    with ``with_mean`` also the window mean and the plane's extrapolation spread (per
+    unit point noise) at the pixel."""
     f32 = np.float32
     w = region.astype(f32)
 
@@ -775,7 +819,15 @@ def _local_plane(region, a, b, h, k, max_slope=0.3):
     sa = np.where(good, (cah * cbb - cbh * cab) / safe, f32(0.0))
     sb = np.where(good, (cbh * caa - cah * cab) / safe, f32(0.0))
     sa, sb = np.clip(sa, -max_slope, max_slope), np.clip(sb, -max_slope, max_slope)
-    return mh + sa * (a - ma) + sb * (b - mb), ok
+    da, db = a - ma, b - mb
+    plane = mh + sa * da + sb * db
+    if not with_mean:
+        return plane, ok
+    # Extrapolation spread of the plane at the pixel per unit point noise: sqrt of the
+    # Mahalanobis distance from the window's centroid over the number of points.
+    maha = np.where(good, (da * da * cbb - 2 * da * db * cab + db * db * caa) / safe, f32(0.0))
+    spread = np.sqrt(np.maximum(maha, f32(0.0)) / np.maximum(s0 * f32(k * k), f32(1.0)))
+    return plane, mh, ok, spread
 
 
 def _chain_direction(xy: np.ndarray) -> np.ndarray | None:

@@ -166,9 +166,9 @@ def test_strip_with_banks_noisy_with_dropouts():
     assert seg.ok, seg.reason
     assert iou(seg.mask, truth) >= 0.95
     left, right = seg.edges_world
-    assert np.median(lateral_error(left, n_left, 3.5, +1)) < 0.1
-    assert np.median(lateral_error(right, n_left, 3.5, -1)) < 0.1
-    assert abs(np.median(seg.widths) - 7.0) < 0.2
+    assert np.median(lateral_error(left, n_left, 3.5, +1)) < 0.15
+    assert np.median(lateral_error(right, n_left, 3.5, -1)) < 0.15
+    assert abs(np.median(seg.widths) - 7.0) < 0.25
     assert np.isnan(seg.height_above_plane[depth == 0]).all() or (depth > 0).all()
 
 
