@@ -3,7 +3,9 @@
 # line with --set key=value; nested configs too: --set road.fit_points=3000 (RoadPlaneConfig,
 # perception/road_plane.py), --set mapper.bin_m=1.0 (MapperConfig, perception/mapping.py),
 # --set drone.speed_max=10 (DroneLimits, control/drone.py). Their defaults live in their
-# modules and are not repeated here.
+# modules and are not repeated here, except the one the flight changes:
+mapper:
+  backbone_step_m: 5.0       # 1 m (MapperConfig's default) zigzags with the anchors' noise
 world: world1
 segmenter: plane             # plane (depth plane fit) | learned (perception/road_model.py)
 learned_model: models/road_segmenter.onnx
@@ -45,9 +47,13 @@ launch_speed: 2.0
 filter_sections: true        # drop sections whose midpoint is off the mask's medial axis
 section_tol_cells: 1.2
 start_clip_m: 30.0           # [m] flown within which sections behind the launch pad go
+end_clip_m: 0.25             # [m] sections beyond the recognised road end less this go
 # road end and recovery
-end_ticks: 5
-end_slow_m: 6.0
+end_ticks: 8
+end_slow_m: 9.0             # [m] slow down when the road's end in view is nearer
+end_stop_m: 6.0             # [m] ... and stop this far before it
+end_offset_m: 2.0           # [m] side rays of the end test
+end_spread_m: 1.5
 lost_grace_ticks: 3
 lost_slow_s: 1.0
 lost_climb_s: 3.0

@@ -144,9 +144,14 @@ class MappingConfig:
     filter_sections: bool = True  # drop sections whose midpoint is off the medial axis
     section_tol_cells: float = 1.2  # [grid cells] ... by more than about this
     start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
+    end_clip_m: float = 0.25  # [m] sections beyond the recognised end less this go; < 0 off
     # road end and recovery
-    end_ticks: int = 5  # consecutive ticks "no way on, the road ends in view" -> end
-    end_slow_m: float = 6.0  # [m] slow down when the road's end in view is nearer than this
+    end_ticks: int = 8  # consecutive ticks "no way on, the road ends in view" -> end
+    end_slow_m: float = 9.0  # [m] slow down when the road's end in view is nearer than this
+    end_stop_m: float = 6.0  # [m] ... and stop this far before it (the segmenter takes the
+    # flat ground beyond a road's end for road when the drone is nearer than ~5 m)
+    end_offset_m: float = 2.0  # [m] side rays of the end test (road_end_ahead)
+    end_spread_m: float = 1.5  # [m]
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
     lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
@@ -166,7 +171,10 @@ class MappingConfig:
     progress: bool = True  # tqdm bar over the road length
     plot: bool = True  # RUN/map.png
     road: RoadPlaneConfig = field(default_factory=RoadPlaneConfig)
-    mapper: MapperConfig = field(default_factory=MapperConfig)
+    # The mapper's backbone (per-frame anchors next to the nadir) zigzags with the anchors'
+    # +-0.2-0.4 m lateral noise at its default 1 m step; the fitted line then wiggles
+    # (world1: 632 m of map for 550 m of road, max error 1.0 m). 5 m: 550 m, max 0.44 m.
+    mapper: MapperConfig = field(default_factory=lambda: MapperConfig(backbone_step_m=5.0))
     drone: DroneLimits = field(default_factory=DroneLimits)
 
     def __post_init__(self):
@@ -185,7 +193,8 @@ class MappingConfig:
         need(0 < self.speed_min <= self.speed_max, "speed_min", "must be in (0, speed_max]")
         for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
-                     "speed_up_rate", "max_time_s", "speed_no_far", "ridge_min_m"):  # fmt: skip
+                     "speed_up_rate", "max_time_s", "speed_no_far", "ridge_min_m",
+                     "end_stop_m", "end_offset_m", "end_spread_m"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
                      "lost_slow_s", "lost_climb_s", "k_lat", "iou_every",
@@ -364,6 +373,49 @@ def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
     return RoadView(pw[:, :2], height, nearest, ground_z, seg.mask, T_cam_world, dist)
 
 
+def _mask_end(mask, K, T_cam_world, ground_z: float, start, direction) -> float | None:
+    """March from ``start`` along ``direction`` (world xy) on the mask seen on the ground
+    plane z = ground_z: distance [m] to where the road ends inside the image, or None."""
+    d = np.arange(0.0, 15.0, 0.25)  # [m]
+    xy = start[None, :] + d[:, None] * direction[None, :]
+    uv, z = camera.project(np.column_stack([xy, np.full(len(d), ground_z)]), K, T_cam_world)
+    h, w = mask.shape
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    ui = np.clip(uv[:, 0].astype(int), 0, w - 1)
+    vi = np.clip(uv[:, 1].astype(int), 0, h - 1)
+    road = mask[vi, ui] & inside
+    for i in range(len(d) - 2):
+        if not inside[i]:
+            return None  # left the image while still on the road
+        if not road[i] and not road[i + 1] and inside[i + 1]:
+            return float(d[i])
+    return None
+
+
+def road_end_ahead(mask, K, T_cam_world, ground_z: float, start, direction,
+                   offset_m: float = 2.0, spread_m: float = 1.5) -> float | None:  # fmt: skip
+    """Distance [m] ahead of ``start`` to where the road visibly ends, or None.
+
+    Three rays along ``direction``, through ``start`` and ``offset_m`` either side: at a
+    road's end all three leave the mask inside the image within ``spread_m`` of each
+    other (the end runs across the road); in a bend they leave it through the side edges
+    at very different distances, and where the road runs out of the image they do not
+    leave it at all.
+    """
+    direction = np.asarray(direction, float)
+    normal = np.array([-direction[1], direction[0]])
+    ends = []
+    for off in (0.0, -offset_m, offset_m):
+        e = _mask_end(mask, K, T_cam_world, ground_z, np.asarray(start) + off * normal,
+                      direction)  # fmt: skip
+        if e is None:
+            return None
+        ends.append(e)
+    if max(ends) - min(ends) > spread_m:
+        return None
+    return float(np.median(ends))
+
+
 @dataclass(frozen=True)
 class Crossing:
     """Where a circle around the drone crosses the centre line."""
@@ -454,6 +506,8 @@ class Guidance:
         self.speed = 0.0  # [m/s] commanded along the road (for logs)
         self.end_distance: float | None = None  # [m] road end ahead in view
         self.misses = 0  # consecutive tracking ticks without a way on
+        self._end_first = None  # (point (2,), direction (2,)) first sight of the end
+        self.end_point = None  # ... once the end is recognised
         self.seen: np.ndarray | None = None  # (2,) road centre last seen while acquiring
         self.seen_t = -math.inf  # [s] when
         self.last_v = (0.0, 0.0)  # [m/s] last tracking velocity command
@@ -508,25 +562,10 @@ class Guidance:
         return best
 
     def _road_end_ahead(self, view: RoadView, start: np.ndarray, direction: np.ndarray):
-        """March along ``direction`` from ``start`` on the mask: the distance [m] where the
-        road ends inside the image, or None (it leaves the image, or no mask)."""
         if view.mask is None or view.ground_z is None:
             return None
-        d = np.arange(0.0, 15.0, 0.25)
-        xy = start[None, :] + d[:, None] * direction[None, :]
-        pts = np.column_stack([xy, np.full(len(d), view.ground_z)])
-        uv, z = camera.project(pts, self._K, view.T_cam_world)
-        h, w = view.mask.shape
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        ui = np.clip(uv[:, 0].astype(int), 0, w - 1)
-        vi = np.clip(uv[:, 1].astype(int), 0, h - 1)
-        road = view.mask[vi, ui] & inside
-        for i in range(len(d) - 2):
-            if not inside[i]:
-                return None  # left the image while still on the road
-            if not road[i] and not road[i + 1] and inside[i + 1]:
-                return float(d[i])
-        return None
+        return road_end_ahead(view.mask, self._K, view.T_cam_world, view.ground_z, start,
+                              direction, self.cfg.end_offset_m, self.cfg.end_spread_m)  # fmt: skip
 
     def _altitude(self, view: RoadView, climb: bool = False) -> float:
         cfg = self.cfg
@@ -600,8 +639,18 @@ class Guidance:
                 near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
         direction = np.array([math.cos(self.heading), math.sin(self.heading)])
         end_d = self._road_end_ahead(view, p_near, direction)
+        if end_d is not None:  # the centre line must not go on past the end (a mask gap)
+            rel = ridge - p_near
+            along = rel @ direction
+            across = np.abs(rel @ np.array([-direction[1], direction[0]]))
+            if np.any((along > end_d + 1.0) & (across < 4.0)):
+                end_d = None
         self.end_distance = end_d
-        if near is None:
+        if end_d is None:
+            self._end_first = None
+        elif self._end_first is None:  # the first, farthest (cleanest) sight of the end
+            self._end_first = (p_near + end_d * direction, direction.copy())
+        if near is None or (end_d is not None and end_d <= cfg.end_stop_m):
             return self._no_way_on(t, view, end_d)
         self.end_count = 0
         self.misses = 0
@@ -637,6 +686,7 @@ class Guidance:
         if end_d is not None:
             self.end_count += 1
             if self.end_count >= cfg.end_ticks:
+                self.end_point = self._end_first
                 self._set_state("end", t, f"road ends {end_d:.1f} m ahead in view")
                 return Command(0.0, 0.0, 0.0, 0.0, "end")
             self.on_road = True
@@ -666,8 +716,8 @@ class Guidance:
         else:
             speed = min(speed, cfg.speed_no_far)
             yaw_des = near.angle
-        if end_d is not None and end_d < cfg.end_slow_m:
-            speed = min(speed, max(0.5, end_d - 2.0))  # creep up to the road's end
+        if end_d is not None and end_d < cfg.end_slow_m:  # creep up to the stop
+            speed = min(speed, max(0.5, end_d - cfg.end_stop_m + 0.5))
         speed = max(cfg.speed_min, speed) if end_d is None else max(0.3, speed)
         # slow down at once, speed up gently: the curvature estimate is noisy
         speed = min(speed, self.speed + cfg.speed_up_rate / cfg.camera_hz)
@@ -761,6 +811,39 @@ def mappable(seg, view: RoadView, T_world_cam: np.ndarray, guidance: Guidance, c
         edges_world=None,
         center_world=None,
     )
+
+
+def _slim(seg):
+    """The segmentation without its images (kept for the map until the flight ends)."""
+    return dataclasses.replace(seg, mask=np.zeros((1, 1), bool), surface=None,
+                               height_above_plane=np.zeros((1, 1), np.float32))  # fmt: skip
+
+
+def _clip_beyond_end(seg, T_world_cam, end, cfg):
+    """(segmentation, number dropped): sections past the road end the drone recognised.
+
+    The end is taken from its first sight, 5-6 m ahead; from nearer the segmenter joins
+    the flat ground beyond a road's end to the road, so later frames see road there.
+    """
+    left, right = seg.edges_cam
+    if end is None or len(left) == 0 or cfg.end_clip_m < 0:
+        return seg, 0
+    point, direction = end
+    c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
+    rel = c - point
+    beyond = (rel @ direction > -cfg.end_clip_m) & (np.linalg.norm(rel, axis=1) < 10.0)
+    if not beyond.any():
+        return seg, 0
+    keep = ~beyond
+    return dataclasses.replace(
+        seg,
+        edges_px=(seg.edges_px[0][keep], seg.edges_px[1][keep]),
+        edges_cam=(left[keep], right[keep]),
+        center_px=seg.center_px[keep],
+        center_cam=seg.center_cam[keep],
+        edges_world=None,
+        center_world=None,
+    ), int(beyond.sum())
 
 
 # ---------------------------------------------------------------------- the flight
@@ -869,7 +952,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     limits = dataclasses.replace(cfg.drone, max_height_m=MAX_HEIGHT_M)
     drone = DroneModel(limits, x0, y0, z0 + cfg.target_height_m, yaw0)
     guidance = Guidance(cfg, x0, y0, yaw0)
-    mapper = RoadMapper(cfg.mapper, world=world.name)
+    observations = []  # (segmentation without images, T_world_cam, frame index)
     dt = 1.0 / cfg.camera_hz
     setup_s = time.perf_counter() - t_setup
 
@@ -902,7 +985,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             cmd = guidance.step(t, xy_est, pose_est.yaw, view, K)
             timer.lap("control")
             if guidance.on_road and seg.ok:
-                mapper.add(mappable(seg, view, T_est, guidance, cfg), T_est, frame_index=k)
+                observations.append((_slim(mappable(seg, view, T_est, guidance, cfg)), T_est, k))
             timer.lap("map")
             if score_iou and frame.mask is not None:
                 iou = _iou(seg.mask, frame.mask == SEM_ROAD)
@@ -930,6 +1013,16 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
         if bar is not None:
             bar.close()
     loop_wall = time.perf_counter() - wall0
+    t_add = time.perf_counter()
+    mapper = RoadMapper(cfg.mapper, world=world.name)
+    n_clipped = 0
+    for seg_m, T, k_obs in observations:
+        seg_m, n = _clip_beyond_end(seg_m, T, guidance.end_point, cfg)
+        n_clipped += n
+        mapper.add(seg_m, T, frame_index=k_obs)
+    if guidance.end_point is not None:
+        log.info("road end at (%.1f, %.1f): %d sections beyond it left out",
+                 *guidance.end_point[0], n_clipped)  # fmt: skip
     return {
         "mapper": mapper,
         "rows": np.array(rows, dtype=float).reshape(-1, 12),
@@ -938,9 +1031,12 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
         "frames": k + 1,
         "flight_time_s": t,
         "loop_wall_s": loop_wall,
+        "add_s": time.perf_counter() - t_add,
         "setup_s": setup_s,
         "final_state": final_state,
         "lost_events": guidance.lost_events,
+        "launch_xy": guidance.launch_from.copy(),
+        "end_point": None if guidance.end_point is None else guidance.end_point[0].copy(),
         "path_length_m": guidance.path_length,
     }
 
@@ -996,6 +1092,17 @@ def plot_map(path: Path, world, road_map, drone_xy: np.ndarray, title: str = "")
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _build(mapper: RoadMapper, start_xy, end_xy):
+    """``mapper.build`` cut at the launch pad (the drone took off above the road's start:
+    its own pose, not truth) and at the road end it recognised, where the mapper can."""
+    import inspect
+
+    params = inspect.signature(mapper.build).parameters
+    if "start" in params and "end" in params:
+        return mapper.build(start=start_xy, end=end_xy)
+    return mapper.build()
+
+
 def _write_flight_csv(path: Path, rows: np.ndarray) -> None:
     out = io.StringIO()
     out.write(",".join(FLIGHT_COLUMNS) + "\n")
@@ -1032,12 +1139,12 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
         t0 = time.perf_counter()
         road_map, build_error = None, ""
         try:
-            road_map = res["mapper"].build()
+            road_map = _build(res["mapper"], res["launch_xy"], res["end_point"])
             save_map(out / "map.json", road_map)
         except ValueError as e:
             build_error = str(e)
             log.error("no map: %s", e)
-        build_s = time.perf_counter() - t0
+        build_s = time.perf_counter() - t0 + res["add_s"]
         metrics = _metrics(world, cfg, res, road_map, build_error, build_s, t_world)
         rows = res["rows"]
         _write_flight_csv(out / "flight.csv", rows)

@@ -1,0 +1,131 @@
+"""Road segmentation and the summer mapping flight.
+
+``run(quick=False) -> list[dict]``: first, segmentation rows (one per segmenter and
+resolution): frames rendered 17 m above the TRUE road every ``step_m`` of the named
+worlds, with the drone's yaw off the road's by up to 30 deg and up to 2 m sideways (the
+poses are truth: this is a benchmark, not the loop), scored against the rendered semantic
+mask. Then one row per mapping flight (``pipeline.summer_mapping.run_mapping``, default
+config), with the per-tick split of wall time.
+
+Run: ``.venv/bin/python -m benchmarks.run --only bench_road [--quick]``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+NOTE = (
+    "Segmentation rows: frames 17 m above the true road (yaw off by up to 30 deg, up to 2 m "
+    "sideways), IoU of the road mask vs the rendered truth mask, ms = wall time of segment() "
+    "per frame (median / p95). Mapping rows: the whole closed-loop flight (render + segment + "
+    "map + control at 10 Hz, 320x240), errors of the map's centre line vs the true one "
+    "(symmetric, perception.mapping.centerline_errors), coverage = share of the true line "
+    "within 1 m of the map. realtime = simulated s / wall s of the loop; realtime_cpu = "
+    "simulated s / CPU s of the process (the machine is shared: wall time counts others' "
+    "work too). Bars: IoU >= 0.95 and <= 10 ms a frame; map error mean <= 0.2 m, max <= 0.6 "
+    "m, coverage 1.0; realtime >= 5."
+)
+
+
+def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0):
+    """(world, Frame) pairs along the true road, with depth and the truth mask."""
+    from uavguide.datasets.render import RenderConfig, Renderer
+    from uavguide.datasets.world import load_world
+    from uavguide.perception import camera
+
+    rng = np.random.default_rng(seed)
+    for name in world_names:
+        world = load_world(name)
+        renderer = Renderer(world, RenderConfig(width=width, height=height))
+        for s in np.arange(step_m, world.length - step_m, step_m):
+            x, y, z, yaw = (float(v) for v in world.road_point(s))
+            off = rng.uniform(-2.0, 2.0)
+            dyaw = np.radians(rng.uniform(-30.0, 30.0))
+            pose = camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + 17.0, 0.0, 0.0,
+                               camera.wrap_angle(yaw + dyaw))  # fmt: skip
+            yield name, renderer.render(pose, rng, outputs=("depth", "mask"))
+
+
+def _segmenters() -> list[tuple[str, object]]:
+    from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+
+    out = [("plane", RoadPlaneSegmenter(RoadPlaneConfig()))]
+    if importlib.util.find_spec("uavguide.perception.road_model") is not None:
+        from uavguide.pipeline.summer_mapping import MappingConfig, make_segmenter
+
+        try:
+            out.append(("learned", make_segmenter(MappingConfig(segmenter="learned"))))
+        except RuntimeError as e:  # no model file yet
+            print(f"bench_road: learned segmenter skipped ({e})")
+    return out
+
+
+def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
+    from uavguide.datasets.world import SEM_ROAD
+
+    rows = []
+    for width, height in sizes:
+        frames = list(_frames(worlds, step_m, width, height))
+        for label, seg in _segmenters():
+            seg.segment(frames[0][1].depth, frames[0][1].K, frames[0][1].T_world_cam)  # warm-up
+            ious, ms, oks = [], [], []
+            for _, f in frames:
+                t0 = time.perf_counter()
+                r = seg.segment(f.depth, f.K, f.T_world_cam)
+                ms.append((time.perf_counter() - t0) * 1e3)
+                truth = f.mask == SEM_ROAD
+                union = (r.mask | truth).sum()
+                ious.append(float((r.mask & truth).sum() / union) if union else 1.0)
+                oks.append(bool(r.ok))
+            rows.append({
+                "what": f"segment {label}",
+                "size": f"{width}x{height}",
+                "worlds": ",".join(worlds),
+                "frames": len(frames),
+                "iou_mean": float(np.mean(ious)),
+                "iou_p10": float(np.percentile(ious, 10)),
+                "ok_share": float(np.mean(oks)),
+                "ms_median": float(np.median(ms)),
+                "ms_p95": float(np.percentile(ms, 95)),
+            })  # fmt: skip
+    return rows
+
+
+def mapping_rows(worlds, out_dir: Path) -> list[dict]:
+    from uavguide.pipeline.summer_mapping import MappingConfig, run_mapping
+
+    rows = []
+    for name in worlds:
+        cfg = MappingConfig(progress=False)
+        m = run_mapping(name, out_dir / name.replace(":", "_"), cfg)
+        t = m["tick_ms"]
+        rows.append({
+            "what": "mapping flight",
+            "world": name,
+            "length_m": m["road_length_m"],
+            "completed": m["completed"],
+            "err_mean_m": m["centerline_error_mean_m"],
+            "err_max_m": m["centerline_error_max_m"],
+            "err_rms_m": m["centerline_error_rms_m"],
+            "coverage": m["coverage"],
+            "iou": m["road_iou_mean"],
+            "lost": m["lost_events"],
+            "flight_s": m["flight_time_s"],
+            "realtime": m["realtime_factor"],
+            "realtime_cpu": m["realtime_factor_cpu"],
+            **{f"{k}_ms": v for k, v in t.items()},
+        })  # fmt: skip
+    return rows
+
+
+def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
+    worlds = ["world1"] if quick else ["world1", "world2", "world3"]
+    sizes = [(320, 240)] if quick else [(320, 240), (640, 480)]
+    base = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="bench_road_"))
+    rows = segmentation_rows(worlds, 25.0 if quick else 10.0, sizes)
+    return rows + mapping_rows(worlds, base)
