@@ -61,6 +61,7 @@ search_speed: 3.0
 search_spacing_m: 6.0
 search_yaw_rate: 0.4
 seen_memory_s: 5.0          # [s] lost again while acquiring: fly on to the road seen
+relapse_s: 2.0              # [s] lost again this soon after a recovery: the search goes on
 lost_timeout_s: 60.0
 # pose estimate: true pose + noise (the map is built with the noisy pose)
 pose_sigma_xy_m: 0.0

@@ -159,6 +159,7 @@ class MappingConfig:
     search_spacing_m: float = 6.0  # [m] between the spiral's turns
     search_yaw_rate: float = 0.4  # [rad/s] yaw sweep while searching
     seen_memory_s: float = 5.0  # [s] lost again while acquiring: fly on to the road seen
+    relapse_s: float = 2.0  # [s] lost again this soon after a recovery: the search goes on
     lost_timeout_s: float = 60.0  # [s] lost this long -> abort the flight
     # pose estimate (GPS/IMU stand-in): true pose + noise
     pose_sigma_xy_m: float = 0.0  # [m] per axis
@@ -199,7 +200,7 @@ class MappingConfig:
         for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
                      "lost_slow_s", "lost_climb_s", "k_lat", "iou_every",
                      "lost_grace_ticks", "section_tol_cells", "start_clip_m",
-                     "seen_memory_s"):  # fmt: skip
+                     "seen_memory_s", "relapse_s"):  # fmt: skip
             need(getattr(self, name) >= 0, name, "must be >= 0")
         need(self.grid_px >= 1, "grid_px", "must be >= 1")
         need(self.end_ticks >= 1, "end_ticks", "must be >= 1")
@@ -507,6 +508,8 @@ class Guidance:
         self.end_distance: float | None = None  # [m] road end ahead in view
         self.misses = 0  # consecutive tracking ticks without a way on
         self._end_first = None  # (point (2,), direction (2,)) first sight of the end
+        self.found_t = -math.inf  # [s] when the road was last found again
+        self.prev_lost_since: float | None = None
         self.end_point = None  # ... once the end is recognised
         self.seen: np.ndarray | None = None  # (2,) road centre last seen while acquiring
         self.seen_t = -math.inf  # [s] when
@@ -561,11 +564,22 @@ class Guidance:
                 best, best_cost = c, cost
         return best
 
-    def _road_end_ahead(self, view: RoadView, start: np.ndarray, direction: np.ndarray):
+    def _end_ahead(self, view: RoadView, p_near: np.ndarray, direction: np.ndarray):
+        """Distance [m] from p_near to the road's end in view ahead, or None."""
         if view.mask is None or view.ground_z is None:
             return None
-        return road_end_ahead(view.mask, self._K, view.T_cam_world, view.ground_z, start,
-                              direction, self.cfg.end_offset_m, self.cfg.end_spread_m)  # fmt: skip
+        end_d = road_end_ahead(view.mask, self._K, view.T_cam_world, view.ground_z, p_near,
+                               direction, self.cfg.end_offset_m, self.cfg.end_spread_m)  # fmt: skip
+        if end_d is not None:  # the centre line must not go on past the end (a mask gap)
+            rel = view.ridge - p_near
+            along = rel @ direction
+            across = np.abs(rel @ np.array([-direction[1], direction[0]]))
+            if np.any((along > end_d + 1.0) & (across < 4.0)):
+                end_d = None
+            elif np.linalg.norm(p_near + end_d * direction - self.launch_from) < 8.0:
+                end_d = None  # the road's start (the launch pad) looks like an end
+        self.end_distance = end_d
+        return end_d
 
     def _altitude(self, view: RoadView, climb: bool = False) -> float:
         cfg = self.cfg
@@ -595,11 +609,17 @@ class Guidance:
             log.info("t=%.1f s: road found again after %.1f s (%s)", t, lost_for, note)
         else:
             log.info("t=%.1f s: %s -> %s (%s)", t, self.state, new, note)
+        relapse = (self.state == "track" and self.prev_lost_since is not None
+                   and t - self.found_t <= self.cfg.relapse_s)  # fmt: skip
         if new in ("lost", "acquire") and self.lost_since is None:
-            self.lost_since = t
+            # lost again just after a recovery: go on with that search (no coast, climb)
+            self.lost_since = self.prev_lost_since if relapse else t
+            if relapse:
+                self.seen, self.seen_t = self.last_good.copy(), t
         if new == "track":
-            self.lost_since = None
-        if new == "lost" and self.state in ("track", "launch"):
+            self.prev_lost_since, self.lost_since = self.lost_since, None
+            self.found_t = t
+        if new == "lost" and self.state in ("track", "launch") and not relapse:
             self.search_theta = 0.0  # a fresh search; from "acquire" the spiral goes on
         self.state = new
 
@@ -607,7 +627,8 @@ class Guidance:
     def step(self, t: float, xy: np.ndarray, yaw: float, view: RoadView, K) -> Command:
         """One tick's command from the estimated position ``xy`` (2,) and yaw [rad]."""
         self._K = K
-        self._remember(xy)
+        if self.state in ("launch", "track"):  # the path flown along the road, not searching
+            self._remember(xy)
         self.on_road = False
         if self.state == "launch":
             if float(np.linalg.norm(xy - self.launch_from)) < self.cfg.launch_m:
@@ -638,14 +659,7 @@ class Guidance:
             if near is None and r > 1.0:
                 near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
         direction = np.array([math.cos(self.heading), math.sin(self.heading)])
-        end_d = self._road_end_ahead(view, p_near, direction)
-        if end_d is not None:  # the centre line must not go on past the end (a mask gap)
-            rel = ridge - p_near
-            along = rel @ direction
-            across = np.abs(rel @ np.array([-direction[1], direction[0]]))
-            if np.any((along > end_d + 1.0) & (across < 4.0)):
-                end_d = None
-        self.end_distance = end_d
+        end_d = self._end_ahead(view, p_near, direction)
         if end_d is None:
             self._end_first = None
         elif self._end_first is None:  # the first, farthest (cleanest) sight of the end

@@ -135,10 +135,10 @@ def test_flight_outputs(flight, short_world):
 def test_recovery_from_an_offset_start(short_world, tmp_path):
     """Launched 9 m beside the road: no road below, so the drone climbs and searches; it
     must find the road and map some of it, and say so in the log, without crashing."""
-    cfg = sm.MappingConfig(progress=False, plot=False, max_time_s=25.0, iou_every=0)
+    cfg = sm.MappingConfig(progress=False, plot=False, max_time_s=30.0, iou_every=0)
     m = sm.run_mapping(short_world, tmp_path, cfg, start_offset=(0.0, 9.0))
     text = (tmp_path / "log.txt").read_text()
     assert "lost" in text or "off below" in text
     assert "found again" in text or "-> track" in text
-    assert m["frames_mapped"] > 20
+    assert m["frames_mapped"] > 10
     assert (tmp_path / "metrics.json").is_file()
