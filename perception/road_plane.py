@@ -800,19 +800,17 @@ def _local_plane(region, a, b, h, k, max_slope=0.3, with_mean=False):
     unit point noise) at the pixel."""
     f32 = np.float32
     w = region.astype(f32)
-
-    def box(x):
-        return cv2.blur(x, (k, k))
-
-    s0 = box(w)
+    wa, wb, wh = w * a, w * b, w * h
+    moments = cv2.blur(np.dstack([w, wa, wb, wh, wa * a, wb * b, wa * b, wa * h, wb * h]), (k, k))
+    s0 = moments[..., 0]  # (h, w) share of region pixels in the box; one 9-channel blur
     ok = s0 * f32(k * k) >= f32(6.0)
-    inv = 1.0 / np.maximum(s0, f32(1e-6))
-    ma, mb, mh = box(w * a) * inv, box(w * b) * inv, box(w * h) * inv
-    caa = box(w * a * a) * inv - ma * ma
-    cbb = box(w * b * b) * inv - mb * mb
-    cab = box(w * a * b) * inv - ma * mb
-    cah = box(w * a * h) * inv - ma * mh
-    cbh = box(w * b * h) * inv - mb * mh
+    m = moments[..., 1:] / np.maximum(s0, f32(1e-6))[..., None]
+    ma, mb, mh = m[..., 0], m[..., 1], m[..., 2]
+    caa = m[..., 3] - ma * ma
+    cbb = m[..., 4] - mb * mb
+    cab = m[..., 5] - ma * mb
+    cah = m[..., 6] - ma * mh
+    cbh = m[..., 7] - mb * mh
     det = caa * cbb - cab * cab
     good = det > f32(1e-4) * (caa + cbb + f32(1e-9)) ** 2  # not all points on a line
     safe = np.where(good, det, f32(1.0))
