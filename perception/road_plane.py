@@ -14,31 +14,42 @@ face, random depth, too few inliers) comes back with ``ok=False`` and a ``reason
 
 Steps (camera frame; depth pixel (u, v) lies on the ray through (u + 0.5, v + 0.5)):
 1. Back-project depth with ``camera.pixel_rays`` (cached per K and size; keeps pixel order).
-2. A strided cloud (``fit_points`` points) goes to Open3D ``segment_plane``. Planes are
-   extracted one after another (up to ``max_planes``); the road is the nearly level one
-   (tilt <= ``max_tilt_deg`` from world up, or from the camera's -z without a pose)
-   with the most inliers in a window around the image centre, i.e. below the drone,
-   so a large plane of terrain beside the road does not win. Least squares on its
-   inliers refines it.
-3. Mask: pixels whose height above the plane is inside a band that widens with the
-   stereo noise (sigma ~ z^2), whose local normal agrees with the plane normal (cross
-   product of neighbour differences of the back-projected points, smoothed over in-band
-   pixels only so that a raised bank does not tilt the road's normals at its foot),
-   opened and closed morphologically, then the connected component below the drone.
-   A final least-squares fit on the mask gives the reported plane.
-4. Edges: the mask's principal direction (PCA) sets cross-section lines; from the one
+2. Plane. A strided cloud (``fit_points``) of the box-filtered depth (noise / 7) goes to
+   Open3D ``segment_plane``. Planes are extracted one after another (up to
+   ``max_planes``); the road is the nearly level one (tilt <= ``max_tilt_deg`` from world
+   up, or from the camera's -z without a pose) with the most inliers near the image
+   centre, i.e. below the drone, so a large plane of terrain beside it does not win.
+   Least squares on its inliers refines it.
+3. Surface. The plane is grown into a ``RoadSurface``: a cubic correction along the road
+   (vertical curvature, the twist of a graded bend), fitted with widening weights.
+4. Mask. (a) Coarse band: pixels within max(``band_m``, ``band_sigmas`` noise sigmas) of
+   the surface, sigma = ``noise_sigma_coeff`` z^2 (5 cm at 18 m), connected to the image
+   centre. (b) Growth: on a grid of ``grow_grid_width`` columns of the smoothed depth,
+   local planes (box-filtered moments, ``grow_window_m``) grow the road out from the
+   centre; they follow a hairpin's helicoid, which no global surface does. The coarse
+   band is re-taken against these local planes, with normals (cross product of
+   neighbour differences of the back-projected points, smoothed over in-band pixels)
+   agreeing with the plane's. (c) Fine band: the height smoothed over 9x9 pixels must
+   agree to ~1.3 cm with the local height of the road's core (the coarse road less
+   ``core_erode_m``): the local mean, or the local plane where the road is really sloped
+   across the window. This cuts off the ground strip beside the road, a few cm lower,
+   a step below one pixel's noise. Each step keeps the connected part below the drone.
+5. The plane and surface are refitted on the road pixels; ``height_above_plane`` is the
+   height above that surface.
+6. Edges. The mask's principal direction (PCA) sets cross-section lines; from the one
    through the image centre the road is traced outwards run by run (overlap with the
    previous section, so a hairpin's other arm is not taken), then every section is
    re-cut perpendicular to the local direction of the traced centre chain. The first and
-   last mask pixels of each cut give the left and right edges (sub-pixel: the boundary
-   between the pixel in and the pixel out); cuts that reach the image border are dropped.
-   Edge pixels are back-projected by intersecting their ray with the road plane (not the
-   noisy depth), then moved to the world with ``T_world_cam``.
+   last mask pixels of each cut give the left and right edges (sub-pixel: where the
+   bilinearly sampled mask crosses 0.5); cuts that reach the image border are dropped.
+   Edge pixels are back-projected onto the road surface (not the noisy depth), then
+   moved to the world with ``T_world_cam``.
 
-What depth alone cannot do: a shoulder flush with the road and coplanar with it is road
-to this method (the mask and widths grow there); a flush shoulder tilted by more than
-``normal_max_angle_deg`` is rejected by the normal test, one tilted less is taken as road
-within ``band / tan(tilt)`` of the road edge.
+What depth alone cannot do: ground flush with the road and at its height (no step, no
+slope) is road to this method, so the mask and widths grow there; ground a few cm lower
+is separated only as far as the smoothed noise allows (~1.3 cm at 18 m, 2 cm at 20 m);
+a shoulder tilted by more than ``normal_max_angle_deg`` is rejected by the normal test.
+A view that is all one surface (share > ``max_inlier_share``) has no road edges.
 """
 
 from __future__ import annotations
@@ -149,7 +160,7 @@ class RoadSegmentation:
     ok: bool
     reason: str
     mask: np.ndarray  # (H, W) bool, road pixels
-    height_above_plane: np.ndarray  # (H, W) float32 [m], NaN where depth is invalid
+    height_above_plane: np.ndarray  # (H, W) float32 [m] above the road surface, NaN: no depth
     plane: tuple[float, float, float, float] | None = None
     surface: RoadSurface | None = None  # plane + along-road correction (edges lie on it)
     inlier_share: float = 0.0  # road pixels / valid pixels
