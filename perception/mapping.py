@@ -5,7 +5,7 @@
     for frame in flight:                                  # in flight order
         seg = segmenter.segment(frame.depth, frame.K, frame.T_world_cam)
         mapper.add(seg, frame.T_world_cam)                # or a camera.Pose of the drone
-    road_map = mapper.build()                             # RoadMap: centre line every 0.5 m
+    road_map = mapper.build(start=takeoff_xy)             # RoadMap: centre line every 0.5 m
     save_map("runs/map/map.json", road_map)               # atomic JSON (docs/MAP.md)
     centerline_errors(road_map.centerline, world.centerline)   # scoring against the truth
 
@@ -31,7 +31,11 @@ points in the camera frame) and the pose the frame was taken from; frames with
    the expected size); sigma is estimated from the residuals (median |r| / 0.6745) unless
    ``noise_sigma_m`` is set; points farther than ``residual_sigmas`` sigmas from the curve
    are dropped and the fit is repeated.
-4. Sampling. The curve is resampled every ``spacing_m`` of xy arc length with a width per
+4. Ends. Near a road end the cuts come out too narrow (the mask's ragged end); the line is
+   continued straight to the farthest such section (less ``end_margin_m``), then cut at
+   the feet of ``build(start=..., end=...)`` where given (the drone's own take-off
+   position above the road's start, where the flight ended).
+5. Sampling. The line is resampled every ``spacing_m`` of xy arc length with a width per
    sample (running median of section widths) and the overall median width.
 """
 
