@@ -47,13 +47,14 @@ launch_speed: 2.0
 filter_sections: true        # drop sections whose midpoint is off the mask's medial axis
 section_tol_cells: 1.2
 start_clip_m: 30.0           # [m] flown within which sections behind the launch pad go
-end_clip_m: 0.25             # [m] sections beyond the recognised road end less this go
+end_margin_m: 0.5            # [m] sections farther past the recognised road end go
 # road end and recovery
 end_ticks: 8
 end_slow_m: 9.0             # [m] slow down when the road's end in view is nearer
 end_stop_m: 6.0             # [m] ... and stop this far before it
 end_offset_m: 2.0           # [m] side rays of the end test
 end_spread_m: 1.5
+end_sight_min_m: 4.5        # [m] the end's position comes from sights this far or more
 lost_grace_ticks: 3
 lost_slow_s: 1.0
 lost_climb_s: 3.0

@@ -144,7 +144,7 @@ class MappingConfig:
     filter_sections: bool = True  # drop sections whose midpoint is off the medial axis
     section_tol_cells: float = 1.2  # [grid cells] ... by more than about this
     start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
-    end_clip_m: float = 0.25  # [m] sections beyond the recognised end less this go; < 0 off
+    end_margin_m: float = 0.5  # [m] sections farther past the recognised end go; < 0 off
     # road end and recovery
     end_ticks: int = 8  # consecutive ticks "no way on, the road ends in view" -> end
     end_slow_m: float = 9.0  # [m] slow down when the road's end in view is nearer than this
@@ -152,6 +152,7 @@ class MappingConfig:
     # flat ground beyond a road's end for road when the drone is nearer than ~5 m)
     end_offset_m: float = 2.0  # [m] side rays of the end test (road_end_ahead)
     end_spread_m: float = 1.5  # [m]
+    end_sight_min_m: float = 4.5  # [m] the end's position comes from sights this far or more
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
     lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
@@ -195,7 +196,7 @@ class MappingConfig:
         for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
                      "speed_up_rate", "max_time_s", "speed_no_far", "ridge_min_m",
-                     "end_stop_m", "end_offset_m", "end_spread_m"):  # fmt: skip
+                     "end_stop_m", "end_offset_m", "end_spread_m", "end_sight_min_m"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
                      "lost_slow_s", "lost_climb_s", "k_lat", "iou_every",
@@ -507,7 +508,7 @@ class Guidance:
         self.speed = 0.0  # [m/s] commanded along the road (for logs)
         self.end_distance: float | None = None  # [m] road end ahead in view
         self.misses = 0  # consecutive tracking ticks without a way on
-        self._end_first = None  # (point (2,), direction (2,)) first sight of the end
+        self._end_sights: list = []  # (point (2,), direction (2,), distance) of the end
         self.found_t = -math.inf  # [s] when the road was last found again
         self.prev_lost_since: float | None = None
         self.end_point = None  # ... once the end is recognised
@@ -563,6 +564,17 @@ class Guidance:
             if cost < best_cost:
                 best, best_cost = c, cost
         return best
+
+    def _end_estimate(self):
+        """(point (2,), direction (2,)) of the road's end: the median of the sights from at
+        least ``end_sight_min_m`` away (nearer, the ground beyond the end joins the mask)."""
+        sights = self._end_sights
+        far = [x for x in sights if x[2] >= self.cfg.end_sight_min_m] or sights
+        if not far:
+            return None
+        point = np.median(np.array([x[0] for x in far]), axis=0)
+        d = np.mean(np.array([x[1] for x in far]), axis=0)
+        return point, d / max(float(np.linalg.norm(d)), 1e-9)
 
     def _end_ahead(self, view: RoadView, p_near: np.ndarray, direction: np.ndarray):
         """Distance [m] from p_near to the road's end in view ahead, or None."""
@@ -660,12 +672,12 @@ class Guidance:
                 near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
         direction = np.array([math.cos(self.heading), math.sin(self.heading)])
         end_d = self._end_ahead(view, p_near, direction)
-        if end_d is None:
-            self._end_first = None
-        elif self._end_first is None:  # the first, farthest (cleanest) sight of the end
-            self._end_first = (p_near + end_d * direction, direction.copy())
+        if end_d is not None:
+            self._end_sights.append((p_near + end_d * direction, direction.copy(), end_d))
         if near is None or (end_d is not None and end_d <= cfg.end_stop_m):
             return self._no_way_on(t, view, end_d)
+        if end_d is None:
+            self._end_sights = []  # the road goes on: earlier sights were not its end
         self.end_count = 0
         self.misses = 0
         h = view.height_m or cfg.target_height_m
@@ -700,7 +712,7 @@ class Guidance:
         if end_d is not None:
             self.end_count += 1
             if self.end_count >= cfg.end_ticks:
-                self.end_point = self._end_first
+                self.end_point = self._end_estimate()
                 self._set_state("end", t, f"road ends {end_d:.1f} m ahead in view")
                 return Command(0.0, 0.0, 0.0, 0.0, "end")
             self.on_road = True
@@ -836,16 +848,17 @@ def _slim(seg):
 def _clip_beyond_end(seg, T_world_cam, end, cfg):
     """(segmentation, number dropped): sections past the road end the drone recognised.
 
-    The end is taken from its first sight, 5-6 m ahead; from nearer the segmenter joins
-    the flat ground beyond a road's end to the road, so later frames see road there.
+    The end comes from its sights 4.5-6.5 m ahead (``Guidance._end_estimate``); from
+    nearer, the segmenter joins the flat ground beyond a road's end to the road, so later
+    frames see road there. Sections more than ``end_margin_m`` past it are dropped.
     """
     left, right = seg.edges_cam
-    if end is None or len(left) == 0 or cfg.end_clip_m < 0:
+    if end is None or len(left) == 0 or cfg.end_margin_m < 0:
         return seg, 0
     point, direction = end
     c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
     rel = c - point
-    beyond = (rel @ direction > -cfg.end_clip_m) & (np.linalg.norm(rel, axis=1) < 10.0)
+    beyond = (rel @ direction > cfg.end_margin_m) & (np.linalg.norm(rel, axis=1) < 10.0)
     if not beyond.any():
         return seg, 0
     keep = ~beyond

@@ -111,7 +111,7 @@ def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
     assert m["completed"], m["final_state"]
     assert m["coverage"] >= 0.95
     assert m["centerline_error_mean_m"] <= 0.3
-    assert m["centerline_error_max_m"] <= 1.5
+    assert m["centerline_error_max_m"] <= 1.0
     assert abs(m["end_error_m"]) <= 8.0  # stopped with the road's end in view
     assert m["max_height_above_ground_m"] <= 20.0
     assert m["lost_events"] <= 2
