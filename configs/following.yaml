@@ -16,7 +16,7 @@ noise_model: stereo          # depth noise: stereo | none
 speed_profile: physical      # physical (curvature + accel/brake passes) | seed
 gains: default               # default (stanley: below) | seed (the seed's gains)
 speed_cap: 9.72              # [m/s] 35 km/h
-cap_margin: 0.05             # [m/s] profile below the cap (speed-estimate noise)
+cap_margin: 0.1              # [m/s] profile below the cap (speed-estimate noise)
 a_lat_max: 4.0               # [m/s^2]
 a_accel: 2.5                 # [m/s^2]
 a_brake: 4.0                 # [m/s^2]
@@ -35,3 +35,5 @@ end_tolerance_m: 2.0
 drop_detections_after_s: -1.0
 follower:                    # drone PD follower (control/drone.py FollowerGains)
   lead_s: 0.0                # aim at the car itself: a lead swings the view out at hairpins
+tracker:                     # car tracker (perception/tracker.py TrackerConfig)
+  yaw_std_rad: 0.2           # detector heading trusted less: its noise is not white

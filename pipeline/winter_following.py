@@ -115,8 +115,8 @@ class FollowConfig:
     speed_profile: str = "physical"  # "physical" | "seed"
     gains: str = "default"  # "default" (``stanley`` below) | "seed" (the seed's gains)
     speed_cap: float = 9.72  # [m/s] 35 km/h
-    cap_margin: float = 0.05  # [m/s] the profile stays this far below the cap: the speed
-    # estimate's noise would otherwise let the true speed overshoot it by ~0.02 m/s
+    cap_margin: float = 0.1  # [m/s] the profile stays this far below the cap: the speed
+    # estimate's noise let the true speed overshoot it by up to 0.065 m/s (learned model)
     a_lat_max: float = 4.0  # [m/s^2] lateral-acceleration limit of the profile
     a_accel: float = 2.5  # [m/s^2]
     a_brake: float = 4.0  # [m/s^2]
@@ -126,7 +126,10 @@ class FollowConfig:
     speed: SpeedGains = field(default_factory=SpeedGains)
     # perception
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    # The detector's heading is trusted less than the tracker's default (0.05 rad): with
+    # the learned detector this halved the cross-track error (world1, 200 m: rms 0.196 ->
+    # 0.082 m); its heading noise is not white, so the track's motion should dominate.
+    tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(yaw_std_rad=0.2))
     lost_timeout_s: float = 1.0  # [s] without an accepted measurement -> safe stop
     map_gate_m: float = 4.0  # [m] fixes farther than this from the map's centre are rejected
     acquire_timeout_s: float = 3.0  # [s] no first fix by then -> abort
