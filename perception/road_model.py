@@ -157,7 +157,7 @@ def road_input(
     depth: np.ndarray,
     K: np.ndarray,
     inputs: tuple[str, ...] = ROAD_INPUTS,
-    input_size: tuple[int, int] = (320, 240),
+    input_size: tuple[int, int] = (160, 128),
 ) -> np.ndarray:
     """Depth (H, W) [m] and K (3, 3) -> network input (C, h, w) float32, planes ``inputs``.
 
@@ -180,10 +180,12 @@ class RoadNetConfig:
     """Hyperparameters of the road network; checkpoints and ONNX metadata store them."""
 
     inputs: tuple[str, ...] = ("height", "tilt")  # input planes, in order (ROAD_INPUTS)
-    input_size: tuple[int, int] = (320, 240)  # (W, H) [px]; multiples of 16
+    # (W, H) [px], multiples of 16: a 320x240 frame at half size (its height 120 -> 128);
+    # 4x cheaper than full size and a receptive field that spans the frame
+    input_size: tuple[int, int] = (160, 128)
     widths: tuple[int, int, int, int] = (16, 24, 32, 64)  # encoder at strides 2, 4, 8, 16
     context_dilations: tuple[int, ...] = (2, 4)  # extra 3x3 convs at stride 16 (context)
-    out_stride: int = 4  # the logits' stride: 4 (decoder to stride 4) or 2
+    out_stride: int = 2  # the logits' stride in input px: 2 (decoder to stride 2) or 4
 
     def __post_init__(self):
         bad = [c for c in self.inputs if c not in ROAD_INPUTS] or len(set(self.inputs)) < len(

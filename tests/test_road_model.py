@@ -54,7 +54,7 @@ def tiny_config(**kw) -> train_road.RoadTrainConfig:
         batch_size=4,
         lr=1e-2,
         warmup_epochs=0.0,
-        crop_size=(64, 64),
+        model=RoadNetConfig(input_size=(96, 64)),
         max_iters_per_epoch=8,
         threads=1,
         progress=False,
@@ -99,8 +99,6 @@ def test_config_rejects_bad_values():
         RoadNetConfig(out_stride=8)
     with pytest.raises(ValueError, match="unknown RoadNetConfig key"):
         RoadNetConfig.from_dict({"widht": 3})
-    with pytest.raises(ValueError, match="crop_size"):
-        train_road.RoadTrainConfig(crop_size=(60, 64))
     assert RoadNetConfig.from_dict(RoadNetConfig().to_dict()) == RoadNetConfig()
 
 
@@ -124,9 +122,9 @@ def test_tiny_run_lowers_loss_and_exports_with_parity(run):
     rep = run["report"]
     assert rep["max_abs_diff"] <= 1e-4 and rep["frames"] == 3
     meta = RoadModelSegmenter(run["onnx"]).metadata
-    assert meta["input_layout"] == "NCHW" and meta["input_size"] == [320, 240]
-    assert meta["preprocess"]["height_scale_m"] > 0 and meta["output_stride"] == 4
-    assert meta["train_config"]["crop_size"] == [64, 64]
+    assert meta["input_layout"] == "NCHW" and meta["input_size"] == [96, 64]
+    assert meta["preprocess"]["height_scale_m"] > 0 and meta["output_stride"] == 2
+    assert meta["inputs"] == ["height", "tilt"] and meta["train_config"]["lr"] == 1e-2
     assert meta["labels"]["car_is_road"] is True
 
 
@@ -210,7 +208,7 @@ def test_wrong_input_errors(run):
     with pytest.raises(ModelError, match="float metres"):
         seg.segment(np.zeros((240, 320), np.uint16), K)
     with pytest.raises(ModelError, match="input must be"):
-        seg.run_raw(np.zeros((1, 2, 100, 100), np.float32))
+        seg.run_raw(np.zeros((1, 2, 100, 100), np.float32))  # not the input size
     with pytest.raises(ModelError, match="K must be"):
         seg.segment(np.ones((240, 320), np.float32), np.zeros((3, 3)))
     empty = seg.segment(np.zeros((240, 320), np.float32), K)  # no return at all

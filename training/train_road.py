@@ -1,12 +1,11 @@
 """Train the learned road segmenter: ``uavguide train-road --data DIR --val DIR --out RUN``.
 
 Data: every frame's depth and K go through ``road_model.road_input`` (height above the
-fitted ground and surface tilt, what the ONNX runtime feeds too) once and are kept in
-memory (float16, ~300 KB a 320x240 frame); the target is ``evaluate_road.road_truth`` (road and
-car pixels, ``car_is_road``). Training samples random ``crop_size`` crops (the network is
-fully convolutional; a crop costs a quarter of a frame) flipped at random (a mirrored
-height map is a valid scene: the camera looks straight down); validation runs on whole
-frames.
+fitted ground and surface tilt at the network's input size, what the ONNX runtime feeds
+too) once and are kept in memory (float16, 80 KB a frame at 160x128); the target is
+``evaluate_road.road_truth`` (road and car pixels, ``car_is_road``) at the frame's own
+resolution (76 KB at 320x240). Batches of whole frames, flipped at random (a mirrored
+height map is a valid scene: the camera looks straight down).
 
 Loss: BCE + soft Dice (over the batch) of the logits upsampled bilinearly to the
 target's resolution (what the runtime does with ``cv2.INTER_LINEAR``). AdamW (decay on
@@ -79,7 +78,7 @@ CSV_COLUMNS = [
 @dataclass(frozen=True)
 class RoadTrainConfig:
     model: rm.RoadNetConfig = field(default_factory=rm.RoadNetConfig)
-    epochs: int = 6
+    epochs: int = 2
     batch_size: int = 16
     lr: float = 3e-3  # AdamW peak learning rate
     weight_decay: float = 1e-4  # conv weights only
@@ -89,24 +88,19 @@ class RoadTrainConfig:
     grad_clip: float = 5.0  # max gradient norm; 0 = off
     bce_weight: float = 1.0
     dice_weight: float = 1.0
-    crop_size: tuple[int, int] = (160, 128)  # (W, H) training crops [input px]; (0, 0) = frames
     augment: bool = True  # random horizontal / vertical flips
     car_is_road: bool = True  # car pixels are road (the road surface under the car)
     threshold: float = 0.0  # logit threshold of the exported mask (probability 0.5)
     max_frames: int = 0  # training frames used (first N; 0 = all)
     val_frames: int = 200  # validation frames used (first N; 0 = all)
     max_iters_per_epoch: int = 0  # 0 = one pass over the frames (smaller for smoke tests)
-    threads: int = 0  # torch threads; 0 = available cores
+    # torch threads; 0 = available cores. 1 on a shared 2-core machine: with other jobs
+    # running, a second OpenMP thread spins on barriers and makes training ~10x slower
+    threads: int = 1
     seed: int = 0
     progress: bool = True  # one line per 50 iterations
 
     def __post_init__(self):
-        cw, ch = self.crop_size
-        if (cw, ch) != (0, 0) and (cw <= 0 or ch <= 0 or cw % 16 or ch % 16):
-            raise ValueError(f"crop_size {self.crop_size} must be (0, 0) or multiples of 16")
-        w, h = self.model.input_size
-        if cw > w or ch > h:
-            raise ValueError(f"crop_size {self.crop_size} exceeds input_size {(w, h)}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
 
@@ -114,7 +108,8 @@ class RoadTrainConfig:
 # ----------------------------------------------------------------------------- data
 @dataclass
 class RoadFrames:
-    """Preprocessed frames in memory: inputs (N, C, H, W) float16, targets (N, H, W) uint8."""
+    """Preprocessed frames in memory: inputs (N, C, h, w) float16 (network input size),
+    targets (N, H, W) uint8 (frame size; one size for all frames)."""
 
     x: np.ndarray
     y: np.ndarray
@@ -126,10 +121,7 @@ class RoadFrames:
 
 def _prepare(ds, img, inputs, input_size, car_is_road) -> tuple[np.ndarray, np.ndarray]:
     x = rm.road_input(ds.depth(img), np.asarray(img["K"], float), inputs, input_size)  # (C, H, W)
-    truth = road_truth(ds.mask(img), car_is_road)
-    w, h = input_size
-    if truth.shape != (h, w):  # area share of road per input pixel, then majority
-        truth = cv2.resize(truth.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
+    truth = road_truth(ds.mask(img), car_is_road)  # (H, W) at the frame's resolution
     return x.astype(np.float16), truth.astype(np.uint8)
 
 
@@ -143,6 +135,9 @@ def load_frames(
     images = ds.images[:limit] if limit else ds.images
     if not images:
         raise ValueError(f"dataset {root} has no frames")
+    sizes = {(im["width"], im["height"]) for im in images}
+    if len(sizes) > 1:
+        raise ValueError(f"dataset {root} mixes frame sizes {sorted(sizes)}")
     # PNG decoding and the ground fit release the GIL in OpenCV / numpy: threads suffice
     with ThreadPoolExecutor(max(1, workers)) as pool:
         args = (model.inputs, model.input_size, car_is_road)
@@ -152,15 +147,11 @@ def load_frames(
     return RoadFrames(x, y, str(root))
 
 
-def sample_batch(frames: RoadFrames, idx, crop, augment, rng) -> tuple[torch.Tensor, ...]:
-    """Frames ``idx`` -> (inputs (B, C, h, w) float32, targets (B, 1, h, w) float32)."""
-    _, _, H, W = frames.x.shape
-    cw, ch = crop if crop != (0, 0) else (W, H)
+def sample_batch(frames: RoadFrames, idx, augment, rng) -> tuple[torch.Tensor, ...]:
+    """Frames ``idx`` -> (inputs (B, C, h, w) float32, targets (B, 1, H, W) float32)."""
     xs, ys = [], []
     for i in idx:
-        u0, v0 = int(rng.integers(0, W - cw + 1)), int(rng.integers(0, H - ch + 1))
-        x = frames.x[i, :, v0 : v0 + ch, u0 : u0 + cw]
-        y = frames.y[i, v0 : v0 + ch, u0 : u0 + cw]
+        x, y = frames.x[i], frames.y[i]
         if augment and rng.random() < 0.5:
             x, y = x[..., ::-1], y[..., ::-1]
         if augment and rng.random() < 0.5:
@@ -168,6 +159,7 @@ def sample_batch(frames: RoadFrames, idx, crop, augment, rng) -> tuple[torch.Ten
         xs.append(x)
         ys.append(y)
     xb = torch.from_numpy(np.ascontiguousarray(np.stack(xs), dtype=np.float32))
+    xb = xb.contiguous(memory_format=torch.channels_last)  # ~1.5x faster CPU convs
     yb = torch.from_numpy(np.ascontiguousarray(np.stack(ys)[:, None], dtype=np.float32))
     return xb, yb
 
@@ -230,7 +222,7 @@ def build_from_checkpoint(path: str | os.PathLike) -> tuple[nn.Module, rm.RoadNe
 
 # ----------------------------------------------------------------------------- epochs
 def train_one_epoch(model, optimizer, scheduler, frames, cfg: RoadTrainConfig, epoch: int):
-    """One pass of random crops; returns mean losses."""
+    """One pass over the frames in random order (flipped at random); returns mean losses."""
     model.train()
     rng = np.random.default_rng([cfg.seed, epoch])
     order = rng.permutation(len(frames))
@@ -239,7 +231,7 @@ def train_one_epoch(model, optimizer, scheduler, frames, cfg: RoadTrainConfig, e
     t0 = time.perf_counter()
     for it in range(n_iter):
         idx = order[(np.arange(cfg.batch_size) + it * cfg.batch_size) % len(order)]
-        x, y = sample_batch(frames, idx, tuple(cfg.crop_size), cfg.augment, rng)
+        x, y = sample_batch(frames, idx, cfg.augment, rng)
         losses = road_loss(model(x), y, cfg)
         if not torch.isfinite(losses["loss"]):
             raise NonFiniteLossError(
@@ -275,6 +267,7 @@ def evaluate(model, frames: RoadFrames, cfg: RoadTrainConfig, batch: int = 16) -
     losses, ious, f1s, inter, union = [], [], [], 0, 0
     for s in range(0, len(frames), batch):
         x = torch.from_numpy(frames.x[s : s + batch].astype(np.float32))
+        x = x.contiguous(memory_format=torch.channels_last)
         y = torch.from_numpy(frames.y[s : s + batch, None].astype(np.float32))
         logits = model(x)
         losses.append(float(road_loss(logits, y, cfg)["loss"]) * len(x))
@@ -314,7 +307,7 @@ def train(
     save_yaml(out / "config.yaml", cfg)
     torch.set_num_threads(cfg.threads or available_cores())
     seed_everything(cfg.seed)
-    model = rm.build_model(cfg.model)
+    model = rm.build_model(cfg.model).to(memory_format=torch.channels_last)
     optimizer = make_optimizer(model, cfg)
     n_iter = iters_per_epoch(len(train_frames), cfg)
     scheduler = make_scheduler(optimizer, cfg, n_iter)
@@ -322,8 +315,8 @@ def train(
     print(
         f"road net: {info['params'] / 1e3:.1f} k parameters, {info['gmacs']:.3f} GMACs a "
         f"{cfg.model.input_size[0]}x{cfg.model.input_size[1]} frame; {len(train_frames)} "
-        f"training frames, {n_iter} iterations/epoch of {cfg.batch_size} crops "
-        f"{tuple(cfg.crop_size)}, {torch.get_num_threads()} threads",
+        f"training frames, {n_iter} iterations/epoch of {cfg.batch_size}, "
+        f"{torch.get_num_threads()} threads",
         flush=True,
     )
     rows, best, best_iou, t_start = [], None, -1.0, time.perf_counter()
