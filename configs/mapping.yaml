@@ -49,11 +49,12 @@ section_tol_cells: 1.2
 start_clip_m: 30.0           # [m] flown within which sections behind the launch pad go
 end_margin_m: 0.5            # [m] sections farther past the recognised road end go
 # road end and recovery
-end_ticks: 8
+end_ticks: 5                 # an end seen in this many ticks of the watch is the end
 end_slow_m: 9.0             # [m] slow down when the road's end in view is nearer
 end_stop_m: 6.0             # [m] ... and stop this far before it
 end_offset_m: 2.0           # [m] side rays of the end test
 end_spread_m: 1.5
+end_watch_ticks: 15         # hover at most this many ticks to confirm an end ...
 end_sight_min_m: 4.5        # [m] the end's position comes from sights this far or more
 lost_grace_ticks: 3
 lost_slow_s: 1.0

@@ -146,12 +146,13 @@ class MappingConfig:
     start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
     end_margin_m: float = 0.5  # [m] sections farther past the recognised end go; < 0 off
     # road end and recovery
-    end_ticks: int = 8  # consecutive ticks "no way on, the road ends in view" -> end
+    end_ticks: int = 5  # ... seen in this many of them -> the road's end
     end_slow_m: float = 9.0  # [m] slow down when the road's end in view is nearer than this
     end_stop_m: float = 6.0  # [m] ... and stop this far before it (the segmenter takes the
     # flat ground beyond a road's end for road when the drone is nearer than ~5 m)
     end_offset_m: float = 2.0  # [m] side rays of the end test (road_end_ahead)
     end_spread_m: float = 1.5  # [m]
+    end_watch_ticks: int = 15  # hover at most this many ticks to confirm an end ...
     end_sight_min_m: float = 4.5  # [m] the end's position comes from sights this far or more
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
@@ -196,7 +197,8 @@ class MappingConfig:
         for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
                      "speed_up_rate", "max_time_s", "speed_no_far", "ridge_min_m",
-                     "end_stop_m", "end_offset_m", "end_spread_m", "end_sight_min_m"):  # fmt: skip
+                     "end_stop_m", "end_offset_m", "end_spread_m", "end_sight_min_m",
+                     "end_watch_ticks"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
                      "lost_slow_s", "lost_climb_s", "k_lat", "iou_every",
@@ -400,7 +402,7 @@ def road_end_ahead(mask, K, T_cam_world, ground_z: float, start, direction,
 
     Three rays along ``direction``, through ``start`` and ``offset_m`` either side: at a
     road's end all three leave the mask inside the image within ``spread_m`` of each
-    other (the end runs across the road); in a bend they leave it through the side edges
+    other (the end runs across the road); in a bend they leave it through the outer edge
     at very different distances, and where the road runs out of the image they do not
     leave it at all.
     """
@@ -501,14 +503,16 @@ class Guidance:
         self.path_length = 0.0  # [m] flown (est.)
         self.lost_since: float | None = None
         self.lost_events = 0
-        self.end_count = 0
         self.last_good = self.launch_from.copy()  # last centre point below the drone
         self.search_theta = 0.0
         self.on_road = False  # this frame may go into the map
         self.speed = 0.0  # [m/s] commanded along the road (for logs)
         self.end_distance: float | None = None  # [m] road end ahead in view
         self.misses = 0  # consecutive tracking ticks without a way on
-        self._end_sights: list = []  # (point (2,), direction (2,), distance) of the end
+        self._end_sights: list = []  # (point (2,), direction (2,), distance, t) of the end
+        self.end_watch: list | None = None  # [start t, ticks, sights] while confirming
+        self.end_ignore_until = -math.inf  # [s] after an unconfirmed end
+        self.last_watch: tuple[float, float] | None = None  # (end, start) of the last watch
         self.found_t = -math.inf  # [s] when the road was last found again
         self.prev_lost_since: float | None = None
         self.end_point = None  # ... once the end is recognised
@@ -582,14 +586,8 @@ class Guidance:
             return None
         end_d = road_end_ahead(view.mask, self._K, view.T_cam_world, view.ground_z, p_near,
                                direction, self.cfg.end_offset_m, self.cfg.end_spread_m)  # fmt: skip
-        if end_d is not None:  # the centre line must not go on past the end (a mask gap)
-            rel = view.ridge - p_near
-            along = rel @ direction
-            across = np.abs(rel @ np.array([-direction[1], direction[0]]))
-            if np.any((along > end_d + 1.0) & (across < 4.0)):
-                end_d = None
-            elif np.linalg.norm(p_near + end_d * direction - self.launch_from) < 8.0:
-                end_d = None  # the road's start (the launch pad) looks like an end
+        if end_d is not None and np.linalg.norm(p_near + end_d * direction - self.launch_from) < 8:
+            end_d = None  # the road's start (the launch pad) looks like an end
         self.end_distance = end_d
         return end_d
 
@@ -659,8 +657,7 @@ class Guidance:
         cfg = self.cfg
         ridge = view.ridge
         if len(ridge) < 3:
-            self._set_state("lost", t, "no road in view")
-            return None
+            return self._lose(t, "no road in view")
         dist = np.linalg.norm(ridge - xy, axis=1)
         i_near = int(np.argmin(dist))
         p_near = ridge[i_near]
@@ -673,12 +670,19 @@ class Guidance:
         direction = np.array([math.cos(self.heading), math.sin(self.heading)])
         end_d = self._end_ahead(view, p_near, direction)
         if end_d is not None:
-            self._end_sights.append((p_near + end_d * direction, direction.copy(), end_d))
-        if near is None or (end_d is not None and end_d <= cfg.end_stop_m):
+            self._end_sights.append((p_near + end_d * direction, direction.copy(), end_d, t))
+        if t < self.end_ignore_until and self.end_watch is None:
+            end_d = None
+        if (
+            end_d is not None
+            and self.end_watch is None
+            and self._turns_away(ridge, xy, near, direction, p_near)
+        ):
+            end_d = None  # the centre line bends on beyond the "end": a bend's outer edge
+        if self.end_watch is not None or (end_d is not None and end_d <= cfg.end_stop_m):
+            return self._watch_end(t, view, end_d)
+        if near is None:
             return self._no_way_on(t, view, end_d)
-        if end_d is None:
-            self._end_sights = []  # the road goes on: earlier sights were not its end
-        self.end_count = 0
         self.misses = 0
         h = view.height_m or cfg.target_height_m
         half_fwd = h * math.tan(math.radians(cfg.hfov_deg) / 2) * cfg.height / cfg.width
@@ -706,24 +710,70 @@ class Guidance:
         return Command(float(v[0]), float(v[1]), self._altitude(view),
                        self._yaw_rate(yaw, yaw_des), "track")  # fmt: skip
 
+    def _turns_away(self, ridge, xy, near, direction, p_near) -> bool:
+        """A far crossing of the centre line well off the straight line ahead."""
+        if near is None:
+            return False
+        cfg = self.cfg
+        far = self._pick_far(circle_crossings(ridge, xy, cfg.far_m, cfg.annulus_m,
+                                              cfg.bin_deg), near, xy)  # fmt: skip
+        if far is None:
+            return False
+        rel = far.point - p_near
+        return abs(float(rel @ np.array([-direction[1], direction[0]]))) > 3.0  # [m]
+
+    def _watch_end(self, t, view: RoadView, end_d: float | None) -> Command:
+        """The road's end may be in view: hover up to ``end_watch_ticks`` ticks; it is the
+        end once ``end_ticks`` of them saw it (the test fails on some frames of a real
+        end, whose ragged mask the flat ground beyond it joins), else fly on."""
+        cfg = self.cfg
+        if self.end_watch is None:
+            self.end_watch = [t, 0, 0]  # start [s], ticks, sights
+            log.info("t=%.1f s: road end in view %.1f m ahead? hovering to confirm", t,
+                     end_d if end_d is not None else math.nan)  # fmt: skip
+        self.end_watch[1] += 1
+        self.end_watch[2] += end_d is not None
+        self.on_road = True
+        t0, ticks, hits = self.end_watch
+        if hits >= cfg.end_ticks:
+            return self._finish(t, f"road ends {self.end_distance or math.nan:.1f} m ahead in "
+                                   f"view ({hits} of {ticks} frames)")  # fmt: skip
+        if ticks < cfg.end_watch_ticks:
+            return Command(0.0, 0.0, self._altitude(view), 0.0, "track", "end in view?")
+        self.end_watch = None
+        log.info("t=%.1f s: not the road's end (%d of %d frames); on", t, hits, ticks)
+        self.last_watch = (t, t0)
+        self.end_ignore_until = t + 1.0
+        return Command(0.0, 0.0, self._altitude(view), 0.0, "track", "end not confirmed")
+
+    def _finish(self, t: float, note: str) -> Command:
+        """The road's end: its position from the sights since the last watch began."""
+        t0 = self.end_watch[0] if self.end_watch is not None else self.last_watch[1]
+        self._end_sights = [x for x in self._end_sights if x[3] >= t0 - 1.0]
+        self.end_point = self._end_estimate()
+        self.end_watch = None
+        self._set_state("end", t, note)
+        return Command(0.0, 0.0, 0.0, 0.0, "end")
+
+    def _lose(self, t: float, note: str) -> Command | None:
+        """Lost; but lost just after an end that was not confirmed: that was the end."""
+        if self.last_watch is not None and t - self.last_watch[0] <= self.cfg.relapse_s:
+            return self._finish(t, f"road lost {t - self.last_watch[0]:.1f} s after an end "
+                                   "in view: that was its end")  # fmt: skip
+        self._set_state("lost", t, note)
+        return None
+
     def _no_way_on(self, t, view: RoadView, end_d: float | None) -> Command | None:
         """No crossing ahead: the road's end (it stops in view), a ragged frame, or lost."""
         cfg = self.cfg
         if end_d is not None:
-            self.end_count += 1
-            if self.end_count >= cfg.end_ticks:
-                self.end_point = self._end_estimate()
-                self._set_state("end", t, f"road ends {end_d:.1f} m ahead in view")
-                return Command(0.0, 0.0, 0.0, 0.0, "end")
-            self.on_road = True
-            return Command(0.0, 0.0, self._altitude(view), 0.0, "track", "end in view?")
+            return self._watch_end(t, view, end_d)
         self.misses += 1
         if self.misses <= cfg.lost_grace_ticks and self.state == "track":
             # a frame or two without a way on (ragged mask): hold the last velocity
             self.on_road = True
             return Command(*self.last_v, self._altitude(view), 0.0, "track", "hold")
-        self._set_state("lost", t, "no way on ahead, road not ending in view")
-        return None
+        return self._lose(t, "no way on ahead, road not ending in view")
 
     def _speed_and_yaw(self, xy, near: Crossing, far: Crossing | None, end_d: float | None):
         """Speed [m/s] from the curvature the crossings imply; yaw [rad] towards the far one.
