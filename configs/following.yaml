@@ -32,6 +32,7 @@ video: false
 max_time_s: 600.0
 max_distance_m: 0.0          # 0 = the whole road
 end_tolerance_m: 2.0
+max_overrun_m: 6.0           # [m] driven past the true end of the road -> not completed
 drop_detections_after_s: -1.0
 follower:                    # drone PD follower (control/drone.py FollowerGains)
   lead_s: 0.0                # aim at the car itself: a lead swings the view out at hairpins

@@ -26,11 +26,14 @@ reset at every fresh estimate); the drone follows that dead-reckoned car. Ground
 that never feeds back.
 
 Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
-- ``completed``: ended at the map's end with the true car within ``end_tolerance_m``
-  (along the true road) of the goal and never off the road.
-- ``time_s``: sim time to the goal; ``time_min_s``: physical minimum time over the same
-  stretch of the TRUE centre line with the reference limits (cap 9.72 m/s, a_lat 4.0,
-  accel 2.5, brake 4.0, ``control.speed_profile``); ``time_ratio`` = time_s / time_min_s.
+- ``completed``: the true car reached the goal (the true road's end, or the part of it a
+  ``max_distance_m`` run covers) never off the road, and drove at most ``max_overrun_m``
+  past it (``overrun_m``: a map longer than the road leads the car off its end). The
+  errors below are scored up to that moment.
+- ``time_s``: sim time to the goal (``loop_time_s``: until the loop ended);
+  ``time_min_s``: physical minimum time over the same stretch of the TRUE centre line
+  with the reference limits (cap 9.72 m/s, a_lat 4.0, accel 2.5, brake 4.0,
+  ``control.speed_profile``); ``time_ratio`` = time_s / time_min_s.
 - ``cross_track_rms_m``/``_max_m``: true chassis centre vs the true centre line
   (``world.project_to_road``), over control ticks.
 - ``heading_error_rms_deg``: true car yaw vs the true road's heading at its projection
@@ -145,6 +148,7 @@ class FollowConfig:
     max_time_s: float = 600.0  # [s] sim time limit
     max_distance_m: float = 0.0  # [m] stop after this much of the map (0: the whole road)
     end_tolerance_m: float = 2.0  # [m] true car within this of the goal counts as arrived
+    max_overrun_m: float = 6.0  # [m] driven past the true road's end (map too long) -> failed
     drop_detections_after_s: float = -1.0  # fault injection: no measurement after t (< 0 off)
 
     def __post_init__(self):
@@ -584,18 +588,28 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
     log.update(s_true=s_true, cross_track=lateral, heading_err=heading_err, pos_err=pos_err,
                height_agl=height_agl)  # fmt: skip
 
-    # the goal on the true road: where the map's goal point projects
-    gx, gy = loop.path.position(loop.goal_s)
-    goal_true = float(world.project_to_road(gx, gy)[0])
+    # The goal on the true road: its end, or where the map's goal point projects for a
+    # partial run. Errors are scored until the true car first reaches it; driving on past
+    # the road's end (a map longer than the road) is ``overrun_m``, not cross-track.
+    goal_true = world.length
+    if cfg.max_distance_m > 0:
+        gx, gy = loop.path.position(loop.goal_s)
+        goal_true = min(world.length, float(world.project_to_road(gx, gy)[0]))
+    hit = np.flatnonzero(s_true >= goal_true - 1e-3)
+    end = int(hit[0]) + 1 if len(hit) else n  # ticks scored
+    step = np.hypot(np.diff(log["x"]), np.diff(log["y"])) if n > 1 else np.zeros(0)
+    overrun_m = float(step[end - 1 :].sum()) if len(hit) else 0.0
     true_path = Trajectory(world.centerline[:, :2])
     ref = physical_profile(true_path, REFERENCE_LIMITS, ds=0.1, v_start=0.0)
     keep = ref.s <= goal_true
     time_min = profile_time(np.append(ref.s[keep], goal_true),
                             np.append(ref.v[keep], ref.speed(goal_true)))  # fmt: skip
-    off_road = bool(n and np.any(np.abs(lateral) > world.road_width / 2.0))
-    reached = bool(n and s_true[-1] >= goal_true - cfg.end_tolerance_m)
-    completed = raw["stop_reason"] == "goal" and reached and not off_road
-    time_s = float(raw["sim_s"])
+    scored = slice(0, end)
+    lateral_s = lateral[scored]
+    off_road = bool(end and np.any(np.abs(lateral_s) > world.road_width / 2.0))
+    reached = bool(len(hit)) or bool(n and s_true[-1] >= goal_true - cfg.end_tolerance_m)
+    completed = reached and not off_road and overrun_m <= cfg.max_overrun_m
+    time_s = float(log["t"][end - 1]) if len(hit) else float(raw["sim_s"])
     valid = np.isfinite(pos_err)
     ticks = max(1, n)
     tick_ms = {k: 1e3 * v / ticks for k, v in raw["timer"].items()}
@@ -623,10 +637,12 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
         "time_ratio": time_s / time_min if time_min > 0 else math.nan,
         "distance_m": float(s_true[-1]) if n else 0.0,
         "goal_m": goal_true,
-        "cross_track_rms_m": rms(lateral),
-        "cross_track_max_m": amax(lateral),
-        "heading_error_rms_deg": math.degrees(rms(heading_err)),
-        "course_error_rms_deg": math.degrees(rms(course_err)),
+        "cross_track_rms_m": rms(lateral_s),
+        "cross_track_max_m": amax(lateral_s),
+        "heading_error_rms_deg": math.degrees(rms(heading_err[scored])),
+        "course_error_rms_deg": math.degrees(rms(course_err[scored])),
+        "overrun_m": overrun_m,
+        "loop_time_s": float(raw["sim_s"]),
         "detection_rate": float(cam[:, 1].mean()) if len(cam) else 0.0,
         "in_view_rate": float(cam[:, 2].mean()) if len(cam) else 0.0,
         "min_altitude_margin_m": MAX_HEIGHT_M - float(np.max(height_agl)) if n else math.nan,
