@@ -56,6 +56,7 @@ end_offset_m: 2.0           # [m] side rays of the end test
 end_spread_m: 1.5
 end_watch_ticks: 15         # hover at most this many ticks to confirm an end ...
 end_sight_min_m: 4.5        # [m] the end's position comes from sights this far or more
+end_bias_m: 0.3             # [m] the mask's end lies about this far past the road's
 lost_grace_ticks: 3
 lost_slow_s: 1.0
 lost_climb_s: 3.0

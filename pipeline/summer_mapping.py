@@ -10,8 +10,7 @@ The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
    GPS/IMU, optionally with noise (``pose_sigma_xy_m``, ``pose_sigma_yaw_deg``, white
    or Gauss-Markov with ``pose_noise_tau_s``); everything below uses that ESTIMATED pose.
 2. **Segment** the road (``perception.road_plane`` by default, or the learned
-   segmenter) and feed the frame to ``perception.mapping.RoadMapper`` (only frames taken
-   while tracking the road, see below).
+   segmenter ``perception.road_model``, imported only when asked for).
 3. **Road geometry for guidance.** The road mask, on a grid of ``grid_px`` pixels, goes
    through a distance transform; its ridge (the medial axis, where the distance to the
    road edge is locally largest) is the road's centre line in view, back-projected onto
@@ -33,15 +32,27 @@ The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
    measured, under the 20 m rule) when a low percentile of the depth image is much nearer
    than the ground below (``clearance_m``: a mountainside, a tall tree).
 
+6. **Map.** Frames taken while tracking the road go to ``perception.mapping.RoadMapper``
+   after the flight, with only the cross sections worth keeping: the midpoint on the
+   mask's medial axis along the section (``section_on_axis``: drops cuts across a
+   hairpin or cut short by a hole), not behind the launch pad over the first
+   ``start_clip_m``, not more than ``end_margin_m`` past the recognised end. ``build`` is
+   cut at the launch pad and that end (the drone's own estimates, not truth).
+
 States: ``launch`` (the first ``launch_m`` along the launch pad's yaw: at the road's very
 start the part of the image below the drone is half the flat ground beyond the road's
 end, so neither guidance nor the map use those frames) -> ``track`` <-> ``acquire`` (road
-in view but not below: fly to it) / ``lost`` (no road ahead: coast slowly for
-``lost_slow_s``, then hover and climb for ``lost_climb_s``, then fly a spiral around the
-last place the road was seen, sweeping the yaw; give up after ``lost_timeout_s``) ->
-``end``: no centre line ahead for ``end_ticks`` ticks while the mask, marched along the
-road's direction, ends inside the image (the road stops in view, it does not run out of
-it). Transitions are logged (python logging and ``RUN/log.txt``).
+in view but not below: fly to it) / ``lost`` (no road ahead: hold the last velocity for
+``lost_grace_ticks``, then coast slowly for ``lost_slow_s``, hover and climb for
+``lost_climb_s``, then fly a spiral around the last place the road was seen, sweeping the
+yaw; give up after ``lost_timeout_s``) -> ``end``. The end: the road stops in view, it
+does not run out of it (``road_end_ahead``: three rays along the road leave the mask
+inside the image at about the same distance; a bend whose centre line turns away is
+not an end); within ``end_stop_m`` the drone hovers for up to ``end_watch_ticks`` ticks
+and it is the end once ``end_ticks`` of them saw it (or the road is lost right after an
+unconfirmed watch). Its position is the median of the sights from ``end_sight_min_m``
+or more: from nearer the segmenter joins the flat ground beyond a road's end to the
+road. Transitions are logged (python logging and ``RUN/log.txt``).
 
 Ground truth (the world's centre line, the rendered semantic mask, the terrain height)
 is used only to score, in code that never feeds back; the one exception is the start
@@ -154,6 +165,8 @@ class MappingConfig:
     end_spread_m: float = 1.5  # [m]
     end_watch_ticks: int = 15  # hover at most this many ticks to confirm an end ...
     end_sight_min_m: float = 4.5  # [m] the end's position comes from sights this far or more
+    end_bias_m: float = 0.3  # [m] the mask's end lies this far past the road's (measured
+    # at 5-6 m on world1-3 and a 150 m test road: +0.0 to +0.5 m, mean +0.3 m)
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
     lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
@@ -201,6 +214,7 @@ class MappingConfig:
                      "end_watch_ticks"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s", "launch_m",
+                     "end_bias_m",
                      "lost_slow_s", "lost_climb_s", "k_lat", "iou_every",
                      "lost_grace_ticks", "section_tol_cells", "start_clip_m",
                      "seen_memory_s", "relapse_s"):  # fmt: skip
@@ -571,14 +585,16 @@ class Guidance:
 
     def _end_estimate(self):
         """(point (2,), direction (2,)) of the road's end: the median of the sights from at
-        least ``end_sight_min_m`` away (nearer, the ground beyond the end joins the mask)."""
+        least ``end_sight_min_m`` away (nearer, the ground beyond the end joins the mask),
+        less ``end_bias_m`` (even from there the mask ends a little past the road)."""
         sights = self._end_sights
         far = [x for x in sights if x[2] >= self.cfg.end_sight_min_m] or sights
         if not far:
             return None
         point = np.median(np.array([x[0] for x in far]), axis=0)
         d = np.mean(np.array([x[1] for x in far]), axis=0)
-        return point, d / max(float(np.linalg.norm(d)), 1e-9)
+        d /= max(float(np.linalg.norm(d)), 1e-9)
+        return point - self.cfg.end_bias_m * d, d
 
     def _end_ahead(self, view: RoadView, p_near: np.ndarray, direction: np.ndarray):
         """Distance [m] from p_near to the road's end in view ahead, or None."""
@@ -1176,8 +1192,37 @@ def _build(mapper: RoadMapper, start_xy, end_xy):
 
     params = inspect.signature(mapper.build).parameters
     if "start" in params and "end" in params:
-        return mapper.build(start=start_xy, end=end_xy)
-    return mapper.build()
+        road_map = mapper.build(start=start_xy, end=end_xy)
+    else:
+        road_map = mapper.build()
+    return extend_to_start(road_map, start_xy)
+
+
+def extend_to_start(road_map, start_xy, max_gap_m: float = 2.0):
+    """The map's line continued straight back to level with the launch pad.
+
+    The drone took off above the road's start, but the first metre or so of road has
+    ragged cuts (the road's start edge) that the mapper drops, so the line may begin a
+    little after it. Only the pad's position ALONG the line's start tangent is used.
+    """
+    line = np.asarray(road_map.centerline, float)
+    if start_xy is None or len(line) < 5:
+        return road_map
+    tan = line[0, :2] - line[4, :2]
+    tan /= max(float(np.linalg.norm(tan)), 1e-9)  # (2,) pointing back, out of the line
+    gap = float((np.asarray(start_xy, float) - line[0, :2]) @ tan)
+    if not 0.05 < gap <= max_gap_m:
+        return road_map
+    step = float(np.median(np.diff(road_map.s))) if len(road_map.s) > 1 else 0.5
+    k = np.append(np.arange(step, gap, step), gap)[::-1]  # (n,) [m] back from line[0]
+    new = np.column_stack([line[0, :2] + k[:, None] * tan, np.full(len(k), line[0, 2])])
+    pts = np.vstack([new, line])
+    s_new = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts[:, :2], axis=0),
+                                                           axis=1))])  # fmt: skip
+    widths = np.concatenate([np.full(len(k), road_map.widths[0]), road_map.widths])
+    settings = dict(road_map.settings, start_extension_m=round(gap, 3))
+    return dataclasses.replace(road_map, centerline=pts, s=s_new, widths=widths,
+                               settings=settings)  # fmt: skip
 
 
 def _write_flight_csv(path: Path, rows: np.ndarray) -> None:
