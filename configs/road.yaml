@@ -6,7 +6,7 @@ model:
   widths: [16, 24, 32, 64] # encoder channels at strides 2, 4, 8, 16
   context_dilations: [2, 4]
   out_stride: 2            # logits at 80x64, resized bilinearly to the frame
-epochs: 2
+epochs: 5
 batch_size: 16
 lr: 0.003
 weight_decay: 0.0001

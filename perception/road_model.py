@@ -11,7 +11,8 @@ exactly as the plane segmenter does, with its own functions:
     seg = RoadModelSegmenter("models/road_segmenter.onnx").segment(depth, K, T_world_cam)
     seg.mask, seg.edges_world, seg.center_world   # a road_plane.RoadSegmentation
 
-1. Mask = logit > ``threshold`` (from the model's metadata), valid depth only. The car is
+1. Mask = logit > ``threshold`` (from the model's metadata), depth dropouts included (the
+   network bridges them; a road with holes has false edges). The car is
    labelled road in training (it occupies the road surface), so the mask runs under it
    and the road's edges are not cut at a car.
 2. Plane: least squares (``road_plane.fit_plane_lsq``, stereo-noise weights 1 / z^4) on a
@@ -503,15 +504,18 @@ class RoadModelSegmenter:
         n_valid = int(valid.sum())
         if n_valid < max(c.min_valid_share * h * w, 50):
             return self._plane._fail(REASON_NO_DEPTH, (h, w), t0, T=T)
-        mask = (logits > self.threshold) & valid
-        share = float(mask.sum()) / n_valid
+        # The network's mask as it is: its receptive field bridges depth dropouts (edges of
+        # the car, noise), which would otherwise leave holes; the geometry uses valid depth.
+        mask = logits > self.threshold
+        road_pts = mask & valid
+        share = float(road_pts.sum()) / n_valid
         if share < self.geometry.min_inlier_share:
             reason = REASON_NO_ROAD if not mask.any() else REASON_TOO_FEW
             return self._plane._fail(reason, (h, w), t0, share=share, T=T)
 
         rays = self._plane._rays_for(K, h, w)  # (H, W, 3) float32, z = 1
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
-        plane, surface = self._fit_surface(rays, depth, mask, up)
+        plane, surface = self._fit_surface(rays, depth, road_pts, up)
         n = plane[:3].astype(np.float32)
         height = depth * (rays[..., 0] * n[0] + rays[..., 1] * n[1] + n[2]) + np.float32(plane[3])
         height[~valid] = np.nan
@@ -532,7 +536,8 @@ class RoadModelSegmenter:
         return seg
 
     def _fit_surface(self, rays, depth, mask, up) -> tuple[np.ndarray, RoadSurface]:
-        """Plane and road surface (camera frame) of the mask's points; see the module doc."""
+        """Plane and road surface (camera frame) of the points of ``mask`` (H, W) bool (valid
+        depth only); see the module doc."""
         g = self.geometry
         stride = max(1, int(round(math.sqrt(mask.sum() / g.fit_points))))
         sub = mask[::stride, ::stride]

@@ -78,7 +78,7 @@ CSV_COLUMNS = [
 @dataclass(frozen=True)
 class RoadTrainConfig:
     model: rm.RoadNetConfig = field(default_factory=rm.RoadNetConfig)
-    epochs: int = 2
+    epochs: int = 5
     batch_size: int = 16
     lr: float = 3e-3  # AdamW peak learning rate
     weight_decay: float = 1e-4  # conv weights only
