@@ -236,12 +236,10 @@ def make_segmenter(cfg: MappingConfig):
             "segmenter 'learned' needs perception/road_model.py (RoadModelSegmenter), which "
             f"is not available ({e}); use --segmenter plane"
         ) from e
-    path = Path(cfg.learned_model)
-    if not path.is_file():
-        raise RuntimeError(
-            f"segmenter 'learned': model file {path} does not exist (set learned_model=...)"
-        )
-    return RoadModelSegmenter(str(path))
+    try:  # the model path is resolved (and checked) by the segmenter itself
+        return RoadModelSegmenter(cfg.learned_model, plane_config=cfg.road)
+    except (OSError, ValueError) as e:
+        raise RuntimeError(f"segmenter 'learned': {e} (set learned_model=...)") from e
 
 
 # ---------------------------------------------------------------------- road geometry
