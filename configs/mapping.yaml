@@ -35,7 +35,7 @@ visited_m: 2.0               # [m] a crossing this near the path flown is behind
 acquire_m: 3.0               # [m] centre line farther than this from the drone -> acquire
 speed_max: 6.0               # [m/s]
 speed_min: 1.5
-speed_no_far: 3.0
+speed_no_far: 2.0            # [m/s] when the look-ahead circle finds nothing (road ends)
 a_lat: 2.0                   # [m/s^2] v = sqrt(a_lat / kappa)
 speed_up_rate: 1.5           # [m/s^2] the commanded speed rises at most this fast
 k_lat: 1.0                   # [1/s]

@@ -143,7 +143,7 @@ class MappingConfig:
     acquire_m: float = 3.0  # [m] nearest centre point farther than this -> acquire
     speed_max: float = 6.0  # [m/s]
     speed_min: float = 1.5  # [m/s]
-    speed_no_far: float = 3.0  # [m/s] cap when the look-ahead circle finds nothing
+    speed_no_far: float = 2.0  # [m/s] cap when the look-ahead circle finds nothing
     a_lat: float = 2.0  # [m/s^2] speed from the estimated curvature: v = sqrt(a_lat / kappa)
     speed_up_rate: float = 1.5  # [m/s^2] the commanded speed rises at most this fast
     k_lat: float = 1.0  # [1/s] lateral pull towards the centre line
@@ -585,9 +585,10 @@ class Guidance:
         """(point (2,), direction (2,)) of the road's end: the median of the sights from at
         least ``end_sight_min_m`` away (nearer, the ground beyond the end joins the mask),
         less ``end_bias_m`` (even from there the mask ends a little past the road)."""
-        sights = self._end_sights
-        far = [x for x in sights if x[2] >= self.cfg.end_sight_min_m] or sights
-        if not far:
+        far = [x for x in self._end_sights if x[2] >= self.cfg.end_sight_min_m]
+        if not far:  # seen only from near: where the mask ends is not where the road does
+            log.info("road end seen only from nearer than %.1f m: not used to cut the map",
+                     self.cfg.end_sight_min_m)  # fmt: skip
             return None
         point = np.median(np.array([x[0] for x in far]), axis=0)
         d = np.mean(np.array([x[1] for x in far]), axis=0)
