@@ -1095,9 +1095,9 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             timer.lap("control")
             t += dt
             k += 1
-            if bar is not None:
+            if bar is not None and k % 10 == 0:  # progress: path flown along the road
                 bar.n = min(bar.total, int(guidance.path_length))
-                bar.refresh() if k % 10 == 0 else None
+                bar.refresh()
         else:
             log.warning("flight stopped at max_time_s=%.0f s without reaching the end", t)
             final_state = "timeout"
