@@ -343,7 +343,7 @@ def _session(path: Path, threads: int):
 class RoadModelGeometry:
     """Knobs of the geometry after the network (plane refit; the edges are road_plane's)."""
 
-    fit_points: int = 3000  # strided mask pixels in the plane fit
+    fit_points: int = 1500  # strided mask pixels in the plane fit (3000: 1 ms more, <= 2 cm)
     plane_band_m: float = 0.15  # refit on mask pixels this close to the first plane [m]
     plane_band_sigmas: float = 3.0  # ... or this many stereo-noise sigmas, if larger
     min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few

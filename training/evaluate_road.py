@@ -12,8 +12,11 @@ K and pose; their masks are scored against the rendered semantic mask:
   all frames), **F1** (= Dice) per frame, **boundary error** [px]: the symmetric mean
   distance between the predicted and the true mask boundary (inner boundary pixels, not
   the image border; ``cv2.distanceTransform``), over frames where both masks have a
-  boundary (``boundary_undefined`` counts the others), **ms** per frame: wall time of
-  ``segment`` (preprocessing, network or plane fit, mask, edges), after one warm-up frame.
+  boundary (``boundary_undefined`` counts the others); pixels the mask leaves out inside
+  the road (holes at depth dropouts) count as boundary too. **ms** per frame: wall time
+  of ``segment`` (preprocessing, network or plane fit, mask, edges) after one warm-up
+  frame, and **cpu ms** (process CPU time, all threads: on a machine shared with other
+  jobs wall time swings with the load, CPU time much less).
 - Subsets: ``all`` frames and ``centre_on_road`` (the image centre is road: the mapping
   flight's case, the drone above the road; the plane segmenter keeps the road part below
   the drone only).
@@ -92,7 +95,7 @@ def summarize(rows: list[dict]) -> dict:
     if not rows:
         return {"frames": 0}
     get = lambda k: np.array([r[k] for r in rows], dtype=float)  # noqa: E731
-    b, ms = get("boundary_px"), get("ms")
+    b, ms, cpu = get("boundary_px"), get("ms"), get("cpu_ms")
     fin = np.isfinite(b)
     union = get("union").sum()
     return {
@@ -108,6 +111,8 @@ def summarize(rows: list[dict]) -> dict:
         "ms_mean": float(ms.mean()),
         "ms_median": float(np.median(ms)),
         "ms_p95": float(np.percentile(ms, 95)),
+        "cpu_ms_mean": float(cpu.mean()),
+        "cpu_ms_p95": float(np.percentile(cpu, 95)),
         "ok_share": float(get("ok").mean()),
     }
 
@@ -153,10 +158,12 @@ def evaluate(
         for name, seg in segs.items():
             if i == 0:
                 seg.segment(depth, K, T)  # warm-up: ray cache, ORT / Open3D start-up
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             r = seg.segment(depth, K, T)
+            cpu_ms = (time.process_time() - c0) * 1e3
             ms = (time.perf_counter() - t0) * 1e3
-            rows[name].append({**frame_scores(r.mask, truth), "ms": ms, "ok": bool(r.ok)})
+            scores = frame_scores(r.mask, truth)
+            rows[name].append({**scores, "ms": ms, "cpu_ms": cpu_ms, "ok": bool(r.ok)})
     keep = {"all": np.ones(len(images), bool), "centre_on_road": np.array(centre)}
     metrics = {
         name: {s: summarize([r for r, k in zip(rr, keep[s], strict=True) if k]) for s in SUBSETS}
@@ -183,7 +190,7 @@ def format_table(report: dict) -> str:
     lines = []
     head = (
         f"{'subset':<15} {'method':<8} {'frames':>6} {'IoU':>7} {'IoU pool':>8} {'F1':>7} "
-        f"{'bnd px':>7} {'ms mean':>8} {'ms p95':>7} {'ok':>5}"
+        f"{'bnd px':>7} {'ms mean':>8} {'ms p95':>7} {'cpu ms':>7} {'ok':>5}"
     )
     lines += [head, "-" * len(head)]
     for s in SUBSETS:
@@ -197,7 +204,7 @@ def format_table(report: dict) -> str:
                 f"{s:<15} {name:<8} {m['frames']:>6} {m['iou_mean']:>7.4f} "
                 f"{m['iou_pooled']:>8.4f} {m['f1_mean']:>7.4f} "
                 f"{(f'{bnd:.2f}' if bnd is not None else '-'):>7} {m['ms_mean']:>8.2f} "
-                f"{m['ms_p95']:>7.2f} {m['ok_share']:>5.2f}"
+                f"{m['ms_p95']:>7.2f} {m['cpu_ms_mean']:>7.2f} {m['ok_share']:>5.2f}"
             )
     return "\n".join(lines)
 

@@ -395,6 +395,7 @@ def build_metadata(ckpt: dict, config: rm.RoadNetConfig) -> dict:
         ort_meta.META_DATASET_CONFIG: dcfg,
         "data_seeds": {k: (dcfg.get(k) or {}).get("seed") for k in ("dataset", "val_dataset")},
         "checkpoint_epoch": ckpt.get("epoch"),
+        "train_seconds": ckpt.get("train_seconds"),  # wall time up to that checkpoint
         "val_metrics": ckpt.get("metrics"),
     }
 
