@@ -1,11 +1,12 @@
-"""Learned road segmenter: a tiny encoder-decoder on the height map, run with ONNX Runtime.
+"""Learned road segmenter: a tiny encoder-decoder on depth, run with ONNX Runtime.
 
-The network sees one channel, the depth frame as height above the fitted ground
-(``preprocess.make_input(None, depth, "depth", input_size)``: the detector's depth
-preprocessing, so altitude does not change the input), and predicts a road logit at
-``out_stride`` (4) of its input. ``RoadModelSegmenter`` resizes the logits to the frame
-(bilinear, ``cv2.INTER_LINEAR``), thresholds them and then computes everything else
-exactly as the plane segmenter does, with its own functions:
+The network sees two planes of the depth frame (``road_input``, notes below): the height
+above the fitted ground (the detector's depth channel, so altitude does not change it)
+and the local surface tilt (needs K), at ``input_size`` (160x128: a 320x240 frame at half
+size), and predicts a road logit at ``out_stride`` (2) of its input.
+``RoadModelSegmenter`` resizes the logits to the frame (bilinear, ``cv2.INTER_LINEAR``),
+thresholds them and then computes everything else as the plane segmenter does, with
+its own functions:
 
     from uavguide.perception.road_model import RoadModelSegmenter
     seg = RoadModelSegmenter("models/road_segmenter.onnx").segment(depth, K, T_world_cam)
@@ -22,10 +23,10 @@ exactly as the plane segmenter does, with its own functions:
 3. Edges, centre line and world points: ``RoadPlaneSegmenter._edges`` (cross sections,
    sub-pixel edges, back-projection onto the surface) on the learned mask.
 
-Errors: a missing, corrupt or foreign model file raises ``ModelError`` (from
-``perception.onnx_runtime``) naming the file; a depth frame that is not (H, W) float
-metres raises ``ModelError`` too. A frame without road comes back ``ok=False`` with a
-reason, as from the plane segmenter.
+Errors: a missing, corrupt or foreign model file (or one made with other preprocessing)
+raises ``ModelError`` (from ``perception.onnx_runtime``) naming the file; a depth frame
+that is not (H, W) float metres or a bad K raises ``ModelError`` too. A frame without
+road comes back ``ok=False`` with a reason, as from the plane segmenter.
 
 The network definition needs torch; the runtime does not (``build_model`` imports it
 when called), so a flight that only runs the ONNX model never loads torch.
