@@ -109,7 +109,10 @@ def build_metadata(ckpt: dict, config, decode_params: dict) -> dict:
     }
 
 
-def _write_metadata(path: Path, metadata: dict) -> None:
+DETECTOR_DOC = "uavguide car detector; see metadata_props for preprocessing and decode"
+
+
+def _write_metadata(path: Path, metadata: dict, doc_string: str = DETECTOR_DOC) -> None:
     import onnx
 
     model = onnx.load(str(path))
@@ -119,7 +122,7 @@ def _write_metadata(path: Path, metadata: dict) -> None:
         entry.key = k
         entry.value = json.dumps(v, sort_keys=True, default=str)
     model.producer_name = "uavguide export"
-    model.doc_string = "uavguide car detector; see metadata_props for preprocessing and decode"
+    model.doc_string = doc_string
     try:
         onnx.checker.check_model(model, full_check=True)
     except onnx.checker.ValidationError as e:
@@ -242,6 +245,25 @@ def check_parity(
 
 
 # ----------------------------------------------------------------------------- export
+def export_verified(model, config, out: Path, metadata: dict, check, doc_string=DETECTOR_DOC):
+    """Export to a temp file beside ``out``, write metadata, run ``check(path) -> report``
+    and move it to ``out`` only if all of that succeeds; returns (exporter, report).
+    Shared by the detector and the road segmenter, so no half-checked model is ever left."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        exporter = _torch_export(model, config, tmp)
+        _write_metadata(tmp, metadata, doc_string)
+        report = check(tmp)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return exporter, report
+
+
 def export_onnx(
     checkpoint: str | Path,
     out: str | Path,
@@ -270,18 +292,13 @@ def export_onnx(
         frames, source = parity_frames(data, ckpt, n_frames)
     else:
         source = "given"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        exporter = _torch_export(model, config, tmp)
-        _write_metadata(tmp, build_metadata(ckpt, config, decode_params))
-        parity = check_parity(tmp, model, config, frames, decode_params, atol, box_tol)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    exporter, parity = export_verified(
+        model,
+        config,
+        out,
+        build_metadata(ckpt, config, decode_params),
+        lambda path: check_parity(path, model, config, frames, decode_params, atol, box_tol),
+    )
     return {
         "out": str(out),
         "exporter": exporter,

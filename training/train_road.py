@@ -29,7 +29,6 @@ import io
 import math
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -57,7 +56,7 @@ from uavguide.perception.detector import CheckpointError, clean_state_dict
 from uavguide.perception.preprocess import PREPROCESS_META
 
 from .evaluate_road import iou_f1, road_truth
-from .export import ATOL, OPSET, ExportError, _torch_export, _write_metadata, rendered_frames
+from .export import ATOL, OPSET, ExportError, export_verified, rendered_frames
 from .train_detector import (
     NonFiniteLossError,
     available_cores,
@@ -448,27 +447,18 @@ def export_onnx(
     Raises ExportError / CheckpointError / ModelError and leaves no file at ``out`` when
     anything fails.
     """
-    import onnx
-
     t0 = time.perf_counter()
     out = Path(out)
     model, config, ckpt = build_from_checkpoint(checkpoint)
     frames, source = _parity_frames(data, ckpt, n_frames)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        exporter = _torch_export(model, config, tmp)  # the detector's exporter (p<stride>)
-        _write_metadata(tmp, build_metadata(ckpt, config))
-        proto = onnx.load(str(tmp))
-        proto.doc_string = "uavguide road segmenter; see metadata_props for preprocessing"
-        onnx.save(proto, str(tmp))
-        parity = check_parity(tmp, model, frames, atol)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    exporter, parity = export_verified(  # the detector's exporter and atomic move
+        model,
+        config,
+        out,
+        build_metadata(ckpt, config),
+        lambda path: check_parity(path, model, frames, atol),
+        doc_string="uavguide road segmenter; see metadata_props for preprocessing",
+    )
     return {
         "out": str(out),
         "exporter": exporter,
