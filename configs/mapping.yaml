@@ -57,6 +57,13 @@ end_spread_m: 1.5
 end_watch_ticks: 15         # hover at most this many ticks to confirm an end ...
 end_sight_min_m: 4.5        # [m] the end's position comes from sights this far or more
 end_bias_m: 0.3             # [m] the mask's end lies about this far past the road's
+end_survey: true            # then fly on and measure the end again from above ...
+end_segmenter: learned      # ... with this segmenter (plane | learned)
+survey_back_m: 1.0          # [m] hover this far before the first estimate
+survey_speed: 1.0           # [m/s]
+survey_ticks: 10            # frames measured there
+survey_trust_gap_m: 2.0     # [m] survey mask ends >= this past the first estimate: keep it
+end_cap_m: 3.0              # [m] the survey mask ends this far past the road (flat cap)
 lost_grace_ticks: 3
 lost_slow_s: 1.0
 lost_climb_s: 3.0

@@ -91,6 +91,13 @@ class MapperConfig:
     width_window_m: float = 5.0  # running median of the widths along the road
     end_extend_m: float = 3.0  # at most this far straight on to narrow road seen at the ends
     end_margin_m: float = 0.5  # ... stopping this much short of the farthest such point
+    # Near a known road end or start (``build(start=..., end=...)``) the cuts run into the
+    # mask's rounded end and their midpoints drift sideways (0.3-1 m over the last ~2.5
+    # m): the line's last ``end_taper_m`` before the end (first after the start) is
+    # replaced by a circular arc continuing the ``end_fit_m`` next to it (heading and
+    # curvature fitted there); 0 = off.
+    end_taper_m: float = 3.0
+    end_fit_m: float = 10.0
 
     def __post_init__(self):
         for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
@@ -234,6 +241,12 @@ class RoadMapper:
         centerline, widths, ext = self._extend_ends(
             centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
         )
+        if end is not None and c.end_taper_m > 0:
+            centerline, widths = _arc_end(centerline, widths, end, c.end_taper_m, c.end_fit_m)
+        if start is not None and c.end_taper_m > 0:  # the same at the start, line reversed
+            rev, rev_w = _arc_end(centerline[::-1], widths[::-1], start, c.end_taper_m,
+                                  c.end_fit_m)  # fmt: skip
+            centerline, widths = rev[::-1].copy(), rev_w[::-1].copy()
         if start is not None or end is not None:
             centerline, widths = _trim(centerline, widths, start, end)
         centerline, widths, s_out = _even(centerline, widths, c.spacing_m)
@@ -461,6 +474,46 @@ def _foot(line: np.ndarray, xy) -> tuple[int, float]:
     d = np.linalg.norm(a + t[:, None] * ab - np.asarray(xy, float)[:2], axis=1)
     i = int(np.argmin(d))
     return i, float(t[i])
+
+
+def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: float):
+    """The line (N, 3) with its last ``taper_m`` before the foot of ``end`` (xy) replaced
+    by a circular arc: heading and curvature are a straight-line fit of the heading over
+    the ``fit_m`` before, z continues its slope there. The arc runs on to the foot (or,
+    where the line stops short of ``end``, to the end's distance along the tangent).
+    Lines too short for that are returned unchanged."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1))])
+    i, t = _foot(line, end)
+    s_end = arc[i] + t * (arc[i + 1] - arc[i])
+    if i == len(line) - 2 and t >= 1.0:  # beyond the line's last point: on along its tangent
+        tan = line[-1, :2] - line[-2, :2]
+        tan /= max(float(np.linalg.norm(tan)), 1e-9)
+        s_end = arc[-1] + max(0.0, float((np.asarray(end, float)[:2] - line[-1, :2]) @ tan))
+    s0 = s_end - taper_m
+    if s0 < fit_m:
+        return line, widths
+    sel = (arc >= s0 - fit_m) & (arc <= s0)
+    seg = np.diff(line[sel, :2], axis=0)
+    s_mid = 0.5 * (arc[sel][1:] + arc[sel][:-1])
+    theta = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    if len(theta) < 3:
+        return line, widths
+    kappa, theta0 = np.polyfit(s_mid - s0, theta, 1)  # theta(s) = theta0 + kappa (s - s0)
+    kappa = float(np.clip(kappa, -0.2, 0.2))  # [1/m] no tighter than a 5 m radius
+    slope = np.polyfit(arc[sel] - s0, line[sel, 2], 1)[0]
+    k0 = int(np.searchsorted(arc, s0, side="right"))  # points before the taper
+    p0 = np.array([np.interp(s0, arc, line[:, k]) for k in range(3)])
+    u = np.arange(0.05, s_end - s0 + 1e-9, 0.05)  # [m] along the arc
+    if abs(kappa) > 1e-6:
+        dx = (np.sin(theta0 + kappa * u) - math.sin(theta0)) / kappa
+        dy = (math.cos(theta0) - np.cos(theta0 + kappa * u)) / kappa
+    else:
+        dx, dy = u * math.cos(theta0), u * math.sin(theta0)
+    new = np.column_stack([p0[0] + dx, p0[1] + dy, p0[2] + slope * u])
+    w0 = float(np.interp(s0, arc, widths))
+    out = np.vstack([line[:k0], p0[None], new])
+    out_w = np.concatenate([widths[:k0], [w0], np.full(len(new), w0)])
+    return out, out_w
 
 
 def _trim(line: np.ndarray, widths: np.ndarray, start, end):

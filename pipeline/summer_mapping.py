@@ -52,7 +52,15 @@ not an end); within ``end_stop_m`` the drone hovers for up to ``end_watch_ticks`
 and it is the end once ``end_ticks`` of them saw it (or the road is lost right after an
 unconfirmed watch). Its position is the median of the sights from ``end_sight_min_m``
 or more: from nearer the segmenter joins the flat ground beyond a road's end to the
-road. Transitions are logged (python logging and ``RUN/log.txt``).
+road. Then ``survey`` (``end_survey``): the drone flies on to ``survey_back_m`` before
+that estimate and, from nearly straight above, measures where ``end_segmenter``'s mask
+ends (``survey_ticks`` frames). Beyond every road end lies a flat cap at road height
+about the road's half width long, and depth alone cannot tell it from road: the plane
+segmenter's mask stops at the road's end on some terrain and takes in the cap on other
+terrain (0 to 4 m more), the learned segmenter's runs a steadier ``end_cap_m`` past it.
+So the first estimate is kept when the survey mask ends ``survey_trust_gap_m`` or more
+beyond it (it stopped at the road's end), else the end is the survey mask's end less
+``end_cap_m``. -> ``end``. Transitions are logged (python logging and ``RUN/log.txt``).
 
 Ground truth (the world's centre line, the rendered semantic mask, the terrain height)
 is used only to score, in code that never feeds back; the one exception is the start
@@ -104,7 +112,7 @@ log = logging.getLogger(__name__)
 DEFAULT_CONFIG = Path("configs/mapping.yaml")
 MAX_HEIGHT_M = 20.0  # [m] challenge rule: at most this above the ground below
 SEGMENTERS = ("plane", "learned")
-STATES = ("launch", "track", "acquire", "lost", "end", "abort")
+STATES = ("launch", "track", "acquire", "lost", "end", "abort", "survey")
 STATE_ID = {s: i for i, s in enumerate(STATES)}
 TICK_PARTS = ("render", "segment", "map", "control", "score")
 
@@ -167,6 +175,21 @@ class MappingConfig:
     end_sight_min_m: float = 4.5  # [m] the end's position comes from sights this far or more
     end_bias_m: float = 0.3  # [m] the mask's end lies this far past the road's (measured
     # at 5-6 m on world1-3 and a 150 m test road: +0.0 to +0.5 m, mean +0.3 m)
+    # End survey: once the end is confirmed, the drone flies on to hover near it and
+    # measures it again from nearly straight above with ``end_segmenter``. Beyond a road's
+    # end lies flat ground at road height (a rounded cap about the road's half width), so
+    # any depth mask runs on past the end; the plane segmenter's by 0 to 4 m depending on
+    # the terrain beyond, the learned segmenter's by a steady ``end_cap_m`` from above.
+    end_survey: bool = True
+    end_segmenter: str = "learned"  # "plane" | "learned": the survey's segmenter
+    survey_back_m: float = 1.0  # [m] hover this far before the first end estimate
+    survey_speed: float = 1.0  # [m/s]
+    survey_ticks: int = 10  # frames taken while hovering there
+    survey_trust_gap_m: float = 2.0  # [m] the survey mask ends this much or more past the
+    # first estimate -> the first one is kept (its mask stopped at the road's end)
+    end_cap_m: float = 3.0  # [m] the survey mask's end lies this far past the road's (the
+    # median of the three rays; 12 worlds from 0.5 m before to 1.5 m past the end: median
+    # 3.0 m, spread 2.2-4.0 m by world, steady within one)
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
     lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
@@ -199,6 +222,11 @@ class MappingConfig:
                 raise ValueError(f"MappingConfig.{name}={getattr(self, name)!r}: {why}")
 
         need(self.segmenter in SEGMENTERS, "segmenter", f"must be one of {SEGMENTERS}")
+        need(self.end_segmenter in SEGMENTERS, "end_segmenter", f"must be one of {SEGMENTERS}")
+        need(self.survey_ticks >= 1, "survey_ticks", "must be >= 1")
+        need(self.survey_speed > 0, "survey_speed", "must be > 0")
+        need(self.end_cap_m >= 0 and self.survey_back_m >= 0, "end_cap_m",
+             "end_cap_m and survey_back_m must be >= 0")  # fmt: skip
         need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
         need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
         need(1.0 <= self.camera_hz <= 50.0, "camera_hz", "must be in [1, 50] Hz")
@@ -225,9 +253,10 @@ class MappingConfig:
 
 
 # ---------------------------------------------------------------------- segmenters
-def make_segmenter(cfg: MappingConfig):
-    """The road segmenter named by ``cfg.segmenter``; ``learned`` is imported lazily."""
-    if cfg.segmenter == "plane":
+def make_segmenter(cfg: MappingConfig, name: str | None = None):
+    """The road segmenter named ``name`` (default ``cfg.segmenter``); ``learned`` is
+    imported lazily."""
+    if (name or cfg.segmenter) == "plane":
         return RoadPlaneSegmenter(cfg.road)
     try:
         from uavguide.perception.road_model import RoadModelSegmenter
@@ -531,6 +560,8 @@ class Guidance:
         self.seen: np.ndarray | None = None  # (2,) road centre last seen while acquiring
         self.seen_t = -math.inf  # [s] when
         self.last_v = (0.0, 0.0)  # [m/s] last tracking velocity command
+        self.survey: dict | None = None  # the end survey in progress (target, direction, ...)
+        self.survey_result: dict = {}  # what the survey measured (for the metrics)
 
     # ---------------------------------------------------------------- helpers
     def _remember(self, xy: np.ndarray) -> None:
@@ -649,12 +680,17 @@ class Guidance:
         self.state = new
 
     # ---------------------------------------------------------------- the tick
-    def step(self, t: float, xy: np.ndarray, yaw: float, view: RoadView, K) -> Command:
-        """One tick's command from the estimated position ``xy`` (2,) and yaw [rad]."""
+    def step(self, t: float, xy: np.ndarray, yaw: float, view: RoadView, K,
+             end_mask: np.ndarray | None = None) -> Command:  # fmt: skip
+        """One tick's command from the estimated position ``xy`` (2,) and yaw [rad].
+
+        ``end_mask``: the end segmenter's road mask of this frame, while surveying."""
         self._K = K
+        self.on_road = False
+        if self.state == "survey":
+            return self._survey(t, xy, yaw, view, end_mask)
         if self.state in ("launch", "track"):  # the path flown along the road, not searching
             self._remember(xy)
-        self.on_road = False
         if self.state == "launch":
             if float(np.linalg.norm(xy - self.launch_from)) < self.cfg.launch_m:
                 v = self.cfg.launch_speed
@@ -762,11 +798,79 @@ class Guidance:
         return Command(0.0, 0.0, self._altitude(view), 0.0, "track", "end not confirmed")
 
     def _finish(self, t: float, note: str) -> Command:
-        """The road's end: its position from the sights since the last watch began."""
+        """The road's end: its position from the sights since the last watch began; then
+        the end survey (``end_survey``) or the flight's end."""
         t0 = self.end_watch[0] if self.end_watch is not None else self.last_watch[1]
         self._end_sights = [x for x in self._end_sights if x[3] >= t0 - 1.0]
         self.end_point = self._end_estimate()
         self.end_watch = None
+        rough = self.end_point
+        if rough is None and self._end_sights:  # seen only from near: still a place to go
+            d = np.mean(np.array([x[1] for x in self._end_sights]), axis=0)
+            d /= max(float(np.linalg.norm(d)), 1e-9)
+            rough = (np.median(np.array([x[0] for x in self._end_sights]), axis=0), d)
+        if self.cfg.end_survey and rough is not None:
+            point, d = rough
+            self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
+                           "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": []}  # fmt: skip
+            self.survey_result = {"first_estimate": [float(v) for v in point]}
+            self._set_state("survey", t, f"{note}; surveying the end from above")
+            return Command(0.0, 0.0, 0.0, 0.0, "survey")
+        self._set_state("end", t, note)
+        return Command(0.0, 0.0, 0.0, 0.0, "end")
+
+    def _survey(self, t, xy, yaw, view: RoadView, end_mask) -> Command:
+        """Fly at ``survey_speed`` to ``survey_back_m`` before the first end estimate, hover
+        ``survey_ticks`` frames measuring where the end segmenter's mask ends (the
+        three-ray test from 4 m before the estimate), and place the end ``end_cap_m``
+        before their median. Too few sights keep the first estimate."""
+        cfg, sv = self.cfg, self.survey
+        d = sv["direction"]
+        to = sv["target"] - xy
+        dist = float(np.linalg.norm(to))
+        arrived = dist < 0.5 or t - sv["t0"] > 10.0
+        vz = self._altitude(view)
+        yaw_rate = self._yaw_rate(yaw, math.atan2(d[1], d[0]))
+        if not arrived:
+            v = min(cfg.survey_speed, 0.8 * dist) * to / max(dist, 1e-6)
+            return Command(float(v[0]), float(v[1]), vz, yaw_rate, "survey", "to the end")
+        sv["ticks"] += 1
+        if end_mask is not None and view.ground_z is not None and view.T_cam_world is not None:
+            normal = np.array([-d[1], d[0]])
+            ends = [_mask_end(end_mask, self._K, view.T_cam_world, view.ground_z,
+                              sv["from"] + off * normal, d)
+                    for off in (0.0, -cfg.end_offset_m, cfg.end_offset_m)]  # fmt: skip
+            if all(e is not None for e in ends):  # the cap is round: no spread test here
+                sv["sights"].append(sv["from"] + float(np.median(ends)) * d)
+        if sv["ticks"] < cfg.survey_ticks:
+            return Command(0.0, 0.0, vz, yaw_rate, "survey", "measuring the end")
+        n = len(sv["sights"])
+        self.survey_result["sights"] = n
+        if n >= max(3, cfg.survey_ticks // 3):
+            mask_end = np.median(np.array(sv["sights"]), axis=0)
+            self.survey_result["mask_end"] = [float(v) for v in mask_end]
+            first = self.end_point
+            if first is None:  # seen only from near: the raw sights, less the far bias
+                raw = np.asarray(self.survey_result["first_estimate"])
+                first = (raw - cfg.end_bias_m * d, d)
+            gap = float((mask_end - first[0]) @ d)
+            if gap >= cfg.survey_trust_gap_m:
+                # the first estimate ends a cap's length before the survey mask: that
+                # segmenter stopped at the road's end, not at the cap's
+                self.end_point = first
+                used = "first"
+            else:
+                self.end_point = (mask_end - cfg.end_cap_m * d, d)
+                used = "survey"
+            self.survey_result["used"] = used
+            note = (f"road end measured from above ({n} of {sv['ticks']} frames; mask ends "
+                    f"{gap:.1f} m past the first estimate: "
+                    f"{used} estimate used)")
+        else:
+            note = f"end survey saw the end in {n} of {sv['ticks']} frames: first estimate kept"
+            if self.end_point is None:  # seen only from near, where the cap joins the mask
+                self.end_point = (sv["target"] + (cfg.survey_back_m - cfg.end_cap_m) * d, d)
+        self.survey = None
         self._set_state("end", t, note)
         return Command(0.0, 0.0, 0.0, 0.0, "end")
 
@@ -1030,6 +1134,10 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
 
     t_setup = time.perf_counter()
     seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
+    end_model = None
+    if cfg.end_survey:
+        end_model = (seg_model if cfg.end_segmenter == cfg.segmenter
+                     else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
     rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                       look="summer", noise=NoiseConfig(model=cfg.noise_model),
                       seed=cfg.seed)  # fmt: skip
@@ -1074,7 +1182,11 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             timer.lap("segment")
             view = road_view(seg, frame.depth, K, T_est, cfg)
             xy_est = np.array([pose_est.x, pose_est.y])
-            cmd = guidance.step(t, xy_est, pose_est.yaw, view, K)
+            end_mask = None
+            if guidance.state == "survey" and end_model is not None:
+                end_seg = seg if end_model is seg_model else end_model.segment(frame.depth, K, T_est)
+                end_mask = end_seg.mask if end_seg.ok else None
+            cmd = guidance.step(t, xy_est, pose_est.yaw, view, K, end_mask)
             timer.lap("control")
             if guidance.on_road and seg.ok:
                 observations.append((_slim(mappable(seg, view, T_est, guidance, cfg)), T_est, k))
@@ -1128,6 +1240,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
         "final_state": final_state,
         "lost_events": guidance.lost_events,
         "launch_xy": guidance.launch_from.copy(),
+        "end_survey": dict(guidance.survey_result),
         "end_point": None if guidance.end_point is None else guidance.end_point[0].copy(),
         "path_length_m": guidance.path_length,
     }
@@ -1285,6 +1398,18 @@ def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.3g}"
 
 
+def _survey_scores(world, survey: dict) -> dict:
+    """The end survey's record, with how far [m] past the true end (along the road's last
+    direction) its first estimate and the survey mask's end lay (scoring only)."""
+    out = dict(survey)
+    x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
+    d = np.array([math.cos(yaw), math.sin(yaw)])
+    for key in ("first_estimate", "mask_end"):
+        if key in survey:
+            out[f"{key}_past_true_end_m"] = float((np.asarray(survey[key]) - (x, y)) @ d)
+    return out
+
+
 def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
     timer, frames = res["timer"], max(1, res["frames"])
     rows = res["rows"]
@@ -1314,6 +1439,7 @@ def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
         "frames_mapped": res["mapper"].n_frames,
         "lost_events": res["lost_events"],
         "end_error_m": _end_error(world, rows),
+        "end_survey": _survey_scores(world, res["end_survey"]),
         "path_length_m": res["path_length_m"],
         "max_height_above_ground_m": float(heights.max()) if len(heights) else None,
         "min_height_above_ground_m": float(heights.min()) if len(heights) else None,

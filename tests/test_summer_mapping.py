@@ -128,7 +128,9 @@ def test_flight_outputs(flight, short_world):
     assert len(road_map.centerline) > 200 and road_map.length == pytest.approx(150.0, abs=5.0)
     for name in ("map.png", "config.yaml", "log.txt", "flight.csv"):
         assert (out / name).stat().st_size > 0
-    assert "road ends" in (out / "log.txt").read_text()
+    log_text = (out / "log.txt").read_text()
+    assert "road ends" in log_text and "surveying the end" in log_text
+    assert saved["end_survey"]["used"] in ("first", "survey")
     assert load_config(sm.MappingConfig, out / "config.yaml").world == "test-hairpin"
 
 
@@ -142,3 +144,48 @@ def test_recovery_from_an_offset_start(short_world, tmp_path):
     assert "found again" in text or "-> track" in text
     assert m["frames_mapped"] > 10
     assert (tmp_path / "metrics.json").is_file()
+
+
+# ---------------------------------------------------------------- end survey
+def _survey_mask(mask_end_x: float, width_m: float = 7.0):
+    """A nadir camera 17 m above flat ground z = 0 at x = 9, looking along +x, and the
+    road mask of a road along the x axis whose mask runs to ``mask_end_x``."""
+    from uavguide.perception import camera
+
+    K = camera.intrinsics_for(320, 240, 60.0).K
+    pose = camera.Pose(9.0, 0.0, 17.0, 0.0, 0.0, 0.0)
+    T_world_cam = camera.world_from_camera(pose)
+    rays = camera.pixel_rays(K, 320, 240).reshape(-1, 3)  # camera frame, z = 1
+    world = camera.transform_points(T_world_cam, rays * 17.0)  # nadir: depth 17 m = ground
+    x, y = world[:, 0].reshape(240, 320), world[:, 1].reshape(240, 320)
+    return K, camera.invert_transform(T_world_cam), (np.abs(y) < width_m / 2) & (x < mask_end_x)
+
+
+@pytest.mark.parametrize("first_x, expect", [(9.7, "first"), (12.7, "survey")])
+def test_end_survey_keeps_or_replaces_the_first_estimate(first_x, expect):
+    """The survey mask ends at x = 13 (the road at 10 plus a 3 m cap). A first estimate
+    a cap's length before it is kept; one at the mask's end (the first segmenter took in
+    the cap too) is replaced by the mask's end less ``end_cap_m``: both give x ~ 10."""
+    cfg = sm.MappingConfig(progress=False)
+    K, T_cam_world, mask = _survey_mask(13.0)
+    g = sm.Guidance(cfg, 0.0, 0.0, 0.0)
+    g._K = K
+    d = np.array([1.0, 0.0])
+    g.end_point = (np.array([first_x, 0.0]), d)
+    g._end_sights = [(np.array([first_x + cfg.end_bias_m, 0.0]), d, 5.0, 0.0)]
+    g.end_watch = [0.0, 5, 5]
+    cmd = g._finish(0.0, "test")
+    assert cmd.state == "survey" and g.state == "survey"
+    view = sm.RoadView(np.zeros((0, 2)), 17.0, 17.0, 0.0, mask, T_cam_world)
+    xy, t = np.array([9.0, 0.0]), 0.0
+    for _ in range(200):  # hover (the drone does not move here): it counts as arrived
+        t += 0.1
+        if g.survey is not None:
+            g.survey["target"] = xy.copy()
+        cmd = g.step(t, xy, 0.0, view, K, end_mask=mask)
+        if cmd.state == "end":
+            break
+    assert cmd.state == "end" and g.survey_result["used"] == expect
+    assert g.survey_result["sights"] == cfg.survey_ticks
+    assert g.end_point[0][0] == pytest.approx(10.0 if expect == "survey" else first_x, abs=0.3)
+    assert g.survey_result["mask_end"][0] == pytest.approx(13.0, abs=0.3)
