@@ -111,6 +111,7 @@ def merge_sections(old: str, new: str) -> str:
     merged = {**old_parts, **new_parts}
     order = [t for _, t in BENCHMARKS]
     body = [merged[t] for t in order if t in merged]
+    body += [part for t, part in merged.items() if t not in order]  # hand-run sections stay
     return head + "\n" + "\n".join(body)
 
 
