@@ -20,7 +20,7 @@ its own functions:
    strided cloud of mask pixels, refit on the pixels within ``plane_band_m`` of it (the car
    and mask errors are not road surface), then ``road_plane.fit_surface`` (the along-road
    correction of graded bends), as the plane segmenter's final refit.
-3. Edges, centre line and world points: ``RoadPlaneSegmenter._edges`` (cross sections,
+3. Edges, centre line and world points: ``RoadPlaneSegmenter.add_edges`` (cross sections,
    sub-pixel edges, back-projection onto the surface) on the learned mask.
 
 Errors: a missing, corrupt or foreign model file (or one made with other preprocessing)
@@ -504,7 +504,7 @@ class RoadModelSegmenter:
             valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
         n_valid = int(valid.sum())
         if n_valid < max(c.min_valid_share * h * w, 50):
-            return self._plane._fail(REASON_NO_DEPTH, (h, w), t0, T=T)
+            return self._plane.failed(REASON_NO_DEPTH, (h, w), t0, T=T)
         # The network's mask as it is: its receptive field bridges depth dropouts (edges of
         # the car, noise), which would otherwise leave holes; the geometry uses valid depth.
         mask = logits > self.threshold
@@ -512,9 +512,9 @@ class RoadModelSegmenter:
         share = float(road_pts.sum()) / n_valid
         if share < self.geometry.min_inlier_share:
             reason = REASON_NO_ROAD if not mask.any() else REASON_TOO_FEW
-            return self._plane._fail(reason, (h, w), t0, share=share, T=T)
+            return self._plane.failed(reason, (h, w), t0, share=share, T=T)
 
-        rays = self._plane._rays_for(K, h, w)  # (H, W, 3) float32, z = 1
+        rays = self._plane.rays_for(K, h, w)  # (H, W, 3) float32, z = 1
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
         plane, surface = self._fit_surface(rays, depth, road_pts, up)
         n = plane[:3].astype(np.float32)
@@ -530,7 +530,7 @@ class RoadModelSegmenter:
             inlier_share=share,
             T_world_cam=T,
         )
-        self._plane._edges(seg, K, T)  # road_plane's cross sections and back-projection
+        self._plane.add_edges(seg, K, T)  # road_plane's cross sections and back-projection
         if len(seg.center_px) == 0:
             seg.ok, seg.reason = False, REASON_NO_EDGES
         seg.time_ms = (time.perf_counter() - t0) * 1e3

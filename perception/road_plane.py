@@ -386,7 +386,8 @@ class RoadPlaneSegmenter:
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r)) if r > 1 else None
 
     # ---------------------------------------------------------------- helpers
-    def _rays_for(self, K: np.ndarray, h: int, w: int) -> np.ndarray:
+    def rays_for(self, K: np.ndarray, h: int, w: int) -> np.ndarray:
+        """(H, W, 3) float32 camera rays with z = 1 through the pixel centres (cached)."""
         key = (h, w, K.tobytes())
         if key != self._rays_key:
             self._rays = camera.pixel_rays(K, w, h).astype(np.float32)
@@ -652,7 +653,9 @@ class RoadPlaneSegmenter:
             return None
         return labels == int(counts.argmax())
 
-    def _fail(self, reason, shape, t0, height=None, plane=None, share=0.0, T=None):
+    def failed(self, reason, shape, t0, height=None, plane=None, share=0.0, T=None):
+        """A RoadSegmentation with ``ok=False`` and ``reason`` (also for other segmenters
+        sharing this one's geometry: perception/road_model.py)."""
         if height is None:
             height = np.full(shape, np.nan, np.float32)
         log.debug("road plane: %s", reason)
@@ -686,9 +689,9 @@ class RoadPlaneSegmenter:
             valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
         n_valid = int(valid.sum())
         if n_valid < max(c.min_valid_share * h * w, 50):
-            return self._fail(REASON_NO_DEPTH, (h, w), t0, T=T)
+            return self.failed(REASON_NO_DEPTH, (h, w), t0, T=T)
         z = np.where(valid, depth, np.float32(0.0))
-        rays = self._rays_for(K, h, w)
+        rays = self.rays_for(K, h, w)
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
 
         # Strided fit cloud from the box-filtered depth (noise / fit_smooth_px): per pixel
@@ -709,7 +712,7 @@ class RoadPlaneSegmenter:
         rho2 = du * du + dv * dv  # (distance from the centre / (window / 2))^2
         plane, window_share = self._choose_plane(pts, np.exp(-0.5 * rho2), up)
         if plane is None:
-            return self._fail(REASON_NO_PLANE, (h, w), t0, T=T)
+            return self.failed(REASON_NO_PLANE, (h, w), t0, T=T)
 
         # Plane -> road surface grown out from the centre (graded bends are no plane).
         sig_p = self._sigma(pts[:, 2]) / max(c.fit_smooth_px, 1)
@@ -722,13 +725,13 @@ class RoadPlaneSegmenter:
         share = 0.0 if mask is None else float(mask.sum()) / n_valid
         if mask is not None and share > c.max_inlier_share:  # a 7 m road in a 20 m view
             height[~valid] = np.nan
-            seg = self._fail(REASON_NO_EDGES, (h, w), t0, height, plane, share, T=T)
+            seg = self.failed(REASON_NO_EDGES, (h, w), t0, height, plane, share, T=T)
             seg.mask = mask
             return seg
         if mask is None or share < c.min_inlier_share:
             height[~valid] = np.nan
             reason = REASON_NOT_BELOW if mask is None else REASON_TOO_FEW
-            return self._fail(reason, (h, w), t0, height, plane, share, T=T)
+            return self.failed(reason, (h, w), t0, height, plane, share, T=T)
         # Report plane and surface of the road pixels themselves.
         plane, surf, height = self._refit(mask, plane, surf, height, pts, noise_w, stride, sub,
                                           rays, z, K, up)  # fmt: skip
@@ -749,7 +752,7 @@ class RoadPlaneSegmenter:
             inlier_share=share,
             T_world_cam=T,
         )
-        self._edges(seg, K, T)
+        self.add_edges(seg, K, T)
         if len(seg.center_px) == 0:
             seg.ok, seg.reason = False, REASON_NO_EDGES
         seg.time_ms = (time.perf_counter() - t0) * 1e3
@@ -766,7 +769,10 @@ class RoadPlaneSegmenter:
         return np.repeat(np.repeat(agree, g, axis=0), g, axis=1)[:h, :w]
 
     # ---------------------------------------------------------------- edges
-    def _edges(self, seg: RoadSegmentation, K: np.ndarray, T: np.ndarray | None) -> None:
+    def add_edges(self, seg: RoadSegmentation, K: np.ndarray, T: np.ndarray | None) -> None:
+        """Fill ``seg``'s edges, centre and direction from its mask and surface (in place):
+        trace the mask's centre chain, cut it perpendicular, intersect the cuts' ends
+        with the road surface, and move them to the world when ``T`` is given."""
         c = self.config
         e1 = _principal_direction(seg.mask)
         if e1 is None:
