@@ -3,9 +3,7 @@
 # line with --set key=value; nested configs too: --set road.fit_points=3000 (RoadPlaneConfig,
 # perception/road_plane.py), --set mapper.bin_m=1.0 (MapperConfig, perception/mapping.py),
 # --set drone.speed_max=10 (DroneLimits, control/drone.py). Their defaults live in their
-# modules and are not repeated here, except the one the flight changes:
-mapper:
-  backbone_step_m: 5.0       # 1 m (MapperConfig's default) zigzags with the anchors' noise
+# modules and are not repeated here.
 world: world1
 segmenter: plane             # plane (depth plane fit) | learned (perception/road_model.py)
 learned_model: models/road_segmenter.onnx

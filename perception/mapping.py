@@ -81,7 +81,8 @@ class MapperConfig:
     width_tolerance_frac: float = 0.12  # max(tolerance_m, frac * median)
     max_nadir_offset_m: float = 10.0  # an anchor farther from the drone's nadir is not used
     anchor_jump_m: float = 3.0  # anchor offset from the nadir may change this much (median)
-    backbone_step_m: float = 1.0  # backbone vertices at least this far apart
+    backbone_step_m: float = 5.0  # backbone vertices at least this far apart (at 1 m the
+    # backbone zigzags with the anchors' 0.2-0.4 m lateral noise and the line wiggles)
     window_m: float = 40.0  # points project onto the backbone within this of their frame
     max_backbone_distance_m: float = 4.0  # points farther from the backbone are dropped
     noise_sigma_m: float = 0.0  # centre-point noise; 0 = estimated from the residuals

@@ -210,10 +210,7 @@ class MappingConfig:
     progress: bool = True  # tqdm bar over the road length
     plot: bool = True  # RUN/map.png
     road: RoadPlaneConfig = field(default_factory=RoadPlaneConfig)
-    # The mapper's backbone (per-frame anchors next to the nadir) zigzags with the anchors'
-    # +-0.2-0.4 m lateral noise at its default 1 m step; the fitted line then wiggles
-    # (world1: 632 m of map for 550 m of road, max error 1.0 m). 5 m: 550 m, max 0.44 m.
-    mapper: MapperConfig = field(default_factory=lambda: MapperConfig(backbone_step_m=5.0))
+    mapper: MapperConfig = field(default_factory=MapperConfig)
     drone: DroneLimits = field(default_factory=DroneLimits)
 
     def __post_init__(self):
