@@ -860,9 +860,11 @@ class Guidance:
                 self.end_point = (mask_end - cfg.end_cap_m * d, d)
                 used = "survey"
             self.survey_result["used"] = used
-            note = (f"road end measured from above ({n} of {sv['ticks']} frames; mask ends "
-                    f"{gap:.1f} m past the first estimate: "
-                    f"{used} estimate used)")
+            note = (
+                f"road end measured from above ({n} of {sv['ticks']} frames; mask ends "
+                f"{gap:.1f} m past the first estimate: "
+                f"{used} estimate used)"
+            )
         else:
             note = f"end survey saw the end in {n} of {sv['ticks']} frames: first estimate kept"
             if self.end_point is None:  # seen only from near, where the cap joins the mask
@@ -994,6 +996,13 @@ def mappable(seg, view: RoadView, T_world_cam: np.ndarray, guidance: Guidance, c
         keep &= (c - guidance.launch_from) @ np.array([math.cos(yaw0), math.sin(yaw0)]) >= 0
     if keep.all():
         return seg
+    return _keep_sections(seg, keep)
+
+
+def _keep_sections(seg, keep: np.ndarray):
+    """The segmentation with only its cross sections where ``keep`` (M,) bool; the world
+    fields are dropped (the map moves the camera-frame edges with the frame's pose)."""
+    left, right = seg.edges_cam
     return dataclasses.replace(
         seg,
         edges_px=(seg.edges_px[0][keep], seg.edges_px[1][keep]),
@@ -1028,15 +1037,16 @@ def _clip_beyond_end(seg, T_world_cam, end, cfg):
     if not beyond.any():
         return seg, 0
     keep = ~beyond
-    return dataclasses.replace(
-        seg,
-        edges_px=(seg.edges_px[0][keep], seg.edges_px[1][keep]),
-        edges_cam=(left[keep], right[keep]),
-        center_px=seg.center_px[keep],
-        center_cam=seg.center_cam[keep],
-        edges_world=None,
-        center_world=None,
-    ), int(beyond.sum())
+    return _keep_sections(seg, keep), int(beyond.sum())
+
+
+def _survey_mask(guidance, end_model, seg_model, seg, depth, K, T_est):
+    """While the end survey runs: the end segmenter's road mask of this frame (the
+    flight's own when the two are the same), None otherwise or without a road."""
+    if guidance.state != "survey" or end_model is None:
+        return None
+    end_seg = seg if end_model is seg_model else end_model.segment(depth, K, T_est)
+    return end_seg.mask if end_seg.ok else None
 
 
 # ---------------------------------------------------------------------- the flight
@@ -1179,10 +1189,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             timer.lap("segment")
             view = road_view(seg, frame.depth, K, T_est, cfg)
             xy_est = np.array([pose_est.x, pose_est.y])
-            end_mask = None
-            if guidance.state == "survey" and end_model is not None:
-                end_seg = seg if end_model is seg_model else end_model.segment(frame.depth, K, T_est)
-                end_mask = end_seg.mask if end_seg.ok else None
+            end_mask = _survey_mask(guidance, end_model, seg_model, seg, frame.depth, K, T_est)
             cmd = guidance.step(t, xy_est, pose_est.yaw, view, K, end_mask)
             timer.lap("control")
             if guidance.on_road and seg.ok:
