@@ -137,6 +137,24 @@ def _photometric(cfg: AugmentConfig) -> A.Compose:
     )
 
 
+def pack_planes(planes):
+    """``load_planes`` output with float16 image planes (half the memory of a frame cache);
+    labels stay float64. Heights are clipped into float16's range first: an overflow (a
+    grazing ground fit) would become inf, then NaN in augmentation."""
+    rgb, height, labels, scale = planes
+    f16 = None if rgb is None else rgb.astype(np.float16)
+    h16 = None if height is None else np.clip(height, -6e4, 6e4).astype(np.float16)
+    return f16, h16, labels, scale
+
+
+def unpack_planes(packed):
+    """The inverse of ``pack_planes`` (float32 planes, copied labels)."""
+    rgb, height, labels, scale = packed
+    rgb = None if rgb is None else rgb.astype(np.float32)
+    height = None if height is None else height.astype(np.float32)
+    return rgb, height, {k: v.copy() for k, v in labels.items()}, scale
+
+
 class DetectionDataset(Dataset):
     """Detector training/eval items from a dataset folder.
 
@@ -168,9 +186,16 @@ class DetectionDataset(Dataset):
         self._geo = _geometric(self.input_size, self.augment_config) if augment else None
         self._photo = _photometric(self.augment_config) if augment else None
         self._names = pp.CHANNELS[channels]
+        self._plane_cache: dict | None = None  # index -> pack_planes(...) (use_plane_cache)
 
     def __len__(self) -> int:
         return len(self.data)
+
+    def use_plane_cache(self, store: dict | None) -> None:
+        """Serve ``load_planes`` from ``store`` (index -> ``pack_planes(load_planes(i))``,
+        filled once, e.g. by ``training.train_detector.cache_planes``); None: decode again.
+        DataLoader workers started by fork share the store copy-on-write."""
+        self._plane_cache = store
 
     def set_epoch(self, epoch: int) -> None:
         """Choose the augmentation draw (a DataLoader re-pickles the dataset every epoch
@@ -183,6 +208,8 @@ class DetectionDataset(Dataset):
     def load_planes(self, index: int):
         """(rgb01 (H, W, 3) | None, height [m] (H, W) | None, labels, scale) at the input
         size; labels hold float64 numpy arrays in input pixels."""
+        if self._plane_cache is not None:
+            return unpack_planes(self._plane_cache[index])
         img = self.data.images[index]
         size = self.input_size
         rgb01 = height = None

@@ -227,3 +227,25 @@ def test_collate_and_dataloader(root):
 def test_bad_channels(root):
     with pytest.raises(ValueError, match="channels must be one of"):
         DetectionDataset(root, channels="gray")
+
+
+def test_plane_cache_serves_the_same_items(root, monkeypatch):
+    """``use_plane_cache`` (filled by the trainer's ``cache_planes``): the same items
+    within float16 storage, without reading a frame file again."""
+    from uavguide.training.train_detector import cache_planes
+
+    ds = DetectionDataset(root, channels="rgbd", input_size=INPUT)
+    before = [ds[i] for i in range(len(ds))]
+    assert cache_planes(ds, num_workers=0)
+
+    def no_read(*_a, **_k):
+        raise AssertionError("a frame file was read with the cache in use")
+
+    monkeypatch.setattr(ds.data, "rgb", no_read)
+    monkeypatch.setattr(ds.data, "depth", no_read)
+    for (a, ta), (b, tb) in zip(before, [ds[i] for i in range(len(ds))], strict=True):
+        torch.testing.assert_close(a, b, atol=2e-3, rtol=2e-3)
+        np.testing.assert_array_equal(ta["boxes"], tb["boxes"])
+    ds.use_plane_cache(None)
+    with pytest.raises(AssertionError, match="frame file was read"):
+        ds[0]

@@ -220,16 +220,25 @@ def test_ddp_two_processes_gloo(tmp_path):
 
 
 class PlaneFrames(torch.utils.data.Dataset):
-    """Like DetectionDataset: ``__getitem__`` builds the item from ``load_planes``."""
+    """Like DetectionDataset: ``__getitem__`` builds the item from ``load_planes``, which
+    a plane cache can serve (``use_plane_cache``)."""
 
     def __init__(self, n: int):
         self.items = SyntheticCars(n, seed=3).items
         self.reads = 0
+        self.cache = None
 
     def __len__(self):
         return len(self.items)
 
+    def use_plane_cache(self, store):
+        self.cache = store
+
     def load_planes(self, i):
+        if self.cache is not None:
+            from uavguide.datasets.loader import unpack_planes
+
+            return unpack_planes(self.cache[i])
         self.reads += 1
         image, t = self.items[i]
         labels = {"boxes": t["boxes"].numpy().astype(np.float64)}
@@ -250,4 +259,4 @@ def test_frame_cache_serves_planes_from_memory():
     for (a, la), (b, lb) in zip(before, after, strict=True):
         torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)  # float16 storage
         np.testing.assert_array_equal(la["boxes"], lb["boxes"])
-    assert not td.cache_planes(SyntheticCars(2), num_workers=0)  # no load_planes: no-op
+    assert not td.cache_planes(SyntheticCars(2), num_workers=0)  # no plane cache: no-op

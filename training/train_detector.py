@@ -164,7 +164,7 @@ def collate(batch):
 
 
 class _PlaneReader(torch.utils.data.Dataset):
-    """Index -> (index, ``dataset.load_planes(index)``), for filling the cache in workers."""
+    """Index -> (index, packed ``dataset.load_planes(index)``), to fill the cache in workers."""
 
     def __init__(self, dataset):
         self.dataset = dataset
@@ -173,38 +173,22 @@ class _PlaneReader(torch.utils.data.Dataset):
         return len(self.dataset)
 
     def __getitem__(self, i: int):
-        return i, _pack_planes(self.dataset.load_planes(i))
+        from uavguide.datasets.loader import pack_planes  # the loader's one float16 packing
+
+        return i, pack_planes(self.dataset.load_planes(i))
 
 
 def _identity(x):
     return x
 
 
-def _pack_planes(planes):
-    """float32 image planes -> float16 (half the memory); labels stay float64."""
-    rgb, height, labels, scale = planes
-    f16 = None if rgb is None else rgb.astype(np.float16)
-    # Clip into float16's range first: an overflow would become inf, then NaN in augmentation.
-    h16 = None if height is None else np.clip(height, -6e4, 6e4).astype(np.float16)
-    return f16, h16, labels, scale
-
-
-def _unpack_planes(packed):
-    rgb, height, labels, scale = packed
-    rgb = None if rgb is None else rgb.astype(np.float32)
-    height = None if height is None else height.astype(np.float32)
-    return rgb, height, {k: v.copy() for k, v in labels.items()}, scale
-
-
 def cache_planes(dataset, num_workers: int) -> bool:
-    """Decode every frame once and serve ``dataset.load_planes`` from memory.
-
-    Works with any dataset that exposes ``load_planes(index)`` (``DetectionDataset``);
-    returns False (and changes nothing) for others. The cache lives in this process;
-    DataLoader workers started by fork share it copy-on-write.
-    """
-    if not hasattr(dataset, "load_planes"):
+    """Decode every frame once (in ``num_workers`` workers) and serve the dataset's
+    ``load_planes`` from memory (``DetectionDataset.use_plane_cache``); returns False
+    (and changes nothing) for datasets without that method."""
+    if not hasattr(dataset, "use_plane_cache"):
         return False
+    dataset.use_plane_cache(None)  # decode from the files while filling
     loader = DataLoader(
         _PlaneReader(dataset),
         batch_size=None,
@@ -212,18 +196,8 @@ def cache_planes(dataset, num_workers: int) -> bool:
         collate_fn=_identity,
         worker_init_fn=_worker_init,
     )
-    dataset.load_planes = _CachedPlanes(dict(loader))  # shadows the method
+    dataset.use_plane_cache(dict(loader))
     return True
-
-
-class _CachedPlanes:
-    """``load_planes`` from memory (a class, not a lambda, so it pickles under spawn)."""
-
-    def __init__(self, store: dict):
-        self.store = store
-
-    def __call__(self, index: int):
-        return _unpack_planes(self.store[index])
 
 
 def unwrap(model: nn.Module) -> nn.Module:
