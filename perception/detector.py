@@ -13,8 +13,8 @@ config, so ``build_from_checkpoint`` rebuilds the network from the file alone.
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+
+from uavguide.config import atomic_write_bytes
 
 from .decode import NUM_OUTPUTS, Detections, decode
 
@@ -261,20 +263,26 @@ def save_checkpoint(
         "ema": clean_state_dict(ema_state) if ema_state is not None else None,
         **extra,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_checkpoint_file(path, ckpt)
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
-    """Load a detector checkpoint (``weights_only=True``); clear errors on bad files."""
+def write_checkpoint_file(path: str | os.PathLike, ckpt: dict) -> None:
+    """``torch.save`` a checkpoint dict atomically (temp file in the same folder, then
+    ``os.replace``): readers see the old file or the new, never half of one."""
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_checkpoint_file(
+    path: str | os.PathLike,
+    fmt: str,
+    what: str,
+    required: tuple[str, ...] = ("model_config", "model"),
+    map_location: str | torch.device = "cpu",
+) -> dict:
+    """Load a checkpoint dict with ``weights_only=True``: a clear CheckpointError when the
+    file is missing, unreadable, not of format ``fmt`` (``what`` names it) or lacks a key."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -282,12 +290,17 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated, not a torch file, unsafe pickle ...
         raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {e}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not a uavguide detector checkpoint")
-    for key in ("model_config", "model"):
+    if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
+        raise CheckpointError(f"{path} is not a uavguide {what} checkpoint")
+    for key in required:
         if key not in ckpt:
             raise CheckpointError(f"checkpoint {path} lacks {key!r}")
     return ckpt
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """Load a detector checkpoint (``weights_only=True``); clear errors on bad files."""
+    return read_checkpoint_file(path, CHECKPOINT_FORMAT, "detector", map_location=map_location)
 
 
 def build_from_checkpoint(

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import io
 import math
 import os
 import random
@@ -42,7 +41,7 @@ import yaml
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
-from uavguide.config import ConfigError, atomic_write_text, load_config, save_yaml, to_dict
+from uavguide.config import ConfigError, atomic_write_csv, load_config, save_yaml, to_dict
 from uavguide.perception.decode import to_coco_results
 from uavguide.perception.detector import (
     CheckpointError,
@@ -384,12 +383,7 @@ def read_results(path: Path, upto_epoch: int) -> list[dict]:
 
 
 def write_results(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_COLUMNS})
-    atomic_write_text(path, buf.getvalue())
+    atomic_write_csv(path, rows, CSV_COLUMNS)
 
 
 def _fmt_metric(m: dict | None, key: str) -> str:

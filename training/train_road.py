@@ -24,8 +24,6 @@ identical); only a verified file replaces the target.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import math
 import os
 import sys
@@ -43,8 +41,7 @@ from torch import nn
 
 from uavguide.config import (
     ConfigError,
-    atomic_write_bytes,
-    atomic_write_text,
+    atomic_write_csv,
     load_config,
     save_yaml,
     to_dict,
@@ -52,7 +49,12 @@ from uavguide.config import (
 from uavguide.perception import onnx_runtime as ort_meta
 from uavguide.perception import road_model as rm
 from uavguide.perception.camera import intrinsics_for
-from uavguide.perception.detector import CheckpointError, clean_state_dict
+from uavguide.perception.detector import (
+    CheckpointError,
+    clean_state_dict,
+    read_checkpoint_file,
+    write_checkpoint_file,
+)
 from uavguide.perception.preprocess import PREPROCESS_META
 
 from .evaluate_road import iou_f1, road_truth
@@ -189,22 +191,11 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: rm.RoadNe
         "model": clean_state_dict(model.state_dict()),
         **extra,
     }
-    buf = io.BytesIO()
-    torch.save(ckpt, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    write_checkpoint_file(path, ckpt)
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated, not a torch file, unsafe pickle ...
-        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {e}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not a uavguide road segmenter checkpoint")
-    return ckpt
+    return read_checkpoint_file(path, CHECKPOINT_FORMAT, "road segmenter", required=())
 
 
 def build_from_checkpoint(path: str | os.PathLike) -> tuple[nn.Module, rm.RoadNetConfig, dict]:
@@ -285,12 +276,7 @@ def evaluate(model, frames: RoadFrames, cfg: RoadTrainConfig, batch: int = 16) -
 
 
 def write_results(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_COLUMNS})
-    atomic_write_text(path, buf.getvalue())
+    atomic_write_csv(path, rows, CSV_COLUMNS)
 
 
 def train(

@@ -10,7 +10,9 @@ Unknown keys are errors naming the key and the valid ones; values are type-check
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import json
 import os
 import tempfile
@@ -230,6 +232,17 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
     atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=False) + "\n")
+
+
+def atomic_write_csv(path: str | os.PathLike, rows: list[dict], columns: list[str]) -> None:
+    """CSV with a header of ``columns``, one line per row dict (missing or None: empty;
+    keys not in ``columns`` are left out), written atomically."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in columns})
+    atomic_write_text(path, buf.getvalue())
 
 
 def save_yaml(path: str | os.PathLike, cfg_or_dict: Any) -> None:
