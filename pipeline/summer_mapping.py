@@ -817,10 +817,12 @@ class Guidance:
         return Command(0.0, 0.0, 0.0, 0.0, "end")
 
     def _survey(self, t, xy, yaw, view: RoadView, end_mask) -> Command:
-        """Fly at ``survey_speed`` to ``survey_back_m`` before the first end estimate, hover
-        ``survey_ticks`` frames measuring where the end segmenter's mask ends (the
-        three-ray test from 4 m before the estimate), and place the end ``end_cap_m``
-        before their median. Too few sights keep the first estimate."""
+        """Fly at ``survey_speed`` to ``survey_back_m`` before the first end estimate (at
+        most 10 s), hover ``survey_ticks`` frames measuring where the end segmenter's mask
+        ends (the median of the three rays of the end test, cast from 4 m before the
+        estimate). If that lies ``survey_trust_gap_m`` or more past the first estimate,
+        the first is kept; else the end is ``end_cap_m`` before it. Too few sights keep
+        the first estimate."""
         cfg, sv = self.cfg, self.survey
         d = sv["direction"]
         to = sv["target"] - xy
