@@ -480,8 +480,8 @@ def _foot(line: np.ndarray, xy) -> tuple[int, float]:
 def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: float):
     """The line (N, 3) with its last ``taper_m`` before the foot of ``end`` (xy) replaced
     by a circular arc: heading and curvature are a straight-line fit of the heading over
-    the ``fit_m`` before, z continues its slope there. The arc runs on to the foot (or,
-    where the line stops short of ``end``, to the end's distance along the tangent).
+    the ``fit_m`` before, z continues its slope there. The arc runs on to where it passes
+    ``end`` (also where the line stopped short of it).
     Lines too short for that are returned unchanged."""
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1))])
     i, t = _foot(line, end)
@@ -504,7 +504,7 @@ def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: f
     slope = np.polyfit(arc[sel] - s0, line[sel, 2], 1)[0]
     k0 = int(np.searchsorted(arc, s0, side="right"))  # points before the taper
     p0 = np.array([np.interp(s0, arc, line[:, k]) for k in range(3)])
-    u = np.arange(0.05, s_end - s0 + 1e-9, 0.05)  # [m] along the arc
+    u = np.arange(0.05, s_end - s0 + 1.0 + 1e-9, 0.05)  # [m] along the arc, 1 m spare
     if abs(kappa) > 1e-6:
         dx = (np.sin(theta0 + kappa * u) - math.sin(theta0)) / kappa
         dy = (math.cos(theta0) - np.cos(theta0 + kappa * u)) / kappa
@@ -514,7 +514,10 @@ def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: f
     w0 = float(np.interp(s0, arc, widths))
     out = np.vstack([line[:k0], p0[None], new])
     out_w = np.concatenate([widths[:k0], [w0], np.full(len(new), w0)])
-    return out, out_w
+    j, f = _foot(out[k0:], end)  # cut where the arc passes the end (its foot on the arc)
+    j += k0
+    cut = out[j] + f * (out[j + 1] - out[j])
+    return np.vstack([out[: j + 1], cut[None]]), np.concatenate([out_w[: j + 1], [w0]])
 
 
 def _trim(line: np.ndarray, widths: np.ndarray, start, end):

@@ -262,3 +262,27 @@ def test_build_trims_to_known_start_and_end(built):
     assert trimmed.length == pytest.approx(road_map.length - 13.0, abs=0.5)
     assert np.allclose(np.diff(trimmed.s)[:-1], 0.5, atol=1e-6)
     assert len(trimmed.widths) == len(trimmed.centerline) == len(trimmed.s)
+
+
+def test_arc_end_replaces_a_drifting_end_with_the_circle():
+    """A line on a 40 m circle whose last 2.5 m drift 0.8 m sideways (the cuts at a
+    mask's rounded end): ``_arc_end`` puts its last 3 m back on the circle."""
+    from uavguide.perception.mapping import _arc_end
+
+    r = 40.0
+    s = np.arange(0.0, 60.0 + 1e-9, 0.5)
+    a = s / r
+    line = np.column_stack([r * np.sin(a), r * (1 - np.cos(a)), 0.01 * s])
+    drift = np.clip((s - 57.5) / 2.5, 0.0, 1.0) * 0.8
+    normal = np.column_stack([-np.sin(a), np.cos(a)])  # towards the centre (left)
+    bent = line.copy()
+    bent[:, :2] += drift[:, None] * normal
+    out, widths = _arc_end(bent, np.full(len(s), 7.0), line[-1, :2], taper_m=3.0, fit_m=10.0)
+    assert len(out) == len(widths)
+    dist = np.abs(np.hypot(out[:, 0], out[:, 1] - r) - r)  # off the true circle [m]
+    assert dist.max() < 0.03
+    assert np.linalg.norm(out[-1, :2] - line[-1, :2]) < 0.05  # reaches the end's foot
+    assert out[-1, 2] == pytest.approx(line[-1, 2], abs=0.01)  # z continues its slope
+    short = bent[:20]  # shorter than taper + fit: unchanged
+    same, _ = _arc_end(short, np.full(20, 7.0), short[-1, :2], 3.0, 10.0)
+    np.testing.assert_array_equal(same, short)
