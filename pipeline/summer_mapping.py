@@ -559,6 +559,7 @@ class Guidance:
         self.last_v = (0.0, 0.0)  # [m/s] last tracking velocity command
         self.survey: dict | None = None  # the end survey in progress (target, direction, ...)
         self.survey_result: dict = {}  # what the survey measured (for the metrics)
+        self.false_ends: list = []  # (2,) places an end survey found the road going on
 
     # ---------------------------------------------------------------- helpers
     def _remember(self, xy: np.ndarray) -> None:
@@ -631,6 +632,10 @@ class Guidance:
                                direction, self.cfg.end_offset_m, self.cfg.end_spread_m)  # fmt: skip
         if end_d is not None and np.linalg.norm(p_near + end_d * direction - self.launch_from) < 8:
             end_d = None  # the road's start (the launch pad) looks like an end
+        if end_d is not None and any(
+            np.linalg.norm(p_near + end_d * direction - f) < 3.0 for f in self.false_ends
+        ):
+            end_d = None  # a bend the end survey found the road going on from
         self.end_distance = end_d
         return end_d
 
@@ -834,6 +839,9 @@ class Guidance:
             v = min(cfg.survey_speed, 0.8 * dist) * to / max(dist, 1e-6)
             return Command(float(v[0]), float(v[1]), vz, yaw_rate, "survey", "to the end")
         sv["ticks"] += 1
+        sv["goes_on"] = sv.get("goes_on", 0) + self._road_goes_on(xy, view)
+        if sv["goes_on"] * 2 > cfg.survey_ticks:  # a bend's outer edge, not the road's end
+            return self._resume(t, view, sv["goes_on"], sv["ticks"])
         if end_mask is not None and view.ground_z is not None and view.T_cam_world is not None:
             normal = np.array([-d[1], d[0]])
             ends = [_mask_end(end_mask, self._K, view.T_cam_world, view.ground_z,
@@ -874,6 +882,31 @@ class Guidance:
         self.survey = None
         self._set_state("end", t, note)
         return Command(0.0, 0.0, 0.0, 0.0, "end")
+
+    def _road_goes_on(self, xy: np.ndarray, view: RoadView) -> bool:
+        """The centre line in view crosses the ``far_m`` circle around the drone somewhere
+        not flown over: the road goes on from here. (At a real end the mask runs on
+        over the flat cap, but its ridge stops ``ridge_min_m`` short of the cap's rim,
+        within ~4.5 m of the hovering drone: a smaller circle would cross it.)"""
+        cfg = self.cfg
+        if len(view.ridge) < 3:
+            return False
+        crossings = circle_crossings(view.ridge, xy, cfg.far_m, cfg.annulus_m, cfg.bin_deg)
+        return any(not self._visited(c.point) for c in crossings)
+
+    def _resume(self, t: float, view: RoadView, goes_on: int, ticks: int) -> Command:
+        """The survey found the road going on beyond the 'end': back to tracking; end
+        sights within 3 m of that place are ignored from now on."""
+        self.false_ends.append(
+            self.survey["target"] + self.cfg.survey_back_m * self.survey["direction"]
+        )
+        self.survey = None
+        self.end_point = None
+        self.survey_result["cancelled"] = self.survey_result.get("cancelled", 0) + 1
+        self.last_watch = None
+        self._set_state("track", t, f"not the road's end: the road goes on in {goes_on} of "
+                                    f"{ticks} survey frames (a bend)")  # fmt: skip
+        return Command(0.0, 0.0, self._altitude(view), 0.0, "track", "end cancelled")
 
     def _lose(self, t: float, note: str) -> Command | None:
         """Lost; but lost just after an end that was not confirmed: that was the end."""

@@ -189,3 +189,31 @@ def test_end_survey_keeps_or_replaces_the_first_estimate(first_x, expect):
     assert g.survey_result["sights"] == cfg.survey_ticks
     assert g.end_point[0][0] == pytest.approx(10.0 if expect == "survey" else first_x, abs=0.3)
     assert g.survey_result["mask_end"][0] == pytest.approx(13.0, abs=0.3)
+
+
+def test_end_survey_cancels_when_the_road_goes_on():
+    """At a hairpin's exit the rays can leave the mask at its outer edge like at an end;
+    hovering there, the centre line in view runs on to a place not flown over, so the
+    survey gives the end up, tracking resumes and later sights there are ignored."""
+    cfg = sm.MappingConfig(progress=False)
+    K, T_cam_world, mask = _survey_mask(13.0)
+    g = sm.Guidance(cfg, 0.0, 0.0, 0.0)
+    g._K = K
+    d = np.array([1.0, 0.0])
+    g.end_point = (np.array([10.0, 0.0]), d)
+    g._end_sights = [(np.array([10.3, 0.0]), d, 5.0, 0.0)]
+    g.end_watch = [0.0, 5, 5]
+    g._finish(0.0, "test")
+    ridge = np.column_stack([np.full(40, 9.0), np.linspace(0.0, 12.0, 40)])  # turns left
+    view = sm.RoadView(ridge, 17.0, 17.0, 0.0, mask, T_cam_world)
+    xy, t, cmd = np.array([9.0, 0.0]), 0.0, None
+    for _ in range(50):
+        t += 0.1
+        if g.survey is not None:
+            g.survey["target"] = xy.copy()
+        cmd = g.step(t, xy, 0.0, view, K, end_mask=mask)
+        if g.state != "survey":
+            break
+    assert g.state == "track" and cmd.state == "track"
+    assert g.end_point is None and g.survey_result["cancelled"] == 1
+    assert len(g.false_ends) == 1 and np.linalg.norm(g.false_ends[0] - (10.0, 0.0)) < 0.5
