@@ -507,6 +507,13 @@ def circle_crossings(points: np.ndarray, centre, radius: float, half_width: floa
     return out
 
 
+def _median_sight(sights: list) -> tuple[np.ndarray, np.ndarray]:
+    """(median point (2,), mean unit direction (2,)) of end sights (point, direction, ...)."""
+    point = np.median(np.array([x[0] for x in sights]), axis=0)
+    d = np.mean(np.array([x[1] for x in sights]), axis=0)
+    return point, d / max(float(np.linalg.norm(d)), 1e-9)
+
+
 def _angle_diff(a: float, b: float) -> float:
     return abs(camera.wrap_angle(a - b))
 
@@ -619,9 +626,7 @@ class Guidance:
             log.info("road end seen only from nearer than %.1f m: not used to cut the map",
                      self.cfg.end_sight_min_m)  # fmt: skip
             return None
-        point = np.median(np.array([x[0] for x in far]), axis=0)
-        d = np.mean(np.array([x[1] for x in far]), axis=0)
-        d /= max(float(np.linalg.norm(d)), 1e-9)
+        point, d = _median_sight(far)
         return point - self.cfg.end_bias_m * d, d
 
     def _end_ahead(self, view: RoadView, p_near: np.ndarray, direction: np.ndarray):
@@ -808,9 +813,7 @@ class Guidance:
         self.end_watch = None
         rough = self.end_point
         if rough is None and self._end_sights:  # seen only from near: still a place to go
-            d = np.mean(np.array([x[1] for x in self._end_sights]), axis=0)
-            d /= max(float(np.linalg.norm(d)), 1e-9)
-            rough = (np.median(np.array([x[0] for x in self._end_sights]), axis=0), d)
+            rough = _median_sight(self._end_sights)
         if self.cfg.end_survey and rough is not None:
             point, d = rough
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
