@@ -18,6 +18,7 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -211,6 +212,32 @@ class Frame:
     car: CarState | None  # truth, None when no car in the world
     look: str
     car_pixels_unoccluded: int = 0  # car pixels in the image were nothing in front of it
+    # (u0, v0, w, h) [px] of the full image when only that window was rendered (K is then
+    # the window's: principal point shifted by (u0, v0)); None for a full frame
+    window: tuple[int, int, int, int] | None = None
+
+
+def crop_frame(frame: Frame, window) -> Frame:
+    """The (u0, v0, w, h) [px] window of a full frame, as ``render(..., window=)`` gives it
+    (same pixels, K of the window; noise as drawn for the full frame)."""
+    if frame.window is not None:
+        raise ValueError(f"crop_frame needs a full frame, got a window {frame.window}")
+    u0, v0, w, h = (int(x) for x in window)
+    H, W = frame.depth.shape
+    if w <= 0 or h <= 0 or u0 < 0 or v0 < 0 or u0 + w > W or v0 + h > H:
+        raise ValueError(f"window {(u0, v0, w, h)} must lie inside the {W}x{H} frame")
+    rows, cols = slice(v0, v0 + h), slice(u0, u0 + w)
+    K = frame.K.copy()
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    return dataclasses.replace(
+        frame,
+        depth=frame.depth[rows, cols],
+        rgb=None if frame.rgb is None else frame.rgb[rows, cols],
+        mask=None if frame.mask is None else frame.mask[rows, cols],
+        K=K,
+        window=(u0, v0, w, h),
+    )
 
 
 def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -311,7 +338,12 @@ class Renderer:
 
         vertices, triangles = self._build_static(parts)
         self._build_tables(parts, car, _triangle_normals(vertices, triangles))
-        self._car_scene = None
+        # The car's scene is built once, in its body frame; its rays are moved into that
+        # frame per frame (a rigid move keeps t_hit), so set_car rebuilds nothing.
+        self._car_scene = o3d.t.geometry.RaycastingScene()
+        self._car_scene.add_triangles(
+            o3d.core.Tensor(self._car_vertices), o3d.core.Tensor(self._car_triangles)
+        )
         self.car: CarState | None = None
 
     # -- scene and per-triangle tables ---------------------------------------------------
@@ -420,27 +452,24 @@ class Renderer:
     def set_car(self, x, y=None, yaw=None) -> CarState | None:
         """Put the car at (x, y) [m], yaw [rad] on the terrain; ``set_car(None)`` removes it."""
         if x is None:
-            self.car, self._car_scene = None, None
+            self.car = None
             return None
         if y is None or yaw is None:
             raise ValueError("set_car needs x, y and yaw (or None to remove the car)")
         state = self.car_pose_on_ground(float(x), float(y), float(yaw))
         T = state.world_from_body()
-        v = camera.transform_points(T, self._car_vertices).astype(np.float32)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(self._car_triangles))
         normals = self._car_normals_body @ T[:3, :3].T.astype(np.float32)
         self._colour[self._car_offset : self._miss] = self._shaded(
             self._car_albedo, normals, snow=False
         )
-        self.car, self._car_scene = state, scene
+        self.car = state
         return state
 
-    def _car_window(self, T_cam_world: np.ndarray) -> tuple[int, int, int, int] | None:
-        """Pixel rectangle (u0, u1, v0, v1) holding the car's projection, or None if off-image."""
-        W, H = self.config.width, self.config.height
+    def _car_window(self, T_cam_world, K, W: int, H: int) -> tuple[int, int, int, int] | None:
+        """Pixel rectangle (u0, u1, v0, v1) of a W x H image with intrinsics K holding the
+        car's projection, or None if off-image."""
         corners = camera.transform_points(self.car.world_from_body(), self._car_corners)
-        uv, z = camera.project(corners, self.K, T_cam_world)
+        uv, z = camera.project(corners, K, T_cam_world)
         if np.any(z < _NEAR_M):
             return (0, W, 0, H)  # the box straddles the camera plane: cast everything
         u0 = max(int(math.floor(uv[:, 0].min())) - 1, 0)
@@ -452,10 +481,22 @@ class Renderer:
         return (u0, u1, v0, v1)
 
     # -- rendering -----------------------------------------------------------------------
-    def render(self, pose: camera.Pose, rng=None, outputs=OUTPUTS) -> Frame:
+    def _check_window(self, window) -> tuple[int, int, int, int]:
+        W, H = self.config.width, self.config.height
+        try:
+            u0, v0, w, h = (int(x) for x in window)
+        except (TypeError, ValueError):
+            raise ValueError(f"window must be (u0, v0, w, h) [px], got {window!r}") from None
+        if w <= 0 or h <= 0 or u0 < 0 or v0 < 0 or u0 + w > W or v0 + h > H:
+            raise ValueError(f"window {(u0, v0, w, h)} must lie inside the {W}x{H} image")
+        return u0, v0, w, h
+
+    def render(self, pose: camera.Pose, rng=None, outputs=OUTPUTS, window=None) -> Frame:
         """Render a frame from drone ``pose``. ``rng`` (Generator or seed; None: the
         renderer's own, seeded by ``config.seed``) draws the depth and sensor noise.
-        ``outputs`` picks rgb and mask; depth is always returned."""
+        ``outputs`` picks rgb and mask; depth is always returned. ``window`` (u0, v0, w, h)
+        [px] renders only that part of the image (the same pixels a full frame has
+        there, less noise draws), its K the window's; rays are cast for it alone."""
         outputs = tuple(outputs)
         bad = [o for o in outputs if o not in OUTPUTS]
         if bad:
@@ -464,16 +505,24 @@ class Renderer:
         cfg = self.config
         T_world_cam = camera.world_from_camera(pose)
         T_cam_world = camera.invert_transform(T_world_cam)
+        K, K_o3d, W, H = self.K, self._K_o3d, cfg.width, cfg.height
+        if window is not None:
+            window = self._check_window(window)
+            u0, v0, W, H = window
+            K = self.K.copy()
+            K[0, 2] -= u0
+            K[1, 2] -= v0
+            K_o3d = o3d.core.Tensor(K)
         rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-            intrinsic_matrix=self._K_o3d,
+            intrinsic_matrix=K_o3d,
             extrinsic_matrix=o3d.core.Tensor(T_cam_world),
-            width_px=cfg.width,
-            height_px=cfg.height,
+            width_px=W,
+            height_px=H,
         )
         hit = self._scene.cast_rays(rays)
         t = hit["t_hit"].numpy()  # (H, W) float32 z-depth, inf = miss
         tri = np.minimum(hit["primitive_ids"].numpy(), self._miss)  # (H, W) table rows
-        n_car = self._cast_car(rays, T_cam_world, t, tri)
+        n_car = self._cast_car(rays, T_cam_world, t, tri, K)
 
         finite = np.isfinite(t)
         depth = np.where(t <= cfg.max_range_m, t, np.float32(0.0))  # inf > max_range too
@@ -486,26 +535,32 @@ class Renderer:
             depth=depth,
             rgb=rgb,
             mask=mask,
-            K=self.K.copy(),
+            K=K.copy(),
             pose=pose,
             T_world_cam=T_world_cam,
             car=self.car,
             look=cfg.look,
             car_pixels_unoccluded=n_car,
+            window=window,
         )
 
-    def _cast_car(self, rays, T_cam_world, t: np.ndarray, tri: np.ndarray) -> int:
+    def _cast_car(self, rays, T_cam_world, t: np.ndarray, tri: np.ndarray, K) -> int:
         """Cast the car's rays in its window and keep the nearer hit in ``t``/``tri`` (in place).
 
         Returns the number of in-image car pixels that nothing would hide."""
-        if self._car_scene is None:
+        if self.car is None:
             return 0
-        win = self._car_window(T_cam_world)
+        win = self._car_window(T_cam_world, K, t.shape[1], t.shape[0])
         if win is None:
             return 0
         u0, u1, v0, v1 = win
-        sub = rays[v0:v1, u0:u1].contiguous()
-        hit = self._car_scene.cast_rays(sub)
+        sub = rays.numpy()[v0:v1, u0:u1]  # (h, w, 6) world origin + direction
+        T_body_world = camera.invert_transform(self.car.world_from_body()).astype(np.float32)
+        R, tr = T_body_world[:3, :3], T_body_world[:3, 3]
+        body = np.empty(sub.shape, dtype=np.float32)
+        body[..., :3] = sub[..., :3] @ R.T + tr
+        body[..., 3:] = sub[..., 3:] @ R.T  # same length: t_hit stays the z-depth
+        hit = self._car_scene.cast_rays(o3d.core.Tensor(body))
         tc = hit["t_hit"].numpy()
         closer = tc < t[v0:v1, u0:u1]
         t[v0:v1, u0:u1][closer] = tc[closer]

@@ -31,6 +31,7 @@ META_INPUT_LAYOUT = "input_layout"  # "NCHW"
 META_CHANNELS = "channels"  # "depth" | "rgb" | "rgbd"
 META_IN_CHANNELS = "in_channels"  # C
 META_INPUT_SIZE = "input_size"  # [W, H] [px]
+META_WINDOW_MULTIPLE = "window_multiple"  # H, W dynamic: any multiple of this (max stride)
 META_PREPROCESS = "preprocess"  # preprocess.PREPROCESS_META
 META_STRIDES = "strides"  # [8, 16]
 META_OUTPUT_NAMES = "output_names"  # ["p8", "p16"]
@@ -117,7 +118,8 @@ class OnnxDetector:
 
     ``detect(rgb, depth)`` takes one frame at any resolution (RGB (H, W, 3) uint8, depth
     (H, W) float [m]; what the model's channels need) and returns ``Detections`` in
-    frame pixels.
+    frame pixels. ``detect_window`` takes a window of a frame at the model's input scale
+    (sides multiples of ``window_multiple``; models exported with dynamic H and W).
     """
 
     def __init__(
@@ -152,6 +154,9 @@ class OnnxDetector:
         self.in_channels: int = int(m[META_IN_CHANNELS])
         self.input_size: tuple[int, int] = (int(m[META_INPUT_SIZE][0]), int(m[META_INPUT_SIZE][1]))
         self.strides: tuple[int, ...] = tuple(int(s) for s in m[META_STRIDES])
+        # None: the graph's H, W are fixed at input_size (exports before dynamic windows)
+        wm = m.get(META_WINDOW_MULTIPLE)
+        self.window_multiple: int | None = None if wm is None else int(wm)
         self.output_names: list[str] = list(m[META_OUTPUT_NAMES])
         self.class_names: list[str] = list(m.get(META_CLASS_NAMES, ["ugv"]))
         self.default_score_threshold = float(m[META_SCORE_THRESHOLD])  # the exported one
@@ -196,10 +201,14 @@ class OnnxDetector:
         if len(inputs) != 1:
             raise ModelError(f"model file {self.path}: expected 1 input, has {len(inputs)}")
         self.input_name = inputs[0].name
-        shape = inputs[0].shape  # e.g. ["batch", 1, 240, 320]
+        shape = inputs[0].shape  # e.g. ["batch", 1, 240, 320] or ["batch", 1, "height", "width"]
         w, h = self.input_size
         expected = [self.in_channels, h, w]
-        if len(shape) != 4 or [int(s) if isinstance(s, int) else s for s in shape[1:]] != expected:
+        got = list(shape[1:])
+        if self.window_multiple is not None and len(shape) == 4:
+            # dynamic H and W: symbolic names in the graph
+            got[1:] = [d if isinstance(d, int) else e for d, e in zip(got[1:], (h, w))]
+        if len(shape) != 4 or got != expected:
             raise ModelError(
                 f"model file {self.path}: graph input {shape} does not match the metadata "
                 f"(B, {self.in_channels}, {h}, {w})"
@@ -225,7 +234,15 @@ class OnnxDetector:
         if not isinstance(batch, np.ndarray) or batch.dtype != np.float32:
             got = batch.dtype if isinstance(batch, np.ndarray) else type(batch).__name__
             raise ModelError(f"model {self.path.name}: input must be float32, got {got}")
-        if batch.ndim != 4 or batch.shape[1:] != (self.in_channels, h, w):
+        m = self.window_multiple
+        if m is not None and batch.ndim == 4 and batch.shape[1] == self.in_channels:
+            bh, bw = batch.shape[2:]
+            if bh < m or bw < m or bh % m or bw % m:
+                raise ModelError(
+                    f"model {self.path.name}: input H and W must be positive multiples of "
+                    f"{m}, got {tuple(batch.shape)}"
+                )
+        elif batch.ndim != 4 or batch.shape[1:] != (self.in_channels, h, w):
             raise ModelError(
                 f"model {self.path.name}: input must be (B, {self.in_channels}, {h}, {w}) "
                 f"({self.channels}), got {tuple(batch.shape)}"
@@ -250,6 +267,34 @@ class OnnxDetector:
         """One frame -> detections in frame pixels."""
         x, (sx, sy) = self.preprocess(rgb, depth)
         return self._decode(self.run_raw(x[None]))[0].scaled(sx, sy)
+
+    def detect_window(
+        self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None
+    ) -> Detections:
+        """A window of a frame at the model's input scale (no resize; both sides multiples
+        of ``window_multiple``) -> detections in window pixels.
+
+        The following loop renders and searches only a window round the tracked car; the
+        network is fully convolutional, so a window is seen as the same part of a full
+        frame would be (zero padding at its border, as at the image's)."""
+        m = self.window_multiple
+        if m is None:
+            raise ModelError(
+                f"model {self.path.name} has a fixed input size {self.input_size}: re-export "
+                "it with `uavguide export` for windows"
+            )
+        fw, fh = self._frame_size(rgb, depth)
+        if fw < m or fh < m or fw % m or fh % m:
+            raise ModelError(
+                f"model {self.path.name}: a window's sides must be multiples of {m}, got {fw}x{fh}"
+            )
+        x = make_input(
+            rgb if self.needs_rgb else None,
+            depth if self.needs_depth else None,
+            self.channels,
+            (fw, fh),
+        )
+        return self._decode(self.run_raw(x[None]))[0]
 
     def detect_batch(
         self,

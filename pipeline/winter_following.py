@@ -11,6 +11,13 @@ The closed loop, each control tick (20 Hz by default):
    heading in the world) and fuse it in the tracker (``perception.tracker``, EKF over
    x, y, yaw, v, yaw rate). With ``state="truth"`` the measurement is the true car pose
    instead (a reference for control, no perception).
+   Detection window: once the track is fresh (an accepted fix within
+   ``window_max_gap_s``) only a window round the predicted car is rendered and searched
+   (its projected diagonal plus ``window_margin_px`` each side, ~144x144 of 320x240 at
+   17 m), since those are the only pixels perception reads; otherwise (the first frame,
+   after misses) the full frame. Same pixels as the full frame there, a third of the ray
+   casting and network work: following ran 5.9-6.1x realtime on world1-3 against
+   2.6-2.8x with full frames. ``window_margin_px=0`` always renders full frames.
 2. control: Stanley steering and P speed control on the map's centre line
    (``control.trajectory`` spline) with a curvature-based speed profile, all from the
    ESTIMATED car state; the drone's PD follower stays above the estimate, its height
@@ -40,6 +47,8 @@ Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
   (includes the kinematic side-slip of the body in bends, ~15 deg on a 5 m hairpin);
   ``course_error_rms_deg``: the chassis centre's direction of travel (yaw + slip) instead.
 - ``detection_rate``: share of camera ticks with a measurement the tracker accepted.
+- ``window_rate``: share of camera ticks that rendered only the detection window;
+  ``pixel_share``: pixels rendered and searched per tick / the full frame's, mean.
 - ``in_view_rate``: share of camera ticks with the whole true car (its 8 box corners)
   inside the image.
 - ``min_altitude_margin_m``: 20 m minus the largest true height of the drone above the
@@ -150,6 +159,12 @@ class FollowConfig:
     end_tolerance_m: float = 2.0  # [m] true car within this of the goal counts as arrived
     max_overrun_m: float = 6.0  # [m] driven past the true road's end (map too long) -> failed
     drop_detections_after_s: float = -1.0  # fault injection: no measurement after t (< 0 off)
+    # Detection window: while the track is fresh, only a window round the predicted car
+    # is rendered and searched (the car's projected diagonal plus this margin each side,
+    # sides rounded up to the model's window multiple); a full frame otherwise. 0 = always
+    # full frames. Needs a detector exported with dynamic H, W (``uavguide export``).
+    window_margin_px: int = 32  # [px]
+    window_max_gap_s: float = 0.12  # [s] windows only this soon after the last accepted fix
 
     def __post_init__(self):
         def need(ok: bool, name: str, why: str):
@@ -172,6 +187,8 @@ class FollowConfig:
         need(0 < self.drone_height_m <= MAX_HEIGHT_M, "drone_height_m", "must be in (0, 20] m")
         need(self.max_distance_m >= 0, "max_distance_m", "must be >= 0")
         need(0 <= self.cap_margin < self.speed_cap, "cap_margin", "must be in [0, speed_cap)")
+        need(self.window_margin_px >= 0, "window_margin_px", "must be >= 0 (0: full frames)")
+        need(self.window_max_gap_s >= 0, "window_max_gap_s", "must be >= 0")
 
 
 def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 0.5):
@@ -285,6 +302,8 @@ class FollowLoop:
         self.outputs = tuple(outputs)
         self.rng = np.random.default_rng(cfg.seed)
         self.corners_body = _car_box_corners()
+        self.car_diag_m = 2.0 * float(np.max(np.hypot(*self.corners_body[:, :2].T)))
+        self.window_multiple = getattr(detector, "window_multiple", None)
 
         # The simulator places the car at the road's start and launches the drone above it
         # (truth, as a launch pad would); from here on the loop sees only its sensors.
@@ -301,12 +320,51 @@ class FollowLoop:
         self.last_car_z: float | None = None  # [m] ground height at the last fix
 
     # ---------------------------------------------------------------- per tick
-    def _render(self, t: float):
+    def _render(self, t: float, window):
         car = self.car.state
         self.renderer.set_car(car.x, car.y, car.yaw)
+        pose = self._camera_pose()
+        if self.video is not None:  # the video shows the whole view; perception its window
+            from uavguide.datasets.render import crop_frame
+
+            frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs)
+            return frame, (frame if window is None else crop_frame(frame, window))
+        frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs, window=window)
+        return frame, frame
+
+    def _camera_pose(self) -> camera.Pose:
         d = self.drone.state
-        pose = camera.Pose(d.x, d.y, d.z, 0.0, 0.0, d.yaw)
-        return self.renderer.render(pose, rng=self.rng, outputs=self.outputs)
+        return camera.Pose(d.x, d.y, d.z, 0.0, 0.0, d.yaw)
+
+    def _detection_window(self, t: float, predicted):
+        """(u0, v0, w, h) [px] to render and search this tick, or None for the full frame:
+        a window round the predicted car while the track is fresh (``window_margin_px``)."""
+        cfg, m = self.cfg, self.window_multiple
+        if (
+            m is None
+            or cfg.window_margin_px <= 0
+            or predicted is None
+            or not predicted.initialized
+            or self.last_car_z is None
+            or self._last_fix_t is None
+            or t - self._last_fix_t > cfg.window_max_gap_s + 1e-9
+        ):
+            return None
+        T_cw = camera.invert_transform(camera.world_from_camera(self._camera_pose()))
+        p = np.array([predicted.x, predicted.y, self.last_car_z + cfg.localize.center_height_m])
+        uv, zc = camera.project(p, self.K, T_cw)
+        uv, zc = np.asarray(uv).reshape(2), float(np.asarray(zc).reshape(-1)[0])
+        if zc <= 0.5:
+            return None
+        side = self.K[0, 0] * self.car_diag_m / zc + 2 * cfg.window_margin_px
+        side = int(math.ceil(side / m)) * m
+        W, H = (cfg.width // m) * m, (cfg.height // m) * m
+        w, h = min(side, W), min(side, H)
+        if w >= W and h >= H:
+            return None
+        u0 = int(min(max(round(uv[0] - w / 2), 0), cfg.width - w))
+        v0 = int(min(max(round(uv[1] - h / 2), 0), cfg.height - h))
+        return (u0, v0, w, h)
 
     def _measure(self, frame, t: float, predicted) -> _Measurement:
         cfg = self.cfg
@@ -315,18 +373,21 @@ class FollowLoop:
         if cfg.state == "truth":
             c = self.car.state
             return _Measurement(xyyaw=(c.x, c.y, c.yaw), n_detections=1)
-        dets = self.detector.detect(rgb=frame.rgb, depth=frame.depth)
+        if frame.window is not None:
+            dets = self.detector.detect_window(rgb=frame.rgb, depth=frame.depth)
+        else:
+            dets = self.detector.detect(rgb=frame.rgb, depth=frame.depth)
         self.timer.lap("detect")
         pred_uv = None
         if predicted is not None and predicted.initialized and self.last_car_z is not None:
             p = np.array([predicted.x, predicted.y, self.last_car_z + cfg.localize.center_height_m])
-            pred_uv, _ = camera.project(p, self.K, camera.invert_transform(frame.T_world_cam))
+            pred_uv, _ = camera.project(p, frame.K, camera.invert_transform(frame.T_world_cam))
         i = select_detection(dets, pred_uv, cfg.min_score)
         if i is None:
             return _Measurement(n_detections=len(dets))
         box, center = dets.boxes[i], dets.centers[i]
         heading = float(dets.headings[i])
-        fix = localize(box, center, heading, frame.depth, self.K, frame.T_world_cam,
+        fix = localize(box, center, heading, frame.depth, frame.K, frame.T_world_cam,
                        cfg.localize, score=float(dets.scores[i]))  # fmt: skip
         self.timer.lap("localize")
         m = _Measurement(box=box, center=center, heading_image=heading, n_detections=len(dets))
@@ -398,10 +459,13 @@ class FollowLoop:
         return fresh, accepted, lost
 
     def _camera_tick(self, t: float, predicted):
-        frame = self._render(t)
+        """Render (a window while the track is fresh) and measure: (full frame or the
+        window, what perception saw, measurement)."""
+        window = self._detection_window(t, predicted) if self.cfg.state == "perception" else None
+        frame, seen = self._render(t, window)
         self.timer.lap("render")
-        meas = self._measure(frame, t, predicted)
-        return frame, meas
+        meas = self._measure(seen, t, predicted)
+        return frame, seen, meas
 
     def _sense(self, t: float):
         """Camera tick (when due) and fusion: (estimate or None, lost)."""
@@ -414,15 +478,16 @@ class FollowLoop:
         if t + 1e-9 >= self._next_cam:
             self._next_cam += 1.0 / cfg.camera_hz
             predicted = self.tracker.state if cfg.state == "perception" else None
-            frame, meas = self._camera_tick(t, predicted)
+            frame, seen, meas = self._camera_tick(t, predicted)
         estimate, accepted, lost = self._estimate(meas, t)
         self._ticked = True
         if frame is not None:
-            self.cam_rows.append((t, accepted, self._in_view(frame), meas.n_detections))
-            g = ground_below_camera(frame.depth, self.K, frame.T_world_cam, meas.box)
+            px = seen.depth.size / float(self.cfg.width * self.cfg.height)
+            self.cam_rows.append((t, accepted, self._in_view(frame), meas.n_detections, px))
+            g = ground_below_camera(seen.depth, seen.K, seen.T_world_cam, meas.box)
             self.height_meas = None if g is None else self.drone.state.z - g
             if self.video is not None:
-                self._video_frame(frame, meas, estimate, t)
+                self._video_frame(frame, meas, estimate, t, seen.window)
         self.timer.lap("track")
         return estimate, lost
 
@@ -457,7 +522,7 @@ class FollowLoop:
         """Drive the loop to its end; returns the raw log (see ``LOG_COLUMNS``)."""
         cfg = self.cfg
         rows = []
-        self.cam_rows = []  # per camera tick: (t, accepted, in view, n detections)
+        self.cam_rows = []  # per camera tick: (t, accepted, in view, n detections, pixel share)
         self._ticked, self._last_fix_t = False, None
         self._next_cam = 0.0
         self.acquired, self.stopping = False, False
@@ -496,7 +561,7 @@ class FollowLoop:
         return {
             "cpu_s": cpu,
             "rows": np.array(rows, dtype=float).reshape(-1, len(LOG_COLUMNS)),
-            "cam": np.array(self.cam_rows, dtype=float).reshape(-1, 4),
+            "cam": np.array(self.cam_rows, dtype=float).reshape(-1, 5),
             "stop_reason": stop_reason,
             "wall_s": wall,
             "sim_s": t,
@@ -518,7 +583,7 @@ class FollowLoop:
                 steer_cmd, accel_cmd, d.x, d.y, d.z, d.yaw,
                 nan if height_meas is None else height_meas, float(lost))  # fmt: skip
 
-    def _video_frame(self, frame, meas, estimate, t):
+    def _video_frame(self, frame, meas, estimate, t, window=None):
         from uavguide.pipeline.report import draw_overlay
 
         T_cw = camera.invert_transform(frame.T_world_cam)
@@ -534,10 +599,19 @@ class FollowLoop:
             p = np.array([estimate.x, estimate.y, z_car + self.cfg.localize.center_height_m])
             est_uv = camera.project(p, self.K, T_cw)[0]
         rgb = frame.rgb if frame.rgb is not None else np.zeros((*frame.depth.shape, 3), np.uint8)
-        img = draw_overlay(rgb, None if meas is None else meas.box,
-                           None if meas is None else meas.center,
+        box, center = (None, None) if meas is None else (meas.box, meas.center)
+        if window is not None:  # perception's window -> full-frame pixels
+            off = np.array(window[:2], dtype=float)
+            box = None if box is None else np.asarray(box, float) + np.tile(off, 2)
+            center = None if center is None else np.asarray(center, float) + off
+        img = draw_overlay(rgb, box, center,
                            None if meas is None else meas.heading_image, uv, est_uv,
                            f"t={t:5.1f}s v={self.car.state.v:4.1f}m/s")  # fmt: skip
+        if window is not None:  # what perception rendered and searched this tick
+            import cv2
+
+            u0, v0, w, h = window
+            cv2.rectangle(img, (u0, v0), (u0 + w - 1, v0 + h - 1), (150, 150, 150), 1)
         self.video.write(img)
 
 
@@ -644,6 +718,9 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
         "overrun_m": overrun_m,
         "loop_time_s": float(raw["sim_s"]),
         "detection_rate": float(cam[:, 1].mean()) if len(cam) else 0.0,
+        # share of camera ticks rendered and searched as a window, and of pixels rendered
+        "window_rate": float((cam[:, 4] < 1.0).mean()) if len(cam) else 0.0,
+        "pixel_share": float(cam[:, 4].mean()) if len(cam) else 0.0,
         "in_view_rate": float(cam[:, 2].mean()) if len(cam) else 0.0,
         "min_altitude_margin_m": MAX_HEIGHT_M - float(np.max(height_agl)) if n else math.nan,
         "max_height_agl_m": float(np.max(height_agl)) if n else math.nan,

@@ -11,7 +11,9 @@ import torch
 
 from uavguide.perception.camera import intrinsics_for, pixel_to_camera
 from uavguide.perception.detector import Detector, DetectorConfig, save_checkpoint
+from uavguide.perception.decode import decode
 from uavguide.perception.onnx_runtime import ModelError, OnnxDetector, read_metadata
+from uavguide.perception.preprocess import make_input
 from uavguide.training.export import ExportError, export_onnx, main
 from uavguide.training.predict import TorchDetector
 
@@ -86,6 +88,30 @@ def test_export_parity_and_metadata(exported):
     assert m["train_config"] == {"lr": 1e-3} and m["dataset_config"] == {"n_frames": 8}
     assert 0 < m["score_threshold"] < 1 and 0 < m["nms_iou"] < 1
     assert det.input_size == (160, 128) and det.channels == "depth"
+    assert m["window_multiple"] == 16 and det.window_multiple == 16
+    assert report["window"]["max_abs_diff"] <= 1e-4 and report["window"]["size"] == [80, 80]
+
+
+def test_windows_of_the_input_scale_run_and_match_torch(exported, checkpoint):
+    """Dynamic H, W: a window of a frame at the input scale gives PyTorch's detections."""
+    out, _, frames = exported
+    ort_det = OnnxDetector(out, score_threshold=0.2)
+    pt = TorchDetector(checkpoint, score_threshold=0.2)
+    _, depth = frames[0]
+    small = cv2.resize(depth, (160, 128), interpolation=cv2.INTER_AREA)  # input scale
+    win = small[16:80, 32:128]  # 96 x 64
+    a = ort_det.detect_window(depth=win)
+    x = make_input(None, win, "depth", (96, 64))[None]
+    with torch.inference_mode():
+        raw = [o.numpy() for o in pt.model(torch.from_numpy(x))]
+    b = decode(raw, (8, 16), score_threshold=0.2, nms_iou=ort_det.nms_iou,
+               max_detections=ort_det.max_detections)[0]  # fmt: skip
+    assert len(a) == len(b) > 0
+    np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-3)
+    with pytest.raises(ModelError, match="multiples of 16, got 90x64"):
+        ort_det.detect_window(depth=win[:, :90])
+    with pytest.raises(ModelError, match="positive multiples of 16"):
+        ort_det.run_raw(np.zeros((1, 1, 60, 80), np.float32))
 
 
 def test_ort_and_torch_give_the_same_frame_detections(exported, checkpoint):

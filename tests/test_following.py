@@ -103,6 +103,8 @@ def test_perception_in_the_loop_short_run(short_world, tmp_path):
     assert m["detection_rate"] >= 0.9
     assert m["position_error_mean_m"] <= 0.3
     assert m["cross_track_max_m"] <= 0.5
+    # after the first full frame the loop renders and searches a window round the car
+    assert m["window_rate"] >= 0.9 and m["pixel_share"] < 0.6
 
 
 def test_missing_model_is_a_clear_error(short_world, tmp_path):
@@ -118,6 +120,8 @@ def test_config_rejects_bad_values():
         apply_overrides(FollowConfig(), ["state=magic"])
     with pytest.raises(ConfigError, match="drone_height_m"):
         apply_overrides(FollowConfig(), ["drone_height_m=25"])
+    with pytest.raises(ConfigError, match="window_margin_px"):
+        apply_overrides(FollowConfig(), ["window_margin_px=-1"])
     assert apply_overrides(FollowConfig(), ["stanley.k_e=2.5"]).stanley.k_e == 2.5
 
 

@@ -17,6 +17,7 @@ from uavguide.datasets.render import (
     RenderConfig,
     Renderer,
     car_labels,
+    crop_frame,
 )
 from uavguide.perception import camera
 
@@ -291,6 +292,35 @@ def test_determinism_of_full_frames():
     for k in ("depth", "rgb", "mask"):
         assert np.array_equal(getattr(f1, k), getattr(f2, k))
     assert not np.array_equal(r.render(pose, rng=4).rgb, f1.rgb)
+
+
+def test_window_renders_the_same_pixels_with_the_window_k():
+    r = renderer(world=PlaneWorld(road=True), width=160, height=120)
+    r.set_car(1.0, 0.5, 0.6)
+    pose = camera.Pose(0.0, 0.0, 117.0, 0.0, 0.0, 0.3)
+    full = r.render(pose)
+    win = (40, 24, 64, 48)
+    w = r.render(pose, window=win)
+    u0, v0, ww, hh = win
+    assert w.window == win and w.depth.shape == (hh, ww) and w.rgb.shape == (hh, ww, 3)
+    sub = (slice(v0, v0 + hh), slice(u0, u0 + ww))
+    np.testing.assert_allclose(w.depth, full.depth[sub], atol=1e-4)
+    assert np.array_equal(w.mask, full.mask[sub]) and (w.mask == SEM_CAR).any()
+    assert w.K[0, 2] == full.K[0, 2] - u0 and w.K[1, 2] == full.K[1, 2] - v0
+    # the window's K back-projects its pixels to the same world points as the full frame's
+    p_w = camera.pixel_to_world(10.5, 20.5, w.depth[20, 10], w.K, w.T_world_cam)
+    p_f = camera.pixel_to_world(u0 + 10.5, v0 + 20.5, full.depth[v0 + 20, u0 + 10], full.K,
+                                full.T_world_cam)  # fmt: skip
+    np.testing.assert_allclose(p_w, p_f, atol=1e-3)
+    c = crop_frame(full, win)
+    assert c.window == win and np.array_equal(c.depth, full.depth[sub])
+    np.testing.assert_array_equal(c.K, w.K)
+    with pytest.raises(ValueError, match="inside the 160x120 image"):
+        r.render(pose, window=(120, 0, 64, 48))
+    with pytest.raises(ValueError, match=r"window must be \(u0, v0, w, h\)"):
+        r.render(pose, window=(1, 2))
+    with pytest.raises(ValueError, match="needs a full frame"):
+        crop_frame(c, (0, 0, 8, 8))
 
 
 @pytest.mark.parametrize(

@@ -32,7 +32,7 @@ import numpy as np
 
 from uavguide.perception import onnx_runtime as ort_meta
 from uavguide.perception.decode import OUTPUT_CHANNELS, decode, decode_dense, flatten_outputs
-from uavguide.perception.preprocess import PREPROCESS_META, make_input
+from uavguide.perception.preprocess import PREPROCESS_META, make_input, resize_to_input
 
 OPSET = 17
 ATOL = 1e-4  # max abs difference of raw outputs, ORT vs PyTorch
@@ -48,13 +48,18 @@ def output_names(strides) -> list[str]:
     return [f"p{int(s)}" for s in strides]
 
 
-def _torch_export(model, config, path: Path) -> str:
-    """Write the bare graph to ``path``; returns which exporter made it."""
+def _torch_export(model, config, path: Path, spatial_multiple: int | None = None) -> str:
+    """Write the bare graph to ``path``; returns which exporter made it.
+
+    ``spatial_multiple`` (the largest stride) also makes H and W dynamic: the graph then
+    runs on any input whose sides are multiples of it (windows of a frame at the
+    training scale); None keeps them fixed at ``config.input_size``."""
     import torch
 
     w, h = config.input_size
     dummy = torch.zeros(1, config.in_channels, h, w)
     names = output_names(config.strides)
+    spatial = spatial_multiple is not None
     errors = []
     for dynamo in (False, True):
         kwargs = {
@@ -64,9 +69,19 @@ def _torch_export(model, config, path: Path) -> str:
             "dynamo": dynamo,
         }
         if dynamo:
-            kwargs["dynamic_shapes"] = ({0: torch.export.Dim("batch")},)
+            shape = {0: torch.export.Dim("batch")}
+            if spatial:
+                m = int(spatial_multiple)
+                shape[2] = m * torch.export.Dim("h_blocks", min=1, max=4096 // m)
+                shape[3] = m * torch.export.Dim("w_blocks", min=1, max=4096 // m)
+            kwargs["dynamic_shapes"] = (shape,)
         else:
-            kwargs["dynamic_axes"] = {n: {0: "batch"} for n in [ort_meta.INPUT_NAME, *names]}
+            axes = {ort_meta.INPUT_NAME: {0: "batch"}}
+            if spatial:
+                axes[ort_meta.INPUT_NAME].update({2: "height", 3: "width"})
+            for n, s in zip(names, config.strides, strict=True):
+                axes[n] = {0: "batch", 2: f"height/{s}", 3: f"width/{s}"} if spatial else {0: "batch"}
+            kwargs["dynamic_axes"] = axes
             kwargs["do_constant_folding"] = True  # folds BatchNorm into the convs
         try:
             with warnings.catch_warnings():
@@ -89,6 +104,7 @@ def build_metadata(ckpt: dict, config, decode_params: dict) -> dict:
         ort_meta.META_CHANNELS: config.channels,
         ort_meta.META_IN_CHANNELS: config.in_channels,
         ort_meta.META_INPUT_SIZE: [int(w), int(h)],
+        ort_meta.META_WINDOW_MULTIPLE: int(max(config.strides)),
         ort_meta.META_PREPROCESS: PREPROCESS_META,
         ort_meta.META_STRIDES: [int(s) for s in config.strides],
         ort_meta.META_OUTPUT_NAMES: output_names(config.strides),
@@ -236,25 +252,57 @@ def check_parity(
         if why is not None:
             raise ExportError(f"decoded detections differ at score threshold {thr}: {why}")
         n_dets[str(thr)] = int(sum(len(d) for d in d_ort))
-    return {
+    report = {
         "frames": len(frames),
         "max_abs_diff": diffs,
         "dense_box_max_diff_px": dense_box_diff,
         "detections": n_dets,
     }
+    if ort_det.window_multiple:
+        report["window"] = _window_parity(ort_det, model, config, frames, atol)
+    return report
+
+
+def _window_parity(ort_det, model, config, frames, atol: float) -> dict:
+    """The dynamic H, W axes: ORT vs PyTorch on a window of each frame at the training
+    scale (what the following loop feeds: ``OnnxDetector.detect_window``)."""
+    import torch
+
+    m = ort_det.window_multiple
+    w, h = config.input_size
+    ww, wh = max(m, (w // 2) // m * m), max(m, (h * 2 // 3) // m * m)
+    x0, y0 = (w - ww) // 2, (h - wh) // 3
+    worst = 0.0
+    for rgb, depth in frames:
+        r = None if rgb is None else resize_to_input(rgb, (w, h))[y0 : y0 + wh, x0 : x0 + ww]
+        d = None if depth is None else resize_to_input(depth, (w, h))[y0 : y0 + wh, x0 : x0 + ww]
+        x = make_input(r, d, config.channels, (ww, wh))[None]
+        ort_out = ort_det.run_raw(x)
+        with torch.inference_mode():
+            pt_out = [o.numpy() for o in model(torch.from_numpy(x))]
+        for name, o, p in zip(ort_det.output_names, ort_out, pt_out, strict=True):
+            if o.shape != p.shape:
+                raise ExportError(f"window {ww}x{wh}, output {name}: ORT {o.shape} vs {p.shape}")
+            worst = max(worst, float(np.abs(o.astype(np.float64) - p).max()))
+    if not worst <= atol:
+        raise ExportError(f"window {ww}x{wh}: ORT and PyTorch differ by {worst:.3g} > {atol:g}")
+    return {"size": [ww, wh], "max_abs_diff": worst}
 
 
 # ----------------------------------------------------------------------------- export
-def export_verified(model, config, out: Path, metadata: dict, check, doc_string=DETECTOR_DOC):
+def export_verified(
+    model, config, out: Path, metadata: dict, check, doc_string=DETECTOR_DOC, spatial_multiple=None
+):
     """Export to a temp file beside ``out``, write metadata, run ``check(path) -> report``
     and move it to ``out`` only if all of that succeeds; returns (exporter, report).
-    Shared by the detector and the road segmenter, so no half-checked model is ever left."""
+    Shared by the detector and the road segmenter, so no half-checked model is ever left.
+    ``spatial_multiple``: see ``_torch_export``."""
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        exporter = _torch_export(model, config, tmp)
+        exporter = _torch_export(model, config, tmp, spatial_multiple)
         _write_metadata(tmp, metadata, doc_string)
         report = check(tmp)
         os.replace(tmp, out)
@@ -298,6 +346,7 @@ def export_onnx(
         out,
         build_metadata(ckpt, config, decode_params),
         lambda path: check_parity(path, model, config, frames, decode_params, atol, box_tol),
+        spatial_multiple=int(max(config.strides)),
     )
     return {
         "out": str(out),
@@ -339,6 +388,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{report['dense_box_max_diff_px']:.1e} px; detections identical "
         f"{report['detections']}"
     )
+    if "window" in report:
+        w = report["window"]
+        print(f"dynamic H, W: {w['size'][0]}x{w['size'][1]} windows agree to {w['max_abs_diff']:.2e}")
     return 0
 
 
