@@ -91,6 +91,7 @@ class RoadPlaneConfig:
     num_iterations: int = 100
     probability: float = 0.9999  # RANSAC early stop once this confident
     seed: int = 0  # Open3D RNG seed, set before every fit (repeatable frames)
+    ransac_threads: int = 1  # Open3D threads for the fit: 1 = repeatable (0: Open3D's own)
     max_planes: int = 3  # planes extracted one after another when the first is not the road
     max_tilt_deg: float = 20.0  # road plane normal vs up (grade 10 % = 5.7 deg + attitude)
     center_window: float = 0.3  # side of the central window, fraction of image W and H
@@ -203,15 +204,28 @@ def fit_plane_lsq(points: np.ndarray, weights: np.ndarray | None = None) -> np.n
 
 
 def ransac_plane(points: np.ndarray, config: RoadPlaneConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Open3D RANSAC on points (N, 3) -> (plane (4,), inlier indices). Seeded, repeatable."""
+    """Open3D RANSAC on points (N, 3) -> (plane (4,), inlier indices). Seeded, repeatable.
+
+    Open3D runs the RANSAC iterations in parallel and its threads draw from the one seeded
+    generator in whatever order they run, so with more than one thread the same call can
+    return different planes (4 different ones in 300 calls on a fixed cloud, measured).
+    ``config.ransac_threads`` (default 1) caps Open3D's threads for this call only
+    (``o3d.utility.set_max_threads``; restored after, so ray casting keeps all cores)."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    o3d.utility.random.seed(config.seed)
-    plane, inliers = pcd.segment_plane(
-        distance_threshold=config.distance_threshold_m,
-        ransac_n=config.ransac_n,
-        num_iterations=config.num_iterations,
-        probability=config.probability,
-    )
+    prev = o3d.utility.get_max_threads()
+    if config.ransac_threads > 0:
+        o3d.utility.set_max_threads(config.ransac_threads)
+    try:
+        o3d.utility.random.seed(config.seed)
+        plane, inliers = pcd.segment_plane(
+            distance_threshold=config.distance_threshold_m,
+            ransac_n=config.ransac_n,
+            num_iterations=config.num_iterations,
+            probability=config.probability,
+        )
+    finally:
+        if config.ransac_threads > 0:
+            o3d.utility.set_max_threads(prev)
     return np.asarray(plane, dtype=float), np.asarray(inliers, dtype=np.int64)
 
 
@@ -482,14 +496,15 @@ class RoadPlaneSegmenter:
             return None
         k = max(3, int(round(c.grow_window_m / cell)) | 1)
         ref = hgt
+        feats = _plane_features(ag, bg, hgt)
         for _ in range(c.grow_iters):
-            ref, ok = _local_plane(road, ag, bg, hgt, k)
+            ref, ok = _local_plane(road, ag, bg, hgt, k, features=feats)
             new = valid_g & ok & (np.abs(hgt - ref) < band)
             grown = self._road_component(new | road, clean=False)
             if grown is None or grown.sum() <= road.sum():
                 break
             road = grown
-        ref, ok = _local_plane(road, ag, bg, hgt, k)
+        ref, ok = _local_plane(road, ag, bg, hgt, k, features=feats)
         ref = np.where(ok, ref, f32(0.0))
         reach = cv2.dilate(road.view(np.uint8), np.ones((3, 3), np.uint8))
         up_ref = cv2.resize(ref, (wg_n * g, hg_n * g), interpolation=cv2.INTER_LINEAR)[:H, :W]
@@ -810,15 +825,25 @@ def _fill_holes(mask: np.ndarray, max_area_px: float) -> np.ndarray:
     return mask | inner[labels]
 
 
-def _local_plane(region, a, b, h, k, max_slope=0.3, with_mean=False):
+def _plane_features(a, b, h) -> np.ndarray:
+    """(h, w, 9) float32 [1, a, b, h, a a, b b, a b, a h, b h]: the per-pixel products whose
+    box means are the moments of ``_local_plane`` (computed once for repeated fits)."""
+    one = np.ones_like(a, dtype=np.float32)
+    return np.dstack([one, a, b, h, a * a, b * b, a * b, a * h, b * h]).astype(np.float32)
+
+
+def _local_plane(region, a, b, h, k, max_slope=0.3, with_mean=False, features=None):
     """Per pixel, the plane h ~ a, b fitted over ``region`` pixels in a k x k box (moments
     by box filters) and evaluated at the pixel: (reference (h, w) float32, ok (h, w));
     with ``with_mean`` also the window mean and the plane's extrapolation spread (per
-    unit point noise) at the pixel."""
+    unit point noise) at the pixel. ``features``: ``_plane_features(a, b, h)``, when the
+    same a, b, h are fitted over several regions (the region is 0/1, so the products
+    are the same numbers either way)."""
     f32 = np.float32
+    if features is None:
+        features = _plane_features(a, b, h)
     w = region.astype(f32)
-    wa, wb, wh = w * a, w * b, w * h
-    moments = cv2.blur(np.dstack([w, wa, wb, wh, wa * a, wb * b, wa * b, wa * h, wb * h]), (k, k))
+    moments = cv2.blur(features * w[..., None], (k, k))
     s0 = moments[..., 0]  # (h, w) share of region pixels in the box; one 9-channel blur
     ok = s0 * f32(k * k) >= f32(6.0)
     m = moments[..., 1:] / np.maximum(s0, f32(1e-6))[..., None]
