@@ -242,14 +242,20 @@ class RoadMapper:
         centerline, widths, ext = self._extend_ends(
             centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
         )
+        # An end the arc handled is cut there already (at its along-road position, which
+        # is not always its foot); _trim cuts the others at their feet.
+        trim_start, trim_end = start, end
         if end is not None and c.end_taper_m > 0:
-            centerline, widths = _arc_end(centerline, widths, end, c.end_taper_m, c.end_fit_m)
+            arc, arc_w = _arc_end(centerline, widths, end, c.end_taper_m, c.end_fit_m)
+            if arc is not centerline:  # (the same object back: too short for an arc)
+                centerline, widths, trim_end = arc, arc_w, None
         if start is not None and c.end_taper_m > 0:  # the same at the start, line reversed
-            rev, rev_w = _arc_end(centerline[::-1], widths[::-1], start, c.end_taper_m,
-                                  c.end_fit_m)  # fmt: skip
-            centerline, widths = rev[::-1].copy(), rev_w[::-1].copy()
-        if start is not None or end is not None:
-            centerline, widths = _trim(centerline, widths, start, end)
+            rev = centerline[::-1]
+            arc, arc_w = _arc_end(rev, widths[::-1], start, c.end_taper_m, c.end_fit_m)
+            if arc is not rev:
+                centerline, widths, trim_start = arc[::-1].copy(), arc_w[::-1].copy(), None
+        if trim_start is not None or trim_end is not None:
+            centerline, widths = _trim(centerline, widths, trim_start, trim_end)
         centerline, widths, s_out = _even(centerline, widths, c.spacing_m)
         width = float(np.median(wid[keep]))
         stats = {
@@ -514,8 +520,20 @@ def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: f
     w0 = float(np.interp(s0, arc, widths))
     out = np.vstack([line[:k0], p0[None], new])
     out_w = np.concatenate([widths[:k0], [w0], np.full(len(new), w0)])
-    j, f = _foot(out[k0:], end)  # cut where the arc passes the end (its foot on the arc)
-    j += k0
+    # Cut where the arc reaches the end: the later of the end's foot on the arc and its
+    # along-road position on the line (s_end - s0). The end estimate lies on a straight
+    # sight line from further back, so on a curving end it lies off to the outside, and a
+    # point off to the outside of a curve has its foot too early: on world2 (an estimate
+    # 1.8 m to the side) the foot on the arc alone put the map's end 1.1 m short.
+    jf, ff = _foot(out[k0:], end)  # segment out[k0 + jf] (u = 0 at p0) -> out[k0 + jf + 1]
+    u_a = 0.0 if jf == 0 else float(u[jf - 1])
+    u_foot = u_a + ff * (float(u[jf]) - u_a)
+    u_end = max(s_end - s0, u_foot)
+    j = k0 + int(np.searchsorted(u, u_end, side="left"))  # out[k0] = p0 at u = 0
+    j = min(max(j, k0), len(out) - 2)
+    u_j = 0.0 if j == k0 else u[j - k0 - 1]
+    u_next = u[j - k0]
+    f = float(np.clip((u_end - u_j) / max(u_next - u_j, 1e-9), 0.0, 1.0))
     cut = out[j] + f * (out[j + 1] - out[j])
     return np.vstack([out[: j + 1], cut[None]]), np.concatenate([out_w[: j + 1], [w0]])
 
