@@ -242,20 +242,7 @@ class RoadMapper:
         centerline, widths, ext = self._extend_ends(
             centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
         )
-        # An end the arc handled is cut there already (at its along-road position, which
-        # is not always its foot); _trim cuts the others at their feet.
-        trim_start, trim_end = start, end
-        if end is not None and c.end_taper_m > 0:
-            arc, arc_w = _arc_end(centerline, widths, end, c.end_taper_m, c.end_fit_m)
-            if arc is not centerline:  # (the same object back: too short for an arc)
-                centerline, widths, trim_end = arc, arc_w, None
-        if start is not None and c.end_taper_m > 0:  # the same at the start, line reversed
-            rev = centerline[::-1]
-            arc, arc_w = _arc_end(rev, widths[::-1], start, c.end_taper_m, c.end_fit_m)
-            if arc is not rev:
-                centerline, widths, trim_start = arc[::-1].copy(), arc_w[::-1].copy(), None
-        if trim_start is not None or trim_end is not None:
-            centerline, widths = _trim(centerline, widths, trim_start, trim_end)
+        centerline, widths = _cut_ends(centerline, widths, start, end, c)
         centerline, widths, s_out = _even(centerline, widths, c.spacing_m)
         width = float(np.median(wid[keep]))
         stats = {
@@ -536,6 +523,25 @@ def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: f
     f = float(np.clip((u_end - u_j) / max(u_next - u_j, 1e-9), 0.0, 1.0))
     cut = out[j] + f * (out[j + 1] - out[j])
     return np.vstack([out[: j + 1], cut[None]]), np.concatenate([out_w[: j + 1], [w0]])
+
+
+def _cut_ends(line, widths, start, end, c: MapperConfig):
+    """The line cut at the known start and end: an end the arc (``_arc_end``) handled is
+    cut there already (at its along-road position, which is not always its foot);
+    ``_trim`` cuts the others at their feet."""
+    trim_start, trim_end = start, end
+    if end is not None and c.end_taper_m > 0:
+        arc, arc_w = _arc_end(line, widths, end, c.end_taper_m, c.end_fit_m)
+        if arc is not line:  # (the same object back: too short for an arc)
+            line, widths, trim_end = arc, arc_w, None
+    if start is not None and c.end_taper_m > 0:  # the same at the start, line reversed
+        rev = line[::-1]
+        arc, arc_w = _arc_end(rev, widths[::-1], start, c.end_taper_m, c.end_fit_m)
+        if arc is not rev:
+            line, widths, trim_start = arc[::-1].copy(), arc_w[::-1].copy(), None
+    if trim_start is not None or trim_end is not None:
+        line, widths = _trim(line, widths, trim_start, trim_end)
+    return line, widths
 
 
 def _trim(line: np.ndarray, widths: np.ndarray, start, end):

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from .decode import Detections, decode
-from .preprocess import PREPROCESS_META, input_scale, make_input
+from .preprocess import PREPROCESS_META, height_above_ground, input_scale, make_input
+from .refine import DEFAULT_REFINE, RefineConfig, refine_headings
 
 MODEL_FORMAT = "uavguide-detector-onnx"
 MODEL_FORMAT_VERSION = 1
@@ -113,7 +114,123 @@ def check_frame(rgb, depth, channels: str, name: str) -> tuple[int, int]:
     return size
 
 
-class OnnxDetector:
+class FrameDetector:
+    """What OnnxDetector and training.predict.TorchDetector share: frame checks,
+    preprocessing, decode, the heading refinement and the detect* methods; a subclass sets
+    ``path, channels, input_size, strides, score_threshold, nms_iou, max_detections,
+    window_multiple, refine`` and implements ``run_raw``.
+
+    ``refine`` (a ``refine.RefineConfig``, None = off): headings from the axis of the car's
+    raised pixels in the height map (``perception/refine.py``), whenever depth is given.
+    """
+
+    window_multiple: int | None = None
+    refine: RefineConfig | None = None
+
+    @property
+    def needs_rgb(self) -> bool:
+        return self.channels in ("rgb", "rgbd")
+
+    @property
+    def needs_depth(self) -> bool:
+        return self.channels in ("depth", "rgbd")
+
+    def run_raw(self, batch: np.ndarray) -> list[np.ndarray]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _frame_size(self, rgb, depth) -> tuple[int, int]:
+        return check_frame(rgb, depth, self.channels, self.path.name)
+
+    def _prepare(self, rgb, depth, input_size) -> tuple[np.ndarray, np.ndarray | None]:
+        """Model input (C, H, W) and the frame's height map (None without depth or need)."""
+        height = None
+        if depth is not None and (self.needs_depth or self.refine is not None):
+            height = height_above_ground(depth)
+        x = make_input(
+            rgb if self.needs_rgb else None,
+            depth if self.needs_depth else None,
+            self.channels,
+            input_size,
+            height=height if self.needs_depth else None,
+        )
+        return x, height
+
+    def _refined(self, dets: Detections, height) -> Detections:
+        if self.refine is None or height is None:
+            return dets
+        return refine_headings(dets, height, self.refine)
+
+    def preprocess(self, rgb=None, depth=None) -> tuple[np.ndarray, tuple[float, float]]:
+        """One frame -> model input (C, H, W) float32 and (sx, sy) input -> frame scale."""
+        size = self._frame_size(rgb, depth)
+        x, _ = self._prepare(rgb, depth, self.input_size)
+        return x, input_scale(size, self.input_size)
+
+    def detect(self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None) -> Detections:
+        """One frame -> detections in frame pixels."""
+        size = self._frame_size(rgb, depth)
+        x, height = self._prepare(rgb, depth, self.input_size)
+        sx, sy = input_scale(size, self.input_size)
+        return self._refined(self._decode(self.run_raw(x[None]))[0].scaled(sx, sy), height)
+
+    def detect_window(
+        self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None
+    ) -> Detections:
+        """A window of a frame at the model's input scale (no resize; both sides multiples
+        of ``window_multiple``) -> detections in window pixels.
+
+        The following loop renders and searches only a window round the tracked car; the
+        network is fully convolutional, so a window is seen as the same part of a full
+        frame would be (zero padding at its border, as at the image's)."""
+        m = self.window_multiple
+        if m is None:
+            raise ModelError(
+                f"model {self.path.name} has a fixed input size {self.input_size}: re-export "
+                "it with `uavguide export` for windows"
+            )
+        fw, fh = self._frame_size(rgb, depth)
+        if fw < m or fh < m or fw % m or fh % m:
+            raise ModelError(
+                f"model {self.path.name}: a window's sides must be multiples of {m}, got {fw}x{fh}"
+            )
+        x, height = self._prepare(rgb, depth, (fw, fh))
+        return self._refined(self._decode(self.run_raw(x[None]))[0], height)
+
+    def detect_batch(
+        self,
+        rgbs: Sequence[np.ndarray] | None = None,
+        depths: Sequence[np.ndarray] | None = None,
+    ) -> list[Detections]:
+        """Several frames in one runtime call -> detections per frame in frame pixels."""
+        n = len(rgbs) if rgbs is not None else len(depths) if depths is not None else 0
+        if n == 0:
+            return []
+        rgbs = list(rgbs) if rgbs is not None else [None] * n
+        depths = list(depths) if depths is not None else [None] * n
+        if len(rgbs) != n or len(depths) != n:
+            raise ModelError(f"got {len(rgbs)} rgb and {len(depths)} depth frames")
+        prepped = []
+        for r, d in zip(rgbs, depths, strict=True):
+            size = self._frame_size(r, d)
+            x, height = self._prepare(r, d, self.input_size)
+            prepped.append((x, input_scale(size, self.input_size), height))
+        dets = self._decode(self.run_raw(np.stack([x for x, _, _ in prepped])))
+        return [
+            self._refined(det.scaled(*scale), height)
+            for det, (_, scale, height) in zip(dets, prepped, strict=True)
+        ]
+
+    def _decode(self, outputs: list[np.ndarray]) -> list[Detections]:
+        return decode(
+            outputs,
+            self.strides,
+            score_threshold=self.score_threshold,
+            nms_iou=self.nms_iou,
+            max_detections=self.max_detections,
+        )
+
+
+class OnnxDetector(FrameDetector):
     """An exported car detector on ONNX Runtime (CPU).
 
     ``detect(rgb, depth)`` takes one frame at any resolution (RGB (H, W, 3) uint8, depth
@@ -129,9 +246,11 @@ class OnnxDetector:
         score_threshold: float | None = None,
         nms_iou: float | None = None,
         max_detections: int | None = None,
+        refine: RefineConfig | None = DEFAULT_REFINE,
     ):
         import onnxruntime as ort
 
+        self.refine = refine
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelError(f"model file {self.path} does not exist")
@@ -207,7 +326,7 @@ class OnnxDetector:
         got = list(shape[1:])
         if self.window_multiple is not None and len(shape) == 4:
             # dynamic H and W: symbolic names in the graph
-            got[1:] = [d if isinstance(d, int) else e for d, e in zip(got[1:], (h, w))]
+            got[1:] = [d if isinstance(d, int) else e for d, e in zip(got[1:], (h, w), strict=True)]
         if len(shape) != 4 or got != expected:
             raise ModelError(
                 f"model file {self.path}: graph input {shape} does not match the metadata "
@@ -220,14 +339,6 @@ class OnnxDetector:
             )
 
     # -------------------------------------------------------------- inference
-    @property
-    def needs_rgb(self) -> bool:
-        return self.channels in ("rgb", "rgbd")
-
-    @property
-    def needs_depth(self) -> bool:
-        return self.channels in ("depth", "rgbd")
-
     def run_raw(self, batch: np.ndarray) -> list[np.ndarray]:
         """(B, C, H, W) float32 preprocessed inputs -> raw outputs per stride (B, 9, h, w)."""
         w, h = self.input_size
@@ -248,77 +359,3 @@ class OnnxDetector:
                 f"({self.channels}), got {tuple(batch.shape)}"
             )
         return self.session.run(self.output_names, {self.input_name: batch})
-
-    def _frame_size(self, rgb, depth) -> tuple[int, int]:
-        return check_frame(rgb, depth, self.channels, self.path.name)
-
-    def preprocess(self, rgb=None, depth=None) -> tuple[np.ndarray, tuple[float, float]]:
-        """One frame -> model input (C, H, W) float32 and (sx, sy) input -> frame scale."""
-        size = self._frame_size(rgb, depth)
-        x = make_input(
-            rgb if self.needs_rgb else None,
-            depth if self.needs_depth else None,
-            self.channels,
-            self.input_size,
-        )
-        return x, input_scale(size, self.input_size)
-
-    def detect(self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None) -> Detections:
-        """One frame -> detections in frame pixels."""
-        x, (sx, sy) = self.preprocess(rgb, depth)
-        return self._decode(self.run_raw(x[None]))[0].scaled(sx, sy)
-
-    def detect_window(
-        self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None
-    ) -> Detections:
-        """A window of a frame at the model's input scale (no resize; both sides multiples
-        of ``window_multiple``) -> detections in window pixels.
-
-        The following loop renders and searches only a window round the tracked car; the
-        network is fully convolutional, so a window is seen as the same part of a full
-        frame would be (zero padding at its border, as at the image's)."""
-        m = self.window_multiple
-        if m is None:
-            raise ModelError(
-                f"model {self.path.name} has a fixed input size {self.input_size}: re-export "
-                "it with `uavguide export` for windows"
-            )
-        fw, fh = self._frame_size(rgb, depth)
-        if fw < m or fh < m or fw % m or fh % m:
-            raise ModelError(
-                f"model {self.path.name}: a window's sides must be multiples of {m}, got {fw}x{fh}"
-            )
-        x = make_input(
-            rgb if self.needs_rgb else None,
-            depth if self.needs_depth else None,
-            self.channels,
-            (fw, fh),
-        )
-        return self._decode(self.run_raw(x[None]))[0]
-
-    def detect_batch(
-        self,
-        rgbs: Sequence[np.ndarray] | None = None,
-        depths: Sequence[np.ndarray] | None = None,
-    ) -> list[Detections]:
-        """Several frames in one ORT call -> detections per frame in frame pixels."""
-        n = len(rgbs) if rgbs is not None else len(depths) if depths is not None else 0
-        if n == 0:
-            return []
-        rgbs = list(rgbs) if rgbs is not None else [None] * n
-        depths = list(depths) if depths is not None else [None] * n
-        if len(rgbs) != n or len(depths) != n:
-            raise ModelError(f"got {len(rgbs)} rgb and {len(depths)} depth frames")
-        prepped = [self.preprocess(r, d) for r, d in zip(rgbs, depths, strict=True)]
-        batch = np.stack([x for x, _ in prepped])  # (B, C, H, W)
-        dets = self._decode(self.run_raw(batch))
-        return [d.scaled(*s) for d, (_, s) in zip(dets, prepped, strict=True)]
-
-    def _decode(self, outputs: list[np.ndarray]) -> list[Detections]:
-        return decode(
-            outputs,
-            self.strides,
-            score_threshold=self.score_threshold,
-            nms_iou=self.nms_iou,
-            max_detections=self.max_detections,
-        )

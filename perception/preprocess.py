@@ -217,10 +217,12 @@ def make_input(
     depth: np.ndarray | None,
     channels: str,
     input_size: tuple[int, int] = (320, 240),
+    height: np.ndarray | None = None,
 ) -> np.ndarray:
     """A frame (RGB uint8 (H, W, 3), depth [m] (H, W)) -> detector input (C, h, w) float32.
 
     ``input_size`` is (w, h). ``rgb`` may be None for ``"depth"``, ``depth`` for ``"rgb"``.
+    ``height``: ``height_above_ground(depth)`` when the caller has it already.
     """
     _check_channels(channels)
     names = CHANNELS[channels]
@@ -233,5 +235,7 @@ def make_input(
     if "height" in names:
         if depth is None:
             raise ValueError(f"channels {channels!r} need a depth image")
-        hn = normalize_height(resize_to_input(height_above_ground(depth), input_size))
+        if height is None:
+            height = height_above_ground(depth)
+        hn = normalize_height(resize_to_input(height, input_size))
     return stack_channels(rgb01, hn, channels)

@@ -97,6 +97,25 @@ def test_known_shift_gives_known_iou_and_centre_error():
     assert m["center_error_m_mean"] == pytest.approx(dx * DEPTH_M / FX, rel=1e-6)
 
 
+def test_per_visibility_splits_whole_and_cut_cars():
+    gt = make_gt()
+    for a in gt["annotations"]:  # images 1-2 cut by the border, the rest whole
+        a["visible_fraction"] = 0.4 if a["image_id"] <= 2 else 1.0
+    gt["images"].append(dict(gt["images"][0], id=99, file_name="rgb/000099.png"))  # no car
+    res = perfect_results(gt)
+    res[0]["heading"] += math.radians(30.0)  # the cut car in image 1: 30 deg off
+    res.append({"image_id": 99, "category_id": 1, "bbox": [5, 5, 40, 20], "score": 0.9})
+    m = score_detections(gt, res)
+    v = m["per_visibility"]
+    assert set(v) == {"whole", "cut", "no_car"}
+    assert v["whole"]["n_gt"] == 4 and v["cut"]["n_gt"] == 2 and v["no_car"]["n_gt"] == 0
+    assert v["whole"]["heading_error_deg_mean"] == pytest.approx(0.0, abs=1e-9)
+    assert v["cut"]["heading_error_deg_mean"] == pytest.approx(15.0)
+    assert v["whole"]["AP50"] == pytest.approx(1.0) and v["whole"]["fp"] == 0
+    assert v["no_car"]["fp"] == 1  # the false positive is counted where it happened
+    assert m["fp"] == 1 and m["heading_error_deg_mean"] == pytest.approx(5.0)
+
+
 def test_known_heading_offset():
     gt = make_gt()
     res = perfect_results(gt)

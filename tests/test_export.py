@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from uavguide.perception.camera import intrinsics_for, pixel_to_camera
-from uavguide.perception.detector import Detector, DetectorConfig, save_checkpoint
 from uavguide.perception.decode import decode
+from uavguide.perception.detector import Detector, DetectorConfig, save_checkpoint
 from uavguide.perception.onnx_runtime import ModelError, OnnxDetector, read_metadata
 from uavguide.perception.preprocess import make_input
 from uavguide.training.export import ExportError, export_onnx, main

@@ -325,7 +325,8 @@ def score_detections(
 
     Returns a JSON-safe dict: AP, AP50, AP75, precision, recall, tp, fp, fn,
     heading_error_deg_{mean,median,p95}, center_error_px_*, center_error_m_*,
-    heading_mod_180, pr_curve and (with ``breakdown``) per_look / per_world.
+    heading_mod_180, pr_curve and (with ``breakdown``) per_look / per_world /
+    per_visibility (``_visibility_groups``).
     """
     gt_dict, root = load_ground_truth(gt)
     root = Path(data_root) if data_root is not None else root
@@ -366,7 +367,31 @@ def score_detections(
             for im in gt_dict["images"]:
                 groups.setdefault(str(im.get(key, "unknown")), []).append(im["id"])
             metrics[name] = {g: score(ids)[0] for g, ids in sorted(groups.items())}
+        metrics["per_visibility"] = {
+            g: score(ids)[0] for g, ids in _visibility_groups(gt_dict).items() if ids
+        }
     return metrics
+
+
+WHOLE_CAR_VISIBLE = 0.95  # visible_fraction from which a car counts as whole in view
+
+
+def _visibility_groups(gt: dict) -> dict[str, list[int]]:
+    """Image ids by how much of their car is in view: ``whole`` (visible_fraction >= 0.95,
+    what the following loop sees: the drone keeps the car in the middle), ``cut`` (by the
+    image border or hidden in part) and ``no_car``. AP of a group counts only its images,
+    so false positives on images without a car appear under ``no_car`` alone."""
+    vis: dict[int, float] = {}
+    for a in gt["annotations"]:
+        if a.get("category_id", CATEGORY_ID) == CATEGORY_ID:
+            v = float(a.get("visible_fraction", 1.0))
+            vis[a["image_id"]] = min(vis.get(a["image_id"], 1.0), v)
+    groups: dict[str, list[int]] = {"whole": [], "cut": [], "no_car": []}
+    for im in gt["images"]:
+        v = vis.get(im["id"])
+        key = "no_car" if v is None else ("whole" if v >= WHOLE_CAR_VISIBLE else "cut")
+        groups[key].append(im["id"])
+    return groups
 
 
 # ----------------------------------------------------------------------------- plots
@@ -408,6 +433,7 @@ def run_method(
     score_threshold: float | None = None,
     nms_iou: float | None = None,
     limit: int | None = None,
+    refine: bool = True,
 ) -> tuple[list[dict], float, float, dict]:
     """Run ``method`` on every frame of the dataset folder ``data``.
 
@@ -418,7 +444,8 @@ def run_method(
 
     # decode at a low threshold so that AP sees the whole PR curve
     det = make_frame_detector(
-        method, model, threads=threads, nms_iou=nms_iou, score_threshold=AP_SCORE_THRESHOLD
+        method, model, threads=threads, nms_iou=nms_iou, score_threshold=AP_SCORE_THRESHOLD,
+        refine=refine,
     )
     op_threshold = score_threshold if score_threshold is not None else det.default_score_threshold
     results: list[dict] = []
@@ -432,7 +459,8 @@ def run_method(
         ran.append(int(image["id"]))
         results.extend(to_coco_results(dets, image["id"]))
     ms = 1000.0 * elapsed / max(len(ran), 1)
-    info = {"frames": len(ran), "image_ids": ran, "model": str(model) if model else None}
+    info = {"frames": len(ran), "image_ids": ran, "model": str(model) if model else None,
+            "heading_refine": bool(refine and method == "learned")}  # fmt: skip
     return results, ms, float(op_threshold), info
 
 
@@ -452,6 +480,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nms-iou", type=float, default=None)
     p.add_argument("--match-iou", type=float, default=0.5)
     p.add_argument("--limit", type=int, default=None, help="only the first N frames")
+    p.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="the network's own headings (default: refined from depth, perception/refine.py)",
+    )
     return p
 
 
@@ -471,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:
             args.score_threshold,
             args.nms_iou,
             args.limit,
+            refine=not args.no_refine,
         )
         if args.limit is not None:  # score only the frames that ran
             keep = set(info["image_ids"])
@@ -501,6 +535,7 @@ def main(argv: list[str] | None = None) -> int:
         "frames": info["frames"],
         "threads": args.threads,
         "ms_per_frame": ms,
+        "heading_refine": info["heading_refine"],
         "heading_mod_180": mod_180,
         "note": (
             "heading error is modulo 180 deg: minAreaRect gives an axis, not a heading"
@@ -538,6 +573,12 @@ def _summary(m: dict) -> str:
         f"centre error {_fmt(m['center_error_px_mean'], '.2f')} px, "
         f"{_fmt(m['center_error_m_mean'], '.3f')} m;  {m['ms_per_frame']:.2f} ms/frame "
         f"({m['frames']} frames)"
+    ) + "".join(
+        f"\n  {name} cars ({g['n_gt']}): AP {_fmt(g['AP'])}  AP50 {_fmt(g['AP50'])}  recall "
+        f"{_fmt(g['recall'])}  heading {_fmt(g['heading_error_deg_mean'], '.2f')} deg  centre "
+        f"{_fmt(g['center_error_m_mean'], '.3f')} m"
+        for name, g in m.get("per_visibility", {}).items()
+        if g["n_gt"]
     )
 
 

@@ -80,7 +80,9 @@ def _torch_export(model, config, path: Path, spatial_multiple: int | None = None
             if spatial:
                 axes[ort_meta.INPUT_NAME].update({2: "height", 3: "width"})
             for n, s in zip(names, config.strides, strict=True):
-                axes[n] = {0: "batch", 2: f"height/{s}", 3: f"width/{s}"} if spatial else {0: "batch"}
+                axes[n] = {0: "batch"}
+                if spatial:
+                    axes[n].update({2: f"height/{s}", 3: f"width/{s}"})
             kwargs["dynamic_axes"] = axes
             kwargs["do_constant_folding"] = True  # folds BatchNorm into the convs
         try:
@@ -390,7 +392,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     if "window" in report:
         w = report["window"]
-        print(f"dynamic H, W: {w['size'][0]}x{w['size'][1]} windows agree to {w['max_abs_diff']:.2e}")
+        size = f"{w['size'][0]}x{w['size'][1]}"
+        print(f"dynamic H, W: {size} windows agree to {w['max_abs_diff']:.2e}")
     return 0
 
 

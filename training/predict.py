@@ -24,8 +24,8 @@ import numpy as np
 
 from uavguide.perception.contour import ContourConfig, contour_axis_in_box, find_car_contour
 from uavguide.perception.decode import Detections, decode, to_coco_results
-from uavguide.perception.onnx_runtime import ModelError, OnnxDetector, check_frame
-from uavguide.perception.preprocess import input_scale, make_input
+from uavguide.perception.onnx_runtime import FrameDetector, ModelError, OnnxDetector, check_frame
+from uavguide.perception.refine import DEFAULT_REFINE, RefineConfig
 
 
 def default_decode_params(ckpt: dict | None = None) -> dict:
@@ -45,8 +45,11 @@ def default_decode_params(ckpt: dict | None = None) -> dict:
     return params
 
 
-class TorchDetector:
-    """A checkpoint in PyTorch eager (EMA weights, eval), the same interface as OnnxDetector."""
+class TorchDetector(FrameDetector):
+    """A checkpoint in PyTorch eager (EMA weights, eval), the same interface as OnnxDetector
+    (``FrameDetector``: preprocessing, decode, heading refinement)."""
+
+    window_multiple = None  # eager runs any size, but keeps OnnxDetector's contract
 
     def __init__(
         self,
@@ -55,6 +58,7 @@ class TorchDetector:
         score_threshold: float | None = None,
         nms_iou: float | None = None,
         max_detections: int | None = None,
+        refine: RefineConfig | None = DEFAULT_REFINE,
     ):
         import torch
 
@@ -62,6 +66,7 @@ class TorchDetector:
 
         torch.set_num_threads(int(threads))
         self.path = Path(path)
+        self.refine = refine
         self.model, self.config = build_from_checkpoint(self.path, use_ema=True)
         d = default_decode_params(load_checkpoint(self.path))
         self.default_score_threshold = float(d["score_threshold"])
@@ -73,18 +78,6 @@ class TorchDetector:
         self.channels = self.config.channels
         self.input_size = tuple(self.config.input_size)
         self.strides = tuple(self.config.strides)
-        self.needs_rgb = self.channels in ("rgb", "rgbd")
-        self.needs_depth = self.channels in ("depth", "rgbd")
-
-    def preprocess(self, rgb=None, depth=None) -> tuple[np.ndarray, tuple[float, float]]:
-        size = check_frame(rgb, depth, self.channels, self.path.name)
-        x = make_input(
-            rgb if self.needs_rgb else None,
-            depth if self.needs_depth else None,
-            self.channels,
-            self.input_size,
-        )
-        return x, input_scale(size, self.input_size)
 
     def run_raw(self, batch: np.ndarray) -> list[np.ndarray]:
         """(B, C, H, W) float32 -> raw outputs per stride as numpy."""
@@ -93,27 +86,6 @@ class TorchDetector:
         with torch.inference_mode():
             outs = self.model(torch.from_numpy(np.ascontiguousarray(batch)))
         return [o.numpy() for o in outs]
-
-    def detect(self, rgb=None, depth=None) -> Detections:
-        x, (sx, sy) = self.preprocess(rgb, depth)
-        return self._decode(self.run_raw(x[None]))[0].scaled(sx, sy)
-
-    def detect_batch(self, rgbs=None, depths=None) -> list[Detections]:
-        n = len(rgbs) if rgbs is not None else len(depths)
-        rgbs = list(rgbs) if rgbs is not None else [None] * n
-        depths = list(depths) if depths is not None else [None] * n
-        prepped = [self.preprocess(r, d) for r, d in zip(rgbs, depths, strict=True)]
-        dets = self._decode(self.run_raw(np.stack([x for x, _ in prepped])))
-        return [d.scaled(*s) for d, (_, s) in zip(dets, prepped, strict=True)]
-
-    def _decode(self, outputs) -> list[Detections]:
-        return decode(
-            outputs,
-            self.strides,
-            score_threshold=self.score_threshold,
-            nms_iou=self.nms_iou,
-            max_detections=self.max_detections,
-        )
 
 
 def load_model(path: str | Path, threads: int = 1, **decode_kw) -> OnnxDetector | TorchDetector:
@@ -180,13 +152,16 @@ def make_frame_detector(
     threads: int = 1,
     score_threshold: float | None = None,
     nms_iou: float | None = None,
+    refine: bool = True,
 ):
-    """A frame detector for ``method`` ("learned", "seed-yolo-contour", "seed-contour")."""
+    """A frame detector for ``method`` ("learned", "seed-yolo-contour", "seed-contour");
+    ``refine``: the learned headings refined from depth (``perception/refine.py``)."""
     if method == "seed-contour":
         return SeedContourDetector()
     if model is None:
         raise ModelError(f"method {method!r} needs a model (--model)")
-    learned = load_model(model, threads=threads, score_threshold=score_threshold, nms_iou=nms_iou)
+    learned = load_model(model, threads=threads, score_threshold=score_threshold, nms_iou=nms_iou,
+                         refine=DEFAULT_REFINE if refine else None)  # fmt: skip
     if method == "learned":
         return learned
     if method == "seed-yolo-contour":
