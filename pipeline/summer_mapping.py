@@ -190,6 +190,19 @@ class MappingConfig:
     end_cap_m: float = 3.0  # [m] the survey mask's end lies this far past the road's (the
     # median of the three rays; 12 worlds from 0.5 m before to 1.5 m past the end: median
     # 3.0 m, spread 2.2-4.0 m by world, steady within one)
+    # The survey's first test: the road's lip. The road surface lies ROAD_SINK_M (3 cm)
+    # above the flat ground around it, the cap beyond the end included; averaged over the
+    # survey frames, the height profile along the road (a strip of +-``step_lateral_m``)
+    # drops by that step where the road ends. Found (a drop of ``step_min_m`` to
+    # ``step_max_m`` between one-sided line fits ``step_side_m`` long), it is the end;
+    # otherwise the mask rule below decides.
+    survey_step: bool = True
+    step_lateral_m: float = 2.0  # [m]
+    step_bin_m: float = 0.2  # [m] profile bins (medians)
+    step_side_m: float = 1.5  # [m] line fits each side of a candidate edge
+    step_min_m: float = 0.018  # [m] smaller drops are noise or the road's own shape
+    step_max_m: float = 0.06  # [m] larger ones are a ditch or a bank, not the road's lip
+    step_search_m: tuple[float, float] = (-6.0, 5.0)  # [m] along the road, from the estimate
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
     lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
@@ -688,14 +701,14 @@ class Guidance:
 
     # ---------------------------------------------------------------- the tick
     def step(self, t: float, xy: np.ndarray, yaw: float, view: RoadView, K,
-             end_mask: np.ndarray | None = None) -> Command:  # fmt: skip
+             survey: SurveyFrame | None = None) -> Command:  # fmt: skip
         """One tick's command from the estimated position ``xy`` (2,) and yaw [rad].
 
-        ``end_mask``: the end segmenter's road mask of this frame, while surveying."""
+        ``survey``: what the end survey measures in this frame, while surveying."""
         self._K = K
         self.on_road = False
         if self.state == "survey":
-            return self._survey(t, xy, yaw, view, end_mask)
+            return self._survey(t, xy, yaw, view, survey)
         if self.state in ("launch", "track"):  # the path flown along the road, not searching
             self._remember(xy)
         if self.state == "launch":
@@ -817,14 +830,15 @@ class Guidance:
         if self.cfg.end_survey and rough is not None:
             point, d = rough
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
-                           "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": []}  # fmt: skip
+                           "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": [],
+                           "origin": point, "profile": []}  # fmt: skip
             self.survey_result = {"first_estimate": [float(v) for v in point]}
             self._set_state("survey", t, f"{note}; surveying the end from above")
             return Command(0.0, 0.0, 0.0, 0.0, "survey")
         self._set_state("end", t, note)
         return Command(0.0, 0.0, 0.0, 0.0, "end")
 
-    def _survey(self, t, xy, yaw, view: RoadView, end_mask) -> Command:
+    def _survey(self, t, xy, yaw, view: RoadView, survey: SurveyFrame | None) -> Command:
         """Fly at ``survey_speed`` to ``survey_back_m`` before the first end estimate (at
         most 10 s), hover ``survey_ticks`` frames measuring where the end segmenter's mask
         ends (the median of the three rays of the end test, cast from 4 m before the
@@ -845,6 +859,9 @@ class Guidance:
         sv["goes_on"] = sv.get("goes_on", 0) + self._road_goes_on(xy, view)
         if sv["goes_on"] * 2 > cfg.survey_ticks:  # a bend's outer edge, not the road's end
             return self._resume(t, view, sv["goes_on"], sv["ticks"])
+        end_mask = None if survey is None else survey.mask
+        if survey is not None and len(survey.along):
+            sv["profile"].append((survey.along, survey.z))
         if end_mask is not None and view.ground_z is not None and view.T_cam_world is not None:
             normal = np.array([-d[1], d[0]])
             ends = [_mask_end(end_mask, self._K, view.T_cam_world, view.ground_z,
@@ -854,9 +871,30 @@ class Guidance:
                 sv["sights"].append(sv["from"] + float(np.median(ends)) * d)
         if sv["ticks"] < cfg.survey_ticks:
             return Command(0.0, 0.0, vz, yaw_rate, "survey", "measuring the end")
+        return self._end_from_survey(t)
+
+    def _end_from_survey(self, t: float) -> Command:
+        """The survey's verdict: the road's lip in the height profile if found, else the
+        end segmenter's mask rule, else the first estimate; then the flight's end."""
+        cfg, sv = self.cfg, self.survey
+        d = sv["direction"]
         n = len(sv["sights"])
         self.survey_result["sights"] = n
-        if n >= max(3, cfg.survey_ticks // 3):
+        step = None
+        axis = sv.get("axis") or RoadAxis(np.asarray(sv["origin"]), np.asarray(d))
+        self.survey_result["axis_radius_m"] = axis.radius if axis.centre is not None else None
+        if sv["profile"]:
+            step = find_end_step(np.concatenate([a for a, _ in sv["profile"]]),
+                                 np.concatenate([z for _, z in sv["profile"]]), cfg)  # fmt: skip
+        if step is not None:
+            x, drop = step
+            self.end_point = axis.point(x)
+            self.survey_result.update(used="step", step_at_m=x, step_drop_m=drop)
+            note = (
+                f"road end measured from above: the road's {100 * drop:.1f} cm lip "
+                f"{x:+.1f} m from the first estimate"
+            )
+        elif n >= max(3, cfg.survey_ticks // 3):
             mask_end = np.median(np.array(sv["sights"]), axis=0)
             self.survey_result["mask_end"] = [float(v) for v in mask_end]
             first = self.end_point
@@ -883,6 +921,8 @@ class Guidance:
             if self.end_point is None:  # seen only from near, where the cap joins the mask
                 self.end_point = (sv["target"] + (cfg.survey_back_m - cfg.end_cap_m) * d, d)
         self.survey = None
+        if self.end_point is not None:
+            self.survey_result["end"] = [float(v) for v in self.end_point[0]]
         self._set_state("end", t, note)
         return Command(0.0, 0.0, 0.0, 0.0, "end")
 
@@ -1078,13 +1118,167 @@ def _clip_beyond_end(seg, T_world_cam, end, cfg):
     return _keep_sections(seg, keep), int(beyond.sum())
 
 
-def _survey_mask(guidance, end_model, seg_model, seg, depth, K, T_est):
-    """While the end survey runs: the end segmenter's road mask of this frame (the
-    flight's own when the two are the same), None otherwise or without a road."""
-    if guidance.state != "survey" or end_model is None:
+@dataclass
+class SurveyFrame:
+    """What the end survey measures in one frame: the end segmenter's road mask (None
+    without one) and the height profile points along the road (``end_profile``)."""
+
+    mask: np.ndarray | None
+    along: np.ndarray  # (n,) [m] along the survey direction from the first estimate
+    z: np.ndarray  # (n,) [m] world height of those points
+
+
+def end_profile(depth, K, T_world_cam, axis: RoadAxis, cfg: MappingConfig, stride: int = 2):
+    """(along, z) of the valid depth pixels (every ``stride``-th) within
+    ``step_lateral_m`` of the road ``axis``, world frame [m], for ``along`` in the step
+    search range widened by the fit sides."""
+    h, w = depth.shape
+    rays = camera.pixel_rays(K, w, h)[::stride, ::stride]
+    z = depth[::stride, ::stride]
+    ok = z > 0
+    P = (rays[ok] * z[ok][:, None]) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    along, lateral = axis.coords(P[:, :2])
+    lo, hi = cfg.step_search_m
+    keep = (np.abs(lateral) <= cfg.step_lateral_m) & (along >= lo - cfg.step_side_m)
+    keep &= along < hi + cfg.step_side_m
+    return along[keep], P[keep, 2]
+
+
+def find_end_step(along, z, cfg: MappingConfig) -> tuple[float, float] | None:
+    """(position [m] along, drop [m]) of the road's lip in a height profile, or None.
+
+    Bin medians every ``step_bin_m``; at each candidate x (half-bin steps, outwards from
+    the search range's start) a line is fitted to the bins ``step_side_m`` before and
+    another to those after; the drop is the first minus the second at x (slopes and the
+    road's grade cancel). The first x whose drop is within [step_min_m, step_max_m]
+    starts the edge; the edge is the largest drop within 1 m after it."""
+    lo, hi = cfg.step_search_m
+    side, b = cfg.step_side_m, cfg.step_bin_m
+    edges = np.arange(lo - side, hi + side + 1e-9, b)
+    if len(along) < 100 or len(edges) < 4:
         return None
-    end_seg = seg if end_model is seg_model else end_model.segment(depth, K, T_est)
-    return end_seg.mask if end_seg.ok else None
+    idx = np.digitize(along, edges) - 1
+    centres = edges[:-1] + b / 2
+    med = np.full(len(centres), np.nan)
+    order = np.argsort(idx, kind="stable")
+    bounds = np.searchsorted(idx[order], np.arange(len(centres) + 1))
+    for i in range(len(centres)):
+        vals = z[order[bounds[i] : bounds[i + 1]]]
+        if len(vals) >= 20:
+            med[i] = np.median(vals)
+    good = np.isfinite(med)
+    xs, drops = [], []
+    for x in np.arange(lo, hi, b / 2):
+        L = good & (centres >= x - side) & (centres < x)
+        R = good & (centres >= x) & (centres < x + side)
+        if L.sum() < 4 or R.sum() < 4:
+            continue
+        left = np.polyval(np.polyfit(centres[L], med[L], 1), x)
+        right = np.polyval(np.polyfit(centres[R], med[R], 1), x)
+        xs.append(x)
+        drops.append(left - right)
+    xs, drops = np.array(xs), np.array(drops)
+    start = np.flatnonzero((drops >= cfg.step_min_m) & (drops <= cfg.step_max_m))
+    if len(start) == 0:
+        return None
+    x0 = xs[start[0]]
+    near = (xs >= x0) & (xs <= x0 + 1.0) & (drops <= cfg.step_max_m)
+    j = int(np.argmax(np.where(near, drops, -np.inf)))
+    return float(xs[j]), float(drops[j])
+
+
+def _survey_frame(guidance, end_model, seg_model, seg, depth, K, T_est) -> SurveyFrame | None:
+    """While the end survey hovers: the end segmenter's road mask of this frame (the
+    flight's own when the two are the same) and the profile along the road."""
+    if guidance.state != "survey" or guidance.survey is None:
+        return None
+    mask = None
+    if end_model is not None:
+        end_seg = seg if end_model is seg_model else end_model.segment(depth, K, T_est)
+        mask = end_seg.mask if end_seg.ok else None
+    along = z = np.zeros(0)
+    sv = guidance.survey
+    if guidance.cfg.survey_step:
+        if sv.get("axis") is None and seg.ok and seg.center_world is not None:
+            sv["axis"] = _road_axis(seg.center_world[:, :2], sv["origin"], sv["direction"])
+        axis = sv.get("axis") or RoadAxis(np.asarray(sv["origin"]), np.asarray(sv["direction"]))
+        along, z = end_profile(depth, K, T_est, axis, guidance.cfg)
+    return SurveyFrame(mask, along, z)
+
+
+@dataclass
+class RoadAxis:
+    """The road's centre line near its end as a circular arc (a line when nearly
+    straight): (along, lateral) coordinates [m] of world points, ``along`` from the foot
+    of the end estimate, positive in the direction of travel, ``lateral`` + left."""
+
+    origin: np.ndarray  # (2,) the estimate's foot on the axis
+    direction: np.ndarray  # (2,) unit tangent there
+    centre: np.ndarray | None = None  # (2,) circle centre (None: a line)
+    radius: float = math.inf
+
+    def coords(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rel = np.asarray(xy, float) - self.origin
+        left = np.array([-self.direction[1], self.direction[0]])
+        if self.centre is None:
+            return rel @ self.direction, rel @ left
+        side = 1.0 if (self.centre - self.origin) @ left > 0 else -1.0  # centre on the left?
+        r0 = self.origin - self.centre
+        q = np.asarray(xy, float) - self.centre
+        ang = np.arctan2(r0[0] * q[:, 1] - r0[1] * q[:, 0], q @ r0)  # from the origin, CCW
+        return side * ang * self.radius, side * (self.radius - np.linalg.norm(q, axis=1))
+
+    def point(self, along: float) -> tuple[np.ndarray, np.ndarray]:
+        """(world xy (2,), unit tangent (2,)) of the axis at ``along``."""
+        if self.centre is None:
+            return self.origin + along * self.direction, self.direction
+        left = np.array([-self.direction[1], self.direction[0]])
+        side = 1.0 if (self.centre - self.origin) @ left > 0 else -1.0
+        a = side * along / self.radius
+        c, s_ = math.cos(a), math.sin(a)
+        r0 = self.origin - self.centre
+        p = self.centre + np.array([c * r0[0] - s_ * r0[1], s_ * r0[0] + c * r0[1]])
+        t = np.array([c * self.direction[0] - s_ * self.direction[1],
+                      s_ * self.direction[0] + c * self.direction[1]])  # fmt: skip
+        return p, t
+
+
+def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0)) -> RoadAxis | None:
+    """The road's axis before its end, fitted to the centre points (n, 2) 2.5-10 m before
+    ``origin`` along ``direction`` (nearer, the cuts run into the mask's rounded end and
+    stray), less those 0.5 m off their median side offset: a circle (algebraic least
+    squares) with a radius in ``radius_m``, else a line; None with fewer than 5 points.
+    The end estimate comes from straight sight lines from further back: on a bending end (world2: 36 deg
+    in the last 10 m) its direction is off by 25 deg and a straight strip would cross the
+    road's edge, so the profile follows the road instead."""
+    d = np.asarray(direction, float)
+    c = np.asarray(centres, float)
+    o = np.asarray(origin, float)
+    along = (c - o) @ d
+    near = c[(along >= -10.0) & (along <= -2.5)]
+    if len(near) < 5:
+        return None
+    lateral = (near - o) @ np.array([-d[1], d[0]])
+    near = near[np.abs(lateral - np.median(lateral)) <= 0.5]
+    if len(near) < 5:
+        return None
+    mean = near.mean(axis=0)
+    _, vecs = np.linalg.eigh((near - mean).T @ (near - mean))
+    tangent = vecs[:, 1] if vecs[:, 1] @ d >= 0 else -vecs[:, 1]
+    line = RoadAxis(mean + ((o - mean) @ tangent) * tangent, tangent)
+    # circle x^2 + y^2 + D x + E y + F = 0, centred on the points' mean for conditioning
+    q = near - mean
+    A = np.column_stack([q, np.ones(len(q))])
+    sol, *_ = np.linalg.lstsq(A, -(q**2).sum(axis=1), rcond=None)
+    cen = -0.5 * sol[:2]
+    r2 = float(cen @ cen - sol[2])
+    if not radius_m[0] ** 2 <= r2 <= radius_m[1] ** 2:
+        return line
+    centre, radius = cen + mean, math.sqrt(r2)
+    foot = centre + radius * (o - centre) / max(float(np.linalg.norm(o - centre)), 1e-9)
+    left = np.array([-(foot - centre)[1], (foot - centre)[0]]) / radius  # CCW tangent
+    tangent = left if left @ d >= 0 else -left
+    return RoadAxis(foot, tangent, centre, radius)
 
 
 # ---------------------------------------------------------------------- the flight
@@ -1168,6 +1362,40 @@ class _RunLog:
         return False
 
 
+@dataclass
+class _Seen:
+    """A rendered frame with its tick index and the pose estimate at its capture."""
+
+    frame: object
+    k: int
+    pose_est: object
+
+
+def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer):
+    """Segment a frame, decide the command from it, keep its mappable part and IoU:
+    (command, segmentation, road view). ``seen``: a ``_Seen``; ``xy_est``, ``yaw_est``:
+    the pose estimate now."""
+    seg_model, end_model = models
+    frame = seen.frame
+    T_est = camera.world_from_camera(seen.pose_est)
+    seg = seg_model.segment(frame.depth, K, T_est)
+    timer.lap("segment")
+    view = road_view(seg, frame.depth, K, T_est, cfg)
+    survey = _survey_frame(guidance, end_model, seg_model, seg, frame.depth, K, T_est)
+    cmd = guidance.step(t, xy_est, yaw_est, view, K, survey)
+    timer.lap("control")
+    if guidance.on_road and seg.ok:
+        observations.append((_slim(mappable(seg, view, T_est, guidance, cfg)), T_est, seen.k))
+    timer.lap("map")
+    if frame.mask is not None:
+        from uavguide.datasets.world import SEM_ROAD
+
+        iou = _iou(seg.mask, frame.mask == SEM_ROAD)
+        if iou is not None:
+            ious.append(iou)
+    return cmd, seg, view
+
+
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> dict:
     """Fly the mapping loop over ``world``; returns the raw results (mapper, log, timing).
 
@@ -1175,7 +1403,6 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     the recovery); the guidance still believes the pad's yaw.
     """
     from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer
-    from uavguide.datasets.world import SEM_ROAD
 
     t_setup = time.perf_counter()
     seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
@@ -1212,35 +1439,24 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     t, k = 0.0, 0
     final_state = "abort"
     wall0 = time.perf_counter()
+    models = (seg_model, end_model)
     try:
         while t < cfg.max_time_s:
             timer.reset()
             st = drone.state
-            pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
             score_iou = cfg.iou_every > 0 and k % cfg.iou_every == 0
+            pose_est = pose_noise.estimate(st.x, st.y, st.z, st.yaw)  # now
+            pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
             outputs = ("depth", "mask") if score_iou else ("depth",)
             frame = renderer.render(pose_true, rng=rng, outputs=outputs)
             timer.lap("render")
-            pose_est = pose_noise.estimate(st.x, st.y, st.z, st.yaw)
-            T_est = camera.world_from_camera(pose_est)
-            seg = seg_model.segment(frame.depth, K, T_est)
-            timer.lap("segment")
-            view = road_view(seg, frame.depth, K, T_est, cfg)
             xy_est = np.array([pose_est.x, pose_est.y])
-            end_mask = _survey_mask(guidance, end_model, seg_model, seg, frame.depth, K, T_est)
-            cmd = guidance.step(t, xy_est, pose_est.yaw, view, K, end_mask)
-            timer.lap("control")
-            if guidance.on_road and seg.ok:
-                observations.append((_slim(mappable(seg, view, T_est, guidance, cfg)), T_est, k))
-            timer.lap("map")
-            if score_iou and frame.mask is not None:
-                iou = _iou(seg.mask, frame.mask == SEM_ROAD)
-                if iou is not None:
-                    ious.append(iou)
+            cmd, seg, view = _act_on(_Seen(frame, k, pose_est), t, xy_est, pose_est.yaw, guidance,
+                                     models, K, cfg, observations, ious, timer)  # fmt: skip
             true_h = float(st.z - world.ground_height(st.x, st.y))
             rows.append((t, st.x, st.y, st.z, st.yaw, pose_est.x, pose_est.y, STATE_ID[cmd.state],
-                         view.height_m if view.height_m is not None else math.nan, true_h,
-                         guidance.speed, float(seg.ok)))  # fmt: skip
+                         math.nan if view.height_m is None else view.height_m,
+                         true_h, guidance.speed, float(seg.ok)))  # fmt: skip
             timer.lap("score")
             if cmd.state in ("end", "abort"):
                 final_state = cmd.state
@@ -1442,11 +1658,12 @@ def _fmt(v) -> str:
 
 def _survey_scores(world, survey: dict) -> dict:
     """The end survey's record, with how far [m] past the true end (along the road's last
-    direction) its first estimate and the survey mask's end lay (scoring only)."""
+    direction) its first estimate, the survey mask's end and the end it settled on lay
+    (scoring only)."""
     out = dict(survey)
     x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
     d = np.array([math.cos(yaw), math.sin(yaw)])
-    for key in ("first_estimate", "mask_end"):
+    for key in ("first_estimate", "mask_end", "end"):
         if key in survey:
             out[f"{key}_past_true_end_m"] = float((np.asarray(survey[key]) - (x, y)) @ d)
     return out
