@@ -1248,9 +1248,9 @@ def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0)) -> RoadAxis | 
     ``origin`` along ``direction`` (nearer, the cuts run into the mask's rounded end and
     stray), less those 0.5 m off their median side offset: a circle (algebraic least
     squares) with a radius in ``radius_m``, else a line; None with fewer than 5 points.
-    The end estimate comes from straight sight lines from further back: on a bending end (world2: 36 deg
-    in the last 10 m) its direction is off by 25 deg and a straight strip would cross the
-    road's edge, so the profile follows the road instead."""
+    The end estimate comes from straight sight lines from further back: on a bending end
+    (world2: 36 deg in the last 10 m) its direction is off by 25 deg and a straight strip
+    would cross the road's edge, so the profile follows the road instead."""
     d = np.asarray(direction, float)
     c = np.asarray(centres, float)
     o = np.asarray(origin, float)

@@ -444,7 +444,11 @@ def run_method(
 
     # decode at a low threshold so that AP sees the whole PR curve
     det = make_frame_detector(
-        method, model, threads=threads, nms_iou=nms_iou, score_threshold=AP_SCORE_THRESHOLD,
+        method,
+        model,
+        threads=threads,
+        nms_iou=nms_iou,
+        score_threshold=AP_SCORE_THRESHOLD,
         refine=refine,
     )
     op_threshold = score_threshold if score_threshold is not None else det.default_score_threshold
