@@ -62,6 +62,13 @@ survey_speed: 1.0           # [m/s]
 survey_ticks: 10            # frames measured there
 survey_trust_gap_m: 2.0     # [m] survey mask ends >= this past the first estimate: keep it
 end_cap_m: 3.0              # [m] the survey mask ends this far past the road (flat cap)
+survey_step: true           # first: the road's 3 cm lip in the averaged height profile
+step_lateral_m: 2.0         # [m] profile strip half width about the road's axis
+step_bin_m: 0.2             # [m] profile bins (medians)
+step_side_m: 1.5            # [m] line fits each side of a candidate edge
+step_min_m: 0.018           # [m] a drop between these is the lip ...
+step_max_m: 0.06            # [m] ... larger is a ditch or a bank
+step_search_m: [-6.0, 5.0]  # [m] searched along the road from the first estimate
 lost_grace_ticks: 3
 lost_slow_s: 1.0
 lost_climb_s: 3.0

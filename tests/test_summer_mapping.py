@@ -130,7 +130,7 @@ def test_flight_outputs(flight, short_world):
         assert (out / name).stat().st_size > 0
     log_text = (out / "log.txt").read_text()
     assert "road ends" in log_text and "surveying the end" in log_text
-    assert saved["end_survey"]["used"] in ("first", "survey")
+    assert saved["end_survey"]["used"] in ("step", "first", "survey")
     assert load_config(sm.MappingConfig, out / "config.yaml").world == "test-hairpin"
 
 
@@ -182,7 +182,7 @@ def test_end_survey_keeps_or_replaces_the_first_estimate(first_x, expect):
         t += 0.1
         if g.survey is not None:
             g.survey["target"] = xy.copy()
-        cmd = g.step(t, xy, 0.0, view, K, end_mask=mask)
+        cmd = g.step(t, xy, 0.0, view, K, survey=sm.SurveyFrame(mask, np.zeros(0), np.zeros(0)))
         if cmd.state == "end":
             break
     assert cmd.state == "end" and g.survey_result["used"] == expect
@@ -211,9 +211,86 @@ def test_end_survey_cancels_when_the_road_goes_on():
         t += 0.1
         if g.survey is not None:
             g.survey["target"] = xy.copy()
-        cmd = g.step(t, xy, 0.0, view, K, end_mask=mask)
+        cmd = g.step(t, xy, 0.0, view, K, survey=sm.SurveyFrame(mask, np.zeros(0), np.zeros(0)))
         if g.state != "survey":
             break
     assert g.state == "track" and cmd.state == "track"
     assert g.end_point is None and g.survey_result["cancelled"] == 1
     assert len(g.false_ends) == 1 and np.linalg.norm(g.false_ends[0] - (10.0, 0.0)) < 0.5
+
+
+def _lip_profile(x_end, rng, n=40000, ditch_at=None):
+    """(along, z): a 4 % grade road whose surface ends ``x_end`` with a 3 cm lip down to
+    flat ground (the cap), points with 4 cm noise; optionally a 30 cm ditch further on."""
+    along = rng.uniform(-7.5, 6.5, n)
+    z = 0.04 * along - 0.03 * (along >= x_end) + rng.normal(0.0, 0.04, n)
+    if ditch_at is not None:
+        z -= 0.3 * (along >= ditch_at)
+    return along, z
+
+
+@pytest.mark.parametrize("x_end", [-3.2, 0.4, 2.5])
+def test_find_end_step_finds_the_road_lip(x_end):
+    cfg = sm.MappingConfig(progress=False)
+    found = sm.find_end_step(*_lip_profile(x_end, np.random.default_rng(1), ditch_at=x_end + 3.5),
+                             cfg)  # fmt: skip
+    assert found is not None
+    x, drop = found
+    assert x == pytest.approx(x_end, abs=0.15) and drop == pytest.approx(0.03, abs=0.01)
+
+
+def test_find_end_step_without_a_lip_finds_nothing():
+    cfg = sm.MappingConfig(progress=False)
+    rng = np.random.default_rng(2)
+    along = rng.uniform(-7.5, 6.5, 40000)
+    z = 0.04 * along + 0.002 * along**2 + rng.normal(0.0, 0.04, len(along))  # a bend in grade
+    assert sm.find_end_step(along, z, cfg) is None
+    assert sm.find_end_step(along[:50], z[:50], cfg) is None  # too few points
+
+
+def test_road_axis_follows_a_bend():
+    """Centre points on a 20 m circle before the estimate: the axis is that circle,
+    (along, lateral) are arc length and offset, and ``point`` inverts them."""
+    r, n = 20.0, 60
+    ang = np.linspace(-0.6, 0.0, n)  # CCW, ending at the origin point (0, 0)
+    pts = np.column_stack([r * np.sin(ang), r * (1.0 - np.cos(ang))])
+    axis = sm._road_axis(pts, np.array([0.0, 0.0]), np.array([1.0, 0.0]))
+    assert axis is not None and axis.radius == pytest.approx(r, rel=1e-3)
+    a, lat = axis.coords(pts)
+    np.testing.assert_allclose(a, r * ang, atol=1e-3)
+    np.testing.assert_allclose(lat, 0.0, atol=1e-3)
+    p, t = axis.point(3.0)  # 3 m on along the circle
+    assert np.hypot(p[0] - 0.0, p[1] - r) == pytest.approx(r, abs=1e-6)
+    assert axis.coords(p[None])[0][0] == pytest.approx(3.0, abs=1e-6)
+    assert t[1] > 0  # turning left
+    straight = sm._road_axis(np.column_stack([np.linspace(-10, -2.5, 20), np.full(20, 1.0)]),
+                             np.array([0.0, 0.0]), np.array([1.0, 0.0]))  # fmt: skip
+    assert straight.centre is None and straight.origin == pytest.approx([0.0, 1.0])
+    assert sm._road_axis(pts[:3], np.array([0.0, 0.0]), np.array([1.0, 0.0])) is None
+
+
+def test_end_survey_uses_the_lip_when_it_sees_one():
+    cfg = sm.MappingConfig(progress=False)
+    K, T_cam_world, mask = _survey_mask(13.0)
+    g = sm.Guidance(cfg, 0.0, 0.0, 0.0)
+    g._K = K
+    d = np.array([1.0, 0.0])
+    g.end_point = (np.array([12.7, 0.0]), d)  # the first segmenter took in the cap
+    g._end_sights = [(np.array([13.0, 0.0]), d, 5.0, 0.0)]
+    g.end_watch = [0.0, 5, 5]
+    g._finish(0.0, "test")
+    view = sm.RoadView(np.zeros((0, 2)), 17.0, 17.0, 0.0, mask, T_cam_world)
+    rng = np.random.default_rng(3)
+    xy, t, cmd = np.array([9.0, 0.0]), 0.0, None
+    origin = g.survey["origin"][0]
+    for _ in range(200):
+        t += 0.1
+        if g.survey is not None:
+            g.survey["target"] = xy.copy()
+        along, z = _lip_profile(10.0 - origin, rng, n=4000)  # the road ends at x = 10
+        cmd = g.step(t, xy, 0.0, view, K, survey=sm.SurveyFrame(mask, along, z))
+        if cmd.state == "end":
+            break
+    assert cmd.state == "end" and g.survey_result["used"] == "step"
+    assert g.end_point[0][0] == pytest.approx(10.0, abs=0.15)
+    assert g.survey_result["step_drop_m"] == pytest.approx(0.03, abs=0.01)
