@@ -308,6 +308,8 @@ class Renderer:
     def __init__(self, world, config: RenderConfig | None = None, car=None, car_geometry=None):
         self.world = world
         self.config = config = config if config is not None else RenderConfig()
+        # Open3D threads per ray cast; 0 = all cores. Any value gives the same image.
+        self.cast_threads = 0
         self.intrinsics = config.intrinsics
         self.K = self.intrinsics.K
         self._K_o3d = o3d.core.Tensor(self.K)
@@ -519,7 +521,7 @@ class Renderer:
             width_px=W,
             height_px=H,
         )
-        hit = self._scene.cast_rays(rays)
+        hit = self._scene.cast_rays(rays, nthreads=self.cast_threads)
         t = hit["t_hit"].numpy()  # (H, W) float32 z-depth, inf = miss
         tri = np.minimum(hit["primitive_ids"].numpy(), self._miss)  # (H, W) table rows
         n_car = self._cast_car(rays, T_cam_world, t, tri, K)
@@ -560,7 +562,7 @@ class Renderer:
         body = np.empty(sub.shape, dtype=np.float32)
         body[..., :3] = sub[..., :3] @ R.T + tr
         body[..., 3:] = sub[..., 3:] @ R.T  # same length: t_hit stays the z-depth
-        hit = self._car_scene.cast_rays(o3d.core.Tensor(body))
+        hit = self._car_scene.cast_rays(o3d.core.Tensor(body), nthreads=self.cast_threads)
         tc = hit["t_hit"].numpy()
         closer = tc < t[v0:v1, u0:u1]
         t[v0:v1, u0:u1][closer] = tc[closer]
@@ -623,6 +625,100 @@ class Renderer:
         ix = (a + bias).astype(np.int32) & m
         iy = (b + bias).astype(np.int32) & m
         return np.take(self._tile, (ix << _TILE_BITS) | iy)
+
+
+# -- a renderer in its own process ----------------------------------------------------------
+def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
+    """Child process: render the frames asked for over ``conn`` until it sends None."""
+    try:
+        renderer = Renderer(world, config)
+        renderer.cast_threads = cast_threads
+        rng = np.random.default_rng(config.seed)
+        conn.send(("ready", None))
+    except BaseException as e:  # reported to the parent, which raises
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
+    while True:
+        job = conn.recv()
+        if job is None:
+            return
+        pose, outputs = job
+        try:
+            f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs)
+            conn.send(("frame", (f.depth, f.rgb, f.mask)))
+        except BaseException as e:  # reported to the parent
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+class RenderProcess:
+    """A ``Renderer`` of ``world`` in a child process, so that one frame renders while the
+    caller works on the previous one: Open3D's ray casting holds the GIL, so a thread
+    would not overlap. ``submit(pose, outputs)`` starts a frame, ``result()`` waits for it
+    (a ``Frame``; no car). The child draws noise from its own generator seeded with
+    ``config.seed``, in submission order: the same frames as ``Renderer(world,
+    config).render(pose)`` with no rng argument, in the same order. ``cast_threads``:
+    Open3D threads of the child's casts (1 leaves the other core to the caller)."""
+
+    def __init__(self, world, config: RenderConfig | None = None, cast_threads: int = 1):
+        import multiprocessing as mp
+
+        self.config = config if config is not None else RenderConfig()
+        self.K = self.config.intrinsics.K
+        ctx = mp.get_context("spawn")  # no fork of a process with Open3D / OpenMP threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, world, self.config, cast_threads),
+                                 daemon=True, name="uavguide-render")  # fmt: skip
+        self._proc.start()
+        child.close()
+        self._pending: camera.Pose | None = None
+        self._receive("ready")
+
+    def _receive(self, expect: str):
+        try:
+            kind, payload = self._conn.recv()
+        except EOFError:
+            raise RuntimeError("render process died") from None
+        if kind == "error":
+            raise RuntimeError(f"render process: {payload}")
+        if kind != expect:
+            raise RuntimeError(f"render process sent {kind!r}, expected {expect!r}")
+        return payload
+
+    def submit(self, pose: camera.Pose, outputs=("depth",)) -> None:
+        if self._pending is not None:
+            raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
+        self._conn.send(((pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw), tuple(outputs)))
+        self._pending = pose
+
+    def result(self) -> Frame:
+        if self._pending is None:
+            raise RuntimeError("RenderProcess.result: no frame was submitted")
+        pose, self._pending = self._pending, None
+        depth, rgb, mask = self._receive("frame")
+        return Frame(depth=depth, rgb=rgb, mask=mask, K=self.K.copy(), pose=pose,
+                     T_world_cam=camera.world_from_camera(pose), car=None,
+                     look=self.config.look)  # fmt: skip
+
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            if self._pending is not None:
+                self._conn.recv()
+            self._conn.send(None)
+        except (BrokenPipeError, EOFError, OSError):
+            pass
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._conn.close()
+        self._proc = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 # -- labels --------------------------------------------------------------------------------

@@ -220,6 +220,12 @@ class MappingConfig:
     seed: int = 0
     max_time_s: float = 600.0  # [s] simulated
     iou_every: int = 5  # render the truth mask every Nth frame for road_iou_mean; 0 = never
+    # Perception latency [camera ticks]. 1: the command of tick k comes from the frame of
+    # tick k - 1, as on a real drone, where a frame is processed while the next is taken;
+    # the simulator then renders frame k in a child process (datasets.render.
+    # RenderProcess, one core) while this one segments frame k - 1 (the other core).
+    # 0: sense, segment and act in one tick, all in this process.
+    latency_ticks: int = 1
     progress: bool = True  # tqdm bar over the road length
     plot: bool = True  # RUN/map.png
     road: RoadPlaneConfig = field(default_factory=RoadPlaneConfig)
@@ -240,6 +246,7 @@ class MappingConfig:
         need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
         need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
         need(1.0 <= self.camera_hz <= 50.0, "camera_hz", "must be in [1, 50] Hz")
+        need(self.latency_ticks in (0, 1), "latency_ticks", "must be 0 or 1")
         need(0 < self.target_height_m <= self.max_height_m, "target_height_m",
              "must be in (0, max_height_m]")  # fmt: skip
         need(self.max_height_m <= MAX_HEIGHT_M, "max_height_m", "must be <= 20 m (the rule)")
@@ -1371,6 +1378,43 @@ class _Seen:
     pose_est: object
 
 
+class _Camera:
+    """The mapping camera. ``capture`` takes this tick's frame and returns the one to act
+    on now: that same frame without latency; with ``latency_ticks=1`` the previous one
+    (None on the first tick) while this tick's renders in a ``RenderProcess``, collected
+    by ``finish``. Noise is drawn in tick order either way: flights are repeatable."""
+
+    def __init__(self, world, rc, seed: int, latency_ticks: int):
+        from uavguide.datasets.render import Renderer, RenderProcess
+
+        self.proc, self.renderer, self.rng = None, None, None
+        self.job, self.pending = None, None
+        if latency_ticks:
+            self.proc = RenderProcess(world, rc, cast_threads=1)
+            self.K = self.proc.K
+        else:
+            self.renderer = Renderer(world, rc)
+            self.rng = np.random.default_rng(seed)
+            self.K = self.renderer.K
+
+    def capture(self, pose_true, k: int, pose_est, outputs) -> _Seen | None:
+        if self.proc is None:
+            return _Seen(self.renderer.render(pose_true, rng=self.rng, outputs=outputs), k,
+                         pose_est)  # fmt: skip
+        self.proc.submit(pose_true, outputs)
+        self.job = (k, pose_est)
+        return self.pending
+
+    def finish(self) -> None:
+        if self.job is not None:
+            k, pose_est = self.job
+            self.pending, self.job = _Seen(self.proc.result(), k, pose_est), None
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.close()
+
+
 def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer):
     """Segment a frame, decide the command from it, keep its mappable part and IoU:
     (command, segmentation, road view). ``seen``: a ``_Seen``; ``xy_est``, ``yaw_est``:
@@ -1402,7 +1446,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     ``start_offset`` (forward, left) [m] moves the drone off the launch pad (tests of
     the recovery); the guidance still believes the pad's yaw.
     """
-    from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer
+    from uavguide.datasets.render import NoiseConfig, RenderConfig
 
     t_setup = time.perf_counter()
     seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
@@ -1413,9 +1457,8 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                       look="summer", noise=NoiseConfig(model=cfg.noise_model),
                       seed=cfg.seed)  # fmt: skip
-    renderer = Renderer(world, rc)
-    K = renderer.K
-    rng = np.random.default_rng(cfg.seed)
+    cam = _Camera(world, rc, cfg.seed, cfg.latency_ticks)
+    K = cam.K
     pose_noise = _PoseNoise(cfg, np.random.default_rng([cfg.seed, 1]))
     x0, y0, z0, yaw0 = (float(v) for v in world.start_pose)  # the launch pad (allowed)
     fwd, left = start_offset
@@ -1448,16 +1491,23 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             pose_est = pose_noise.estimate(st.x, st.y, st.z, st.yaw)  # now
             pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
             outputs = ("depth", "mask") if score_iou else ("depth",)
-            frame = renderer.render(pose_true, rng=rng, outputs=outputs)
+            seen = cam.capture(pose_true, k, pose_est, outputs)
             timer.lap("render")
             xy_est = np.array([pose_est.x, pose_est.y])
-            cmd, seg, view = _act_on(_Seen(frame, k, pose_est), t, xy_est, pose_est.yaw, guidance,
-                                     models, K, cfg, observations, ious, timer)  # fmt: skip
+            seg = view = None
+            if seen is None:  # the first tick with latency: nothing seen yet, hover
+                cmd = Command(0.0, 0.0, 0.0, 0.0, guidance.state, "waiting for a frame")
+            else:
+                cmd, seg, view = _act_on(seen, t, xy_est, pose_est.yaw, guidance, models, K, cfg,
+                                         observations, ious, timer)  # fmt: skip
             true_h = float(st.z - world.ground_height(st.x, st.y))
+            height = math.nan if view is None or view.height_m is None else view.height_m
+            seg_ok = float(seg is not None and seg.ok)
             rows.append((t, st.x, st.y, st.z, st.yaw, pose_est.x, pose_est.y, STATE_ID[cmd.state],
-                         math.nan if view.height_m is None else view.height_m,
-                         true_h, guidance.speed, float(seg.ok)))  # fmt: skip
+                         height, true_h, guidance.speed, seg_ok))  # fmt: skip
             timer.lap("score")
+            cam.finish()
+            timer.lap("render")  # with latency: the wait for the frame rendering beside
             if cmd.state in ("end", "abort"):
                 final_state = cmd.state
                 break
@@ -1472,6 +1522,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
             log.warning("flight stopped at max_time_s=%.0f s without reaching the end", t)
             final_state = "timeout"
     finally:
+        cam.close()
         if bar is not None:
             bar.close()
     loop_wall = time.perf_counter() - wall0

@@ -401,3 +401,44 @@ def test_config_round_trips_through_uavguide_config():
     assert from_dict(RenderConfig, to_dict(cfg)) == cfg
     with pytest.raises(ConfigError, match="noise.model"):
         apply_overrides(cfg, ["noise.model=sonar"])
+
+
+def test_render_process_gives_the_renderers_frames():
+    """A RenderProcess renders the same frames (noise included) as a Renderer with the
+    same config and its own seeded generator, in submission order."""
+    from uavguide.datasets.render import RenderProcess
+    from uavguide.datasets.world import World, WorldConfig
+
+    world = World(WorldConfig(seed=3, length_min_m=80.0, length_max_m=80.0, n_trees=5,
+                              n_rocks=5), name="test-proc")  # fmt: skip
+    cfg = RenderConfig(width=96, height=72, seed=5)
+    local = Renderer(world, cfg)
+    rng = np.random.default_rng(cfg.seed)
+    poses = []
+    for s in (10.0, 30.0, 50.0):
+        x, y, z, yaw = (float(v) for v in world.road_point(s))
+        poses.append(camera.Pose(x, y, z + 17.0, 0.0, 0.0, yaw))
+    with RenderProcess(world, cfg) as proc:
+        for i, pose in enumerate(poses):
+            outputs = ("depth", "mask") if i == 1 else ("depth",)
+            proc.submit(pose, outputs)
+            want = local.render(pose, rng=rng, outputs=outputs)
+            got = proc.result()
+            assert np.array_equal(got.depth, want.depth)
+            assert (got.mask is None) == (i != 1)
+            if got.mask is not None:
+                assert np.array_equal(got.mask, want.mask)
+            np.testing.assert_array_equal(got.K, want.K)
+        with pytest.raises(RuntimeError, match="no frame was submitted"):
+            proc.result()
+        proc.submit(poses[0])
+        with pytest.raises(RuntimeError, match="not collected"):
+            proc.submit(poses[0])
+    # a renderer the child cannot build: the parent gets the child's error
+    with pytest.raises(RuntimeError, match="render process: ValueError"):
+        RenderProcess(_NoMeshes(), cfg)
+
+
+class _NoMeshes:
+    def meshes(self):
+        return []
