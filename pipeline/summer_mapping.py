@@ -836,9 +836,16 @@ class Guidance:
             rough = _median_sight(self._end_sights)
         if self.cfg.end_survey and rough is not None:
             point, d = rough
+            # The road's axis for the lip profile: the path flown up to here follows the
+            # centre line (the frames' centre points near a rounded mask end stray, and
+            # a first estimate past the end would put them on the cap).
+            s_path = self._hist_s[: self._n_hist]
+            recent = self.history[s_path >= s_path[-1] - 20.0]
+            axis = _road_axis(recent, point, d, window=(-30.0, -3.0))
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
                            "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": [],
-                           "origin": point, "profile": []}  # fmt: skip
+                           "origin": point, "profile": [], "axis": axis,
+                           "axis_from": "path" if axis is not None else None}  # fmt: skip
             self.survey_result = {"first_estimate": [float(v) for v in point]}
             self._set_state("survey", t, f"{note}; surveying the end from above")
             return Command(0.0, 0.0, 0.0, 0.0, "survey")
@@ -890,6 +897,7 @@ class Guidance:
         step = None
         axis = sv.get("axis") or RoadAxis(np.asarray(sv["origin"]), np.asarray(d))
         self.survey_result["axis_radius_m"] = axis.radius if axis.centre is not None else None
+        self.survey_result["axis_from"] = sv.get("axis_from") or "sights"
         if sv["profile"]:
             step = find_end_step(np.concatenate([a for a, _ in sv["profile"]]),
                                  np.concatenate([z for _, z in sv["profile"]]), cfg)  # fmt: skip
@@ -1208,6 +1216,7 @@ def _survey_frame(guidance, end_model, seg_model, seg, depth, K, T_est) -> Surve
     if guidance.cfg.survey_step:
         if sv.get("axis") is None and seg.ok and seg.center_world is not None:
             sv["axis"] = _road_axis(seg.center_world[:, :2], sv["origin"], sv["direction"])
+            sv["axis_from"] = "frame" if sv["axis"] is not None else None
         axis = sv.get("axis") or RoadAxis(np.asarray(sv["origin"]), np.asarray(sv["direction"]))
         along, z = end_profile(depth, K, T_est, axis, guidance.cfg)
     return SurveyFrame(mask, along, z)
@@ -1250,11 +1259,13 @@ class RoadAxis:
         return p, t
 
 
-def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0)) -> RoadAxis | None:
-    """The road's axis before its end, fitted to the centre points (n, 2) 2.5-10 m before
-    ``origin`` along ``direction`` (nearer, the cuts run into the mask's rounded end and
-    stray), less those 0.5 m off their median side offset: a circle (algebraic least
-    squares) with a radius in ``radius_m``, else a line; None with fewer than 5 points.
+def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0), window=(-10.0, -2.5)):
+    """The road's axis before its end (a ``RoadAxis``), fitted to the points (n, 2) on the
+    road's centre ``window`` [m] along ``direction`` from ``origin`` (a frame's centre
+    points: 2.5-10 m before, as nearer the cuts run into the mask's rounded end and stray;
+    or the path flown), less those 0.5 m off their median side offset: a circle
+    (algebraic least squares) with a radius in ``radius_m``, else a line; None with fewer
+    than 5 points.
     The end estimate comes from straight sight lines from further back: on a bending end
     (world2: 36 deg in the last 10 m) its direction is off by 25 deg and a straight strip
     would cross the road's edge, so the profile follows the road instead."""
@@ -1262,7 +1273,7 @@ def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0)) -> RoadAxis | 
     c = np.asarray(centres, float)
     o = np.asarray(origin, float)
     along = (c - o) @ d
-    near = c[(along >= -10.0) & (along <= -2.5)]
+    near = c[(along >= window[0]) & (along <= window[1])]
     if len(near) < 5:
         return None
     lateral = (near - o) @ np.array([-d[1], d[0]])
