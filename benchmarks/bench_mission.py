@@ -22,7 +22,9 @@ NOTE = (
     "render. time_ratio is against the physical minimum on the TRUE centre line (cap 9.72 m/s, "
     "a_lat 4, accel 2.5, brake 4). realtime = sim s / wall s of the loop; realtime_cpu = sim s "
     "/ CPU s of the process (the machine is shared: wall time counts others' work too). "
-    "ms columns: mean wall time per control tick (cpu_ms: CPU). Bars: xt_rms <= 0.15 m, "
+    "ms columns: mean wall time per control tick (cpu_ms: CPU). 'full frames': every camera "
+    "tick renders and searches the whole 320x240 frame (default: a window round the tracked "
+    "car). Bars: xt_rms <= 0.15 m, "
     "xt_max <= 0.5 m, time_ratio <= 1.10, in_view 1.0, realtime >= 5."
 )
 
@@ -34,7 +36,8 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
     perception = {"state": "perception", "method": method}
     rows = [
         ("perception/" + method, perception),
-        ("perception/" + method + ", camera 10 Hz", {**perception, "camera_hz": 10.0}),
+        ("perception/" + method + ", full frames", {**perception, "window_margin_px": 0}),
+        ("perception/" + method + ", network headings", {**perception, "refine_heading": False}),
         ("truth", {"state": "truth"}),
     ]
     if not quick:
@@ -84,6 +87,7 @@ def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
                 "xt_max_m": m["cross_track_max_m"],
                 "pos_err_m": m["position_error_mean_m"],
                 "det_rate": m["detection_rate"],
+                "pixels": m["pixel_share"],
                 "in_view": m["in_view_rate"],
                 "alt_margin_m": m["min_altitude_margin_m"],
                 "realtime": m["realtime_factor"],

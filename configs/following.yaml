@@ -5,6 +5,7 @@ world: world1
 state: perception            # perception (ONNX detector in the loop) | truth (true car pose)
 detector: models/detector.onnx
 detector_threads: 1
+refine_heading: true         # detector headings refined from depth (perception/refine.py)
 min_score: 0.3
 camera_hz: 20.0
 control_hz: 20.0

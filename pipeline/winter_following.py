@@ -113,6 +113,7 @@ class FollowConfig:
     detector: str = "models/detector.onnx"  # ONNX detector (perception mode)
     method: str = "learned"  # "learned" | "seed-contour" | "seed-yolo-contour" (baselines)
     detector_threads: int = 1
+    refine_heading: bool = True  # detector headings refined from depth (perception/refine.py)
     min_score: float = 0.3  # detections below this confidence are ignored
     # clocks
     camera_hz: float = 20.0
@@ -760,7 +761,8 @@ def make_detector(cfg: FollowConfig):
             f"detector model {path} does not exist: train and export one (`uavguide train`, "
             "`uavguide export`), use --set method=seed-contour, or run with --state truth"
         )
-    return make_frame_detector(cfg.method, path, threads=cfg.detector_threads)
+    return make_frame_detector(cfg.method, path, threads=cfg.detector_threads,
+                               refine=cfg.refine_heading)  # fmt: skip
 
 
 def run_following(world, road_map, config: FollowConfig, out_dir, detector=None) -> dict:
