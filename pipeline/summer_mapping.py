@@ -202,7 +202,9 @@ class MappingConfig:
     step_side_m: float = 1.5  # [m] line fits each side of a candidate edge
     step_min_m: float = 0.018  # [m] smaller drops are noise or the road's own shape
     step_max_m: float = 0.06  # [m] larger ones are a ditch or a bank, not the road's lip
-    step_search_m: tuple[float, float] = (-6.0, 5.0)  # [m] along the road, from the estimate
+    step_search_m: tuple[float, float] = (-4.5, 1.5)  # [m] along the road from the first
+    # estimate: it lay 0.6 m before to 3.9 m past the end on 23 worlds; the rim of the cap
+    # (a ditch or a bank 3.5-4.5 m past the end) must stay outside
     lost_grace_ticks: int = 3  # ticks without a way on that hold the last velocity
     lost_slow_s: float = 1.0  # [s] lost: coast along the last direction at speed_min
     lost_climb_s: float = 3.0  # [s] ... then hover and climb to max_height_m
@@ -1276,10 +1278,17 @@ def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0), window=(-10.0,
     near = c[(along >= window[0]) & (along <= window[1])]
     if len(near) < 5:
         return None
-    lateral = (near - o) @ np.array([-d[1], d[0]])
-    near = near[np.abs(lateral - np.median(lateral)) <= 0.5]
-    if len(near) < 5:
-        return None
+    for _ in range(2):  # fit, drop the points 0.5 m off it, refit
+        axis = _fit_axis(near, o, d, radius_m)
+        off = np.abs(axis.coords(near)[1])
+        if np.all(off <= 0.5) or (off <= 0.5).sum() < 5:
+            break
+        near = near[off <= 0.5]
+    return axis
+
+
+def _fit_axis(near, o, d, radius_m) -> RoadAxis:
+    """Circle (radius within ``radius_m``) or line through the points (n, 2)."""
     mean = near.mean(axis=0)
     _, vecs = np.linalg.eigh((near - mean).T @ (near - mean))
     tangent = vecs[:, 1] if vecs[:, 1] @ d >= 0 else -vecs[:, 1]

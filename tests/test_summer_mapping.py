@@ -229,7 +229,7 @@ def _lip_profile(x_end, rng, n=40000, ditch_at=None):
     return along, z
 
 
-@pytest.mark.parametrize("x_end", [-3.2, 0.4, 2.5])
+@pytest.mark.parametrize("x_end", [-3.2, 0.4, 1.2])
 def test_find_end_step_finds_the_road_lip(x_end):
     cfg = sm.MappingConfig(progress=False)
     found = sm.find_end_step(*_lip_profile(x_end, np.random.default_rng(1), ditch_at=x_end + 3.5),
