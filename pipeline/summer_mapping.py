@@ -843,7 +843,11 @@ class Guidance:
             # a first estimate past the end would put them on the cap).
             s_path = self._hist_s[: self._n_hist]
             recent = self.history[s_path >= s_path[-1] - 20.0]
-            axis = _road_axis(recent, point, d, window=(-30.0, -3.0))
+            travel = recent[-1] - recent[0]  # the way flown: sights from near can point off
+            norm = float(np.linalg.norm(travel))
+            axis = None
+            if norm > 5.0:
+                axis = _road_axis(recent, point, travel / norm, window=(-30.0, 0.0))
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
                            "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": [],
                            "origin": point, "profile": [], "axis": axis,
