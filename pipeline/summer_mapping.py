@@ -201,7 +201,8 @@ class MappingConfig:
     step_bin_m: float = 0.2  # [m] profile bins (medians)
     step_side_m: float = 1.5  # [m] line fits each side of a candidate edge
     step_min_m: float = 0.018  # [m] smaller drops are noise or the road's own shape
-    step_max_m: float = 0.06  # [m] larger ones are a ditch or a bank, not the road's lip
+    step_max_m: float = 0.045  # [m] larger ones are a ditch or a bank, not the road's lip
+    # (the lips found on 23 worlds measured 2.1-3.1 cm; a 5.9 cm one was a bank)
     step_search_m: tuple[float, float] = (-4.5, 1.5)  # [m] along the road from the first
     # estimate: it lay 0.6 m before to 3.9 m past the end on 23 worlds; the rim of the cap
     # (a ditch or a bank 3.5-4.5 m past the end) must stay outside
