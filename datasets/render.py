@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -668,7 +669,19 @@ class RenderProcess:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(child, world, self.config, cast_threads),
                                  daemon=True, name="uavguide-render")  # fmt: skip
-        self._proc.start()
+        # The child needs only uavguide's modules. Spawn would also re-run the caller's
+        # main script, and a script without an ``if __name__ == "__main__"`` guard would
+        # then fly again inside the child; so the main module is hidden while it starts.
+        main = sys.modules.get("__main__")
+        hidden = {k: getattr(main, k) for k in ("__file__", "__spec__") if hasattr(main, k)}
+        try:
+            if "__file__" in hidden:
+                del main.__file__
+            main.__spec__ = None
+            self._proc.start()
+        finally:
+            for k, v in hidden.items():
+                setattr(main, k, v)
         child.close()
         self._pending: camera.Pose | None = None
         self._receive("ready")

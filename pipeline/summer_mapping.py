@@ -848,11 +848,14 @@ class Guidance:
             norm = float(np.linalg.norm(travel))
             axis = None
             if norm > 5.0:
-                axis = _road_axis(recent, point, travel / norm, window=(-30.0, 0.0))
+                # gentle bends only: extrapolated round a tight one the arc goes astray
+                axis = _road_axis(recent, point, travel / norm, radius_m=(15.0, 300.0),
+                                  window=(-30.0, 0.0))  # fmt: skip
+                if axis is not None and abs(float(axis.coords(point[None])[1][0])) > 1.5:
+                    axis = None  # the estimate is not beside this axis: not the road's
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
                            "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": [],
-                           "origin": point, "profile": [], "axis": axis,
-                           "axis_from": "path" if axis is not None else None}  # fmt: skip
+                           "origin": point, "profile": [], "axis": axis}  # fmt: skip
             self.survey_result = {"first_estimate": [float(v) for v in point]}
             self._set_state("survey", t, f"{note}; surveying the end from above")
             return Command(0.0, 0.0, 0.0, 0.0, "survey")
@@ -902,10 +905,11 @@ class Guidance:
         n = len(sv["sights"])
         self.survey_result["sights"] = n
         step = None
-        axis = sv.get("axis") or RoadAxis(np.asarray(sv["origin"]), np.asarray(d))
-        self.survey_result["axis_radius_m"] = axis.radius if axis.centre is not None else None
-        self.survey_result["axis_from"] = sv.get("axis_from") or "sights"
-        if sv["profile"]:
+        axis = sv.get("axis")
+        kind = None if axis is None else "line" if axis.centre is None else "circle"
+        self.survey_result["axis"] = kind
+        self.survey_result["axis_radius_m"] = None if kind != "circle" else axis.radius
+        if sv["profile"] and axis is not None:
             step = find_end_step(np.concatenate([a for a, _ in sv["profile"]]),
                                  np.concatenate([z for _, z in sv["profile"]]), cfg)  # fmt: skip
         if step is not None:
@@ -1220,12 +1224,8 @@ def _survey_frame(guidance, end_model, seg_model, seg, depth, K, T_est) -> Surve
         mask = end_seg.mask if end_seg.ok else None
     along = z = np.zeros(0)
     sv = guidance.survey
-    if guidance.cfg.survey_step:
-        if sv.get("axis") is None and seg.ok and seg.center_world is not None:
-            sv["axis"] = _road_axis(seg.center_world[:, :2], sv["origin"], sv["direction"])
-            sv["axis_from"] = "frame" if sv["axis"] is not None else None
-        axis = sv.get("axis") or RoadAxis(np.asarray(sv["origin"]), np.asarray(sv["direction"]))
-        along, z = end_profile(depth, K, T_est, axis, guidance.cfg)
+    if guidance.cfg.survey_step and sv.get("axis") is not None:  # none: no lip test
+        along, z = end_profile(depth, K, T_est, sv["axis"], guidance.cfg)
     return SurveyFrame(mask, along, z)
 
 
@@ -1266,13 +1266,13 @@ class RoadAxis:
         return p, t
 
 
-def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0), window=(-10.0, -2.5)):
+def _road_axis(centres, origin, direction, radius_m=(4.0, 300.0), window=(-10.0, -2.5)):
     """The road's axis before its end (a ``RoadAxis``), fitted to the points (n, 2) on the
     road's centre ``window`` [m] along ``direction`` from ``origin`` (a frame's centre
     points: 2.5-10 m before, as nearer the cuts run into the mask's rounded end and stray;
     or the path flown), less those 0.5 m off their median side offset: a circle
     (algebraic least squares) with a radius in ``radius_m``, else a line; None with fewer
-    than 5 points.
+    than 5 points or a residual above 0.4 m RMS.
     The end estimate comes from straight sight lines from further back: on a bending end
     (world2: 36 deg in the last 10 m) its direction is off by 25 deg and a straight strip
     would cross the road's edge, so the profile follows the road instead."""
@@ -1289,6 +1289,9 @@ def _road_axis(centres, origin, direction, radius_m=(8.0, 300.0), window=(-10.0,
         if np.all(off <= 0.5) or (off <= 0.5).sum() < 5:
             break
         near = near[off <= 0.5]
+    # A poor fit (a hairpin tighter than the radius range seen as a line) is no axis.
+    if float(np.sqrt(np.mean(off**2))) > 0.4:
+        return None
     return axis
 
 
