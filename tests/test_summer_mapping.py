@@ -267,12 +267,19 @@ def test_road_axis_follows_a_bend():
                              np.array([0.0, 0.0]), np.array([1.0, 0.0]))  # fmt: skip
     assert straight.centre is None and straight.origin == pytest.approx([0.0, 1.0])
     assert sm._road_axis(pts[:3], np.array([0.0, 0.0]), np.array([1.0, 0.0])) is None
+    # a 6 m hairpin just before the end: no circle in 15-300 m fits, a line fits badly
+    th = np.linspace(-math.pi, 0.0, 40)
+    hairpin = np.column_stack([6.0 * np.sin(th), 6.0 - 6.0 * np.cos(th)])
+    assert sm._road_axis(hairpin, hairpin[-1] + (1.0, 0.0), np.array([1.0, 0.0]),
+                         radius_m=(15.0, 300.0), window=(-30.0, 0.0)) is None  # fmt: skip
 
 
 def test_end_survey_uses_the_lip_when_it_sees_one():
     cfg = sm.MappingConfig(progress=False)
     K, T_cam_world, mask = _survey_mask(13.0)
-    g = sm.Guidance(cfg, 0.0, 0.0, 0.0)
+    g = sm.Guidance(cfg, -20.0, 0.0, 0.0)
+    for x in np.arange(-19.5, 9.01, 0.5):  # the path flown along the road: the lip's axis
+        g._remember(np.array([x, 0.0]))
     g._K = K
     d = np.array([1.0, 0.0])
     g.end_point = (np.array([12.7, 0.0]), d)  # the first segmenter took in the cap
@@ -294,3 +301,4 @@ def test_end_survey_uses_the_lip_when_it_sees_one():
     assert cmd.state == "end" and g.survey_result["used"] == "step"
     assert g.end_point[0][0] == pytest.approx(10.0, abs=0.15)
     assert g.survey_result["step_drop_m"] == pytest.approx(0.03, abs=0.01)
+    assert g.survey_result["axis"] == "line"
