@@ -1162,7 +1162,7 @@ def end_profile(depth, K, T_world_cam, axis: RoadAxis, cfg: MappingConfig, strid
     rays = camera.pixel_rays(K, w, h)[::stride, ::stride]
     z = depth[::stride, ::stride]
     ok = z > 0
-    P = (rays[ok] * z[ok][:, None]) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    P = camera.transform_points(T_world_cam, rays[ok] * z[ok][:, None])
     along, lateral = axis.coords(P[:, :2])
     lo, hi = cfg.step_search_m
     keep = (np.abs(lateral) <= cfg.step_lateral_m) & (along >= lo - cfg.step_side_m)
@@ -1240,12 +1240,18 @@ class RoadAxis:
     centre: np.ndarray | None = None  # (2,) circle centre (None: a line)
     radius: float = math.inf
 
+    @property
+    def _side(self) -> float:
+        """+1 when the circle's centre lies to the left of the direction of travel."""
+        left = np.array([-self.direction[1], self.direction[0]])
+        return 1.0 if (self.centre - self.origin) @ left > 0 else -1.0
+
     def coords(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rel = np.asarray(xy, float) - self.origin
-        left = np.array([-self.direction[1], self.direction[0]])
         if self.centre is None:
+            left = np.array([-self.direction[1], self.direction[0]])
             return rel @ self.direction, rel @ left
-        side = 1.0 if (self.centre - self.origin) @ left > 0 else -1.0  # centre on the left?
+        side = self._side
         r0 = self.origin - self.centre
         q = np.asarray(xy, float) - self.centre
         ang = np.arctan2(r0[0] * q[:, 1] - r0[1] * q[:, 0], q @ r0)  # from the origin, CCW
@@ -1255,9 +1261,7 @@ class RoadAxis:
         """(world xy (2,), unit tangent (2,)) of the axis at ``along``."""
         if self.centre is None:
             return self.origin + along * self.direction, self.direction
-        left = np.array([-self.direction[1], self.direction[0]])
-        side = 1.0 if (self.centre - self.origin) @ left > 0 else -1.0
-        a = side * along / self.radius
+        a = self._side * along / self.radius
         c, s_ = math.cos(a), math.sin(a)
         r0 = self.origin - self.centre
         p = self.centre + np.array([c * r0[0] - s_ * r0[1], s_ * r0[0] + c * r0[1]])
@@ -1268,9 +1272,8 @@ class RoadAxis:
 
 def _road_axis(centres, origin, direction, radius_m=(4.0, 300.0), window=(-10.0, -2.5)):
     """The road's axis before its end (a ``RoadAxis``), fitted to the points (n, 2) on the
-    road's centre ``window`` [m] along ``direction`` from ``origin`` (a frame's centre
-    points: 2.5-10 m before, as nearer the cuts run into the mask's rounded end and stray;
-    or the path flown), less those 0.5 m off their median side offset: a circle
+    road's centre ``window`` [m] along ``direction`` from ``origin`` (the survey passes the
+    path flown), refitted once without those 0.5 m off the first fit: a circle
     (algebraic least squares) with a radius in ``radius_m``, else a line; None with fewer
     than 5 points or a residual above 0.4 m RMS.
     The end estimate comes from straight sight lines from further back: on a bending end

@@ -333,6 +333,12 @@ class FollowLoop:
         frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs, window=window)
         return frame, frame
 
+    def _predicted_centre(self, predicted) -> np.ndarray:
+        """World point (3,) of the tracked car's centre: the track's xy at the last fix's
+        ground height plus the centre's height."""
+        z = self.last_car_z + self.cfg.localize.center_height_m
+        return np.array([predicted.x, predicted.y, z])
+
     def _camera_pose(self) -> camera.Pose:
         d = self.drone.state
         return camera.Pose(d.x, d.y, d.z, 0.0, 0.0, d.yaw)
@@ -351,9 +357,8 @@ class FollowLoop:
             or t - self._last_fix_t > cfg.window_max_gap_s + 1e-9
         ):
             return None
-        T_cw = camera.invert_transform(camera.world_from_camera(self._camera_pose()))
-        p = np.array([predicted.x, predicted.y, self.last_car_z + cfg.localize.center_height_m])
-        uv, zc = camera.project(p, self.K, T_cw)
+        T_cw = camera.camera_from_world(self._camera_pose())
+        uv, zc = camera.project(self._predicted_centre(predicted), self.K, T_cw)
         uv, zc = np.asarray(uv).reshape(2), float(np.asarray(zc).reshape(-1)[0])
         if zc <= 0.5:
             return None
@@ -381,8 +386,8 @@ class FollowLoop:
         self.timer.lap("detect")
         pred_uv = None
         if predicted is not None and predicted.initialized and self.last_car_z is not None:
-            p = np.array([predicted.x, predicted.y, self.last_car_z + cfg.localize.center_height_m])
-            pred_uv, _ = camera.project(p, frame.K, camera.invert_transform(frame.T_world_cam))
+            pred_uv, _ = camera.project(self._predicted_centre(predicted), frame.K,
+                                        camera.invert_transform(frame.T_world_cam))  # fmt: skip
         i = select_detection(dets, pred_uv, cfg.min_score)
         if i is None:
             return _Measurement(n_detections=len(dets))
