@@ -5,7 +5,9 @@
 # --set drone.speed_max=10 (DroneLimits, control/drone.py). Their defaults live in their
 # modules and are not repeated here.
 world: world1
-segmenter: plane             # plane (depth plane fit) | learned (perception/road_model.py)
+segmenter: learned           # the flight's: learned (perception/road_model.py) | plane (depth plane fit)
+map_segmenter: plane         # the map's cross sections come from this one (plane | learned) ...
+map_every: 3                 # ... on every 3rd frame while tracking
 learned_model: models/road_segmenter.onnx
 camera_hz: 10.0              # camera and control tick [Hz]
 width: 320                   # render size [px]; same 60 deg HFOV as the 640x480 camera

@@ -218,28 +218,13 @@ class Frame:
     window: tuple[int, int, int, int] | None = None
 
 
-def _window_intrinsics(window, K: np.ndarray, W: int, H: int):
-    """((u0, v0, w, h), K of that window: principal point shifted by (u0, v0)) for a window
-    of a W x H image; ValueError unless it is four integers inside the image."""
-    try:
-        u0, v0, w, h = (int(x) for x in window)
-    except (TypeError, ValueError):
-        raise ValueError(f"window must be (u0, v0, w, h) [px], got {window!r}") from None
-    if w <= 0 or h <= 0 or u0 < 0 or v0 < 0 or u0 + w > W or v0 + h > H:
-        raise ValueError(f"window {(u0, v0, w, h)} must lie inside the {W}x{H} image")
-    K_w = np.array(K, dtype=float)
-    K_w[0, 2] -= u0
-    K_w[1, 2] -= v0
-    return (u0, v0, w, h), K_w
-
-
 def crop_frame(frame: Frame, window) -> Frame:
     """The (u0, v0, w, h) [px] window of a full frame, as ``render(..., window=)`` gives it
     (same pixels, K of the window; noise as drawn for the full frame)."""
     if frame.window is not None:
         raise ValueError(f"crop_frame needs a full frame, got a window {frame.window}")
     H, W = frame.depth.shape
-    (u0, v0, w, h), K = _window_intrinsics(window, frame.K, W, H)
+    (u0, v0, w, h), K = camera.window_intrinsics(window, frame.K, W, H)
     rows, cols = slice(v0, v0 + h), slice(u0, u0 + w)
     return dataclasses.replace(
         frame,
@@ -510,7 +495,7 @@ class Renderer:
         T_cam_world = camera.invert_transform(T_world_cam)
         K, K_o3d, W, H = self.K, self._K_o3d, cfg.width, cfg.height
         if window is not None:
-            window, K = _window_intrinsics(window, self.K, W, H)
+            window, K = camera.window_intrinsics(window, self.K, W, H)
             W, H = window[2], window[3]
             K_o3d = o3d.core.Tensor(K)
         rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(

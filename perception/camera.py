@@ -108,6 +108,21 @@ class Pose:
         return Pose(*a)
 
 
+def window_intrinsics(window, K: np.ndarray, W: int, H: int):
+    """((u0, v0, w, h), K of that window: principal point shifted by (u0, v0)) for a window
+    of a W x H image; ValueError unless it is four integers inside the image."""
+    try:
+        u0, v0, w, h = (int(x) for x in window)
+    except (TypeError, ValueError):
+        raise ValueError(f"window must be (u0, v0, w, h) [px], got {window!r}") from None
+    if w <= 0 or h <= 0 or u0 < 0 or v0 < 0 or u0 + w > W or v0 + h > H:
+        raise ValueError(f"window {(u0, v0, w, h)} must lie inside the {W}x{H} image")
+    K_w = np.array(K, dtype=float)
+    K_w[0, 2] -= u0
+    K_w[1, 2] -= v0
+    return (u0, v0, w, h), K_w
+
+
 def wrap_angle(a):
     """Wrap angles [rad] to (-pi, pi]."""
     w = np.mod(np.asarray(a, dtype=float) + np.pi, 2.0 * np.pi) - np.pi

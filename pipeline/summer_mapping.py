@@ -122,7 +122,15 @@ class MappingConfig:
     """Everything a mapping flight depends on (saved as RUN/config.yaml)."""
 
     world: str = "world1"
-    segmenter: str = "plane"  # "plane" (depth plane fit) | "learned" (perception.road_model)
+    segmenter: str = "learned"  # the flight's: "learned" (perception.road_model) | "plane"
+    # The map's cross sections come from ``map_segmenter`` (the same model and frames when it
+    # is ``segmenter``), run on every ``map_every``-th frame while tracking: each frame sees
+    # ~25 m of road, so at 10 Hz and <= 6 m/s a third of the frames still sees every 0.5 m
+    # of road a dozen times. The plane segmenter's edges follow the road's few-cm step down
+    # to the ground beside it, which the learned mask now and then runs over (1-1.5 m for
+    # 10-20 m of world2: maps 0.5 m off there; ROAD.md "Which segmenter where").
+    map_segmenter: str = "plane"
+    map_every: int = 3  # [frames]
     learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
     # camera: 10-20 Hz, rendered small (same 60 deg field of view) for speed
     camera_hz: float = 10.0
@@ -242,6 +250,8 @@ class MappingConfig:
 
         need(self.segmenter in SEGMENTERS, "segmenter", f"must be one of {SEGMENTERS}")
         need(self.end_segmenter in SEGMENTERS, "end_segmenter", f"must be one of {SEGMENTERS}")
+        need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
+        need(self.map_every >= 1, "map_every", "must be >= 1")
         need(self.survey_ticks >= 1, "survey_ticks", "must be >= 1")
         need(self.survey_speed > 0, "survey_speed", "must be > 0")
         need(self.end_cap_m >= 0 and self.survey_back_m >= 0, "end_cap_m",
@@ -413,6 +423,12 @@ def section_on_axis(seg, dist: MaskDistance, step_cells: float = 2.0,
     d1 = dist.sample(c + step * u)
     d2 = dist.sample(c - step * u)
     return (d0 > 0) & (np.maximum(d1, d2) <= d0 + tol_cells)
+
+
+def _mask_distance(seg, K, cfg: MappingConfig):
+    """The ``MaskDistance`` of a segmentation's mask (as ``road_view`` computes it)."""
+    m_per_px = float(seg.plane[3]) / float(K[0, 0])
+    return centre_ridge(seg.mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells, m_per_px)[1]
 
 
 def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
@@ -1080,7 +1096,7 @@ class Guidance:
         return Command(float(v[0]), float(v[1]), vz, cfg.search_yaw_rate, "lost", "search")
 
 
-def mappable(seg, view: RoadView, T_world_cam: np.ndarray, guidance: Guidance, cfg):
+def mappable(seg, distance, T_world_cam: np.ndarray, guidance: Guidance, cfg):
     """The segmentation with only the cross sections the map should take.
 
     Dropped: sections whose midpoint is off the mask's medial axis (``section_on_axis``:
@@ -1092,8 +1108,8 @@ def mappable(seg, view: RoadView, T_world_cam: np.ndarray, guidance: Guidance, c
     if len(left) == 0:
         return seg
     keep = np.ones(len(left), bool)
-    if cfg.filter_sections and view.distance is not None:
-        keep &= section_on_axis(seg, view.distance, tol_cells=cfg.section_tol_cells)
+    if cfg.filter_sections and distance is not None:
+        keep &= section_on_axis(seg, distance, tol_cells=cfg.section_tol_cells)
     if guidance.path_length < cfg.start_clip_m:
         c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
         yaw0 = guidance.launch_yaw
@@ -1450,7 +1466,7 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     """Segment a frame, decide the command from it, keep its mappable part and IoU:
     (command, segmentation, road view). ``seen``: a ``_Seen``; ``xy_est``, ``yaw_est``:
     the pose estimate now."""
-    seg_model, end_model = models
+    seg_model, end_model, map_model = models
     frame = seen.frame
     T_est = camera.world_from_camera(seen.pose_est)
     seg = seg_model.segment(frame.depth, K, T_est)
@@ -1459,8 +1475,14 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     survey = _survey_frame(guidance, end_model, seg_model, seg, frame.depth, K, T_est)
     cmd = guidance.step(t, xy_est, yaw_est, view, K, survey)
     timer.lap("control")
-    if guidance.on_road and seg.ok:
-        observations.append((_slim(mappable(seg, view, T_est, guidance, cfg)), T_est, seen.k))
+    if guidance.on_road and seg.ok and seen.k % cfg.map_every == 0:
+        mseg, distance = seg, view.distance
+        if map_model is not seg_model:  # the map's own segmenter on this frame
+            mseg = map_model.segment(frame.depth, K, T_est)
+            distance = _mask_distance(mseg, K, cfg) if mseg.ok else None
+        if mseg.ok:
+            observations.append((_slim(mappable(mseg, distance, T_est, guidance, cfg)), T_est,
+                                 seen.k))  # fmt: skip
     timer.lap("map")
     if frame.mask is not None:
         from uavguide.datasets.world import SEM_ROAD
@@ -1485,6 +1507,10 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     if cfg.end_survey:
         end_model = (seg_model if cfg.end_segmenter == cfg.segmenter
                      else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
+    map_model = seg_model
+    if cfg.map_segmenter != cfg.segmenter:
+        map_model = (end_model if end_model is not None and cfg.map_segmenter == cfg.end_segmenter
+                     else make_segmenter(cfg, cfg.map_segmenter))  # fmt: skip
     rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                       look="summer", noise=NoiseConfig(model=cfg.noise_model),
                       seed=cfg.seed)  # fmt: skip
@@ -1513,7 +1539,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     t, k = 0.0, 0
     final_state = "abort"
     wall0 = time.perf_counter()
-    models = (seg_model, end_model)
+    models = (seg_model, end_model, map_model)
     try:
         while t < cfg.max_time_s:
             timer.reset()
@@ -1763,6 +1789,7 @@ def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
     return {
         "world": world.name,
         "segmenter": cfg.segmenter,
+        "map_segmenter": cfg.map_segmenter,
         "completed": res["final_state"] == "end",
         "final_state": res["final_state"],
         "road_length_m": float(world.length),

@@ -122,7 +122,10 @@ def test_flight_outputs(flight, short_world):
     saved = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(saved)
     assert set(saved["tick_ms"]) == set(sm.TICK_PARTS)
-    assert saved["segmenter"] == "plane" and saved["frames"] > 100
+    assert saved["segmenter"] == "learned" and saved["frames"] > 100
+    # the map's sections come from the plane segmenter on every map_every-th frame
+    assert saved["map_segmenter"] == "plane"
+    assert 0 < saved["frames_mapped"] <= saved["frames"] / sm.MappingConfig().map_every + 1
     road_map = load_map(out / "map.json")  # validated on load
     assert road_map.world == "test-hairpin"
     assert len(road_map.centerline) > 200 and road_map.length == pytest.approx(150.0, abs=5.0)
