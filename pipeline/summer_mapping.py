@@ -871,8 +871,9 @@ class Guidance:
                     axis = None  # the estimate is not beside this axis: not the road's
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
                            "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": [],
-                           "origin": point, "profile": [], "axis": axis}  # fmt: skip
-            self.survey_result = {"first_estimate": [float(v) for v in point]}
+                           "origin": point, "profile": [], "axis": axis, "hover": []}  # fmt: skip
+            self.survey_result = {"first_estimate": [float(v) for v in point],
+                                  "axis_from": None if axis is None else "path"}  # fmt: skip
             self._set_state("survey", t, f"{note}; surveying the end from above")
             return Command(0.0, 0.0, 0.0, 0.0, "survey")
         self._set_state("end", t, note)
@@ -902,6 +903,8 @@ class Guidance:
         end_mask = None if survey is None else survey.mask
         if survey is not None and len(survey.along):
             sv["profile"].append((survey.along, survey.z))
+        if survey is not None and survey.depth is not None:
+            sv["hover"].append(survey)
         if end_mask is not None and view.ground_z is not None and view.T_cam_world is not None:
             normal = np.array([-d[1], d[0]])
             ends = [_mask_end(end_mask, self._K, view.T_cam_world, view.ground_z,
@@ -922,9 +925,20 @@ class Guidance:
         self.survey_result["sights"] = n
         step = None
         axis = sv.get("axis")
+        if axis is None and sv["hover"]:  # the hover's own centre lines give the axis
+            ridges = np.concatenate([f.ridge for f in sv["hover"]])
+            axis = _axis_from_view(ridges, sv["origin"], d)
+            if axis is not None:
+                self.survey_result["axis_from"] = "view"
+                sv["profile"] = [end_profile(f.depth, self._K, f.T_world_cam, axis, cfg)
+                                 for f in sv["hover"]]  # fmt: skip
         kind = None if axis is None else "line" if axis.centre is None else "circle"
         self.survey_result["axis"] = kind
         self.survey_result["axis_radius_m"] = None if kind != "circle" else axis.radius
+        self.survey_result["direction"] = [float(v) for v in d]  # of the end sights
+        if axis is not None:  # the profile's axis at the first estimate's foot
+            self.survey_result["axis_origin"] = [float(v) for v in axis.origin]
+            self.survey_result["axis_direction"] = [float(v) for v in axis.direction]
         if sv["profile"] and axis is not None:
             step = find_end_step(np.concatenate([a for a, _ in sv["profile"]]),
                                  np.concatenate([z for _, z in sv["profile"]]), cfg)  # fmt: skip
@@ -1168,6 +1182,11 @@ class SurveyFrame:
     mask: np.ndarray | None
     along: np.ndarray  # (n,) [m] along the survey direction from the first estimate
     z: np.ndarray  # (n,) [m] world height of those points
+    # without an axis from the path flown: the frame, for a profile once the hover's
+    # centre lines have given one (``_axis_from_view``)
+    ridge: np.ndarray | None = None  # (m, 2) the centre line in view, world xy [m]
+    depth: np.ndarray | None = None
+    T_world_cam: np.ndarray | None = None
 
 
 def end_profile(depth, K, T_world_cam, axis: RoadAxis, cfg: MappingConfig, stride: int = 2):
@@ -1229,9 +1248,11 @@ def find_end_step(along, z, cfg: MappingConfig) -> tuple[float, float] | None:
     return float(xs[j]), float(drops[j])
 
 
-def _survey_frame(guidance, end_model, seg_model, seg, depth, K, T_est) -> SurveyFrame | None:
+def _survey_frame(guidance, end_model, seg_model, seg, view, depth, K,
+                  T_est) -> SurveyFrame | None:  # fmt: skip
     """While the end survey hovers: the end segmenter's road mask of this frame (the
-    flight's own when the two are the same) and the profile along the road."""
+    flight's own when the two are the same) and the profile along the road. Without an
+    axis from the path flown, the centre line in view gives one (``_axis_from_view``)."""
     if guidance.state != "survey" or guidance.survey is None:
         return None
     mask = None
@@ -1240,6 +1261,8 @@ def _survey_frame(guidance, end_model, seg_model, seg, depth, K, T_est) -> Surve
         mask = end_seg.mask if end_seg.ok else None
     along = z = np.zeros(0)
     sv = guidance.survey
+    if guidance.cfg.survey_step and sv.get("axis") is None and view is not None:
+        return SurveyFrame(mask, along, z, view.ridge, depth, T_est)  # axis from the hover
     if guidance.cfg.survey_step and sv.get("axis") is not None:  # none: no lip test
         along, z = end_profile(depth, K, T_est, sv["axis"], guidance.cfg)
     return SurveyFrame(mask, along, z)
@@ -1310,6 +1333,25 @@ def _road_axis(centres, origin, direction, radius_m=(4.0, 300.0), window=(-10.0,
         near = near[off <= 0.5]
     # A poor fit (a hairpin tighter than the radius range seen as a line) is no axis.
     if float(np.sqrt(np.mean(off**2))) > 0.4:
+        return None
+    return axis
+
+
+def _axis_from_view(ridge: np.ndarray, origin, direction) -> RoadAxis | None:
+    """The road's axis from the centre lines in view while hovering (``RoadView.ridge``,
+    (n, 2) world xy) over the 12 m to 3 m before the first end estimate ``origin``, or None.
+
+    The path flown gives no axis where the road bends tightly in its last 20 m (an arc
+    fitted there and carried on to the end goes astray). Hovering near the end, the
+    drone sees those last metres itself: the mask's medial axis runs along the road's
+    centre up to its end, so a circle (radius 5 m or more) or line fitted there is only
+    carried on a few metres. Not nearer the estimate: over the round cap beyond the end
+    (the learned mask's estimate lies ~3 m past it) the medial axis wanders.
+    The estimate must lie within 1.5 m of it, as for the path's axis."""
+    if len(ridge) < 5:
+        return None
+    axis = _road_axis(ridge, origin, direction, radius_m=(5.0, 300.0), window=(-12.0, -3.0))
+    if axis is None or abs(float(axis.coords(np.asarray(origin, float)[None])[1][0])) > 1.5:
         return None
     return axis
 
@@ -1472,7 +1514,7 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     seg = seg_model.segment(frame.depth, K, T_est)
     timer.lap("segment")
     view = road_view(seg, frame.depth, K, T_est, cfg)
-    survey = _survey_frame(guidance, end_model, seg_model, seg, frame.depth, K, T_est)
+    survey = _survey_frame(guidance, end_model, seg_model, seg, view, frame.depth, K, T_est)
     cmd = guidance.step(t, xy_est, yaw_est, view, K, survey)
     timer.lap("control")
     if guidance.on_road and seg.ok and seen.k % cfg.map_every == 0:

@@ -277,6 +277,24 @@ def test_road_axis_follows_a_bend():
                          radius_m=(15.0, 300.0), window=(-30.0, 0.0)) is None  # fmt: skip
 
 
+def test_axis_from_view_fits_the_last_metres_of_a_tight_bend():
+    """The centre line in view over a 7 m bend's last 12 m (ridge cells every 0.25 m, 5 cm
+    noise) and on 3 m over the cap: a circle of that radius through the estimate; an
+    estimate 2 m beside the road gets none, and so do too few points."""
+    rng = np.random.default_rng(0)
+    r = 7.0
+    ang = np.arange(-15.0, 3.0, 0.25) / r  # arc length -15..3 m from the estimate at (0, 0)
+    ridge = np.column_stack([r * np.sin(ang), r * (1.0 - np.cos(ang))])
+    ridge += rng.normal(0.0, 0.05, ridge.shape)
+    origin, d = np.array([0.0, 0.0]), np.array([0.9, 0.3]) / np.hypot(0.9, 0.3)  # sights: off
+    axis = sm._axis_from_view(ridge, origin, d)
+    assert axis is not None and axis.radius == pytest.approx(r, rel=0.05)
+    a, lat = axis.coords(np.array([[r * np.sin(-4.0 / r), r * (1 - np.cos(-4.0 / r))]]))
+    assert a[0] == pytest.approx(-4.0, abs=0.1) and abs(lat[0]) < 0.1
+    assert sm._axis_from_view(ridge, np.array([0.0, -2.0]), d) is None  # not beside it
+    assert sm._axis_from_view(ridge[:4], origin, d) is None
+
+
 def test_end_survey_uses_the_lip_when_it_sees_one():
     cfg = sm.MappingConfig(progress=False)
     K, T_cam_world, mask = _survey_mask(13.0)
