@@ -70,6 +70,7 @@ step_bin_m: 0.2             # [m] profile bins (medians)
 step_side_m: 1.5            # [m] line fits each side of a candidate edge
 step_min_m: 0.018           # [m] a drop between these is the lip ...
 step_max_m: 0.045           # [m] ... larger is a ditch or a bank
+step_cap_slope_max: 0.03    # [m/m] the fit after the lip must be level (the cap)
 step_search_m: [-4.5, 1.5]  # [m] searched along the road from the first estimate
 lost_grace_ticks: 3
 lost_slow_s: 1.0

@@ -211,6 +211,9 @@ class MappingConfig:
     step_min_m: float = 0.018  # [m] smaller drops are noise or the road's own shape
     step_max_m: float = 0.045  # [m] larger ones are a ditch or a bank, not the road's lip
     # (the lips found on 23 worlds measured 2.1-3.1 cm; a 5.9 cm one was a bank)
+    step_cap_slope_max: float = 0.03  # [m/m] the fit after a lip lies on the cap, which is
+    # level: a steeper one is ground rising beyond the cap's rim (a concave kink gives a
+    # "drop" between the two fits too: seen on seeds 8 and 19, slope 0.13-0.14)
     step_search_m: tuple[float, float] = (-4.5, 1.5)  # [m] along the road from the first
     # estimate: it lay 0.6 m before to 3.9 m past the end on 23 worlds; the rim of the cap
     # (a ditch or a bank 3.5-4.5 m past the end) must stay outside
@@ -1211,8 +1214,9 @@ def find_end_step(along, z, cfg: MappingConfig) -> tuple[float, float] | None:
     Bin medians every ``step_bin_m``; at each candidate x (half-bin steps, outwards from
     the search range's start) a line is fitted to the bins ``step_side_m`` before and
     another to those after; the drop is the first minus the second at x (slopes and the
-    road's grade cancel). The first x whose drop is within [step_min_m, step_max_m]
-    starts the edge; the edge is the largest drop within 1 m after it."""
+    road's grade cancel). The first x whose drop is within [step_min_m, step_max_m] and
+    whose fit after it is level (|slope| <= ``step_cap_slope_max``: the cap) starts the
+    edge; the edge is the largest such drop within 1 m after it."""
     lo, hi = cfg.step_search_m
     side, b = cfg.step_side_m, cfg.step_bin_m
     edges = np.arange(lo - side, hi + side + 1e-9, b)
@@ -1228,22 +1232,24 @@ def find_end_step(along, z, cfg: MappingConfig) -> tuple[float, float] | None:
         if len(vals) >= 20:
             med[i] = np.median(vals)
     good = np.isfinite(med)
-    xs, drops = [], []
+    xs, drops, level = [], [], []
     for x in np.arange(lo, hi, b / 2):
         L = good & (centres >= x - side) & (centres < x)
         R = good & (centres >= x) & (centres < x + side)
         if L.sum() < 4 or R.sum() < 4:
             continue
         left = np.polyval(np.polyfit(centres[L], med[L], 1), x)
-        right = np.polyval(np.polyfit(centres[R], med[R], 1), x)
+        fit_r = np.polyfit(centres[R], med[R], 1)
         xs.append(x)
-        drops.append(left - right)
-    xs, drops = np.array(xs), np.array(drops)
-    start = np.flatnonzero((drops >= cfg.step_min_m) & (drops <= cfg.step_max_m))
+        drops.append(left - np.polyval(fit_r, x))
+        level.append(abs(fit_r[0]) <= cfg.step_cap_slope_max)
+    xs, drops, level = np.array(xs), np.array(drops), np.array(level, bool)
+    ok = level & (drops <= cfg.step_max_m)
+    start = np.flatnonzero(ok & (drops >= cfg.step_min_m))
     if len(start) == 0:
         return None
     x0 = xs[start[0]]
-    near = (xs >= x0) & (xs <= x0 + 1.0) & (drops <= cfg.step_max_m)
+    near = (xs >= x0) & (xs <= x0 + 1.0) & ok
     j = int(np.argmax(np.where(near, drops, -np.inf)))
     return float(xs[j]), float(drops[j])
 

@@ -6,6 +6,7 @@ so that they stay well under a minute on two shared cores.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -224,9 +225,9 @@ def test_end_survey_cancels_when_the_road_goes_on():
 
 def _lip_profile(x_end, rng, n=40000, ditch_at=None):
     """(along, z): a 4 % grade road whose surface ends ``x_end`` with a 3 cm lip down to
-    flat ground (the cap), points with 4 cm noise; optionally a 30 cm ditch further on."""
+    level ground (the cap), points with 4 cm noise; optionally a 30 cm ditch further on."""
     along = rng.uniform(-7.5, 6.5, n)
-    z = 0.04 * along - 0.03 * (along >= x_end) + rng.normal(0.0, 0.04, n)
+    z = 0.04 * np.minimum(along, x_end) - 0.03 * (along >= x_end) + rng.normal(0.0, 0.04, n)
     if ditch_at is not None:
         z -= 0.3 * (along >= ditch_at)
     return along, z
@@ -249,6 +250,13 @@ def test_find_end_step_without_a_lip_finds_nothing():
     z = 0.04 * along + 0.002 * along**2 + rng.normal(0.0, 0.04, len(along))  # a bend in grade
     assert sm.find_end_step(along, z, cfg) is None
     assert sm.find_end_step(along[:50], z[:50], cfg) is None  # too few points
+    # level ground that starts rising 12 % at x = 0.5 (beyond a cap's rim): between the
+    # two fits this concave kink "drops" 2-5 cm, but the fit after it is not level
+    along = rng.uniform(-7.5, 6.5, 40000)
+    z = 0.12 * np.maximum(along - 0.5, 0.0) + rng.normal(0.0, 0.04, len(along))
+    assert sm.find_end_step(along, z, cfg) is None
+    cfg_any = dataclasses.replace(cfg, step_cap_slope_max=1.0)
+    assert sm.find_end_step(along, z, cfg_any) is not None  # what the level test rules out
 
 
 def test_road_axis_follows_a_bend():
@@ -320,6 +328,8 @@ def test_end_survey_uses_the_lip_when_it_sees_one():
         if cmd.state == "end":
             break
     assert cmd.state == "end" and g.survey_result["used"] == "step"
-    assert g.end_point[0][0] == pytest.approx(10.0, abs=0.15)
+    # within two bins: past the end the level cap pulls the 4 % grade's fit (the lips
+    # found in flight lay within 0.23 m of the true end)
+    assert g.end_point[0][0] == pytest.approx(10.0, abs=0.25)
     assert g.survey_result["step_drop_m"] == pytest.approx(0.03, abs=0.01)
     assert g.survey_result["axis"] == "line"
