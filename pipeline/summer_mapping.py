@@ -930,6 +930,7 @@ class Guidance:
         axis = sv.get("axis")
         if axis is None and sv["hover"]:  # the hover's own centre lines give the axis
             ridges = np.concatenate([f.ridge for f in sv["hover"]])
+            self.survey_result["hover_ridge_points"] = len(ridges)
             axis = _axis_from_view(ridges, sv["origin"], d)
             if axis is not None:
                 self.survey_result["axis_from"] = "view"
@@ -1352,12 +1353,13 @@ def _axis_from_view(ridge: np.ndarray, origin, direction) -> RoadAxis | None:
     drone sees those last metres itself: the mask's medial axis runs along the road's
     centre up to its end, so a circle (radius 5 m or more) or line fitted there is only
     carried on a few metres. Not nearer the estimate: over the round cap beyond the end
-    (the learned mask's estimate lies ~3 m past it) the medial axis wanders.
-    The estimate must lie within 1.5 m of it, as for the path's axis."""
+    (the learned mask's estimate lies ~3 m past it) the medial axis wanders. Measured
+    where the estimate is, the axis only needs the estimate on the road: within 3 m of it
+    (an end found by losing the road just after it lay 1.8 m beside it on seed 9)."""
     if len(ridge) < 5:
         return None
     axis = _road_axis(ridge, origin, direction, radius_m=(5.0, 300.0), window=(-12.0, -3.0))
-    if axis is None or abs(float(axis.coords(np.asarray(origin, float)[None])[1][0])) > 1.5:
+    if axis is None or abs(float(axis.coords(np.asarray(origin, float)[None])[1][0])) > 3.0:
         return None
     return axis
 

@@ -288,7 +288,7 @@ def test_road_axis_follows_a_bend():
 def test_axis_from_view_fits_the_last_metres_of_a_tight_bend():
     """The centre line in view over a 7 m bend's last 12 m (ridge cells every 0.25 m, 5 cm
     noise) and on 3 m over the cap: a circle of that radius through the estimate; an
-    estimate 2 m beside the road gets none, and so do too few points."""
+    estimate 4 m beside the road (off it) gets none, and so do too few points."""
     rng = np.random.default_rng(0)
     r = 7.0
     ang = np.arange(-15.0, 3.0, 0.25) / r  # arc length -15..3 m from the estimate at (0, 0)
@@ -299,7 +299,7 @@ def test_axis_from_view_fits_the_last_metres_of_a_tight_bend():
     assert axis is not None and axis.radius == pytest.approx(r, rel=0.05)
     a, lat = axis.coords(np.array([[r * np.sin(-4.0 / r), r * (1 - np.cos(-4.0 / r))]]))
     assert a[0] == pytest.approx(-4.0, abs=0.1) and abs(lat[0]) < 0.1
-    assert sm._axis_from_view(ridge, np.array([0.0, -2.0]), d) is None  # not beside it
+    assert sm._axis_from_view(ridge, np.array([0.0, -4.0]), d) is None  # off the road
     assert sm._axis_from_view(ridge[:4], origin, d) is None
 
 
