@@ -9,8 +9,8 @@ The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
    60 deg field of view). The drone's own pose comes from the simulator, standing in for
    GPS/IMU, optionally with noise (``pose_sigma_xy_m``, ``pose_sigma_yaw_deg``, white
    or Gauss-Markov with ``pose_noise_tau_s``); everything below uses that ESTIMATED pose.
-2. **Segment** the road (``perception.road_plane`` by default, or the learned
-   segmenter ``perception.road_model``, imported only when asked for).
+2. **Segment** the road with ``segmenter``: the learned one (``perception.road_model``)
+   by default, or ``perception.road_plane``'s plane fit (``--segmenter plane``).
 3. **Road geometry for guidance.** The road mask, on a grid of ``grid_px`` pixels, goes
    through a distance transform; its ridge (the medial axis, where the distance to the
    road edge is locally largest) is the road's centre line in view, back-projected onto
@@ -32,8 +32,11 @@ The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
    measured, under the 20 m rule) when a low percentile of the depth image is much nearer
    than the ground below (``clearance_m``: a mountainside, a tall tree).
 
-6. **Map.** Frames taken while tracking the road go to ``perception.mapping.RoadMapper``
-   after the flight, with only the cross sections worth keeping: the midpoint on the
+6. **Map.** Every ``map_every``-th frame taken while tracking the road is segmented by
+   ``map_segmenter`` (the plane segmenter by default: its edges follow the road's few-cm
+   step where the learned mask now and then runs over it) and goes to
+   ``perception.mapping.RoadMapper`` after the flight, with only the cross sections worth
+   keeping: the midpoint on the
    mask's medial axis along the section (``section_on_axis``: drops cuts across a
    hairpin or cut short by a hole), not behind the launch pad over the first
    ``start_clip_m``, not more than ``end_margin_m`` past the recognised end. ``build`` is
@@ -58,9 +61,12 @@ ends (``survey_ticks`` frames). Beyond every road end lies a flat cap at road he
 about the road's half width long, and depth alone cannot tell it from road: the plane
 segmenter's mask stops at the road's end on some terrain and takes in the cap on other
 terrain (0 to 4 m more), the learned segmenter's runs a steadier ``end_cap_m`` past it.
-So the first estimate is kept when the survey mask ends ``survey_trust_gap_m`` or more
-beyond it (it stopped at the road's end), else the end is the survey mask's end less
-``end_cap_m``. -> ``end``. Transitions are logged (python logging and ``RUN/log.txt``).
+First the road's lip (``find_end_step``): the road lies 3 cm above that level cap, so a
+height profile along the road's axis (from the path flown, else from the centre lines
+seen while hovering: ``_axis_from_view``) steps down at the end. Without a lip, the first
+estimate is kept when the survey mask ends ``survey_trust_gap_m`` or more beyond it (it
+stopped at the road's end), else the end is the survey mask's end less ``end_cap_m``.
+-> ``end``. Transitions are logged (python logging and ``RUN/log.txt``).
 
 Ground truth (the world's centre line, the rendered semantic mask, the terrain height)
 is used only to score, in code that never feeds back; the one exception is the start
@@ -73,8 +79,10 @@ Outputs in RUN: ``map.json`` (``perception.mapping.save_map``), ``metrics.json``
 the true centre line), ``road_iou_mean`` (segmentation vs the rendered truth mask every
 ``iou_every``-th frame), ``flight_time_s`` (simulated), ``realtime_factor`` (simulated s per
 wall s of the loop; setup and map building are ``setup_s``/``build_s``), ``frames``,
-``lost_events``, ``segmenter``, ``completed`` (the end was recognised), ``end_error_m``
-(drone's final distance along the road to the true end), ``max_height_above_ground_m``
+``lost_events``, ``segmenter``, ``map_segmenter``, ``end_survey`` (which estimate was
+used and how far each lay past the true end, for scoring), ``completed`` (the end was
+recognised), ``end_error_m`` (drone's final distance along the road to the true end),
+``max_height_above_ground_m``
 (true, the rule is 20 m), ``tick_ms`` / ``tick_cpu_ms`` (split per tick).
 """
 
