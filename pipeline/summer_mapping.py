@@ -89,7 +89,9 @@ recognised), ``end_error_m`` (drone's final distance along the road to the true 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
+import functools
 import io
 import logging
 import math
@@ -248,6 +250,10 @@ class MappingConfig:
     # RenderProcess, one core) while this one segments frame k - 1 (the other core).
     # 0: sense, segment and act in one tick, all in this process.
     latency_ticks: int = 1
+    # The map segmenter's frames (when it is not the flight's segmenter) are segmented in
+    # a worker thread: the map is built after the flight, so nothing waits for them, and
+    # the thread runs while this process waits for the next rendered frame.
+    map_async: bool = True
     progress: bool = True  # tqdm bar over the road length
     plot: bool = True  # RUN/map.png
     road: RoadPlaneConfig = field(default_factory=RoadPlaneConfig)
@@ -1520,11 +1526,28 @@ class _Camera:
             self.proc.close()
 
 
+@dataclass(frozen=True)
+class _MapContext:
+    """What ``mappable`` needs of the guidance, as it was when the frame was taken."""
+
+    path_length: float
+    launch_from: np.ndarray
+    launch_yaw: float
+
+
+def _map_sections(map_model, depth, K, T_est, at: _MapContext, cfg):
+    """The map segmenter's mappable sections of one frame (without images), or None."""
+    mseg = map_model.segment(depth, K, T_est)
+    if not mseg.ok:
+        return None
+    return _slim(mappable(mseg, _mask_distance(mseg, K, cfg), T_est, at, cfg))
+
+
 def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer):
     """Segment a frame, decide the command from it, keep its mappable part and IoU:
     (command, segmentation, road view). ``seen``: a ``_Seen``; ``xy_est``, ``yaw_est``:
     the pose estimate now."""
-    seg_model, end_model, map_model = models
+    seg_model, end_model, map_model, pool = models
     frame = seen.frame
     T_est = camera.world_from_camera(seen.pose_est)
     seg = seg_model.segment(frame.depth, K, T_est)
@@ -1534,12 +1557,14 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     cmd = guidance.step(t, xy_est, yaw_est, view, K, survey)
     timer.lap("control")
     if guidance.on_road and seg.ok and seen.k % cfg.map_every == 0:
-        mseg, distance = seg, view.distance
-        if map_model is not seg_model:  # the map's own segmenter on this frame
-            mseg = map_model.segment(frame.depth, K, T_est)
-            distance = _mask_distance(mseg, K, cfg) if mseg.ok else None
-        if mseg.ok:
-            observations.append((_slim(mappable(mseg, distance, T_est, guidance, cfg)), T_est,
+        if map_model is seg_model:
+            observations.append((_slim(mappable(seg, view.distance, T_est, guidance, cfg)),
+                                 T_est, seen.k))  # fmt: skip
+        else:  # the map's own segmenter on this frame (in the worker thread if any)
+            at = _MapContext(guidance.path_length, np.array(guidance.launch_from, float),
+                             guidance.launch_yaw)  # fmt: skip
+            job = functools.partial(_map_sections, map_model, frame.depth, K, T_est, at, cfg)
+            observations.append((pool.submit(job) if pool is not None else job(), T_est,
                                  seen.k))  # fmt: skip
     timer.lap("map")
     if frame.mask is not None:
@@ -1551,6 +1576,23 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     return cmd, seg, view
 
 
+def _models(cfg: MappingConfig, segmenter=None):
+    """(flight segmenter, end segmenter or None, map segmenter, worker pool or None). The
+    map segmenter is the flight's when they are the same, else its own instance (a
+    worker thread uses it, ``map_async``)."""
+    seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
+    end_model = None
+    if cfg.end_survey:
+        end_model = (seg_model if cfg.end_segmenter == cfg.segmenter
+                     else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
+    if cfg.map_segmenter == cfg.segmenter:
+        return seg_model, end_model, seg_model, None
+    pool = None
+    if cfg.map_async:
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="map-segmenter")
+    return seg_model, end_model, make_segmenter(cfg, cfg.map_segmenter), pool
+
+
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> dict:
     """Fly the mapping loop over ``world``; returns the raw results (mapper, log, timing).
 
@@ -1560,15 +1602,7 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     from uavguide.datasets.render import NoiseConfig, RenderConfig
 
     t_setup = time.perf_counter()
-    seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
-    end_model = None
-    if cfg.end_survey:
-        end_model = (seg_model if cfg.end_segmenter == cfg.segmenter
-                     else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
-    map_model = seg_model
-    if cfg.map_segmenter != cfg.segmenter:
-        map_model = (end_model if end_model is not None and cfg.map_segmenter == cfg.end_segmenter
-                     else make_segmenter(cfg, cfg.map_segmenter))  # fmt: skip
+    models = _models(cfg, segmenter)
     rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                       look="summer", noise=NoiseConfig(model=cfg.noise_model),
                       seed=cfg.seed)  # fmt: skip
@@ -1597,7 +1631,6 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     t, k = 0.0, 0
     final_state = "abort"
     wall0 = time.perf_counter()
-    models = (seg_model, end_model, map_model)
     try:
         while t < cfg.max_time_s:
             timer.reset()
@@ -1636,10 +1669,16 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
         else:
             log.warning("flight stopped at max_time_s=%.0f s without reaching the end", t)
             final_state = "timeout"
+        # the map frames still in the worker: their time belongs to the loop
+        observations = [(o.result() if isinstance(o, concurrent.futures.Future) else o, T, k_obs)
+                        for o, T, k_obs in observations]  # fmt: skip
     finally:
         cam.close()
+        if models[3] is not None:
+            models[3].shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
+    observations = [ob for ob in observations if ob[0] is not None]
     loop_wall = time.perf_counter() - wall0
     t_add = time.perf_counter()
     mapper = RoadMapper(cfg.mapper, world=world.name)

@@ -138,6 +138,14 @@ def test_flight_outputs(flight, short_world):
     assert load_config(sm.MappingConfig, out / "config.yaml").world == "test-hairpin"
 
 
+def test_map_frames_in_the_worker_thread_give_the_same_map(flight, short_world, tmp_path):
+    """map_async only moves the map segmenter's frames to a thread: same map, same file."""
+    out, _ = flight
+    cfg = sm.MappingConfig(progress=False, plot=False, map_async=False)
+    sm.run_mapping(short_world, tmp_path, cfg)
+    assert (tmp_path / "map.json").read_bytes() == (out / "map.json").read_bytes()
+
+
 def test_recovery_from_an_offset_start(short_world, tmp_path):
     """Launched 9 m beside the road: no road below, so the drone climbs and searches; it
     must find the road and map some of it, and say so in the log, without crashing."""
