@@ -96,9 +96,11 @@ class MapperConfig:
     # mask's rounded end and their midpoints drift sideways (0.3-1 m over the last ~2.5
     # m): the line's last ``end_taper_m`` before the end (first after the start) is
     # replaced by a circular arc continuing the ``end_fit_m`` next to it (heading and
-    # curvature fitted there); 0 = off.
+    # curvature fitted there); 0 = off. 5 m, not 10: where a bend straightens out just
+    # before the end, a 10 m fit carries the bend on (seeds 13, 18: 0.69 / 0.81 m off at
+    # the last point; with 5 m 0.31 / 0.32 m).
     end_taper_m: float = 3.0
-    end_fit_m: float = 10.0
+    end_fit_m: float = 5.0
 
     def __post_init__(self):
         for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
