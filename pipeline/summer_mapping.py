@@ -442,10 +442,11 @@ def section_on_axis(seg, dist: MaskDistance, step_cells: float = 2.0,
     return (d0 > 0) & (np.maximum(d1, d2) <= d0 + tol_cells)
 
 
-def _mask_distance(seg, K, cfg: MappingConfig):
-    """The ``MaskDistance`` of a segmentation's mask (as ``road_view`` computes it)."""
-    m_per_px = float(seg.plane[3]) / float(K[0, 0])
-    return centre_ridge(seg.mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells, m_per_px)[1]
+def _mask_ridge(mask, ref_m: float, K, cfg: MappingConfig):
+    """``centre_ridge`` of a road mask seen from ``ref_m`` [m] (the road plane's distance)
+    with the flight's grid settings: ((n, 2) pixels, MaskDistance)."""
+    return centre_ridge(mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells,
+                        ref_m / float(K[0, 0]))  # fmt: skip
 
 
 def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
@@ -458,9 +459,7 @@ def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
         return RoadView(np.zeros((0, 2)), height, nearest, ground_z, None, T_cam_world)
     plane = seg.plane
     ref = float(plane[3]) if plane is not None else (height or cfg.target_height_m)
-    m_per_px = ref / float(K[0, 0])
-    px, dist = centre_ridge(seg.mask, cfg.grid_px, cfg.ridge_min_m, cfg.ridge_tol_cells,
-                            m_per_px)  # fmt: skip
+    px, dist = _mask_ridge(seg.mask, ref, K, cfg)
     if len(px) == 0:
         return RoadView(np.zeros((0, 2)), height, nearest, ground_z, seg.mask, T_cam_world, dist)
     pc = _rays_on_plane(px, K, plane, depth)
@@ -883,9 +882,7 @@ class Guidance:
             if norm > 5.0:
                 # gentle bends only: extrapolated round a tight one the arc goes astray
                 axis = _road_axis(recent, point, travel / norm, radius_m=(15.0, 300.0),
-                                  window=(-30.0, 0.0))  # fmt: skip
-                if axis is not None and abs(float(axis.coords(point[None])[1][0])) > 1.5:
-                    axis = None  # the estimate is not beside this axis: not the road's
+                                  window=(-30.0, 0.0), max_offset_m=1.5)  # fmt: skip
             self.survey = {"target": point - self.cfg.survey_back_m * d, "direction": d,
                            "from": point - 4.0 * d, "t0": t, "ticks": 0, "sights": [],
                            "origin": point, "profile": [], "axis": axis, "hover": []}  # fmt: skip
@@ -1128,13 +1125,28 @@ class Guidance:
         return Command(float(v[0]), float(v[1]), vz, cfg.search_yaw_rate, "lost", "search")
 
 
-def mappable(seg, distance, T_world_cam: np.ndarray, guidance: Guidance, cfg):
+@dataclass(frozen=True)
+class _MapContext:
+    """What ``mappable`` needs of the guidance, as it was when the frame was taken."""
+
+    path_length: float
+    launch_from: np.ndarray
+    launch_yaw: float
+
+    @staticmethod
+    def of(guidance: Guidance) -> _MapContext:
+        return _MapContext(guidance.path_length, np.array(guidance.launch_from, float),
+                           guidance.launch_yaw)  # fmt: skip
+
+
+def mappable(seg, distance, T_world_cam: np.ndarray, at: _MapContext, cfg):
     """The segmentation with only the cross sections the map should take.
 
     Dropped: sections whose midpoint is off the mask's medial axis (``section_on_axis``:
     the segmenter's cuts across a hairpin), and, over the first ``start_clip_m`` of the
     flight, sections behind the launch pad (the drone starts above the road's start, and
-    the flat ground just beyond a road's end joins the mask there).
+    the flat ground just beyond a road's end joins the mask there). ``distance``: the
+    mask's ``MaskDistance`` (None: no medial-axis test); ``at``: the guidance then.
     """
     left, right = seg.edges_cam
     if len(left) == 0:
@@ -1142,10 +1154,10 @@ def mappable(seg, distance, T_world_cam: np.ndarray, guidance: Guidance, cfg):
     keep = np.ones(len(left), bool)
     if cfg.filter_sections and distance is not None:
         keep &= section_on_axis(seg, distance, tol_cells=cfg.section_tol_cells)
-    if guidance.path_length < cfg.start_clip_m:
+    if at.path_length < cfg.start_clip_m:
         c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
-        yaw0 = guidance.launch_yaw
-        keep &= (c - guidance.launch_from) @ np.array([math.cos(yaw0), math.sin(yaw0)]) >= 0
+        yaw0 = at.launch_yaw
+        keep &= (c - at.launch_from) @ np.array([math.cos(yaw0), math.sin(yaw0)]) >= 0
     if keep.all():
         return seg
     return _keep_sections(seg, keep)
@@ -1330,12 +1342,14 @@ class RoadAxis:
         return p, t
 
 
-def _road_axis(centres, origin, direction, radius_m=(4.0, 300.0), window=(-10.0, -2.5)):
+def _road_axis(centres, origin, direction, radius_m=(4.0, 300.0), window=(-10.0, -2.5),
+               max_offset_m: float = math.inf):  # fmt: skip
     """The road's axis before its end (a ``RoadAxis``), fitted to the points (n, 2) on the
     road's centre ``window`` [m] along ``direction`` from ``origin`` (the survey passes the
     path flown), refitted once without those 0.5 m off the first fit: a circle
     (algebraic least squares) with a radius in ``radius_m``, else a line; None with fewer
-    than 5 points or a residual above 0.4 m RMS.
+    than 5 points, a residual above 0.4 m RMS or ``origin`` more than ``max_offset_m``
+    beside it.
     The end estimate comes from straight sight lines from further back: on a bending end
     (world2: 36 deg in the last 10 m) its direction is off by 25 deg and a straight strip
     would cross the road's edge, so the profile follows the road instead."""
@@ -1352,8 +1366,12 @@ def _road_axis(centres, origin, direction, radius_m=(4.0, 300.0), window=(-10.0,
         if np.all(off <= 0.5) or (off <= 0.5).sum() < 5:
             break
         near = near[off <= 0.5]
-    # A poor fit (a hairpin tighter than the radius range seen as a line) is no axis.
-    if float(np.sqrt(np.mean(off**2))) > 0.4:
+    # A poor fit (a hairpin tighter than the radius range seen as a line) is no axis, nor
+    # is one the estimate lies more than ``max_offset_m`` beside (not the road's).
+    if (
+        float(np.sqrt(np.mean(off**2))) > 0.4
+        or abs(float(axis.coords(o[None])[1][0])) > max_offset_m
+    ):
         return None
     return axis
 
@@ -1372,10 +1390,8 @@ def _axis_from_view(ridge: np.ndarray, origin, direction) -> RoadAxis | None:
     (an end found by losing the road just after it lay 1.8 m beside it on seed 9)."""
     if len(ridge) < 5:
         return None
-    axis = _road_axis(ridge, origin, direction, radius_m=(5.0, 300.0), window=(-12.0, -3.0))
-    if axis is None or abs(float(axis.coords(np.asarray(origin, float)[None])[1][0])) > 3.0:
-        return None
-    return axis
+    return _road_axis(ridge, origin, direction, radius_m=(5.0, 300.0), window=(-12.0, -3.0),
+                      max_offset_m=3.0)  # fmt: skip
 
 
 def _fit_axis(near, o, d, radius_m) -> RoadAxis:
@@ -1526,21 +1542,12 @@ class _Camera:
             self.proc.close()
 
 
-@dataclass(frozen=True)
-class _MapContext:
-    """What ``mappable`` needs of the guidance, as it was when the frame was taken."""
-
-    path_length: float
-    launch_from: np.ndarray
-    launch_yaw: float
-
-
 def _map_sections(map_model, depth, K, T_est, at: _MapContext, cfg):
     """The map segmenter's mappable sections of one frame (without images), or None."""
     mseg = map_model.segment(depth, K, T_est)
     if not mseg.ok:
         return None
-    return _slim(mappable(mseg, _mask_distance(mseg, K, cfg), T_est, at, cfg))
+    return _slim(mappable(mseg, _mask_ridge(mseg.mask, mseg.plane[3], K, cfg)[1], T_est, at, cfg))
 
 
 def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer):
@@ -1557,12 +1564,11 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     cmd = guidance.step(t, xy_est, yaw_est, view, K, survey)
     timer.lap("control")
     if guidance.on_road and seg.ok and seen.k % cfg.map_every == 0:
+        at = _MapContext.of(guidance)
         if map_model is seg_model:
-            observations.append((_slim(mappable(seg, view.distance, T_est, guidance, cfg)),
-                                 T_est, seen.k))  # fmt: skip
+            observations.append((_slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
+                                 seen.k))  # fmt: skip
         else:  # the map's own segmenter on this frame (in the worker thread if any)
-            at = _MapContext(guidance.path_length, np.array(guidance.launch_from, float),
-                             guidance.launch_yaw)  # fmt: skip
             job = functools.partial(_map_sections, map_model, frame.depth, K, T_est, at, cfg)
             observations.append((pool.submit(job) if pool is not None else job(), T_est,
                                  seen.k))  # fmt: skip
