@@ -666,7 +666,13 @@ class RenderProcess:
                 setattr(main, k, v)
         child.close()
         self._pending: camera.Pose | None = None
-        self._receive("ready")
+        self._ready = False  # the child builds its scene while the caller goes on
+
+    def wait_ready(self) -> None:
+        """Block until the child has built its renderer (raises its start-up error)."""
+        if not self._ready:
+            self._receive("ready")
+            self._ready = True
 
     def _receive(self, expect: str):
         try:
@@ -682,6 +688,7 @@ class RenderProcess:
     def submit(self, pose: camera.Pose, outputs=("depth",)) -> None:
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
+        self.wait_ready()
         self._conn.send(((pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw), tuple(outputs)))
         self._pending = pose
 
@@ -700,8 +707,9 @@ class RenderProcess:
         try:
             if self._pending is not None:
                 self._conn.recv()
+            self.wait_ready()  # a child still starting would miss the stop
             self._conn.send(None)
-        except (BrokenPipeError, EOFError, OSError):
+        except (BrokenPipeError, EOFError, OSError, RuntimeError):
             pass
         self._proc.join(timeout=5.0)
         if self._proc.is_alive():

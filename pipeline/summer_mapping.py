@@ -116,6 +116,7 @@ from uavguide.control.drone import DroneLimits, DroneModel
 from uavguide.perception import camera
 from uavguide.perception.mapping import MapperConfig, RoadMapper, centerline_errors, save_map
 from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+from uavguide.pipeline.threads import cv2_threads, lower_thread_priority
 
 log = logging.getLogger(__name__)
 
@@ -1595,7 +1596,8 @@ def _models(cfg: MappingConfig, segmenter=None):
         return seg_model, end_model, seg_model, None
     pool = None
     if cfg.map_async:
-        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="map-segmenter")
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="map-segmenter",
+                                                     initializer=lower_thread_priority)  # fmt: skip
     return seg_model, end_model, make_segmenter(cfg, cfg.map_segmenter), pool
 
 
@@ -1605,14 +1607,23 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> d
     ``start_offset`` (forward, left) [m] moves the drone off the launch pad (tests of
     the recovery); the guidance still believes the pad's yaw.
     """
+    with cv2_threads(1):  # the loop's frames are small: OpenCV threads only contend
+        return _fly(world, cfg, segmenter, start_offset)
+
+
+def _fly(world, cfg: MappingConfig, segmenter, start_offset) -> dict:
     from uavguide.datasets.render import NoiseConfig, RenderConfig
 
     t_setup = time.perf_counter()
-    models = _models(cfg, segmenter)
     rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                       look="summer", noise=NoiseConfig(model=cfg.noise_model),
                       seed=cfg.seed)  # fmt: skip
-    cam = _Camera(world, rc, cfg.seed, cfg.latency_ticks)
+    cam = _Camera(world, rc, cfg.seed, cfg.latency_ticks)  # the render process starts
+    try:
+        models = _models(cfg, segmenter)  # ... while the models load
+    except BaseException:
+        cam.close()
+        raise
     K = cam.K
     pose_noise = _PoseNoise(cfg, np.random.default_rng([cfg.seed, 1]))
     x0, y0, z0, yaw0 = (float(v) for v in world.start_pose)  # the launch pad (allowed)

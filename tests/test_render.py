@@ -434,9 +434,11 @@ def test_render_process_gives_the_renderers_frames():
         proc.submit(poses[0])
         with pytest.raises(RuntimeError, match="not collected"):
             proc.submit(poses[0])
-    # a renderer the child cannot build: the parent gets the child's error
-    with pytest.raises(RuntimeError, match="render process: ValueError"):
-        RenderProcess(_NoMeshes(), cfg)
+    # a renderer the child cannot build: the parent gets the child's error (the child
+    # starts in the background: at the first frame or wait_ready)
+    with RenderProcess(_NoMeshes(), cfg) as proc:
+        with pytest.raises(RuntimeError, match="render process: ValueError"):
+            proc.submit(poses[0])
 
 
 class _NoMeshes:
