@@ -201,6 +201,17 @@ def default_car_geometry() -> CarGeometry:
 
 
 @dataclass
+class SceneCast:
+    """The world's part of a frame before the car and the noise (``Renderer.cast_scene``)."""
+
+    t: np.ndarray  # (H, W) float32 ray distance (z-depth) [m], inf = miss
+    tri: np.ndarray  # (H, W) hit triangle's row in the renderer's tables
+    pose: camera.Pose
+    window: tuple[int, int, int, int] | None = None  # (u0, v0, w, h) [px], None = full frame
+    rays: object = None  # the Open3D rays when cast in this process (else recomputed)
+
+
+@dataclass
 class Frame:
     """One rendered frame; see docs/ARCHITECTURE.md."""
 
@@ -484,29 +495,56 @@ class Renderer:
         renderer's own, seeded by ``config.seed``) draws the depth and sensor noise.
         ``outputs`` picks rgb and mask; depth is always returned. ``window`` (u0, v0, w, h)
         [px] renders only that part of the image (the same pixels a full frame has
-        there, less noise draws), its K the window's; rays are cast for it alone."""
+        there, less noise draws), its K the window's; rays are cast for it alone.
+
+        The same as ``finish(cast_scene(pose, window), rng, outputs)``: the scene's cast
+        (the drone pose alone decides it) may run elsewhere (``RenderProcess.submit_cast``)
+        before the car's pose is known."""
+        return self.finish(self.cast_scene(pose, window), rng, outputs)
+
+    def _view(self, pose: camera.Pose, window):
+        """(T_world_cam, T_cam_world, K, window) of a frame or window from ``pose``."""
+        T_world_cam = camera.world_from_camera(pose)
+        T_cam_world = camera.invert_transform(T_world_cam)
+        K = self.K
+        if window is not None:
+            window, K = camera.window_intrinsics(window, self.K, self.config.width,
+                                                 self.config.height)  # fmt: skip
+        return T_world_cam, T_cam_world, K, window
+
+    def _rays(self, T_cam_world, K, window):
+        """The frame's (or window's) rays, (H, W, 6) Open3D tensor."""
+        W, H = (self.config.width, self.config.height) if window is None else window[2:]
+        return o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            intrinsic_matrix=self._K_o3d if window is None else o3d.core.Tensor(K),
+            extrinsic_matrix=o3d.core.Tensor(T_cam_world),
+            width_px=W,
+            height_px=H,
+        )
+
+    def cast_scene(self, pose: camera.Pose, window=None) -> SceneCast:
+        """The world's part of a frame (no car, no noise): z-depth and hit triangles."""
+        _, T_cam_world, K, window = self._view(pose, window)
+        rays = self._rays(T_cam_world, K, window)
+        hit = self._scene.cast_rays(rays, nthreads=self.cast_threads)
+        t = hit["t_hit"].numpy()  # (H, W) float32 z-depth, inf = miss
+        tri = np.minimum(hit["primitive_ids"].numpy(), self._miss)  # (H, W) table rows
+        return SceneCast(t=t, tri=tri, pose=pose, window=window, rays=rays)
+
+    def finish(self, cast: SceneCast, rng=None, outputs=OUTPUTS) -> Frame:
+        """A frame from the scene's cast: the car (at its pose now), depth range, noise,
+        mask and colour. ``cast`` is consumed (its arrays are written in place)."""
         outputs = tuple(outputs)
         bad = [o for o in outputs if o not in OUTPUTS]
         if bad:
             raise ValueError(f"outputs: unknown {bad[0]!r}; valid: {list(OUTPUTS)}")
         rng = self._rng if rng is None else _as_rng(rng)
         cfg = self.config
-        T_world_cam = camera.world_from_camera(pose)
-        T_cam_world = camera.invert_transform(T_world_cam)
-        K, K_o3d, W, H = self.K, self._K_o3d, cfg.width, cfg.height
-        if window is not None:
-            window, K = camera.window_intrinsics(window, self.K, W, H)
-            W, H = window[2], window[3]
-            K_o3d = o3d.core.Tensor(K)
-        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-            intrinsic_matrix=K_o3d,
-            extrinsic_matrix=o3d.core.Tensor(T_cam_world),
-            width_px=W,
-            height_px=H,
-        )
-        hit = self._scene.cast_rays(rays, nthreads=self.cast_threads)
-        t = hit["t_hit"].numpy()  # (H, W) float32 z-depth, inf = miss
-        tri = np.minimum(hit["primitive_ids"].numpy(), self._miss)  # (H, W) table rows
+        T_world_cam, T_cam_world, K, window = self._view(cast.pose, cast.window)
+        rays = cast.rays
+        if rays is None and (self.car is not None or "rgb" in outputs):
+            rays = self._rays(T_cam_world, K, window)  # the same rays the cast had
+        t, tri = cast.t, cast.tri
         n_car = self._cast_car(rays, T_cam_world, t, tri, K)
 
         finite = np.isfinite(t)
@@ -521,7 +559,7 @@ class Renderer:
             rgb=rgb,
             mask=mask,
             K=K.copy(),
-            pose=pose,
+            pose=cast.pose,
             T_world_cam=T_world_cam,
             car=self.car,
             look=cfg.look,
@@ -611,6 +649,10 @@ class Renderer:
 
 
 # -- a renderer in its own process ----------------------------------------------------------
+def _pose_tuple(pose: camera.Pose) -> tuple:
+    return (pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw)
+
+
 def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
     """Child process: render the frames asked for over ``conn`` until it sends None."""
     try:
@@ -625,10 +667,14 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
         job = conn.recv()
         if job is None:
             return
-        pose, outputs = job
+        kind, pose, arg = job
         try:
-            f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs)
-            conn.send(("frame", (f.depth, f.rgb, f.mask)))
+            if kind == "cast":  # the scene alone, for the parent to finish
+                c = renderer.cast_scene(camera.Pose(*pose), window=arg)
+                conn.send(("cast", (c.t, c.tri, c.window)))
+            else:
+                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=arg)
+                conn.send(("frame", (f.depth, f.rgb, f.mask)))
         except BaseException as e:  # reported to the parent
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
@@ -639,8 +685,11 @@ class RenderProcess:
     would not overlap. ``submit(pose, outputs)`` starts a frame, ``result()`` waits for it
     (a ``Frame``; no car). The child draws noise from its own generator seeded with
     ``config.seed``, in submission order: the same frames as ``Renderer(world,
-    config).render(pose)`` with no rng argument, in the same order. ``cast_threads``:
-    Open3D threads of the child's casts (1 leaves the other core to the caller)."""
+    config).render(pose)`` with no rng argument, in the same order. ``submit_cast(pose,
+    window)`` / ``result_cast()`` cast only the scene (the drone pose decides it), for the
+    caller's own ``Renderer.finish`` to add the car where it is by then and the noise
+    from the caller's generator. ``cast_threads``: Open3D threads of the child's casts
+    (1 leaves the other core to the caller)."""
 
     def __init__(self, world, config: RenderConfig | None = None, cast_threads: int = 1):
         import multiprocessing as mp
@@ -666,6 +715,7 @@ class RenderProcess:
                 setattr(main, k, v)
         child.close()
         self._pending: camera.Pose | None = None
+        self._pending_kind = ""
         self._ready = False  # the child builds its scene while the caller goes on
 
     def wait_ready(self) -> None:
@@ -689,11 +739,32 @@ class RenderProcess:
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
         self.wait_ready()
-        self._conn.send(((pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw), tuple(outputs)))
+        self._conn.send(("frame", _pose_tuple(pose), tuple(outputs)))
         self._pending = pose
+        self._pending_kind = "frame"
+
+    def submit_cast(self, pose: camera.Pose, window=None) -> None:
+        """Start the scene's cast of a frame (``Renderer.cast_scene``: no car, no noise;
+        ``window`` (u0, v0, w, h) or None); ``result_cast()`` collects it."""
+        if self._pending is not None:
+            raise RuntimeError("RenderProcess.submit_cast: the previous job was not collected")
+        self.wait_ready()
+        win = None if window is None else tuple(int(v) for v in window)
+        self._conn.send(("cast", _pose_tuple(pose), win))
+        self._pending = pose
+        self._pending_kind = "cast"
+
+    def result_cast(self) -> SceneCast:
+        """The ``SceneCast`` of the last ``submit_cast`` (waits for it); finish it with
+        the parent's ``Renderer.finish``."""
+        if self._pending is None or self._pending_kind != "cast":
+            raise RuntimeError("RenderProcess.result_cast: no cast was submitted")
+        pose, self._pending = self._pending, None
+        t, tri, window = self._receive("cast")
+        return SceneCast(t=t, tri=tri, pose=pose, window=window)
 
     def result(self) -> Frame:
-        if self._pending is None:
+        if self._pending is None or self._pending_kind != "frame":
             raise RuntimeError("RenderProcess.result: no frame was submitted")
         pose, self._pending = self._pending, None
         depth, rgb, mask = self._receive("frame")

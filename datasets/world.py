@@ -527,6 +527,7 @@ def _terrain_mesh(t: _Terrain, rng: np.random.Generator) -> MeshPart:
 
 
 # ----------------------------------------------------------------------------- world
+COVERED_MARGIN_M = 0.25  # [m] terrain triangles this far inside the road's edges are hidden
 
 
 class World:
@@ -628,12 +629,26 @@ class World:
         if self._meshes is None:
             rng = np.random.default_rng()
             rng.bit_generator.state = self._objects_rng_state
-            self._meshes = [
-                _terrain_mesh(self._terrain, rng),
-                self._road_mesh(rng),
-                *self._object_meshes(rng),
-            ]
+            terrain = _terrain_mesh(self._terrain, rng)
+            road = self._road_mesh(rng)
+            self._meshes = [self._uncovered(terrain), road, *self._object_meshes(rng)]
         return self._meshes
+
+    def _uncovered(self, terrain: MeshPart) -> MeshPart:
+        """The terrain without the triangles the road covers: all three corners at least
+        ``COVERED_MARGIN_M`` inside the road's edges, between its ends and below its
+        surface (the terrain there lies 2-4 cm under it). No ray from above can reach
+        them (one would have to run that margin sideways inside the few-cm gap), and
+        a ray over the road then meets one surface instead of two: 14 % less casting
+        time for a window over the road (docs/BENCHMARKS.md)."""
+        v = terrain.vertices.astype(float)
+        s, _, dist, before, after = self._project(v[:, 0], v[:, 1])
+        road_z = np.interp(s, self.s, self.centerline[:, 2])
+        under = ((dist <= self.road_width / 2.0 - COVERED_MARGIN_M) & ~before & ~after
+                 & (v[:, 2] < road_z - 0.005))  # fmt: skip
+        keep = ~under[terrain.triangles].all(axis=1)
+        return dataclasses.replace(terrain, triangles=np.ascontiguousarray(terrain.triangles[keep]),
+                                   albedo=np.ascontiguousarray(terrain.albedo[keep]))  # fmt: skip
 
     def _road_mesh(self, rng: np.random.Generator) -> MeshPart:
         half = self.road_width / 2.0

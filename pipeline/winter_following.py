@@ -165,7 +165,15 @@ class FollowConfig:
     # sides rounded up to the model's window multiple); a full frame otherwise. 0 = always
     # full frames. Needs a detector exported with dynamic H, W (``uavguide export``).
     window_margin_px: int = 32  # [px]
-    window_max_gap_s: float = 0.12  # [s] windows only this soon after the last accepted fix
+    # [s] windows only while the last accepted fix is this recent at the frame's tick: the
+    # view is planned a tick ahead, so 0.17 allows one missed frame at 20 Hz
+    window_max_gap_s: float = 0.17
+    # The drone's command for a tick comes from the estimate before that tick's frame is
+    # measured, so the drone's pose at the next camera tick is known before perception
+    # runs: with render_async the scene for it is cast in a render process (one core)
+    # while this one measures the frame (the other). The car's pose is known only then:
+    # the car, the noise and the colour are added here. Same frames, same run either way.
+    render_async: bool = True
 
     def __post_init__(self):
         def need(ok: bool, name: str, why: str):
@@ -274,7 +282,7 @@ class FollowLoop:
     """One following run's state; ``run()`` drives it to the end and returns the log."""
 
     def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None):
-        from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer
+        from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer, RenderProcess
 
         self.world, self.cfg = world, cfg
         self.dt = 1.0 / cfg.control_hz
@@ -295,6 +303,8 @@ class FollowLoop:
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                           look="winter", noise=NoiseConfig(model=cfg.noise_model),
                           seed=cfg.seed)  # fmt: skip
+        # the render process starts first: it builds its scene while this one sets up
+        self.proc = RenderProcess(world, rc, cast_threads=1) if cfg.render_async else None
         self.renderer = Renderer(world, rc)
         self.K = self.renderer.K
         outputs = ["depth"]
@@ -321,17 +331,39 @@ class FollowLoop:
         self.last_car_z: float | None = None  # [m] ground height at the last fix
 
     # ---------------------------------------------------------------- per tick
-    def _render(self, t: float, window):
+    def _frame(self):
+        """This camera tick's frame and what perception sees of it (its window, or the
+        frame): the scene cast for the view chosen one tick before (``_plan_view``),
+        finished with the car where it is now."""
         car = self.car.state
         self.renderer.set_car(car.x, car.y, car.yaw)
-        pose = self._camera_pose()
-        if self.video is not None:  # the video shows the whole view; perception its window
+        pose, window = self._view
+        if self._cast_pending:
+            cast, self._cast_pending = self.proc.result_cast(), False
+            self.timer.lap("render_wait")  # the render process still casting
+        else:
+            cast = self.renderer.cast_scene(pose, self._cast_window(window))
+        frame = self.renderer.finish(cast, rng=self.rng, outputs=self.outputs)
+        if self.video is not None and window is not None:
             from uavguide.datasets.render import crop_frame
 
-            frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs)
-            return frame, (frame if window is None else crop_frame(frame, window))
-        frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs, window=window)
+            return frame, crop_frame(frame, window)  # the video shows the whole view
         return frame, frame
+
+    def _cast_window(self, window):
+        return None if self.video is not None else window  # video: the whole view
+
+    def _plan_view(self, t_next: float) -> None:
+        """Choose the next camera tick's view (the drone's pose then: its command for
+        this tick is set) and, with a render process, start casting it."""
+        predicted = None
+        if self.cfg.state == "perception":
+            predicted = _extrapolate(self.tracker.state, t_next - self._tracker_t)
+        window = self._detection_window(t_next, predicted) if predicted is not None else None
+        self._view = (self._camera_pose(), window)
+        if self.proc is not None:
+            self.proc.submit_cast(self._view[0], self._cast_window(window))
+            self._cast_pending = True
 
     def _predicted_centre(self, predicted) -> np.ndarray:
         """World point (3,) of the tracked car's centre: the track's xy at the last fix's
@@ -464,27 +496,21 @@ class FollowLoop:
         lost = t - self._last_fix_t > cfg.lost_timeout_s
         return fresh, accepted, lost
 
-    def _camera_tick(self, t: float, predicted):
-        """Render (a window while the track is fresh) and measure: (full frame or the
-        window, what perception saw, measurement)."""
-        window = self._detection_window(t, predicted) if self.cfg.state == "perception" else None
-        frame, seen = self._render(t, window)
-        self.timer.lap("render")
-        meas = self._measure(seen, t, predicted)
-        return frame, seen, meas
-
-    def _sense(self, t: float):
-        """Camera tick (when due) and fusion: (estimate or None, lost)."""
-        cfg = self.cfg
-        frame = meas = None
-        if cfg.state == "perception" and self._ticked:
-            # the acceleration the car was commanded over the last step is known
+    def _predict_tracker(self) -> None:
+        """The tracker to this tick (the acceleration commanded over the last step is known)."""
+        if self.cfg.state == "perception" and self._ticked:
             vp = self.vehicle
             self.tracker.predict(self.dt, max(-vp.brake_max, min(vp.accel_max, self.accel_cmd)))
-        if t + 1e-9 >= self._next_cam:
-            self._next_cam += 1.0 / cfg.camera_hz
-            predicted = self.tracker.state if cfg.state == "perception" else None
-            frame, seen, meas = self._camera_tick(t, predicted)
+            self._tracker_t += self.dt
+
+    def _sense(self, t: float, camera_frame):
+        """Measure this tick's frame, if it is a camera tick ((frame, seen) or None), and
+        fuse: (estimate or None, lost)."""
+        frame = meas = None
+        if camera_frame is not None:
+            frame, seen = camera_frame
+            predicted = self.tracker.state if self.cfg.state == "perception" else None
+            meas = self._measure(seen, t, predicted)
         estimate, accepted, lost = self._estimate(meas, t)
         self._ticked = True
         if frame is not None:
@@ -496,6 +522,14 @@ class FollowLoop:
                 self._video_frame(frame, meas, estimate, t, seen.window)
         self.timer.lap("track")
         return estimate, lost
+
+    def _drone_target(self):
+        """What the drone follows this tick: the car as known before this tick's frame
+        (the dead-reckoned last fix), or a hover before the first fix."""
+        if self._last_fix_t is None:
+            d = self.drone.state
+            return _Hold(d.x, d.y, d.yaw)
+        return self.dead_reckoning.state
 
     def _decide(self, t: float, estimate, lost: bool) -> str | None:
         """Car commands for this tick: follow, wait for the first fix, or stop safely.
@@ -525,34 +559,58 @@ class FollowLoop:
         return None
 
     def run(self) -> dict:
-        """Drive the loop to its end; returns the raw log (see ``LOG_COLUMNS``)."""
+        """Drive the loop to its end; returns the raw log (see ``LOG_COLUMNS``). The
+        render process is closed after it."""
+        try:
+            return self._run()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop the render process (if any); a closed loop renders in this process."""
+        if self.proc is not None:
+            self.proc.close()
+            self.proc, self._cast_pending = None, False
+
+    def _run(self) -> dict:
         cfg = self.cfg
         rows = []
         self.cam_rows = []  # per camera tick: (t, accepted, in view, n detections, pixel share)
         self._ticked, self._last_fix_t = False, None
+        self._tracker_t = 0.0  # [s] the time the tracker was predicted to
         self._next_cam = 0.0
         self.acquired, self.stopping = False, False
         self.steer_cmd, self.accel_cmd, self.v_ref = 0.0, 0.0, 0.0
         self.height_meas = None
+        self._view, self._cast_pending = (self._camera_pose(), None), False  # full first frame
         stop_reason = "time_limit"
         t = 0.0
         self.timer = _Timer()
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for tick in range(int(math.ceil(cfg.max_time_s / self.dt))):
             t = tick * self.dt
-            estimate, lost = self._sense(t)
+            camera_frame = None
+            if t + 1e-9 >= self._next_cam:  # camera tick
+                self._next_cam += 1.0 / cfg.camera_hz
+                camera_frame = self._frame()
+                self.timer.lap("render")
+            self._predict_tracker()
+            # the drone's command from what was known before this frame: its pose at the
+            # next camera tick is then known, and that frame's scene is cast meanwhile
+            d = self.drone.state
+            dcmd = follow_command(d, self._drone_target(), self.follower, self.drone_limits,
+                                  self.height_meas, self.view)  # fmt: skip
+            self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
+            if t + self.dt + 1e-9 >= self._next_cam:
+                self._plan_view(t + self.dt)
+            self.timer.lap("drone")
+            estimate, lost = self._sense(t, camera_frame)
             reason = self._decide(t, estimate, lost)
             self.timer.lap("control")
             if reason is not None and reason != "lost_track":
                 stop_reason = reason
                 break
-            d = self.drone.state
-            target = estimate  # while stopping: the dead-reckoned car
-            if target is None:
-                target = _Hold(d.x, d.y, d.yaw)  # no fix yet: hover
-            dcmd = follow_command(d, target, self.follower, self.drone_limits,
-                                  self.height_meas, self.view)  # fmt: skip
-            rows.append(self._row(t, self.car.state, estimate, lost))
+            rows.append(self._row(t, self.car.state, estimate, lost, d))
             if reason is not None:
                 stop_reason = reason
                 break
@@ -561,7 +619,6 @@ class FollowLoop:
                 break
             self.car.step(self.steer_cmd, self.accel_cmd, self.dt)
             self.dead_reckoning.step(self.steer_cmd, self.accel_cmd, self.dt)
-            self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
             self.timer.lap("physics")
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         return {
@@ -575,8 +632,7 @@ class FollowLoop:
             "timer_cpu": dict(self.timer.cpu),
         }
 
-    def _row(self, t, car, est, lost):
-        d = self.drone.state
+    def _row(self, t, car, est, lost, d):
         v_ref, steer_cmd, accel_cmd, height_meas = (
             self.v_ref,
             self.steer_cmd,
@@ -626,6 +682,17 @@ LOG_COLUMNS = (
     "steer_cmd", "accel_cmd", "drone_x", "drone_y", "drone_z", "drone_yaw", "height_meas",
     "lost",
 )  # fmt: skip
+
+
+def _extrapolate(state, dt: float):
+    """The track ``dt`` [s] ahead on its own motion (constant speed and yaw rate): where
+    to look for the car in the next frame. An uninitialised track is returned as is."""
+    if not state.initialized or dt <= 0:
+        return state
+    yaw_mid = state.yaw + 0.5 * state.yaw_rate * dt
+    return dataclasses.replace(state, x=state.x + state.v * math.cos(yaw_mid) * dt,
+                               y=state.y + state.v * math.sin(yaw_mid) * dt,
+                               yaw=state.yaw + state.yaw_rate * dt)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -786,10 +853,13 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None)
             out / "video.mp4", config.camera_hz, (config.width, config.height)
         )
     try:
+        loop = None
         loop = FollowLoop(world, road_map, config, detector=detector, video=video)
         setup_s = time.perf_counter() - t0
         raw = loop.run()
     except BaseException:
+        if loop is not None:
+            loop.close()
         if video is not None:
             video.abort()
         raise

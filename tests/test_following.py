@@ -107,6 +107,21 @@ def test_perception_in_the_loop_short_run(short_world, tmp_path):
     assert m["window_rate"] >= 0.9 and m["pixel_share"] < 0.6
 
 
+@pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
+def test_the_render_process_gives_the_same_run(short_world, tmp_path):
+    """render_async casts each frame's scene in a render process while the loop measures
+    the frame before: the frames, and so the whole run, are the same as in-process."""
+    logs = []
+    for ra in (False, True):
+        cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
+                           max_distance_m=40.0, render_async=ra)  # fmt: skip
+        m = run_following(short_world, fixture_map(short_world), cfg, tmp_path / str(ra))
+        assert m["completed"], m["stop_reason"]
+        assert m["window_rate"] > 0.5  # windows as well as full frames went through it
+        logs.append((tmp_path / str(ra) / "log.csv").read_text())
+    assert logs[0] == logs[1]
+
+
 def test_missing_model_is_a_clear_error(short_world, tmp_path):
     cfg = FollowConfig(world="test-short", state="perception", detector="no/such.onnx")
     with pytest.raises(FileNotFoundError, match="no/such.onnx"):

@@ -434,6 +434,21 @@ def test_render_process_gives_the_renderers_frames():
         proc.submit(poses[0])
         with pytest.raises(RuntimeError, match="not collected"):
             proc.submit(poses[0])
+        proc.result()
+        # the scene cast there, finished here with the car: the renderer's frame
+        car = local.set_car(*world.road_point(30.0)[:2], 0.4)
+        assert car is not None
+        for window in (None, (20, 10, 48, 40)):
+            proc.submit_cast(poses[1], window)
+            with pytest.raises(RuntimeError, match="no frame was submitted"):
+                proc.result()
+            cast = proc.result_cast()
+            got = local.finish(cast, rng=7, outputs=("depth", "mask"))
+            want = local.render(poses[1], rng=7, outputs=("depth", "mask"), window=window)
+            assert got.car_pixels_unoccluded == want.car_pixels_unoccluded > 0
+            assert np.array_equal(got.depth, want.depth) and np.array_equal(got.mask, want.mask)
+            assert got.window == want.window
+            np.testing.assert_array_equal(got.K, want.K)
     # a renderer the child cannot build: the parent gets the child's error (the child
     # starts in the background: at the first frame or wait_ready)
     with RenderProcess(_NoMeshes(), cfg) as proc:

@@ -266,3 +266,29 @@ def test_load_world_errors():
 def test_bad_config(field, value):
     with pytest.raises(ValueError, match=field):
         dataclasses.replace(WorldConfig(), **{field: value})
+
+
+def test_terrain_under_the_road_is_left_out_and_no_frame_changes(monkeypatch):
+    """The terrain triangles the road covers are dropped from the meshes; frames from
+    above render the same depth and labels as with them (they cannot be seen)."""
+    from uavguide.datasets.render import RenderConfig, Renderer
+    from uavguide.perception import camera
+
+    cfg = WorldConfig(seed=5, length_min_m=120.0, length_max_m=120.0, n_trees=10, n_rocks=10)
+    world = World(cfg, name="covered")
+    with monkeypatch.context() as m:
+        m.setattr(World, "_uncovered", lambda self, terrain: terrain)
+        full = World(cfg, name="covered")
+        full.meshes()
+    n_cut = full.meshes()[0].n_triangles - world.meshes()[0].n_triangles
+    assert n_cut > 0.5 * world.length * (world.road_width - 1.0) / full._terrain.res**2
+    assert [p.name for p in world.meshes()] == [p.name for p in full.meshes()]
+    rc = RenderConfig(width=96, height=72)
+    a, b = Renderer(world, rc), Renderer(full, rc)
+    rng = np.random.default_rng(0)
+    for s in np.linspace(5.0, world.length - 5.0, 12):
+        x, y, z, yaw = (float(v) for v in world.road_point(s))
+        pose = camera.Pose(x + rng.normal(0, 2), y + rng.normal(0, 2), z + rng.uniform(8, 20),
+                           rng.normal(0, 0.05), rng.normal(0, 0.05), yaw)  # fmt: skip
+        fa, fb = a.render(pose, rng=1, outputs=("mask",)), b.render(pose, rng=1, outputs=("mask",))
+        assert np.array_equal(fa.depth, fb.depth) and np.array_equal(fa.mask, fb.mask)
