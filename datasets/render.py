@@ -18,6 +18,7 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -371,9 +372,21 @@ class Renderer:
         vertices = np.concatenate(verts)
         triangles = np.concatenate(tris).astype(np.uint32)
         self.n_static = len(triangles)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        self._static_mesh = (vertices, triangles)  # the scene is built at the first cast
+        self._scene_built: o3d.t.geometry.RaycastingScene | None = None
         return vertices, triangles
+
+    @property
+    def _scene(self) -> o3d.t.geometry.RaycastingScene:
+        """The static scene, built at the first cast: a renderer whose casts run in a
+        render process (``finish`` only) never builds it. Embree's parallel build also
+        slows down several-fold while another process loads the cores."""
+        if self._scene_built is None:
+            vertices, triangles = self._static_mesh
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+            self._scene_built, self._static_mesh = scene, None
+        return self._scene_built
 
     def _build_tables(self, parts, car, normals: np.ndarray) -> None:
         """Per-triangle tables, static triangles first, then the car's, then one 'sky' row
@@ -649,6 +662,27 @@ class Renderer:
 
 
 # -- a renderer in its own process ----------------------------------------------------------
+def _world_for_child(world):
+    """What to send the render process: a ``World`` without its cached meshes (spawn
+    pickles what it sends; the meshes are tens of MB the parent would block writing,
+    and the child builds them faster), or the object itself (anything with
+    ``meshes()``)."""
+    from uavguide.datasets.world import World
+
+    if type(world) is World and world._meshes is not None:
+        world = copy.copy(world)
+        world._meshes = None
+    return world
+
+
+def _send_quietly(conn, obj) -> None:
+    """Send ``obj``; a child that died first is reported by the next receive instead."""
+    try:
+        conn.send(obj)
+    except (BrokenPipeError, EOFError, OSError):
+        pass
+
+
 def _pose_tuple(pose: camera.Pose) -> tuple:
     return (pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw)
 
@@ -656,6 +690,8 @@ def _pose_tuple(pose: camera.Pose) -> tuple:
 def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
     """Child process: render the frames asked for over ``conn`` until it sends None."""
     try:
+        if world is None:  # sent after the start (see RenderProcess.__init__)
+            world = conn.recv()
         renderer = Renderer(world, config)
         renderer.cast_threads = cast_threads
         rng = np.random.default_rng(config.seed)
@@ -698,7 +734,7 @@ class RenderProcess:
         self.K = self.config.intrinsics.K
         ctx = mp.get_context("spawn")  # no fork of a process with Open3D / OpenMP threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, world, self.config, cast_threads),
+        self._proc = ctx.Process(target=_serve, args=(child, None, self.config, cast_threads),
                                  daemon=True, name="uavguide-render")  # fmt: skip
         # The child needs only uavguide's modules. Spawn would also re-run the caller's
         # main script, and a script without an ``if __name__ == "__main__"`` guard would
@@ -714,6 +750,15 @@ class RenderProcess:
             for k, v in hidden.items():
                 setattr(main, k, v)
         child.close()
+        # The world goes over the pipe from a thread: a write of megabytes blocks until
+        # the child reads it, after its own imports (about a second), and this process
+        # has its own set-up to do meanwhile.
+        import threading
+
+        self._sender = threading.Thread(target=_send_quietly,
+                                        args=(self._conn, _world_for_child(world)),
+                                        daemon=True, name="uavguide-render-send")  # fmt: skip
+        self._sender.start()
         self._pending: camera.Pose | None = None
         self._pending_kind = ""
         self._ready = False  # the child builds its scene while the caller goes on
@@ -722,6 +767,7 @@ class RenderProcess:
         """Block until the child has built its renderer (raises its start-up error)."""
         if not self._ready:
             self._receive("ready")
+            self._sender.join()
             self._ready = True
 
     def _receive(self, expect: str):
@@ -771,6 +817,23 @@ class RenderProcess:
         return Frame(depth=depth, rgb=rgb, mask=mask, K=self.K.copy(), pose=pose,
                      T_world_cam=camera.world_from_camera(pose), car=None,
                      look=self.config.look)  # fmt: skip
+
+    def check_casts_for(self, config: RenderConfig) -> None:
+        """Raise unless this process casts the frames of ``config`` (its camera: the
+        look, noise and seed of a cast do not matter, they are added by ``finish``)."""
+        mine, theirs = self.config, config
+        keys = ("width", "height", "hfov_deg")
+        bad = [k for k in keys if getattr(mine, k) != getattr(theirs, k)]
+        if bad:
+            raise ValueError(f"render process casts a {mine.width}x{mine.height} "
+                             f"{mine.hfov_deg} deg camera, not {theirs.width}x{theirs.height}"
+                             f" {theirs.hfov_deg} deg ({', '.join(bad)} differ)")  # fmt: skip
+
+    def drain(self) -> None:
+        """Collect and drop a job still in flight (the process can then take new ones)."""
+        if self._pending is not None and self._proc is not None:
+            self._pending = None
+            self._receive(self._pending_kind)
 
     def close(self) -> None:
         if self._proc is None:

@@ -642,10 +642,15 @@ class World:
         a ray over the road then meets one surface instead of two: 14 % less casting
         time for a window over the road (docs/BENCHMARKS.md)."""
         v = terrain.vertices.astype(float)
-        s, _, dist, before, after = self._project(v[:, 0], v[:, 1])
+        half = self.road_width / 2.0 - COVERED_MARGIN_M
+        # only vertices near a centre-line sample can be on the road (fast pre-filter)
+        ds = float(np.max(np.diff(self.s)))
+        near, _ = self._tree.query(v[:, :2], distance_upper_bound=half + ds)
+        idx = np.flatnonzero(np.isfinite(near))
+        s, _, dist, before, after = self._project(v[idx, 0], v[idx, 1])
         road_z = np.interp(s, self.s, self.centerline[:, 2])
-        under = ((dist <= self.road_width / 2.0 - COVERED_MARGIN_M) & ~before & ~after
-                 & (v[:, 2] < road_z - 0.005))  # fmt: skip
+        under = np.zeros(len(v), dtype=bool)
+        under[idx] = (dist <= half) & ~before & ~after & (v[idx, 2] < road_z - 0.005)
         keep = ~under[terrain.triangles].all(axis=1)
         return dataclasses.replace(terrain, triangles=np.ascontiguousarray(terrain.triangles[keep]),
                                    albedo=np.ascontiguousarray(terrain.albedo[keep]))  # fmt: skip

@@ -102,20 +102,31 @@ def run_mission(
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
     world = load_world(world_name)
-    if map_path is None:
-        sm = _mapping_module()
-        cfg = map_config if map_config is not None else sm.MappingConfig()
-        mapping = dict(sm.run_mapping(world, out / "mapping", cfg))
-        map_path = out / "mapping" / "map.json"
-    else:
-        mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
-    if Path(map_path).is_file():
-        road_map = load_road_map(map_path)
-        follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
-        following = run_following(world, road_map, follow_cfg, out / "following",
-                                  detector=detector)  # fmt: skip
-    else:  # the mapping flight built no map: nothing to follow
-        following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
+    proc = None  # one render process for both flights: the following's starts no other
+    try:
+        if map_path is None:
+            sm = _mapping_module()
+            cfg = map_config if map_config is not None else sm.MappingConfig()
+            if cfg.latency_ticks and follow_config.render_async:
+                from uavguide.datasets.render import RenderProcess
+
+                proc = RenderProcess(world, sm.render_config(cfg), cast_threads=1)
+        world.meshes()  # the following's renderer needs them: built while the process starts
+        if map_path is None:
+            mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc))
+            map_path = out / "mapping" / "map.json"
+        else:
+            mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
+        if Path(map_path).is_file():
+            road_map = load_road_map(map_path)
+            follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
+            following = run_following(world, road_map, follow_cfg, out / "following",
+                                      detector=detector, render_process=proc)  # fmt: skip
+        else:  # the mapping flight built no map: nothing to follow
+            following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
+    finally:
+        if proc is not None:
+            proc.close()
     wall = time.perf_counter() - wall0
     sim = _sim_seconds(mapping) + float(following["time_s"])
     metrics = {

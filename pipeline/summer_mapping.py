@@ -1512,13 +1512,16 @@ class _Camera:
     (None on the first tick) while this tick's renders in a ``RenderProcess``, collected
     by ``finish``. Noise is drawn in tick order either way: flights are repeatable."""
 
-    def __init__(self, world, rc, seed: int, latency_ticks: int):
+    def __init__(self, world, rc, seed: int, latency_ticks: int, proc=None):
         from uavguide.datasets.render import Renderer, RenderProcess
 
         self.proc, self.renderer, self.rng = None, None, None
         self.job, self.pending = None, None
+        self.own = proc is None  # a given render process is the caller's to close
         if latency_ticks:
-            self.proc = RenderProcess(world, rc, cast_threads=1)
+            if proc is not None:
+                proc.check_casts_for(rc)
+            self.proc = proc if proc is not None else RenderProcess(world, rc, cast_threads=1)
             self.K = self.proc.K
         else:
             self.renderer = Renderer(world, rc)
@@ -1540,7 +1543,19 @@ class _Camera:
 
     def close(self) -> None:
         if self.proc is not None:
-            self.proc.close()
+            if self.own:
+                self.proc.close()
+            else:
+                self.proc.drain()
+
+
+def render_config(cfg: MappingConfig):
+    """The mapping camera's ``RenderConfig`` (summer look)."""
+    from uavguide.datasets.render import NoiseConfig, RenderConfig
+
+    return RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
+                        look="summer", noise=NoiseConfig(model=cfg.noise_model),
+                        seed=cfg.seed)  # fmt: skip
 
 
 def _map_sections(map_model, depth, K, T_est, at: _MapContext, cfg):
@@ -1601,26 +1616,27 @@ def _models(cfg: MappingConfig, segmenter=None):
     return seg_model, end_model, make_segmenter(cfg, cfg.map_segmenter), pool
 
 
-def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0)) -> dict:
+def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
+        render_process=None) -> dict:  # fmt: skip
     """Fly the mapping loop over ``world``; returns the raw results (mapper, log, timing).
 
     ``start_offset`` (forward, left) [m] moves the drone off the launch pad (tests of
-    the recovery); the guidance still believes the pad's yaw.
+    the recovery); the guidance still believes the pad's yaw. ``render_process``: a
+    fresh ``RenderProcess`` of this world and camera (``render_config``) to render in,
+    left open for the caller (a mission hands it on to the following); None: its own.
     """
     with cv2_threads(1):  # the loop's frames are small: OpenCV threads only contend
-        return _fly(world, cfg, segmenter, start_offset)
+        return _fly(world, cfg, segmenter, start_offset, render_process)
 
 
-def _fly(world, cfg: MappingConfig, segmenter, start_offset) -> dict:
-    from uavguide.datasets.render import NoiseConfig, RenderConfig
-
+def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> dict:
     t_setup = time.perf_counter()
-    rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
-                      look="summer", noise=NoiseConfig(model=cfg.noise_model),
-                      seed=cfg.seed)  # fmt: skip
-    cam = _Camera(world, rc, cfg.seed, cfg.latency_ticks)  # the render process starts
+    rc = render_config(cfg)
+    cam = _Camera(world, rc, cfg.seed, cfg.latency_ticks, render_process)  # it starts
     try:
         models = _models(cfg, segmenter)  # ... while the models load
+        if cam.proc is not None:
+            cam.proc.wait_ready()  # setup, not flight
     except BaseException:
         cam.close()
         raise
@@ -1833,7 +1849,7 @@ def _end_error(world, rows: np.ndarray) -> float | None:
 
 
 def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = None,
-                segmenter=None, start_offset=(0.0, 0.0)) -> dict:  # fmt: skip
+                segmenter=None, start_offset=(0.0, 0.0), render_process=None) -> dict:  # fmt: skip
     """Fly, build and save the map, score it; writes RUN/* and returns the metrics."""
     cfg = config if config is not None else MappingConfig()
     out = Path(out_dir)
@@ -1849,7 +1865,8 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
         log.info("mapping flight over %s (%.0f m), segmenter %s", world.name, world.length,
                  cfg.segmenter)  # fmt: skip
         t_world = time.perf_counter() - wall0
-        res = fly(world, cfg, segmenter=segmenter, start_offset=start_offset)
+        res = fly(world, cfg, segmenter=segmenter, start_offset=start_offset,
+                  render_process=render_process)  # fmt: skip
         t0 = time.perf_counter()
         road_map, build_error = None, ""
         try:

@@ -281,7 +281,8 @@ class _Measurement:
 class FollowLoop:
     """One following run's state; ``run()`` drives it to the end and returns the log."""
 
-    def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None):
+    def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None,
+                 render_process=None):  # fmt: skip
         from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer, RenderProcess
 
         self.world, self.cfg = world, cfg
@@ -303,9 +304,14 @@ class FollowLoop:
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                           look="winter", noise=NoiseConfig(model=cfg.noise_model),
                           seed=cfg.seed)  # fmt: skip
-        # the render process starts first: it builds its scene while this one sets up
-        self.proc = RenderProcess(world, rc, cast_threads=1) if cfg.render_async else None
-        self.renderer = Renderer(world, rc)
+        # the render process starts first (or is the caller's: a mission's mapping flight
+        # hands its own on); it builds its scene while this one sets up
+        self.proc, self._own_proc = None, render_process is None
+        if cfg.render_async:
+            if render_process is not None:
+                render_process.check_casts_for(rc)
+            self.proc = render_process or RenderProcess(world, rc, cast_threads=1)
+        self.renderer = Renderer(world, rc)  # its own scene only if it casts (lazy)
         self.K = self.renderer.K
         outputs = ["depth"]
         if video is not None or (detector is not None and detector.needs_rgb):
@@ -329,6 +335,8 @@ class FollowLoop:
         self.dead_reckoning = BicycleModel(self.vehicle)  # reset at every fresh estimate
         self.timer = _Timer()
         self.last_car_z: float | None = None  # [m] ground height at the last fix
+        if self.proc is not None:
+            self.proc.wait_ready()  # its start-up is setup, not loop time
 
     # ---------------------------------------------------------------- per tick
     def _frame(self):
@@ -569,7 +577,10 @@ class FollowLoop:
     def close(self) -> None:
         """Stop the render process (if any); a closed loop renders in this process."""
         if self.proc is not None:
-            self.proc.close()
+            if self._own_proc:
+                self.proc.close()
+            else:
+                self.proc.drain()
             self.proc, self._cast_pending = None, False
 
     def _run(self) -> dict:
@@ -583,6 +594,9 @@ class FollowLoop:
         self.steer_cmd, self.accel_cmd, self.v_ref = 0.0, 0.0, 0.0
         self.height_meas = None
         self._view, self._cast_pending = (self._camera_pose(), None), False  # full first frame
+        if self.proc is not None:
+            self.proc.submit_cast(*self._view)
+            self._cast_pending = True
         stop_reason = "time_limit"
         t = 0.0
         self.timer = _Timer()
@@ -837,7 +851,8 @@ def make_detector(cfg: FollowConfig):
                                refine=cfg.refine_heading)  # fmt: skip
 
 
-def run_following(world, road_map, config: FollowConfig, out_dir, detector=None) -> dict:
+def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
+                  render_process=None) -> dict:  # fmt: skip
     """One following run on ``road_map``; writes RUN2/{metrics.json, log.csv, config.yaml,
     trajectory.png, timeseries.png[, video.mp4]} and returns the metrics."""
     from uavguide.pipeline import report
@@ -854,7 +869,8 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None)
         )
     try:
         loop = None
-        loop = FollowLoop(world, road_map, config, detector=detector, video=video)
+        loop = FollowLoop(world, road_map, config, detector=detector, video=video,
+                          render_process=render_process)  # fmt: skip
         setup_s = time.perf_counter() - t0
         raw = loop.run()
     except BaseException:
