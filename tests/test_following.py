@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uavguide.config import ConfigError, apply_overrides
+from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline.winter_following import (
     LOG_COLUMNS,
@@ -179,3 +179,8 @@ def test_detections_off_the_map_are_rejected_and_the_car_never_moves(short_world
                       detector=_WrongPlaceDetector())  # fmt: skip
     assert m["stop_reason"] == "no_initial_fix" and not m["completed"]
     assert m["detection_rate"] == 0.0 and m["distance_m"] < 0.1
+
+
+def test_config_file_matches_the_defaults():
+    """configs/following.yaml (what `uavguide follow` and `mission` load) is the defaults."""
+    assert load_config(FollowConfig, REPO / "configs" / "following.yaml") == FollowConfig()
