@@ -694,6 +694,7 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
             world = conn.recv()
         renderer = Renderer(world, config)
         renderer.cast_threads = cast_threads
+        renderer._scene  # built now, not at the first frame
         rng = np.random.default_rng(config.seed)
         conn.send(("ready", None))
     except BaseException as e:  # reported to the parent, which raises
@@ -728,6 +729,8 @@ class RenderProcess:
     (1 leaves the other core to the caller)."""
 
     def __init__(self, world, config: RenderConfig | None = None, cast_threads: int = 1):
+        """Start the process; ``world=None`` starts it without one (its imports then
+        overlap the caller building the world): hand it over with ``provide_world``."""
         import multiprocessing as mp
 
         self.config = config if config is not None else RenderConfig()
@@ -750,22 +753,31 @@ class RenderProcess:
             for k, v in hidden.items():
                 setattr(main, k, v)
         child.close()
-        # The world goes over the pipe from a thread: a write of megabytes blocks until
-        # the child reads it, after its own imports (about a second), and this process
-        # has its own set-up to do meanwhile.
+        self._sender = None
+        self._pending: camera.Pose | None = None
+        self._pending_kind = ""
+        self._ready = False  # the child builds its scene while the caller goes on
+        if world is not None:
+            self.provide_world(world)
+
+    def provide_world(self, world) -> None:
+        """Hand the child its world (once). It goes over the pipe from a thread: a write
+        of megabytes blocks until the child reads it, after its own imports (about a
+        second), and this process has its own set-up to do meanwhile."""
         import threading
 
+        if self._sender is not None:
+            raise RuntimeError("RenderProcess.provide_world: the world was given already")
         self._sender = threading.Thread(target=_send_quietly,
                                         args=(self._conn, _world_for_child(world)),
                                         daemon=True, name="uavguide-render-send")  # fmt: skip
         self._sender.start()
-        self._pending: camera.Pose | None = None
-        self._pending_kind = ""
-        self._ready = False  # the child builds its scene while the caller goes on
 
     def wait_ready(self) -> None:
         """Block until the child has built its renderer (raises its start-up error)."""
         if not self._ready:
+            if self._sender is None:
+                raise RuntimeError("RenderProcess: no world was given (provide_world)")
             self._receive("ready")
             self._sender.join()
             self._ready = True
@@ -841,7 +853,10 @@ class RenderProcess:
         try:
             if self._pending is not None:
                 self._conn.recv()
-            self.wait_ready()  # a child still starting would miss the stop
+            if self._sender is None:  # never given a world: it waits for one
+                self._proc.terminate()
+            else:
+                self.wait_ready()  # a child still starting would miss the stop
             self._conn.send(None)
         except (BrokenPipeError, EOFError, OSError, RuntimeError):
             pass

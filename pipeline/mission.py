@@ -101,7 +101,6 @@ def run_mission(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
-    world = load_world(world_name)
     proc = None  # one render process for both flights: the following's starts no other
     try:
         if map_path is None:
@@ -110,7 +109,11 @@ def run_mission(
             if cfg.latency_ticks and follow_config.render_async:
                 from uavguide.datasets.render import RenderProcess
 
-                proc = RenderProcess(world, sm.render_config(cfg), cast_threads=1)
+                # it starts (imports) while this process builds the world
+                proc = RenderProcess(None, sm.render_config(cfg), cast_threads=1)
+        world = load_world(world_name)
+        if proc is not None:
+            proc.provide_world(world)
         world.meshes()  # the following's renderer needs them: built while the process starts
         if map_path is None:
             mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc))
