@@ -24,7 +24,9 @@ NOTE = (
     "/ CPU s of the process (the machine is shared: wall time counts others' work too). "
     "ms columns: mean wall time per control tick (cpu_ms: CPU). 'full frames': every camera "
     "tick renders and searches the whole 320x240 frame (default: a window round the tracked "
-    "car). Bars: xt_rms <= 0.15 m, "
+    "car). render_ms includes the wait for the render process (render_async: the next "
+    "frame's scene is cast there while this process measures the frame; 'render in-process': "
+    "both here, one after the other). Bars: xt_rms <= 0.15 m, "
     "xt_max <= 0.5 m, time_ratio <= 1.10, in_view 1.0, realtime >= 5."
 )
 
@@ -38,6 +40,7 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
         ("perception/" + method, perception),
         ("perception/" + method + ", full frames", {**perception, "window_margin_px": 0}),
         ("perception/" + method + ", network headings", {**perception, "refine_heading": False}),
+        ("perception/" + method + ", render in-process", {**perception, "render_async": False}),
         ("truth", {"state": "truth"}),
     ]
     if not quick:
@@ -93,7 +96,7 @@ def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
                 "realtime": m["realtime_factor"],
                 "realtime_cpu": m["realtime_factor_cpu"],
                 "cpu_ms": m["tick_cpu_ms"]["total"],
-                "render_ms": ms.get("render", 0.0),
+                "render_ms": ms.get("render", 0.0) + ms.get("render_wait", 0.0),
                 "detect_ms": ms.get("detect", 0.0),
                 "localize_ms": ms.get("localize", 0.0),
                 "other_ms": ms["total"] - sum(ms.get(k, 0.0) for k in

@@ -93,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         f"Written by `{cmd}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n\n"
         f"Machine: {machine_facts()}.\n\n" + "\n".join(sections)
     )
-    if args.only and Path(args.out).exists():
-        # Partial run: keep the other sections of the existing file.
+    if Path(args.out).exists():
+        # Keep the sections this run did not write: the other benchmarks' (a partial
+        # run) and the hand-run batches, with their commands.
         text = merge_sections(Path(args.out).read_text(), text)
     atomic_write_text(args.out, text)
     print(f"wrote {args.out}")

@@ -707,9 +707,12 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
         kind, pose, arg = job
         try:
             if kind == "cast":  # the scene alone, for the parent to finish
-                c = renderer.cast_scene(camera.Pose(*pose), window=arg)
+                window, threads = arg
+                renderer.cast_threads = cast_threads if threads is None else threads
+                c = renderer.cast_scene(camera.Pose(*pose), window=window)
                 conn.send(("cast", (c.t, c.tri, c.window)))
             else:
+                renderer.cast_threads = cast_threads
                 f = renderer.render(camera.Pose(*pose), rng=rng, outputs=arg)
                 conn.send(("frame", (f.depth, f.rgb, f.mask)))
         except BaseException as e:  # reported to the parent
@@ -801,14 +804,15 @@ class RenderProcess:
         self._pending = pose
         self._pending_kind = "frame"
 
-    def submit_cast(self, pose: camera.Pose, window=None) -> None:
+    def submit_cast(self, pose: camera.Pose, window=None, threads: int | None = None) -> None:
         """Start the scene's cast of a frame (``Renderer.cast_scene``: no car, no noise;
-        ``window`` (u0, v0, w, h) or None); ``result_cast()`` collects it."""
+        ``window`` (u0, v0, w, h) or None); ``result_cast()`` collects it. ``threads``:
+        Open3D threads for this cast (None: the process's ``cast_threads``)."""
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit_cast: the previous job was not collected")
         self.wait_ready()
         win = None if window is None else tuple(int(v) for v in window)
-        self._conn.send(("cast", _pose_tuple(pose), win))
+        self._conn.send(("cast", _pose_tuple(pose), (win, threads)))
         self._pending = pose
         self._pending_kind = "cast"
 

@@ -18,10 +18,16 @@ The closed loop, each control tick (20 Hz by default):
    after misses) the full frame. Same pixels as the full frame there, a third of the ray
    casting and network work: following ran 5.9-6.1x realtime on world1-3 against
    2.6-2.8x with full frames. ``window_margin_px=0`` always renders full frames.
+   Frame pipeline: the drone's command for a tick comes from the estimate BEFORE that
+   tick's frame is measured (the dead-reckoned last fix), so the drone's pose at the next
+   camera tick, and with it the next view and window, are known before perception runs;
+   with ``render_async`` the next frame's scene is cast in a ``RenderProcess`` meanwhile.
+   The frame is finished here (car, noise): the same frames and run either way.
 2. control: Stanley steering and P speed control on the map's centre line
    (``control.trajectory`` spline) with a curvature-based speed profile, all from the
-   ESTIMATED car state; the drone's PD follower stays above the estimate, its height
-   above the ground measured from the depth image.
+   ESTIMATED car state (fresh: this tick's frame); the drone's PD follower stays above
+   the estimate (one tick old, see 1.), its height above the ground measured from the
+   depth image (the previous frame's).
 3. physics: car (kinematic bicycle) and drone integrated at ``physics_hz``.
 
 The run ends when the estimated car reaches the map's end (or ``max_distance_m``), on a
@@ -173,6 +179,7 @@ class FollowConfig:
     # runs: with render_async the scene for it is cast in a render process (one core)
     # while this one measures the frame (the other). The car's pose is known only then:
     # the car, the noise and the colour are added here. Same frames, same run either way.
+    # (Perception only: with true state there is nothing to overlap the render with.)
     render_async: bool = True
 
     def __post_init__(self):
@@ -307,7 +314,8 @@ class FollowLoop:
         # the render process starts first (or is the caller's: a mission's mapping flight
         # hands its own on); it builds its scene while this one sets up
         self.proc, self._own_proc = None, render_process is None
-        if cfg.render_async:
+        # truth mode has no perception to overlap: a full frame each tick, cast here
+        if cfg.render_async and cfg.state == "perception":
             if render_process is not None:
                 render_process.check_casts_for(rc)
             self.proc = render_process or RenderProcess(world, rc, cast_threads=1)
@@ -369,9 +377,18 @@ class FollowLoop:
             predicted = _extrapolate(self.tracker.state, t_next - self._tracker_t)
         window = self._detection_window(t_next, predicted) if predicted is not None else None
         self._view = (self._camera_pose(), window)
-        if self.proc is not None:
-            self.proc.submit_cast(self._view[0], self._cast_window(window))
-            self._cast_pending = True
+        self._submit_cast()
+
+    def _submit_cast(self) -> None:
+        """Start casting the planned view in the render process (if any). A window is cast
+        on one thread beside this process's perception; a full frame (truth mode, after a
+        miss), where this process mostly waits for it, on all cores."""
+        if self.proc is None:
+            return
+        pose, window = self._view
+        cast_window = self._cast_window(window)
+        self.proc.submit_cast(pose, cast_window, threads=1 if cast_window is not None else 0)
+        self._cast_pending = True
 
     def _predicted_centre(self, predicted) -> np.ndarray:
         """World point (3,) of the tracked car's centre: the track's xy at the last fix's
@@ -594,9 +611,7 @@ class FollowLoop:
         self.steer_cmd, self.accel_cmd, self.v_ref = 0.0, 0.0, 0.0
         self.height_meas = None
         self._view, self._cast_pending = (self._camera_pose(), None), False  # full first frame
-        if self.proc is not None:
-            self.proc.submit_cast(*self._view)
-            self._cast_pending = True
+        self._submit_cast()
         stop_reason = "time_limit"
         t = 0.0
         self.timer = _Timer()
