@@ -18,6 +18,7 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import functools
@@ -665,8 +666,8 @@ class Renderer:
 def _world_for_child(world):
     """What to send the render process: a ``World`` without its cached meshes (spawn
     pickles what it sends; the meshes are tens of MB the parent would block writing,
-    and the child builds them faster), or the object itself (anything with
-    ``meshes()``)."""
+    and the child builds them itself in a fraction of a second), or the object itself
+    (anything with ``meshes()``)."""
     from uavguide.datasets.world import World
 
     if type(world) is World and world._meshes is not None:
@@ -677,10 +678,8 @@ def _world_for_child(world):
 
 def _send_quietly(conn, obj) -> None:
     """Send ``obj``; a child that died first is reported by the next receive instead."""
-    try:
+    with contextlib.suppress(BrokenPipeError, EOFError, OSError):
         conn.send(obj)
-    except (BrokenPipeError, EOFError, OSError):
-        pass
 
 
 def _pose_tuple(pose: camera.Pose) -> tuple:
@@ -694,7 +693,7 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
             world = conn.recv()
         renderer = Renderer(world, config)
         renderer.cast_threads = cast_threads
-        renderer._scene  # built now, not at the first frame
+        _ = renderer._scene  # built now, not at the first frame
         rng = np.random.default_rng(config.seed)
         conn.send(("ready", None))
     except BaseException as e:  # reported to the parent, which raises

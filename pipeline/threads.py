@@ -29,7 +29,5 @@ def cv2_threads(n: int = 1):
 def lower_thread_priority(nice: int = MAP_WORKER_NICE) -> None:
     """Lower the calling thread's scheduling priority by ``nice`` (Linux: a thread is a
     task of its own; elsewhere, or where not permitted, nothing changes)."""
-    try:
+    with contextlib.suppress(AttributeError, OSError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
-    except (AttributeError, OSError):
-        pass

@@ -451,9 +451,11 @@ def test_render_process_gives_the_renderers_frames():
             np.testing.assert_array_equal(got.K, want.K)
     # a renderer the child cannot build: the parent gets the child's error (the child
     # starts in the background: at the first frame or wait_ready)
-    with RenderProcess(_NoMeshes(), cfg) as proc:
-        with pytest.raises(RuntimeError, match="render process: ValueError"):
-            proc.submit(poses[0])
+    with (
+        RenderProcess(_NoMeshes(), cfg) as proc,
+        pytest.raises(RuntimeError, match="render process: ValueError"),
+    ):
+        proc.submit(poses[0])
 
 
 class _NoMeshes:
