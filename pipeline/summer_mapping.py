@@ -1681,7 +1681,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             else:
                 cmd, seg, view = _act_on(seen, t, xy_est, pose_est.yaw, guidance, models, K, cfg,
                                          observations, ious, timer)  # fmt: skip
-            true_h = float(st.z - world.ground_height(st.x, st.y))
+            true_h = math.nan  # scoring: filled in after the flight, all rows at once
             height = math.nan if view is None or view.height_m is None else view.height_m
             seg_ok = float(seg is not None and seg.ok)
             rows.append((t, st.x, st.y, st.z, st.yaw, pose_est.x, pose_est.y, STATE_ID[cmd.state],
@@ -1725,7 +1725,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                  *guidance.end_point[0], n_clipped)  # fmt: skip
     return {
         "mapper": mapper,
-        "rows": np.array(rows, dtype=float).reshape(-1, 12),
+        "rows": _with_true_heights(np.array(rows, dtype=float).reshape(-1, 12), world),
         "ious": ious,
         "timer": timer,
         "frames": k + 1,
@@ -1740,6 +1740,14 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "end_point": None if guidance.end_point is None else guidance.end_point[0].copy(),
         "path_length_m": guidance.path_length,
     }
+
+
+def _with_true_heights(rows: np.ndarray, world) -> np.ndarray:
+    """The flight log with its ``height_true`` column (the drone's true height above the
+    ground below it: scoring only, so not computed in the loop)."""
+    if len(rows):
+        rows[:, 9] = rows[:, 3] - world.ground_height(rows[:, 1], rows[:, 2])
+    return rows
 
 
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
