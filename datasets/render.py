@@ -850,6 +850,14 @@ class RenderProcess:
             self._pending = None
             self._receive(self._pending_kind)
 
+    def release(self, owned: bool) -> None:
+        """Done with it: close it if the caller ``owned`` it, else leave it ready for its
+        owner (a job still in flight is collected and dropped)."""
+        if owned:
+            self.close()
+        else:
+            self.drain()
+
     def close(self) -> None:
         if self._proc is None:
             return

@@ -1543,10 +1543,7 @@ class _Camera:
 
     def close(self) -> None:
         if self.proc is not None:
-            if self.own:
-                self.proc.close()
-            else:
-                self.proc.drain()
+            self.proc.release(owned=self.own)
 
 
 def render_config(cfg: MappingConfig):

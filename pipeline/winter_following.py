@@ -594,10 +594,7 @@ class FollowLoop:
     def close(self) -> None:
         """Stop the render process (if any); a closed loop renders in this process."""
         if self.proc is not None:
-            if self._own_proc:
-                self.proc.close()
-            else:
-                self.proc.drain()
+            self.proc.release(owned=self._own_proc)
             self.proc, self._cast_pending = None, False
 
     def _run(self) -> dict:
