@@ -11,14 +11,16 @@ pixels. Decoding is ``perception.decode.decode``, the same as for PyTorch.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from .camera import DEFAULT_HFOV_DEG
 from .decode import Detections, decode
 from .preprocess import PREPROCESS_META, height_above_ground, input_scale, make_input
-from .refine import DEFAULT_REFINE, RefineConfig, refine_headings
+from .refine import DEFAULT_REFINE, RefineConfig, refine_detections
 
 MODEL_FORMAT = "uavguide-detector-onnx"
 MODEL_FORMAT_VERSION = 1
@@ -114,6 +116,16 @@ def check_frame(rgb, depth, channels: str, name: str) -> tuple[int, int]:
     return size
 
 
+def training_hfov_deg(data_config) -> float:
+    """The horizontal field of view [deg] of a model's training frames, from the data
+    config of its checkpoint or export metadata ({"dataset": {"config": {"hfov_deg"}}});
+    the challenge camera's when it is not recorded."""
+    try:
+        return float(data_config["dataset"]["config"]["hfov_deg"])
+    except (KeyError, TypeError, ValueError):
+        return DEFAULT_HFOV_DEG
+
+
 class FrameDetector:
     """What OnnxDetector and training.predict.TorchDetector share: frame checks,
     preprocessing, decode, the heading refinement and the detect* methods; a subclass sets
@@ -126,6 +138,7 @@ class FrameDetector:
 
     window_multiple: int | None = None
     refine: RefineConfig | None = None
+    hfov_deg: float = DEFAULT_HFOV_DEG  # the training frames' field of view (fx for refine)
 
     @property
     def needs_rgb(self) -> bool:
@@ -155,10 +168,13 @@ class FrameDetector:
         )
         return x, height
 
-    def _refined(self, dets: Detections, height) -> Detections:
+    def _refined(self, dets: Detections, height, depth, width_px: int) -> Detections:
+        """``dets`` refined from depth (``refine.py``); ``width_px``: the width of an image
+        with the training frames' field of view at the scale of ``depth`` (fx from it)."""
         if self.refine is None or height is None:
             return dets
-        return refine_headings(dets, height, self.refine)
+        fx = (width_px / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+        return refine_detections(dets, height, depth, fx, self.refine)
 
     def preprocess(self, rgb=None, depth=None) -> tuple[np.ndarray, tuple[float, float]]:
         """One frame -> model input (C, H, W) float32 and (sx, sy) input -> frame scale."""
@@ -171,7 +187,8 @@ class FrameDetector:
         size = self._frame_size(rgb, depth)
         x, height = self._prepare(rgb, depth, self.input_size)
         sx, sy = input_scale(size, self.input_size)
-        return self._refined(self._decode(self.run_raw(x[None]))[0].scaled(sx, sy), height)
+        dets = self._decode(self.run_raw(x[None]))[0].scaled(sx, sy)
+        return self._refined(dets, height, depth, size[0])
 
     def detect_window(
         self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None
@@ -194,7 +211,9 @@ class FrameDetector:
                 f"model {self.path.name}: a window's sides must be multiples of {m}, got {fw}x{fh}"
             )
         x, height = self._prepare(rgb, depth, (fw, fh))
-        return self._refined(self._decode(self.run_raw(x[None]))[0], height)
+        # a window is at the model's input scale: fx is that of an input-size frame
+        dets = self._decode(self.run_raw(x[None]))[0]
+        return self._refined(dets, height, depth, self.input_size[0])
 
     def detect_batch(
         self,
@@ -213,11 +232,11 @@ class FrameDetector:
         for r, d in zip(rgbs, depths, strict=True):
             size = self._frame_size(r, d)
             x, height = self._prepare(r, d, self.input_size)
-            prepped.append((x, input_scale(size, self.input_size), height))
-        dets = self._decode(self.run_raw(np.stack([x for x, _, _ in prepped])))
+            prepped.append((x, input_scale(size, self.input_size), height, d, size[0]))
+        dets = self._decode(self.run_raw(np.stack([p[0] for p in prepped])))
         return [
-            self._refined(det.scaled(*scale), height)
-            for det, (_, scale, height) in zip(dets, prepped, strict=True)
+            self._refined(det.scaled(*scale), height, d, width)
+            for det, (_, scale, height, d, width) in zip(dets, prepped, strict=True)
         ]
 
     def _decode(self, outputs: list[np.ndarray]) -> list[Detections]:
@@ -286,6 +305,7 @@ class OnnxDetector(FrameDetector):
         self.max_detections = int(
             m.get(META_MAX_DETECTIONS, 10) if max_detections is None else max_detections
         )
+        self.hfov_deg = training_hfov_deg(m.get(META_DATASET_CONFIG))
         self._check_graph()
 
     # -------------------------------------------------------------- validation

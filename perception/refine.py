@@ -1,4 +1,5 @@
-"""Heading refinement: the axis of the car's raised pixels, the direction from the network.
+"""Refinement from depth: the axis of the car's raised pixels, the direction from the network;
+for cars cut by the image border, the centre completed from the car's known size.
 
 The detector's heading head regresses (sin, cos) from a 320x240 frame: on whole cars its
 error is 2.4 deg median, 3.2 deg mean (test split). The car itself is a raised blob in
@@ -14,8 +15,20 @@ does not touch the image border (a cut car's blob is cut too), the blob has at l
 refined direction lies within ``max_change_deg`` of the network's (a tree or rock in the
 box would turn the axis). Otherwise the network's heading stays.
 
-    from uavguide.perception.refine import refine_headings
-    dets = refine_headings(dets, height)   # Detections in the height map's pixels
+A car cut by the image border (its box touches the border) has a cut blob: its
+principal axis is the cut's, and the network's heading and centre are guesses from a
+part of the car (test split: 16 px mean centre error, 37 deg heading, against 1.3 px and
+0.7 deg on whole cars). ``complete_cut_car`` uses what is left that is certain: the
+blob's contour away from the border is the car's outline, a rectangle seen from above.
+The direction of its edges modulo 90 deg gives the body axis; of the four directions the
+one nearest the network's heading is kept, unless the blob is wider across it than the
+car can be. Along and across that axis, a blob end whose contour is car edge (not
+border) is the car's end: the centre lies half the car's length (width) from it, the
+size in pixels coming from the depth of the blob and the focal length. An axis whose two
+ends are cut keeps the network's centre coordinate.
+
+    from uavguide.perception.refine import refine_detections
+    dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
 """
 
 from __future__ import annotations
@@ -23,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from .decode import Detections, wrap_angle
@@ -38,12 +52,27 @@ class RefineConfig:
     min_pixels: int = 30
     min_elongation: float = 1.5  # sqrt(major / minor eigenvalue) of the blob
     max_change_deg: float = 25.0  # [deg] a larger correction is not trusted
+    # cut cars (``complete_cut_car``); sizes are the raised blob's extents, the medians
+    # over the whole cars of the val split (4.20-4.53 m and 1.76-1.93 m, 5-95 %)
+    complete_cut: bool = True
+    blob_length_m: float = 4.37
+    blob_width_m: float = 1.81
+    center_ahead_m: float = 0.04  # the labelled centre lies this far ahead of the blob's middle
+    crop_pad: float = 0.3  # the box is widened by this share of its longer side
+    edge_step_px: int = 3  # contour points this far apart give an edge direction
+    min_end_px: int = 5  # a blob end is a car edge: this many contour points off the border,
+    min_end_share: float = 0.6  # and this share of the end's points
+    width_slack: float = 1.15  # a blob wider than this x the car's width is not seen across
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
             raise ValueError(
                 "RefineConfig: min_pixels must be >= 5, min_elongation >= 1, max_change_deg > 0"
             )
+        if min(self.blob_length_m, self.blob_width_m, self.width_slack) <= 0:
+            raise ValueError("RefineConfig: blob_length_m, blob_width_m, width_slack must be > 0")
+        if self.edge_step_px < 1 or not 0.0 < self.min_end_share <= 1.0:
+            raise ValueError("RefineConfig: edge_step_px must be >= 1, min_end_share in (0, 1]")
 
 
 DEFAULT_REFINE = RefineConfig()
@@ -74,16 +103,139 @@ def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) ->
     return -phi  # image v points down: heading h has direction (cos h, -sin h)
 
 
-def refine_headings(
-    dets: Detections, height: np.ndarray, config: RefineConfig = DEFAULT_REFINE
+def _touches_border(box, shape, border_px: float) -> bool:
+    h, w = shape
+    x0, y0, x1, y1 = (float(b) for b in box)
+    return x0 < border_px or y0 < border_px or x1 > w - border_px or y1 > h - border_px
+
+
+def _cut_blob(height: np.ndarray, box, config: RefineConfig):
+    """The raised component with most pixels inside ``box`` in a crop round it: (mask,
+    crop origin (c0, r0), crop end (c1, r1)), or None."""
+    h, w = height.shape
+    x0, y0, x1, y1 = (float(b) for b in box)
+    p = max(4, int(config.crop_pad * max(x1 - x0, y1 - y0)))
+    c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
+    c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
+    raised = (height[r0:r1, c0:c1] > config.min_height_m).astype(np.uint8)
+    n, labels = cv2.connectedComponents(raised, connectivity=8)
+    if n <= 1:
+        return None
+    bx0, by0 = max(0, int(math.floor(x0)) - c0), max(0, int(math.floor(y0)) - r0)
+    bx1, by1 = int(math.ceil(x1)) - c0, int(math.ceil(y1)) - r0
+    counts = np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)
+    counts[0] = 0
+    k = int(counts.argmax())
+    if counts[k] < config.min_pixels:
+        return None
+    return labels == k, (c0, r0), (c1, r1)
+
+
+def complete_cut_car(
+    height: np.ndarray,
+    depth: np.ndarray,
+    fx: float,
+    box,
+    heading: float,
+    center,
+    config: RefineConfig = DEFAULT_REFINE,
+) -> tuple[float, np.ndarray] | None:
+    """(heading [rad], centre (u, v) [px]) of a car whose box (xyxy [px]) touches the border
+    of ``height`` (H, W) [m above ground], from its blob's edges and the car's size (module
+    doc); ``depth`` (H, W) [m] and ``fx`` [px] give the size in pixels. None when the blob
+    is too small or shows too little edge; then the network's values stay."""
+    found = _cut_blob(height, box, config)
+    if found is None:
+        return None
+    blob, (c0, r0), (c1, r1) = found
+    h, w = height.shape
+    contours, _ = cv2.findContours(blob.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    c = max(contours, key=len)[:, 0, :].astype(np.float64)
+    u, v = c[:, 0] + c0, c[:, 1] + r0  # contour pixels (integer indices) in the frame
+    # points on the frame border, or where the crop (not the frame) cuts the blob
+    cut = (u <= 0) | (u >= w - 1) | (v <= 0) | (v >= h - 1)
+    cut |= ((c[:, 0] <= 0) & (c0 > 0)) | ((c[:, 0] >= c1 - c0 - 1) & (c1 < w))
+    cut |= ((c[:, 1] <= 0) & (r0 > 0)) | ((c[:, 1] >= r1 - r0 - 1) & (r1 < h))
+    n, k = len(c), config.edge_step_px
+    if n < 2 * k + 2:
+        return None
+    i = np.arange(n)
+    prev, nxt = (i - k) % n, (i + k) % n
+    edge = ~(cut[prev] | cut[nxt] | cut)
+    if edge.sum() < config.min_end_px:
+        return None
+    du, dv = u[nxt] - u[prev], v[nxt] - v[prev]
+    length = np.hypot(du, dv)[edge]
+    quad = np.sum(length * np.exp(4j * np.arctan2(dv[edge], du[edge])))  # edges modulo 90 deg
+    theta = float(np.angle(quad)) / 4.0
+    rows, cols = np.nonzero(blob)
+    z = depth[rows + r0, cols + c0]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) == 0:
+        return None
+    px_per_m = fx / float(np.median(z))
+    pts = np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1)  # pixel centres
+
+    def unit(a: float) -> np.ndarray:
+        return np.array([math.cos(a), math.sin(a)])
+
+    # the four body directions (angles of (u, v) vectors); the network's is -heading
+    spans = (np.ptp(pts @ unit(theta)), np.ptp(pts @ unit(theta + math.pi / 2)))
+    max_width = config.blob_width_m * config.width_slack * px_per_m + 2.0
+    candidates = [theta + q * math.pi / 2 for q in range(4)]
+    order = sorted(range(4), key=lambda q: abs(float(wrap_angle(candidates[q] + heading))))
+    fits = [q for q in order if spans[(q + 1) % 2] <= max_width]  # across-span <= the width
+    alpha = candidates[fits[0] if fits else order[0]]
+    along, across = unit(alpha), unit(alpha + math.pi / 2)
+    contour = np.stack([u + 0.5, v + 0.5], 1)
+
+    def centre_on(axis: np.ndarray, size_px: float, current: float) -> float:
+        p, q = pts @ axis, contour @ axis
+        lo, hi = float(p.min()), float(p.max())
+
+        def is_edge(at_end: np.ndarray) -> bool:
+            good = int((~cut[at_end]).sum())
+            return good >= config.min_end_px and good >= config.min_end_share * at_end.sum()
+
+        lo_edge, hi_edge = is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
+        if lo_edge and hi_edge:
+            return 0.5 * (lo + hi)
+        if lo_edge:
+            return lo + 0.5 * size_px
+        if hi_edge:
+            return hi - 0.5 * size_px
+        return current
+
+    c_net = np.asarray(center, np.float64)
+    a = centre_on(along, config.blob_length_m * px_per_m, float(c_net @ along))
+    b = centre_on(across, config.blob_width_m * px_per_m, float(c_net @ across))
+    a += config.center_ahead_m * px_per_m
+    return float(wrap_angle(-alpha)), a * along + b * across
+
+
+def refine_detections(
+    dets: Detections,
+    height: np.ndarray,
+    depth: np.ndarray | None = None,
+    fx: float | None = None,
+    config: RefineConfig = DEFAULT_REFINE,
 ) -> Detections:
     """``dets`` (in the pixels of ``height``, (H, W) [m] above the ground) with each
-    heading replaced by its blob's axis, pointed as the network's, where that is trusted."""
+    heading replaced by its blob's axis, pointed as the network's, where that is trusted;
+    with ``depth`` (H, W) [m] and the focal length ``fx`` [px], cars cut by the border get
+    their heading and centre from ``complete_cut_car``."""
     if len(dets) == 0:
         return dets
     headings = dets.headings.astype(np.float64).copy()
+    centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)
+    complete = config.complete_cut and depth is not None and fx is not None
     for i, box in enumerate(dets.boxes):
+        if complete and _touches_border(box, height.shape, config.border_px):
+            done = complete_cut_car(height, depth, fx, box, headings[i], centers[i], config)
+            if done is not None:
+                headings[i], centers[i] = done[0], done[1]
+            continue
         axis = blob_axis(height, box, config)
         if axis is None:
             continue
@@ -91,4 +243,4 @@ def refine_headings(
         best = min((axis, axis + math.pi), key=lambda a: abs(float(wrap_angle(a - net))))
         if abs(float(wrap_angle(best - net))) <= limit:
             headings[i] = float(wrap_angle(best))
-    return replace(dets, headings=headings.astype(np.float32))
+    return replace(dets, headings=headings.astype(np.float32), centers=centers.astype(np.float32))

@@ -1,4 +1,5 @@
-"""Heading refinement from the car's raised pixels (perception/refine.py)."""
+"""Refinement from the car's raised pixels (perception/refine.py): the heading of whole
+cars, heading and centre of cars cut by the image border."""
 
 from __future__ import annotations
 
@@ -9,11 +10,17 @@ import numpy as np
 import pytest
 
 from uavguide.perception.decode import Detections
-from uavguide.perception.refine import RefineConfig, blob_axis, refine_headings
+from uavguide.perception.refine import (
+    DEFAULT_REFINE,
+    RefineConfig,
+    blob_axis,
+    complete_cut_car,
+    refine_detections,
+)
 
 
-def car_height(heading_deg: float, size=(160, 120), centre=(80.0, 60.0), length_px=60.0):
-    """Height map [m]: a 1.5 m high length x 0.4 length rectangle at image heading h (the
+def car_height(heading_deg: float, size=(160, 120), centre=(80.0, 60.0), length_px=60.0, ratio=0.4):
+    """Height map [m]: a 1.5 m high length x ratio * length rectangle at image heading h (the
     detector's convention: direction (cos h, -sin h) in (u, v)) on flat ground. A pixel is
     car where its centre is inside, as the ray-casting renderer samples."""
     w, hgt = size
@@ -21,7 +28,7 @@ def car_height(heading_deg: float, size=(160, 120), centre=(80.0, 60.0), length_
     a = math.radians(heading_deg)
     along = (uu - centre[0]) * math.cos(a) - (vv - centre[1]) * math.sin(a)
     across = (uu - centre[0]) * math.sin(a) + (vv - centre[1]) * math.cos(a)
-    inside = (np.abs(along) <= length_px / 2) & (np.abs(across) <= 0.2 * length_px)
+    inside = (np.abs(along) <= length_px / 2) & (np.abs(across) <= ratio * length_px / 2)
     return np.where(inside, np.float32(1.5), np.float32(0.0))
 
 
@@ -47,7 +54,7 @@ def test_axis_recovers_the_body_heading_and_the_network_picks_the_end(true_deg):
     err = math.degrees(abs((axis - math.radians(true_deg) + math.pi / 2) % math.pi - math.pi / 2))
     assert err < 0.5  # modulo 180 deg
     net = math.radians(true_deg + 12.0)  # the network 12 deg off, the right end
-    out = refine_headings(dets(box_of(h), net), h)
+    out = refine_detections(dets(box_of(h), net), h)
     d = (out.headings[0] - math.radians(true_deg) + math.pi) % (2 * math.pi) - math.pi
     assert abs(math.degrees(d)) < 0.5  # full circle: the network chose the direction
 
@@ -55,7 +62,7 @@ def test_axis_recovers_the_body_heading_and_the_network_picks_the_end(true_deg):
 def test_untrusted_blobs_keep_the_network_heading():
     h = car_height(30.0)
     net = math.radians(30.0 + 40.0)  # more than max_change_deg away
-    assert refine_headings(dets(box_of(h), net), h).headings[0] == pytest.approx(net)
+    assert refine_detections(dets(box_of(h), net), h).headings[0] == pytest.approx(net)
     # a box at the image border (a cut car)
     h_cut = car_height(0.0, centre=(20.0, 60.0))
     b = box_of(h_cut)
@@ -66,9 +73,87 @@ def test_untrusted_blobs_keep_the_network_heading():
     assert blob_axis(round_, box_of(round_)) is None
     # too few raised pixels, and no detections at all
     assert blob_axis(np.zeros((120, 160), np.float32), [50, 40, 90, 80]) is None
-    assert len(refine_headings(Detections.empty(), h)) == 0
+    assert len(refine_detections(Detections.empty(), h)) == 0
 
 
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="min_elongation"):
         RefineConfig(min_elongation=0.5)
+    with pytest.raises(ValueError, match="blob_length_m"):
+        RefineConfig(blob_width_m=0.0)
+    with pytest.raises(ValueError, match="min_end_share"):
+        RefineConfig(min_end_share=1.5)
+
+
+# a car of the refinement's blob size, 60 px long: 20 m away with fx = 60 / 4.37 * 20
+CUT_RATIO = DEFAULT_REFINE.blob_width_m / DEFAULT_REFINE.blob_length_m
+Z_M, FX = 20.0, 60.0 / DEFAULT_REFINE.blob_length_m * 20.0
+
+
+def wrapped_deg(a: float) -> float:
+    return math.degrees(abs((a + math.pi) % (2 * math.pi) - math.pi))
+
+
+def cut_case(true_deg, centre, size=(160, 120)):
+    h = car_height(true_deg, size=size, centre=centre, ratio=CUT_RATIO)
+    return h, np.full(h.shape, Z_M, np.float32), box_of(h)
+
+
+@pytest.mark.parametrize(
+    "true_deg, centre",
+    [
+        (0.0, (10.0, 60.0)),  # the rear half out of the left border, along the axis
+        (90.0, (80.0, 112.0)),  # the rear out of the bottom
+        (35.0, (150.0, 20.0)),  # the front corner out of the top-right corner
+        (-150.0, (12.0, 60.0)),  # pointing left, its front out of the left border
+    ],
+)
+def test_a_cut_car_gets_its_axis_and_centre_from_the_edges_and_its_size(true_deg, centre):
+    h, depth, box = cut_case(true_deg, centre)
+    assert box[0] == 0 or box[1] == 0 or box[2] == h.shape[1] or box[3] == h.shape[0]
+    net_heading = math.radians(true_deg + 25.0)  # the network 25 deg off and 10 px away
+    net_centre = np.array(centre) + [7.0, -7.0]
+    heading, c = complete_cut_car(h, depth, FX, box, net_heading, net_centre)
+    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
+    ahead = (
+        DEFAULT_REFINE.center_ahead_m
+        * FX
+        / Z_M
+        * np.array([math.cos(math.radians(true_deg)), -math.sin(math.radians(true_deg))])
+    )
+    assert np.linalg.norm(c - ahead - np.array(centre)) < 1.5
+    # the same through refine_detections (boxes at the border take this path)
+    out = refine_detections(dets(box, net_heading), h, depth, FX)
+    assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) < 1.0
+    assert np.linalg.norm(out.centers[0] - ahead - np.array(centre)) < 1.5
+
+
+def test_a_blob_too_wide_to_be_seen_across_is_seen_along():
+    """The network 60 deg off: its nearest body direction would be across the car, but the
+    blob is longer that way than the car is wide."""
+    h, depth, box = cut_case(0.0, (15.0, 60.0))
+    heading, _ = complete_cut_car(h, depth, FX, box, math.radians(60.0), np.array([15.0, 60.0]))
+    assert wrapped_deg(heading) < 1.0
+
+
+def test_an_axis_cut_at_both_ends_keeps_the_network_coordinate():
+    """A car longer than the image is tall, across it: along the car both ends are cut, so
+    the centre along it stays the network's, across it comes from the two sides."""
+    h = car_height(90.0, size=(160, 40), centre=(80.0, 20.0), ratio=CUT_RATIO)
+    depth = np.full(h.shape, Z_M, np.float32)
+    net_centre = np.array([84.0, 23.0])
+    heading, c = complete_cut_car(h, depth, FX, box_of(h), math.radians(80.0), net_centre)
+    assert wrapped_deg(heading - math.pi / 2) < 1.0
+    assert c[1] == pytest.approx(23.0 - DEFAULT_REFINE.center_ahead_m * FX / Z_M, abs=1e-6)
+    assert c[0] == pytest.approx(80.0, abs=0.6)
+
+
+def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
+    h, depth, box = cut_case(0.0, (10.0, 60.0))
+    net = dets(box, 0.3)
+    kept = refine_detections(net, h)  # no depth: headings of whole cars only
+    assert kept.headings[0] == pytest.approx(0.3) and np.all(kept.centers == net.centers)
+    flat = np.zeros_like(h)
+    assert complete_cut_car(flat, depth, FX, box, 0.3, net.centers[0]) is None
+    off = RefineConfig(complete_cut=False)
+    assert refine_detections(net, h, depth, FX, off).headings[0] == pytest.approx(0.3)

@@ -260,3 +260,32 @@ def test_frame_cache_serves_planes_from_memory():
         torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)  # float16 storage
         np.testing.assert_array_equal(la["boxes"], lb["boxes"])
     assert not td.cache_planes(SyntheticCars(2), num_workers=0)  # no plane cache: no-op
+
+
+def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path):
+    from dataclasses import replace
+
+    from uavguide.perception.detector import CheckpointError, Detector, save_checkpoint
+
+    torch.manual_seed(0)
+    depth_cfg = DetectorConfig(input_size=SIZE, width_mult=0.25, head_channels=16)
+    source = Detector(depth_cfg).eval()
+    save_checkpoint(tmp_path / "depth.pt", source, depth_cfg)
+    rgbd_cfg = replace(depth_cfg, channels="rgbd")  # R, G, B, height
+    grown = Detector(rgbd_cfg)
+    assert td.warm_start(grown, rgbd_cfg, tmp_path / "depth.pt") == len(grown.state_dict())
+    height = torch.randn(2, 1, SIZE[1], SIZE[0])
+    with torch.no_grad():
+        want = source(height)
+        got = grown.eval()(torch.cat([torch.rand(2, 3, SIZE[1], SIZE[0]), height], 1))
+    for a, b in zip(want, got, strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+    # a different layout is refused clearly, and a run records where it started
+    wide = replace(depth_cfg, width_mult=0.5)
+    with pytest.raises(CheckpointError, match="does not fit"):
+        td.warm_start(Detector(wide), wide, tmp_path / "depth.pt")
+    cfg = tiny_config(model=rgbd_cfg, epochs=1, init=str(tmp_path / "depth.pt"))
+    assert (
+        td._new_model(cfg, False, td.DistInfo()).state_dict()["stem.0.0.weight"][:, :3].abs().sum()
+        == 0
+    )

@@ -24,7 +24,13 @@ import numpy as np
 
 from uavguide.perception.contour import ContourConfig, contour_axis_in_box, find_car_contour
 from uavguide.perception.decode import Detections, decode, to_coco_results
-from uavguide.perception.onnx_runtime import FrameDetector, ModelError, OnnxDetector, check_frame
+from uavguide.perception.onnx_runtime import (
+    FrameDetector,
+    ModelError,
+    OnnxDetector,
+    check_frame,
+    training_hfov_deg,
+)
 from uavguide.perception.refine import DEFAULT_REFINE, RefineConfig
 
 
@@ -68,7 +74,9 @@ class TorchDetector(FrameDetector):
         self.path = Path(path)
         self.refine = refine
         self.model, self.config = build_from_checkpoint(self.path, use_ema=True)
-        d = default_decode_params(load_checkpoint(self.path))
+        ckpt = load_checkpoint(self.path)
+        d = default_decode_params(ckpt)
+        self.hfov_deg = training_hfov_deg(ckpt.get("dataset_config") or ckpt.get("data_config"))
         self.default_score_threshold = float(d["score_threshold"])
         self.score_threshold = float(
             d["score_threshold"] if score_threshold is None else score_threshold

@@ -47,6 +47,7 @@ from uavguide.perception.detector import (
     CheckpointError,
     Detector,
     DetectorConfig,
+    clean_state_dict,
     load_checkpoint,
     model_info,
     predict,
@@ -90,6 +91,10 @@ class TrainConfig:
     max_iters_per_epoch: int = 0  # 0 = the whole training set (smaller for smoke tests)
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     progress: bool = True  # tqdm bar per epoch (rank 0)
+    # warm start: a detector checkpoint whose weights (EMA if stored) start this run; the
+    # stem's input channels are mapped by name (preprocess.CHANNELS), new ones start at
+    # zero, so a depth model grows into an rgbd one computing the same outputs at first
+    init: str = ""
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -556,7 +561,7 @@ def train(
         if any(cached) and info.is_main:
             print(f"cached the decoded frames in {time.perf_counter() - t0:.1f} s", flush=True)
     seed_everything(cfg.seed)  # the same initial weights on every process
-    model = Detector(cfg.model).to(device)
+    model = _new_model(cfg, resume, info).to(device)
     per_rank_batch = max(1, cfg.batch_size // info.world_size)
     loader = make_loader(train_set, per_rank_batch, True, cfg, info, collate_fn)
     iters = (
@@ -618,6 +623,49 @@ def train(
         if info.enabled:
             dist.barrier()
     return summary
+
+
+def _new_model(cfg: TrainConfig, resume: bool, info: DistInfo) -> nn.Module:
+    """The run's model: fresh (seeded) weights, or those of ``cfg.init`` (a new run only:
+    a resumed one loads its own checkpoint after)."""
+    model = Detector(cfg.model)
+    if cfg.init and not resume:
+        n = warm_start(model, cfg.model, cfg.init)
+        if info.is_main:
+            print(f"warm start from {cfg.init}: {n} tensors", flush=True)
+    return model
+
+
+def warm_start(model: nn.Module, config: DetectorConfig, path: str | os.PathLike) -> int:
+    """Load the weights of checkpoint ``path`` (EMA if stored) into ``model`` (built from
+    ``config``); returns the number of tensors loaded. The two must have the same layout
+    except the stem's input channels, which are matched by name: a channel the checkpoint
+    lacks gets zero weights. A clear CheckpointError otherwise."""
+    from uavguide.perception.preprocess import CHANNELS
+
+    ckpt = load_checkpoint(path)
+    try:
+        old = DetectorConfig.from_dict(ckpt["model_config"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"init checkpoint {path}: bad model_config: {e}") from e
+    src = clean_state_dict(ckpt["ema"] if ckpt.get("ema") is not None else ckpt["model"])
+    dst = model.state_dict()
+    stem = "stem.0.0.weight"  # the first convolution, (C_out, C_in, k, k)
+    if old.channels != config.channels and stem in src and stem in dst:
+        w_old, w_new = src[stem], torch.zeros_like(dst[stem])
+        names_old, names_new = CHANNELS[old.channels], CHANNELS[config.channels]
+        for j, name in enumerate(names_new):
+            if name in names_old:
+                w_new[:, j] = w_old[:, names_old.index(name)]
+        src = {**src, stem: w_new}
+    bad = [k for k in dst if k not in src or src[k].shape != dst[k].shape]
+    if bad:
+        raise CheckpointError(
+            f"init checkpoint {path} does not fit this model ({len(bad)} tensors differ, "
+            f"e.g. {bad[0]!r}): same width, depth and strides needed"
+        )
+    model.load_state_dict({k: src[k] for k in dst})
+    return len(dst)
 
 
 def _plain_metrics(metrics: dict | None) -> dict | None:
