@@ -49,6 +49,7 @@ class RefineConfig:
     min_height_m: float = 0.4  # [m] car pixels: this high above the fitted ground or more
     pad_px: int = 2  # [px] the box is widened by this before taking the pixels
     border_px: float = 1.0  # [px] boxes this near the image border are not refined
+    cut_margin_px: float = 6.0  # [px] boxes this near it are completed if their blob reaches it
     min_pixels: int = 30
     min_elongation: float = 1.5  # sqrt(major / minor eigenvalue) of the blob
     max_change_deg: float = 25.0  # [deg] a larger correction is not trusted
@@ -63,6 +64,15 @@ class RefineConfig:
     min_end_px: int = 5  # a blob end is a car edge: this many contour points off the border,
     min_end_share: float = 0.6  # and this share of the end's points
     width_slack: float = 1.15  # a blob wider than this x the car's width is not seen across
+    # front or back of a cut car from its body's height in from a visible end
+    # (``_end_kind``; datasets/meshes.py: a low bonnet, a Kamm tail before the cabin)
+    check_direction: bool = True
+    band_m: tuple[float, float] = (0.8, 1.2)  # [m] in from the end
+    tip_m: float = 0.4  # [m] the end's first this much
+    cabin_min_m: float = 1.15  # a band this high (or this much above the tip) is the cabin
+    cabin_drop_min_m: float = 0.28
+    bonnet_max_m: float = 1.0  # a band this low and this little above the tip is the bonnet
+    bonnet_drop_max_m: float = 0.22
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
@@ -109,15 +119,47 @@ def _touches_border(box, shape, border_px: float) -> bool:
     return x0 < border_px or y0 < border_px or x1 > w - border_px or y1 > h - border_px
 
 
+def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], band: int = 3):
+    """Height [m] of the ground under a crop of the height map: a plane fitted to the
+    crop's outer ``band`` pixels on its open sides (left, top, right, bottom; those not on
+    the frame border, where a cut car runs through), twice dropping points more than
+    0.25 m above it (other raised things). The global ground fit of ``height_above_ground``
+    is off by a metre on steep slopes. None when too little ring is left."""
+    hh, ww = crop.shape
+    ring = np.zeros(crop.shape, bool)
+    left, top, right, bottom = open_sides
+    ring[:, :band] |= left
+    ring[:band, :] |= top
+    ring[:, ww - band :] |= right
+    ring[hh - band :, :] |= bottom
+    vv, uu = np.nonzero(ring & np.isfinite(crop))
+    if len(uu) < 12:
+        return None
+    A = np.stack([np.ones(len(uu)), uu, vv], 1).astype(np.float64)
+    z = crop[vv, uu].astype(np.float64)
+    keep = np.ones(len(z), bool)
+    for _ in range(3):
+        if keep.sum() < 12:
+            return None
+        coef = np.linalg.lstsq(A[keep], z[keep], rcond=None)[0]
+        keep = z - A @ coef <= 0.25
+    gv, gu = np.mgrid[0:hh, 0:ww]
+    return coef[0] + coef[1] * gu + coef[2] * gv
+
+
 def _cut_blob(height: np.ndarray, box, config: RefineConfig):
-    """The raised component with most pixels inside ``box`` in a crop round it: (mask,
-    crop origin (c0, r0), crop end (c1, r1)), or None."""
+    """The raised component (above the local ground) with most pixels inside ``box`` in a
+    crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
+    local ground), or None."""
     h, w = height.shape
     x0, y0, x1, y1 = (float(b) for b in box)
     p = max(4, int(config.crop_pad * max(x1 - x0, y1 - y0)))
     c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
     c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
-    raised = (height[r0:r1, c0:c1] > config.min_height_m).astype(np.uint8)
+    crop = height[r0:r1, c0:c1]
+    ground = _local_ground(crop, (c0 > 0, r0 > 0, c1 < w, r1 < h))
+    local = crop - ground if ground is not None else crop
+    raised = (local > config.min_height_m).astype(np.uint8)
     n, labels = cv2.connectedComponents(raised, connectivity=8)
     if n <= 1:
         return None
@@ -128,7 +170,108 @@ def _cut_blob(height: np.ndarray, box, config: RefineConfig):
     k = int(counts.argmax())
     if counts[k] < config.min_pixels:
         return None
-    return labels == k, (c0, r0), (c1, r1)
+    return labels == k, (c0, r0), (c1, r1), local
+
+
+@dataclass
+class _CutBlob:
+    """A cut car's raised pixels and outline, in frame pixels (``_outline``)."""
+
+    pts: np.ndarray  # (N, 2) pixel centres (u, v) of the blob
+    heights: np.ndarray  # (N,) [m] above the local ground round the blob
+    contour: np.ndarray  # (M, 2) outline pixel centres
+    cut: np.ndarray  # (M,) bool: outline points on the frame border or the crop's
+    at_border: bool  # the blob reaches the frame border
+    px_per_m: float  # fx / the blob's median depth
+
+
+def _outline(height, depth, fx, box, config: RefineConfig) -> _CutBlob | None:
+    found = _cut_blob(height, box, config)
+    if found is None:
+        return None
+    blob, (c0, r0), (c1, r1), local = found
+    h, w = height.shape
+    contours, _ = cv2.findContours(blob.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    c = max(contours, key=len)[:, 0, :].astype(np.float64)
+    u, v = c[:, 0] + c0, c[:, 1] + r0  # outline pixels (integer indices) in the frame
+    at_border = (u <= 0) | (u >= w - 1) | (v <= 0) | (v >= h - 1)
+    cut = at_border.copy()
+    cut |= ((c[:, 0] <= 0) & (c0 > 0)) | ((c[:, 0] >= c1 - c0 - 1) & (c1 < w))
+    cut |= ((c[:, 1] <= 0) & (r0 > 0)) | ((c[:, 1] >= r1 - r0 - 1) & (r1 < h))
+    rows, cols = np.nonzero(blob)
+    z = depth[rows + r0, cols + c0]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) == 0 or len(c) < 2 * config.edge_step_px + 2:
+        return None
+    return _CutBlob(
+        pts=np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1),
+        heights=local[rows, cols],
+        contour=np.stack([u + 0.5, v + 0.5], 1),
+        cut=cut,
+        at_border=bool(at_border.any()),
+        px_per_m=fx / float(np.median(z)),
+    )
+
+
+def _edge_axis(b: _CutBlob, config: RefineConfig) -> float | None:
+    """Direction [rad, (u, v) angle] of the outline's edges away from the cut, modulo 90 deg."""
+    n, k = len(b.contour), config.edge_step_px
+    i = np.arange(n)
+    prev, nxt = (i - k) % n, (i + k) % n
+    edge = ~(b.cut[prev] | b.cut[nxt] | b.cut)
+    if edge.sum() < config.min_end_px:
+        return None
+    d = b.contour[nxt] - b.contour[prev]
+    quad = np.sum(
+        np.hypot(d[:, 0], d[:, 1])[edge] * np.exp(4j * np.arctan2(d[edge, 1], d[edge, 0]))
+    )
+    return float(np.angle(quad)) / 4.0
+
+
+def _unit(a: float) -> np.ndarray:
+    return np.array([math.cos(a), math.sin(a)])
+
+
+def _ends(b: _CutBlob, axis: np.ndarray, config: RefineConfig):
+    """The blob's extent along ``axis`` [px] and whether each end is car edge, not cut."""
+    p, q = b.pts @ axis, b.contour @ axis
+
+    def is_edge(at_end: np.ndarray) -> bool:
+        good = int((~b.cut[at_end]).sum())
+        return good >= config.min_end_px and good >= config.min_end_share * at_end.sum()
+
+    return float(p.min()), float(p.max()), is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
+
+
+def _end_kind(b: _CutBlob, distance: np.ndarray, config: RefineConfig) -> str | None:
+    """ "front", "rear" or None (unsure) for a visible end of the blob, ``distance`` [px]
+    of each blob pixel from it: the body 0.8-1.2 m in (``band_m``) is the bonnet (0.8-0.97
+    m above the local ground, 0.13-0.2 m above the end's first 0.4 m) or the cabin (1.0-1.45
+    m, 0.3-0.5 m above its end); 5-95 % ranges on the val split's cut cars."""
+    near, far = (x * b.px_per_m for x in config.band_m)
+    band = (distance >= near) & (distance < far)
+    tip = distance < config.tip_m * b.px_per_m
+    if band.sum() < 5 or tip.sum() < 5:
+        return None
+    level = float(np.median(b.heights[band]))
+    drop = level - float(np.median(b.heights[tip]))
+    if level > config.cabin_min_m or drop > config.cabin_drop_min_m:
+        return "rear"
+    if level < config.bonnet_max_m and drop < config.bonnet_drop_max_m:
+        return "front"
+    return None
+
+
+def _points_backwards(b: _CutBlob, along: np.ndarray, ends, config: RefineConfig) -> bool:
+    """Whether ``along`` (the front direction) points to the car's back: its front end
+    looks like a back, or its back like a front (``_end_kind``), and neither disagrees."""
+    lo, hi, lo_edge, hi_edge = ends
+    p = b.pts @ along
+    front = _end_kind(b, hi - p, config) if hi_edge else None
+    back = _end_kind(b, p - lo, config) if lo_edge else None
+    if front == "front" or back == "rear":
+        return False
+    return front == "rear" or back == "front"
 
 
 def complete_cut_car(
@@ -141,63 +284,34 @@ def complete_cut_car(
     config: RefineConfig = DEFAULT_REFINE,
 ) -> tuple[float, np.ndarray] | None:
     """(heading [rad], centre (u, v) [px]) of a car whose box (xyxy [px]) touches the border
-    of ``height`` (H, W) [m above ground], from its blob's edges and the car's size (module
-    doc); ``depth`` (H, W) [m] and ``fx`` [px] give the size in pixels. None when the blob
-    is too small or shows too little edge; then the network's values stay."""
-    found = _cut_blob(height, box, config)
-    if found is None:
+    of ``height`` (H, W) [m above ground], from its blob's edges and the car's size and
+    shape (module doc); ``depth`` (H, W) [m] and ``fx`` [px] give the size in pixels. None
+    when the blob does not reach the border, is too small or shows too little edge; then
+    the network's values stay. So it does when the blob is larger than the car could be
+    (merged with raised ground)."""
+    b = _outline(height, depth, fx, box, config)
+    theta = None if b is None or not b.at_border else _edge_axis(b, config)
+    if theta is None:
         return None
-    blob, (c0, r0), (c1, r1) = found
-    h, w = height.shape
-    contours, _ = cv2.findContours(blob.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    c = max(contours, key=len)[:, 0, :].astype(np.float64)
-    u, v = c[:, 0] + c0, c[:, 1] + r0  # contour pixels (integer indices) in the frame
-    # points on the frame border, or where the crop (not the frame) cuts the blob
-    cut = (u <= 0) | (u >= w - 1) | (v <= 0) | (v >= h - 1)
-    cut |= ((c[:, 0] <= 0) & (c0 > 0)) | ((c[:, 0] >= c1 - c0 - 1) & (c1 < w))
-    cut |= ((c[:, 1] <= 0) & (r0 > 0)) | ((c[:, 1] >= r1 - r0 - 1) & (r1 < h))
-    n, k = len(c), config.edge_step_px
-    if n < 2 * k + 2:
-        return None
-    i = np.arange(n)
-    prev, nxt = (i - k) % n, (i + k) % n
-    edge = ~(cut[prev] | cut[nxt] | cut)
-    if edge.sum() < config.min_end_px:
-        return None
-    du, dv = u[nxt] - u[prev], v[nxt] - v[prev]
-    length = np.hypot(du, dv)[edge]
-    quad = np.sum(length * np.exp(4j * np.arctan2(dv[edge], du[edge])))  # edges modulo 90 deg
-    theta = float(np.angle(quad)) / 4.0
-    rows, cols = np.nonzero(blob)
-    z = depth[rows + r0, cols + c0]
-    z = z[np.isfinite(z) & (z > 0)]
-    if len(z) == 0:
-        return None
-    px_per_m = fx / float(np.median(z))
-    pts = np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1)  # pixel centres
-
-    def unit(a: float) -> np.ndarray:
-        return np.array([math.cos(a), math.sin(a)])
-
-    # the four body directions (angles of (u, v) vectors); the network's is -heading
-    spans = (np.ptp(pts @ unit(theta)), np.ptp(pts @ unit(theta + math.pi / 2)))
-    max_width = config.blob_width_m * config.width_slack * px_per_m + 2.0
+    # the four body directions (angles of (u, v) vectors); the network's is -heading;
+    # the nearest one whose across-span the car's width allows
+    spans = (np.ptp(b.pts @ _unit(theta)), np.ptp(b.pts @ _unit(theta + math.pi / 2)))
+    max_width = config.blob_width_m * config.width_slack * b.px_per_m + 2.0
     candidates = [theta + q * math.pi / 2 for q in range(4)]
     order = sorted(range(4), key=lambda q: abs(float(wrap_angle(candidates[q] + heading))))
-    fits = [q for q in order if spans[(q + 1) % 2] <= max_width]  # across-span <= the width
-    alpha = candidates[fits[0] if fits else order[0]]
-    along, across = unit(alpha), unit(alpha + math.pi / 2)
-    contour = np.stack([u + 0.5, v + 0.5], 1)
+    max_length = config.blob_length_m * config.width_slack * b.px_per_m + 2.0
+    fits = [q for q in order if spans[(q + 1) % 2] <= max_width and spans[q % 2] <= max_length]
+    if not fits:  # larger than the car: merged with raised ground or another object
+        return None
+    alpha = candidates[fits[0]]
+    ends = _ends(b, _unit(alpha), config)
+    if config.check_direction and _points_backwards(b, _unit(alpha), ends, config):
+        alpha += math.pi
+        ends = _ends(b, _unit(alpha), config)
+    along, across = _unit(alpha), _unit(alpha + math.pi / 2)
 
-    def centre_on(axis: np.ndarray, size_px: float, current: float) -> float:
-        p, q = pts @ axis, contour @ axis
-        lo, hi = float(p.min()), float(p.max())
-
-        def is_edge(at_end: np.ndarray) -> bool:
-            good = int((~cut[at_end]).sum())
-            return good >= config.min_end_px and good >= config.min_end_share * at_end.sum()
-
-        lo_edge, hi_edge = is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
+    def centre_on(e, size_px: float, current: float) -> float:
+        lo, hi, lo_edge, hi_edge = e
         if lo_edge and hi_edge:
             return 0.5 * (lo + hi)
         if lo_edge:
@@ -207,10 +321,10 @@ def complete_cut_car(
         return current
 
     c_net = np.asarray(center, np.float64)
-    a = centre_on(along, config.blob_length_m * px_per_m, float(c_net @ along))
-    b = centre_on(across, config.blob_width_m * px_per_m, float(c_net @ across))
-    a += config.center_ahead_m * px_per_m
-    return float(wrap_angle(-alpha)), a * along + b * across
+    a = centre_on(ends, config.blob_length_m * b.px_per_m, float(c_net @ along))
+    c = centre_on(_ends(b, across, config), config.blob_width_m * b.px_per_m, float(c_net @ across))
+    a += config.center_ahead_m * b.px_per_m
+    return float(wrap_angle(-alpha)), a * along + c * across
 
 
 def refine_detections(
@@ -231,11 +345,11 @@ def refine_detections(
     limit = math.radians(config.max_change_deg)
     complete = config.complete_cut and depth is not None and fx is not None
     for i, box in enumerate(dets.boxes):
-        if complete and _touches_border(box, height.shape, config.border_px):
+        if complete and _touches_border(box, height.shape, config.cut_margin_px):
             done = complete_cut_car(height, depth, fx, box, headings[i], centers[i], config)
             if done is not None:
                 headings[i], centers[i] = done[0], done[1]
-            continue
+                continue
         axis = blob_axis(height, box, config)
         if axis is None:
             continue

@@ -29,7 +29,8 @@ def car_height(heading_deg: float, size=(160, 120), centre=(80.0, 60.0), length_
     along = (uu - centre[0]) * math.cos(a) - (vv - centre[1]) * math.sin(a)
     across = (uu - centre[0]) * math.sin(a) + (vv - centre[1]) * math.cos(a)
     inside = (np.abs(along) <= length_px / 2) & (np.abs(across) <= ratio * length_px / 2)
-    return np.where(inside, np.float32(1.5), np.float32(0.0))
+    top = np.where(along > 0.1 * length_px, np.float32(0.9), np.float32(1.4))
+    return np.where(inside, top, np.float32(0.0))
 
 
 def dets(box, heading_rad) -> Detections:
@@ -157,3 +158,16 @@ def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
     assert complete_cut_car(flat, depth, FX, box, 0.3, net.centers[0]) is None
     off = RefineConfig(complete_cut=False)
     assert refine_detections(net, h, depth, FX, off).headings[0] == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("true_deg, centre", [(0.0, (10.0, 60.0)), (0.0, (150.0, 60.0))])
+def test_a_cut_car_pointed_the_wrong_way_is_turned_by_its_shape(true_deg, centre):
+    """The network's heading 170 deg off: the visible end's height (bonnet or cabin) says
+    which end it is; with the check off the wrong direction stays."""
+    h, depth, box = cut_case(true_deg, centre)
+    net = math.radians(true_deg + 170.0)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
+    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
+    off = RefineConfig(check_direction=False)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
+    assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
