@@ -107,13 +107,19 @@ def test_per_visibility_splits_whole_and_cut_cars():
     res.append({"image_id": 99, "category_id": 1, "bbox": [5, 5, 40, 20], "score": 0.9})
     m = score_detections(gt, res)
     v = m["per_visibility"]
-    assert set(v) == {"whole", "cut", "no_car"}
+    assert set(v) == {"whole", "cut", "no_car", "cut_25_95", "min_25"}  # no sliver here
     assert v["whole"]["n_gt"] == 4 and v["cut"]["n_gt"] == 2 and v["no_car"]["n_gt"] == 0
     assert v["whole"]["heading_error_deg_mean"] == pytest.approx(0.0, abs=1e-9)
     assert v["cut"]["heading_error_deg_mean"] == pytest.approx(15.0)
     assert v["whole"]["AP50"] == pytest.approx(1.0) and v["whole"]["fp"] == 0
     assert v["no_car"]["fp"] == 1  # the false positive is counted where it happened
     assert m["fp"] == 1 and m["heading_error_deg_mean"] == pytest.approx(5.0)
+    assert v["cut_25_95"]["n_gt"] == 2 and v["min_25"]["n_gt"] == 6 and v["min_25"]["fp"] == 1
+    # a car 10 % in view is a sliver, and min_25 leaves it out
+    gt["annotations"][0]["visible_fraction"] = 0.1
+    v = score_detections(gt, res)["per_visibility"]
+    assert v["sliver"]["n_gt"] == 1 and v["cut_25_95"]["n_gt"] == 1 and v["min_25"]["n_gt"] == 5
+    assert v["sliver"]["heading_error_deg_mean"] == pytest.approx(30.0)
 
 
 def test_known_heading_offset():

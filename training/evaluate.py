@@ -374,23 +374,33 @@ def score_detections(
 
 
 WHOLE_CAR_VISIBLE = 0.95  # visible_fraction from which a car counts as whole in view
+SLIVER_VISIBLE = 0.25  # below this share in view a cut car is a sliver
 
 
 def _visibility_groups(gt: dict) -> dict[str, list[int]]:
     """Image ids by how much of their car is in view: ``whole`` (visible_fraction >= 0.95,
     what the following loop sees: the drone keeps the car in the middle), ``cut`` (by the
-    image border or hidden in part) and ``no_car``. AP of a group counts only its images,
-    so false positives on images without a car appear under ``no_car`` alone."""
+    image border or hidden in part), ``no_car``; the cut ones again as ``cut_25_95``
+    (0.25 <= visible < 0.95) and ``sliver`` (< 0.25: a strip, often without its front,
+    back or sides); and ``min_25`` = all images but the slivers' (the split as a benchmark
+    that leaves out cars mostly out of view would score it). AP of a group counts only its
+    images, so false positives on images without a car appear under ``no_car`` (and
+    ``min_25``) alone."""
     vis: dict[int, float] = {}
     for a in gt["annotations"]:
         if a.get("category_id", CATEGORY_ID) == CATEGORY_ID:
             v = float(a.get("visible_fraction", 1.0))
             vis[a["image_id"]] = min(vis.get(a["image_id"], 1.0), v)
-    groups: dict[str, list[int]] = {"whole": [], "cut": [], "no_car": []}
+    names = ("whole", "cut", "no_car", "cut_25_95", "sliver", "min_25")
+    groups: dict[str, list[int]] = {k: [] for k in names}
     for im in gt["images"]:
         v = vis.get(im["id"])
         key = "no_car" if v is None else ("whole" if v >= WHOLE_CAR_VISIBLE else "cut")
         groups[key].append(im["id"])
+        if key == "cut":
+            groups["cut_25_95" if v >= SLIVER_VISIBLE else "sliver"].append(im["id"])
+        if v is None or v >= SLIVER_VISIBLE:
+            groups["min_25"].append(im["id"])
     return groups
 
 
