@@ -25,7 +25,8 @@ one nearest the network's heading is kept, unless the blob is wider across it th
 car can be. Along and across that axis, a blob end whose contour is car edge (not
 border) is the car's end: the centre lies half the car's length (width) from it, the
 size in pixels coming from the depth of the blob and the focal length. An axis whose two
-ends are cut keeps the network's centre coordinate.
+ends are cut keeps the network's centre coordinate, moved where the car
+still covers the blob.
 
     from uavguide.perception.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
@@ -318,7 +319,10 @@ def complete_cut_car(
             return lo + 0.5 * size_px
         if hi_edge:
             return hi - 0.5 * size_px
-        return current
+        # both ends cut: the network's, moved where the car still covers the blob
+        return float(
+            np.clip(current, hi - 0.5 * size_px, max(lo + 0.5 * size_px, hi - 0.5 * size_px))
+        )
 
     c_net = np.asarray(center, np.float64)
     a = centre_on(ends, config.blob_length_m * b.px_per_m, float(c_net @ along))

@@ -147,6 +147,11 @@ def test_an_axis_cut_at_both_ends_keeps_the_network_coordinate():
     assert wrapped_deg(heading - math.pi / 2) < 1.0
     assert c[1] == pytest.approx(23.0 - DEFAULT_REFINE.center_ahead_m * FX / Z_M, abs=1e-6)
     assert c[0] == pytest.approx(80.0, abs=0.6)
+    # a network centre the car could not have (the 60 px car would not cover the 40 px
+    # blob) moves to the nearest one that could
+    _, c = complete_cut_car(h, depth, FX, box_of(h), math.radians(80.0), np.array([84.0, 45.0]))
+    ahead = DEFAULT_REFINE.center_ahead_m * FX / Z_M
+    assert c[1] == pytest.approx(0.0 + 30.0 - ahead, abs=0.6)  # its top end at the top row
 
 
 def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
