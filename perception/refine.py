@@ -57,10 +57,12 @@ class RefineConfig:
     # cut cars (``complete_cut_car``); sizes are the raised blob's extents, the medians
     # over the whole cars of the val split (4.20-4.53 m and 1.76-1.93 m, 5-95 %)
     complete_cut: bool = True
+    whole_centre: bool = True  # whole cars' centres from their blob too (``whole_car_centre``)
+    size_tol: float = 0.1  # a whole car's blob extents within this share of the sizes below
     blob_length_m: float = 4.37
     blob_width_m: float = 1.81
     center_ahead_m: float = 0.04  # the labelled centre lies this far ahead of the blob's middle
-    crop_pad: float = 0.3  # the box is widened by this share of its longer side
+    crop_pad: float = 0.1  # the box is widened by this share of its longer side
     edge_step_px: int = 3  # contour points this far apart give an edge direction
     min_end_px: int = 5  # a blob end is a car edge: this many contour points off the border,
     min_end_share: float = 0.6  # and this share of the end's points
@@ -121,31 +123,42 @@ def _touches_border(box, shape, border_px: float) -> bool:
 
 
 def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], band: int = 3):
-    """Height [m] of the ground under a crop of the height map: a plane fitted to the
-    crop's outer ``band`` pixels on its open sides (left, top, right, bottom; those not on
-    the frame border, where a cut car runs through), twice dropping points more than
-    0.25 m above it (other raised things). The global ground fit of ``height_above_ground``
-    is off by a metre on steep slopes. None when too little ring is left."""
+    """Height [m] of the ground under a crop of the height map, (H, W): a plane fitted to
+    the crop's outer ``band`` pixels on its open sides (left, top, right, bottom; those not
+    on the frame border, where a cut car runs through), twice dropping points more than
+    0.25 m above it (other raised things). The global ground fit of
+    ``height_above_ground`` is off by a metre on steep slopes. None when too little ring
+    is left."""
     hh, ww = crop.shape
-    ring = np.zeros(crop.shape, bool)
+    u, v = np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64)
     left, top, right, bottom = open_sides
-    ring[:, :band] |= left
-    ring[:band, :] |= top
-    ring[:, ww - band :] |= right
-    ring[hh - band :, :] |= bottom
-    vv, uu = np.nonzero(ring & np.isfinite(crop))
-    if len(uu) < 12:
+    a, b = (band if left else 0), (ww - band if right else ww)  # top, bottom: corners once
+    sides = (
+        (left, crop[:, :band], u[:band], v),
+        (top, crop[:band, a:b], u[a:b], v[:band]),
+        (right, crop[:, ww - band :], u[ww - band :], v),
+        (bottom, crop[hh - band :, a:b], u[a:b], v[hh - band :]),
+    )
+    zs, us, vs = [], [], []
+    for is_open, z, su, sv in sides:
+        if is_open:
+            zs.append(z.ravel())
+            us.append(np.broadcast_to(su[None, :], z.shape).ravel())
+            vs.append(np.broadcast_to(sv[:, None], z.shape).ravel())
+    if not zs:
         return None
-    A = np.stack([np.ones(len(uu)), uu, vv], 1).astype(np.float64)
-    z = crop[vv, uu].astype(np.float64)
-    keep = np.ones(len(z), bool)
+    z, A = np.concatenate(zs), np.stack([np.ones(sum(map(len, zs))), np.concatenate(us),
+                                         np.concatenate(vs)], 1)  # fmt: skip
+    finite = np.isfinite(z)
+    z = np.where(finite, z, 0.0)
+    keep = finite
     for _ in range(3):
         if keep.sum() < 12:
             return None
-        coef = np.linalg.lstsq(A[keep], z[keep], rcond=None)[0]
-        keep = z - A @ coef <= 0.25
-    gv, gu = np.mgrid[0:hh, 0:ww]
-    return coef[0] + coef[1] * gu + coef[2] * gv
+        Ak = A[keep]
+        coef = np.linalg.solve(Ak.T @ Ak + 1e-9 * np.eye(3), Ak.T @ z[keep])
+        keep = finite & (z - A @ coef <= 0.25)
+    return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
 
 
 def _cut_blob(height: np.ndarray, box, config: RefineConfig):
@@ -331,6 +344,41 @@ def complete_cut_car(
     return float(wrap_angle(-alpha)), a * along + c * across
 
 
+def whole_car_centre(
+    height: np.ndarray,
+    depth: np.ndarray,
+    fx: float,
+    box,
+    heading: float,
+    config: RefineConfig = DEFAULT_REFINE,
+) -> np.ndarray | None:
+    """Centre (u, v) [px] of a whole car in ``box`` (xyxy [px]) of ``height`` (H, W) [m above
+    ground]: the middle of its blob's extents along and across ``heading`` [rad] (the
+    blob above the local ground, as for cut cars), ``center_ahead_m`` forward. None unless
+    the extents are the car's (within ``size_tol`` of ``blob_length_m`` x
+    ``blob_width_m``, the scale from ``depth`` and ``fx``): a blob merged with something
+    else keeps the network's centre."""
+    found = _cut_blob(height, box, config)
+    if found is None:
+        return None
+    blob, (c0, r0), _, _ = found
+    rows, cols = np.nonzero(blob)
+    z = depth[rows + r0, cols + c0]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) == 0:
+        return None
+    px_per_m = fx / float(np.median(z))
+    pts = np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1)
+    along, across = _unit(-heading), _unit(-heading + math.pi / 2)
+    pa, pc = pts @ along, pts @ across
+    length, width = np.ptp(pa) / px_per_m, np.ptp(pc) / px_per_m
+    tol = config.size_tol
+    if abs(length / config.blob_length_m - 1) > tol or abs(width / config.blob_width_m - 1) > tol:
+        return None
+    a = 0.5 * (pa.min() + pa.max()) + config.center_ahead_m * px_per_m
+    return a * along + 0.5 * (pc.min() + pc.max()) * across
+
+
 def refine_detections(
     dets: Detections,
     height: np.ndarray,
@@ -348,6 +396,7 @@ def refine_detections(
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)
     complete = config.complete_cut and depth is not None and fx is not None
+    centre_whole = config.whole_centre and depth is not None and fx is not None
     for i, box in enumerate(dets.boxes):
         if complete and _touches_border(box, height.shape, config.cut_margin_px):
             done = complete_cut_car(height, depth, fx, box, headings[i], centers[i], config)
@@ -355,10 +404,13 @@ def refine_detections(
                 headings[i], centers[i] = done[0], done[1]
                 continue
         axis = blob_axis(height, box, config)
-        if axis is None:
-            continue
-        net = float(headings[i])
-        best = min((axis, axis + math.pi), key=lambda a: abs(float(wrap_angle(a - net))))
-        if abs(float(wrap_angle(best - net))) <= limit:
-            headings[i] = float(wrap_angle(best))
+        if axis is not None:
+            net = float(headings[i])
+            best = min((axis, axis + math.pi), key=lambda a: abs(float(wrap_angle(a - net))))
+            if abs(float(wrap_angle(best - net))) <= limit:
+                headings[i] = float(wrap_angle(best))
+        if centre_whole and not _touches_border(box, height.shape, config.border_px):
+            c = whole_car_centre(height, depth, fx, box, headings[i], config)
+            if c is not None:
+                centers[i] = c
     return replace(dets, headings=headings.astype(np.float32), centers=centers.astype(np.float32))

@@ -16,6 +16,7 @@ from uavguide.perception.refine import (
     blob_axis,
     complete_cut_car,
     refine_detections,
+    whole_car_centre,
 )
 
 
@@ -176,3 +177,25 @@ def test_a_cut_car_pointed_the_wrong_way_is_turned_by_its_shape(true_deg, centre
     off = RefineConfig(check_direction=False)
     heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
     assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
+
+
+def test_a_whole_cars_centre_comes_from_its_blob_unless_the_blob_is_not_the_cars():
+    true_deg, centre = 30.0, (80.0, 60.0)
+    h = car_height(true_deg, centre=centre, ratio=CUT_RATIO)
+    box = box_of(h)
+    depth = np.full(h.shape, Z_M, np.float32)
+    h += np.float32(0.02) * np.arange(h.shape[1], dtype=np.float32)[None, :]  # a slope
+    a = math.radians(true_deg)
+    ahead = DEFAULT_REFINE.center_ahead_m * FX / Z_M * np.array([math.cos(a), -math.sin(a)])
+    c = whole_car_centre(h, depth, FX, box, a)
+    assert np.linalg.norm(c - ahead - np.array(centre)) < 1.0
+    out = refine_detections(dets(box, a + 0.1), h, depth, FX)
+    assert np.linalg.norm(out.centers[0] - ahead - np.array(centre)) < 1.0
+    # a rock against the car: the blob is longer than a car, so the network's centre stays
+    rock = np.zeros_like(h)
+    cv2.circle(rock, (int(centre[0] + 34), int(centre[1] - 20)), 9, 1.2, -1)
+    merged = h + rock
+    assert whole_car_centre(merged, depth, FX, box, a) is None
+    off = RefineConfig(whole_centre=False)
+    kept = refine_detections(dets(box, a), h, depth, FX, off)
+    assert np.allclose(kept.centers[0], dets(box, a).centers[0])
