@@ -1,5 +1,6 @@
 """Refinement from depth: the axis of the car's raised pixels, the direction from the network;
-for cars cut by the image border, the centre completed from the car's known size.
+the centre from the blob's extents; for cars cut by the image border, heading and centre
+completed from the car's known size and shape.
 
 The detector's heading head regresses (sin, cos) from a 320x240 frame: on whole cars its
 error is 2.4 deg median, 3.2 deg mean (test split). The car itself is a raised blob in
@@ -15,11 +16,19 @@ does not touch the image border (a cut car's blob is cut too), the blob has at l
 refined direction lies within ``max_change_deg`` of the network's (a tree or rock in the
 box would turn the axis). Otherwise the network's heading stays.
 
+A whole car's centre (``whole_car_centre``): the middle of its blob's extents along and
+across the heading, the blob taken above a plane fitted round it (``_local_ground``).
+On the test split's whole cars that is 0.033 m mean against the network's 0.063 m. It is
+used when the extents are the car's size, so a blob merged with a rock keeps the
+network's centre.
+
 A car cut by the image border (its box touches the border) has a cut blob: its
 principal axis is the cut's, and the network's heading and centre are guesses from a
 part of the car (test split: 16 px mean centre error, 37 deg heading, against 1.3 px and
 0.7 deg on whole cars). ``complete_cut_car`` uses what is left that is certain: the
 blob's contour away from the border is the car's outline, a rectangle seen from above.
+The visible end's height profile tells bonnet from cabin, so front from back
+(``_end_kind``).
 The direction of its edges modulo 90 deg gives the body axis; of the four directions the
 one nearest the network's heading is kept, unless the blob is wider across it than the
 car can be. Along and across that axis, a blob end whose contour is car edge (not
