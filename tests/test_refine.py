@@ -199,3 +199,12 @@ def test_a_whole_cars_centre_comes_from_its_blob_unless_the_blob_is_not_the_cars
     off = RefineConfig(whole_centre=False)
     kept = refine_detections(dets(box, a), h, depth, FX, off)
     assert np.allclose(kept.centers[0], dets(box, a).centers[0])
+
+
+def test_the_focal_length_comes_from_the_training_frames_field_of_view():
+    from uavguide.perception.camera import DEFAULT_HFOV_DEG
+    from uavguide.perception.onnx_runtime import training_hfov_deg
+
+    assert training_hfov_deg({"dataset": {"config": {"hfov_deg": 45.0}}}) == 45.0
+    for missing in (None, {}, {"dataset": None}, {"dataset": {"config": {}}}):
+        assert training_hfov_deg(missing) == DEFAULT_HFOV_DEG
