@@ -54,7 +54,7 @@ from .decode import Detections, wrap_angle
 
 @dataclass(frozen=True)
 class RefineConfig:
-    """Knobs of the depth-moment heading refinement (see the module doc)."""
+    """Knobs of the refinement from depth (see the module doc)."""
 
     min_height_m: float = 0.4  # [m] car pixels: this high above the fitted ground or more
     pad_px: int = 2  # [px] the box is widened by this before taking the pixels
@@ -63,15 +63,17 @@ class RefineConfig:
     min_pixels: int = 30
     min_elongation: float = 1.5  # sqrt(major / minor eigenvalue) of the blob
     max_change_deg: float = 25.0  # [deg] a larger correction is not trusted
-    # cut cars (``complete_cut_car``); sizes are the raised blob's extents, the medians
+    # the car's blob above the local ground (whole and cut cars): its extents, the medians
     # over the whole cars of the val split (4.20-4.53 m and 1.76-1.93 m, 5-95 %)
-    complete_cut: bool = True
-    whole_centre: bool = True  # whole cars' centres from their blob too (``whole_car_centre``)
-    size_tol: float = 0.1  # a whole car's blob extents within this share of the sizes below
     blob_length_m: float = 4.37
     blob_width_m: float = 1.81
     center_ahead_m: float = 0.04  # the labelled centre lies this far ahead of the blob's middle
     crop_pad: float = 0.1  # the box is widened by this share of its longer side
+    # whole cars' centres (``whole_car_centre``)
+    whole_centre: bool = True
+    size_tol: float = 0.1  # the blob's extents within this share of the sizes above
+    # cut cars (``complete_cut_car``)
+    complete_cut: bool = True
     edge_step_px: int = 3  # contour points this far apart give an edge direction
     min_end_px: int = 5  # a blob end is a car edge: this many contour points off the border,
     min_end_share: float = 0.6  # and this share of the end's points
