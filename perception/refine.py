@@ -31,11 +31,12 @@ The visible end's height profile tells bonnet from cabin, so front from back
 (``_end_kind``).
 The direction of its edges modulo 90 deg gives the body axis; of the four directions the
 one nearest the network's heading is kept, unless the blob is wider across it than the
-car can be. Along and across that axis, a blob end whose contour is car edge (not
-border) is the car's end: the centre lies half the car's length (width) from it, the
-size in pixels coming from the depth of the blob and the focal length. An axis whose two
-ends are cut keeps the network's centre coordinate, moved where the car
-still covers the blob.
+car can be or an axis it shows whole is not the car's size that way (a strip along the
+border as wide as the car is its end, not its side). Along and across that axis, a
+blob end whose contour is car edge (not border) is the car's end: the centre lies half
+the car's length (width) from it, the size in pixels coming from the depth of the blob
+and the focal length. An axis whose two ends are cut keeps the network's centre
+coordinate, moved where the car still covers the blob.
 
     from uavguide.perception.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
@@ -78,6 +79,7 @@ class RefineConfig:
     min_end_px: int = 5  # a blob end is a car edge: this many contour points off the border,
     min_end_share: float = 0.6  # and this share of the end's points
     width_slack: float = 1.15  # a blob wider than this x the car's width is not seen across
+    seen_tol: float = 0.2  # an axis seen whole is the car's length (width) within this share
     # front or back of a cut car from its body's height in from a visible end
     # (``_end_kind``; datasets/meshes.py: a low bonnet, a Kamm tail before the cabin)
     check_direction: bool = True
@@ -325,7 +327,20 @@ def complete_cut_car(
     candidates = [theta + q * math.pi / 2 for q in range(4)]
     order = sorted(range(4), key=lambda q: abs(float(wrap_angle(candidates[q] + heading))))
     max_length = config.blob_length_m * config.width_slack * b.px_per_m + 2.0
-    fits = [q for q in order if spans[(q + 1) % 2] <= max_width and spans[q % 2] <= max_length]
+
+    def fits(q: int) -> bool:
+        """The blob fits the car lying along candidate q: no wider or longer than it, and
+        an axis seen whole (both ends car outline) as long as the car is that way."""
+        if spans[(q + 1) % 2] > max_width or spans[q % 2] > max_length:
+            return False
+        for axis, size_m in ((candidates[q], config.blob_length_m),
+                             (candidates[q] + math.pi / 2, config.blob_width_m)):  # fmt: skip
+            lo, hi, lo_edge, hi_edge = _ends(b, _unit(axis), config)
+            if lo_edge and hi_edge and abs((hi - lo) / (size_m * b.px_per_m) - 1) > config.seen_tol:
+                return False
+        return True
+
+    fits = [q for q in order if fits(q)]
     if not fits:  # larger than the car: merged with raised ground or another object
         return None
     alpha = candidates[fits[0]]

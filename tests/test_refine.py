@@ -208,3 +208,17 @@ def test_the_focal_length_comes_from_the_training_frames_field_of_view():
     assert training_hfov_deg({"dataset": {"config": {"hfov_deg": 45.0}}}) == 45.0
     for missing in (None, {}, {"dataset": None}, {"dataset": {"config": {}}}):
         assert training_hfov_deg(missing) == DEFAULT_HFOV_DEG
+
+
+def test_a_cars_end_at_the_border_is_not_taken_for_its_side():
+    """The front 10 px of a car driving up into the image from below: the strip along the
+    border is the car's width, seen whole, so the car cannot lie along the border as the
+    network (90 deg off) says."""
+    h = car_height(90.0, centre=(80.0, 140.0), ratio=CUT_RATIO)
+    depth = np.full(h.shape, Z_M, np.float32)
+    heading, _ = complete_cut_car(h, depth, FX, box_of(h), 0.0, np.array([80.0, 115.0]))
+    axis_err = math.degrees(abs((heading - math.pi / 2 + math.pi / 2) % math.pi - math.pi / 2))
+    assert axis_err < 1.0  # modulo 180 deg: the strip shows neither bonnet nor cabin
+    loose = RefineConfig(seen_tol=10.0)  # without the check the network's axis stays
+    heading, _ = complete_cut_car(h, depth, FX, box_of(h), 0.0, np.array([80.0, 115.0]), loose)
+    assert wrapped_deg(heading) < 1.0 or wrapped_deg(heading - math.pi) < 1.0
