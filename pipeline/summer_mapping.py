@@ -1633,6 +1633,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     try:
         models = _models(cfg, segmenter)  # ... while the models load
         if cam.proc is not None:
+            _import_plotting()  # this process would only wait for the child here
             cam.proc.wait_ready()  # setup, not flight
     except BaseException:
         cam.close()
@@ -1758,6 +1759,15 @@ def _map_errors(map_xy: np.ndarray, world) -> np.ndarray:
     s = np.arange(0.0, world.length + 1e-9, 0.05)
     x, y, _, _ = world.road_point(s)
     return cKDTree(np.column_stack([x, y])).query(map_xy)[0]
+
+
+def _import_plotting() -> None:
+    """Import matplotlib's pyplot (Agg) now: ~0.3 s that the render process's start-up
+    (~0.5 s, mostly its imports) hides, instead of at the first plot after the flight."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
 
 
 def plot_map(path: Path, world, road_map, drone_xy: np.ndarray, title: str = "") -> None:
