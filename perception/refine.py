@@ -104,15 +104,20 @@ class RefineConfig:
 DEFAULT_REFINE = RefineConfig()
 
 
+def _touches_border(box, shape, border_px: float) -> bool:
+    h, w = shape
+    x0, y0, x1, y1 = (float(b) for b in box)
+    return x0 < border_px or y0 < border_px or x1 > w - border_px or y1 > h - border_px
+
+
 def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) -> float | None:
     """Image angle [rad] (the detector's convention: direction (cos h, -sin h) in (u, v))
     of the major axis of the raised pixels in ``box`` (xyxy [px]), modulo pi; None when
     the blob is too small, too round or the box touches the border."""
+    if _touches_border(box, height.shape, config.border_px):
+        return None
     h, w = height.shape
     x0, y0, x1, y1 = (float(b) for b in box)
-    b = config.border_px
-    if x0 < b or y0 < b or x1 > w - b or y1 > h - b:
-        return None
     p = config.pad_px
     c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
     c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
@@ -127,12 +132,6 @@ def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) ->
         return None
     phi = 0.5 * math.atan2(2.0 * m11, m20 - m02)  # axis direction (cos phi, sin phi) in (u, v)
     return -phi  # image v points down: heading h has direction (cos h, -sin h)
-
-
-def _touches_border(box, shape, border_px: float) -> bool:
-    h, w = shape
-    x0, y0, x1, y1 = (float(b) for b in box)
-    return x0 < border_px or y0 < border_px or x1 > w - border_px or y1 > h - border_px
 
 
 def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], band: int = 3):
@@ -174,7 +173,7 @@ def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], b
     return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
 
 
-def _cut_blob(height: np.ndarray, box, config: RefineConfig):
+def _car_blob(height: np.ndarray, box, config: RefineConfig):
     """The raised component (above the local ground) with most pixels inside ``box`` in a
     crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
     local ground), or None."""
@@ -200,6 +199,18 @@ def _cut_blob(height: np.ndarray, box, config: RefineConfig):
     return labels == k, (c0, r0), (c1, r1), local
 
 
+def _blob_points(blob: np.ndarray, origin, depth: np.ndarray, fx: float):
+    """A blob's pixels in the frame: (rows, cols) in its crop, pixel centres (N, 2) (u, v),
+    and its scale fx / median depth [px per m]; None without valid depth."""
+    c0, r0 = origin
+    rows, cols = np.nonzero(blob)
+    z = depth[rows + r0, cols + c0]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) == 0:
+        return None
+    return rows, cols, np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1), fx / float(np.median(z))
+
+
 @dataclass
 class _CutBlob:
     """A cut car's raised pixels and outline, in frame pixels (``_outline``)."""
@@ -213,7 +224,7 @@ class _CutBlob:
 
 
 def _outline(height, depth, fx, box, config: RefineConfig) -> _CutBlob | None:
-    found = _cut_blob(height, box, config)
+    found = _car_blob(height, box, config)
     if found is None:
         return None
     blob, (c0, r0), (c1, r1), local = found
@@ -225,18 +236,17 @@ def _outline(height, depth, fx, box, config: RefineConfig) -> _CutBlob | None:
     cut = at_border.copy()
     cut |= ((c[:, 0] <= 0) & (c0 > 0)) | ((c[:, 0] >= c1 - c0 - 1) & (c1 < w))
     cut |= ((c[:, 1] <= 0) & (r0 > 0)) | ((c[:, 1] >= r1 - r0 - 1) & (r1 < h))
-    rows, cols = np.nonzero(blob)
-    z = depth[rows + r0, cols + c0]
-    z = z[np.isfinite(z) & (z > 0)]
-    if len(z) == 0 or len(c) < 2 * config.edge_step_px + 2:
+    pixels = _blob_points(blob, (c0, r0), depth, fx)
+    if pixels is None or len(c) < 2 * config.edge_step_px + 2:
         return None
+    rows, cols, pts, px_per_m = pixels
     return _CutBlob(
-        pts=np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1),
+        pts=pts,
         heights=local[rows, cols],
         contour=np.stack([u + 0.5, v + 0.5], 1),
         cut=cut,
         at_border=bool(at_border.any()),
-        px_per_m=fx / float(np.median(z)),
+        px_per_m=px_per_m,
     )
 
 
@@ -321,7 +331,7 @@ def complete_cut_car(
     if theta is None:
         return None
     # the four body directions (angles of (u, v) vectors); the network's is -heading;
-    # the nearest one whose across-span the car's width allows
+    # the nearest one the blob fits (``fits``)
     spans = (np.ptp(b.pts @ _unit(theta)), np.ptp(b.pts @ _unit(theta + math.pi / 2)))
     max_width = config.blob_width_m * config.width_slack * b.px_per_m + 2.0
     candidates = [theta + q * math.pi / 2 for q in range(4)]
@@ -340,10 +350,10 @@ def complete_cut_car(
                 return False
         return True
 
-    fits = [q for q in order if fits(q)]
-    if not fits:  # larger than the car: merged with raised ground or another object
+    fitting = [q for q in order if fits(q)]
+    if not fitting:  # larger than the car: merged with raised ground or another object
         return None
-    alpha = candidates[fits[0]]
+    alpha = candidates[fitting[0]]
     ends = _ends(b, _unit(alpha), config)
     if config.check_direction and _points_backwards(b, _unit(alpha), ends, config):
         alpha += math.pi
@@ -384,17 +394,14 @@ def whole_car_centre(
     the extents are the car's (within ``size_tol`` of ``blob_length_m`` x
     ``blob_width_m``, the scale from ``depth`` and ``fx``): a blob merged with something
     else keeps the network's centre."""
-    found = _cut_blob(height, box, config)
+    found = _car_blob(height, box, config)
     if found is None:
         return None
-    blob, (c0, r0), _, _ = found
-    rows, cols = np.nonzero(blob)
-    z = depth[rows + r0, cols + c0]
-    z = z[np.isfinite(z) & (z > 0)]
-    if len(z) == 0:
+    blob, origin, _, _ = found
+    pixels = _blob_points(blob, origin, depth, fx)
+    if pixels is None:
         return None
-    px_per_m = fx / float(np.median(z))
-    pts = np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1)
+    _, _, pts, px_per_m = pixels
     along, across = _unit(-heading), _unit(-heading + math.pi / 2)
     pa, pc = pts @ along, pts @ across
     length, width = np.ptp(pa) / px_per_m, np.ptp(pc) / px_per_m
@@ -414,8 +421,9 @@ def refine_detections(
 ) -> Detections:
     """``dets`` (in the pixels of ``height``, (H, W) [m] above the ground) with each
     heading replaced by its blob's axis, pointed as the network's, where that is trusted;
-    with ``depth`` (H, W) [m] and the focal length ``fx`` [px], cars cut by the border get
-    their heading and centre from ``complete_cut_car``."""
+    with ``depth`` (H, W) [m] and the focal length ``fx`` [px] also each whole car's centre
+    from ``whole_car_centre``, and cars cut by the border get heading and centre from
+    ``complete_cut_car``."""
     if len(dets) == 0:
         return dets
     headings = dets.headings.astype(np.float64).copy()

@@ -15,7 +15,8 @@ import numpy as np
 from uavguide.config import atomic_write_bytes, atomic_write_text
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (imported on first use: ~0.3 s)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,7 +84,7 @@ def plot_trajectory(
     drone_xy: np.ndarray | None = None,
 ) -> None:
     """Top view: true road, map, the car's path coloured by |cross-track error| [m]."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 8))
     ax.plot(
         true_centerline[:, 0],
@@ -125,7 +126,7 @@ def plot_trajectory(
 
 def plot_timeseries(path: Path, log: dict[str, np.ndarray], title: str = "") -> None:
     """Speed vs profile, cross-track error, steering, estimate error, drone height."""
-    plt = _pyplot()
+    plt = pyplot()
     t = log["t"]
     fig, axes = plt.subplots(5, 1, figsize=(10, 11), sharex=True)
     axes[0].plot(t, log["v_true"], label="car speed (true)")

@@ -116,6 +116,7 @@ from uavguide.control.drone import DroneLimits, DroneModel
 from uavguide.perception import camera
 from uavguide.perception.mapping import MapperConfig, RoadMapper, centerline_errors, save_map
 from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+from uavguide.pipeline.report import pyplot
 from uavguide.pipeline.threads import cv2_threads, lower_thread_priority
 
 log = logging.getLogger(__name__)
@@ -1633,7 +1634,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     try:
         models = _models(cfg, segmenter)  # ... while the models load
         if cam.proc is not None:
-            _import_plotting()  # this process would only wait for the child here
+            pyplot()  # imported now: this process would only wait for the child here
             cam.proc.wait_ready()  # setup, not flight
     except BaseException:
         cam.close()
@@ -1761,21 +1762,9 @@ def _map_errors(map_xy: np.ndarray, world) -> np.ndarray:
     return cKDTree(np.column_stack([x, y])).query(map_xy)[0]
 
 
-def _import_plotting() -> None:
-    """Import matplotlib's pyplot (Agg) now: ~0.3 s that the render process's start-up
-    (~0.5 s, mostly its imports) hides, instead of at the first plot after the flight."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot  # noqa: F401
-
-
 def plot_map(path: Path, world, road_map, drone_xy: np.ndarray, title: str = "") -> None:
     """The map's centre line over the true road, coloured by error, and the drone's path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 8))
     c = world.centerline
