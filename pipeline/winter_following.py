@@ -347,18 +347,22 @@ class FollowLoop:
             self.proc.wait_ready()  # its start-up is setup, not loop time
 
     # ---------------------------------------------------------------- per tick
-    def _frame(self):
-        """This camera tick's frame and what perception sees of it (its window, or the
-        frame): the scene cast for the view chosen one tick before (``_plan_view``),
-        finished with the car where it is now."""
-        car = self.car.state
-        self.renderer.set_car(car.x, car.y, car.yaw)
+    def _scene_cast(self):
+        """This camera tick's scene cast, for the view chosen one tick before
+        (``_plan_view``), and that view's window: (cast, window)."""
         pose, window = self._view
         if self._cast_pending:
             cast, self._cast_pending = self.proc.result_cast(), False
             self.timer.lap("render_wait")  # the render process still casting
         else:
             cast = self.renderer.cast_scene(pose, self._cast_window(window))
+        return cast, window
+
+    def _frame(self, cast, window):
+        """This camera tick's frame and what perception sees of it (its window, or the
+        frame): the scene's ``cast`` finished with the car where it is now."""
+        car = self.car.state
+        self.renderer.set_car(car.x, car.y, car.yaw)
         frame = self.renderer.finish(cast, rng=self.rng, outputs=self.outputs)
         if self.video is not None and window is not None:
             from uavguide.datasets.render import crop_frame
@@ -615,14 +619,14 @@ class FollowLoop:
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for tick in range(int(math.ceil(cfg.max_time_s / self.dt))):
             t = tick * self.dt
-            camera_frame = None
+            camera_frame = cast = None
             if t + 1e-9 >= self._next_cam:  # camera tick
                 self._next_cam += 1.0 / cfg.camera_hz
-                camera_frame = self._frame()
-                self.timer.lap("render")
+                cast = self._scene_cast()
             self._predict_tracker()
             # the drone's command from what was known before this frame: its pose at the
             # next camera tick is then known, and that frame's scene is cast meanwhile
+            # (from here: this frame's finish overlaps it too)
             d = self.drone.state
             dcmd = follow_command(d, self._drone_target(), self.follower, self.drone_limits,
                                   self.height_meas, self.view)  # fmt: skip
@@ -630,6 +634,9 @@ class FollowLoop:
             if t + self.dt + 1e-9 >= self._next_cam:
                 self._plan_view(t + self.dt)
             self.timer.lap("drone")
+            if cast is not None:
+                camera_frame = self._frame(*cast)
+                self.timer.lap("render")
             estimate, lost = self._sense(t, camera_frame)
             reason = self._decide(t, estimate, lost)
             self.timer.lap("control")
