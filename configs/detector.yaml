@@ -1,7 +1,7 @@
 # Default recipe of the car detector (uavguide train --config configs/detector.yaml).
 # Every key is a TrainConfig field (training/train_detector.py); --set key=value overrides.
 model:
-  channels: depth
+  channels: rgbd
   input_size: [320, 240]
   strides: [8, 16]
   width_mult: 0.25
@@ -23,7 +23,7 @@ loss:
   heading: 2.0
   heading_type: l2
   center: 1.0
-epochs: 35                  # ~4400 iterations on a 4000-frame set: ~45 min on 2 CPU cores
+epochs: 21                  # 3927 iterations of the 6000-frame set: <= 60 min on 2 idle CPU cores
 batch_size: 32
 lr: 0.003
 weight_decay: 0.05

@@ -38,7 +38,7 @@ class CheckpointError(RuntimeError):
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    channels: str = "depth"  # "depth" | "rgb" | "rgbd" (perception.preprocess.make_input)
+    channels: str = "rgbd"  # "depth" | "rgb" | "rgbd" (perception.preprocess.make_input)
     input_size: tuple[int, int] = (320, 240)  # (W, H) [px]
     strides: tuple[int, ...] = (8, 16)
     # 0.25: 0.14 M parameters, 0.2 GFLOPs at 320x240 (~2 ms a frame in ONNX Runtime, 1

@@ -19,7 +19,7 @@ from uavguide.perception.detector import (
     save_checkpoint,
 )
 
-SMALL = DetectorConfig(input_size=(96, 64), width_mult=0.25, head_channels=16)
+SMALL = DetectorConfig(channels="depth", input_size=(96, 64), width_mult=0.25, head_channels=16)
 
 
 @pytest.mark.parametrize("channels,c_in", [("depth", 1), ("rgb", 3), ("rgbd", 4)])

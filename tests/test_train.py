@@ -79,7 +79,7 @@ class SyntheticCars(torch.utils.data.Dataset):
 
 
 def tiny_config(**kw) -> TrainConfig:
-    model = DetectorConfig(input_size=SIZE, width_mult=0.25, head_channels=16)
+    model = DetectorConfig(channels="depth", input_size=SIZE, width_mult=0.25, head_channels=16)
     base = dict(
         model=model,
         epochs=2,
@@ -268,7 +268,7 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
     from uavguide.perception.detector import CheckpointError, Detector, save_checkpoint
 
     torch.manual_seed(0)
-    depth_cfg = DetectorConfig(input_size=SIZE, width_mult=0.25, head_channels=16)
+    depth_cfg = DetectorConfig(channels="depth", input_size=SIZE, width_mult=0.25, head_channels=16)
     source = Detector(depth_cfg).eval()
     save_checkpoint(tmp_path / "depth.pt", source, depth_cfg)
     rgbd_cfg = replace(depth_cfg, channels="rgbd")  # R, G, B, height

@@ -65,9 +65,9 @@ class TrainConfig:
     model: DetectorConfig = field(default_factory=DetectorConfig)
     assign: AssignConfig = field(default_factory=AssignConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    # 35 epochs of a 4000-frame set (~4400 iterations of batch 32) is the ~45-minute
-    # budget on 2 CPU cores at ~0.6 s an iteration; scale epochs with the set's size
-    epochs: int = 35
+    # 21 epochs of the 6000-frame set (3927 iterations of batch 32) fit the 60-minute
+    # budget on 2 idle CPU cores (~0.77 s an rgbd iteration); scale epochs with the set's size
+    epochs: int = 21
     batch_size: int = 32  # global batch (split over DDP processes)
     lr: float = 3e-3  # AdamW peak learning rate
     weight_decay: float = 0.05  # on conv weights only (not BN, biases)
