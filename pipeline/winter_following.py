@@ -623,6 +623,7 @@ class FollowLoop:
             if t + 1e-9 >= self._next_cam:  # camera tick
                 self._next_cam += 1.0 / cfg.camera_hz
                 cast = self._scene_cast()
+                self.timer.lap("render")  # the cast here, without a render process
             self._predict_tracker()
             # the drone's command from what was known before this frame: its pose at the
             # next camera tick is then known, and that frame's scene is cast meanwhile
