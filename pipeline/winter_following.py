@@ -22,7 +22,8 @@ The closed loop, each control tick (20 Hz by default):
    tick's frame is measured (the dead-reckoned last fix), so the drone's pose at the next
    camera tick, and with it the next view and window, are known before perception runs;
    with ``render_async`` the next frame's scene is cast in a ``RenderProcess`` meanwhile.
-   The frame is finished here (car, noise): the same frames and run either way.
+   The frame is finished here (car, noise, colour) after the next cast has started, so
+   that the finish overlaps it too: the same frames and run either way.
 2. control: Stanley steering and P speed control on the map's centre line
    (``control.trajectory`` spline) with a curvature-based speed profile, all from the
    ESTIMATED car state (fresh: this tick's frame); the drone's PD follower stays above
