@@ -620,10 +620,10 @@ class FollowLoop:
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for tick in range(int(math.ceil(cfg.max_time_s / self.dt))):
             t = tick * self.dt
-            camera_frame = cast = None
+            camera_frame = scene = None
             if t + 1e-9 >= self._next_cam:  # camera tick
                 self._next_cam += 1.0 / cfg.camera_hz
-                cast = self._scene_cast()
+                scene = self._scene_cast()  # (cast, window)
                 self.timer.lap("render")  # the cast here, without a render process
             self._predict_tracker()
             # the drone's command from what was known before this frame: its pose at the
@@ -636,8 +636,8 @@ class FollowLoop:
             if t + self.dt + 1e-9 >= self._next_cam:
                 self._plan_view(t + self.dt)
             self.timer.lap("drone")
-            if cast is not None:
-                camera_frame = self._frame(*cast)
+            if scene is not None:
+                camera_frame = self._frame(*scene)
                 self.timer.lap("render")
             estimate, lost = self._sense(t, camera_frame)
             reason = self._decide(t, estimate, lost)
