@@ -35,9 +35,10 @@ max_distance_m: 0.0          # 0 = the whole road
 end_tolerance_m: 2.0
 max_overrun_m: 6.0           # [m] driven past the true end of the road -> not completed
 drop_detections_after_s: -1.0
-window_margin_px: 32         # [px] detection window round the tracked car (0 = full frames)
+window_margin_px: 16         # [px] detection window round the tracked car (0 = full frames)
 window_max_gap_s: 0.17       # [s] windows only while the last accepted fix is this recent (views are planned a tick ahead)
 render_async: true           # cast the next frame's scene in a render process while this one is measured
+latency_ticks: 1             # frame of tick k measured at tick k+1 (rendered beside while the last is measured); 0: in its own tick
 follower:                    # drone PD follower (control/drone.py FollowerGains)
   lead_s: 0.0                # aim at the car itself: a lead swings the view out at hairpins
 tracker:                     # car tracker (perception/tracker.py TrackerConfig)

@@ -710,12 +710,27 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
                 renderer.cast_threads = cast_threads if threads is None else threads
                 c = renderer.cast_scene(camera.Pose(*pose), window=window)
                 conn.send(("cast", (c.t, c.tri, c.window)))
+            elif kind == "configure":  # frames from now on: another look, noise and seed
+                renderer = _renderer_sharing_scene(renderer, world, arg)
+                rng = np.random.default_rng(arg.seed)
+                conn.send(("configured", None))
             else:
+                outputs, window, car = arg
                 renderer.cast_threads = cast_threads
-                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=arg)
-                conn.send(("frame", (f.depth, f.rgb, f.mask)))
+                renderer.set_car(*car) if car is not None else renderer.set_car(None)
+                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window)
+                conn.send(("frame", f))
         except BaseException as e:  # reported to the parent
             conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+def _renderer_sharing_scene(renderer: Renderer, world, config: RenderConfig) -> Renderer:
+    """A ``Renderer`` of ``world`` with ``config`` that casts in ``renderer``'s scene (the
+    same camera; the scene is the costly part, and the look only colours its hits)."""
+    new = Renderer(world, config)
+    new.cast_threads = renderer.cast_threads
+    new._scene_built, new._static_mesh = renderer._scene, None
+    return new
 
 
 class RenderProcess:
@@ -795,11 +810,35 @@ class RenderProcess:
             raise RuntimeError(f"render process sent {kind!r}, expected {expect!r}")
         return payload
 
-    def submit(self, pose: camera.Pose, outputs=("depth",)) -> None:
+    def configure(self, config: RenderConfig) -> None:
+        """Render the frames submitted from now on with ``config``'s look, noise and seed
+        (a fresh noise generator seeded ``config.seed``, as a new ``Renderer``'s), in the
+        scene the child has; its camera must be this process's (``check_casts_for``).
+        The child builds that renderer while the caller goes on: the next job waits."""
+        self.check_casts_for(config)
+        if self._pending is not None:
+            raise RuntimeError("RenderProcess.configure: the previous job was not collected")
+        self.wait_ready()
+        self._conn.send(("configure", None, config))
+        self._pending, self._pending_kind = "config", "configured"
+        self.config = config
+
+    def _collect_configure(self) -> None:
+        if self._pending_kind == "configured" and self._pending is not None:
+            self._pending = None
+            self._receive("configured")
+
+    def submit(self, pose: camera.Pose, outputs=("depth",), window=None, car=None) -> None:
+        """Start a frame (``Renderer.render``); ``result()`` collects it. ``window``
+        (u0, v0, w, h) or None; ``car`` (x, y, yaw) puts the car there for this frame (as
+        ``Renderer.set_car``), None renders none."""
+        self._collect_configure()
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
         self.wait_ready()
-        self._conn.send(("frame", _pose_tuple(pose), tuple(outputs)))
+        win = None if window is None else tuple(int(v) for v in window)
+        car = None if car is None else tuple(float(v) for v in car)
+        self._conn.send(("frame", _pose_tuple(pose), (tuple(outputs), win, car)))
         self._pending = pose
         self._pending_kind = "frame"
 
@@ -807,6 +846,7 @@ class RenderProcess:
         """Start the scene's cast of a frame (``Renderer.cast_scene``: no car, no noise;
         ``window`` (u0, v0, w, h) or None); ``result_cast()`` collects it. ``threads``:
         Open3D threads for this cast (None: the process's ``cast_threads``)."""
+        self._collect_configure()
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit_cast: the previous job was not collected")
         self.wait_ready()
@@ -827,11 +867,8 @@ class RenderProcess:
     def result(self) -> Frame:
         if self._pending is None or self._pending_kind != "frame":
             raise RuntimeError("RenderProcess.result: no frame was submitted")
-        pose, self._pending = self._pending, None
-        depth, rgb, mask = self._receive("frame")
-        return Frame(depth=depth, rgb=rgb, mask=mask, K=self.K.copy(), pose=pose,
-                     T_world_cam=camera.world_from_camera(pose), car=None,
-                     look=self.config.look)  # fmt: skip
+        self._pending = None
+        return self._receive("frame")
 
     def check_casts_for(self, config: RenderConfig) -> None:
         """Raise unless this process casts the frames of ``config`` (its camera: the

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavguide.perception.camera import pixel_to_world, world_heading, wrap_angle
+from uavguide.perception.numeric import median
 
 CAR_CENTER_HEIGHT = 0.75  # [m] labelled car centre above the ground (datasets/meshes.py)
 
@@ -102,7 +103,7 @@ def fit_ground_plane(points: np.ndarray, cfg: LocalizeConfig):
             return None  # points on a line: no plane
         coef = np.linalg.solve(ata, a.T @ p[:, 2])
         resid = p[:, 2] - a @ coef
-        keep = np.abs(resid - np.median(resid)) < cfg.outlier_m
+        keep = np.abs(resid - median(resid)) < cfg.outlier_m
         if keep.all() or keep.sum() < cfg.min_ground_points:
             break
         # Objects stand above the ground: after the first fit drop what is far from it.
@@ -190,7 +191,7 @@ def _top_surface_fix(box, u, v, yaw, depth, K, T_world_cam, cfg: LocalizeConfig,
     if len(z) < cfg.min_box_points:
         return CarFix(False, reason=f"only {len(z)} valid depths in the box", score=score)
     k = max(1, int(cfg.top_fraction * len(z)))
-    z_top = float(np.median(np.partition(z, k - 1)[:k]))
+    z_top = float(median(np.partition(z, k - 1)[:k]))
     # Along the optical axis the centre lies (top - centre height) deeper than the roof
     # (exact for a nadir camera over level ground).
     z_center = z_top + (cfg.top_height_m - cfg.center_height_m)
@@ -287,4 +288,4 @@ def ground_below_camera(
     if keep.sum() < min_points:
         return None
     pts = pixel_to_world(cc[keep] + 0.5, rr[keep] + 0.5, z[keep], K, T_world_cam)
-    return float(np.median(pts[:, 2]))
+    return float(median(pts[:, 2]))

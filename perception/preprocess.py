@@ -19,6 +19,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .numeric import median
+
 PREPROCESS_VERSION = 1
 HEIGHT_SCALE_M = 2.0  # [m] height channel = height / HEIGHT_SCALE_M
 HEIGHT_CLIP_M = 4.0  # [m] heights are clipped to +-HEIGHT_CLIP_M before scaling
@@ -93,10 +95,10 @@ def _fit_inverse_depth_plane(depth: np.ndarray) -> np.ndarray | None:
         if np.any(pred <= 0):
             # The plane passes behind the camera somewhere in view: fall back to a level
             # plane at the median depth rather than extrapolating nonsense.
-            return np.array([0.0, 0.0, 1.0 / float(np.median(z[keep]))])
+            return np.array([0.0, 0.0, 1.0 / float(median(z[keep]))])
         height = 1.0 / pred - z  # [m] along the optical axis, + above the ground
         r = height[keep]
-        sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        sigma = 1.4826 * float(median(np.abs(r - median(r))))
         keep = np.abs(height) < max(FIT_MIN_INLIER_M, FIT_SIGMAS * sigma)
     return coef
 

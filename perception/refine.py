@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 
 from .decode import Detections, wrap_angle
+from .numeric import median
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,7 @@ def _blob_points(blob: np.ndarray, origin, depth: np.ndarray, fx: float):
     z = z[np.isfinite(z) & (z > 0)]
     if len(z) == 0:
         return None
-    return rows, cols, np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1), fx / float(np.median(z))
+    return rows, cols, np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1), fx / float(median(z))
 
 
 @dataclass
@@ -290,8 +291,8 @@ def _end_kind(b: _CutBlob, distance: np.ndarray, config: RefineConfig) -> str | 
     tip = distance < config.tip_m * b.px_per_m
     if band.sum() < 5 or tip.sum() < 5:
         return None
-    level = float(np.median(b.heights[band]))
-    drop = level - float(np.median(b.heights[tip]))
+    level = float(median(b.heights[band]))
+    drop = level - float(median(b.heights[tip]))
     if level > config.cabin_min_m or drop > config.cabin_drop_min_m:
         return "rear"
     if level < config.bonnet_max_m and drop < config.bonnet_drop_max_m:

@@ -65,6 +65,8 @@ import open3d as o3d
 
 from uavguide.perception import camera
 
+from .numeric import median
+
 log = logging.getLogger(__name__)
 
 REASON_OK = "ok"
@@ -435,10 +437,10 @@ class RoadPlaneSegmenter:
                     raw = coarse & self._agree_full(rays, z, coarse, n32)
                 mask = self._road_component(raw)
         if mask is not None and c.height_window_px > 1:
-            fine = self._fine_band(height, sz, raw, mask, float(np.median(z[mask])), K)
+            fine = self._fine_band(height, sz, raw, mask, float(median(z[mask])), K)
             mask = self._road_component(raw & fine)
         if mask is not None and c.max_hole_m2 > 0:
-            px_per_m = K[0, 0] / max(float(np.median(z[mask])), 1e-3)
+            px_per_m = K[0, 0] / max(float(median(z[mask])), 1e-3)
             mask = _fill_holes(mask, c.max_hole_m2 * px_per_m**2)
         return mask
 
@@ -482,7 +484,7 @@ class RoadPlaneSegmenter:
         pg = camera.pixel_to_camera(uu, vv_, 1.0, K) * zg[..., None]  # (hg, wg, 3) [m]
         hgt = surf.height(pg).astype(f32)
         ag, bg = (pg @ surf.ea).astype(f32), (pg @ surf.eb).astype(f32)
-        z_med = float(np.median(zg[valid_g])) if valid_g.any() else 20.0
+        z_med = float(median(zg[valid_g])) if valid_g.any() else 20.0
         cell = z_med * g / K[0, 0]  # [m] grid cell size
         band = np.maximum(
             f32(c.grow_band_m), f32(c.band_sigmas / max(c.fit_smooth_px, 1)) * self._sigma(zg)

@@ -115,6 +115,7 @@ from uavguide.config import (
 from uavguide.control.drone import DroneLimits, DroneModel
 from uavguide.perception import camera
 from uavguide.perception.mapping import MapperConfig, RoadMapper, centerline_errors, save_map
+from uavguide.perception.numeric import median
 from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.pipeline.report import pyplot
 from uavguide.pipeline.threads import cv2_threads, lower_thread_priority
@@ -344,7 +345,7 @@ def measure_height(depth: np.ndarray, window: float, percentile: float):
     ch, cw = max(1, int(h * window / 2)), max(1, int(w * window / 2))
     win = depth[h // 2 - ch : h // 2 + ch, w // 2 - cw : w // 2 + cw]
     v = win[win > 0]
-    height = float(np.median(v)) if v.size >= 4 else None
+    height = float(median(v)) if v.size >= 4 else None
     sub = depth[::4, ::4]
     sv = sub[sub > 0]
     nearest = float(np.percentile(sv, percentile)) if sv.size >= 20 else None
@@ -468,7 +469,7 @@ def road_view(seg, depth, K, T_world_cam_est, cfg: MappingConfig) -> RoadView:
     pc = pc[pc[:, 2] > 0]
     pw = camera.transform_points(T_world_cam_est, pc)
     if ground_z is None and len(pw):
-        ground_z = float(np.median(pw[:, 2]))
+        ground_z = float(median(pw[:, 2]))
     return RoadView(pw[:, :2], height, nearest, ground_z, seg.mask, T_cam_world, dist)
 
 
@@ -512,7 +513,7 @@ def road_end_ahead(mask, K, T_cam_world, ground_z: float, start, direction,
         ends.append(e)
     if max(ends) - min(ends) > spread_m:
         return None
-    return float(np.median(ends))
+    return float(median(ends))
 
 
 @dataclass(frozen=True)
@@ -1259,7 +1260,7 @@ def find_end_step(along, z, cfg: MappingConfig) -> tuple[float, float] | None:
     for i in range(len(centres)):
         vals = z[order[bounds[i] : bounds[i + 1]]]
         if len(vals) >= 20:
-            med[i] = np.median(vals)
+            med[i] = median(vals)
     good = np.isfinite(med)
     xs, drops, level = [], [], []
     for x in np.arange(lo, hi, b / 2):

@@ -13,22 +13,29 @@ The closed loop, each control tick (20 Hz by default):
    instead (a reference for control, no perception).
    Detection window: once the track is fresh (an accepted fix within
    ``window_max_gap_s``) only a window round the predicted car is rendered and searched
-   (its projected diagonal plus ``window_margin_px`` each side, ~144x144 of 320x240 at
+   (its projected diagonal plus ``window_margin_px`` each side, ~112x112 of 320x240 at
    17 m), since those are the only pixels perception reads; otherwise (the first frame,
-   after misses) the full frame. Same pixels as the full frame there, a third of the ray
-   casting and network work: following ran 5.9-6.1x realtime on world1-3 against
-   2.6-2.8x with full frames. ``window_margin_px=0`` always renders full frames.
-   Frame pipeline: the drone's command for a tick comes from the estimate BEFORE that
-   tick's frame is measured (the dead-reckoned last fix), so the drone's pose at the next
-   camera tick, and with it the next view and window, are known before perception runs;
-   with ``render_async`` the next frame's scene is cast in a ``RenderProcess`` meanwhile.
-   The frame is finished here (car, noise, colour) after the next cast has started, so
-   that the finish overlaps it too: the same frames and run either way.
+   after misses) the full frame. Same pixels as the full frame there, a fifth of the ray
+   casting and network work (docs/CONTROL.md has the measurements).
+   ``window_margin_px=0`` always renders full frames.
+   Perception latency (``latency_ticks``, 1 by default, as in the mapping flight and on
+   a real drone): the frame taken at tick k is measured at tick k + 1. The track is
+   updated at the frame's time and then predicted to the tick's (the acceleration
+   commanded meanwhile is known); the drone's command and the next view follow from
+   that estimate. With ``render_async`` a ``RenderProcess`` renders frame k whole
+   (scene, car, noise, colour) while this process measures frame k - 1.
+   Without latency (``latency_ticks=0``): the drone's command for a tick comes from the
+   estimate BEFORE that tick's frame is measured (the dead-reckoned last fix), so the
+   drone's pose at the next camera tick, and with it the next view and window, are known
+   before perception runs; with ``render_async`` the next frame's scene is cast in a
+   ``RenderProcess`` meanwhile, and this frame is finished here (car, noise, colour)
+   after that cast has started. Either way: the same frames and run with or without
+   the render process.
 2. control: Stanley steering and P speed control on the map's centre line
    (``control.trajectory`` spline) with a curvature-based speed profile, all from the
-   ESTIMATED car state (fresh: this tick's frame); the drone's PD follower stays above
-   the estimate (one tick old, see 1.), its height above the ground measured from the
-   depth image (the previous frame's).
+   ESTIMATED car state (fresh: the last frame's fix, predicted to now); the drone's PD
+   follower stays above the estimate (see 1.), its height above the ground measured
+   from the depth image (the last measured frame's).
 3. physics: car (kinematic bicycle) and drone integrated at ``physics_hz``.
 
 The run ends when the estimated car reaches the map's end (or ``max_distance_m``), on a
@@ -171,17 +178,24 @@ class FollowConfig:
     # is rendered and searched (the car's projected diagonal plus this margin each side,
     # sides rounded up to the model's window multiple); a full frame otherwise. 0 = always
     # full frames. Needs a detector exported with dynamic H, W (``uavguide export``).
-    window_margin_px: int = 32  # [px]
+    window_margin_px: int = 16  # [px] (about 1 m at 17 m; 8 px still found every car)
     # [s] windows only while the last accepted fix is this recent at the frame's tick: the
     # view is planned a tick ahead, so 0.17 allows one missed frame at 20 Hz
     window_max_gap_s: float = 0.17
-    # The drone's command for a tick comes from the estimate before that tick's frame is
-    # measured, so the drone's pose at the next camera tick is known before perception
-    # runs: with render_async the scene for it is cast in a render process (one core)
-    # while this one measures the frame (the other). The car's pose is known only then:
-    # the car, the noise and the colour are added here. Same frames, same run either way.
-    # (Perception only: with true state there is nothing to overlap the render with.)
+    # Render in a render process (one core) while this one measures (the other): with
+    # latency_ticks=1 the whole next frame, with 0 the next frame's scene (the car, the
+    # noise and the colour are added here once the car's pose is known). Same frames,
+    # same run either way. (Perception only: with true state there is nothing to
+    # overlap the render with.)
     render_async: bool = True
+    # Perception latency [control ticks], perception mode only. 1: the frame taken at tick
+    # k is measured at tick k + 1 (as on a real drone, where a frame is processed while
+    # the next is taken, and as in the mapping flight): the track is updated at the
+    # frame's time and predicted to now. With render_async the render process then
+    # renders frame k whole (scene, car, noise, colour) while this one measures frame
+    # k - 1. 0: a frame is measured in its own tick (its scene cast beside, finished
+    # here). Same frames, same run with or without the render process, either way.
+    latency_ticks: int = 1
 
     def __post_init__(self):
         def need(ok: bool, name: str, why: str):
@@ -206,6 +220,7 @@ class FollowConfig:
         need(0 <= self.cap_margin < self.speed_cap, "cap_margin", "must be in [0, speed_cap)")
         need(self.window_margin_px >= 0, "window_margin_px", "must be >= 0 (0: full frames)")
         need(self.window_max_gap_s >= 0, "window_max_gap_s", "must be >= 0")
+        need(self.latency_ticks in (0, 1), "latency_ticks", "must be 0 or 1")
 
 
 def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 0.5):
@@ -316,10 +331,13 @@ class FollowLoop:
         # hands its own on); it builds its scene while this one sets up
         self.proc, self._own_proc = None, render_process is None
         # truth mode has no perception to overlap: a full frame each tick, cast here
+        self.late = cfg.state == "perception" and cfg.latency_ticks == 1
         if cfg.render_async and cfg.state == "perception":
             if render_process is not None:
                 render_process.check_casts_for(rc)
             self.proc = render_process or RenderProcess(world, rc, cast_threads=1)
+            if self.late:  # whole frames there: the child renders in this run's look
+                self.proc.configure(rc)
         self.renderer = Renderer(world, rc)  # its own scene only if it casts (lazy)
         self.K = self.renderer.K
         outputs = ["depth"]
@@ -364,12 +382,7 @@ class FollowLoop:
         frame): the scene's ``cast`` finished with the car where it is now."""
         car = self.car.state
         self.renderer.set_car(car.x, car.y, car.yaw)
-        frame = self.renderer.finish(cast, rng=self.rng, outputs=self.outputs)
-        if self.video is not None and window is not None:
-            from uavguide.datasets.render import crop_frame
-
-            return frame, crop_frame(frame, window)  # the video shows the whole view
-        return frame, frame
+        return self._seen(self.renderer.finish(cast, rng=self.rng, outputs=self.outputs), window)
 
     def _cast_window(self, window):
         return None if self.video is not None else window  # video: the whole view
@@ -382,7 +395,8 @@ class FollowLoop:
             predicted = _extrapolate(self.tracker.state, t_next - self._tracker_t)
         window = self._detection_window(t_next, predicted) if predicted is not None else None
         self._view = (self._camera_pose(), window)
-        self._submit_cast()
+        if not self.late:  # late: the whole frame is rendered at its tick (``_capture``)
+            self._submit_cast()
 
     def _submit_cast(self) -> None:
         """Start casting the planned view in the render process (if any). A window is cast
@@ -394,6 +408,42 @@ class FollowLoop:
         cast_window = self._cast_window(window)
         self.proc.submit_cast(pose, cast_window, threads=1 if cast_window is not None else 0)
         self._cast_pending = True
+
+    def _capture(self, t: float) -> None:
+        """Latency mode: take this tick's frame (the view planned a tick before, the car
+        where it is now): started in the render process, or rendered here; ``_collect``
+        takes it at the next tick."""
+        pose, window = self._view
+        car = self.car.state
+        frame = None
+        if self.proc is not None:
+            self.proc.submit(pose, self.outputs, window=self._cast_window(window),
+                             car=(car.x, car.y, car.yaw))  # fmt: skip
+        else:
+            self.renderer.set_car(car.x, car.y, car.yaw)
+            frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs,
+                                         window=self._cast_window(window))  # fmt: skip
+        self._taken = (frame, window, t)
+
+    def _collect(self):
+        """Latency mode: the frame taken at the last tick, as ``((frame, seen), its time)``,
+        or None (the first tick, or that was no camera tick)."""
+        if self._taken is None:
+            return None
+        (frame, window, t_taken), self._taken = self._taken, None
+        if frame is None:
+            frame = self.proc.result()
+            self.timer.lap("render_wait")  # the render process still rendering
+        return self._seen(frame, window), t_taken
+
+    def _seen(self, frame, window):
+        """(frame, what perception sees of it): the frame, or with a video (whole views)
+        its detection window."""
+        if self.video is not None and window is not None:
+            from uavguide.datasets.render import crop_frame
+
+            return frame, crop_frame(frame, window)
+        return frame, frame
 
     def _predicted_centre(self, predicted) -> np.ndarray:
         """World point (3,) of the tracked car's centre: the track's xy at the last fix's
@@ -500,8 +550,10 @@ class FollowLoop:
         return bool(np.all(z > 0) and np.all((uv[:, 0] >= 0) & (uv[:, 0] <= w)
                                              & (uv[:, 1] >= 0) & (uv[:, 1] <= h)))  # fmt: skip
 
-    def _estimate(self, meas, t: float):
-        """Fuse this tick's measurement: (estimate or None, accepted, lost).
+    def _estimate(self, meas, t: float, t_frame: float):
+        """Fuse the measurement of the frame taken at ``t_frame`` (this tick ``t``, or the
+        last one with latency: the track is then updated there and predicted to ``t``):
+        (estimate or None, accepted, lost).
 
         A fresh estimate (perception: the tracker right after an accepted update; truth:
         the true pose) also resets the dead-reckoning model, a bicycle model driven by
@@ -513,9 +565,11 @@ class FollowLoop:
         accepted = meas is not None and meas.xyyaw is not None
         if accepted and cfg.state == "perception":
             accepted = self.tracker.update(*meas.xyyaw)
+        if self.late:
+            self._predict_tracker()
         if accepted:
             est = self.tracker.state if cfg.state == "perception" else self.car.state
-            self._last_fix_t = t
+            self._last_fix_t = t_frame
             self.dead_reckoning.reset(est.x, est.y, est.yaw, max(0.0, est.v),
                                       self.dead_reckoning.state.steer)  # fmt: skip
             fresh = est
@@ -533,19 +587,21 @@ class FollowLoop:
             self.tracker.predict(self.dt, max(-vp.brake_max, min(vp.accel_max, self.accel_cmd)))
             self._tracker_t += self.dt
 
-    def _sense(self, t: float, camera_frame):
-        """Measure this tick's frame, if it is a camera tick ((frame, seen) or None), and
-        fuse: (estimate or None, lost)."""
+    def _sense(self, t: float, camera_frame, t_frame: float | None = None):
+        """Measure a frame ((frame, seen) or None: no camera tick) taken at ``t_frame``
+        (None: now, ``t``) and fuse: (estimate or None, lost)."""
+        t_frame = t if t_frame is None else t_frame
         frame = meas = None
         if camera_frame is not None:
             frame, seen = camera_frame
             predicted = self.tracker.state if self.cfg.state == "perception" else None
-            meas = self._measure(seen, t, predicted)
-        estimate, accepted, lost = self._estimate(meas, t)
+            meas = self._measure(seen, t_frame, predicted)
+        estimate, accepted, lost = self._estimate(meas, t, t_frame)
         self._ticked = True
         if frame is not None:
             px = seen.depth.size / float(self.cfg.width * self.cfg.height)
-            self.cam_rows.append((t, accepted, self._in_view(frame), meas.n_detections, px))
+            self.cam_rows.append((t_frame, accepted, self._in_view(frame), meas.n_detections,
+                                  px))  # fmt: skip
             g = ground_below_camera(seen.depth, seen.K, seen.T_world_cam, meas.box)
             self.height_meas = None if g is None else self.drone.state.z - g
             if self.video is not None:
@@ -613,33 +669,19 @@ class FollowLoop:
         self.steer_cmd, self.accel_cmd, self.v_ref = 0.0, 0.0, 0.0
         self.height_meas = None
         self._view, self._cast_pending = (self._camera_pose(), None), False  # full first frame
-        self._submit_cast()
+        self._taken = None  # latency mode: the frame taken at the last tick
+        if not self.late:
+            self._submit_cast()
         stop_reason = "time_limit"
         t = 0.0
         self.timer = _Timer()
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for tick in range(int(math.ceil(cfg.max_time_s / self.dt))):
             t = tick * self.dt
-            camera_frame = scene = None
-            if t + 1e-9 >= self._next_cam:  # camera tick
-                self._next_cam += 1.0 / cfg.camera_hz
-                scene = self._scene_cast()  # (cast, window)
-                self.timer.lap("render")  # the cast here, without a render process
-            self._predict_tracker()
-            # the drone's command from what was known before this frame: its pose at the
-            # next camera tick is then known, and that frame's scene is cast meanwhile
-            # (from here: this frame's finish overlaps it too)
-            d = self.drone.state
-            dcmd = follow_command(d, self._drone_target(), self.follower, self.drone_limits,
-                                  self.height_meas, self.view)  # fmt: skip
-            self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
-            if t + self.dt + 1e-9 >= self._next_cam:
-                self._plan_view(t + self.dt)
-            self.timer.lap("drone")
-            if scene is not None:
-                camera_frame = self._frame(*scene)
-                self.timer.lap("render")
-            estimate, lost = self._sense(t, camera_frame)
+            if self.late:
+                d, estimate, lost = self._late_tick(t)
+            else:
+                d, estimate, lost = self._tick(t)
             reason = self._decide(t, estimate, lost)
             self.timer.lap("control")
             if reason is not None and reason != "lost_track":
@@ -666,6 +708,50 @@ class FollowLoop:
             "timer": dict(self.timer.total),
             "timer_cpu": dict(self.timer.cpu),
         }
+
+    def _tick(self, t: float):
+        """Sense and fly one tick without latency: (drone state at t, estimate, lost)."""
+        cfg = self.cfg
+        camera_frame = scene = None
+        if t + 1e-9 >= self._next_cam:  # camera tick
+            self._next_cam += 1.0 / cfg.camera_hz
+            scene = self._scene_cast()  # (cast, window)
+            self.timer.lap("render")  # the cast here, without a render process
+        self._predict_tracker()
+        # the drone's command from what was known before this frame: its pose at the
+        # next camera tick is then known, and that frame's scene is cast meanwhile
+        # (from here: this frame's finish overlaps it too)
+        d = self._fly_drone(t)
+        if scene is not None:
+            camera_frame = self._frame(*scene)
+            self.timer.lap("render")
+        estimate, lost = self._sense(t, camera_frame)
+        return d, estimate, lost
+
+    def _late_tick(self, t: float):
+        """Sense and fly one tick with a tick's latency: take this tick's frame (rendered
+        beside while) the last tick's is measured; then the drone's command from that
+        fresh estimate. (drone state at t, estimate, lost)."""
+        taken = self._collect()
+        if t + 1e-9 >= self._next_cam:  # camera tick
+            self._next_cam += 1.0 / self.cfg.camera_hz
+            self._capture(t)
+            self.timer.lap("render")  # the whole frame here, without a render process
+        camera_frame, t_frame = (None, None) if taken is None else taken
+        estimate, lost = self._sense(t, camera_frame, t_frame)
+        return self._fly_drone(t), estimate, lost
+
+    def _fly_drone(self, t: float):
+        """The drone's command and step for this tick, then the next camera tick's view;
+        returns the drone's state before the step."""
+        d = self.drone.state
+        dcmd = follow_command(d, self._drone_target(), self.follower, self.drone_limits,
+                              self.height_meas, self.view)  # fmt: skip
+        self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
+        if t + self.dt + 1e-9 >= self._next_cam:
+            self._plan_view(t + self.dt)
+        self.timer.lap("drone")
+        return d
 
     def _row(self, t, car, est, lost, d):
         v_ref, steer_cmd, accel_cmd, height_meas = (

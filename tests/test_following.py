@@ -108,18 +108,41 @@ def test_perception_in_the_loop_short_run(short_world, tmp_path):
 
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
-def test_the_render_process_gives_the_same_run(short_world, tmp_path):
-    """render_async casts each frame's scene in a render process while the loop measures
-    the frame before: the frames, and so the whole run, are the same as in-process."""
+@pytest.mark.parametrize("latency", [0, 1])
+def test_the_render_process_gives_the_same_run(short_world, tmp_path, latency):
+    """render_async renders in a render process while this one measures: without latency
+    the next frame's scene (finished here), with it the whole next frame (scene, car,
+    noise, colour). The frames, and so the whole run, are the same as in-process."""
     logs = []
     for ra in (False, True):
         cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
-                           max_distance_m=40.0, render_async=ra)  # fmt: skip
+                           max_distance_m=40.0, render_async=ra,
+                           latency_ticks=latency)  # fmt: skip
         m = run_following(short_world, fixture_map(short_world), cfg, tmp_path / str(ra))
         assert m["completed"], m["stop_reason"]
         assert m["window_rate"] > 0.5  # windows as well as full frames went through it
         logs.append((tmp_path / str(ra) / "log.csv").read_text())
     assert logs[0] == logs[1]
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
+def test_latency_measures_each_frame_a_tick_later(short_world, tmp_path):
+    """With latency_ticks=1 the frame of tick k is measured at tick k + 1: the first fix
+    (frame 0) reaches the estimate one tick later than without latency, and the
+    estimate is the track predicted to the tick's time, so it still meets the bounds."""
+    first = {}
+    for latency in (0, 1):
+        cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
+                           max_distance_m=60.0, render_async=False,
+                           latency_ticks=latency)  # fmt: skip
+        out = tmp_path / str(latency)
+        m = run_following(short_world, fixture_map(short_world), cfg, out)
+        assert m["completed"], m["stop_reason"]
+        assert m["position_error_mean_m"] <= 0.3 and m["cross_track_max_m"] <= 0.5
+        rows = np.genfromtxt(out / "log.csv", delimiter=",", names=True)
+        first[latency] = float(rows["t"][np.isfinite(rows["x_est"])][0])
+    dt = 1.0 / FollowConfig().control_hz
+    assert first[0] == 0.0 and first[1] == pytest.approx(dt)
 
 
 def test_missing_model_is_a_clear_error(short_world, tmp_path):
@@ -137,6 +160,8 @@ def test_config_rejects_bad_values():
         apply_overrides(FollowConfig(), ["drone_height_m=25"])
     with pytest.raises(ConfigError, match="window_margin_px"):
         apply_overrides(FollowConfig(), ["window_margin_px=-1"])
+    with pytest.raises(ConfigError, match="latency_ticks"):
+        apply_overrides(FollowConfig(), ["latency_ticks=2"])
     assert apply_overrides(FollowConfig(), ["stanley.k_e=2.5"]).stanley.k_e == 2.5
 
 

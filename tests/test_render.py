@@ -449,6 +449,25 @@ def test_render_process_gives_the_renderers_frames():
             assert np.array_equal(got.depth, want.depth) and np.array_equal(got.mask, want.mask)
             assert got.window == want.window
             np.testing.assert_array_equal(got.K, want.K)
+    # configured for another look (its own seeded noise), with the car and a window:
+    # the frames of a Renderer of that config, the same car and its own generator
+    winter = RenderConfig(width=96, height=72, seed=9, look="winter")
+    other = Renderer(world, winter)
+    rng_w = np.random.default_rng(winter.seed)
+    with RenderProcess(world, cfg) as proc:
+        proc.configure(winter)
+        for i, window in enumerate((None, (20, 10, 48, 40))):
+            x, y = (float(v) for v in world.road_point(30.0 + i)[:2])
+            proc.submit(poses[1], ("depth", "rgb"), window=window, car=(x, y, 0.4))
+            other.set_car(x, y, 0.4)
+            want = other.render(poses[1], rng=rng_w, outputs=("depth", "rgb"), window=window)
+            got = proc.result()
+            assert got.car_pixels_unoccluded == want.car_pixels_unoccluded > 0
+            assert np.array_equal(got.depth, want.depth) and np.array_equal(got.rgb, want.rgb)
+            assert got.window == want.window and got.car == want.car and got.look == "winter"
+            np.testing.assert_array_equal(got.K, want.K)
+        with pytest.raises(ValueError, match="width"):
+            proc.configure(RenderConfig(width=64, height=72))
     # a renderer the child cannot build: the parent gets the child's error (the child
     # starts in the background: at the first frame or wait_ready)
     with (
