@@ -24,9 +24,11 @@ NOTE = (
     "/ CPU s of the process (the machine is shared: wall time counts others' work too). "
     "ms columns: mean wall time per control tick (cpu_ms: CPU). 'full frames': every camera "
     "tick renders and searches the whole 320x240 frame (default: a window round the tracked "
-    "car). render_ms includes the wait for the render process (render_async: the next "
-    "frame's scene is cast there while this process measures the frame; 'render in-process': "
-    "both here, one after the other). Bars: xt_rms <= 0.15 m, "
+    "car). render_ms includes the wait for the render process (render_async, default with "
+    "latency_ticks=1: the next frame is rendered whole there while this process measures the "
+    "last one; 'no latency': a frame is measured in its own tick, its scene cast there and "
+    "finished here; 'render in-process': all here, one after the other). Bars: xt_rms <= "
+    "0.15 m, "
     "xt_max <= 0.5 m, time_ratio <= 1.10, in_view 1.0, realtime >= 5."
 )
 
@@ -41,6 +43,7 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
         ("perception/" + method + ", full frames", {**perception, "window_margin_px": 0}),
         ("perception/" + method + ", network headings", {**perception, "refine_heading": False}),
         ("perception/" + method + ", render in-process", {**perception, "render_async": False}),
+        ("perception/" + method + ", no latency", {**perception, "latency_ticks": 0}),
         ("truth", {"state": "truth"}),
     ]
     if not quick:

@@ -114,7 +114,11 @@ def run_mission(
         world = load_world(world_name)
         if proc is not None:
             proc.provide_world(world)
-        world.meshes()  # the following's renderer needs them: built while the process starts
+        late = follow_config.state == "perception" and follow_config.latency_ticks == 1
+        if proc is None or not late:
+            # the following renders here too (its renderer needs them): built now, while
+            # the render process starts; with latency it renders only in that process
+            world.meshes()
         if map_path is None:
             mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc))
             map_path = out / "mapping" / "map.json"

@@ -306,7 +306,7 @@ class FollowLoop:
 
     def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None,
                  render_process=None):  # fmt: skip
-        from uavguide.datasets.render import NoiseConfig, RenderConfig, Renderer, RenderProcess
+        from uavguide.datasets.render import NoiseConfig, RenderConfig, RenderProcess
 
         self.world, self.cfg = world, cfg
         self.dt = 1.0 / cfg.control_hz
@@ -338,8 +338,10 @@ class FollowLoop:
             self.proc = render_process or RenderProcess(world, rc, cast_threads=1)
             if self.late:  # whole frames there: the child renders in this run's look
                 self.proc.configure(rc)
-        self.renderer = Renderer(world, rc)  # its own scene only if it casts (lazy)
-        self.K = self.renderer.K
+        # this process's renderer, built at its first use: with latency and a render
+        # process it is never needed (its own scene only if it casts, also lazily)
+        self._rc, self._renderer = rc, None
+        self.K = rc.intrinsics.K.copy()
         outputs = ["depth"]
         if video is not None or (detector is not None and detector.needs_rgb):
             outputs.append("rgb")
@@ -364,6 +366,14 @@ class FollowLoop:
         self.last_car_z: float | None = None  # [m] ground height at the last fix
         if self.proc is not None:
             self.proc.wait_ready()  # its start-up is setup, not loop time
+
+    @property
+    def renderer(self):
+        if self._renderer is None:
+            from uavguide.datasets.render import Renderer
+
+            self._renderer = Renderer(self.world, self._rc)
+        return self._renderer
 
     # ---------------------------------------------------------------- per tick
     def _scene_cast(self):
