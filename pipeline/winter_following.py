@@ -740,7 +740,7 @@ class FollowLoop:
 
     def _late_tick(self, t: float):
         """Sense and fly one tick with a tick's latency: take this tick's frame (rendered
-        beside while) the last tick's is measured; then the drone's command from that
+        beside) while the last tick's is measured; then the drone's command from that
         fresh estimate. (drone state at t, estimate, lost)."""
         taken = self._collect()
         if t + 1e-9 >= self._next_cam:  # camera tick
