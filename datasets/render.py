@@ -717,7 +717,7 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
             else:
                 outputs, window, car = arg
                 renderer.cast_threads = cast_threads
-                renderer.set_car(*car) if car is not None else renderer.set_car(None)
+                renderer.set_car(*(car if car is not None else (None,)))  # None: no car
                 f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window)
                 conn.send(("frame", f))
         except BaseException as e:  # reported to the parent
@@ -820,7 +820,7 @@ class RenderProcess:
             raise RuntimeError("RenderProcess.configure: the previous job was not collected")
         self.wait_ready()
         self._conn.send(("configure", None, config))
-        self._pending, self._pending_kind = "config", "configured"
+        self._pending, self._pending_kind = config, "configured"  # a job in flight too
         self.config = config
 
     def _collect_configure(self) -> None:

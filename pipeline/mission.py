@@ -114,8 +114,7 @@ def run_mission(
         world = load_world(world_name)
         if proc is not None:
             proc.provide_world(world)
-        late = follow_config.state == "perception" and follow_config.latency_ticks == 1
-        if proc is None or not late:
+        if proc is None or not follow_config.measures_late:
             # the following renders here too (its renderer needs them): built now, while
             # the render process starts; with latency it renders only in that process
             world.meshes()

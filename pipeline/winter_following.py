@@ -197,6 +197,12 @@ class FollowConfig:
     # here). Same frames, same run with or without the render process, either way.
     latency_ticks: int = 1
 
+    @property
+    def measures_late(self) -> bool:
+        """Whether frames are measured a tick after they are taken (``latency_ticks``:
+        perception only)."""
+        return self.state == "perception" and self.latency_ticks == 1
+
     def __post_init__(self):
         def need(ok: bool, name: str, why: str):
             if not ok:
@@ -331,7 +337,7 @@ class FollowLoop:
         # hands its own on); it builds its scene while this one sets up
         self.proc, self._own_proc = None, render_process is None
         # truth mode has no perception to overlap: a full frame each tick, cast here
-        self.late = cfg.state == "perception" and cfg.latency_ticks == 1
+        self.late = cfg.measures_late
         if cfg.render_async and cfg.state == "perception":
             if render_process is not None:
                 render_process.check_casts_for(rc)
