@@ -24,6 +24,7 @@ BENCHMARKS = [
     ("benchmarks.bench_render", "Renderer (Open3D ray casting: depth + RGB + mask)"),
     ("benchmarks.bench_detector", "Detector (ONNX Runtime vs PyTorch eager, seed baselines)"),
     ("benchmarks.bench_road", "Road segmentation"),
+    ("benchmarks.bench_calls", "Per-tick calls (steering, speed, bicycle, tracker)"),
     ("benchmarks.bench_mission", "Closed-loop missions"),
 ]
 

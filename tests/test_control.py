@@ -6,7 +6,6 @@ Property tests with tolerances plus closed-loop tests that assert error bounds.
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -321,30 +320,6 @@ def test_stanley_terms_and_rate_limit():
     assert seed_gain_schedule(5.0) == (6.0, 8.0)
     assert seed_gain_schedule(20.0) == (2.0, 6.0)
     assert seed_gain_schedule(14.0) == pytest.approx((4.0, 7.0))
-
-
-def test_controller_calls_are_cheap():
-    path = Trajectory(hairpin_road(6.0))
-    prof = physical_profile(path)
-    state = VehicleState(30.0, 0.2, 0.05, 6.0)
-    car = BicycleModel(PRIUS, v=5.0)
-    costs = {"stanley": [], "speed": [], "vehicle": []}
-    for _ in range(300):
-        t0 = time.perf_counter()
-        stanley_steer(state, path, s_hint=31.0, prev_steer=0.0, dt=0.05)
-        t1 = time.perf_counter()
-        speed_command(state, 30.0, prof)
-        t2 = time.perf_counter()
-        car.step(0.1, 0.2, 0.01)
-        t3 = time.perf_counter()
-        costs["stanley"].append(t1 - t0)
-        costs["speed"].append(t2 - t1)
-        costs["vehicle"].append(t3 - t2)
-    # budgets 0.2 ms / 0.2 ms / 0.1 ms; medians are ~5x below on this machine, the
-    # asserted bounds leave room for a loaded shared CPU
-    assert np.median(costs["stanley"]) < 0.4e-3
-    assert np.median(costs["speed"]) < 0.4e-3
-    assert np.median(costs["vehicle"]) < 0.1e-3
 
 
 # ---------------------------------------------------------------- longitudinal

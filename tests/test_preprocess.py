@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -147,14 +145,8 @@ def test_meta_is_json_and_consistent():
     assert meta["height_scale_m"] == pp.HEIGHT_SCALE_M and meta["version"] == pp.PREPROCESS_VERSION
 
 
-def test_numpy_only_and_fast():
+def test_numpy_only():
+    # the ONNX path must not pull in torch or the config module; its speed is in
+    # benchmarks/bench_detector.py ("preprocess"), not in a timed test
     src = Path(pp.__file__).read_text()
     assert "import torch" not in src and "uavguide.config" not in src
-    depth, _ = plane_scene(320, 240, POSES[1], (0.05, 0.0), box=(0, 4, 0, 2), box_height=1.5)
-    rgb = np.zeros((240, 320, 3), np.uint8)
-    best = math.inf
-    for _ in range(30):
-        t0 = time.perf_counter()
-        pp.make_input(rgb, depth, "depth", (320, 240))
-        best = min(best, time.perf_counter() - t0)
-    assert best < 1.5e-3, f"make_input took {best * 1e3:.2f} ms for 320x240"

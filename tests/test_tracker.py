@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -204,17 +203,6 @@ def test_closed_loop_on_tracker_estimates():
     assert np.sqrt(np.mean(lateral**2)) <= 0.15
     assert np.max(np.abs(lateral)) <= 0.5
     assert t <= 1.10 * time_min_s(path)
-
-
-def test_step_is_cheap():
-    tracker = CarTracker()
-    tracker.step(DT, (0.0, 0.0, 0.0))
-    costs = []
-    for k in range(300):
-        t0 = time.perf_counter()
-        tracker.step(DT, (0.25 * k, 0.0, 0.0), 0.0)
-        costs.append(time.perf_counter() - t0)
-    assert np.median(costs) < 0.5e-3  # ~0.1 ms here; loose for a loaded shared CPU
 
 
 @pytest.mark.parametrize(
