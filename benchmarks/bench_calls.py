@@ -1,5 +1,6 @@
 """Per-tick calls of the following: Stanley steering, the speed command, a 100 Hz bicycle
-step and a tracker step, each on world1's true centre line, against its budget.
+step and a tracker step, each on world1's true centre line, and the detector's input
+(``preprocess.make_input``) of a 320x240 frame over world1, each against its budget.
 
 These used to be timed asserts in the tests; a shared CI machine made them flaky, so the
 budgets are checked here, where the numbers are recorded, not in ``make test``.
@@ -19,17 +20,37 @@ from uavguide.control.speed_profile import physical_profile
 from uavguide.control.stanley import stanley_steer
 from uavguide.control.trajectory import Trajectory
 from uavguide.control.vehicle import BicycleModel, VehicleState
-from uavguide.datasets.world import NAMED_WORLDS, road_centerline
+from uavguide.datasets.world import NAMED_WORLDS, load_world, road_centerline
+from uavguide.perception.preprocess import make_input
 from uavguide.perception.tracker import CarTracker
 
 NOTE = (
     "Median and 95th percentile wall time of one call, over calls spread along the road "
     "(world1's true centre line, the car 0.2 m off it and 0.05 rad yawed, at 6 m/s). "
     "Budget: what one 20 Hz control tick (50 ms, of which the camera frame takes most) can "
-    "spend on the call; the bicycle is stepped 5 times a tick (100 Hz)."
+    "spend on the call; the bicycle is stepped 5 times a tick (100 Hz). make_input: the "
+    "detector's input planes from a whole 320x240 frame (the following passes a window, "
+    "smaller), car in view, drone 17 m up."
 )
 
 DT = 0.05  # [s] control tick
+
+
+def _frames(path: Trajectory, n: int = 8) -> list[tuple]:
+    """(rgb, depth) of ``n`` 320x240 winter frames along world1, the car below the drone."""
+    from uavguide.datasets.render import RenderConfig, Renderer
+    from uavguide.perception.camera import Pose
+
+    world = load_world("world1")
+    renderer = Renderer(world, RenderConfig(width=320, height=240, look="winter", seed=0))
+    frames = []
+    for s in np.linspace(20.0, path.length - 20.0, n):
+        x, y = path.position(s)
+        yaw = float(path.yaw(s))
+        car = renderer.set_car(float(x), float(y), yaw)
+        f = renderer.render(Pose(float(x), float(y), car.z + 17.0, 0.0, 0.0, yaw))
+        frames.append((f.rgb, f.depth))
+    return frames
 
 
 def _time_us(fn, args: list, reps: int) -> tuple[float, float]:
@@ -78,6 +99,11 @@ def run(quick: bool = False) -> list[dict]:
         ("bicycle step (x5 a tick)", lambda: car.step(0.1, 0.2, 0.01), [()], 100.0),
         ("tracker step", track_step, [()], 500.0),
     ]
+    frames = _frames(path)
+    for channels in ("depth", "rgbd"):
+        calls.append((f"make_input 320x240 {channels}",
+                      lambda rgb, depth, c=channels: make_input(rgb, depth, c, (320, 240)),
+                      frames, 1500.0))  # fmt: skip
     rows = []
     for name, fn, args, budget in calls:
         med, p95 = _time_us(fn, args, reps)
