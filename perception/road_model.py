@@ -22,6 +22,9 @@ its own functions:
    correction of graded bends), as the plane segmenter's final refit.
 3. Edges, centre line and world points: ``RoadPlaneSegmenter.add_edges`` (cross sections,
    sub-pixel edges, back-projection onto the surface) on the learned mask.
+   ``segment(..., sections=False)`` stops after step 2's plane (no surface, no cross
+   sections, and so no no-edges test): mask, plane and heights, which is all a flight's
+   guidance reads (a third less time a frame).
 
 Errors: a missing, corrupt or foreign model file (or one made with other preprocessing)
 raises ``ModelError`` (from ``perception.onnx_runtime``) naming the file; a depth frame
@@ -490,9 +493,10 @@ class RoadModelSegmenter:
         return self.logits(depth, K) > self.threshold
 
     # -------------------------------------------------------------- segment
-    def segment(self, depth, K, T_world_cam=None) -> RoadSegmentation:
+    def segment(self, depth, K, T_world_cam=None, sections: bool = True) -> RoadSegmentation:
         """Road of one depth frame (H, W) [m] (0 = no return), intrinsics K (3, 3) and an
-        optional camera pose (4, 4) for the world fields; see the module doc."""
+        optional camera pose (4, 4) for the world fields; see the module doc.
+        ``sections=False``: mask, plane and heights only (steps 1-2 without the surface)."""
         t0 = time.perf_counter()
         c = self._plane.config
         logits = self.logits(depth, K)  # checks the frame and K
@@ -516,7 +520,7 @@ class RoadModelSegmenter:
 
         rays = self._plane.rays_for(K, h, w)  # (H, W, 3) float32, z = 1
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
-        plane, surface = self._fit_surface(rays, depth, road_pts, up)
+        plane, surface = self._fit_surface(rays, depth, road_pts, up, sections)
         n = plane[:3].astype(np.float32)
         height = depth * (rays[..., 0] * n[0] + rays[..., 1] * n[1] + n[2]) + np.float32(plane[3])
         height[~valid] = np.nan
@@ -530,15 +534,17 @@ class RoadModelSegmenter:
             inlier_share=share,
             T_world_cam=T,
         )
-        self._plane.add_edges(seg, K, T)  # road_plane's cross sections and back-projection
-        if len(seg.center_px) == 0:
-            seg.ok, seg.reason = False, REASON_NO_EDGES
+        if sections:
+            self._plane.add_edges(seg, K, T)  # road_plane's cross sections, back-projection
+            if len(seg.center_px) == 0:
+                seg.ok, seg.reason = False, REASON_NO_EDGES
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 
-    def _fit_surface(self, rays, depth, mask, up) -> tuple[np.ndarray, RoadSurface]:
-        """Plane and road surface (camera frame) of the points of ``mask`` (H, W) bool (valid
-        depth only); see the module doc."""
+    def _fit_surface(self, rays, depth, mask, up, surface: bool = True):
+        """(plane, road surface) in the camera frame of the points of ``mask`` (H, W) bool
+        (valid depth only); see the module doc. ``surface=False``: the plane's flat surface
+        (no along-road fit)."""
         g = self.geometry
         stride = max(1, int(round(math.sqrt(mask.sum() / g.fit_points))))
         sub = mask[::stride, ::stride]
@@ -555,8 +561,6 @@ class RoadModelSegmenter:
             plane = orient_plane(fit_plane_lsq(pts[inl], wgt[inl]), up)
         band = np.maximum(g.plane_band_m, g.plane_band_sigmas * sigma)
         inl = np.abs(pts @ plane[:3] + plane[3]) < band
-        if self._plane.config.surface_iters and inl.sum() >= 20:
-            surface = fit_surface(pts[inl], plane, [wgt[inl]], start_degree=3)
-        else:
-            surface = RoadSurface.flat(plane)
-        return plane, surface
+        if surface and self._plane.config.surface_iters and inl.sum() >= 20:
+            return plane, fit_surface(pts[inl], plane, [wgt[inl]], start_degree=3)
+        return plane, RoadSurface.flat(plane)

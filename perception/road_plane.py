@@ -688,11 +688,13 @@ class RoadPlaneSegmenter:
         )
 
     # ---------------------------------------------------------------- main
-    def segment(self, depth, K, T_world_cam=None) -> RoadSegmentation:
+    def segment(self, depth, K, T_world_cam=None, sections: bool = True) -> RoadSegmentation:
         """Road of one depth frame (H, W) [m] (0 = no return) with intrinsics K (3, 3).
 
         ``T_world_cam`` (4, 4) is optional: it gives the world fields, and the true 'up'
         for the plane's tilt test (without it the camera's -z stands for up: nadir view).
+        ``sections=False`` leaves out the cross sections (``add_edges``) and with them the
+        no-edges test: mask, plane, surface and heights only.
         """
         t0 = time.perf_counter()
         c = self.config
@@ -769,9 +771,10 @@ class RoadPlaneSegmenter:
             inlier_share=share,
             T_world_cam=T,
         )
-        self.add_edges(seg, K, T)
-        if len(seg.center_px) == 0:
-            seg.ok, seg.reason = False, REASON_NO_EDGES
+        if sections:
+            self.add_edges(seg, K, T)
+            if len(seg.center_px) == 0:
+                seg.ok, seg.reason = False, REASON_NO_EDGES
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 

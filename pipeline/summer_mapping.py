@@ -1293,7 +1293,8 @@ def _survey_frame(guidance, end_model, seg_model, seg, view, depth, K,
         return None
     mask = None
     if end_model is not None:
-        end_seg = seg if end_model is seg_model else end_model.segment(depth, K, T_est)
+        end_seg = (seg if end_model is seg_model
+                   else end_model.segment(depth, K, T_est, sections=False))  # fmt: skip
         mask = end_seg.mask if end_seg.ok else None
     along = z = np.zeros(0)
     sv = guidance.survey
@@ -1572,7 +1573,8 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     seg_model, end_model, map_model, pool = models
     frame = seen.frame
     T_est = camera.world_from_camera(seen.pose_est)
-    seg = seg_model.segment(frame.depth, K, T_est)
+    # The guidance reads the mask and the plane; cross sections only where they are mapped
+    seg = seg_model.segment(frame.depth, K, T_est, sections=map_model is seg_model)
     timer.lap("segment")
     view = road_view(seg, frame.depth, K, T_est, cfg)
     survey = _survey_frame(guidance, end_model, seg_model, seg, view, frame.depth, K, T_est)

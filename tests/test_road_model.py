@@ -22,7 +22,7 @@ from uavguide.perception.road_model import (
     model_info,
     resolve_model_path,
 )
-from uavguide.perception.road_plane import RoadSegmentation
+from uavguide.perception.road_plane import REASON_NO_EDGES, RoadSegmentation
 from uavguide.training import evaluate_road, train_road
 
 FRAMES = 6
@@ -175,6 +175,28 @@ def test_shipped_model_finds_the_road(data):
             w = r.widths
             assert 4.0 < np.median(w) < 10.0  # the road is 7 m wide
     assert np.mean(ious) > 0.8, ious
+
+
+def test_segment_without_sections_keeps_mask_and_plane(data):
+    # what a flight's guidance reads (mask, plane, heights, ok) is the same without the
+    # cross sections; only the sections (and the along-road surface) are left out
+    path = resolve_model_path(DEFAULT_MODEL)
+    if not path.is_file():
+        pytest.skip(f"{DEFAULT_MODEL} is not shipped in this checkout")
+    ds = load_dataset(data)
+    seg = RoadModelSegmenter(path)
+    n_ok = 0
+    for img in ds.images:
+        depth, K, T = ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"])
+        full, lean = seg.segment(depth, K, T), seg.segment(depth, K, T, sections=False)
+        assert np.array_equal(full.mask, lean.mask) and full.plane == lean.plane
+        np.testing.assert_array_equal(full.height_above_plane, lean.height_above_plane)
+        assert lean.center_px.shape == (0, 2) and lean.edges_world is None
+        assert lean.surface is not None and np.array_equal(lean.surface.plane, lean.plane)
+        assert lean.ok == (full.ok or full.reason == REASON_NO_EDGES)
+        n_ok += full.ok
+        assert full.ok == (len(full.center_px) > 0)
+    assert n_ok > 0
 
 
 def test_missing_and_corrupt_model_errors(tmp_path, run):

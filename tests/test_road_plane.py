@@ -196,6 +196,19 @@ def test_without_pose_gives_camera_frame_results_only():
     assert np.allclose(back, with_pose.edges_cam[0])
 
 
+def test_without_sections_the_same_mask_plane_and_surface():
+    rng = np.random.default_rng(4)
+    depth, _, T, _, _ = strip_frame()
+    depth = add_noise(depth, rng)
+    full = RoadPlaneSegmenter().segment(depth, K, T)
+    lean = RoadPlaneSegmenter().segment(depth, K, T, sections=False)
+    assert full.ok and lean.ok and len(full.center_px) > 0
+    assert np.array_equal(full.mask, lean.mask) and full.plane == lean.plane
+    np.testing.assert_array_equal(full.height_above_plane, lean.height_above_plane)
+    assert np.array_equal(full.surface.plane, lean.surface.plane)
+    assert len(lean.center_px) == 0 and lean.edges_world is None
+
+
 def test_left_edge_is_left_of_the_direction():
     depth, _, T, _, n_left = strip_frame(yaw_road=2.0, pose=camera.Pose(0, 0, 16.0, yaw=2.2))
     seg = RoadPlaneSegmenter().segment(depth, K, T)
