@@ -11,10 +11,10 @@ Run: ``.venv/bin/python -m benchmarks.run --only bench_calls [--quick]``.
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 
+from benchmarks.timing import call_times
 from uavguide.control.longitudinal import speed_command
 from uavguide.control.speed_profile import physical_profile
 from uavguide.control.stanley import stanley_steer
@@ -55,15 +55,7 @@ def _frames(path: Trajectory, n: int = 8) -> list[tuple]:
 
 def _time_us(fn, args: list, reps: int) -> tuple[float, float]:
     """(median, p95) [us] of ``fn(*a)`` over ``reps`` passes through ``args``."""
-    for a in args[:5]:
-        fn(*a)  # warm caches and lazy set-up
-    costs = []
-    for i in range(reps):
-        a = args[i % len(args)]
-        t0 = time.perf_counter()
-        fn(*a)
-        costs.append(time.perf_counter() - t0)
-    costs = np.array(costs) * 1e6
+    costs = call_times(lambda a: fn(*a), args, reps, warmup=5) * 1e6
     return float(np.median(costs)), float(np.percentile(costs, 95))
 
 

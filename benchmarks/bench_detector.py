@@ -17,14 +17,14 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.timing import call_times
 
 NOTE = (
     "1 intra-op thread for both runtimes (the deployed setting); the network alone at the "
@@ -58,14 +58,7 @@ def synthetic_frames(n: int = 8, seed: int = 0) -> list[tuple[np.ndarray, np.nda
 
 def _time_ms(fn, items, reps: int, warmup: int = 3) -> float:
     """Median ms per call of ``fn(item)``, cycling through ``items``."""
-    for i in range(warmup):
-        fn(items[i % len(items)])
-    times = []
-    for i in range(reps):
-        t0 = time.perf_counter()
-        fn(items[i % len(items)])
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * statistics.median(times)
+    return 1000.0 * float(np.median(call_times(fn, items, reps, warmup)))
 
 
 def _models(model_path, tmp: Path):

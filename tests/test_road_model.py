@@ -161,12 +161,17 @@ def test_segment_returns_road_segmentation(run, data):
     assert no_pose.edges_world is None and np.array_equal(no_pose.mask, r.mask)
 
 
-def test_shipped_model_finds_the_road(data):
+@pytest.fixture(scope="module")
+def shipped() -> RoadModelSegmenter:
     path = resolve_model_path(DEFAULT_MODEL)
     if not path.is_file():
         pytest.skip(f"{DEFAULT_MODEL} is not shipped in this checkout")
+    return RoadModelSegmenter(path)
+
+
+def test_shipped_model_finds_the_road(data, shipped):
     ds = load_dataset(data)
-    seg = RoadModelSegmenter(path)
+    seg = shipped
     ious = []
     for img in ds.images:
         r = seg.segment(ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"]))
@@ -177,14 +182,11 @@ def test_shipped_model_finds_the_road(data):
     assert np.mean(ious) > 0.8, ious
 
 
-def test_segment_without_sections_keeps_mask_and_plane(data):
+def test_segment_without_sections_keeps_mask_and_plane(data, shipped):
     # what a flight's guidance reads (mask, plane, heights, ok) is the same without the
     # cross sections; only the sections (and the along-road surface) are left out
-    path = resolve_model_path(DEFAULT_MODEL)
-    if not path.is_file():
-        pytest.skip(f"{DEFAULT_MODEL} is not shipped in this checkout")
     ds = load_dataset(data)
-    seg = RoadModelSegmenter(path)
+    seg = shipped
     n_ok = 0
     for img in ds.images:
         depth, K, T = ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"])
