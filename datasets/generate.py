@@ -22,7 +22,6 @@ import argparse
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from uavguide import config as cfgmod
+from uavguide import spawn
 from uavguide.datasets import coco
 from uavguide.datasets.render import NoiseConfig
 from uavguide.datasets.world import SEM_CAR
@@ -550,9 +550,10 @@ def _run(cfg, seed, split, root, key, todo, worlds, workers, frames, progress) -
                 fr.write(i)
                 bar.update(1)
             return
-        ctx = mp.get_context("spawn")
         args = (cfgmod.to_dict(cfg), seed, split, str(root), key)
-        with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+        with spawn.main_hidden():  # the workers start here
+            pool = spawn.context().Pool(workers, initializer=_init_worker, initargs=args)
+        with pool:
             for n in pool.imap_unordered(_render_chunk, _chunks(todo, worlds, workers)):
                 bar.update(n)
     finally:

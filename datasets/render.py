@@ -19,11 +19,9 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import functools
 import math
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -386,6 +384,9 @@ class Renderer:
             vertices, triangles = self._static_mesh
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+            # Embree builds its BVH at the first query (~0.4 s for a world): one ray
+            # here, so that a render process is ready when it says so, not a frame later.
+            scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, -1]], np.float32)))
             self._scene_built, self._static_mesh = scene, None
         return self._scene_built
 
@@ -663,19 +664,6 @@ class Renderer:
 
 
 # -- a renderer in its own process ----------------------------------------------------------
-def _world_for_child(world):
-    """What to send the render process: a ``World`` without its cached meshes (spawn
-    pickles what it sends; the meshes are tens of MB the parent would block writing,
-    and the child builds them itself in a fraction of a second), or the object itself
-    (anything with ``meshes()``)."""
-    from uavguide.datasets.world import World
-
-    if type(world) is World and world._meshes is not None:
-        world = copy.copy(world)
-        world._meshes = None
-    return world
-
-
 def _send_quietly(conn, obj) -> None:
     """Send ``obj``; a child that died first is reported by the next receive instead."""
     with contextlib.suppress(BrokenPipeError, EOFError, OSError):
@@ -748,27 +736,16 @@ class RenderProcess:
     def __init__(self, world, config: RenderConfig | None = None, cast_threads: int = 1):
         """Start the process; ``world=None`` starts it without one (its imports then
         overlap the caller building the world): hand it over with ``provide_world``."""
-        import multiprocessing as mp
+        from uavguide import spawn
 
         self.config = config if config is not None else RenderConfig()
         self.K = self.config.intrinsics.K
-        ctx = mp.get_context("spawn")  # no fork of a process with Open3D / OpenMP threads
+        ctx = spawn.context()
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(child, None, self.config, cast_threads),
                                  daemon=True, name="uavguide-render")  # fmt: skip
-        # The child needs only uavguide's modules. Spawn would also re-run the caller's
-        # main script, and a script without an ``if __name__ == "__main__"`` guard would
-        # then fly again inside the child; so the main module is hidden while it starts.
-        main = sys.modules.get("__main__")
-        hidden = {k: getattr(main, k) for k in ("__file__", "__spec__") if hasattr(main, k)}
-        try:
-            if "__file__" in hidden:
-                del main.__file__
-            main.__spec__ = None
+        with spawn.main_hidden():  # the child needs only uavguide's modules
             self._proc.start()
-        finally:
-            for k, v in hidden.items():
-                setattr(main, k, v)
         child.close()
         self._sender = None
         self._pending: camera.Pose | None = None
@@ -780,13 +757,14 @@ class RenderProcess:
     def provide_world(self, world) -> None:
         """Hand the child its world (once). It goes over the pipe from a thread: a write
         of megabytes blocks until the child reads it, after its own imports (about a
-        second), and this process has its own set-up to do meanwhile."""
+        second), and this process has its own set-up to do meanwhile. A ``World``
+        pickles without its meshes (``World.__getstate__``): the child builds them."""
         import threading
 
         if self._sender is not None:
             raise RuntimeError("RenderProcess.provide_world: the world was given already")
         self._sender = threading.Thread(target=_send_quietly,
-                                        args=(self._conn, _world_for_child(world)),
+                                        args=(self._conn, world),
                                         daemon=True, name="uavguide-render-send")  # fmt: skip
         self._sender.start()
 

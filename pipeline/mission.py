@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import ConfigError, apply_overrides, atomic_write_json, load_config
-from uavguide.pipeline.report import format_table
+from uavguide.pipeline.report import Plotter, format_table
 from uavguide.pipeline.winter_following import (
     DEFAULT_CONFIG,
     FollowConfig,
@@ -102,6 +102,7 @@ def run_mission(
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
     proc = None  # one render process for both flights: the following's starts no other
+    plotter = None
     try:
         if map_path is None:
             sm = _mapping_module()
@@ -111,6 +112,8 @@ def run_mission(
 
                 # it starts (imports) while this process builds the world
                 proc = RenderProcess(None, sm.render_config(cfg), cast_threads=1)
+        # the plots draw at the end, two at a time (in the mission's wall time)
+        plotter = Plotter(background=True)
         world = load_world(world_name)
         if proc is not None:
             proc.provide_world(world)
@@ -119,7 +122,8 @@ def run_mission(
             # the render process starts; with latency it renders only in that process
             world.meshes()
         if map_path is None:
-            mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc))
+            mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc,
+                                          plotter=plotter))  # fmt: skip
             map_path = out / "mapping" / "map.json"
         else:
             mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
@@ -127,12 +131,19 @@ def run_mission(
             road_map = load_road_map(map_path)
             follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
             following = run_following(world, road_map, follow_cfg, out / "following",
-                                      detector=detector, render_process=proc)  # fmt: skip
+                                      detector=detector, render_process=proc,
+                                      plotter=plotter)  # fmt: skip
         else:  # the mapping flight built no map: nothing to follow
             following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
+        if proc is not None:
+            proc.close()
+            proc = None
+        plotter.close()
     finally:
         if proc is not None:
             proc.close()
+        if plotter is not None:
+            plotter.abort()
     wall = time.perf_counter() - wall0
     sim = _sim_seconds(mapping) + float(following["time_s"])
     metrics = {

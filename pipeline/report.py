@@ -25,6 +25,108 @@ def pyplot():
     return plt
 
 
+class Plotter:
+    """Draws a run's plots (module-level functions that write a file): each at once, or
+    a mission's all at its end, two at a time.
+
+    ``background=False``: ``submit`` draws at once, here. ``background=True``: a helper
+    process starts now at low priority (it imports matplotlib while the mission sets up,
+    on CPU the set-up leaves idle); ``submit`` only records the job (a plot drawn beside
+    a flight takes CPU from its loop); ``close()`` draws the last job here while the
+    helper draws the others, waits for them, and raises the first failure, naming its
+    plot. Arguments reach the helper pickled: arrays, dataclasses, a ``World`` (its
+    meshes stay behind).
+    """
+
+    def __init__(self, background: bool = False):
+        self.background = bool(background)
+        self._pool = None
+        self._jobs: list[tuple] = []
+        if self.background:
+            import concurrent.futures
+
+            from uavguide import spawn
+
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                1, mp_context=spawn.context(), initializer=_plot_helper_start
+            )
+            with spawn.main_hidden():  # the helper starts with its first job
+                self._pool.submit(int)
+
+    def submit(self, fn, *args) -> None:
+        if not self.background:
+            fn(*args)
+            return
+        if self._pool is None:
+            raise RuntimeError("Plotter: submit after close")
+        self._jobs.append((fn, args))
+
+    def close(self) -> None:
+        """Draw the recorded jobs and wait for them; raise the first failure."""
+        jobs, self._jobs = self._jobs, []
+        if not jobs:
+            self.abort()
+            return
+        errors: dict[int, Exception] = {}  # by job: the first one's is raised
+        try:
+            futures = [self._pool.submit(fn, *args) for fn, args in jobs[:-1]]
+            fn, args = jobs[-1]
+            try:
+                fn(*args)
+            except Exception as e:
+                errors[len(jobs) - 1] = e
+            for k, job in enumerate(futures):
+                try:
+                    job.result()
+                except Exception as e:
+                    errors[k] = e
+        finally:
+            self.abort(wait=False)  # its files are written: not its exit (~0.3 s)
+        if errors:
+            k = min(errors)
+            e = errors[k]
+            raise RuntimeError(f"plot {jobs[k][0].__name__} failed: {type(e).__name__}: {e}") from e
+
+    def abort(self, wait: bool = True) -> None:
+        """Stop the helper, dropping the jobs not drawn (after a failure elsewhere);
+        ``wait``: for the helper to exit."""
+        self._jobs = []
+        if self._pool is not None:
+            self._pool.shutdown(wait=wait, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # the caller's error is the one to see
+            self.abort()
+
+
+def _plot_helper_start() -> None:
+    """The plot helper's start: low priority, matplotlib ready for the first job."""
+    from uavguide.pipeline.threads import lower_thread_priority
+
+    lower_thread_priority()
+    warm_pyplot()
+
+
+def warm_pyplot() -> None:
+    """Import matplotlib and pay its first-figure costs (fonts, the PNG writer: ~0.5 s)
+    on a small figure, where a process would otherwise wait (a flight's set-up)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(2, 2))
+    sc = ax.scatter([0.0, 1.0], [0.0, 1.0], c=[0.0, 1.0], s=3, label="x")
+    fig.colorbar(sc, ax=ax, label="x")
+    ax.set_title("x")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), format="png", dpi=110)
+    plt.close(fig)
+
+
 def _save_figure(fig, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -152,6 +254,59 @@ def plot_timeseries(path: Path, log: dict[str, np.ndarray], title: str = "") -> 
         ax.legend(fontsize=8, loc="best")
         ax.grid(alpha=0.3)
     axes[0].set_title(title)
+    fig.tight_layout()
+    _save_figure(fig, path)
+    plt.close(fig)
+
+
+def _map_errors(map_xy: np.ndarray, world) -> np.ndarray:
+    """Each map sample's xy distance [m] to the true centre line (densified to 5 cm)."""
+    from scipy.spatial import cKDTree
+
+    s = np.arange(0.0, world.length + 1e-9, 0.05)
+    x, y, _, _ = world.road_point(s)
+    return cKDTree(np.column_stack([x, y])).query(map_xy)[0]
+
+
+def map_plot_args(world, road_map, drone_xy: np.ndarray, title: str = "") -> tuple:
+    """``plot_map``'s arguments after the path, for a map over its world: small arrays
+    (the road's centre line and edges, the map's points and their errors), computed here,
+    so that a plot helper gets no world."""
+    x, y, _, yaw = world.road_point(world.s)
+    half = world.road_width / 2
+    nx, ny = -np.sin(yaw), np.cos(yaw)
+    edges = [np.column_stack([x + sgn * half * nx, y + sgn * half * ny]) for sgn in (-1, 1)]
+    map_xy = map_err = None
+    if road_map is not None:
+        map_xy = road_map.centerline[:, :2]
+        map_err = _map_errors(map_xy, world)
+    return (world.centerline[:, :2], edges, drone_xy, map_xy, map_err, title)
+
+
+def plot_map(path: Path, true_xy, edges, drone_xy, map_xy=None, map_err=None, title="") -> None:
+    """The map's centre line (``map_xy``, coloured by ``map_err`` [m]) over the true road
+    (centre line ``true_xy``, ``edges``) and the drone's path (``map_plot_args``)."""
+    plt = pyplot()
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    c = true_xy
+    for edge in edges:
+        ax.plot(edge[:, 0], edge[:, 1], color="0.7", lw=0.8)
+    ax.plot(c[:, 0], c[:, 1], color="0.45", lw=0.8, ls="--", label="true centre line")
+    if len(drone_xy):
+        ax.plot(drone_xy[:, 0], drone_xy[:, 1], color="tab:blue", lw=0.8, alpha=0.7,
+                label="drone path")  # fmt: skip
+    if map_xy is not None:
+        sc = ax.scatter(map_xy[:, 0], map_xy[:, 1], c=map_err, s=4, cmap="plasma", vmin=0.0,
+                        vmax=max(0.3, float(map_err.max())), label="map", zorder=3)  # fmt: skip
+        fig.colorbar(sc, ax=ax, shrink=0.7, label="map error [m]")
+    ax.plot(*c[0, :2], "go", label="start")
+    ax.plot(*c[-1, :2], "rs", label="end")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     _save_figure(fig, path)
     plt.close(fig)

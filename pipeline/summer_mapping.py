@@ -106,7 +106,6 @@ from scipy import ndimage
 
 from uavguide.config import (
     ConfigError,
-    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     load_config,
@@ -117,7 +116,7 @@ from uavguide.perception import camera
 from uavguide.perception.mapping import MapperConfig, RoadMapper, centerline_errors, save_map
 from uavguide.perception.numeric import median
 from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
-from uavguide.pipeline.report import pyplot
+from uavguide.pipeline.report import Plotter, map_plot_args, plot_map, warm_pyplot
 from uavguide.pipeline.threads import cv2_threads, lower_thread_priority
 
 log = logging.getLogger(__name__)
@@ -1637,7 +1636,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     try:
         models = _models(cfg, segmenter)  # ... while the models load
         if cam.proc is not None:
-            pyplot()  # imported now: this process would only wait for the child here
+            warm_pyplot()  # now: this process would only wait for the child here
             cam.proc.wait_ready()  # setup, not flight
     except BaseException:
         cam.close()
@@ -1756,50 +1755,6 @@ FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_
                   "height_true", "speed_cmd", "seg_ok")  # fmt: skip
 
 
-def _map_errors(map_xy: np.ndarray, world) -> np.ndarray:
-    """Each map sample's xy distance [m] to the true centre line (densified to 5 cm)."""
-    from scipy.spatial import cKDTree
-
-    s = np.arange(0.0, world.length + 1e-9, 0.05)
-    x, y, _, _ = world.road_point(s)
-    return cKDTree(np.column_stack([x, y])).query(map_xy)[0]
-
-
-def plot_map(path: Path, world, road_map, drone_xy: np.ndarray, title: str = "") -> None:
-    """The map's centre line over the true road, coloured by error, and the drone's path."""
-    plt = pyplot()
-
-    fig, ax = plt.subplots(figsize=(8, 8))
-    c = world.centerline
-    x, y, _, yaw = world.road_point(world.s)
-    half = world.road_width / 2
-    nx, ny = -np.sin(yaw), np.cos(yaw)
-    for sgn in (-1, 1):
-        ax.plot(x + sgn * half * nx, y + sgn * half * ny, color="0.7", lw=0.8)
-    ax.plot(c[:, 0], c[:, 1], color="0.45", lw=0.8, ls="--", label="true centre line")
-    if len(drone_xy):
-        ax.plot(drone_xy[:, 0], drone_xy[:, 1], color="tab:blue", lw=0.8, alpha=0.7,
-                label="drone path")  # fmt: skip
-    if road_map is not None:
-        m = road_map.centerline
-        err = _map_errors(m[:, :2], world)
-        sc = ax.scatter(m[:, 0], m[:, 1], c=err, s=4, cmap="plasma", vmin=0.0,
-                        vmax=max(0.3, float(err.max())), label="map", zorder=3)  # fmt: skip
-        fig.colorbar(sc, ax=ax, shrink=0.7, label="map error [m]")
-    ax.plot(*c[0, :2], "go", label="start")
-    ax.plot(*c[-1, :2], "rs", label="end")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(title)
-    ax.legend(loc="best", fontsize=8)
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def _build(mapper: RoadMapper, start_xy, end_xy):
     """``mapper.build`` cut at the launch pad (the drone took off above the road's start:
     its own pose, not truth) and at the road end it recognised, where the mapper can."""
@@ -1856,8 +1811,11 @@ def _end_error(world, rows: np.ndarray) -> float | None:
 
 
 def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = None,
-                segmenter=None, start_offset=(0.0, 0.0), render_process=None) -> dict:  # fmt: skip
-    """Fly, build and save the map, score it; writes RUN/* and returns the metrics."""
+                segmenter=None, start_offset=(0.0, 0.0), render_process=None,
+                plotter: Plotter | None = None) -> dict:  # fmt: skip
+    """Fly, build and save the map, score it; writes RUN/* and returns the metrics.
+    ``plotter`` (``report.Plotter``) draws map.png (a mission's at its end, beside its
+    other plots); None: drawn here before returning."""
     cfg = config if config is not None else MappingConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -1890,8 +1848,8 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
             title = (f"{world.name}: map error mean {_fmt(metrics['centerline_error_mean_m'])} m,"
                      f" max {_fmt(metrics['centerline_error_max_m'])} m, coverage "
                      f"{_fmt(metrics['coverage'])}")  # fmt: skip
-            plot_map(out / "map.png", world, road_map, rows[:, 1:3] if len(rows) else rows,
-                     title)  # fmt: skip
+            args = map_plot_args(world, road_map, rows[:, 1:3] if len(rows) else rows, title)
+            (plotter or Plotter()).submit(plot_map, out / "map.png", *args)
         metrics["total_wall_s"] = time.perf_counter() - wall0
         atomic_write_json(out / "metrics.json", metrics)
         log.info("metrics: %s", {k: metrics[k] for k in SUMMARY_KEYS if k in metrics})

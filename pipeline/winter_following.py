@@ -975,9 +975,11 @@ def make_detector(cfg: FollowConfig):
 
 
 def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
-                  render_process=None) -> dict:  # fmt: skip
+                  render_process=None, plotter=None) -> dict:  # fmt: skip
     """One following run on ``road_map``; writes RUN2/{metrics.json, log.csv, config.yaml,
-    trajectory.png, timeseries.png[, video.mp4]} and returns the metrics."""
+    trajectory.png, timeseries.png[, video.mp4]} and returns the metrics. ``plotter``
+    (``report.Plotter``) draws both plots (a mission's at its end, when the caller closes
+    it); None: drawn here before returning."""
     from uavguide.pipeline import report
 
     out = Path(out_dir)
@@ -1014,10 +1016,11 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
         f"rms {metrics['cross_track_rms_m']:.3f} m max {metrics['cross_track_max_m']:.3f} m"
     )
     car_xy = np.column_stack([log["x"], log["y"]])
-    report.plot_trajectory(out / "trajectory.png", world.centerline, loop.map_xyz, car_xy,
-                           log["cross_track"], title,
-                           np.column_stack([log["drone_x"], log["drone_y"]]))  # fmt: skip
-    report.plot_timeseries(out / "timeseries.png", log, title)
+    plotter = plotter or report.Plotter()
+    plotter.submit(report.plot_trajectory, out / "trajectory.png", world.centerline,
+                   loop.map_xyz, car_xy, log["cross_track"], title,
+                   np.column_stack([log["drone_x"], log["drone_y"]]))  # fmt: skip
+    plotter.submit(report.plot_timeseries, out / "timeseries.png", log, title)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
 
