@@ -30,8 +30,8 @@ class Plotter:
     a mission's all at its end, two at a time.
 
     ``background=False``: ``submit`` draws at once, here. ``background=True``: a helper
-    process starts now at low priority (it imports matplotlib while the mission sets up,
-    on CPU the set-up leaves idle); ``submit`` only records the job (a plot drawn beside
+    process starts now at idle priority (it imports matplotlib on CPU the mission leaves
+    idle); ``submit`` only records the job (a plot drawn beside
     a flight takes CPU from its loop); ``close()`` draws the last job here while the
     helper draws the others, waits for them, and raises the first failure, naming its
     plot. Arguments reach the helper pickled: arrays, dataclasses, a ``World`` (its
@@ -106,10 +106,11 @@ class Plotter:
 
 
 def _plot_helper_start() -> None:
-    """The plot helper's start: low priority, matplotlib ready for the first job."""
-    from uavguide.pipeline.threads import lower_thread_priority
+    """The plot helper's start: idle priority (it warms up on CPU the mission leaves
+    idle: set-up waits, the map's build), matplotlib ready for the first job."""
+    from uavguide.pipeline.threads import idle_priority
 
-    lower_thread_priority()
+    idle_priority()
     warm_pyplot()
 
 

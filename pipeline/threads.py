@@ -31,3 +31,15 @@ def lower_thread_priority(nice: int = MAP_WORKER_NICE) -> None:
     task of its own; elsewhere, or where not permitted, nothing changes)."""
     with contextlib.suppress(AttributeError, OSError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+
+
+def idle_priority() -> None:
+    """Run the calling process only on CPU nothing else wants (Linux ``SCHED_IDLE``; a
+    high niceness elsewhere, or where not permitted). For a helper that may start early
+    and wait: at niceness 10 alone it still took ~5 % of a busy core, which slowed the
+    flight it started beside by as much (measured, docs/BENCHMARKS.md)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        with contextlib.suppress(AttributeError, OSError):
+            os.nice(19)
