@@ -323,7 +323,6 @@ class Renderer:
         self._rng = np.random.default_rng(config.seed)
         sun = np.asarray(config.sun_direction, dtype=np.float32)
         self._sun = sun / np.linalg.norm(sun)
-        self._tile = _texture_tile(config.texture_seed)
         # RGB sensor noise: a 256-level normal table (tails cut at 2.9 sigma) [8-bit levels]
         self._rgb_noise_table = np.float32(config.rgb_noise_sigma) * _gauss_table(256)
         # Stereo law constant: sigma_z = z^2 * _stereo_k  [1/m]
@@ -660,7 +659,8 @@ class Renderer:
         bias = np.float32(_CELL_BIAS)  # keeps coordinates positive: truncation = floor
         ix = (a + bias).astype(np.int32) & m
         iy = (b + bias).astype(np.int32) & m
-        return np.take(self._tile, (ix << _TILE_BITS) | iy)
+        # the tile at its first use (0.13 s): depth-only and winter renderers never need it
+        return np.take(_texture_tile(self.config.texture_seed), (ix << _TILE_BITS) | iy)
 
 
 # -- a renderer in its own process ----------------------------------------------------------
@@ -757,8 +757,9 @@ class RenderProcess:
     def provide_world(self, world) -> None:
         """Hand the child its world (once). It goes over the pipe from a thread: a write
         of megabytes blocks until the child reads it, after its own imports (about a
-        second), and this process has its own set-up to do meanwhile. A ``World``
-        pickles without its meshes (``World.__getstate__``): the child builds them."""
+        second), and this process has its own set-up to do meanwhile. A ``World`` goes
+        with its meshes if they are built (tens of MB; the child then skips building
+        them), else without."""
         import threading
 
         if self._sender is not None:

@@ -623,14 +623,6 @@ class World:
         road_z = np.interp(s, self.s, self.centerline[:, 2])
         return np.where(on, road_z, z)
 
-    def __getstate__(self) -> dict:
-        """A pickled world (sent to a render or plot process) leaves its cached meshes
-        out: tens of MB that the receiver rebuilds from the same seed, when it needs
-        them, in a fraction of a second."""
-        state = self.__dict__.copy()
-        state["_meshes"] = None
-        return state
-
     # ------------------------------------------------------------------ meshes
     def meshes(self) -> list[MeshPart]:
         """Static scene: terrain, road, trees, rocks (cached)."""

@@ -34,8 +34,7 @@ class Plotter:
     idle); ``submit`` only records the job (a plot drawn beside
     a flight takes CPU from its loop); ``close()`` draws the last job here while the
     helper draws the others, waits for them, and raises the first failure, naming its
-    plot. Arguments reach the helper pickled: arrays, dataclasses, a ``World`` (its
-    meshes stay behind).
+    plot. Arguments reach the helper pickled: send arrays (``map_plot_args``), not worlds.
     """
 
     def __init__(self, background: bool = False):
