@@ -22,6 +22,7 @@ import contextlib
 import dataclasses
 import functools
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -693,7 +694,9 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
             return
         kind, pose, arg = job
         try:
-            if kind == "cast":  # the scene alone, for the parent to finish
+            if kind == "cpu":  # this process's CPU seconds so far (the caller's accounting)
+                conn.send(("cpu", time.process_time()))
+            elif kind == "cast":  # the scene alone, for the parent to finish
                 window, threads = arg
                 renderer.cast_threads = cast_threads if threads is None else threads
                 c = renderer.cast_scene(camera.Pose(*pose), window=window)
@@ -859,6 +862,17 @@ class RenderProcess:
             raise ValueError(f"render process casts a {mine.width}x{mine.height} "
                              f"{mine.hfov_deg} deg camera, not {theirs.width}x{theirs.height}"
                              f" {theirs.hfov_deg} deg ({', '.join(bad)} differ)")  # fmt: skip
+
+    def cpu_seconds(self) -> float:
+        """The render process's CPU time so far [s] (user + system, all its threads):
+        the difference of two calls is what a flight cost it. Call it between frames
+        (a ``configure`` in flight is collected first)."""
+        self._collect_configure()
+        if self._pending is not None:
+            raise RuntimeError("RenderProcess.cpu_seconds: a job is in flight")
+        self.wait_ready()
+        self._conn.send(("cpu", None, None))
+        return float(self._receive("cpu"))
 
     def drain(self) -> None:
         """Collect and drop a job still in flight (the process can then take new ones)."""

@@ -83,7 +83,10 @@ wall s of the loop; setup and map building are ``setup_s``/``build_s``), ``frame
 used and how far each lay past the true end, for scoring), ``completed`` (the end was
 recognised), ``end_error_m`` (drone's final distance along the road to the true end),
 ``max_height_above_ground_m``
-(true, the rule is 20 m), ``tick_ms`` / ``tick_cpu_ms`` (split per tick).
+(true, the rule is 20 m), ``tick_ms`` / ``tick_cpu_ms`` (split per tick; CPU of the loop's
+own thread), ``map_worker_cpu_ms`` and ``render_process_cpu_ms`` (the map worker thread's
+and the render process's CPU per tick: with the loop's, what the flight asks of the
+machine's cores).
 """
 
 from __future__ import annotations
@@ -1420,18 +1423,19 @@ def _fit_axis(near, o, d, radius_m) -> RoadAxis:
 
 # ---------------------------------------------------------------------- the flight
 class _Timer:
-    """Accumulated wall and CPU time per named part of a tick."""
+    """Accumulated wall and CPU time per named part of a tick (CPU: the loop's own
+    thread; the map worker's is counted apart, ``map_worker_cpu_ms``)."""
 
     def __init__(self):
         self.total = dict.fromkeys(TICK_PARTS, 0.0)
         self.cpu = dict.fromkeys(TICK_PARTS, 0.0)
-        self._t, self._c = time.perf_counter(), time.process_time()
+        self._t, self._c = time.perf_counter(), time.thread_time()
 
     def reset(self) -> None:
-        self._t, self._c = time.perf_counter(), time.process_time()
+        self._t, self._c = time.perf_counter(), time.thread_time()
 
     def lap(self, name: str) -> None:
-        t, c = time.perf_counter(), time.process_time()
+        t, c = time.perf_counter(), time.thread_time()
         self.total[name] += t - self._t
         self.cpu[name] += c - self._c
         self._t, self._c = t, c
@@ -1547,6 +1551,10 @@ class _Camera:
         if self.proc is not None:
             self.proc.release(owned=self.own)
 
+    def render_cpu_s(self) -> float:
+        """The render process's CPU seconds so far (0 when frames render here)."""
+        return self.proc.cpu_seconds() if self.proc is not None else 0.0
+
 
 def render_config(cfg: MappingConfig):
     """The mapping camera's ``RenderConfig`` (summer look)."""
@@ -1557,15 +1565,23 @@ def render_config(cfg: MappingConfig):
                         seed=cfg.seed)  # fmt: skip
 
 
-def _map_sections(map_model, depth, K, T_est, at: _MapContext, cfg):
-    """The map segmenter's mappable sections of one frame (without images), or None."""
-    mseg = map_model.segment(depth, K, T_est)
-    if not mseg.ok:
-        return None
-    return _slim(mappable(mseg, _mask_ridge(mseg.mask, mseg.plane[3], K, cfg)[1], T_est, at, cfg))
+def _map_sections(map_model, depth, K, T_est, at: _MapContext, cfg, cpu: list | None = None):
+    """The map segmenter's mappable sections of one frame (without images), or None;
+    the CPU seconds of its thread are appended to ``cpu``."""
+    c0 = time.thread_time()
+    try:
+        mseg = map_model.segment(depth, K, T_est)
+        if not mseg.ok:
+            return None
+        ridge = _mask_ridge(mseg.mask, mseg.plane[3], K, cfg)[1]
+        return _slim(mappable(mseg, ridge, T_est, at, cfg))
+    finally:
+        if cpu is not None:
+            cpu.append(time.thread_time() - c0)
 
 
-def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer):
+def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer,
+            worker_cpu):  # fmt: skip
     """Segment a frame, decide the command from it, keep its mappable part and IoU:
     (command, segmentation, road view). ``seen``: a ``_Seen``; ``xy_est``, ``yaw_est``:
     the pose estimate now."""
@@ -1585,7 +1601,8 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
             observations.append((_slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
                                  seen.k))  # fmt: skip
         else:  # the map's own segmenter on this frame (in the worker thread if any)
-            job = functools.partial(_map_sections, map_model, frame.depth, K, T_est, at, cfg)
+            job = functools.partial(_map_sections, map_model, frame.depth, K, T_est, at, cfg,
+                                    worker_cpu if pool is not None else None)  # fmt: skip
             observations.append((pool.submit(job) if pool is not None else job(), T_est,
                                  seen.k))  # fmt: skip
     timer.lap("map")
@@ -1662,6 +1679,8 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                    leave=False, file=sys.stderr)  # fmt: skip
     rows, ious = [], []
     timer = _Timer()
+    worker_cpu: list[float] = []  # the map worker thread's CPU seconds per map frame
+    render_cpu0 = cam.render_cpu_s()
     t, k = 0.0, 0
     final_state = "abort"
     wall0 = time.perf_counter()
@@ -1681,7 +1700,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                 cmd = Command(0.0, 0.0, 0.0, 0.0, guidance.state, "waiting for a frame")
             else:
                 cmd, seg, view = _act_on(seen, t, xy_est, pose_est.yaw, guidance, models, K, cfg,
-                                         observations, ious, timer)  # fmt: skip
+                                         observations, ious, timer, worker_cpu)  # fmt: skip
             true_h = math.nan  # scoring: filled in after the flight, all rows at once
             height = math.nan if view is None or view.height_m is None else view.height_m
             seg_ok = float(seg is not None and seg.ok)
@@ -1706,6 +1725,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         # the map frames still in the worker: their time belongs to the loop
         observations = [(o.result() if isinstance(o, concurrent.futures.Future) else o, T, k_obs)
                         for o, T, k_obs in observations]  # fmt: skip
+        render_cpu = cam.render_cpu_s() - render_cpu0
     finally:
         cam.close()
         if models[3] is not None:
@@ -1732,6 +1752,8 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "frames": k + 1,
         "flight_time_s": t,
         "loop_wall_s": loop_wall,
+        "render_cpu_s": render_cpu,
+        "worker_cpu_s": float(sum(worker_cpu)),
         "add_s": time.perf_counter() - t_add,
         "setup_s": setup_s,
         "final_state": final_state,
@@ -1909,6 +1931,8 @@ def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
         "min_height_above_ground_m": float(heights.min()) if len(heights) else None,
         "tick_ms": {k: 1e3 * v / frames for k, v in timer.total.items()},
         "tick_cpu_ms": {k: 1e3 * v / frames for k, v in timer.cpu.items()},
+        "map_worker_cpu_ms": 1e3 * res["worker_cpu_s"] / frames,
+        "render_process_cpu_ms": 1e3 * res["render_cpu_s"] / frames,
         "loop_wall_s": wall,
         "setup_s": res["setup_s"] + t_world,
         "build_s": build_s,

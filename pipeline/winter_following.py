@@ -68,7 +68,8 @@ Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
 - ``min_altitude_margin_m``: 20 m minus the largest true height of the drone above the
   ground below it (``world.ground_height``); >= 0 means the 20 m rule always held.
 - ``realtime_factor``: sim seconds / wall seconds of the loop (world and renderer setup
-  excluded, reported as ``setup_s``); ``tick_ms``: the split per control tick.
+  excluded, reported as ``setup_s``); ``tick_ms``: the split per control tick;
+  ``render_process_cpu_ms``: the render process's CPU per tick.
 - ``position_error_mean_m``/``_max_m``, ``heading_estimate_error_rms_deg``,
   ``speed_error_rms_mps``: the estimate vs the true car.
 """
@@ -686,6 +687,7 @@ class FollowLoop:
         self.height_meas = None
         self._view, self._cast_pending = (self._camera_pose(), None), False  # full first frame
         self._taken = None  # latency mode: the frame taken at the last tick
+        render_cpu0 = self.proc.cpu_seconds() if self.proc is not None else 0.0
         if not self.late:
             self._submit_cast()
         stop_reason = "time_limit"
@@ -714,8 +716,14 @@ class FollowLoop:
             self.dead_reckoning.step(self.steer_cmd, self.accel_cmd, self.dt)
             self.timer.lap("physics")
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        render_cpu = 0.0
+        if self.proc is not None:  # the frame still rendering belongs to the run
+            self.proc.drain()
+            self._taken = None
+            render_cpu = self.proc.cpu_seconds() - render_cpu0
         return {
             "cpu_s": cpu,
+            "render_cpu_s": render_cpu,
             "rows": np.array(rows, dtype=float).reshape(-1, len(LOG_COLUMNS)),
             "cam": np.array(self.cam_rows, dtype=float).reshape(-1, 5),
             "stop_reason": stop_reason,
@@ -950,6 +958,9 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
         "camera_frames": len(cam),
         "tick_ms": {k: round(v, 3) for k, v in tick_ms.items()},
         "tick_cpu_ms": {k: round(v, 3) for k, v in tick_cpu_ms.items()},
+        # what the render process's cores gave each tick (with this process's total,
+        # the machine's load): 0 when frames render in this process
+        "render_process_cpu_ms": round(1e3 * raw.get("render_cpu_s", 0.0) / ticks, 3),
     }
     return metrics, log
 

@@ -121,6 +121,8 @@ def test_the_render_process_gives_the_same_run(short_world, tmp_path, latency):
         m = run_following(short_world, fixture_map(short_world), cfg, tmp_path / str(ra))
         assert m["completed"], m["stop_reason"]
         assert m["window_rate"] > 0.5  # windows as well as full frames went through it
+        # the render process's CPU is counted where it renders (none renders here)
+        assert (m["render_process_cpu_ms"] > 0.5) == ra
         logs.append((tmp_path / str(ra) / "log.csv").read_text())
     assert logs[0] == logs[1]
 

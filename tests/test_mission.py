@@ -7,11 +7,13 @@ import json
 
 import pytest
 
+from uavguide import REPO_ROOT
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline import mission
 from uavguide.pipeline.winter_following import FollowConfig, fixture_map
 
 HAS_MAPPING = importlib.util.find_spec("uavguide.pipeline.summer_mapping") is not None
+DETECTOR = REPO_ROOT / "models" / "detector.onnx"
 
 
 @pytest.fixture(scope="module")
@@ -87,11 +89,8 @@ def test_mission_reports_bad_options(tmp_path, capsys):
 
 
 @pytest.mark.skipif(not HAS_MAPPING, reason="pipeline/summer_mapping.py has not landed yet")
-def test_mission_maps_then_follows(tmp_path, monkeypatch):
-    """The product path on a 60 m road: summer mapping flight -> map.json -> following."""
-    from uavguide.datasets import world as world_module
-
-    short = World(
+def _world_60m():
+    return World(
         WorldConfig(
             seed=12,
             length_min_m=60.0,
@@ -103,6 +102,13 @@ def test_mission_maps_then_follows(tmp_path, monkeypatch):
         ),
         name="test-60m",
     )
+
+
+def test_mission_maps_then_follows(tmp_path, monkeypatch):
+    """Mapping flight -> map.json -> following on a 60 m road, the car on true state."""
+    from uavguide.datasets import world as world_module
+
+    short = _world_60m()
     monkeypatch.setattr(world_module, "load_world", lambda name: short)
     cfg = FollowConfig(state="truth")
     m = mission.run_mission(
@@ -111,3 +117,24 @@ def test_mission_maps_then_follows(tmp_path, monkeypatch):
     assert (tmp_path / "run" / "mapping" / "map.json").is_file()
     assert m["following"]["completed"]
     assert m["following"]["cross_track_max_m"] <= 0.5
+
+
+@pytest.mark.skipif(not DETECTOR.is_file(), reason="perception needs models/detector.onnx")
+def test_mission_with_perception_shares_one_render_process_and_draws_its_plots(
+    tmp_path, monkeypatch
+):
+    """The product path (``make demo``'s defaults) on a 60 m road: one render process
+    for both flights (summer, then winter), the plots drawn at the end in the helper and
+    here, each flight's CPU counted in the render process too."""
+    from uavguide.datasets import world as world_module
+
+    short = _world_60m()
+    monkeypatch.setattr(world_module, "load_world", lambda name: short)
+    m = mission.run_mission("test-60m", tmp_path / "run", FollowConfig(),
+                            mission.mapping_config(["progress=false"]))  # fmt: skip
+    assert m["completed"] and m["following"]["state"] == "perception"
+    assert m["following"]["cross_track_max_m"] <= 0.5
+    for part in ("mapping", "following"):
+        assert m[part]["render_process_cpu_ms"] > 0.5
+    for png in ("mapping/map.png", "following/trajectory.png", "following/timeseries.png"):
+        assert (tmp_path / "run" / png).stat().st_size > 10_000

@@ -123,6 +123,10 @@ def test_flight_outputs(flight, short_world):
     saved = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(saved)
     assert set(saved["tick_ms"]) == set(sm.TICK_PARTS)
+    # the CPU each tick asked of the machine: the loop's thread, the map worker thread
+    # (a plane segmentation every map_every-th frame) and the render process (a cast)
+    assert 0 < saved["tick_cpu_ms"]["segment"] < saved["tick_ms"]["segment"] * 1.5
+    assert saved["map_worker_cpu_ms"] > 0 and saved["render_process_cpu_ms"] > 1.0
     assert saved["segmenter"] == "learned" and saved["frames"] > 100
     # the map's sections come from the plane segmenter on every map_every-th frame
     assert saved["map_segmenter"] == "plane"
