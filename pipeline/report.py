@@ -31,10 +31,10 @@ class Plotter:
 
     ``background=False``: ``submit`` draws at once, here. ``background=True``: a helper
     process starts now at idle priority (it imports matplotlib on CPU the mission leaves
-    idle); ``submit`` only records the job (a plot drawn beside
-    a flight takes CPU from its loop); ``close()`` draws the last job here while the
-    helper draws the others, waits for them, and raises the first failure, naming its
-    plot. Arguments reach the helper pickled: send arrays (``map_plot_args``), not worlds.
+    idle); ``submit`` only records the job (a plot drawn beside a flight takes CPU from
+    its loop); ``close()`` draws the last job here while the helper draws the others,
+    waits for them, and raises the first failure, naming its plot. Arguments reach the
+    helper pickled: send arrays (``map_plot_args``), not worlds.
     """
 
     def __init__(self, background: bool = False):
