@@ -63,7 +63,6 @@ from .onnx_runtime import (
 from .preprocess import PREPROCESS_META, make_input, resize_to_input
 from .road_plane import (
     REASON_NO_DEPTH,
-    REASON_NO_EDGES,
     REASON_OK,
     REASON_TOO_FEW,
     RoadPlaneConfig,
@@ -534,10 +533,8 @@ class RoadModelSegmenter:
             inlier_share=share,
             T_world_cam=T,
         )
-        if sections:
-            self._plane.add_edges(seg, K, T)  # road_plane's cross sections, back-projection
-            if len(seg.center_px) == 0:
-                seg.ok, seg.reason = False, REASON_NO_EDGES
+        if sections:  # road_plane's cross sections, back-projection, no-edges test
+            self._plane.add_edges(seg, K, T)
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 

@@ -773,8 +773,6 @@ class RoadPlaneSegmenter:
         )
         if sections:
             self.add_edges(seg, K, T)
-            if len(seg.center_px) == 0:
-                seg.ok, seg.reason = False, REASON_NO_EDGES
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 
@@ -792,7 +790,13 @@ class RoadPlaneSegmenter:
     def add_edges(self, seg: RoadSegmentation, K: np.ndarray, T: np.ndarray | None) -> None:
         """Fill ``seg``'s edges, centre and direction from its mask and surface (in place):
         trace the mask's centre chain, cut it perpendicular, intersect the cuts' ends
-        with the road surface, and move them to the world when ``T`` is given."""
+        with the road surface, and move them to the world when ``T`` is given. A mask
+        that gives no cross section makes ``seg`` not ok (``REASON_NO_EDGES``)."""
+        self._add_edges(seg, K, T)
+        if len(seg.center_px) == 0:
+            seg.ok, seg.reason = False, REASON_NO_EDGES
+
+    def _add_edges(self, seg: RoadSegmentation, K: np.ndarray, T: np.ndarray | None) -> None:
         c = self.config
         e1 = _principal_direction(seg.mask)
         if e1 is None:

@@ -102,48 +102,41 @@ def run_mission(
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
     proc = None  # one render process for both flights: the following's starts no other
-    plotter = None
-    try:
-        if map_path is None:
-            sm = _mapping_module()
-            cfg = map_config if map_config is not None else sm.MappingConfig()
-            if cfg.latency_ticks and follow_config.render_async:
-                from uavguide.datasets.render import RenderProcess
+    # the plots draw at the end, two at a time (in the mission's wall time)
+    with Plotter(background=True) as plotter:
+        try:
+            if map_path is None:
+                sm = _mapping_module()
+                cfg = map_config if map_config is not None else sm.MappingConfig()
+                if cfg.latency_ticks and follow_config.render_async:
+                    from uavguide.datasets.render import RenderProcess
 
-                # it starts (imports) while this process builds the world
-                proc = RenderProcess(None, sm.render_config(cfg), cast_threads=1)
-        # the plots draw at the end, two at a time (in the mission's wall time)
-        plotter = Plotter(background=True)
-        world = load_world(world_name)
-        if proc is not None:
-            proc.provide_world(world)
-        if proc is None or not follow_config.measures_late:
-            # the following renders here too (its renderer needs them): built now, while
-            # the render process starts; with latency it renders only in that process
-            world.meshes()
-        if map_path is None:
-            mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc,
-                                          plotter=plotter))  # fmt: skip
-            map_path = out / "mapping" / "map.json"
-        else:
-            mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
-        if Path(map_path).is_file():
-            road_map = load_road_map(map_path)
-            follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
-            following = run_following(world, road_map, follow_cfg, out / "following",
-                                      detector=detector, render_process=proc,
-                                      plotter=plotter)  # fmt: skip
-        else:  # the mapping flight built no map: nothing to follow
-            following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
-        if proc is not None:
-            proc.close()
-            proc = None
-        plotter.close()
-    finally:
-        if proc is not None:
-            proc.close()
-        if plotter is not None:
-            plotter.abort()
+                    # it starts (imports) while this process builds the world
+                    proc = RenderProcess(None, sm.render_config(cfg), cast_threads=1)
+            world = load_world(world_name)
+            if proc is not None:
+                proc.provide_world(world)
+            if proc is None or not follow_config.measures_late:
+                # the following renders here too (its renderer needs them): built now, while
+                # the render process starts; with latency it renders only in that process
+                world.meshes()
+            if map_path is None:
+                mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc,
+                                              plotter=plotter))  # fmt: skip
+                map_path = out / "mapping" / "map.json"
+            else:
+                mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}
+            if Path(map_path).is_file():
+                road_map = load_road_map(map_path)
+                follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
+                following = run_following(world, road_map, follow_cfg, out / "following",
+                                          detector=detector, render_process=proc,
+                                          plotter=plotter)  # fmt: skip
+            else:  # the mapping flight built no map: nothing to follow
+                following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
+        finally:
+            if proc is not None:
+                proc.close()  # before the plots draw: its core is theirs
     wall = time.perf_counter() - wall0
     sim = _sim_seconds(mapping) + float(following["time_s"])
     metrics = {
