@@ -22,7 +22,9 @@ import numpy as np
 NOTE = (
     "Segmentation rows: frames 17 m above the true road (yaw off by up to 30 deg, up to 2 m "
     "sideways), IoU of the road mask vs the rendered truth mask, ms = wall time of segment() "
-    "per frame (median / p95). Mapping rows: the whole closed-loop flight (render + segment + "
+    "per frame (median / p95); 'binned 2x2': the frames read out binned (Renderer.render("
+    "binning=2), as the mapping flight renders its frames on straight road). Mapping rows: "
+    "the whole closed-loop flight (render + segment + "
     "map + control at 10 Hz, 320x240), errors of the map's centre line vs the true one "
     "(symmetric, perception.mapping.centerline_errors), coverage = share of the true line "
     "within 1 m of the map. realtime = simulated s / wall s of the loop; realtime_cpu = "
@@ -32,8 +34,10 @@ NOTE = (
 )
 
 
-def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0):
-    """(world, Frame) pairs along the true road, with depth and the truth mask."""
+def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
+            binning: int = 1):  # fmt: skip
+    """(world, Frame) pairs along the true road, with depth and the truth mask
+    (``binning``: ``Renderer.render``'s, as the mapping flight renders most frames)."""
     from uavguide.datasets.render import RenderConfig, Renderer
     from uavguide.datasets.world import load_world
     from uavguide.perception import camera
@@ -48,7 +52,7 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0):
             dyaw = np.radians(rng.uniform(-30.0, 30.0))
             pose = camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + 17.0, 0.0, 0.0,
                                camera.wrap_angle(yaw + dyaw))  # fmt: skip
-            yield name, renderer.render(pose, rng, outputs=("depth", "mask"))
+            yield name, renderer.render(pose, rng, outputs=("depth", "mask"), binning=binning)
 
 
 def _segmenters() -> list[tuple[str, object]]:
@@ -69,8 +73,9 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
     from uavguide.datasets.world import SEM_ROAD
 
     rows = []
-    for width, height in sizes:
-        frames = list(_frames(worlds, step_m, width, height))
+    for width, height, *b in sizes:  # (width, height[, binning])
+        binning = b[0] if b else 1
+        frames = list(_frames(worlds, step_m, width, height, binning=binning))
         for label, seg in _segmenters():
             seg.segment(frames[0][1].depth, frames[0][1].K, frames[0][1].T_world_cam)  # warm-up
             ious, ms, oks = [], [], []
@@ -84,7 +89,7 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
                 oks.append(bool(r.ok))
             rows.append({
                 "what": f"segment {label}",
-                "size": f"{width}x{height}",
+                "size": f"{width}x{height}" + (f" binned {binning}x{binning}" if b else ""),
                 "worlds": ",".join(worlds),
                 "frames": len(frames),
                 "iou_mean": float(np.mean(ious)),
@@ -125,7 +130,7 @@ def mapping_rows(worlds, out_dir: Path) -> list[dict]:
 
 def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
     worlds = ["world1"] if quick else ["world1", "world2", "world3"]
-    sizes = [(320, 240)] if quick else [(320, 240), (640, 480)]
+    sizes = [(320, 240), (320, 240, 2)] if quick else [(320, 240), (320, 240, 2), (640, 480)]
     base = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="bench_road_"))
     rows = segmentation_rows(worlds, 25.0 if quick else 10.0, sizes)
     return rows + mapping_rows(worlds, base)

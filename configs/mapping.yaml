@@ -8,6 +8,7 @@ world: world1
 segmenter: learned           # the flight's: learned (perception/road_model.py) | plane (depth plane fit)
 map_segmenter: plane         # the map's cross sections come from this one (plane | learned) ...
 map_every: 3                 # ... on every 3rd frame while tracking
+flight_binning: 2            # frames read out 2x2-binned while tracking with no end in view (1 = whole)
 learned_model: models/road_segmenter.onnx
 camera_hz: 10.0              # camera and control tick [Hz]
 width: 320                   # render size [px]; same 60 deg HFOV as the 640x480 camera

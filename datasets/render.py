@@ -299,6 +299,12 @@ def _uniform_u8(rng: np.random.Generator, shape) -> np.ndarray:
     return np.frombuffer(rng.bytes(int(np.prod(shape))), dtype=np.uint8).reshape(shape)
 
 
+def _check_outputs(outputs: tuple) -> None:
+    bad = [o for o in outputs if o not in OUTPUTS]
+    if bad:
+        raise ValueError(f"outputs: unknown {bad[0]!r}; valid: {list(OUTPUTS)}")
+
+
 def _as_rng(rng) -> np.random.Generator:
     if isinstance(rng, np.random.Generator):
         return rng
@@ -505,7 +511,8 @@ class Renderer:
         return (u0, u1, v0, v1)
 
     # -- rendering -----------------------------------------------------------------------
-    def render(self, pose: camera.Pose, rng=None, outputs=OUTPUTS, window=None) -> Frame:
+    def render(self, pose: camera.Pose, rng=None, outputs=OUTPUTS, window=None,
+               binning: int = 1) -> Frame:  # fmt: skip
         """Render a frame from drone ``pose``. ``rng`` (Generator or seed; None: the
         renderer's own, seeded by ``config.seed``) draws the depth and sensor noise.
         ``outputs`` picks rgb and mask; depth is always returned. ``window`` (u0, v0, w, h)
@@ -514,8 +521,50 @@ class Renderer:
 
         The same as ``finish(cast_scene(pose, window), rng, outputs)``: the scene's cast
         (the drone pose alone decides it) may run elsewhere (``RenderProcess.submit_cast``)
-        before the car's pose is known."""
+        before the car's pose is known.
+
+        ``binning=b`` (> 1): the frame read out binned b x b, as a sensor's binning mode
+        gives it: one ray through the centre of each b x b block, the depth noise of the
+        block's mean (sigma / b: b^2 independent pixels), each block's value repeated
+        over its pixels. Same size and K as the full frame, 1 / b^2 of the rays. Depth and
+        mask of whole frames without the car only (what a mapping flight reads)."""
+        if binning != 1:
+            return self._render_binned(pose, rng, tuple(outputs), window, binning)
         return self.finish(self.cast_scene(pose, window), rng, outputs)
+
+    def _render_binned(self, pose: camera.Pose, rng, outputs: tuple, window, b) -> Frame:
+        cfg = self.config
+        if not isinstance(b, int) or b < 1 or cfg.width % b or cfg.height % b:
+            raise ValueError(f"binning: {b!r} must be a positive integer that divides the "
+                             f"frame's {cfg.width}x{cfg.height}")  # fmt: skip
+        _check_outputs(outputs)
+        if window is not None or self.car is not None or "rgb" in outputs:
+            raise ValueError("binning: whole frames, depth and mask, no car (window=None, "
+                             "set_car(None), outputs without 'rgb')")  # fmt: skip
+        rng = self._rng if rng is None else _as_rng(rng)
+        T_world_cam, T_cam_world, K, _ = self._view(pose, None)
+        Kb = K.copy()
+        Kb[:2] /= b  # pixel centres at +0.5 (camera.py): block j's centre is pixel b j + b / 2
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            intrinsic_matrix=o3d.core.Tensor(Kb),
+            extrinsic_matrix=o3d.core.Tensor(T_cam_world),
+            width_px=cfg.width // b,
+            height_px=cfg.height // b,
+        )
+        hit = self._scene.cast_rays(rays, nthreads=self.cast_threads)
+        t = hit["t_hit"].numpy()
+        depth = np.where(t <= cfg.max_range_m, t, np.float32(0.0))
+        depth = self._depth_noise(depth, rng, sigma_scale=1.0 / b)
+        mask = None
+        if "mask" in outputs:
+            mask = np.take(self._sem, np.minimum(hit["primitive_ids"].numpy(), self._miss))
+
+        def full(a):
+            return np.repeat(np.repeat(a, b, axis=0), b, axis=1)
+
+        return Frame(depth=full(depth), rgb=None, mask=None if mask is None else full(mask),
+                     K=K.copy(), pose=pose, T_world_cam=T_world_cam, car=None,
+                     look=cfg.look)  # fmt: skip
 
     def _view(self, pose: camera.Pose, window):
         """(T_world_cam, T_cam_world, K, window) of a frame or window from ``pose``."""
@@ -550,9 +599,7 @@ class Renderer:
         """A frame from the scene's cast: the car (at its pose now), depth range, noise,
         mask and colour. ``cast`` is consumed (its arrays are written in place)."""
         outputs = tuple(outputs)
-        bad = [o for o in outputs if o not in OUTPUTS]
-        if bad:
-            raise ValueError(f"outputs: unknown {bad[0]!r}; valid: {list(OUTPUTS)}")
+        _check_outputs(outputs)
         rng = self._rng if rng is None else _as_rng(rng)
         cfg = self.config
         T_world_cam, T_cam_world, K, window = self._view(cast.pose, cast.window)
@@ -605,7 +652,8 @@ class Renderer:
         tri[v0:v1, u0:u1][closer] = hit["primitive_ids"].numpy()[closer] + self._car_offset
         return int(np.count_nonzero(np.isfinite(tc)))
 
-    def _depth_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _depth_noise(self, depth: np.ndarray, rng: np.random.Generator,
+                     sigma_scale: float = 1.0) -> np.ndarray:  # fmt: skip
         nz = self.config.noise
         if nz.model == "none":
             return depth
@@ -618,7 +666,7 @@ class Renderer:
         edge[:, :-1] |= jx
         edge[1:, :] |= jy
         edge[:-1, :] |= jy
-        sigma = depth * depth * np.float32(self._stereo_k)
+        sigma = depth * depth * np.float32(self._stereo_k * sigma_scale)
         noisy = depth + sigma * _std_normal_u16(rng, depth.shape)
         noisy = np.maximum(noisy, np.float32(0.0))
         if nz.edge_dropout > 0:
@@ -706,10 +754,11 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
                 rng = np.random.default_rng(arg.seed)
                 conn.send(("configured", None))
             else:
-                outputs, window, car = arg
+                outputs, window, car, binning = arg
                 renderer.cast_threads = cast_threads
                 renderer.set_car(*(car if car is not None else (None,)))  # None: no car
-                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window)
+                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window,
+                                    binning=binning)  # fmt: skip
                 conn.send(("frame", f))
         except BaseException as e:  # reported to the parent
             conn.send(("error", f"{type(e).__name__}: {e}"))
@@ -810,17 +859,18 @@ class RenderProcess:
             self._pending = None
             self._receive("configured")
 
-    def submit(self, pose: camera.Pose, outputs=("depth",), window=None, car=None) -> None:
+    def submit(self, pose: camera.Pose, outputs=("depth",), window=None, car=None,
+               binning: int = 1) -> None:  # fmt: skip
         """Start a frame (``Renderer.render``); ``result()`` collects it. ``window``
         (u0, v0, w, h) or None; ``car`` (x, y, yaw) puts the car there for this frame (as
-        ``Renderer.set_car``), None renders none."""
+        ``Renderer.set_car``), None renders none; ``binning`` as ``Renderer.render``'s."""
         self._collect_configure()
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
         self.wait_ready()
         win = None if window is None else tuple(int(v) for v in window)
         car = None if car is None else tuple(float(v) for v in car)
-        self._conn.send(("frame", _pose_tuple(pose), (tuple(outputs), win, car)))
+        self._conn.send(("frame", _pose_tuple(pose), (tuple(outputs), win, car, int(binning))))
         self._pending = pose
         self._pending_kind = "frame"
 

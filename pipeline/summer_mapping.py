@@ -82,10 +82,10 @@ wall s of the loop; setup and map building are ``setup_s``/``build_s``), ``frame
 ``lost_events``, ``segmenter``, ``map_segmenter``, ``end_survey`` (which estimate was
 used and how far each lay past the true end, for scoring), ``completed`` (the end was
 recognised), ``end_error_m`` (drone's final distance along the road to the true end),
-``max_height_above_ground_m``
+``frames_binned`` (read out binned, ``flight_binning``), ``max_height_above_ground_m``
 (true, the rule is 20 m), ``tick_ms`` / ``tick_cpu_ms`` (split per tick; CPU of the loop's
-own thread), ``map_worker_cpu_ms`` and ``render_process_cpu_ms`` (the map worker thread's
-and the render process's CPU per tick: with the loop's, what the flight asks of the
+own thread), ``map_worker_cpu_ms`` and ``render_process_cpu_ms`` (the map worker's and
+the render process's CPU per tick: with the loop's, what the flight asks of the
 machine's cores).
 """
 
@@ -94,7 +94,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
-import functools
 import io
 import logging
 import math
@@ -249,6 +248,11 @@ class MappingConfig:
     seed: int = 0
     max_time_s: float = 600.0  # [s] simulated
     iou_every: int = 5  # render the truth mask every Nth frame for road_iou_mean; 0 = never
+    # While the drone tracks the road with no end in view, frames are read out binned
+    # b x b (Renderer.render(binning=b)): 1 / b^2 of the rays and the noise of a b x b
+    # mean, the same size and K. Both segmenters' IoU on them equals full frames'
+    # (docs/ROAD.md). Near the end, lost or launching: whole frames. 1 = always whole.
+    flight_binning: int = 2
     # Perception latency [camera ticks]. 1: the command of tick k comes from the frame of
     # tick k - 1, as on a real drone, where a frame is processed while the next is taken;
     # the simulator then renders frame k in a child process (datasets.render.
@@ -256,8 +260,10 @@ class MappingConfig:
     # 0: sense, segment and act in one tick, all in this process.
     latency_ticks: int = 1
     # The map segmenter's frames (when it is not the flight's segmenter) are segmented in
-    # a worker thread: the map is built after the flight, so nothing waits for them, and
-    # the thread runs while this process waits for the next rendered frame.
+    # a worker process at lower priority: the map is built after the flight, so nothing
+    # waits for them, and the process takes the CPU the loop and the render process
+    # leave (a thread would share this process's GIL with the loop). False: here, in
+    # the loop.
     map_async: bool = True
     progress: bool = True  # tqdm bar over the road length
     plot: bool = True  # RUN/map.png
@@ -274,6 +280,12 @@ class MappingConfig:
         need(self.end_segmenter in SEGMENTERS, "end_segmenter", f"must be one of {SEGMENTERS}")
         need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
         need(self.map_every >= 1, "map_every", "must be >= 1")
+        b = self.flight_binning
+        need(
+            isinstance(b, int) and b >= 1 and self.width % b == 0 and self.height % b == 0,
+            "flight_binning",
+            f"must be an integer >= 1 dividing {self.width}x{self.height}",
+        )
         need(self.survey_ticks >= 1, "survey_ticks", "must be >= 1")
         need(self.survey_speed > 0, "survey_speed", "must be > 0")
         need(self.end_cap_m >= 0 and self.survey_back_m >= 0, "end_cap_m",
@@ -1534,11 +1546,11 @@ class _Camera:
             self.rng = np.random.default_rng(seed)
             self.K = self.renderer.K
 
-    def capture(self, pose_true, k: int, pose_est, outputs) -> _Seen | None:
+    def capture(self, pose_true, k: int, pose_est, outputs, binning: int = 1) -> _Seen | None:
         if self.proc is None:
-            return _Seen(self.renderer.render(pose_true, rng=self.rng, outputs=outputs), k,
-                         pose_est)  # fmt: skip
-        self.proc.submit(pose_true, outputs)
+            return _Seen(self.renderer.render(pose_true, rng=self.rng, outputs=outputs,
+                                              binning=binning), k, pose_est)  # fmt: skip
+        self.proc.submit(pose_true, outputs, binning=binning)
         self.job = (k, pose_est)
         return self.pending
 
@@ -1554,6 +1566,18 @@ class _Camera:
     def render_cpu_s(self) -> float:
         """The render process's CPU seconds so far (0 when frames render here)."""
         return self.proc.cpu_seconds() if self.proc is not None else 0.0
+
+
+def flight_binning(guidance: Guidance, cfg: MappingConfig) -> int:
+    """The binning of the frame submitted now (``MappingConfig.flight_binning``): whole (1)
+    unless the drone tracks the road at full speed (no bend ahead sharper than
+    ``a_lat`` allows at ``speed_max``) with no end in view. Hairpins, where the ground
+    between the arms is nearly flush with the road, and the road's end are where the
+    segmenters need every pixel."""
+    if (cfg.flight_binning == 1 or guidance.state != "track" or guidance.speed < cfg.speed_max
+            or guidance.end_distance is not None or guidance.end_watch is not None):  # fmt: skip
+        return 1
+    return cfg.flight_binning
 
 
 def render_config(cfg: MappingConfig):
@@ -1600,11 +1624,11 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
         if map_model is seg_model:
             observations.append((_slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
                                  seen.k))  # fmt: skip
-        else:  # the map's own segmenter on this frame (in the worker thread if any)
-            job = functools.partial(_map_sections, map_model, frame.depth, K, T_est, at, cfg,
-                                    worker_cpu if pool is not None else None)  # fmt: skip
-            observations.append((pool.submit(job) if pool is not None else job(), T_est,
-                                 seen.k))  # fmt: skip
+        elif pool is not None:  # the map's own segmenter on this frame, in the worker
+            observations.append((_MapJob(pool, (frame.depth, K, T_est, at)), T_est, seen.k))
+        else:
+            observations.append((_map_sections(map_model, frame.depth, K, T_est, at, cfg,
+                                               worker_cpu), T_est, seen.k))  # fmt: skip
     timer.lap("map")
     if frame.mask is not None:
         from uavguide.datasets.world import SEM_ROAD
@@ -1615,10 +1639,54 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     return cmd, seg, view
 
 
+_MAP_WORKER: dict = {}  # in the map worker process: its segmenter and config
+
+
+def _map_worker_start(cfg: MappingConfig) -> None:
+    """The map worker process's start (``map_async``): OpenCV on one thread (two
+    processes keep both cores busy) and its own map segmenter. Its priority is lowered
+    before it starts (``_start_map_worker``): its imports overlap the set-up."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    _MAP_WORKER["model"] = make_segmenter(cfg, cfg.map_segmenter)
+    _MAP_WORKER["cfg"] = cfg
+
+
+def _map_job(depth, K, T_est, at) -> tuple:
+    """In the map worker: ``_map_sections`` of one frame and its CPU seconds."""
+    cpu: list[float] = []
+    sections = _map_sections(_MAP_WORKER["model"], depth, K, T_est, at, _MAP_WORKER["cfg"], cpu)
+    return sections, cpu[0]
+
+
+def _start_map_worker(cfg: MappingConfig) -> concurrent.futures.ProcessPoolExecutor:
+    """The map worker: one process, started now from a thread at niceness
+    ``MAP_WORKER_NICE`` (a child inherits its starting thread's niceness, so even its
+    imports take only CPU the loop and the render process leave)."""
+    import threading
+
+    from uavguide import spawn
+
+    pool = concurrent.futures.ProcessPoolExecutor(
+        1, mp_context=spawn.context(), initializer=_map_worker_start, initargs=(cfg,)
+    )
+
+    def start():
+        lower_thread_priority()
+        with spawn.main_hidden():
+            pool.submit(int)
+
+    starter = threading.Thread(target=start, name="map-worker-start")
+    starter.start()
+    starter.join()
+    return pool
+
+
 def _models(cfg: MappingConfig, segmenter=None):
     """(flight segmenter, end segmenter or None, map segmenter, worker pool or None). The
-    map segmenter is the flight's when they are the same, else its own instance (a
-    worker thread uses it, ``map_async``)."""
+    map segmenter is the flight's when they are the same, else its own instance (in the
+    worker process, ``map_async``)."""
     seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
     end_model = None
     if cfg.end_survey:
@@ -1626,11 +1694,46 @@ def _models(cfg: MappingConfig, segmenter=None):
                      else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
     if cfg.map_segmenter == cfg.segmenter:
         return seg_model, end_model, seg_model, None
-    pool = None
     if cfg.map_async:
-        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="map-segmenter",
-                                                     initializer=lower_thread_priority)  # fmt: skip
-    return seg_model, end_model, make_segmenter(cfg, cfg.map_segmenter), pool
+        return seg_model, end_model, None, _start_map_worker(cfg)
+    return seg_model, end_model, make_segmenter(cfg, cfg.map_segmenter), None
+
+
+class _MapJob:
+    """A map frame sent to the worker: its future, and its arguments until it is done
+    (``_collect_map_frames`` may segment it here instead)."""
+
+    def __init__(self, pool, args: tuple):
+        self.args: tuple | None = args
+        self.future = pool.submit(_map_job, *args)
+        self.future.add_done_callback(self._done)
+
+    def _done(self, _future) -> None:
+        self.args = None  # its depth frame is no longer needed
+
+
+def _collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig) -> None:
+    """The map frames still in the worker when the flight ends: this process segments
+    the ones not started yet, from the last back, while the worker goes on from the
+    first (the worker lags behind the loop at its lower priority; so the backlog takes
+    both cores). Their sections replace the jobs in ``observations``, their CPU seconds
+    go into ``worker_cpu``."""
+    jobs = [i for i, (o, _, _) in enumerate(observations) if isinstance(o, _MapJob)]
+    here = None
+    for i in reversed(jobs):
+        job = observations[i][0]
+        args = job.args
+        if args is None or not job.future.cancel():
+            break  # the worker has it (or had it): this one and all before it are its
+        if here is None:
+            here = make_segmenter(cfg, cfg.map_segmenter)
+        observations[i] = (_map_sections(here, *args, cfg, worker_cpu), *observations[i][1:])
+    for i in jobs:
+        job = observations[i][0]
+        if isinstance(job, _MapJob):
+            sections, cpu_s = job.future.result()
+            observations[i] = (sections, *observations[i][1:])
+            worker_cpu.append(cpu_s)
 
 
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
@@ -1679,9 +1782,9 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                    leave=False, file=sys.stderr)  # fmt: skip
     rows, ious = [], []
     timer = _Timer()
-    worker_cpu: list[float] = []  # the map worker thread's CPU seconds per map frame
+    worker_cpu: list[float] = []  # the map worker's CPU seconds per map frame
     render_cpu0 = cam.render_cpu_s()
-    t, k = 0.0, 0
+    t, k, n_binned = 0.0, 0, 0
     final_state = "abort"
     wall0 = time.perf_counter()
     try:
@@ -1692,7 +1795,9 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             pose_est = pose_noise.estimate(st.x, st.y, st.z, st.yaw)  # now
             pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
             outputs = ("depth", "mask") if score_iou else ("depth",)
-            seen = cam.capture(pose_true, k, pose_est, outputs)
+            binning = flight_binning(guidance, cfg)
+            n_binned += binning > 1
+            seen = cam.capture(pose_true, k, pose_est, outputs, binning)
             timer.lap("render")
             xy_est = np.array([pose_est.x, pose_est.y])
             seg = view = None
@@ -1722,14 +1827,12 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         else:
             log.warning("flight stopped at max_time_s=%.0f s without reaching the end", t)
             final_state = "timeout"
-        # the map frames still in the worker: their time belongs to the loop
-        observations = [(o.result() if isinstance(o, concurrent.futures.Future) else o, T, k_obs)
-                        for o, T, k_obs in observations]  # fmt: skip
+        _collect_map_frames(observations, worker_cpu, cfg)  # their time belongs to the loop
         render_cpu = cam.render_cpu_s() - render_cpu0
     finally:
         cam.close()
         if models[3] is not None:
-            models[3].shutdown(wait=True, cancel_futures=True)
+            models[3].shutdown(wait=False, cancel_futures=True)  # its results are in
         if bar is not None:
             bar.close()
     observations = [ob for ob in observations if ob[0] is not None]
@@ -1750,6 +1853,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "ious": ious,
         "timer": timer,
         "frames": k + 1,
+        "frames_binned": n_binned,
         "flight_time_s": t,
         "loop_wall_s": loop_wall,
         "render_cpu_s": render_cpu,
@@ -1922,6 +2026,7 @@ def _metrics(world, cfg, res, road_map, build_error, build_s, t_world) -> dict:
         "realtime_factor": sim / wall if wall > 0 else None,
         "realtime_factor_cpu": sim / cpu if cpu > 0 else None,
         "frames": res["frames"],
+        "frames_binned": res["frames_binned"],
         "frames_mapped": res["mapper"].n_frames,
         "lost_events": res["lost_events"],
         "end_error_m": _end_error(world, rows),

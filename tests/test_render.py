@@ -272,6 +272,56 @@ def test_stereo_noise_follows_the_law_and_is_seeded():
     assert 0.04 < expect * 400 < 0.08
 
 
+def test_binned_frames_are_a_binned_readout_of_the_full_frame():
+    """binning=2: one ray per 2 x 2 block, through its centre; the full size and K; each
+    block's value over its four pixels; the depth noise of a 4-pixel mean (sigma / 2)."""
+    world = PlaneWorld(z0=50.0, a=0.15, b=-0.1, road=True)
+    pose = camera.Pose(10.0, 2.0, 70.0, 0.05, 0.1, 1.0)
+    r = renderer(world, width=200, height=150)
+    full = r.render(pose, outputs=("depth", "mask"))
+    binned = r.render(pose, outputs=("depth", "mask"), binning=2)
+    assert binned.depth.shape == full.depth.shape and binned.depth.dtype == np.float32
+    np.testing.assert_array_equal(binned.K, full.K)
+    np.testing.assert_array_equal(binned.T_world_cam, full.T_world_cam)
+    blocks = binned.depth.reshape(75, 2, 100, 2)
+    assert (blocks == blocks[:, :1, :, :1]).all()  # one value per block
+    # the block's ray is its centre's: on a plane, the mean of its 4 depths (to float32
+    # rounding), but for blocks on the road's 1 cm edge
+    diff = np.abs(blocks[:, 0, :, 0] - full.depth.reshape(75, 2, 100, 2).mean(axis=(1, 3)))
+    assert np.percentile(diff, 95) < 1e-4 and diff.max() < 0.011
+    road = full.mask == SEM_ROAD
+    assert 0.05 < road.mean() < 0.9 and ((binned.mask == SEM_ROAD) ^ road).mean() < 0.02
+    # noise: sigma / 2 per block, seeded
+    noise = NoiseConfig(model="stereo", quantize_mm=0.0, edge_dropout=0.0)
+    rn = renderer(noise=noise, width=320, height=240)
+    flat = camera.Pose(0.0, 0.0, 120.0)
+    clean = renderer(width=320, height=240).render(flat, outputs=("depth",)).depth
+    d_full = rn.render(flat, rng=5, outputs=("depth",)).depth
+    d_bin = rn.render(flat, rng=5, outputs=("depth",), binning=2).depth
+    assert np.array_equal(d_bin, rn.render(flat, rng=5, outputs=("depth",), binning=2).depth)
+    std_full = ((d_full - clean) / clean**2).std()
+    std_bin = ((d_bin - clean) / clean**2)[::2, ::2].std()
+    assert std_bin == pytest.approx(std_full / 2, rel=0.1)
+
+
+@pytest.mark.parametrize(
+    "binning, kwargs, match",
+    [
+        (3, {}, "divides"),  # 160 is not a multiple of 3
+        (0, {}, "positive integer"),
+        (2, {"outputs": ("depth", "rgb")}, "no car"),
+        (2, {"window": (0, 0, 80, 60)}, "whole frames"),
+    ],
+)
+def test_binning_refuses_what_it_cannot_read_out(binning, kwargs, match):
+    r = renderer(width=160, height=120)
+    with pytest.raises(ValueError, match=match):
+        r.render(camera.Pose(0.0, 0.0, 117.0), binning=binning, **kwargs)
+    r.set_car(0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="no car"):
+        r.render(camera.Pose(0.0, 0.0, 117.0), outputs=("depth",), binning=2)
+
+
 def test_edge_dropout_and_quantisation():
     r = renderer(noise=NoiseConfig(model="stereo", edge_dropout=1.0), width=320, height=240)
     r.set_car(0.0, 0.0, 0.0)
@@ -421,8 +471,9 @@ def test_render_process_gives_the_renderers_frames():
     with RenderProcess(world, cfg) as proc:
         for i, pose in enumerate(poses):
             outputs = ("depth", "mask") if i == 1 else ("depth",)
-            proc.submit(pose, outputs)
-            want = local.render(pose, rng=rng, outputs=outputs)
+            binning = 2 if i == 2 else 1
+            proc.submit(pose, outputs, binning=binning)
+            want = local.render(pose, rng=rng, outputs=outputs, binning=binning)
             got = proc.result()
             assert np.array_equal(got.depth, want.depth)
             assert (got.mask is None) == (i != 1)

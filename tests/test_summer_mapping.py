@@ -142,12 +142,51 @@ def test_flight_outputs(flight, short_world):
     assert load_config(sm.MappingConfig, out / "config.yaml").world == "test-hairpin"
 
 
-def test_map_frames_in_the_worker_thread_give_the_same_map(flight, short_world, tmp_path):
-    """map_async only moves the map segmenter's frames to a thread: same map, same file."""
+def test_map_frames_in_the_worker_process_give_the_same_map(flight, short_world, tmp_path):
+    """map_async only moves the map segmenter's frames to a worker process (and its
+    backlog, split with this one at the end): same map, same file."""
     out, _ = flight
     cfg = sm.MappingConfig(progress=False, plot=False, map_async=False)
     sm.run_mapping(short_world, tmp_path, cfg)
     assert (tmp_path / "map.json").read_bytes() == (out / "map.json").read_bytes()
+
+
+def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
+    """At the flight's end the frames the worker has not started are segmented here, the
+    last first: every frame gets the sections the worker would give it, and both took
+    some (the worker is still starting when the flight 'ends' right after the jobs)."""
+    from uavguide.datasets.render import Renderer
+    from uavguide.perception import camera
+
+    cfg = sm.MappingConfig(progress=False, plot=False)
+    renderer = Renderer(short_world, sm.render_config(cfg))
+    here = sm.make_segmenter(cfg, cfg.map_segmenter)
+    at = sm._MapContext(100.0, np.zeros(2), 0.0)  # past the start clip
+    args = []
+    for s_m in np.arange(20.0, 130.0, 10.0):
+        x, y, z, yaw = (float(v) for v in short_world.road_point(s_m))
+        pose = camera.Pose(x, y, z + 17.0, 0.0, 0.0, yaw)
+        frame = renderer.render(pose, rng=int(s_m), outputs=("depth",))
+        args.append((frame.depth, frame.K, camera.world_from_camera(pose), at))
+    want = [sm._map_sections(here, *a, cfg) for a in args]
+    pool = sm._start_map_worker(cfg)
+    try:
+        obs = [(sm._MapJob(pool, a), a[2], k) for k, a in enumerate(args)]
+        jobs = [o for o, _, _ in obs]
+        cpu: list[float] = []
+        sm._collect_map_frames(obs, cpu, cfg)
+    finally:
+        pool.shutdown(wait=True)
+    assert len(cpu) == len(args) and all(c > 0 for c in cpu)
+    by_worker = sum(not j.future.cancelled() for j in jobs)
+    assert 1 <= by_worker < len(args)  # the first ones the worker's, the rest here
+    assert all(j.future.cancelled() for j in jobs[by_worker:])
+    assert sum(exp is not None and len(exp.edges_cam[0]) > 0 for exp in want) >= 5
+    for (got, _, _), exp in zip(obs, want, strict=True):
+        assert (got is None) == (exp is None)
+        if exp is not None:
+            for a, b in zip(got.edges_cam, exp.edges_cam, strict=True):
+                np.testing.assert_array_equal(a, b)
 
 
 def test_recovery_from_an_offset_start(short_world, tmp_path):
