@@ -90,6 +90,6 @@ pose_noise_tau_s: 0.0        # [s] 0 = white
 seed: 0
 max_time_s: 600.0
 iou_every: 5                 # truth mask every 5th frame for road_iou_mean (scoring only)
-map_async: true              # the map segmenter's frames in a worker thread (same map)
+map_async: true              # the map segmenter's frames in a niced worker process (same map)
 progress: true
 plot: true

@@ -254,7 +254,9 @@ def plot_timeseries(path: Path, log: dict[str, np.ndarray], title: str = "") -> 
         ax.legend(fontsize=8, loc="best")
         ax.grid(alpha=0.3)
     axes[0].set_title(title)
-    fig.tight_layout()
+    # A fixed layout: tight_layout measured every tick label of the five axes, half the
+    # plot's time (0.5 of 1.0 s on a loaded host), for the same margins every run.
+    fig.subplots_adjust(left=0.075, right=0.985, top=0.965, bottom=0.045, hspace=0.12)
     _save_figure(fig, path)
     plt.close(fig)
 
