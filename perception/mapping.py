@@ -344,12 +344,9 @@ class RoadMapper:
         ok = counts >= c.min_bin_points
         if ok.sum() < 4:
             ok = counts >= 1
-        bs, bp, bw = [], [], []
-        for st, n in zip(starts[ok], counts[ok], strict=True):
-            bs.append(np.median(s[st : st + n]))
-            bp.append(np.median(pts[st : st + n], axis=0))
-            bw.append(math.sqrt(n))
-        bs, bp, bw = np.array(bs), np.array(bp), np.array(bw)
+        bs = _run_medians(s, starts, counts)[ok]
+        bp = _run_medians(pts, starts, counts)[ok]
+        bw = np.sqrt(counts[ok].astype(float))
         # The median of n points has ~1.25 sigma / sqrt(n) noise: weights = 1 / that.
         wts = bw / (1.25 * sigma)
         splines = []
@@ -752,3 +749,17 @@ def centerline_errors(map_points, true_points, radius_m: float = 1.0) -> dict:
         "rms": float(np.sqrt((both**2).mean())),
         "coverage": float(np.mean(d_tm <= radius_m)),
     }
+
+
+def _run_medians(x: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median`` of each run ``x[st : st + n]`` (runs of consecutive rows that cover
+    x; per column of a 2-D x), the same numbers, from one sort per column: the middle
+    element of a sorted run, or the mean of the two middle ones."""
+    group = np.repeat(np.arange(len(starts)), counts)
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
+    cols = x.reshape(len(x), -1)
+    out = np.empty((len(starts), cols.shape[1]), dtype=x.dtype)
+    for j in range(cols.shape[1]):
+        srt = cols[np.lexsort((cols[:, j], group)), j]
+        out[:, j] = (srt[lo] + srt[hi]) / 2
+    return out.reshape((len(starts), *x.shape[1:]))

@@ -286,3 +286,22 @@ def test_arc_end_replaces_a_drifting_end_with_the_circle():
     short = bent[:20]  # shorter than taper + fit: unchanged
     same, _ = _arc_end(short, np.full(20, 7.0), short[-1, :2], 3.0, 10.0)
     np.testing.assert_array_equal(same, short)
+
+
+def test_run_medians_are_numpys_medians_of_each_run():
+    """The fit's bin medians in one sort per column: the same numbers as np.median on each
+    run (odd and even runs, ties, 1-D and 2-D, float32 and float64)."""
+    from uavguide.perception.mapping import _run_medians
+
+    rng = np.random.default_rng(0)
+    for dtype in (np.float64, np.float32):
+        counts = rng.integers(1, 9, size=400)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        x = rng.normal(size=(int(counts.sum()), 3)).astype(dtype)
+        x[5:12] = 1.0  # ties inside runs
+        runs = list(zip(starts, counts, strict=True))
+        want = np.array([np.median(x[s : s + n], axis=0) for s, n in runs])
+        got = _run_medians(x, starts, counts)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        want1 = np.array([np.median(x[s : s + n, 1]) for s, n in runs])
+        assert np.array_equal(_run_medians(x[:, 1], starts, counts), want1)
