@@ -545,19 +545,10 @@ class Renderer:
         T_world_cam, T_cam_world, K, _ = self._view(pose, None)
         Kb = K.copy()
         Kb[:2] /= b  # pixel centres at +0.5 (camera.py): block j's centre is pixel b j + b / 2
-        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-            intrinsic_matrix=o3d.core.Tensor(Kb),
-            extrinsic_matrix=o3d.core.Tensor(T_cam_world),
-            width_px=cfg.width // b,
-            height_px=cfg.height // b,
-        )
-        hit = self._scene.cast_rays(rays, nthreads=self.cast_threads)
-        t = hit["t_hit"].numpy()
-        depth = np.where(t <= cfg.max_range_m, t, np.float32(0.0))
-        depth = self._depth_noise(depth, rng, sigma_scale=1.0 / b)
-        mask = None
-        if "mask" in outputs:
-            mask = np.take(self._sem, np.minimum(hit["primitive_ids"].numpy(), self._miss))
+        hit = self._scene.cast_rays(self._rays(T_cam_world, Kb, None, b),
+                                    nthreads=self.cast_threads)  # fmt: skip
+        tri = np.minimum(hit["primitive_ids"].numpy(), self._miss) if "mask" in outputs else None
+        depth, mask = self._depth_and_mask(hit["t_hit"].numpy(), tri, rng, outputs, 1.0 / b)
 
         def full(a):
             return np.repeat(np.repeat(a, b, axis=0), b, axis=1)
@@ -576,11 +567,14 @@ class Renderer:
                                                  self.config.height)  # fmt: skip
         return T_world_cam, T_cam_world, K, window
 
-    def _rays(self, T_cam_world, K, window):
-        """The frame's (or window's) rays, (H, W, 6) Open3D tensor."""
-        W, H = (self.config.width, self.config.height) if window is None else window[2:]
+    def _rays(self, T_cam_world, K, window, binning: int = 1):
+        """The frame's (or window's, or binned frame's: K then the blocks') rays, (H, W, 6)
+        Open3D tensor."""
+        cfg = self.config
+        W, H = (cfg.width // binning, cfg.height // binning) if window is None else window[2:]
+        whole = window is None and binning == 1
         return o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-            intrinsic_matrix=self._K_o3d if window is None else o3d.core.Tensor(K),
+            intrinsic_matrix=self._K_o3d if whole else o3d.core.Tensor(K),
             extrinsic_matrix=o3d.core.Tensor(T_cam_world),
             width_px=W,
             height_px=H,
@@ -610,9 +604,7 @@ class Renderer:
         n_car = self._cast_car(rays, T_cam_world, t, tri, K)
 
         finite = np.isfinite(t)
-        depth = np.where(t <= cfg.max_range_m, t, np.float32(0.0))  # inf > max_range too
-        depth = self._depth_noise(depth, rng)
-        mask = np.take(self._sem, tri) if "mask" in outputs else None
+        depth, mask = self._depth_and_mask(t, tri, rng, outputs)
         rgb = None
         if "rgb" in outputs:
             rgb = self._shade_rgb(rays.numpy(), t, finite, tri, rng)
@@ -651,6 +643,12 @@ class Renderer:
         t[v0:v1, u0:u1][closer] = tc[closer]
         tri[v0:v1, u0:u1][closer] = hit["primitive_ids"].numpy()[closer] + self._car_offset
         return int(np.count_nonzero(np.isfinite(tc)))
+
+    def _depth_and_mask(self, t, tri, rng, outputs: tuple, sigma_scale: float = 1.0):
+        """(depth (H, W) float32 [m] in range with noise, mask or None) of a cast's hits."""
+        depth = np.where(t <= self.config.max_range_m, t, np.float32(0.0))  # inf > max_range
+        depth = self._depth_noise(depth, rng, sigma_scale)
+        return depth, (np.take(self._sem, tri) if "mask" in outputs else None)
 
     def _depth_noise(self, depth: np.ndarray, rng: np.random.Generator,
                      sigma_scale: float = 1.0) -> np.ndarray:  # fmt: skip
