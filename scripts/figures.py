@@ -11,11 +11,14 @@ or ``--world-dir`` folder is reused, a missing one is made with the command.
 from __future__ import annotations
 
 import argparse
+import io
 import subprocess
 import sys
 from pathlib import Path
 
 from PIL import Image
+
+from uavguide.config import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
 UAV = Path(sys.executable).with_name("uavguide")
@@ -45,13 +48,13 @@ def _scaled(src: Path, dst: Path, longest: int, fmt: str) -> None:
         scale = min(1.0, longest / max(im.size))
         if scale < 1.0:
             im = im.resize((round(im.width * scale), round(im.height * scale)), Image.LANCZOS)
-        tmp = dst.with_name(dst.name + ".tmp")
+        buf = io.BytesIO()
         if fmt == "JPEG":
-            im.save(tmp, fmt, quality=85, optimize=True)
+            im.save(buf, fmt, quality=85, optimize=True)
         else:  # plots: few colours, so a palette keeps them small and sharp
-            im.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(tmp, fmt, optimize=True)
-        tmp.replace(dst)  # atomic: a figure is either the old one or the new one
-    print(f"wrote {dst.relative_to(ROOT)} ({dst.stat().st_size / 1024:.0f} KB)")
+            im.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(buf, fmt, optimize=True)
+    atomic_write_bytes(dst, buf.getvalue())
+    print(f"wrote {dst} ({dst.stat().st_size / 1024:.0f} KB)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +71,6 @@ def main(argv: list[str] | None = None) -> int:
               "--map-set", "progress=false"])  # fmt: skip
     if not (world_dir / "frames.png").is_file():
         _run([str(UAV), "world", a.world, "--out", str(world_dir)])
-    a.out.mkdir(parents=True, exist_ok=True)
     for folder, figures in ((mission, MISSION_FIGURES), (world_dir, WORLD_FIGURES)):
         for src, name, longest, fmt in figures:
             _scaled(folder / src, a.out / name, longest, fmt)
