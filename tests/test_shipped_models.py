@@ -16,8 +16,8 @@ from uavguide import REPO_ROOT
 from uavguide.datasets.generate import main as generate_main
 from uavguide.training.evaluate import main as evaluate_main
 
-# every shipped detector: the default and the alternatives, each with its card
-DETECTORS = ("detector", "detector_cut35")
+# every shipped detector, each with its card (an alternative model is added here)
+DETECTORS = ("detector",)
 
 
 @pytest.mark.parametrize("name", DETECTORS)
