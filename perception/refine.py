@@ -28,7 +28,8 @@ part of the car (test split: 16 px mean centre error, 37 deg heading, against 1.
 0.7 deg on whole cars). ``complete_cut_car`` uses what is left that is certain: the
 blob's contour away from the border is the car's outline, a rectangle seen from above.
 The visible end's height profile tells bonnet from cabin, so front from back
-(``_end_kind``).
+(``_end_kind``, ``check_direction``; off by default since session 13's detector, whose own
+front/back on cut cars is the better of the two).
 The direction of its edges modulo 90 deg gives the body axis; of the four directions the
 one nearest the network's heading is kept, unless the blob is wider across it than the
 car can be or an axis it shows whole is not the car's size that way (a strip along the
@@ -82,8 +83,11 @@ class RefineConfig:
     width_slack: float = 1.15  # a blob wider than this x the car's width is not seen across
     seen_tol: float = 0.2  # an axis seen whole is the car's length (width) within this share
     # front or back of a cut car from its body's height in from a visible end
-    # (``_end_kind``; datasets/meshes.py: a low bonnet, a Kamm tail before the cabin)
-    check_direction: bool = True
+    # (``_end_kind``; datasets/meshes.py: a low bonnet, a Kamm tail before the cabin).
+    # Off by default since session 13's detector: where this cue and the network disagreed
+    # on a cut car (val and test, 6 cars) the network was right 4 times; with the
+    # detector of sessions 6-12 the cue was right 15 of 18 times (docs/DETECTOR.md)
+    check_direction: bool = False
     band_m: tuple[float, float] = (0.8, 1.2)  # [m] in from the end
     tip_m: float = 0.4  # [m] the end's first this much
     cabin_min_m: float = 1.15  # a band this high (or this much above the tip) is the cabin
