@@ -84,9 +84,10 @@ class RefineConfig:
     seen_tol: float = 0.2  # an axis seen whole is the car's length (width) within this share
     # front or back of a cut car from its body's height in from a visible end
     # (``_end_kind``; datasets/meshes.py: a low bonnet, a Kamm tail before the cabin).
-    # Off by default since session 13's detector: where this cue and the network disagreed
-    # on a cut car (val and test, 6 cars) the network was right 4 times; with the
-    # detector of sessions 6-12 the cue was right 15 of 18 times (docs/DETECTOR.md)
+    # Off by default since session 13's detector, which tells front from back on cut cars
+    # better than this cue: val heading mean 3.17 deg off against 3.82 on (test: 1.93
+    # either way). With the detector of sessions 6-12 the cue was right on 15 of the 18
+    # cut cars where the two disagreed: turn it on for such a model (docs/DETECTOR.md)
     check_direction: bool = False
     band_m: tuple[float, float] = (0.8, 1.2)  # [m] in from the end
     tip_m: float = 0.4  # [m] the end's first this much
