@@ -10,29 +10,24 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
-
 from uavguide import REPO_ROOT
 from uavguide.datasets.generate import main as generate_main
 from uavguide.training.evaluate import main as evaluate_main
 
-# every shipped detector, each with its card (an alternative model is added here)
-DETECTORS = ("detector",)
+DETECTOR = REPO_ROOT / "models" / "detector.onnx"
+CARD = REPO_ROOT / "models" / "detector.md"
 
 
-@pytest.mark.parametrize("name", DETECTORS)
-def test_detector_and_card_are_shipped(name):
-    model, card_path = REPO_ROOT / "models" / f"{name}.onnx", REPO_ROOT / "models" / f"{name}.md"
-    assert model.is_file(), f"{model} is missing"
-    assert card_path.is_file(), f"{card_path} (model card) is missing"
-    card = card_path.read_text()
+def test_detector_and_card_are_shipped():
+    assert DETECTOR.is_file(), f"{DETECTOR} is missing: `make demo` needs it"
+    assert CARD.is_file(), f"{CARD} (model card) is missing"
+    card = CARD.read_text()
     for needed in ("uavguide dataset", "uavguide train", "uavguide export", "AP50"):
         assert needed in card, f"model card lacks {needed!r}"
 
 
-@pytest.fixture(scope="module")
-def fresh_frames(tmp_path_factory) -> Path:
-    data = tmp_path_factory.mktemp("fresh") / "data"
+def test_shipped_detector_on_fresh_frames(tmp_path: Path):
+    data = tmp_path / "fresh"
     # Seed 977 is not one of the model card's data seeds; test split = unseen worlds.
     rc = generate_main(
         [
@@ -42,15 +37,8 @@ def fresh_frames(tmp_path_factory) -> Path:
         ]
     )  # fmt: skip
     assert rc == 0
-    return data
-
-
-@pytest.mark.parametrize("name", DETECTORS)
-def test_shipped_detector_on_fresh_frames(name, fresh_frames: Path, tmp_path: Path):
-    model, out = REPO_ROOT / "models" / f"{name}.onnx", tmp_path / "eval"
-    assert (
-        evaluate_main(["--model", str(model), "--data", str(fresh_frames), "--out", str(out)]) == 0
-    )
+    out = tmp_path / "eval"
+    assert evaluate_main(["--model", str(DETECTOR), "--data", str(data), "--out", str(out)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["AP50"] >= 0.95, metrics
     assert metrics["heading_error_deg_mean"] <= 10.0, metrics
