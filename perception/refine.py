@@ -39,6 +39,14 @@ the car's length (width) from it, the size in pixels coming from the depth of th
 and the focal length. An axis whose two ends are cut keeps the network's centre
 coordinate, moved where the car still covers the blob.
 
+The box of a car at the border (``cut_car_box``, ``cut_box``): the extents of its blob
+taken ``box_min_height_m`` (0.15 m) above the local ground, lower than the 0.4 m above,
+since the oblique view near the border shows the car's sides down to the ground and the
+label's box holds every car pixel. The network's boxes of cut cars are loose (val split:
+AP50:95 0.875 on cut cars against 0.985 on whole ones; 0.966 with these boxes), and of a
+strip a few pixels thick about twice as thick as the strip. Whole cars keep the
+network's box, which is tighter than their blob's.
+
     from uavguide.perception.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
 """
@@ -95,6 +103,13 @@ class RefineConfig:
     cabin_drop_min_m: float = 0.28
     bonnet_max_m: float = 1.0  # a band this low and this little above the tip is the bonnet
     bonnet_drop_max_m: float = 0.22
+    # boxes of cars cut by the border (``cut_car_box``): the extents of their blob taken
+    # this low, since at the border the oblique view shows the car's sides down to the
+    # ground (val split, AP 0.961 -> 0.982; docs/DETECTOR.md, session 14)
+    cut_box: bool = True
+    box_margin_px: float = 3.0  # [px] boxes this near the image border get their blob's box
+    box_min_height_m: float = 0.15  # [m] car pixels for the box: this high above the local ground
+    box_min_pixels: int = 5  # a strip of a car at the border may have only a few dozen
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
@@ -105,6 +120,8 @@ class RefineConfig:
             raise ValueError("RefineConfig: blob_length_m, blob_width_m, width_slack must be > 0")
         if self.edge_step_px < 1 or not 0.0 < self.min_end_share <= 1.0:
             raise ValueError("RefineConfig: edge_step_px must be >= 1, min_end_share in (0, 1]")
+        if self.box_min_pixels < 1 or self.box_margin_px < 0:
+            raise ValueError("RefineConfig: box_min_pixels must be >= 1, box_margin_px >= 0")
 
 
 DEFAULT_REFINE = RefineConfig()
@@ -179,10 +196,14 @@ def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], b
     return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
 
 
-def _car_blob(height: np.ndarray, box, config: RefineConfig):
+def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
+              min_pixels: int | None = None):  # fmt: skip
     """The raised component (above the local ground) with most pixels inside ``box`` in a
     crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
-    local ground), or None."""
+    local ground), or None. Raised: more than ``min_height_m`` (default
+    ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them."""
+    min_height_m = config.min_height_m if min_height_m is None else min_height_m
+    min_pixels = config.min_pixels if min_pixels is None else min_pixels
     h, w = height.shape
     x0, y0, x1, y1 = (float(b) for b in box)
     p = max(4, int(config.crop_pad * max(x1 - x0, y1 - y0)))
@@ -191,7 +212,7 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig):
     crop = height[r0:r1, c0:c1]
     ground = _local_ground(crop, (c0 > 0, r0 > 0, c1 < w, r1 < h))
     local = crop - ground if ground is not None else crop
-    raised = (local > config.min_height_m).astype(np.uint8)
+    raised = (local > min_height_m).astype(np.uint8)
     n, labels = cv2.connectedComponents(raised, connectivity=8)
     if n <= 1:
         return None
@@ -200,9 +221,24 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig):
     counts = np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)
     counts[0] = 0
     k = int(counts.argmax())
-    if counts[k] < config.min_pixels:
+    if counts[k] < min_pixels:
         return None
     return labels == k, (c0, r0), (c1, r1), local
+
+
+def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE):
+    """Box (xyxy [px], float32) of a car cut by the image border from its detection
+    ``box``: the extents of its blob above the local ground, taken ``box_min_height_m`` up;
+    None without one. The network's box of a strip of a car a few pixels thick is about
+    twice as thick and long as the strip (test split: the three cars it never found at
+    IoU 0.5 were such strips, found at IoU 0.30-0.34)."""
+    found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels)
+    if found is None:
+        return None
+    blob, (c0, r0), _, _ = found
+    rows, cols = np.nonzero(blob)
+    return np.array([c0 + cols.min(), r0 + rows.min(), c0 + cols.max() + 1.0,
+                     r0 + rows.max() + 1.0], np.float32)  # fmt: skip
 
 
 def _blob_points(blob: np.ndarray, origin, depth: np.ndarray, fx: float):
@@ -418,6 +454,17 @@ def whole_car_centre(
     return a * along + 0.5 * (pc.min() + pc.max()) * across
 
 
+def _cut_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig) -> np.ndarray:
+    """``boxes`` (N, 4) with those within ``box_margin_px`` of the border ``cut_car_box``'s."""
+    out = boxes.copy()
+    for i, box in enumerate(boxes):
+        if _touches_border(box, height.shape, config.box_margin_px):
+            b = cut_car_box(height, box, config)
+            if b is not None:
+                out[i] = b
+    return out
+
+
 def refine_detections(
     dets: Detections,
     height: np.ndarray,
@@ -429,9 +476,11 @@ def refine_detections(
     heading replaced by its blob's axis, pointed as the network's, where that is trusted;
     with ``depth`` (H, W) [m] and the focal length ``fx`` [px] also each whole car's centre
     from ``whole_car_centre``, and cars cut by the border get heading and centre from
-    ``complete_cut_car``."""
+    ``complete_cut_car``. Boxes at the border become ``cut_car_box``'s (``cut_box``);
+    every step reads the network's box."""
     if len(dets) == 0:
         return dets
+    boxes = _cut_boxes(dets.boxes, height, config) if config.cut_box else dets.boxes
     headings = dets.headings.astype(np.float64).copy()
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)
@@ -453,4 +502,5 @@ def refine_detections(
             c = whole_car_centre(height, depth, fx, box, headings[i], config)
             if c is not None:
                 centers[i] = c
-    return replace(dets, headings=headings.astype(np.float32), centers=centers.astype(np.float32))
+    return replace(dets, boxes=boxes, headings=headings.astype(np.float32),
+                   centers=centers.astype(np.float32))  # fmt: skip

@@ -15,6 +15,7 @@ from uavguide.perception.refine import (
     RefineConfig,
     blob_axis,
     complete_cut_car,
+    cut_car_box,
     refine_detections,
     whole_car_centre,
 )
@@ -85,6 +86,8 @@ def test_bad_config_is_refused():
         RefineConfig(blob_width_m=0.0)
     with pytest.raises(ValueError, match="min_end_share"):
         RefineConfig(min_end_share=1.5)
+    with pytest.raises(ValueError, match="box_min_pixels"):
+        RefineConfig(box_min_pixels=0)
 
 
 # a car of the refinement's blob size, 60 px long: 20 m away with fx = 60 / 4.37 * 20
@@ -224,3 +227,36 @@ def test_a_cars_end_at_the_border_is_not_taken_for_its_side():
     loose = RefineConfig(seen_tol=10.0)  # without the check the network's axis stays
     heading, _ = complete_cut_car(h, depth, FX, box_of(h), 0.0, np.array([80.0, 115.0]), loose)
     assert wrapped_deg(heading) < 1.0 or wrapped_deg(heading - math.pi) < 1.0
+
+
+def ground_with_noise(shape, sigma_m=0.04, seed=0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(0.0, sigma_m, shape).astype(np.float32)
+
+
+@pytest.mark.parametrize("where", ["bottom", "left"])
+def test_a_strip_of_a_car_at_the_border_gets_the_strips_box(where):
+    """The last 4 px of a car at the border, its side 0.2-0.5 m high as an oblique view
+    shows it, on noisy ground: the network's box, twice as thick and 12 px longer, becomes
+    the strip's (IoU 0.5 needs it); the heading and centre steps still read the network's."""
+    h = ground_with_noise((120, 160))
+    if where == "bottom":
+        h[116:, 70:90] += np.linspace(0.2, 0.5, 4, dtype=np.float32)[::-1, None]
+        strip, net = [70.0, 116.0, 90.0, 120.0], [64.0, 112.0, 96.0, 120.0]
+    else:
+        h[40:70, :4] += np.linspace(0.2, 0.5, 4, dtype=np.float32)[None, :]
+        strip, net = [0.0, 40.0, 4.0, 70.0], [0.0, 34.0, 8.0, 76.0]
+    out = refine_detections(dets(net, 0.3), h)
+    np.testing.assert_array_equal(out.boxes[0], strip)
+    assert cut_car_box(h, net) is not None
+    # off, or no raised pixels: the network's box stays
+    kept = refine_detections(dets(net, 0.3), h, config=RefineConfig(cut_box=False))
+    np.testing.assert_array_equal(kept.boxes[0], net)
+    flat = ground_with_noise((120, 160))
+    assert cut_car_box(flat, net) is None
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.3), flat).boxes[0], net)
+
+
+def test_a_whole_cars_box_is_the_networks():
+    h = car_height(30.0) + ground_with_noise((120, 160))
+    net = np.add(box_of(car_height(30.0)), [-2.0, -2.0, 2.0, 2.0])
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.5), h).boxes[0], net)
