@@ -13,6 +13,7 @@ from uavguide.training.assign import AssignConfig, assign_image, make_grid
 from uavguide.training.loss import (
     LOSS_NAMES,
     LossConfig,
+    axis_loss,
     box_iou_terms,
     compute_losses,
     decode_predictions,
@@ -192,6 +193,37 @@ def test_heading_loss_is_one_minus_cos_on_the_unit_circle():
         cfg = LossConfig(heading=1.0, heading_type=kind)
         loss = compute_losses(outs, targets, STRIDES, config=cfg)["heading"].item()
         assert loss == pytest.approx(1 - math.cos(err), abs=1e-4), kind
+
+
+def test_axis_loss_sees_the_axis_not_the_direction():
+    h = torch.tensor([0.3, -2.0, 1.0])
+    v = torch.stack([torch.sin(h), torch.cos(h)], 1)
+    assert axis_loss(v, h).abs().max().item() < 1e-6
+    assert axis_loss(-v, h).abs().max().item() < 1e-6  # front and back alike
+    # 45 deg off: doubled 90 deg, 0.5 |d - t|^2 = 1; 90 deg off: doubled 180 deg -> 2
+    for err, want in ((math.pi / 4, 1.0), (math.pi / 2, 2.0)):
+        w = torch.stack([torch.sin(h + err), torch.cos(h + err)], 1)
+        assert axis_loss(w, h).tolist() == pytest.approx([want] * 3, abs=1e-5)
+    # a zero vector (no heading learned yet) costs 0.5, as the direction term's does
+    assert axis_loss(torch.zeros(3, 2), h).tolist() == pytest.approx([0.5] * 3, abs=1e-6)
+
+
+def test_axis_term_is_weighted_and_off_by_default():
+    targets = make_targets()
+    flipped = [o.clone() for o in perfect_outputs(targets)]
+    for o in flipped:
+        o[:, 5:7] = -o[:, 5:7]  # heading + 180 deg: the axis is right
+    off = compute_losses(flipped, targets, STRIDES)
+    on = compute_losses(flipped, targets, STRIDES, config=LossConfig(axis=3.0))
+    assert off["axis"].item() == 0.0 and on["axis"].item() < 1e-4
+    assert on["heading"].item() == pytest.approx(off["heading"].item()) and off["heading"] > 1
+    turned = [o.clone() for o in perfect_outputs(targets)]
+    for o in turned:
+        o[:, 5:7] = torch.stack([o[:, 6], -o[:, 5]], 1)  # heading + 90 deg
+    got = compute_losses(turned, targets, STRIDES, config=LossConfig(axis=3.0))["axis"].item()
+    assert got == pytest.approx(3.0 * 2.0, abs=1e-4)
+    with pytest.raises(ValueError, match="axis"):
+        LossConfig(axis=-1.0)
 
 
 def test_empty_batch_is_finite():

@@ -24,7 +24,7 @@ from uavguide.perception.decode import BOX, CENTER, HEADING, NUM_OUTPUTS, OBJ
 
 from .assign import AssignConfig, assign_image, make_grid
 
-LOSS_NAMES = ("box", "l1", "obj", "heading", "center")
+LOSS_NAMES = ("box", "l1", "obj", "heading", "axis", "center")
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,11 @@ class LossConfig:
     # and pulls the raw vector to unit length, which learns faster than "cos");
     # "cos": 1 - cos(error) of the normalised raw vector
     heading_type: str = "l2"
+    # weight of the heading's axis term: 0.5 |D(v) - (sin 2h, cos 2h)|^2, D(v) the raw
+    # vector v = (s, c) with its angle doubled, (2sc, c^2 - s^2). It is blind to front and
+    # back, so it teaches the car's axis while the direction is still a coin toss: the
+    # direction term alone is then flat (its best guess for an unknown direction is v = 0)
+    axis: float = 0.0
     center: float = 1.0  # weight of the L1 error of the car centre offset [strides]
 
     def __post_init__(self):
@@ -46,6 +51,8 @@ class LossConfig:
             raise ValueError(f"box_type {self.box_type!r} is not 'giou' or 'ciou'")
         if self.heading_type not in ("l2", "cos"):
             raise ValueError(f"heading_type {self.heading_type!r} is not 'l2' or 'cos'")
+        if not (math.isfinite(self.axis) and self.axis >= 0):
+            raise ValueError(f"axis weight {self.axis!r} is not a number >= 0")
 
 
 def flatten_outputs(outputs: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -98,6 +105,16 @@ def heading_loss(head_vec: torch.Tensor, heading: torch.Tensor, config: LossConf
     return 1.0 - (unit * target).sum(1)  # 1 - cos(error)
 
 
+def axis_loss(head_vec: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """Raw (sin, cos) vectors (P, 2) and true image headings (P,) [rad] -> (P,) losses
+    0.5 |D(v) - (sin 2h, cos 2h)|^2, D doubling v's angle and squaring its length: zero
+    for v = (sin h, cos h) and for -v alike (the axis, not the direction)."""
+    s, c = head_vec[:, 0], head_vec[:, 1]
+    doubled = torch.stack([2.0 * s * c, c * c - s * s], 1)
+    target = torch.stack([torch.sin(2.0 * heading), torch.cos(2.0 * heading)], 1)
+    return 0.5 * (doubled - target).pow(2).sum(1)
+
+
 def _targets_to(targets: Sequence[dict], device) -> list[dict]:
     keys = ("boxes", "headings", "centers")
     return [
@@ -138,7 +155,7 @@ def compute_losses(
 
     obj_target = torch.zeros(raw.shape[:2], device=device)  # (B, N)
     zero = raw.sum() * 0.0  # keeps the graph when an image has no car
-    losses = {k: zero for k in ("box", "l1", "heading", "center")}
+    losses = {k: zero for k in ("box", "l1", "heading", "axis", "center")}
     if cell_idx.numel():
         gt_boxes = torch.cat([t["boxes"][r] for t, r in zip(tgts, gt_rows, strict=True)])
         gt_head = torch.cat([t["headings"][r] for t, r in zip(tgts, gt_rows, strict=True)])
@@ -152,6 +169,8 @@ def compute_losses(
         pred_dist = torch.cat([c - boxes[:, :2], boxes[:, 2:] - c], 1)
         losses["l1"] = config.l1 * ((pred_dist - gt_dist).abs() / s[:, None]).sum() / n_pos
         losses["heading"] = config.heading * heading_loss(head_vec, gt_head, config).sum() / n_pos
+        if config.axis > 0:
+            losses["axis"] = config.axis * axis_loss(head_vec, gt_head).sum() / n_pos
         losses["center"] = config.center * ((car_ctr - gt_ctr).abs() / s[:, None]).sum() / n_pos
         obj_target[img_idx, cell_idx] = iou.detach().clamp(min=0.0) if config.iou_aware else 1.0
     bce = F.binary_cross_entropy_with_logits(raw[..., OBJ], obj_target, reduction="sum")
