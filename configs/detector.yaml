@@ -20,10 +20,11 @@ loss:
   l1: 1.0
   obj: 1.0
   iou_aware: true
-  heading: 2.0
+  heading: 4.0               # 2.0 before session 15
   heading_type: l2
+  axis: 1.0                  # the heading's axis term (0 before session 15; docs/DETECTOR.md)
   center: 1.0
-epochs: 21                  # 3927 iterations of the 6000-frame set: <= 60 min on 2 idle CPU cores
+epochs: 21                  # 3927 iterations of the 6000-frame set: 49 min on 2 idle CPU cores (session 15)
 batch_size: 32
 lr: 0.003
 weight_decay: 0.05

@@ -158,7 +158,7 @@ def test_perfect_prediction_has_near_zero_losses(heading_type):
     cfg = LossConfig(heading_type=heading_type, iou_aware=False)
     losses = compute_losses(perfect_outputs(targets), targets, STRIDES, config=cfg)
     assert set(losses) == {*LOSS_NAMES, "total"}
-    for k in ("box", "l1", "heading", "center"):
+    for k in ("box", "l1", "heading", "axis", "center"):
         assert losses[k].item() < 1e-4, (k, losses[k].item())
     assert losses["obj"].item() < 1e-3
 
@@ -208,12 +208,12 @@ def test_axis_loss_sees_the_axis_not_the_direction():
     assert axis_loss(torch.zeros(3, 2), h).tolist() == pytest.approx([0.5] * 3, abs=1e-6)
 
 
-def test_axis_term_is_weighted_and_off_by_default():
+def test_axis_term_is_weighted_and_off_at_weight_zero():
     targets = make_targets()
     flipped = [o.clone() for o in perfect_outputs(targets)]
     for o in flipped:
         o[:, 5:7] = -o[:, 5:7]  # heading + 180 deg: the axis is right
-    off = compute_losses(flipped, targets, STRIDES)
+    off = compute_losses(flipped, targets, STRIDES, config=LossConfig(axis=0.0))
     on = compute_losses(flipped, targets, STRIDES, config=LossConfig(axis=3.0))
     assert off["axis"].item() == 0.0 and on["axis"].item() < 1e-4
     assert on["heading"].item() == pytest.approx(off["heading"].item()) and off["heading"] > 1

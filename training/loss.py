@@ -34,7 +34,7 @@ class LossConfig:
     l1: float = 1.0  # weight of the L1 error of the box distances [strides]
     obj: float = 1.0  # weight of the objectness BCE
     iou_aware: bool = True  # objectness target of a positive = IoU of its box (detached)
-    heading: float = 2.0  # weight of the heading loss
+    heading: float = 4.0  # weight of the heading loss (2.0 before session 15)
     # "l2": 0.5 |(sin, cos)_raw - (sin h, cos h)|^2 (= 1 - cos(error) on the unit circle,
     # and pulls the raw vector to unit length, which learns faster than "cos");
     # "cos": 1 - cos(error) of the normalised raw vector
@@ -43,7 +43,7 @@ class LossConfig:
     # vector v = (s, c) with its angle doubled, (2sc, c^2 - s^2). It is blind to front and
     # back, so it teaches the car's axis while the direction is still a coin toss: the
     # direction term alone is then flat (its best guess for an unknown direction is v = 0)
-    axis: float = 0.0
+    axis: float = 1.0  # (0: off, as before session 15)
     center: float = 1.0  # weight of the L1 error of the car centre offset [strides]
 
     def __post_init__(self):
