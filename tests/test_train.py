@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+import yaml
 
 import uavguide.training.train_detector as td
 from uavguide.config import from_dict, load_config, to_dict
@@ -289,3 +290,15 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
         td._new_model(cfg, False, td.DistInfo()).state_dict()["stem.0.0.weight"][:, :3].abs().sum()
         == 0
     )
+
+
+def test_resume_of_a_run_saved_before_the_axis_term_keeps_it_off(tmp_path):
+    saved = tmp_path / "config.yaml"
+    old = to_dict(TrainConfig())
+    del old["loss"]["axis"]  # a run saved before session 15 has no such key
+    saved.write_text(yaml.safe_dump(old))
+    overrides = td._added_keys_as_before(saved)
+    assert overrides == ["loss.axis=0.0"]
+    assert load_config(TrainConfig, saved, overrides).loss.axis == 0.0
+    saved.write_text(yaml.safe_dump(to_dict(TrainConfig())))
+    assert td._added_keys_as_before(saved) == []

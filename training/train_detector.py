@@ -696,12 +696,30 @@ def load_data_config(root: Path) -> dict:
     return data if isinstance(data, dict) else {}
 
 
+# keys added to TrainConfig after runs were saved without them -> the value those runs
+# trained with (the new default differs), so that --resume continues them exactly
+ADDED_KEYS = {("loss", "axis"): 0.0}  # session 15: the heading's axis term
+
+
+def _added_keys_as_before(path: Path) -> list[str]:
+    """``--set`` overrides giving a saved run's config the keys it predates, as it ran."""
+    data = yaml.safe_load(path.read_text()) or {}
+    out = []
+    for (section, key), value in ADDED_KEYS.items():
+        part = data.get(section) if isinstance(data, dict) else None
+        if isinstance(part, dict) and key not in part:
+            out.append(f"{section}.{key}={value}")
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         overrides = list(args.set) + ([f"epochs={args.epochs}"] if args.epochs else [])
         if args.resume and args.config is None and (Path(args.out) / "config.yaml").is_file():
-            cfg = load_config(TrainConfig, Path(args.out) / "config.yaml", overrides)
+            saved = Path(args.out) / "config.yaml"
+            overrides = _added_keys_as_before(saved) + overrides
+            cfg = load_config(TrainConfig, saved, overrides)
         else:
             cfg = load_config(TrainConfig, args.config, overrides)
         from uavguide.datasets.loader import DetectionDataset, collate_detection
