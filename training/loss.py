@@ -39,10 +39,9 @@ class LossConfig:
     # and pulls the raw vector to unit length, which learns faster than "cos");
     # "cos": 1 - cos(error) of the normalised raw vector
     heading_type: str = "l2"
-    # weight of the heading's axis term: 0.5 |D(v) - (sin 2h, cos 2h)|^2, D(v) the raw
-    # vector v = (s, c) with its angle doubled, (2sc, c^2 - s^2). It is blind to front and
-    # back, so it teaches the car's axis while the direction is still a coin toss: the
-    # direction term alone is then flat (its best guess for an unknown direction is v = 0)
+    # weight of the heading's axis term (``axis_loss``, blind to front and back): it teaches
+    # the car's axis while the direction is still a coin toss, when the direction term
+    # alone is flat (its best guess for an unknown direction is v = 0)
     axis: float = 1.0  # (0: off, as before session 15)
     center: float = 1.0  # weight of the L1 error of the car centre offset [strides]
 

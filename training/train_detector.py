@@ -41,7 +41,14 @@ import yaml
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
-from uavguide.config import ConfigError, atomic_write_csv, load_config, save_yaml, to_dict
+from uavguide.config import (
+    ConfigError,
+    atomic_write_csv,
+    load_config,
+    load_yaml,
+    save_yaml,
+    to_dict,
+)
 from uavguide.perception.decode import to_coco_results
 from uavguide.perception.detector import (
     CheckpointError,
@@ -703,10 +710,10 @@ ADDED_KEYS = {("loss", "axis"): 0.0}  # session 15: the heading's axis term
 
 def _added_keys_as_before(path: Path) -> list[str]:
     """``--set`` overrides giving a saved run's config the keys it predates, as it ran."""
-    data = yaml.safe_load(path.read_text()) or {}
+    data = load_yaml(path)  # the config loader's reader: its errors name the file
     out = []
     for (section, key), value in ADDED_KEYS.items():
-        part = data.get(section) if isinstance(data, dict) else None
+        part = data.get(section)
         if isinstance(part, dict) and key not in part:
             out.append(f"{section}.{key}={value}")
     return out
