@@ -47,6 +47,10 @@ class DetectorConfig:
     depth_mult: float = 1.0  # scales the inner 3x3 convs of each CSP block (2 at 1.0)
     stage_channels: tuple[int, int, int, int] = (32, 64, 128, 256)  # at width_mult 1.0
     head_channels: int = 32
+    # > 0: each head's 3x3 conv reads a 1x1 conv's head_reduce channels instead of the
+    # neck's (80 at P3 for width 0.25); 0: the 3x3 reads the neck directly (models before
+    # session 16)
+    head_reduce: int = 0
     leaky_slope: float = 0.1
     prior_prob: float = 0.01  # initial objectness probability (bias init)
 
@@ -60,6 +64,11 @@ class DetectorConfig:
             raise ValueError(f"input_size {self.input_size} must be positive multiples of 16")
         if self.width_mult <= 0 or self.depth_mult <= 0:
             raise ValueError("width_mult and depth_mult must be positive")
+        if self.head_channels <= 0 or self.head_reduce < 0:
+            raise ValueError(
+                f"head_channels must be positive and head_reduce >= 0, got "
+                f"{self.head_channels} and {self.head_reduce}"
+            )
 
     @property
     def in_channels(self) -> int:
@@ -141,11 +150,13 @@ class SPPF(nn.Module):
 
 
 class Head(nn.Module):
-    """3x3 conv then a 1x1 predictor: (B, c_in, H, W) -> (B, 9, H, W) raw outputs."""
+    """[1x1 conv to ``reduce`` channels,] 3x3 conv, then a 1x1 predictor:
+    (B, c_in, H, W) -> (B, 9, H, W) raw outputs."""
 
-    def __init__(self, c_in: int, c_mid: int, prior_prob: float, slope: float):
+    def __init__(self, c_in: int, c_mid: int, prior_prob: float, slope: float, reduce: int = 0):
         super().__init__()
-        self.conv = ConvBNAct(c_in, c_mid, 3, slope=slope)
+        self.reduce = ConvBNAct(c_in, reduce, 1, slope=slope) if reduce else nn.Identity()
+        self.conv = ConvBNAct(reduce or c_in, c_mid, 3, slope=slope)
         self.pred = nn.Conv2d(c_mid, NUM_OUTPUTS, 1)
         nn.init.normal_(self.pred.weight, std=0.01)
         nn.init.zeros_(self.pred.bias)
@@ -154,7 +165,7 @@ class Head(nn.Module):
             self.pred.bias[6] = 1.0  # cos: a defined heading direction at the start
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.pred(self.conv(x))
+        return self.pred(self.conv(self.reduce(x)))
 
 
 class Detector(nn.Module):
@@ -178,8 +189,9 @@ class Detector(nn.Module):
         self.sppf = SPPF(2 * c3, c3, a)  # P4 feature
         self.reduce4 = ConvBNAct(c3, c2 // 2, 1, slope=a)  # to be upsampled onto P3
         self.up = nn.Upsample(scale_factor=2, mode="nearest")
-        self.head3 = Head(2 * c2 + c2 // 2, hc, config.prior_prob, a)
-        self.head4 = Head(c3, hc, config.prior_prob, a)
+        hr = config.head_reduce
+        self.head3 = Head(2 * c2 + c2 // 2, hc, config.prior_prob, a, hr)
+        self.head4 = Head(c3, hc, config.prior_prob, a, hr)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.stem(x)  # (B, c1, H/4, W/4)

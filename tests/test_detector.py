@@ -48,6 +48,25 @@ def test_default_model_within_limits():
     assert 0.001 < p < 0.05
 
 
+def test_head_reduce_adds_a_1x1_and_keeps_older_models_loading():
+    reduced = dataclasses.replace(SMALL, head_reduce=8)
+    model, plain = Detector(reduced), Detector(SMALL)
+    p3, p4 = model(torch.zeros(1, 1, 64, 96))
+    assert p3.shape == (1, NUM_OUTPUTS, 8, 12) and p4.shape == (1, NUM_OUTPUTS, 4, 6)
+    assert model.head3.conv[0].in_channels == 8 and model.head4.conv[0].in_channels == 8
+    reduce_keys = {k for k in model.state_dict() if ".reduce." in k and k.startswith("head")}
+    assert reduce_keys and set(model.state_dict()) - reduce_keys == set(plain.state_dict())
+    # a config saved before the key existed means no reduction: the same network as before
+    old = {k: v for k, v in SMALL.to_dict().items() if k != "head_reduce"}
+    assert DetectorConfig.from_dict(old).head_reduce == 0
+    # head_reduce 0: the 3x3 reads the neck, as in every model before the key
+    assert not any(".reduce." in k for k in plain.state_dict() if k.startswith("head"))
+    with pytest.raises(ValueError, match="head_reduce"):
+        DetectorConfig(head_reduce=-1)
+    with pytest.raises(ValueError, match="head_channels"):
+        DetectorConfig(head_channels=0)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="channels"):
         DetectorConfig(channels="thermal")

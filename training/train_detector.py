@@ -669,7 +669,7 @@ def warm_start(model: nn.Module, config: DetectorConfig, path: str | os.PathLike
     if bad:
         raise CheckpointError(
             f"init checkpoint {path} does not fit this model ({len(bad)} tensors differ, "
-            f"e.g. {bad[0]!r}): same width, depth and strides needed"
+            f"e.g. {bad[0]!r}): same width, depth, head and strides needed"
         )
     model.load_state_dict({k: src[k] for k in dst})
     return len(dst)
