@@ -285,6 +285,18 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
     wide = replace(depth_cfg, width_mult=0.5)
     with pytest.raises(CheckpointError, match="does not fit"):
         td.warm_start(Detector(wide), wide, tmp_path / "depth.pt")
+    # partial: another head takes the backbone's weights and keeps its own fresh head
+    reduced = replace(depth_cfg, head_reduce=8)
+    torch.manual_seed(1)
+    other = Detector(reduced)
+    fresh = {k: v.clone() for k, v in other.state_dict().items()}
+    n = td.warm_start(other, reduced, tmp_path / "depth.pt", partial=True)
+    got, src = other.state_dict(), source.state_dict()
+    new = [k for k in got if k.startswith(("head3.reduce.", "head3.conv.", "head4.reduce."))]
+    new += [k for k in got if k.startswith("head4.conv.")]  # 3x3 and its BatchNorm
+    assert n == len(got) - len(new)
+    assert all(torch.equal(got[k], fresh[k]) for k in new)
+    assert all(torch.equal(got[k], src[k]) for k in got if k not in new)  # incl. head*.pred
     cfg = tiny_config(model=rgbd_cfg, epochs=1, init=str(tmp_path / "depth.pt"))
     assert (
         td._new_model(cfg, False, td.DistInfo()).state_dict()["stem.0.0.weight"][:, :3].abs().sum()

@@ -102,6 +102,9 @@ class TrainConfig:
     # stem's input channels are mapped by name (preprocess.CHANNELS), new ones start at
     # zero, so a depth model grows into an rgbd one computing the same outputs at first
     init: str = ""
+    # True: tensors of ``init`` that do not fit this model (another head, e.g.
+    # model.head_reduce) keep their fresh weights instead of stopping the run
+    init_partial: bool = False
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -637,17 +640,21 @@ def _new_model(cfg: TrainConfig, resume: bool, info: DistInfo) -> nn.Module:
     a resumed one loads its own checkpoint after)."""
     model = Detector(cfg.model)
     if cfg.init and not resume:
-        n = warm_start(model, cfg.model, cfg.init)
+        n = warm_start(model, cfg.model, cfg.init, partial=cfg.init_partial)
         if info.is_main:
-            print(f"warm start from {cfg.init}: {n} tensors", flush=True)
+            total = len(model.state_dict())
+            print(f"warm start from {cfg.init}: {n} of {total} tensors", flush=True)
     return model
 
 
-def warm_start(model: nn.Module, config: DetectorConfig, path: str | os.PathLike) -> int:
+def warm_start(
+    model: nn.Module, config: DetectorConfig, path: str | os.PathLike, partial: bool = False
+) -> int:
     """Load the weights of checkpoint ``path`` (EMA if stored) into ``model`` (built from
     ``config``); returns the number of tensors loaded. The two must have the same layout
     except the stem's input channels, which are matched by name: a channel the checkpoint
-    lacks gets zero weights. A clear CheckpointError otherwise."""
+    lacks gets zero weights. A clear CheckpointError otherwise, unless ``partial``: then
+    the tensors that differ (name or shape) keep the model's fresh weights."""
     from uavguide.perception.preprocess import CHANNELS
 
     ckpt = load_checkpoint(path)
@@ -666,6 +673,11 @@ def warm_start(model: nn.Module, config: DetectorConfig, path: str | os.PathLike
                 w_new[:, j] = w_old[:, names_old.index(name)]
         src = {**src, stem: w_new}
     bad = [k for k in dst if k not in src or src[k].shape != dst[k].shape]
+    if bad and partial:  # a conv that does not fit starts fresh with its BatchNorm
+        units = {_unit(k) for k in bad}
+        keep = [k for k in dst if _unit(k) not in units]
+        model.load_state_dict({**dst, **{k: src[k] for k in keep}})
+        return len(keep)
     if bad:
         raise CheckpointError(
             f"init checkpoint {path} does not fit this model ({len(bad)} tensors differ, "
@@ -673,6 +685,15 @@ def warm_start(model: nn.Module, config: DetectorConfig, path: str | os.PathLike
         )
     model.load_state_dict({k: src[k] for k in dst})
     return len(dst)
+
+
+def _unit(key: str) -> str:
+    """The layer a state-dict key belongs to: "head3.conv.1.weight" -> "head3.conv" (a
+    ConvBNAct's conv and BatchNorm are one unit), "head3.pred.bias" -> "head3.pred"."""
+    parts = key.split(".")[:-1]
+    if len(parts) > 1 and parts[-1].isdigit():
+        parts = parts[:-1]
+    return ".".join(parts)
 
 
 def _plain_metrics(metrics: dict | None) -> dict | None:
