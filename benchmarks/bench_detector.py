@@ -9,8 +9,9 @@ Rows (median ms a frame over repeated runs on the same frames):
 ``run(model_path=None, frames=None)``: ``model_path`` is an ``.onnx`` (PyTorch runs the same
 architecture rebuilt from its metadata) or a ``.pt`` checkpoint (exported to a temporary
 ONNX first); by default ``models/detector.onnx`` if it exists, else a freshly initialised
-default detector (speed does not depend on the weights). ``frames``: (rgb, depth) pairs or
-a dataset folder; by default synthetic 640x480 frames with one box-shaped car.
+network of the default recipe (speed does not depend on the weights). ``frames``: (rgb,
+depth) pairs or a dataset folder; by default synthetic 640x480 frames with one box-shaped
+car.
 """
 
 from __future__ import annotations
@@ -82,12 +83,14 @@ def _models(model_path, tmp: Path):
         meta = OnnxDetector(model_path).metadata
         config = DetectorConfig.from_dict(meta["model_config"])
         return Path(model_path), Detector(config).eval(), config, str(model_path)
-    if model_path is None:  # no trained model yet: the default architecture, fresh weights
+    if model_path is None:  # no trained model yet: the recipe's architecture, fresh weights
+        from uavguide.training.train_detector import TrainConfig
+
         torch.manual_seed(0)
-        config = DetectorConfig()
+        config = TrainConfig().model
         ckpt = tmp / "fresh.pt"
         save_checkpoint(ckpt, Detector(config).eval(), config)
-        source = "fresh default DetectorConfig (random weights)"
+        source = "fresh network of the default recipe (random weights)"
     else:
         ckpt, source = Path(model_path), str(model_path)
     model, config = build_from_checkpoint(ckpt)

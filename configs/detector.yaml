@@ -8,6 +8,7 @@ model:
   depth_mult: 1.0
   stage_channels: [32, 64, 128, 256]
   head_channels: 32
+  head_reduce: 32            # a 1x1 conv to 32 channels before each head's 3x3 (0 before session 16)
   leaky_slope: 0.1
   prior_prob: 0.01
 assign:

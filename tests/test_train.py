@@ -304,7 +304,7 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
     )
 
 
-def test_resume_of_a_run_saved_before_the_axis_term_keeps_it_off(tmp_path):
+def test_resume_of_a_run_saved_before_later_keys_keeps_their_old_values(tmp_path):
     saved = tmp_path / "config.yaml"
     old = to_dict(TrainConfig())
     del old["loss"]["axis"]  # a run saved before session 15 has no such key
@@ -312,5 +312,10 @@ def test_resume_of_a_run_saved_before_the_axis_term_keeps_it_off(tmp_path):
     overrides = td._added_keys_as_before(saved)
     assert overrides == ["loss.axis=0.0"]
     assert load_config(TrainConfig, saved, overrides).loss.axis == 0.0
+    del old["model"]["head_reduce"]  # ... and one saved before session 16 neither
+    saved.write_text(yaml.safe_dump(old))
+    cfg = load_config(TrainConfig, saved, td._added_keys_as_before(saved))
+    assert cfg.loss.axis == 0.0 and cfg.model.head_reduce == 0  # its last.pt's layout
+    assert TrainConfig().model.head_reduce == 32  # while a new run gets the recipe's
     saved.write_text(yaml.safe_dump(to_dict(TrainConfig())))
     assert td._added_keys_as_before(saved) == []

@@ -69,7 +69,10 @@ AP_SCORE_THRESHOLD = 0.01  # keep low-score detections for the PR curve
 
 @dataclass(frozen=True)
 class TrainConfig:
-    model: DetectorConfig = field(default_factory=DetectorConfig)
+    # the recipe's head reads a 1x1 reduction (session 16: 12 % faster at inference, test
+    # heading 1.48 deg; docs/DETECTOR.md); DetectorConfig's own default (0) stays the
+    # layout of the models saved before the key
+    model: DetectorConfig = field(default_factory=lambda: DetectorConfig(head_reduce=32))
     assign: AssignConfig = field(default_factory=AssignConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     # 21 epochs of the 6000-frame set (3927 iterations of batch 32) fit the 60-minute
@@ -726,7 +729,10 @@ def load_data_config(root: Path) -> dict:
 
 # keys added to TrainConfig after runs were saved without them -> the value those runs
 # trained with (the new default differs), so that --resume continues them exactly
-ADDED_KEYS = {("loss", "axis"): 0.0}  # session 15: the heading's axis term
+ADDED_KEYS = {
+    ("loss", "axis"): 0.0,  # session 15: the heading's axis term
+    ("model", "head_reduce"): 0,  # session 16: the head's 1x1 reduction
+}
 
 
 def _added_keys_as_before(path: Path) -> list[str]:
