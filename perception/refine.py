@@ -44,8 +44,10 @@ taken ``box_min_height_m`` (0.15 m) above the local ground, lower than the 0.4 m
 since the oblique view near the border shows the car's sides down to the ground and the
 label's box holds every car pixel. The network's boxes of cut cars are loose (val split:
 AP50:95 0.875 on cut cars against 0.985 on whole ones; 0.966 with these boxes), and of a
-strip a few pixels thick about twice as thick as the strip. Whole cars keep the
-network's box, which is tighter than their blob's.
+strip a few pixels thick about twice as thick as the strip. Whole cars get their blob's
+box too (``whole_box``, since session 16): the network of session 16 boxes them looser
+than their blob (val split, whole cars AP50:95 0.933 against 0.980); session 13's was
+tighter (0.986 against 0.980), so for such a model set it off.
 
     from uavguide.perception.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
@@ -110,6 +112,9 @@ class RefineConfig:
     box_margin_px: float = 3.0  # [px] boxes this near the image border get their blob's box
     box_min_height_m: float = 0.15  # [m] car pixels for the box: this high above the local ground
     box_min_pixels: int = 5  # a strip of a car at the border may have only a few dozen
+    # every other box (whole cars) gets its blob's box as well, taken as above (session 16's
+    # detector: val AP 0.932 -> 0.977; off for session 13's, 0.982 -> 0.977)
+    whole_box: bool = True
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
@@ -227,9 +232,9 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
 
 
 def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE):
-    """Box (xyxy [px], float32) of a car cut by the image border from its detection
-    ``box``: the extents of its blob above the local ground, taken ``box_min_height_m`` up;
-    None without one. The network's box of a strip of a car a few pixels thick is about
+    """Box (xyxy [px], float32) of a car (cut by the image border, or whole: ``whole_box``)
+    from its detection ``box``: the extents of its blob above the local ground, taken
+    ``box_min_height_m`` up; None without one. The network's box of a strip of a car a few pixels thick is about
     twice as thick and long as the strip (test split: the three cars it never found at
     IoU 0.5 were such strips, found at IoU 0.30-0.34)."""
     found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels)
@@ -454,11 +459,13 @@ def whole_car_centre(
     return a * along + 0.5 * (pc.min() + pc.max()) * across
 
 
-def _cut_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig) -> np.ndarray:
-    """``boxes`` (N, 4) with those within ``box_margin_px`` of the border ``cut_car_box``'s."""
+def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig) -> np.ndarray:
+    """``boxes`` (N, 4) with those within ``box_margin_px`` of the border (``cut_box``) and
+    the others (``whole_box``) their blob's, ``cut_car_box``; a box without a blob stays."""
     out = boxes.copy()
     for i, box in enumerate(boxes):
-        if _touches_border(box, height.shape, config.box_margin_px):
+        at_border = _touches_border(box, height.shape, config.box_margin_px)
+        if config.cut_box if at_border else config.whole_box:
             b = cut_car_box(height, box, config)
             if b is not None:
                 out[i] = b
@@ -476,11 +483,11 @@ def refine_detections(
     heading replaced by its blob's axis, pointed as the network's, where that is trusted;
     with ``depth`` (H, W) [m] and the focal length ``fx`` [px] also each whole car's centre
     from ``whole_car_centre``, and cars cut by the border get heading and centre from
-    ``complete_cut_car``. Boxes at the border become ``cut_car_box``'s (``cut_box``);
-    every step reads the network's box."""
+    ``complete_cut_car``. Boxes become their blob's, ``cut_car_box`` (at the border:
+    ``cut_box``, the others: ``whole_box``); every step reads the network's box."""
     if len(dets) == 0:
         return dets
-    boxes = _cut_boxes(dets.boxes, height, config) if config.cut_box else dets.boxes
+    boxes = _blob_boxes(dets.boxes, height, config)
     headings = dets.headings.astype(np.float64).copy()
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)

@@ -256,7 +256,13 @@ def test_a_strip_of_a_car_at_the_border_gets_the_strips_box(where):
     np.testing.assert_array_equal(refine_detections(dets(net, 0.3), flat).boxes[0], net)
 
 
-def test_a_whole_cars_box_is_the_networks():
+def test_a_whole_cars_box_is_its_blobs_unless_whole_box_is_off():
     h = car_height(30.0) + ground_with_noise((120, 160))
-    net = np.add(box_of(car_height(30.0)), [-2.0, -2.0, 2.0, 2.0])
-    np.testing.assert_array_equal(refine_detections(dets(net, 0.5), h).boxes[0], net)
+    tight = box_of(car_height(30.0))
+    net = np.add(tight, [-2.0, -3.0, 2.0, 1.0])  # the network's box, loose
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.5), h).boxes[0], tight)
+    kept = refine_detections(dets(net, 0.5), h, config=RefineConfig(whole_box=False))
+    np.testing.assert_array_equal(kept.boxes[0], net)
+    # a box without raised pixels under it stays the network's
+    flat = ground_with_noise((120, 160))
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.5), flat).boxes[0], net)
