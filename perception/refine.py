@@ -234,9 +234,9 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
 def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE):
     """Box (xyxy [px], float32) of a car (cut by the image border, or whole: ``whole_box``)
     from its detection ``box``: the extents of its blob above the local ground, taken
-    ``box_min_height_m`` up; None without one. The network's box of a strip of a car a few pixels thick is about
-    twice as thick and long as the strip (test split: the three cars it never found at
-    IoU 0.5 were such strips, found at IoU 0.30-0.34)."""
+    ``box_min_height_m`` up; None without one. The network's box of a strip of a car a
+    few pixels thick is about twice as thick and long as the strip (test split: the three
+    cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34)."""
     found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels)
     if found is None:
         return None
