@@ -657,7 +657,8 @@ def warm_start(
     ``config``); returns the number of tensors loaded. The two must have the same layout
     except the stem's input channels, which are matched by name: a channel the checkpoint
     lacks gets zero weights. A clear CheckpointError otherwise, unless ``partial``: then
-    the tensors that differ (name or shape) keep the model's fresh weights."""
+    each layer with a tensor that differs (name or shape; a conv with its BatchNorm) keeps
+    the model's fresh weights, and the count says how many tensors were loaded."""
     from uavguide.perception.preprocess import CHANNELS
 
     ckpt = load_checkpoint(path)
