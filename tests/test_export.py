@@ -95,7 +95,7 @@ def test_export_parity_and_metadata(exported):
 def test_windows_of_the_input_scale_run_and_match_torch(exported, checkpoint):
     """Dynamic H, W: a window of a frame at the input scale gives PyTorch's detections."""
     out, _, frames = exported
-    ort_det = OnnxDetector(out, score_threshold=0.2)
+    ort_det = OnnxDetector(out, score_threshold=0.2, refine=None)  # the network alone
     pt = TorchDetector(checkpoint, score_threshold=0.2)
     _, depth = frames[0]
     small = cv2.resize(depth, (160, 128), interpolation=cv2.INTER_AREA)  # input scale
