@@ -465,7 +465,8 @@ def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig) -> 
     out = boxes.copy()
     for i, box in enumerate(boxes):
         at_border = _touches_border(box, height.shape, config.box_margin_px)
-        if config.cut_box if at_border else config.whole_box:
+        wanted = config.cut_box if at_border else config.whole_box
+        if wanted:
             b = cut_car_box(height, box, config)
             if b is not None:
                 out[i] = b

@@ -677,18 +677,15 @@ def warm_start(
                 w_new[:, j] = w_old[:, names_old.index(name)]
         src = {**src, stem: w_new}
     bad = [k for k in dst if k not in src or src[k].shape != dst[k].shape]
-    if bad and partial:  # a conv that does not fit starts fresh with its BatchNorm
-        units = {_unit(k) for k in bad}
-        keep = [k for k in dst if _unit(k) not in units]
-        model.load_state_dict({**dst, **{k: src[k] for k in keep}})
-        return len(keep)
-    if bad:
+    if bad and not partial:
         raise CheckpointError(
             f"init checkpoint {path} does not fit this model ({len(bad)} tensors differ, "
             f"e.g. {bad[0]!r}): same width, depth, head and strides needed"
         )
-    model.load_state_dict({k: src[k] for k in dst})
-    return len(dst)
+    fresh = {_unit(k) for k in bad}  # a conv that does not fit starts fresh with its BN
+    keep = [k for k in dst if _unit(k) not in fresh]
+    model.load_state_dict({**dst, **{k: src[k] for k in keep}})
+    return len(keep)
 
 
 def _unit(key: str) -> str:
