@@ -274,11 +274,32 @@ def _profile(cfg: FollowConfig, path: Trajectory):
     return physical_profile(path, limits)
 
 
+def detection_window(uv, z_m: float, fx: float, diag_m: float, margin_px: int, multiple: int,
+                     size: tuple[int, int]) -> tuple[int, int, int, int] | None:  # fmt: skip
+    """(u0, v0, w, h) [px] of the window round a car centred at pixel ``uv``, ``z_m`` [m]
+    deep: its projected diagonal ``diag_m`` plus ``margin_px`` each side, sides rounded up
+    to ``multiple`` and kept inside the frame ``size`` (W, H); None when that is the whole
+    frame."""
+    side = int(math.ceil((fx * diag_m / z_m + 2 * margin_px) / multiple)) * multiple
+    W, H = (size[0] // multiple) * multiple, (size[1] // multiple) * multiple
+    w, h = min(side, W), min(side, H)
+    if w >= W and h >= H:
+        return None
+    u0 = int(min(max(round(uv[0] - w / 2), 0), size[0] - w))
+    v0 = int(min(max(round(uv[1] - h / 2), 0), size[1] - h))
+    return (u0, v0, w, h)
+
+
 def _car_box_corners() -> np.ndarray:
     from uavguide.datasets import meshes
 
     hl, hw, h = meshes.CAR_LENGTH / 2, meshes.CAR_WIDTH / 2, meshes.CAR_HEIGHT
     return np.array([[sx * hl, sy * hw, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0, h)])
+
+
+def car_diagonal_m() -> float:
+    """[m] the car body's diagonal seen from above (the detection window's size)."""
+    return 2.0 * float(np.max(np.hypot(*_car_box_corners()[:, :2].T)))
 
 
 class _Timer:
@@ -355,7 +376,7 @@ class FollowLoop:
         self.outputs = tuple(outputs)
         self.rng = np.random.default_rng(cfg.seed)
         self.corners_body = _car_box_corners()
-        self.car_diag_m = 2.0 * float(np.max(np.hypot(*self.corners_body[:, :2].T)))
+        self.car_diag_m = car_diagonal_m()
         self.window_multiple = getattr(detector, "window_multiple", None)
 
         # The simulator places the car at the road's start and launches the drone above it
@@ -491,15 +512,8 @@ class FollowLoop:
         uv, zc = np.asarray(uv).reshape(2), float(np.asarray(zc).reshape(-1)[0])
         if zc <= 0.5:
             return None
-        side = self.K[0, 0] * self.car_diag_m / zc + 2 * cfg.window_margin_px
-        side = int(math.ceil(side / m)) * m
-        W, H = (cfg.width // m) * m, (cfg.height // m) * m
-        w, h = min(side, W), min(side, H)
-        if w >= W and h >= H:
-            return None
-        u0 = int(min(max(round(uv[0] - w / 2), 0), cfg.width - w))
-        v0 = int(min(max(round(uv[1] - h / 2), 0), cfg.height - h))
-        return (u0, v0, w, h)
+        return detection_window(uv, zc, float(self.K[0, 0]), self.car_diag_m,
+                                cfg.window_margin_px, m, (cfg.width, cfg.height))  # fmt: skip
 
     def _measure(self, frame, t: float, predicted) -> _Measurement:
         cfg = self.cfg
