@@ -10,8 +10,12 @@ Rows (median ms a frame over repeated runs on the same frames):
 architecture rebuilt from its metadata) or a ``.pt`` checkpoint (exported to a temporary
 ONNX first); by default ``models/detector.onnx`` if it exists, else a freshly initialised
 network of the default recipe (speed does not depend on the weights). ``frames``: (rgb,
-depth) pairs or a dataset folder; by default synthetic 640x480 frames with one box-shaped
-car.
+depth) pairs or a dataset folder; by default ``rendered_frames``: 8 frames of world1 at
+640x480 rendered as the dataset's are, each with the car in view. The end-to-end row says
+on how many frames the detector found a car: refinement runs per detection, so its time
+means little on frames where nothing is found (the box-shaped car of ``synthetic_frames``,
+the default before session 17, was found on 1 of 8 by session 16's model, on 4 by the one
+before).
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ from benchmarks.timing import call_times
 
 NOTE = (
     "1 intra-op thread for both runtimes (the deployed setting); the network alone at the "
-    "model's input size, batch 1; 'end-to-end' adds preprocessing and decode at 640x480."
+    "model's input size, batch 1; 'end-to-end' adds preprocessing, decode and the refinement "
+    "from depth at 640x480. Frames: 8 of world1 rendered as the dataset's (cars_found: on how "
+    "many the detector found the car)."
 )
 
 
@@ -55,6 +61,18 @@ def synthetic_frames(n: int = 8, seed: int = 0) -> list[tuple[np.ndarray, np.nda
         depth += rng.normal(0, 0.01, depth.shape).astype(np.float32)
         frames.append((rgb, depth))
     return frames
+
+
+def rendered_frames(n: int = 8, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(rgb, depth) of ``n`` frames of world1 at 640x480 rendered as the dataset generator
+    renders them (``datasets.generate.FrameRenderer``; both looks, noise), each with the
+    car in view and not cut by the border."""
+    from uavguide.datasets.generate import DatasetConfig, FrameRenderer
+
+    cfg = DatasetConfig(width=640, height=480, worlds=("world1",), negative_share=0.0,
+                        border_cut_share=0.0)  # fmt: skip
+    renderer = FrameRenderer(cfg, seed, "test", Path("."), key="")
+    return [(f.rgb, f.depth) for f, *_ in (renderer.render(i) for i in range(n))]
 
 
 def _time_ms(fn, items, reps: int, warmup: int = 3) -> float:
@@ -114,7 +132,7 @@ def run(model_path=None, frames=None, quick: bool = False) -> list[dict]:
 
     reps = 30 if quick else 200
     if frames is None:
-        frames = synthetic_frames()
+        frames = rendered_frames()
     elif isinstance(frames, (str, Path)):
         frames = [(r, d) for _, r, d in iter_dataset_frames(frames, limit=8)]
     threads_before = torch.get_num_threads()
@@ -135,6 +153,7 @@ def run(model_path=None, frames=None, quick: bool = False) -> list[dict]:
 
             torch_ms = _time_ms(eager, tensors, reps)
             e2e_ms = _time_ms(lambda f: det.detect(rgb=f[0], depth=f[1]), frames, reps)
+            found = sum(len(det.detect(rgb=r, depth=d)) > 0 for r, d in frames)
             pre_ms = _time_ms(
                 lambda f: make_input(f[0], f[1], config.channels, config.input_size), frames, reps
             )
@@ -173,6 +192,7 @@ def run(model_path=None, frames=None, quick: bool = False) -> list[dict]:
                     "ms_per_frame": e2e_ms,
                     "vs_eager": math.nan,
                     "model": source,
+                    "cars_found": f"{found} of {len(frames)}",
                 }
             )
             seed = SeedContourDetector()
@@ -204,7 +224,7 @@ def run(model_path=None, frames=None, quick: bool = False) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", help=".onnx or .pt (default models/detector.onnx or a fresh net)")
-    p.add_argument("--data", help="dataset folder for the frames (default synthetic)")
+    p.add_argument("--data", help="dataset folder for the frames (default: rendered_frames)")
     p.add_argument("--quick", action="store_true")
     args = p.parse_args(argv)
     rows = run(model_path=args.model, frames=args.data, quick=args.quick)
