@@ -300,14 +300,14 @@ def test_evaluate_cli_seed_contour(tmp_path):
     assert main(["--data", str(data), "--out", str(out), "--method", "learned"]) == 2  # no model
 
 
-def small_checkpoint(path):
-    """A small random depth detector whose heads fire (varied scores)."""
+def small_checkpoint(path, channels: str = "depth"):
+    """A small random detector whose heads fire (varied scores)."""
     import torch
 
     from uavguide.perception.detector import Detector, DetectorConfig, save_checkpoint
 
     torch.manual_seed(0)
-    cfg = DetectorConfig(channels="depth", input_size=(160, 128), width_mult=0.25)
+    cfg = DetectorConfig(channels=channels, input_size=(160, 128), width_mult=0.25)
     model = Detector(cfg)
     with torch.no_grad():
         for head in (model.head3, model.head4):
@@ -358,3 +358,31 @@ def test_onnx_and_checkpoint_score_alike_and_predict(tmp_path):
     lonely = tmp_path / "lonely.png"  # no depth beside it: a clear error
     lonely.write_bytes(frame.read_bytes())
     assert predict.main(["--model", str(ckpt), "--source", str(lonely), "--out", str(one)]) == 1
+
+
+@pytest.mark.parametrize("refine", [True, False])
+def test_an_rgb_model_gets_depth_for_its_refinement(tmp_path, monkeypatch, refine):
+    # the following loop passes every model its depth frame; evaluation must score the
+    # same detector (the refinement reads depth whatever the network's input)
+    from uavguide.training import evaluate, predict
+
+    data = tmp_path / "data"
+    write_tiny_dataset(data, n=2)
+    ckpt = small_checkpoint(tmp_path / "rgb.pt", channels="rgb")
+    make = predict.make_frame_detector
+    seen = []
+
+    def recording(*args, **kwargs):
+        det = make(*args, **kwargs)
+        detect = det.detect
+
+        def detect_and_record(rgb=None, depth=None):
+            seen.append(depth is not None)
+            return detect(rgb=rgb, depth=depth)
+
+        det.detect = detect_and_record
+        return det
+
+    monkeypatch.setattr(predict, "make_frame_detector", recording)
+    evaluate.run_method("learned", data, ckpt, refine=refine)
+    assert seen == [refine] * 2

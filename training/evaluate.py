@@ -465,7 +465,9 @@ def run_method(
     results: list[dict] = []
     elapsed = 0.0
     ran: list[int] = []
-    need = (det.needs_rgb, det.needs_depth)
+    # depth also for the refinement, which reads it whatever the network's input (the
+    # following loop passes every model its depth frame)
+    need = (det.needs_rgb, det.needs_depth or getattr(det, "refine", None) is not None)
     for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=need):
         t0 = time.perf_counter()
         dets = det.detect(rgb=rgb, depth=depth)
