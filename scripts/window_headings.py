@@ -15,7 +15,6 @@ nearest the labelled centre (within 20 px; farther counts as missed).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 import numpy as np
@@ -26,12 +25,12 @@ from uavguide.perception import camera
 from uavguide.perception.onnx_runtime import OnnxDetector
 from uavguide.perception.preprocess import height_above_ground, make_input
 from uavguide.pipeline.winter_following import car_diagonal_m, detection_window
-from uavguide.training.evaluate import WHOLE_CAR_VISIBLE
+from uavguide.training.evaluate import WHOLE_CAR_VISIBLE, heading_error_deg
 
 MATCH_PX = 20.0  # [px] a detection farther than this from the labelled centre is a miss
 
 
-def heading_error_deg(dets, uv, heading: float) -> float | None:
+def nearest_heading_error(dets, uv, heading: float) -> float | None:
     """|heading error| [deg] of the detection nearest ``uv``, None when none is near."""
     if len(dets) == 0:
         return None
@@ -39,7 +38,7 @@ def heading_error_deg(dets, uv, heading: float) -> float | None:
     i = int(np.argmin(d))
     if d[i] > MATCH_PX:
         return None
-    return abs(math.degrees(camera.wrap_angle(float(dets.headings[i]) - heading)))
+    return heading_error_deg(float(dets.headings[i]), heading)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         depth = ds.depth(img)
         rgb = ds.rgb(img) if det.needs_rgb else None
         uv, heading = np.asarray(a["center"], float), float(a["heading"])
-        errors["whole frame"].append(heading_error_deg(det.detect(rgb, depth), uv, heading))
+        errors["whole frame"].append(nearest_heading_error(det.detect(rgb, depth), uv, heading))
         K, T_wc = np.asarray(img["K"]), np.asarray(img["T_world_cam"])
         p = a["car_pose"]
         _, z = camera.project(np.array([[p["x"], p["y"], p["z"]]]), K,
@@ -82,14 +81,14 @@ def main(argv: list[str] | None = None) -> int:
             rows, cols = slice(v0, v0 + h), slice(u0, u0 + w)
             r = rgb[rows, cols] if rgb is not None else None
             at = uv - (u0, v0)
-            e = heading_error_deg(det.detect_window(r, depth[rows, cols]), at, heading)
+            e = nearest_heading_error(det.detect_window(r, depth[rows, cols]), at, heading)
             errors[f"window, margin {m} px"].append(e)
             d = depth[rows, cols] if det.needs_depth else None
             hw = height[rows, cols] if det.needs_depth else None
             x = make_input(r, d, det.channels, (w, h), height=hw)
             dets = det._decode(det.run_raw(x[None]))[0]
             errors[f"window, margin {m} px, whole frame's height"].append(
-                heading_error_deg(dets, at, heading)
+                nearest_heading_error(dets, at, heading)
             )
     print(f"{args.model} on {args.data}: {len(whole)} whole cars, network headings [deg]")
     print(f"{'input':46s} {'found':>5s} {'mean':>6s} {'median':>6s} {'p95':>6s} {'rms':>6s}")
