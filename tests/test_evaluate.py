@@ -386,3 +386,37 @@ def test_an_rgb_model_gets_depth_for_its_refinement(tmp_path, monkeypatch, refin
     monkeypatch.setattr(predict, "make_frame_detector", recording)
     evaluate.run_method("learned", data, ckpt, refine=refine)
     assert seen == [refine] * 2
+
+
+def test_predict_gives_an_rgb_model_depth_where_there_is_one(tmp_path, monkeypatch):
+    # as in evaluation: the refinement reads depth, so predict reads it for an rgb network
+    # too (dataset folder, frame with depth beside it); a lone frame without depth still runs
+    from uavguide.training import predict
+
+    data = tmp_path / "data"
+    write_tiny_dataset(data, n=2)
+    ckpt = small_checkpoint(tmp_path / "rgb.pt", channels="rgb")
+    make = predict.make_frame_detector
+    seen = []
+
+    def recording(*args, **kwargs):
+        det = make(*args, **kwargs)
+        detect = det.detect
+
+        def detect_and_record(rgb=None, depth=None):
+            seen.append(depth is not None)
+            return detect(rgb=rgb, depth=depth)
+
+        det.detect = detect_and_record
+        return det
+
+    monkeypatch.setattr(predict, "make_frame_detector", recording)
+    out = tmp_path / "pred"
+    assert predict.main(["--model", str(ckpt), "--source", str(data), "--out", str(out)]) == 0
+    assert seen == [True, True]
+    frame = data / "rgb" / "000001.png"
+    assert predict.main(["--model", str(ckpt), "--source", str(frame), "--out", str(out)]) == 0
+    lonely = tmp_path / "lonely.png"
+    lonely.write_bytes(frame.read_bytes())
+    assert predict.main(["--model", str(ckpt), "--source", str(lonely), "--out", str(out)]) == 0
+    assert seen == [True, True, True, False]

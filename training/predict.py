@@ -192,26 +192,31 @@ def iter_dataset_frames(
         yield img, rgb, depth
 
 
-def _read_frame(rgb_path: Path, depth_path: Path | None, want_depth: bool):
+def _read_frame(rgb_path: Path, depth_path: Path | None, want_depth: bool, use_depth=False):
+    """rgb and depth (or None) of a frame file; depth is required with ``want_depth`` and
+    read when present with ``use_depth``."""
     from uavguide.datasets.coco import read_depth, read_rgb
 
     rgb = read_rgb(rgb_path)
-    depth = None
-    if want_depth:
-        if depth_path is None or not depth_path.is_file():
-            raise FileNotFoundError(
-                f"frame {rgb_path}: the model needs depth and none was found at {depth_path} "
-                "(give --depth)"
-            )
-        depth = read_depth(depth_path)
+    found = depth_path is not None and depth_path.is_file()
+    if want_depth and not found:
+        raise FileNotFoundError(
+            f"frame {rgb_path}: the model needs depth and none was found at {depth_path} "
+            "(give --depth)"
+        )
+    depth = read_depth(depth_path) if found and (want_depth or use_depth) else None
     return rgb, depth
 
 
-def iter_source_frames(source: str | Path, depth: str | Path | None = None, want_depth=True):
-    """(name, image id, rgb, depth) of a frame file, a folder of frames or a dataset folder."""
+def iter_source_frames(
+    source: str | Path, depth: str | Path | None = None, want_depth=True, use_depth=False
+):
+    """(name, image id, rgb, depth) of a frame file, a folder of frames or a dataset folder;
+    depth is required with ``want_depth`` (the network reads it) and read where there is
+    one with ``use_depth`` (the refinement reads it, whatever the network's input)."""
     source = Path(source)
     if source.is_dir() and (source / "annotations.json").is_file():
-        for img, rgb, d in iter_dataset_frames(source, need=(True, want_depth)):
+        for img, rgb, d in iter_dataset_frames(source, need=(True, want_depth or use_depth)):
             yield Path(img["file_name"]).stem, img["id"], rgb, d
         return
     if source.is_file():
@@ -228,7 +233,7 @@ def iter_source_frames(source: str | Path, depth: str | Path | None = None, want
             dpath = Path(depth)
         else:  # dataset layout: root/rgb/NAME.png beside root/depth/NAME.png
             dpath = f.parent.parent / "depth" / f.name
-        rgb, d = _read_frame(f, dpath, want_depth)
+        rgb, d = _read_frame(f, dpath, want_depth, use_depth)
         yield f.stem, i + 1, rgb, d
 
 
@@ -310,8 +315,10 @@ def main(argv: list[str] | None = None) -> int:
         n = 0
         import cv2
 
+        # depth also for the refinement, as evaluation and the following loop give it
+        refines = getattr(det, "refine", None) is not None
         for name, image_id, rgb, depth in iter_source_frames(
-            args.source, args.depth, det.needs_depth
+            args.source, args.depth, det.needs_depth, use_depth=refines
         ):
             dets = det.detect(rgb=rgb, depth=depth)
             img = draw_detections(rgb, depth, dets, getattr(det, "heading_is_axis", False))
