@@ -47,7 +47,9 @@ AP50:95 0.875 on cut cars against 0.985 on whole ones; 0.966 with these boxes), 
 strip a few pixels thick about twice as thick as the strip. Whole cars get their blob's
 box too (``whole_box``, since session 16): the network of session 16 boxes them looser
 than their blob (val split, whole cars AP50:95 0.933 against 0.980); session 13's was
-tighter (0.986 against 0.980), so for such a model set it off.
+tighter (0.986 against 0.980), so for such a model set it off. At the border, depth
+dropouts next to the blob link its parts (``cut_box_bridge``): a strip a few pixels thick is
+all edge, and an edge dropout across it would leave the box only its larger part.
 
     from uavguide.perception.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
@@ -115,6 +117,11 @@ class RefineConfig:
     # every other box (whole cars) gets its blob's box as well, taken as above (session 16's
     # detector: val AP 0.932 -> 0.977; off for session 13's, 0.982 -> 0.977)
     whole_box: bool = True
+    # at the border, depth dropouts (edge pixels without a return) next to the blob link its
+    # parts, so a strip a dropout cuts keeps its whole box (session 18: val_slivers AP
+    # 0.927 -> 0.936, 53 boxes better, 4 worse; val 0.977 -> 0.977). Not for whole cars:
+    # there it lost (session 17: val 0.977 -> 0.973)
+    cut_box_bridge: bool = True
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
@@ -202,7 +209,7 @@ def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], b
 
 
 def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
-              min_pixels: int | None = None):  # fmt: skip
+              min_pixels: int | None = None, bridge: bool = False):  # fmt: skip
     """The raised component (above the local ground) with most pixels inside ``box`` in a
     crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
     local ground), or None. Raised: more than ``min_height_m`` (default
@@ -218,7 +225,14 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     ground = _local_ground(crop, (c0 > 0, r0 > 0, c1 < w, r1 < h))
     local = crop - ground if ground is not None else crop
     raised = (local > min_height_m).astype(np.uint8)
-    n, labels = cv2.connectedComponents(raised, connectivity=8)
+    if bridge:  # depth dropouts (height exactly 0: ``height_above_ground``) next to raised
+        # pixels link them; the blob stays its raised pixels
+        near = cv2.dilate(raised, np.ones((3, 3), np.uint8)).astype(bool)
+        link = (raised > 0) | (near & (crop == 0.0))
+        n, labels = cv2.connectedComponents(link.astype(np.uint8), connectivity=8)
+        labels[raised == 0] = 0
+    else:
+        n, labels = cv2.connectedComponents(raised, connectivity=8)
     if n <= 1:
         return None
     bx0, by0 = max(0, int(math.floor(x0)) - c0), max(0, int(math.floor(y0)) - r0)
@@ -231,13 +245,13 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     return labels == k, (c0, r0), (c1, r1), local
 
 
-def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE):
+def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, bridge=False):
     """Box (xyxy [px], float32) of a car (cut by the image border, or whole: ``whole_box``)
     from its detection ``box``: the extents of its blob above the local ground, taken
     ``box_min_height_m`` up; None without one. The network's box of a strip of a car a
     few pixels thick is about twice as thick and long as the strip (test split: the three
     cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34)."""
-    found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels)
+    found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels, bridge)
     if found is None:
         return None
     blob, (c0, r0), _, _ = found
@@ -467,7 +481,7 @@ def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig) -> 
         at_border = _touches_border(box, height.shape, config.box_margin_px)
         wanted = config.cut_box if at_border else config.whole_box
         if wanted:
-            b = cut_car_box(height, box, config)
+            b = cut_car_box(height, box, config, bridge=at_border and config.cut_box_bridge)
             if b is not None:
                 out[i] = b
     return out

@@ -256,6 +256,20 @@ def test_a_strip_of_a_car_at_the_border_gets_the_strips_box(where):
     np.testing.assert_array_equal(refine_detections(dets(net, 0.3), flat).boxes[0], net)
 
 
+def test_depth_dropouts_do_not_split_a_strip_at_the_border():
+    """A strip of a car at the left border with a 2-px depth dropout across it (height 0,
+    as ``height_above_ground`` gives no-return pixels): its box is the whole strip, not
+    its longer half; with ``cut_box_bridge`` off it is the half."""
+    h = ground_with_noise((120, 160))
+    h[40:70, :4] += np.linspace(0.2, 0.5, 4, dtype=np.float32)[None, :]
+    h[52:54, :4] = 0.0  # dropped out
+    net = [0.0, 34.0, 8.0, 76.0]
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.3), h).boxes[0],
+                                  [0.0, 40.0, 4.0, 70.0])  # fmt: skip
+    split = refine_detections(dets(net, 0.3), h, config=RefineConfig(cut_box_bridge=False))
+    np.testing.assert_array_equal(split.boxes[0], [0.0, 54.0, 4.0, 70.0])
+
+
 def test_a_whole_cars_box_is_its_blobs_unless_whole_box_is_off():
     h = car_height(30.0) + ground_with_noise((120, 160))
     tight = box_of(car_height(30.0))
