@@ -277,6 +277,7 @@ def test_evaluate_cli_seed_contour(tmp_path):
         "precision",
         "recall",
         "heading_error_deg_mean",
+        "heading_error_deg_mean_ci95",
         "heading_error_deg_median",
         "heading_error_deg_p95",
         "center_error_px_mean",
@@ -420,3 +421,16 @@ def test_predict_gives_an_rgb_model_depth_where_there_is_one(tmp_path, monkeypat
     lonely.write_bytes(frame.read_bytes())
     assert predict.main(["--model", str(ckpt), "--source", str(lonely), "--out", str(out)]) == 0
     assert seen == [True, True, True, False]
+
+
+def test_the_mean_errors_come_with_a_bootstrap_interval():
+    from uavguide.training.evaluate import mean_ci95
+
+    assert mean_ci95([2.0] * 10) == [2.0, 2.0]
+    # one car of 100 flipped (180 deg): mean 1.8 deg; a resample holds it 0-3 times
+    lo, hi = mean_ci95([0.0] * 99 + [180.0])
+    assert lo == 0.0 and hi == pytest.approx(5.4)
+    assert mean_ci95([0.0] * 99 + [180.0]) == [lo, hi]  # seeded
+    a = np.random.default_rng(1).normal(5.0, 1.0, 400)
+    lo, hi = mean_ci95(a)
+    assert lo < a.mean() < hi and hi - lo == pytest.approx(2 * 1.96 / 20, rel=0.15)

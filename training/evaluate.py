@@ -179,12 +179,31 @@ def match_greedy(gts: list[dict], dets: list[dict], match_iou: float) -> list[tu
     return pairs
 
 
+BOOTSTRAP_RESAMPLES = 2000  # for the means' 95 % intervals (``_stats``)
+
+
+def mean_ci95(values, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> list[float]:
+    """95 % percentile-bootstrap interval [lo, hi] of the mean of ``values`` (matched cars,
+    resampled with replacement; seeded, so a split always gives the same interval). A few
+    sliver cars 90-180 deg off dominate the heading mean, so its interval is wide."""
+    a = np.asarray(values, dtype=float)
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    for i in range(0, resamples, 250):  # (250, n) indices at a time
+        k = min(250, resamples - i)
+        means[i : i + k] = a[rng.integers(0, len(a), size=(k, len(a)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return [float(lo), float(hi)]
+
+
 def _stats(values: list[float], prefix: str) -> dict:
     if not values:
-        return {f"{prefix}_mean": None, f"{prefix}_median": None, f"{prefix}_p95": None}
+        return {f"{prefix}_mean": None, f"{prefix}_mean_ci95": None, f"{prefix}_median": None,
+                f"{prefix}_p95": None}  # fmt: skip
     a = np.asarray(values, dtype=float)
     return {
         f"{prefix}_mean": float(a.mean()),
+        f"{prefix}_mean_ci95": mean_ci95(a),
         f"{prefix}_median": float(np.median(a)),
         f"{prefix}_p95": float(np.percentile(a, 95)),
     }
@@ -324,9 +343,10 @@ def score_detections(
     folder of the annotations file); without depth ``center_error_m_*`` are None.
 
     Returns a JSON-safe dict: AP, AP50, AP75, precision, recall, tp, fp, fn,
-    heading_error_deg_{mean,median,p95}, center_error_px_*, center_error_m_*,
-    heading_mod_180, pr_curve and (with ``breakdown``) per_look / per_world /
-    per_visibility (``_visibility_groups``).
+    heading_error_deg_{mean,mean_ci95,median,p95}, center_error_px_*, center_error_m_*
+    (``*_mean_ci95``: the mean's 95 % bootstrap interval, ``mean_ci95``), heading_mod_180,
+    pr_curve and (with ``breakdown``) per_look / per_world / per_visibility
+    (``_visibility_groups``).
     """
     gt_dict, root = load_ground_truth(gt)
     root = Path(data_root) if data_root is not None else root
@@ -578,16 +598,23 @@ def _fmt(v, spec=".3f") -> str:
     return "n/a" if v is None else format(v, spec)
 
 
+def _ci(m: dict, prefix: str, spec=".2f") -> str:
+    ci = m.get(f"{prefix}_mean_ci95")
+    return "" if ci is None else f" (95 % CI {format(ci[0], spec)}-{format(ci[1], spec)})"
+
+
 def _summary(m: dict) -> str:
     unit = "deg (mod 180: axis only)" if m["heading_mod_180"] else "deg"
     return (
         f"{m['method']}: AP {_fmt(m['AP'])}  AP50 {_fmt(m['AP50'])}  AP75 {_fmt(m['AP75'])}  "
         f"P {_fmt(m['precision'])}  R {_fmt(m['recall'])} @ {m['score_threshold']:.2f}\n"
-        f"heading error mean {_fmt(m['heading_error_deg_mean'], '.2f')} / median "
+        f"heading error mean {_fmt(m['heading_error_deg_mean'], '.2f')}"
+        f"{_ci(m, 'heading_error_deg')} / median "
         f"{_fmt(m['heading_error_deg_median'], '.2f')} / p95 "
         f"{_fmt(m['heading_error_deg_p95'], '.2f')} {unit}\n"
         f"centre error {_fmt(m['center_error_px_mean'], '.2f')} px, "
-        f"{_fmt(m['center_error_m_mean'], '.3f')} m;  {m['ms_per_frame']:.2f} ms/frame "
+        f"{_fmt(m['center_error_m_mean'], '.3f')}{_ci(m, 'center_error_m', '.3f')} m;  "
+        f"{m['ms_per_frame']:.2f} ms/frame "
         f"({m['frames']} frames)"
     ) + "".join(
         f"\n  {name} cars ({g['n_gt']}): AP {_fmt(g['AP'])}  AP50 {_fmt(g['AP50'])}  recall "
