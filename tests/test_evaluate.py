@@ -361,17 +361,12 @@ def test_onnx_and_checkpoint_score_alike_and_predict(tmp_path):
     assert predict.main(["--model", str(ckpt), "--source", str(lonely), "--out", str(one)]) == 1
 
 
-@pytest.mark.parametrize("refine", [True, False])
-def test_an_rgb_model_gets_depth_for_its_refinement(tmp_path, monkeypatch, refine):
-    # the following loop passes every model its depth frame; evaluation must score the
-    # same detector (the refinement reads depth whatever the network's input)
-    from uavguide.training import evaluate, predict
+def record_depth_given(monkeypatch) -> list[bool]:
+    """Whether each ``detect`` of the frame detectors made from now on gets depth."""
+    from uavguide.training import predict
 
-    data = tmp_path / "data"
-    write_tiny_dataset(data, n=2)
-    ckpt = small_checkpoint(tmp_path / "rgb.pt", channels="rgb")
     make = predict.make_frame_detector
-    seen = []
+    seen: list[bool] = []
 
     def recording(*args, **kwargs):
         det = make(*args, **kwargs)
@@ -385,6 +380,19 @@ def test_an_rgb_model_gets_depth_for_its_refinement(tmp_path, monkeypatch, refin
         return det
 
     monkeypatch.setattr(predict, "make_frame_detector", recording)
+    return seen
+
+
+@pytest.mark.parametrize("refine", [True, False])
+def test_an_rgb_model_gets_depth_for_its_refinement(tmp_path, monkeypatch, refine):
+    # the following loop passes every model its depth frame; evaluation must score the
+    # same detector (the refinement reads depth whatever the network's input)
+    from uavguide.training import evaluate
+
+    data = tmp_path / "data"
+    write_tiny_dataset(data, n=2)
+    ckpt = small_checkpoint(tmp_path / "rgb.pt", channels="rgb")
+    seen = record_depth_given(monkeypatch)
     evaluate.run_method("learned", data, ckpt, refine=refine)
     assert seen == [refine] * 2
 
@@ -397,21 +405,7 @@ def test_predict_gives_an_rgb_model_depth_where_there_is_one(tmp_path, monkeypat
     data = tmp_path / "data"
     write_tiny_dataset(data, n=2)
     ckpt = small_checkpoint(tmp_path / "rgb.pt", channels="rgb")
-    make = predict.make_frame_detector
-    seen = []
-
-    def recording(*args, **kwargs):
-        det = make(*args, **kwargs)
-        detect = det.detect
-
-        def detect_and_record(rgb=None, depth=None):
-            seen.append(depth is not None)
-            return detect(rgb=rgb, depth=depth)
-
-        det.detect = detect_and_record
-        return det
-
-    monkeypatch.setattr(predict, "make_frame_detector", recording)
+    seen = record_depth_given(monkeypatch)
     out = tmp_path / "pred"
     assert predict.main(["--model", str(ckpt), "--source", str(data), "--out", str(out)]) == 0
     assert seen == [True, True]
