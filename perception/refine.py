@@ -213,7 +213,8 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     """The raised component (above the local ground) with most pixels inside ``box`` in a
     crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
     local ground), or None. Raised: more than ``min_height_m`` (default
-    ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them."""
+    ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them.
+    ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``)."""
     min_height_m = config.min_height_m if min_height_m is None else min_height_m
     min_pixels = config.min_pixels if min_pixels is None else min_pixels
     h, w = height.shape
@@ -250,7 +251,8 @@ def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, 
     from its detection ``box``: the extents of its blob above the local ground, taken
     ``box_min_height_m`` up; None without one. The network's box of a strip of a car a
     few pixels thick is about twice as thick and long as the strip (test split: the three
-    cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34)."""
+    cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34). ``bridge``:
+    the blob's parts are linked across depth dropouts (``_car_blob``)."""
     found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels, bridge)
     if found is None:
         return None
