@@ -470,7 +470,7 @@ def run_method(
     Returns (COCO results, ms per frame, operating score threshold, info).
     """
     from uavguide.perception.decode import to_coco_results
-    from uavguide.training.predict import iter_dataset_frames, make_frame_detector
+    from uavguide.training.predict import iter_dataset_frames, make_frame_detector, reads_depth
 
     # decode at a low threshold so that AP sees the whole PR curve
     det = make_frame_detector(
@@ -485,9 +485,7 @@ def run_method(
     results: list[dict] = []
     elapsed = 0.0
     ran: list[int] = []
-    # depth also for the refinement, which reads it whatever the network's input (the
-    # following loop passes every model its depth frame)
-    need = (det.needs_rgb, det.needs_depth or getattr(det, "refine", None) is not None)
+    need = (det.needs_rgb, reads_depth(det))
     for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=need):
         t0 = time.perf_counter()
         dets = det.detect(rgb=rgb, depth=depth)

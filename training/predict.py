@@ -177,6 +177,13 @@ def make_frame_detector(
     raise ValueError(f"unknown method {method!r}")
 
 
+def reads_depth(det) -> bool:
+    """Whether frame detector ``det`` reads depth: its network does, or its refinement
+    (``refine``), whatever the network's input; the following loop gives every model its
+    depth frame, so evaluation and predict give it too."""
+    return det.needs_depth or getattr(det, "refine", None) is not None
+
+
 # ----------------------------------------------------------------------------- frames
 def iter_dataset_frames(
     root: str | Path, limit: int | None = None, need=(True, True)
@@ -315,10 +322,8 @@ def main(argv: list[str] | None = None) -> int:
         n = 0
         import cv2
 
-        # depth also for the refinement, as evaluation and the following loop give it
-        refines = getattr(det, "refine", None) is not None
         for name, image_id, rgb, depth in iter_source_frames(
-            args.source, args.depth, det.needs_depth, use_depth=refines
+            args.source, args.depth, det.needs_depth, use_depth=reads_depth(det)
         ):
             dets = det.detect(rgb=rgb, depth=depth)
             img = draw_detections(rgb, depth, dets, getattr(det, "heading_is_axis", False))
