@@ -168,13 +168,14 @@ class FrameDetector:
         )
         return x, height
 
-    def _refined(self, dets: Detections, height, depth, width_px: int) -> Detections:
+    def _refined(self, dets: Detections, height, depth, width_px: int, rgb=None) -> Detections:
         """``dets`` refined from depth (``refine.py``); ``width_px``: the width of an image
-        with the training frames' field of view at the scale of ``depth`` (fx from it)."""
+        with the training frames' field of view at the scale of ``depth`` (fx from it);
+        ``rgb``, where given: the car's paint joins the blobs of boxes at the border."""
         if self.refine is None or height is None:
             return dets
         fx = (width_px / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
-        return refine_detections(dets, height, depth, fx, self.refine)
+        return refine_detections(dets, height, depth, fx, self.refine, rgb)
 
     def preprocess(self, rgb=None, depth=None) -> tuple[np.ndarray, tuple[float, float]]:
         """One frame -> model input (C, H, W) float32 and (sx, sy) input -> frame scale."""
@@ -188,7 +189,7 @@ class FrameDetector:
         x, height = self._prepare(rgb, depth, self.input_size)
         sx, sy = input_scale(size, self.input_size)
         dets = self._decode(self.run_raw(x[None]))[0].scaled(sx, sy)
-        return self._refined(dets, height, depth, size[0])
+        return self._refined(dets, height, depth, size[0], rgb)
 
     def detect_window(
         self, rgb: np.ndarray | None = None, depth: np.ndarray | None = None
@@ -213,7 +214,7 @@ class FrameDetector:
         x, height = self._prepare(rgb, depth, (fw, fh))
         # a window is at the model's input scale: fx is that of an input-size frame
         dets = self._decode(self.run_raw(x[None]))[0]
-        return self._refined(dets, height, depth, self.input_size[0])
+        return self._refined(dets, height, depth, self.input_size[0], rgb)
 
     def detect_batch(
         self,
@@ -232,11 +233,11 @@ class FrameDetector:
         for r, d in zip(rgbs, depths, strict=True):
             size = self._frame_size(r, d)
             x, height = self._prepare(r, d, self.input_size)
-            prepped.append((x, input_scale(size, self.input_size), height, d, size[0]))
+            prepped.append((x, input_scale(size, self.input_size), height, d, size[0], r))
         dets = self._decode(self.run_raw(np.stack([p[0] for p in prepped])))
         return [
-            self._refined(det.scaled(*scale), height, d, width)
-            for det, (_, scale, height, d, width) in zip(dets, prepped, strict=True)
+            self._refined(det.scaled(*scale), height, d, width, r)
+            for det, (_, scale, height, d, width, r) in zip(dets, prepped, strict=True)
         ]
 
     def _decode(self, outputs: list[np.ndarray]) -> list[Detections]:

@@ -49,10 +49,13 @@ box too (``whole_box``, since session 16): the network of session 16 boxes them 
 than their blob (val split, whole cars AP50:95 0.933 against 0.980); session 13's was
 tighter (0.986 against 0.980), so for such a model set it off. At the border, depth
 dropouts next to the blob link its parts (``cut_box_bridge``): a strip a few pixels thick is
-all edge, and an edge dropout across it would leave the box only its larger part.
+all edge, and an edge dropout across it would leave the box only its larger part. Given
+the frame's RGB, the car's paint (``car_paint``: the saturated red of the simulated car)
+joins the border blob whatever its height (``cut_box_colour``): the strip of a car's side
+at the border runs down to the ground, into the depth noise, where only colour tells it.
 
     from uavguide.perception.refine import refine_detections
-    dets = refine_detections(dets, height, depth, fx)   # Detections in the height map's pixels
+    dets = refine_detections(dets, height, depth, fx, rgb=rgb)   # in the height map's pixels
 """
 
 from __future__ import annotations
@@ -122,6 +125,15 @@ class RefineConfig:
     # 0.927 -> 0.936, 53 boxes better, 4 worse; val 0.977 -> 0.977). Not for whole cars:
     # there it lost (session 17: val 0.977 -> 0.973)
     cut_box_bridge: bool = True
+    # at the border, the car's paint marks car pixels too, whatever their height: a strip of
+    # a car's side there lies partly under box_min_height_m, within the depth noise of the
+    # ground (session 19: val_slivers AP 0.936 -> 0.953, 123 boxes better, none worse; val
+    # 0.977 -> 0.977, 26 better, none worse). Whole cars' boxes did not change their AP.
+    cut_box_colour: bool = True
+    # [8-bit] paint: red minus the larger of green and blue above this (``car_paint``). The
+    # car's albedo (datasets/meshes.py CAR_ALBEDO, saturated red) gives 80-95 in sun and
+    # shade; the worlds' ground, snow, trees and rocks at most 24 (val: 22 M pixels)
+    car_min_redness: int = 40
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
@@ -134,6 +146,10 @@ class RefineConfig:
             raise ValueError("RefineConfig: edge_step_px must be >= 1, min_end_share in (0, 1]")
         if self.box_min_pixels < 1 or self.box_margin_px < 0:
             raise ValueError("RefineConfig: box_min_pixels must be >= 1, box_margin_px >= 0")
+        if not 0 <= self.car_min_redness < 255:
+            raise ValueError(
+                f"RefineConfig: car_min_redness must be in [0, 255), got {self.car_min_redness}"
+            )
 
 
 DEFAULT_REFINE = RefineConfig()
@@ -208,13 +224,24 @@ def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], b
     return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
 
 
+def car_paint(rgb: np.ndarray, min_redness: int = DEFAULT_REFINE.car_min_redness) -> np.ndarray:
+    """(H, W) bool: the pixels of RGB ``rgb`` (H, W, 3) uint8 that show the car's paint, a
+    saturated red: red minus the larger of green and blue above ``min_redness``. Windows,
+    tyres and lights are not paint."""
+    c = rgb.astype(np.int16)
+    return (c[..., 0] - np.maximum(c[..., 1], c[..., 2])) > min_redness
+
+
 def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
-              min_pixels: int | None = None, bridge: bool = False):  # fmt: skip
+              min_pixels: int | None = None, bridge: bool = False,
+              rgb: np.ndarray | None = None):  # fmt: skip
     """The raised component (above the local ground) with most pixels inside ``box`` in a
     crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
     local ground), or None. Raised: more than ``min_height_m`` (default
     ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them.
-    ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``)."""
+    ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``).
+    ``rgb`` (the frame, (H, W, 3) uint8): its car paint (``car_paint``) counts as raised,
+    whatever its height (``cut_box_colour``)."""
     min_height_m = config.min_height_m if min_height_m is None else min_height_m
     min_pixels = config.min_pixels if min_pixels is None else min_pixels
     h, w = height.shape
@@ -225,7 +252,10 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     crop = height[r0:r1, c0:c1]
     ground = _local_ground(crop, (c0 > 0, r0 > 0, c1 < w, r1 < h))
     local = crop - ground if ground is not None else crop
-    raised = (local > min_height_m).astype(np.uint8)
+    raised = local > min_height_m
+    if rgb is not None:
+        raised |= car_paint(rgb[r0:r1, c0:c1], config.car_min_redness)
+    raised = raised.astype(np.uint8)
     if bridge:  # depth dropouts (height exactly 0: ``height_above_ground``) next to raised
         # pixels link them; the blob stays its raised pixels
         near = cv2.dilate(raised, np.ones((3, 3), np.uint8)).astype(bool)
@@ -246,14 +276,17 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     return labels == k, (c0, r0), (c1, r1), local
 
 
-def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, bridge=False):
+def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, bridge=False,
+                rgb: np.ndarray | None = None):  # fmt: skip
     """Box (xyxy [px], float32) of a car (cut by the image border, or whole: ``whole_box``)
     from its detection ``box``: the extents of its blob above the local ground, taken
     ``box_min_height_m`` up; None without one. The network's box of a strip of a car a
     few pixels thick is about twice as thick and long as the strip (test split: the three
     cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34). ``bridge``:
-    the blob's parts are linked across depth dropouts (``_car_blob``)."""
-    found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels, bridge)
+    the blob's parts are linked across depth dropouts; ``rgb``: the car's paint is part of
+    the blob (``_car_blob``)."""
+    found = _car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels,
+                      bridge, rgb)  # fmt: skip
     if found is None:
         return None
     blob, (c0, r0), _, _ = found
@@ -475,15 +508,18 @@ def whole_car_centre(
     return a * along + 0.5 * (pc.min() + pc.max()) * across
 
 
-def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig) -> np.ndarray:
+def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
+                rgb: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """``boxes`` (N, 4) with those within ``box_margin_px`` of the border (``cut_box``) and
-    the others (``whole_box``) their blob's, ``cut_car_box``; a box without a blob stays."""
+    the others (``whole_box``) their blob's, ``cut_car_box``; a box without a blob stays.
+    ``rgb``: the frame, whose car paint joins the blobs at the border (``cut_box_colour``)."""
     out = boxes.copy()
     for i, box in enumerate(boxes):
         at_border = _touches_border(box, height.shape, config.box_margin_px)
         wanted = config.cut_box if at_border else config.whole_box
         if wanted:
-            b = cut_car_box(height, box, config, bridge=at_border and config.cut_box_bridge)
+            paint = rgb if at_border and config.cut_box_colour else None
+            b = cut_car_box(height, box, config, at_border and config.cut_box_bridge, paint)
             if b is not None:
                 out[i] = b
     return out
@@ -495,16 +531,28 @@ def refine_detections(
     depth: np.ndarray | None = None,
     fx: float | None = None,
     config: RefineConfig = DEFAULT_REFINE,
+    rgb: np.ndarray | None = None,
 ) -> Detections:
     """``dets`` (in the pixels of ``height``, (H, W) [m] above the ground) with each
     heading replaced by its blob's axis, pointed as the network's, where that is trusted;
     with ``depth`` (H, W) [m] and the focal length ``fx`` [px] also each whole car's centre
     from ``whole_car_centre``, and cars cut by the border get heading and centre from
     ``complete_cut_car``. Boxes become their blob's, ``cut_car_box`` (at the border:
-    ``cut_box``, the others: ``whole_box``); every step reads the network's box."""
+    ``cut_box``, the others: ``whole_box``); every step reads the network's box. ``rgb``
+    (H, W, 3) uint8, the same frame: at the border the car's paint is part of its box's
+    blob (``cut_box_colour``)."""
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[:2] != height.shape or rgb.shape[2] != 3:
+            raise ValueError(
+                f"refine_detections: rgb must be (H, W, 3) with the height map's (H, W) "
+                f"{height.shape}, got {rgb.shape}"
+            )
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"refine_detections: rgb must be uint8, got {rgb.dtype}")
     if len(dets) == 0:
         return dets
-    boxes = _blob_boxes(dets.boxes, height, config)
+    boxes = _blob_boxes(dets.boxes, height, config, rgb)
     headings = dets.headings.astype(np.float64).copy()
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)

@@ -14,6 +14,7 @@ from uavguide.perception.refine import (
     DEFAULT_REFINE,
     RefineConfig,
     blob_axis,
+    car_paint,
     complete_cut_car,
     cut_car_box,
     refine_detections,
@@ -268,6 +269,55 @@ def test_depth_dropouts_do_not_split_a_strip_at_the_border():
                                   [0.0, 40.0, 4.0, 70.0])  # fmt: skip
     split = refine_detections(dets(net, 0.3), h, config=RefineConfig(cut_box_bridge=False))
     np.testing.assert_array_equal(split.boxes[0], [0.0, 54.0, 4.0, 70.0])
+
+
+def test_the_cars_paint_joins_a_strip_at_the_border_below_the_height_threshold():
+    """A strip of a car's side at the left border whose lower half lies within the ground's
+    depth noise (0.05 m up, under ``box_min_height_m``): given the frame's RGB, its red
+    paint puts the whole strip in the box; without RGB, or with ``cut_box_colour`` off, the
+    box is the raised half. Paint away from the strip (a red pixel off the car) and the
+    paint of a whole car's box leave the boxes as they were."""
+    h = ground_with_noise((120, 160), sigma_m=0.02)
+    h[40:55, :4] += 0.3  # the raised half
+    h[55:70, :4] += 0.05  # the low half: only its colour tells it from the ground
+    rgb = np.full((120, 160, 3), 110, np.uint8)  # grey road
+    rgb[40:70, :4] = (200, 15, 12)  # the car's paint
+    rgb[100, 150] = (200, 15, 12)  # a red pixel far from the car
+    net = [0.0, 34.0, 8.0, 76.0]
+    whole = [0.0, 40.0, 4.0, 70.0]
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.3), h, rgb=rgb).boxes[0], whole)
+    half = [0.0, 40.0, 4.0, 55.0]
+    np.testing.assert_array_equal(refine_detections(dets(net, 0.3), h).boxes[0], half)
+    off = RefineConfig(cut_box_colour=False)
+    np.testing.assert_array_equal(
+        refine_detections(dets(net, 0.3), h, config=off, rgb=rgb).boxes[0], half
+    )
+    # a whole car's box is its blob's, with or without the paint rule
+    hw = car_height(30.0) + ground_with_noise((120, 160))
+    loose = np.add(box_of(car_height(30.0)), [-2.0, -3.0, 2.0, 1.0])
+    red = np.full((120, 160, 3), 110, np.uint8)
+    red[hw > 0.15] = (200, 15, 12)
+    red[10:14, 10:14] = (200, 15, 12)
+    np.testing.assert_array_equal(refine_detections(dets(loose, 0.5), hw, rgb=red).boxes,
+                                  refine_detections(dets(loose, 0.5), hw).boxes)  # fmt: skip
+
+
+def test_car_paint_is_the_saturated_red_only():
+    rgb = np.array([[[200, 15, 12], [90, 40, 30], [255, 255, 255], [120, 110, 60],
+                     [60, 140, 50], [120, 70, 70]]], np.uint8)  # fmt: skip
+    np.testing.assert_array_equal(car_paint(rgb)[0], [True, True, False, False, False, True])
+    np.testing.assert_array_equal(car_paint(rgb, min_redness=60)[0],
+                                  [True, False, False, False, False, False])  # fmt: skip
+
+
+def test_rgb_of_another_size_or_type_is_refused():
+    h = ground_with_noise((120, 160))
+    with pytest.raises(ValueError, match=r"rgb must be \(H, W, 3\).*\(120, 160\)"):
+        refine_detections(dets([0.0, 34.0, 8.0, 76.0], 0.3), h, rgb=np.zeros((60, 80, 3), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        refine_detections(dets([0.0, 34.0, 8.0, 76.0], 0.3), h, rgb=np.zeros((120, 160, 3)))
+    with pytest.raises(ValueError, match="car_min_redness"):
+        RefineConfig(car_min_redness=300)
 
 
 def test_a_whole_cars_box_is_its_blobs_unless_whole_box_is_off():

@@ -439,6 +439,17 @@ def test_world1_with_the_prius():
     # car depth: its roof 1.5 m above the ground, seen from 17 m above the road
     car_depth = f.depth[(f.mask == SEM_CAR) & (f.depth > 0)]
     assert 15.0 < np.percentile(car_depth, 5) < 16.0
+    # the car's paint, what the refinement's ``car_paint`` finds at the border, in both looks:
+    # most of the car (not its windows and tyres), nothing of the world
+    from uavguide.perception.refine import car_paint
+
+    for look in ("summer", "winter"):
+        fl = Renderer(world, RenderConfig(width=320, height=240, look=look))
+        fl.set_car(x, y, yaw)
+        g = fl.render(pose, rng=0)
+        paint, car = car_paint(g.rgb), g.mask == SEM_CAR
+        assert paint[car].mean() > 0.6, look
+        assert not paint[~car].any(), look
 
 
 def test_config_round_trips_through_uavguide_config():
