@@ -443,10 +443,9 @@ def test_world1_with_the_prius():
     # most of the car (not its windows and tyres), nothing of the world
     from uavguide.perception.refine import car_paint
 
-    for look in ("summer", "winter"):
-        fl = Renderer(world, RenderConfig(width=320, height=240, look=look))
-        fl.set_car(x, y, yaw)
-        g = fl.render(pose, rng=0)
+    winter = Renderer(world, RenderConfig(width=320, height=240, look="winter"))
+    winter.set_car(x, y, yaw)
+    for look, g in (("summer", f), ("winter", winter.render(pose, rng=0))):
         paint, car = car_paint(g.rgb), g.mask == SEM_CAR
         assert paint[car].mean() > 0.6, look
         assert not paint[~car].any(), look
