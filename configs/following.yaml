@@ -43,3 +43,4 @@ follower:                    # drone PD follower (control/drone.py FollowerGains
   lead_s: 0.0                # aim at the car itself: a lead swings the view out at hairpins
 tracker:                     # car tracker (perception/tracker.py TrackerConfig)
   yaw_std_rad: 0.2           # detector heading trusted less: its noise is not white
+  yaw_accel_std: 10.0        # [rad/s^2] the estimate's yaw rate keeps up with the steering (3 lags: session 19)

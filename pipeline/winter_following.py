@@ -157,7 +157,14 @@ class FollowConfig:
     # The detector's heading is trusted less than the tracker's default (0.05 rad): with
     # the learned detector this halved the cross-track error (world1, 200 m: rms 0.196 ->
     # 0.082 m); its heading noise is not white, so the track's motion should dominate.
-    tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(yaw_std_rad=0.2))
+    # The yaw acceleration's process noise is 10 rad/s^2, not the tracker's 3: at 3 the
+    # estimate's yaw rate lags the car's steering, and with the network's own headings
+    # (refine_heading=false) the loop's weave grew until world1 and world3 failed (session
+    # 19: those then complete; with refined headings the 23 worlds' cross-track RMS mean
+    # 0.078 -> 0.065 m, lower on every world, heading estimate 0.53 -> 0.30 deg RMS).
+    tracker: TrackerConfig = field(
+        default_factory=lambda: TrackerConfig(yaw_std_rad=0.2, yaw_accel_std=10.0)
+    )
     lost_timeout_s: float = 1.0  # [s] without an accepted measurement -> safe stop
     map_gate_m: float = 4.0  # [m] fixes farther than this from the map's centre are rejected
     acquire_timeout_s: float = 3.0  # [s] no first fix by then -> abort
