@@ -519,7 +519,9 @@ def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
         wanted = config.cut_box if at_border else config.whole_box
         if wanted:
             paint = rgb if at_border and config.cut_box_colour else None
-            b = cut_car_box(height, box, config, at_border and config.cut_box_bridge, paint)
+            b = cut_car_box(
+                height, box, config, bridge=at_border and config.cut_box_bridge, rgb=paint
+            )
             if b is not None:
                 out[i] = b
     return out
