@@ -84,7 +84,7 @@ def _models(model_path, tmp: Path):
     """(onnx path, torch module, config, where the model came from)."""
     import torch
 
-    from uavguide.perception.detector import (
+    from uavguide.perception.detection.model import (
         Detector,
         DetectorConfig,
         build_from_checkpoint,
@@ -96,7 +96,7 @@ def _models(model_path, tmp: Path):
         default = Path(__file__).resolve().parent.parent / "models" / "detector.onnx"
         model_path = default if default.is_file() else None
     if model_path is not None and Path(model_path).suffix == ".onnx":
-        from uavguide.perception.onnx_runtime import OnnxDetector
+        from uavguide.perception.detection.runtime import OnnxDetector
 
         meta = OnnxDetector(model_path).metadata
         config = DetectorConfig.from_dict(meta["model_config"])
@@ -122,13 +122,10 @@ def _models(model_path, tmp: Path):
 def run(model_path=None, frames=None, quick: bool = False) -> list[dict]:
     import torch
 
-    from uavguide.perception.onnx_runtime import OnnxDetector
+    from uavguide.perception.detection.factory import SeedContourDetector, SeedYoloContourDetector
+    from uavguide.perception.detection.runtime import OnnxDetector
     from uavguide.perception.preprocess import make_input
-    from uavguide.training.predict import (
-        SeedContourDetector,
-        SeedYoloContourDetector,
-        iter_dataset_frames,
-    )
+    from uavguide.training.predict import iter_dataset_frames
 
     reps = 30 if quick else 200
     if frames is None:

@@ -15,7 +15,7 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-from uavguide.pipeline.winter_following import FollowConfig, fixture_map, run_following
+from uavguide.pipeline.following.loop import FollowConfig, fixture_map, run_following
 
 NOTE = (
     "Following over the whole road at 20 Hz camera and control, 100 Hz physics, 320x240 "
@@ -60,8 +60,8 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
 
 def _road_map(world_name: str, world, out: Path):
     try:
-        from uavguide.perception.mapping import load_map
-        from uavguide.pipeline import summer_mapping
+        from uavguide.perception.road.mapper import load_map
+        from uavguide.pipeline.mapping import flight as summer_mapping
     except ImportError:
         return fixture_map(world), "fixture"
     summer_mapping.run_mapping(world_name, out / "mapping", summer_mapping.MappingConfig())

@@ -56,11 +56,11 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
 
 
 def _segmenters() -> list[tuple[str, object]]:
-    from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+    from uavguide.perception.road.plane import RoadPlaneConfig, RoadPlaneSegmenter
 
     out = [("plane", RoadPlaneSegmenter(RoadPlaneConfig()))]
-    if importlib.util.find_spec("uavguide.perception.road_model") is not None:
-        from uavguide.pipeline.summer_mapping import MappingConfig, make_segmenter
+    if importlib.util.find_spec("uavguide.perception.road.learned") is not None:
+        from uavguide.pipeline.mapping.flight import MappingConfig, make_segmenter
 
         try:
             out.append(("learned", make_segmenter(MappingConfig(segmenter="learned"))))
@@ -102,7 +102,7 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
 
 
 def mapping_rows(worlds, out_dir: Path) -> list[dict]:
-    from uavguide.pipeline.summer_mapping import MappingConfig, run_mapping
+    from uavguide.pipeline.mapping.flight import MappingConfig, run_mapping
 
     rows = []
     for name in worlds:

@@ -28,13 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import ConfigError, apply_overrides, atomic_write_json, load_config
-from uavguide.pipeline.report import Plotter, format_table
-from uavguide.pipeline.winter_following import (
+from uavguide.pipeline.following.loop import (
     DEFAULT_CONFIG,
     FollowConfig,
     load_road_map,
     run_following,
 )
+from uavguide.pipeline.report import Plotter, format_table
 
 ROW_KEYS = (
     "world", "completed", "map_error_mean_m", "map_error_max_m", "time_s", "time_ratio",
@@ -64,7 +64,7 @@ def expand_worlds(text: str) -> list[str]:
 
 def _mapping_module():
     try:
-        from uavguide.pipeline import summer_mapping
+        from uavguide.pipeline.mapping import flight as summer_mapping
     except ImportError as e:
         raise RuntimeError(
             "summer mapping (pipeline/summer_mapping.py) is not available: pass --map with "
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError, RuntimeError) as e:
         print(f"uavguide mission: {e}", file=sys.stderr)
         return 2
-    from uavguide.pipeline.winter_following import make_detector
+    from uavguide.pipeline.following.loop import make_detector
 
     try:
         detector = make_detector(follow_cfg)  # loaded once for the whole batch

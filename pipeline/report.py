@@ -107,7 +107,7 @@ class Plotter:
 def _plot_helper_start() -> None:
     """The plot helper's start: idle priority (it warms up on CPU the mission leaves
     idle: set-up waits, the map's build), matplotlib ready for the first job."""
-    from uavguide.pipeline.threads import idle_priority
+    from uavguide.pipeline.runtime import idle_priority
 
     idle_priority()
     warm_pyplot()

@@ -22,9 +22,9 @@ from tqdm import tqdm
 
 from uavguide.datasets.coco import load_dataset
 from uavguide.perception import camera
-from uavguide.perception.onnx_runtime import OnnxDetector
+from uavguide.perception.detection.runtime import OnnxDetector
 from uavguide.perception.preprocess import height_above_ground, make_input
-from uavguide.pipeline.winter_following import car_diagonal_m, detection_window
+from uavguide.pipeline.following.loop import car_diagonal_m, detection_window
 from uavguide.training.evaluate import WHOLE_CAR_VISIBLE, heading_error_deg
 
 MATCH_PX = 20.0  # [px] a detection farther than this from the labelled centre is a miss

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from uavguide.perception.decode import decode_dense, flatten_outputs
+from uavguide.perception.detection.decode import decode_dense, flatten_outputs
 from uavguide.training.assign import AssignConfig, assign_image, make_grid
 from uavguide.training.loss import (
     LOSS_NAMES,

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from uavguide.perception.contour import contour_axis_in_box, find_car_contour, fold_axis
+from uavguide.perception.detection.baselines import contour_axis_in_box, find_car_contour, fold_axis
 
 CENTER = (300.0, 220.0)  # [px] OpenCV pixel-index coordinates of the drawn rectangle
 SIZE = (140.0, 56.0)  # [px] a car seen from ~18 m

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from uavguide.perception.decode import (
+from uavguide.perception.detection.decode import (
     NUM_OUTPUTS,
     OUTPUT_CHANNELS,
     Detections,
@@ -177,6 +177,6 @@ def test_bad_output_shapes_are_errors():
 
 
 def test_decode_does_not_import_torch():
-    code = "import sys, uavguide.perception.decode; print('torch' in sys.modules)"
+    code = "import sys, uavguide.perception.detection.decode; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

@@ -7,8 +7,8 @@ import dataclasses
 import pytest
 import torch
 
-from uavguide.perception.decode import NUM_OUTPUTS, Detections
-from uavguide.perception.detector import (
+from uavguide.perception.detection.decode import NUM_OUTPUTS, Detections
+from uavguide.perception.detection.model import (
     CheckpointError,
     Detector,
     DetectorConfig,

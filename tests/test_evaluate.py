@@ -305,7 +305,7 @@ def small_checkpoint(path, channels: str = "depth"):
     """A small random detector whose heads fire (varied scores)."""
     import torch
 
-    from uavguide.perception.detector import Detector, DetectorConfig, save_checkpoint
+    from uavguide.perception.detection.model import Detector, DetectorConfig, save_checkpoint
 
     torch.manual_seed(0)
     cfg = DetectorConfig(channels=channels, input_size=(160, 128), width_mult=0.25)
@@ -363,9 +363,10 @@ def test_onnx_and_checkpoint_score_alike_and_predict(tmp_path):
 
 def record_depth_given(monkeypatch) -> list[bool]:
     """Whether each ``detect`` of the frame detectors made from now on gets depth."""
+    from uavguide.perception.detection import factory
     from uavguide.training import predict
 
-    make = predict.make_frame_detector
+    make = factory.make_frame_detector
     seen: list[bool] = []
 
     def recording(*args, **kwargs):
@@ -379,6 +380,7 @@ def record_depth_given(monkeypatch) -> list[bool]:
         det.detect = detect_and_record
         return det
 
+    monkeypatch.setattr(factory, "make_frame_detector", recording)
     monkeypatch.setattr(predict, "make_frame_detector", recording)
     return seen
 

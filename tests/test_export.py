@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from uavguide.perception.camera import intrinsics_for, pixel_to_camera
-from uavguide.perception.decode import decode
-from uavguide.perception.detector import Detector, DetectorConfig, save_checkpoint
-from uavguide.perception.onnx_runtime import ModelError, OnnxDetector, read_metadata
+from uavguide.perception.detection.decode import decode
+from uavguide.perception.detection.factory import TorchDetector
+from uavguide.perception.detection.model import Detector, DetectorConfig, save_checkpoint
+from uavguide.perception.detection.runtime import ModelError, OnnxDetector, read_metadata
 from uavguide.perception.preprocess import make_input
 from uavguide.training.export import ExportError, export_onnx, main
-from uavguide.training.predict import TorchDetector
 
 CONFIG = DetectorConfig(channels="depth", input_size=(160, 128), width_mult=0.25)
 

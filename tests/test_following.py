@@ -14,7 +14,7 @@ import pytest
 
 from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.world import World, WorldConfig
-from uavguide.pipeline.winter_following import (
+from uavguide.pipeline.following.loop import (
     LOG_COLUMNS,
     FollowConfig,
     car_diagonal_m,
@@ -186,8 +186,8 @@ def test_config_rejects_bad_values():
 def test_follow_command_line_on_a_saved_map(short_world, tmp_path, monkeypatch):
     """``uavguide follow`` end to end: a saved (validated) map, --state truth, --set."""
     from uavguide.datasets import world as world_module
-    from uavguide.perception.mapping import save_map
-    from uavguide.pipeline import winter_following
+    from uavguide.perception.road.mapper import save_map
+    from uavguide.pipeline.following import loop as winter_following
 
     save_map(tmp_path / "map.json", fixture_map(short_world))
     monkeypatch.setattr(world_module, "load_world", lambda name: short_world)
@@ -207,7 +207,7 @@ class _WrongPlaceDetector:
     needs_rgb, needs_depth = False, True
 
     def detect(self, rgb=None, depth=None):
-        from uavguide.perception.decode import Detections
+        from uavguide.perception.detection.decode import Detections
 
         h, w = depth.shape
         box = np.array([[2.0, h / 2 - 10, 22.0, h / 2 + 10]], np.float32)

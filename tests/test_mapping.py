@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from uavguide.perception import camera
-from uavguide.perception.mapping import (
+from uavguide.perception.road.mapper import (
     MapError,
     MapperConfig,
     RoadMap,
@@ -18,7 +18,7 @@ from uavguide.perception.mapping import (
     load_map,
     save_map,
 )
-from uavguide.perception.road_plane import RoadSegmentation
+from uavguide.perception.road.plane import RoadSegmentation
 
 WIDTH = 7.0  # [m]
 
@@ -267,7 +267,7 @@ def test_build_trims_to_known_start_and_end(built):
 def test_arc_end_replaces_a_drifting_end_with_the_circle():
     """A line on a 40 m circle whose last 2.5 m drift 0.8 m sideways (the cuts at a
     mask's rounded end): ``_arc_end`` puts its last 3 m back on the circle."""
-    from uavguide.perception.mapping import _arc_end
+    from uavguide.perception.road.mapper import _arc_end
 
     r = 40.0
     s = np.arange(0.0, 60.0 + 1e-9, 0.5)
@@ -291,7 +291,7 @@ def test_arc_end_replaces_a_drifting_end_with_the_circle():
 def test_run_medians_are_numpys_medians_of_each_run():
     """The fit's bin medians in one sort per column: the same numbers as np.median on each
     run (odd and even runs, ties, 1-D and 2-D, float32 and float64)."""
-    from uavguide.perception.mapping import _run_medians
+    from uavguide.perception.road.mapper import _run_medians
 
     rng = np.random.default_rng(0)
     for dtype in (np.float64, np.float32):

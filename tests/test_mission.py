@@ -10,9 +10,9 @@ import pytest
 from uavguide import REPO_ROOT
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline import mission
-from uavguide.pipeline.winter_following import FollowConfig, fixture_map
+from uavguide.pipeline.following.loop import FollowConfig, fixture_map
 
-HAS_MAPPING = importlib.util.find_spec("uavguide.pipeline.summer_mapping") is not None
+HAS_MAPPING = importlib.util.find_spec("uavguide.pipeline.mapping.flight") is not None
 DETECTOR = REPO_ROOT / "models" / "detector.onnx"
 
 
@@ -55,7 +55,7 @@ def test_aggregate_row():
 
 
 def test_mission_on_an_existing_map_writes_both_sections(patched_worlds, tmp_path):
-    from uavguide.perception.mapping import save_map
+    from uavguide.perception.road.mapper import save_map
 
     save_map(tmp_path / "map.json", fixture_map(patched_worlds))
     cfg = FollowConfig(state="truth", max_distance_m=40.0)
@@ -68,7 +68,7 @@ def test_mission_on_an_existing_map_writes_both_sections(patched_worlds, tmp_pat
 
 
 def test_mission_batch_command_line(patched_worlds, tmp_path, capsys):
-    from uavguide.perception.mapping import save_map
+    from uavguide.perception.road.mapper import save_map
 
     save_map(tmp_path / "map.json", fixture_map(patched_worlds))
     rc = mission.main(["--worlds", "seed:1..2", "--out", str(tmp_path / "batch"), "--map",

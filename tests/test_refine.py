@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from uavguide.perception.decode import Detections
-from uavguide.perception.refine import (
+from uavguide.perception.detection.decode import Detections
+from uavguide.perception.detection.refine import (
     DEFAULT_REFINE,
     RefineConfig,
     blob_axis,
@@ -209,7 +209,7 @@ def test_a_whole_cars_centre_comes_from_its_blob_unless_the_blob_is_not_the_cars
 
 def test_the_focal_length_comes_from_the_training_frames_field_of_view():
     from uavguide.perception.camera import DEFAULT_HFOV_DEG
-    from uavguide.perception.onnx_runtime import training_hfov_deg
+    from uavguide.perception.detection.runtime import training_hfov_deg
 
     assert training_hfov_deg({"dataset": {"config": {"hfov_deg": 45.0}}}) == 45.0
     for missing in (None, {}, {"dataset": None}, {"dataset": {"config": {}}}):

@@ -441,7 +441,7 @@ def test_world1_with_the_prius():
     assert 15.0 < np.percentile(car_depth, 5) < 16.0
     # the car's paint, what the refinement's ``car_paint`` finds at the border, in both looks:
     # most of the car (not its windows and tyres), nothing of the world
-    from uavguide.perception.refine import car_paint
+    from uavguide.perception.detection.refine import car_paint
 
     winter = Renderer(world, RenderConfig(width=320, height=240, look="winter"))
     winter.set_car(x, y, yaw)

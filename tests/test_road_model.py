@@ -13,8 +13,8 @@ import torch
 
 from uavguide.datasets import generate
 from uavguide.datasets.coco import load_dataset
-from uavguide.perception.onnx_runtime import ModelError
-from uavguide.perception.road_model import (
+from uavguide.perception.detection.runtime import ModelError
+from uavguide.perception.road.learned import (
     DEFAULT_MODEL,
     RoadModelSegmenter,
     RoadNetConfig,
@@ -22,7 +22,7 @@ from uavguide.perception.road_model import (
     model_info,
     resolve_model_path,
 )
-from uavguide.perception.road_plane import REASON_NO_EDGES, RoadSegmentation
+from uavguide.perception.road.plane import REASON_NO_EDGES, RoadSegmentation
 from uavguide.training import evaluate_road, train_road
 
 FRAMES = 6

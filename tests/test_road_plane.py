@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from uavguide.perception import camera
-from uavguide.perception.road_plane import (
+from uavguide.perception.road.plane import (
     REASON_NO_DEPTH,
     REASON_NO_EDGES,
     REASON_NO_PLANE,

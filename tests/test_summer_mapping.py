@@ -15,8 +15,8 @@ import pytest
 
 from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.world import World, WorldConfig
-from uavguide.perception.mapping import load_map
-from uavguide.pipeline import summer_mapping as sm
+from uavguide.perception.road.mapper import load_map
+from uavguide.pipeline.mapping import flight as sm
 
 METRIC_KEYS = (
     "centerline_error_mean_m", "centerline_error_max_m", "centerline_error_rms_m", "coverage",
@@ -83,7 +83,7 @@ def test_config_file_matches_defaults_and_rejects_unknown_keys():
 def test_cli_errors_are_clear(tmp_path, capsys, monkeypatch):
     assert sm.main(["--world", "world1", "--out", str(tmp_path), "--set", "nope=1"]) == 2
     assert "nope" in capsys.readouterr().err
-    monkeypatch.setitem(__import__("sys").modules, "uavguide.perception.road_model", None)
+    monkeypatch.setitem(__import__("sys").modules, "uavguide.perception.road.learned", None)
     rc = sm.main(["--world", "world1", "--out", str(tmp_path), "--segmenter", "learned"])
     assert rc == 2
     assert "road_model" in capsys.readouterr().err

@@ -16,7 +16,11 @@ import yaml
 
 import uavguide.training.train_detector as td
 from uavguide.config import from_dict, load_config, to_dict
-from uavguide.perception.detector import DetectorConfig, build_from_checkpoint, load_checkpoint
+from uavguide.perception.detection.model import (
+    DetectorConfig,
+    build_from_checkpoint,
+    load_checkpoint,
+)
 from uavguide.training.train_detector import NonFiniteLossError, TrainConfig, main, train
 
 SIZE = (64, 48)  # (W, H) input px: stride-8 grid 8x6, stride-16 grid 4x3
@@ -266,7 +270,7 @@ def test_frame_cache_serves_planes_from_memory():
 def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path):
     from dataclasses import replace
 
-    from uavguide.perception.detector import CheckpointError, Detector, save_checkpoint
+    from uavguide.perception.detection.model import CheckpointError, Detector, save_checkpoint
 
     torch.manual_seed(0)
     depth_cfg = DetectorConfig(channels="depth", input_size=SIZE, width_mult=0.25, head_channels=16)

@@ -469,8 +469,9 @@ def run_method(
 
     Returns (COCO results, ms per frame, operating score threshold, info).
     """
-    from uavguide.perception.decode import to_coco_results
-    from uavguide.training.predict import iter_dataset_frames, make_frame_detector, reads_depth
+    from uavguide.perception.detection.decode import to_coco_results
+    from uavguide.perception.detection.factory import make_frame_detector, reads_depth
+    from uavguide.training.predict import iter_dataset_frames
 
     # decode at a low threshold so that AP sees the whole PR curve
     det = make_frame_detector(

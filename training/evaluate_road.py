@@ -118,8 +118,8 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def make_segmenters(methods, model_path, threads: int) -> dict:
-    from uavguide.perception.road_model import RoadModelSegmenter
-    from uavguide.perception.road_plane import RoadPlaneSegmenter
+    from uavguide.perception.road.learned import RoadModelSegmenter
+    from uavguide.perception.road.plane import RoadPlaneSegmenter
 
     out = {}
     for m in methods:
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from uavguide.datasets.coco import DatasetError
-    from uavguide.perception.onnx_runtime import ModelError
+    from uavguide.perception.detection.runtime import ModelError
 
     args = build_parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

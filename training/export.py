@@ -30,8 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from uavguide.perception import onnx_runtime as ort_meta
-from uavguide.perception.decode import OUTPUT_CHANNELS, decode, decode_dense, flatten_outputs
+from uavguide.perception.detection import runtime as ort_meta
+from uavguide.perception.detection.decode import (
+    OUTPUT_CHANNELS,
+    decode,
+    decode_dense,
+    flatten_outputs,
+)
 from uavguide.perception.preprocess import PREPROCESS_META, make_input, resize_to_input
 
 OPSET = 17
@@ -113,7 +118,7 @@ def build_metadata(ckpt: dict, config, decode_params: dict) -> dict:
         ort_meta.META_OUTPUT_LAYOUT: {
             "shape": "(B, 9, H / s, W / s) per stride s, float32, raw (before decode)",
             "channels": list(OUTPUT_CHANNELS),
-            "decode": "uavguide.perception.decode.decode",
+            "decode": "uavguide.perception.detection.decode.decode",
             "coordinates": "input pixels, COCO continuous; x frame/input scale after decode",
         },
         ort_meta.META_CLASS_NAMES: CLASS_NAMES,
@@ -329,8 +334,8 @@ def export_onnx(
     the checkpoint's dataset / rendered. Raises ExportError (or CheckpointError) and
     leaves no file at ``out`` when anything fails.
     """
-    from uavguide.perception.detector import build_from_checkpoint, load_checkpoint
-    from uavguide.training.predict import default_decode_params
+    from uavguide.perception.detection.factory import default_decode_params
+    from uavguide.perception.detection.model import build_from_checkpoint, load_checkpoint
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -372,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from uavguide.perception.detector import CheckpointError
+    from uavguide.perception.detection.model import CheckpointError
 
     args = build_parser().parse_args(argv)
     try:

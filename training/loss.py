@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from uavguide.perception.decode import BOX, CENTER, HEADING, NUM_OUTPUTS, OBJ
+from uavguide.perception.detection.decode import BOX, CENTER, HEADING, NUM_OUTPUTS, OBJ
 
 from .assign import AssignConfig, assign_image, make_grid
 

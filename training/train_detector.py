@@ -49,8 +49,8 @@ from uavguide.config import (
     save_yaml,
     to_dict,
 )
-from uavguide.perception.decode import to_coco_results
-from uavguide.perception.detector import (
+from uavguide.perception.detection.decode import to_coco_results
+from uavguide.perception.detection.model import (
     CheckpointError,
     Detector,
     DetectorConfig,

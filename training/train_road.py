@@ -46,16 +46,16 @@ from uavguide.config import (
     save_yaml,
     to_dict,
 )
-from uavguide.perception import onnx_runtime as ort_meta
-from uavguide.perception import road_model as rm
 from uavguide.perception.camera import intrinsics_for
-from uavguide.perception.detector import (
+from uavguide.perception.detection import runtime as ort_meta
+from uavguide.perception.detection.model import (
     CheckpointError,
     clean_state_dict,
     read_checkpoint_file,
     write_checkpoint_file,
 )
 from uavguide.perception.preprocess import PREPROCESS_META
+from uavguide.perception.road import learned as rm
 
 from .evaluate_road import iou_f1, road_truth
 from .export import ATOL, OPSET, ExportError, export_verified, rendered_frames

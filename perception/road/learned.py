@@ -8,7 +8,7 @@ size), and predicts a road logit at ``out_stride`` (2) of its input.
 thresholds them and then computes everything else as the plane segmenter does, with
 its own functions:
 
-    from uavguide.perception.road_model import RoadModelSegmenter
+    from uavguide.perception.road.learned import RoadModelSegmenter
     seg = RoadModelSegmenter("models/road_segmenter.onnx").segment(depth, K, T_world_cam)
     seg.mask, seg.edges_world, seg.center_world   # a road_plane.RoadSegmentation
 
@@ -47,7 +47,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .onnx_runtime import (
+from ..detection.runtime import (
     _PREPROCESS_CHECKED,  # the preprocessing fields that change the network's input
     META_CHANNELS,
     META_FORMAT,
@@ -60,8 +60,8 @@ from .onnx_runtime import (
     check_frame,
     read_metadata,
 )
-from .preprocess import PREPROCESS_META, make_input, resize_to_input
-from .road_plane import (
+from ..preprocess import PREPROCESS_META, make_input, resize_to_input
+from .plane import (
     REASON_NO_DEPTH,
     REASON_OK,
     REASON_TOO_FEW,

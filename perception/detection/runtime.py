@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import DEFAULT_HFOV_DEG
+from ..camera import DEFAULT_HFOV_DEG
+from ..preprocess import PREPROCESS_META, height_above_ground, input_scale, make_input
 from .decode import Detections, decode
-from .preprocess import PREPROCESS_META, height_above_ground, input_scale, make_input
 from .refine import DEFAULT_REFINE, RefineConfig, refine_detections
 
 MODEL_FORMAT = "uavguide-detector-onnx"
@@ -127,7 +127,7 @@ def training_hfov_deg(data_config) -> float:
 
 
 class FrameDetector:
-    """What OnnxDetector and training.predict.TorchDetector share: frame checks,
+    """What OnnxDetector and factory.TorchDetector share: frame checks,
     preprocessing, decode, the heading refinement and the detect* methods; a subclass sets
     ``path, channels, input_size, strides, score_threshold, nms_iou, max_detections,
     window_multiple, refine`` and implements ``run_raw``.

@@ -115,11 +115,11 @@ from uavguide.config import (
 )
 from uavguide.control.drone import DroneLimits, DroneModel
 from uavguide.perception import camera
-from uavguide.perception.mapping import MapperConfig, RoadMapper, centerline_errors, save_map
 from uavguide.perception.numeric import median
-from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+from uavguide.perception.road.mapper import MapperConfig, RoadMapper, centerline_errors, save_map
+from uavguide.perception.road.plane import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.pipeline.report import Plotter, map_plot_args, plot_map, warm_pyplot
-from uavguide.pipeline.threads import cv2_threads, lower_thread_priority
+from uavguide.pipeline.runtime import cv2_threads, lower_thread_priority
 
 log = logging.getLogger(__name__)
 
@@ -323,7 +323,7 @@ def make_segmenter(cfg: MappingConfig, name: str | None = None):
     if (name or cfg.segmenter) == "plane":
         return RoadPlaneSegmenter(cfg.road)
     try:
-        from uavguide.perception.road_model import RoadModelSegmenter
+        from uavguide.perception.road.learned import RoadModelSegmenter
     except ImportError as e:
         raise RuntimeError(
             "segmenter 'learned' needs perception/road_model.py (RoadModelSegmenter), which "

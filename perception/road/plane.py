@@ -3,7 +3,7 @@
 In summer the road and the ground look alike in RGB, so the mapping drone finds the road
 in depth alone: the road is the locally flat, nearly level surface below the drone.
 
-    from uavguide.perception.road_plane import RoadPlaneConfig, RoadPlaneSegmenter
+    from uavguide.perception.road.plane import RoadPlaneConfig, RoadPlaneSegmenter
     seg = RoadPlaneSegmenter(RoadPlaneConfig()).segment(frame.depth, frame.K, frame.T_world_cam)
     if seg.ok:
         left, right = seg.edges_world     # (M, 3) each, world frame [m], paired by index
@@ -65,7 +65,7 @@ import open3d as o3d
 
 from uavguide.perception import camera
 
-from .numeric import median
+from ..numeric import median
 
 log = logging.getLogger(__name__)
 

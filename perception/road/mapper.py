@@ -1,6 +1,6 @@
 """Road map from per-frame road observations: stitched, cleaned, smoothed centre line.
 
-    from uavguide.perception.mapping import RoadMapper, MapperConfig, save_map, load_map
+    from uavguide.perception.road.mapper import RoadMapper, MapperConfig, save_map, load_map
     mapper = RoadMapper(MapperConfig(), world="world1")
     for frame in flight:                                  # in flight order
         seg = segmenter.segment(frame.depth, frame.K, frame.T_world_cam)

@@ -243,7 +243,7 @@ def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 
     a summer map (the product maps the road from depth: ``pipeline.summer_mapping``).
 
     Following needs only ``.centerline`` (N, 3) of a map."""
-    from uavguide.perception.mapping import RoadMap
+    from uavguide.perception.road.mapper import RoadMap
 
     rng = np.random.default_rng(seed)
     s = np.append(np.arange(0.0, world.length, spacing_m), world.length)
@@ -260,7 +260,7 @@ def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 
 
 def load_road_map(path: str | Path):
     """``perception.mapping.load_map`` (validated); imported lazily (another module)."""
-    from uavguide.perception.mapping import load_map
+    from uavguide.perception.road.mapper import load_map
 
     return load_map(path)
 
@@ -992,7 +992,7 @@ def make_detector(cfg: FollowConfig):
     the ONNX model, or a seed baseline (``method``; axis-only headings)."""
     if cfg.state != "perception":
         return None
-    from uavguide.training.predict import make_frame_detector
+    from uavguide.perception.detection.factory import make_frame_detector
 
     if cfg.method == "seed-contour":
         return make_frame_detector("seed-contour", None)

@@ -54,7 +54,7 @@ the frame's RGB, the car's paint (``car_paint``: the saturated red of the simula
 joins the border blob whatever its height (``cut_box_colour``): the strip of a car's side
 at the border runs down to the ground, into the depth noise, where only colour tells it.
 
-    from uavguide.perception.refine import refine_detections
+    from uavguide.perception.detection.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx, rgb=rgb)   # in the height map's pixels
 """
 
@@ -66,8 +66,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from ..numeric import median
 from .decode import Detections, wrap_angle
-from .numeric import median
 
 
 @dataclass(frozen=True)

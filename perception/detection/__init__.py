@@ -1,0 +1,1 @@
+"""Car detection: the network, its decoding, ONNX runtime, depth refinement, baselines."""

@@ -1,0 +1,1 @@
+"""The road from depth: plane and learned segmenters, centre line, road end, the mapper."""

@@ -1,0 +1,1 @@
+"""The winter following loop: its loop, metrics and command."""

@@ -1,0 +1,1 @@
+"""The summer mapping flight: its loop, metrics and command."""
