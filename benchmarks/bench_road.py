@@ -38,6 +38,7 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
             binning: int = 1):  # fmt: skip
     """(world, Frame) pairs along the true road, with depth and the truth mask
     (``binning``: ``Renderer.render``'s, as the mapping flight renders most frames)."""
+    from uavguide.angles import wrap_angle
     from uavguide.datasets.render import RenderConfig, Renderer
     from uavguide.datasets.world import load_world
     from uavguide.perception import camera
@@ -51,7 +52,7 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
             off = rng.uniform(-2.0, 2.0)
             dyaw = np.radians(rng.uniform(-30.0, 30.0))
             pose = camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + 17.0, 0.0, 0.0,
-                               camera.wrap_angle(yaw + dyaw))  # fmt: skip
+                               wrap_angle(yaw + dyaw))  # fmt: skip
             yield name, renderer.render(pose, rng, outputs=("depth", "mask"), binning=binning)
 
 

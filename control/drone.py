@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .trajectory import wrap_angle
+from uavguide.angles import wrap_angle
 
 
 def _check(cls_name: str, obj, names: tuple[str, ...], strict: bool = True) -> None:

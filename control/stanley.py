@@ -32,7 +32,9 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from .trajectory import Trajectory, wrap_angle
+from uavguide.angles import wrap_angle
+
+from .trajectory import Trajectory
 from .vehicle import PRIUS, VehicleParams
 
 

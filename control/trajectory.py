@@ -32,21 +32,6 @@ _GL_X = 0.5 * (_GL_X + 1.0)
 _GL_W = 0.5 * _GL_W
 
 
-def wrap_angle(a):
-    """Wrap angles [rad] to (-pi, pi] (scalar in, float out; array in, array out).
-
-    A copy of ``perception.camera.wrap_angle``: ``control/`` imports nothing else of
-    the project, so a car or drone can run it alone. Python numbers take a math-only
-    path (~0.2 us, for per-tick use).
-    """
-    if isinstance(a, (float, int)):
-        w = (a + math.pi) % (2.0 * math.pi) - math.pi
-        return float(w + 2.0 * math.pi if w <= -math.pi else w)
-    w = np.mod(np.asarray(a, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-    w = np.where(w <= -np.pi, w + 2.0 * np.pi, w)
-    return float(w) if np.ndim(w) == 0 else w
-
-
 def _dedupe(points: np.ndarray, min_step: float) -> np.ndarray:
     """Drop points closer than ``min_step`` [m] to the previous kept one."""
     keep = [0]

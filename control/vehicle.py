@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .trajectory import wrap_angle
+from uavguide.angles import wrap_angle
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ import numpy as np
 
 from uavguide import config as cfgmod
 from uavguide import spawn
+from uavguide.angles import wrap_angle
 from uavguide.datasets import coco
 from uavguide.datasets.render import NoiseConfig
 from uavguide.datasets.world import SEM_CAR
@@ -229,7 +230,7 @@ def sample_frame(world, renderer, cfg: DatasetConfig, rng: np.random.Generator, 
         car_yaw = float(rng.uniform(-math.pi, math.pi))
     else:
         noise = math.radians(cfg.heading_noise_deg)
-        car_yaw = camera.wrap_angle(road_yaw + float(rng.uniform(-noise, noise)))
+        car_yaw = wrap_angle(road_yaw + float(rng.uniform(-noise, noise)))
     state = renderer.set_car(cx, cy, car_yaw)
     geo = renderer.car_geometry
     centre = camera.transform_points(

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
+from uavguide.angles import wrap_angle
 from uavguide.perception import camera
 
 SEM_GROUND, SEM_ROAD, SEM_CAR, SEM_OBJECT = 0, 1, 2, 3  # the contract's ids (datasets/world.py)
@@ -477,7 +478,7 @@ class Renderer:
         pitch = math.atan2(h_rear - h_front, wheelbase)  # nose up is negative pitch (ZYX)
         roll = math.atan2(h_left - h_right, g.track_m)  # left side up is positive roll
         z = h_rear + (h_front - h_rear) * g.rear_axle_m / wheelbase
-        return CarState(float(x), float(y), float(z), roll, pitch, float(camera.wrap_angle(yaw)))
+        return CarState(float(x), float(y), float(z), roll, pitch, float(wrap_angle(yaw)))
 
     def set_car(self, x, y=None, yaw=None) -> CarState | None:
         """Put the car at (x, y) [m], yaw [rad] on the terrain; ``set_car(None)`` removes it."""
@@ -1016,7 +1017,7 @@ def car_labels(frame: Frame, geometry: CarGeometry | None = None) -> dict | None
     pts = camera.transform_points(frame.car.world_from_body(), body)
     uv, _ = camera.project(pts, frame.K, T_cam_world)
     (uc, vc), (uf, vf), (ur, vr) = uv[0], uv[1], uv[2]
-    heading = camera.wrap_angle(math.atan2(-(vf - vr), uf - ur))
+    heading = wrap_angle(math.atan2(-(vf - vr), uf - ur))
     obb_w = float(np.linalg.norm(uv[3] - uv[4]))
     obb_h = float(np.linalg.norm(uv[5] - uv[6]))
 

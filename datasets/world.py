@@ -41,6 +41,7 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
+from uavguide.angles import wrap_angle
 from uavguide.datasets.meshes import (  # noqa: F401 - SEM_* re-exported (contract)
     SEM_CAR,
     SEM_GROUND,
@@ -53,7 +54,6 @@ from uavguide.datasets.meshes import (  # noqa: F401 - SEM_* re-exported (contra
     tree_footprint_radius,
     trees_part,
 )
-from uavguide.perception.camera import wrap_angle
 
 ROAD_SINK_M = 0.03  # [m] terrain under the road sits this far below the road mesh
 _MAX_TERRAIN_TRIANGLES = 2_300_000  # the terrain grid is coarsened beyond this

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uavguide.angles import wrap_angle
+
 # Challenge camera: 640x480, HFOV 60 deg -> fx = fy = 554.25, cx = 320.5, cy = 240.5.
 DEFAULT_WIDTH = 640
 DEFAULT_HEIGHT = 480
@@ -121,13 +123,6 @@ def window_intrinsics(window, K: np.ndarray, W: int, H: int):
     K_w[0, 2] -= u0
     K_w[1, 2] -= v0
     return (u0, v0, w, h), K_w
-
-
-def wrap_angle(a):
-    """Wrap angles [rad] to (-pi, pi]."""
-    w = np.mod(np.asarray(a, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-    w = np.where(w <= -np.pi, w + 2.0 * np.pi, w)
-    return float(w) if np.ndim(w) == 0 else w
 
 
 def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:

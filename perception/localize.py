@@ -31,7 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uavguide.perception.camera import pixel_to_world, world_heading, wrap_angle
+from uavguide.angles import wrap_angle
+from uavguide.perception.camera import pixel_to_world, world_heading
 from uavguide.perception.numeric import median
 
 CAR_CENTER_HEIGHT = 0.75  # [m] labelled car centre above the ground (datasets/meshes.py)

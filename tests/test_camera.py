@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from uavguide.angles import wrap_angle
 from uavguide.perception import camera as cam
 
 
@@ -82,18 +83,9 @@ def test_backproject_uses_pixel_centres():
 def test_image_heading_round_trip(yaw_drone, yaw_car):
     pose = cam.Pose(0, 0, 15, yaw=yaw_drone)
     a = cam.image_heading(yaw_car, cam.camera_from_world(pose))
-    assert cam.wrap_angle(a - (math.pi / 2 + yaw_car - yaw_drone)) == pytest.approx(0, abs=1e-9)
+    assert wrap_angle(a - (math.pi / 2 + yaw_car - yaw_drone)) == pytest.approx(0, abs=1e-9)
     back = cam.world_heading(a, cam.world_from_camera(pose))
-    assert cam.wrap_angle(back - yaw_car) == pytest.approx(0, abs=1e-9)
-
-
-def test_wrap_angle_edges():
-    assert cam.wrap_angle(math.pi) == pytest.approx(math.pi)
-    assert cam.wrap_angle(-math.pi) == pytest.approx(math.pi)
-    assert cam.wrap_angle(3 * math.pi) == pytest.approx(math.pi)
-    np.testing.assert_allclose(
-        cam.wrap_angle(np.array([0.0, 2 * math.pi + 0.1, -0.1])), [0.0, 0.1, -0.1], atol=1e-12
-    )
+    assert wrap_angle(back - yaw_car) == pytest.approx(0, abs=1e-9)
 
 
 def test_pose_from_array_checks_length():

@@ -36,7 +36,7 @@ from uavguide.control.stanley import (
     seed_gain_schedule,
     stanley_steer,
 )
-from uavguide.control.trajectory import PathProgress, Trajectory, wrap_angle
+from uavguide.control.trajectory import PathProgress, Trajectory
 from uavguide.control.vehicle import BicycleModel, VehicleParams, VehicleState, turning_radius
 
 PRIUS = VehicleParams()
@@ -164,15 +164,6 @@ def test_progress_never_jumps_back_or_across_a_hairpin():
     before = tracker.progress
     tracker.update(*path.position(path.length - 3.0))
     assert tracker.progress == before
-
-
-def test_wrap_angle_edges():
-    assert wrap_angle(np.pi) == pytest.approx(np.pi)
-    assert wrap_angle(-np.pi) == pytest.approx(np.pi)
-    assert wrap_angle(3 * np.pi / 2) == pytest.approx(-np.pi / 2)
-    np.testing.assert_allclose(
-        wrap_angle(np.array([0.0, 2 * np.pi, -7.0])), [0.0, 0.0, -7 + 2 * np.pi]
-    )
 
 
 # ---------------------------------------------------------------- speed profiles

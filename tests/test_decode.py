@@ -18,7 +18,6 @@ from uavguide.perception.detection.decode import (
     decode,
     nms,
     to_coco_results,
-    wrap_angle,
 )
 
 STRIDES = (8, 16)
@@ -119,14 +118,6 @@ def test_heading_wraps_at_pi(sin_sign):
     assert abs(abs(h) - math.pi) < 2e-4
     if sin_sign == 0.0:  # exactly on the cut: (-pi, pi] gives +pi
         assert h == pytest.approx(math.pi, abs=1e-6)
-
-
-def test_wrap_angle_range():
-    a = np.array([-3 * math.pi, -math.pi, 0.0, math.pi, 3 * math.pi, 7.0, -7.0])
-    w = wrap_angle(a)
-    assert np.all(w > -math.pi) and np.all(w <= math.pi)
-    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
-    np.testing.assert_allclose(w[:5], [math.pi] * 2 + [0.0] + [math.pi] * 2, atol=1e-12)
 
 
 def test_boxes_clipped_to_the_image():

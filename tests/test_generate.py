@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from uavguide import config as cfgmod
+from uavguide.angles import wrap_angle
 from uavguide.datasets import coco, generate
 from uavguide.perception import camera
 
@@ -96,10 +97,7 @@ def test_labels_match_the_mask_and_sampling_ranges(base):
         kp = a["keypoints"]
         for u, v, flag in (kp[0:3], kp[3:6]):
             assert flag == (2 if (0 <= u < 160 and 0 <= v < 120) else 1)
-        assert (
-            abs(camera.wrap_angle(a["heading"] - math.atan2(-(kp[1] - kp[4]), kp[0] - kp[3])))
-            < 1e-5
-        )
+        assert abs(wrap_angle(a["heading"] - math.atan2(-(kp[1] - kp[4]), kp[0] - kp[3]))) < 1e-5
         if img["kind"] == "car":
             assert a["visible_fraction"] > 0.5
     assert kinds == {"car": 6, "border": 4, "negative": 2}

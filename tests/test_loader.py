@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from uavguide.angles import wrap_angle
 from uavguide.datasets import coco
 from uavguide.datasets.loader import (
     AugmentConfig,
@@ -155,7 +156,7 @@ def test_augmentation_keeps_labels_on_the_car(root):
                 front, rear = t["keypoints"][k].numpy()
                 # heading is the keypoints' image angle (flips reverse it correctly)
                 hk = heading_from_keypoints(front, rear)
-                assert abs(camera.wrap_angle(float(t["headings"][k]) - hk)) < 1e-5
+                assert abs(wrap_angle(float(t["headings"][k]) - hk)) < 1e-5
                 hc = height_at(height, c)
                 hf = height_at(height, c + 0.8 * (front - c))
                 hr = height_at(height, c + 0.8 * (rear - c))
@@ -173,7 +174,7 @@ def test_augmentation_keeps_labels_on_the_car(root):
             p = plain[i][1]
             if (
                 len(t["boxes"])
-                and abs(camera.wrap_angle(float(t["headings"][0] - p["headings"][0]))) > 0.1
+                and abs(wrap_angle(float(t["headings"][0] - p["headings"][0]))) > 0.1
             ):
                 changed += 1
     assert checked > 25

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from uavguide.angles import wrap_angle
 from uavguide.perception import camera as cam
 from uavguide.perception.localize import (
     CarFix,
@@ -75,7 +76,7 @@ def test_localize_ground_plane_within_bounds(pose, car_xy, car_yaw, grade):
     assert math.hypot(fix.x - ground[0], fix.y - ground[1]) < 0.1
     assert abs(fix.z - ground[2]) < 0.1
     # Small camera tilts leave the heading conversion (nadir assumption) within 1 deg.
-    assert abs(math.degrees(cam.wrap_angle(fix.yaw - car_yaw))) < 1.0
+    assert abs(math.degrees(wrap_angle(fix.yaw - car_yaw))) < 1.0
 
 
 def test_localize_with_depth_noise_and_dropouts():
@@ -122,7 +123,7 @@ def test_fit_ground_plane_rejects_objects():
 
 
 def test_resolve_axis():
-    assert resolve_axis(0.1, 3.0) == pytest.approx(cam.wrap_angle(0.1 + math.pi))
+    assert resolve_axis(0.1, 3.0) == pytest.approx(wrap_angle(0.1 + math.pi))
     assert resolve_axis(0.1, 0.5) == pytest.approx(0.1)
     assert resolve_axis(-3.0, None) == pytest.approx(-3.0)
 
@@ -170,6 +171,6 @@ def test_localize_rendered_frames_from_label_detections():
                        frame.depth, frame.K, frame.T_world_cam)  # fmt: skip
         assert fix.ok
         pos_err.append(math.hypot(fix.x - car.x, fix.y - car.y))
-        yaw_err.append(abs(math.degrees(cam.wrap_angle(fix.yaw - car.yaw))))
+        yaw_err.append(abs(math.degrees(wrap_angle(fix.yaw - car.yaw))))
     assert max(pos_err) < 0.1, pos_err
     assert max(yaw_err) < 1.0, yaw_err

@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
+from uavguide.angles import wrap_angle
 from uavguide.datasets.render import (
     SEM_CAR,
     SEM_GROUND,
@@ -183,7 +184,7 @@ def test_car_mask_bbox_keypoints_heading():
         vi = int(cv + 0.9 * (v - cv))
         assert f.mask[vi, ui] == SEM_CAR
     expect = camera.image_heading(0.9, camera.camera_from_world(pose))
-    assert abs(camera.wrap_angle(lab["heading"] - expect)) < math.radians(1.0)
+    assert abs(wrap_angle(lab["heading"] - expect)) < math.radians(1.0)
     assert lab["obb"][4] == lab["heading"]
     # obb: length along the car; a 4.5 x 1.8 m rectangle 16.25 m below: f * size / depth
     fx = f.K[0, 0]
@@ -207,7 +208,7 @@ def test_car_on_slope_gets_roll_and_pitch():
     pose = camera.Pose(5.0, 0.0, 18.0)
     lab = car_labels(r.render(pose), GEOM)
     expect = camera.image_heading(math.pi / 2, camera.camera_from_world(pose))
-    assert abs(camera.wrap_angle(lab["heading"] - expect)) < math.radians(1.0)
+    assert abs(wrap_angle(lab["heading"] - expect)) < math.radians(1.0)
 
 
 def test_car_removed_and_out_of_view():
@@ -430,7 +431,7 @@ def test_world1_with_the_prius():
     lab = car_labels(f)
     assert lab is not None and lab["visible_fraction"] > 0.95
     expect = camera.image_heading(yaw, camera.camera_from_world(pose))
-    assert abs(camera.wrap_angle(lab["heading"] - expect)) < math.radians(3.0)
+    assert abs(wrap_angle(lab["heading"] - expect)) < math.radians(3.0)
     assert set(np.unique(f.mask).tolist()) <= {SEM_GROUND, SEM_ROAD, SEM_CAR, SEM_OBJECT}
     # the car stands on the road: the pixels around its box are road
     bx, by, bw, bh = (int(v) for v in lab["bbox"])

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uavguide.angles import wrap_angle
+
 OUTPUT_CHANNELS: tuple[str, ...] = ("obj", "l", "t", "r", "b", "sin", "cos", "dx", "dy")
 NUM_OUTPUTS = len(OUTPUT_CHANNELS)
 OBJ = 0
@@ -74,13 +76,6 @@ class Detections:
             headings=headings.astype(np.float32),
             centers=(self.centers * np.array([sx, sy], np.float32)).astype(np.float32),
         )
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap angles [rad] to (-pi, pi]."""
-    a = np.asarray(a, dtype=np.float64)
-    w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi  # [-pi, pi)
-    return np.where(w <= -np.pi, w + 2.0 * np.pi, w)
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:

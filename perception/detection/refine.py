@@ -66,8 +66,10 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from uavguide.angles import wrap_angle
+
 from ..numeric import median
-from .decode import Detections, wrap_angle
+from .decode import Detections
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uavguide.angles import wrap_angle
 from uavguide.config import ConfigError, atomic_write_json, load_config, save_yaml
 from uavguide.control.drone import (
     CameraView,
@@ -882,12 +883,12 @@ def score_run(world, loop: FollowLoop, raw: dict) -> tuple[dict, dict[str, np.nd
     s_true, lateral = world.project_to_road(log["x"], log["y"]) if n else (np.zeros(0),) * 2
     s_true, lateral = np.atleast_1d(s_true), np.atleast_1d(lateral)
     road_yaw = np.atleast_1d(world.road_point(s_true)[3]) if n else np.zeros(0)
-    heading_err = np.atleast_1d(camera.wrap_angle(log["yaw"] - road_yaw)) if n else np.zeros(0)
+    heading_err = np.atleast_1d(wrap_angle(log["yaw"] - road_yaw)) if n else np.zeros(0)
     vp = loop.vehicle
     slip = np.arctan(vp.rear_axle * np.tan(log["steer"]) / vp.wheelbase)  # [rad] at the centre
-    course_err = np.atleast_1d(camera.wrap_angle(heading_err + slip)) if n else np.zeros(0)
+    course_err = np.atleast_1d(wrap_angle(heading_err + slip)) if n else np.zeros(0)
     pos_err = np.hypot(log["x_est"] - log["x"], log["y_est"] - log["y"])
-    yaw_est_err = np.atleast_1d(camera.wrap_angle(log["yaw_est"] - log["yaw"])) if n else pos_err
+    yaw_est_err = np.atleast_1d(wrap_angle(log["yaw_est"] - log["yaw"])) if n else pos_err
     ground = world.ground_height(log["drone_x"], log["drone_y"]) if n else np.zeros(0)
     height_agl = log["drone_z"] - ground
     # camera-tick columns joined on time (NaN on control ticks without a frame)

@@ -106,6 +106,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from uavguide.angles import wrap_angle
 from uavguide.config import (
     ConfigError,
     atomic_write_json,
@@ -587,7 +588,7 @@ def _median_sight(sights: list) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _angle_diff(a: float, b: float) -> float:
-    return abs(camera.wrap_angle(a - b))
+    return abs(wrap_angle(a - b))
 
 
 # ---------------------------------------------------------------------- guidance
@@ -730,7 +731,7 @@ class Guidance:
         return vz
 
     def _yaw_rate(self, yaw: float, yaw_des: float) -> float:
-        return self.cfg.k_yaw * camera.wrap_angle(yaw_des - yaw)
+        return self.cfg.k_yaw * wrap_angle(yaw_des - yaw)
 
     def _set_state(self, new: str, t: float, note: str) -> None:
         if new == self.state:
@@ -1469,7 +1470,7 @@ class _PoseNoise:
             w = self.rng.standard_normal(3)
             self.e = self.a * self.e + math.sqrt(1.0 - self.a**2) * self.sig * w
         ex, ey, eyaw = self.e
-        return camera.Pose(x + ex, y + ey, z, 0.0, 0.0, camera.wrap_angle(yaw + eyaw))
+        return camera.Pose(x + ex, y + ey, z, 0.0, 0.0, wrap_angle(yaw + eyaw))
 
 
 def _world(world_or_name):
