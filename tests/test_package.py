@@ -1,4 +1,4 @@
-"""The package's import-time set-up (uavguide/__init__.py)."""
+"""The package imports cleanly: no side effects on third-party packages."""
 
 from __future__ import annotations
 
@@ -14,20 +14,14 @@ def _run(code: str) -> str:
     return out.stdout.strip()
 
 
-def test_open3d_imports_without_plotly_until_its_viewer_is_used():
+def test_importing_uavguide_imports_no_third_party_package():
     out = _run(
         """
         import sys
-        import numpy as np
+        before = set(sys.modules)
         import uavguide
-        import open3d as o3d
-        print("before", "dash" in sys.modules, "plotly" in sys.modules)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(5, 3)))
-        fig = o3d.visualization.get_plotly_fig([cloud])
-        print("after", "dash" in sys.modules, type(fig).__name__)
-        real = sys.modules["open3d.visualization.draw_plotly"]
-        print("bound", all(getattr(o3d.visualization, n) is getattr(real, n)
-                           for n in ("get_plotly_fig", "draw_plotly", "draw_plotly_server")))
+        new = sorted(m.split(".")[0] for m in set(sys.modules) - before)
+        print(sorted(set(new) - {"uavguide"}))
         """
     )
-    assert out.splitlines() == ["before False False", "after True Figure", "bound True"]
+    assert out == "[]"
