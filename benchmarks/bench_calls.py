@@ -2,8 +2,8 @@
 step and a tracker step, each on world1's true centre line, and the detector's input
 (``preprocess.make_input``) of a 320x240 frame over world1, each against its budget.
 
-These used to be timed asserts in the tests; a shared CI machine made them flaky, so the
-budgets are checked here, where the numbers are recorded, not in ``make test``.
+The budgets are checked here, where the numbers are recorded, not in ``make test``: on a
+shared CI machine timed asserts would fail at random.
 
 Run: ``.venv/bin/python -m benchmarks.run --only bench_calls [--quick]``.
 """

@@ -13,9 +13,8 @@ network of the default recipe (speed does not depend on the weights). ``frames``
 depth) pairs or a dataset folder; by default ``rendered_frames``: 8 frames of world1 at
 640x480 rendered as the dataset's are, each with the car in view. The end-to-end row says
 on how many frames the detector found a car: refinement runs per detection, so its time
-means little on frames where nothing is found (the box-shaped car of ``synthetic_frames``,
-the default before session 17, was found on 1 of 8 by session 16's model, on 4 by the one
-before).
+means little on frames where nothing is found (the shipped model finds the box-shaped car
+of ``synthetic_frames`` on 1 frame of 8, so those frames time little refinement).
 """
 
 from __future__ import annotations
