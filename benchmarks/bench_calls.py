@@ -20,7 +20,8 @@ from uavguide.control.speed_profile import physical_profile
 from uavguide.control.stanley import stanley_steer
 from uavguide.control.trajectory import Trajectory
 from uavguide.control.vehicle import BicycleModel, VehicleState
-from uavguide.datasets.world import NAMED_WORLDS, load_world, road_centerline
+from uavguide.datasets.centerline import road_centerline
+from uavguide.datasets.world import NAMED_WORLDS, load_world
 from uavguide.perception.preprocess import make_input
 from uavguide.perception.tracker import CarTracker
 

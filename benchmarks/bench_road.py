@@ -71,7 +71,7 @@ def _segmenters() -> list[tuple[str, object]]:
 
 
 def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
-    from uavguide.datasets.world import SEM_ROAD
+    from uavguide.rules import SEM_ROAD
 
     rows = []
     for width, height, *b in sizes:  # (width, height[, binning])

@@ -96,7 +96,9 @@ class FollowerGains:
     target_height_m: float = 18.0  # [m] above the ground below (teams flew 15-19 m)
     k_acc: float = 0.3  # [s] car centripetal-acceleration feed-forward (~ the velocity lag)
     lead_s: float = 0.3  # [s] aim this far ahead of the car along its velocity
-    car_radius_m: float = 2.45  # [m] half the car's diagonal (4.5 x 1.8 m)
+    # [m] radius of the disc kept in view: half the car's diagonal (uavguide.car.PRIUS:
+    # 4.5 x 1.8 m, 2.42 m) rounded up to 2.45 m
+    car_radius_m: float = 2.45
     view_margin_m: float = 1.0  # [m] kept between the car and the image edge
 
     def __post_init__(self):

@@ -19,18 +19,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from uavguide import car
 from uavguide.angles import wrap_angle
 
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Car geometry and actuator limits (Toyota Prius, as in the challenge)."""
+    """Car geometry (default: ``uavguide.car.PRIUS``) and actuator limits."""
 
-    wheelbase: float = 2.86  # [m] L
-    front_axle: float = 1.41  # [m] front axle ahead of the chassis centre (l_f)
-    rear_axle: float = 1.45  # [m] rear axle behind the chassis centre (l_r)
-    track: float = 1.56  # [m]
-    max_steer: float = 0.6458  # [rad] road-wheel angle limit
+    wheelbase: float = car.PRIUS.wheelbase_m  # [m] L
+    front_axle: float = car.PRIUS.front_axle_m  # [m] front axle ahead of the centre (l_f)
+    rear_axle: float = car.PRIUS.rear_axle_m  # [m] rear axle behind the centre (l_r)
+    track: float = car.PRIUS.track_m  # [m]
+    max_steer: float = car.PRIUS.max_steer_rad  # [rad] road-wheel angle limit
     steer_rate_max: float = 1.0  # [rad/s] road-wheel rate (~15:1 ratio, 860 deg/s at the wheel)
     steer_tau_s: float = 0.1  # [s] first-order lag of the steering actuator
     accel_max: float = 2.5  # [m/s^2] drive limit

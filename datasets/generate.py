@@ -33,9 +33,9 @@ from uavguide import config as cfgmod
 from uavguide import spawn
 from uavguide.angles import wrap_angle
 from uavguide.datasets import coco
-from uavguide.datasets.render import NoiseConfig
-from uavguide.datasets.world import SEM_CAR
+from uavguide.datasets.noise import NoiseConfig
 from uavguide.perception import camera
+from uavguide.rules import SEM_CAR
 
 GENERATOR_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -56,7 +56,7 @@ class DatasetConfig:
     height: int = camera.DEFAULT_HEIGHT  # [px]
     hfov_deg: float = camera.DEFAULT_HFOV_DEG  # [deg]
     max_range_m: float = 100.0  # [m] depth beyond is 0 (no return)
-    noise: NoiseConfig = field(default_factory=NoiseConfig)  # depth noise (render.py)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)  # depth noise (noise.py)
     look: str = "mixed"  # "summer" | "winter" | "mixed"
     winter_share: float = 0.5  # share of winter frames when look = "mixed"
     altitude_m: tuple[float, float] = (10.0, 20.0)  # [m] drone above the ground below it
@@ -234,10 +234,10 @@ def sample_frame(world, renderer, cfg: DatasetConfig, rng: np.random.Generator, 
     state = renderer.set_car(cx, cy, car_yaw)
     geo = renderer.car_geometry
     centre = camera.transform_points(
-        state.world_from_body(), np.array([0.0, 0.0, geo.center_height])
+        state.world_from_body(), np.array([0.0, 0.0, geo.centre_height_m])
     )
     K = renderer.K
-    car_len_px = K[0, 0] * geo.length / max(altitude - geo.center_height, 1.0)
+    car_len_px = K[0, 0] * geo.length_m / max(altitude - geo.centre_height_m, 1.0)
     uv = _target_pixel(rng, cfg, kind, car_len_px)
     pose = _drone_over_point(world, centre, uv, (roll, pitch, yaw), altitude, K)
     return pose, (cx, cy, car_yaw)
@@ -369,7 +369,7 @@ class FrameRenderer:
 
     def render(self, index: int):
         """(frame, labels | None, kind, altitude) of frame ``index`` (deterministic)."""
-        from uavguide.datasets.render import car_labels
+        from uavguide.datasets.labels import car_labels
 
         cfg = self.cfg
         world_name = self.world_of(index)

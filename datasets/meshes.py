@@ -15,21 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Semantic ids (re-exported by datasets/world.py, the contract's home for them).
-SEM_GROUND, SEM_ROAD, SEM_CAR, SEM_OBJECT = 0, 1, 2, 3
-
-# Car body (Prius) [m].
-CAR_LENGTH, CAR_WIDTH, CAR_HEIGHT = 4.5, 1.8, 1.5
-CAR_CENTER_HEIGHT = 0.75  # [m] height of the labelled car centre above the ground
-CAR_FRONT_POINT = (CAR_LENGTH / 2.0, 0.0, CAR_CENTER_HEIGHT)  # [m] body frame, front bumper
-CAR_REAR_POINT = (-CAR_LENGTH / 2.0, 0.0, CAR_CENTER_HEIGHT)  # [m] body frame, rear bumper
-CAR_WHEELBASE = 2.86  # [m]
-CAR_FRONT_AXLE_X = 1.41  # [m] ahead of the chassis centre
-CAR_REAR_AXLE_X = -1.45  # [m] behind the chassis centre
-CAR_TRACK = 1.56  # [m]
-CAR_WHEEL_RADIUS = 0.31  # [m]
-CAR_WHEEL_WIDTH = 0.2  # [m]
-CAR_ALBEDO = (0.85, 0.06, 0.05)  # saturated red: stands out on snow
+from uavguide.car import PRIUS
+from uavguide.rules import SEM_CAR, SEM_OBJECT
 
 
 @dataclass(frozen=True)
@@ -247,8 +234,10 @@ _CAR_BELT_Z = 0.90  # [m] belt line: the greenhouse above it is narrower
 
 
 def car_mesh() -> MeshPart:
-    """Prius-sized closed car mesh in the body frame (x forward, y left, z up, origin on the
-    ground below the chassis centre), semantic SEM_CAR, red body, dark glass and tyres."""
+    """Closed mesh of ``uavguide.car.PRIUS`` (its axles, wheels and paint) in the body
+    frame (x forward, y left, z up, origin on the ground below the chassis centre),
+    semantic SEM_CAR: painted body, dark glass and tyres. The side profile
+    (``_CAR_STATIONS``) spans the car's length, width and height."""
     rings = []
     for x, top, w, wt in _CAR_STATIONS:
         belt = min(_CAR_BELT_Z, top - 0.06)
@@ -269,25 +258,24 @@ def car_mesh() -> MeshPart:
     normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
     centre = tri.mean(axis=1)
     glass = (centre[:, 2] > _CAR_BELT_Z + 0.02) & (np.abs(normal[:, 2]) < 0.8)
-    body_a = np.tile(np.asarray(CAR_ALBEDO, dtype=np.float32), (len(body_t), 1))
+    body_a = np.tile(np.asarray(PRIUS.paint, dtype=np.float32), (len(body_t), 1))
     body_a[glass] = (0.08, 0.09, 0.12)
     pieces = [(body_v, body_t, body_a)]
     ang = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
-    for ax in (CAR_FRONT_AXLE_X, CAR_REAR_AXLE_X):
+    r, ww = PRIUS.wheel_radius_m, PRIUS.wheel_width_m  # [m]
+    for ax in (PRIUS.front_axle_m, -PRIUS.rear_axle_m):  # [m] axle x, body frame
         for side in (1.0, -1.0):
-            yc = side * CAR_TRACK / 2.0
+            yc = side * PRIUS.track_m / 2.0
             # Ring in the x-z plane, CCW about +y, extruded from y- to y+.
             ring = np.stack(
                 [
-                    ax + CAR_WHEEL_RADIUS * np.cos(ang),
+                    ax + r * np.cos(ang),
                     np.zeros_like(ang),
-                    CAR_WHEEL_RADIUS + CAR_WHEEL_RADIUS * np.sin(-ang),
+                    r + r * np.sin(-ang),
                 ],
                 -1,
             )
-            sec = np.stack(
-                [ring + [0, yc - CAR_WHEEL_WIDTH / 2, 0], ring + [0, yc + CAR_WHEEL_WIDTH / 2, 0]]
-            )
+            sec = np.stack([ring + [0, yc - ww / 2, 0], ring + [0, yc + ww / 2, 0]])
             wv, wt = loft(sec)
             pieces.append((wv, wt, np.array([0.04, 0.04, 0.04])))
     v, t, a = merge(pieces)

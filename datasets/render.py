@@ -4,11 +4,10 @@ The static scene (terrain, road, objects) is merged into ONE triangle mesh and p
 ``RaycastingScene`` once per world, so a hit's ``primitive_id`` is directly its row in
 flat per-triangle tables (Lambert-shaded colour, texture gain, semantic id); only
 ``t_hit`` and ``primitive_ids`` are read from Open3D. The car lives in its own small
-scene, rebuilt by ``set_car``; its rows follow the static ones, and its rays are cast
-only inside the car's projected bounding box, keeping the nearer hit. Per frame the
-numpy work is a few vectorised float32 ``np.take`` gathers and elementwise ops.
-
-Depth is always returned (the cast is needed anyway); ``outputs`` selects RGB and mask.
+scene, built once in its body frame; its rows follow the static ones, and its rays are
+cast only inside the car's projected bounding box, keeping the nearer hit. Depth is
+always returned; ``outputs`` selects RGB and mask. Sensor noise: ``datasets/noise.py``;
+labels: ``datasets/labels.py``; in a child process: ``datasets/render_process.py``.
 
 Conventions (docs/ARCHITECTURE.md): depth is z-depth [m], float32, 0 = no return;
 ``create_rays_pinhole`` casts pixel (u, v) through K^-1 [u + 0.5, v + 0.5, 1] with a
@@ -18,29 +17,30 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
 
 from uavguide.angles import wrap_angle
+from uavguide.car import PRIUS, Car
+from uavguide.datasets.meshes import car_mesh
+from uavguide.datasets.noise import (
+    NoiseConfig,
+    check,
+    depth_noise,
+    gauss_table,
+    stereo_k,
+    uniform_u8,
+)
 from uavguide.perception import camera
-
-SEM_GROUND, SEM_ROAD, SEM_CAR, SEM_OBJECT = 0, 1, 2, 3  # the contract's ids (datasets/world.py)
+from uavguide.rules import SEM_GROUND, SEM_ROAD
 
 LOOKS = ("summer", "winter")
-NOISE_MODELS = ("none", "stereo")
 OUTPUTS = ("depth", "rgb", "mask")
-
-# Challenge facts for the Prius (docs/ARCHITECTURE.md), used to pose the car on the terrain.
-FRONT_AXLE_M = 1.41  # [m] ahead of the chassis centre
-REAR_AXLE_M = 1.45  # [m] behind the chassis centre
-TRACK_M = 1.56  # [m]
 
 _SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
 _TILE = 1024  # texture tile side [cells]; power of two so indices wrap with a bit mask
@@ -48,46 +48,6 @@ _TILE_BITS = 10
 _CELL_BIAS = 65536.0  # [cells] added before truncating (a multiple of _TILE; float32 keeps
 # 1/128 cell there); texture coordinates below -_CELL_BIAS (-2.6 km) would mirror
 _NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
-
-
-def _check(cond: bool, name: str, value, what: str) -> None:
-    if not cond:
-        raise ValueError(f"{name} must be {what}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class NoiseConfig:
-    """Depth-sensor noise.
-
-    ``model="stereo"``: the standard stereo law, sigma_z = z^2 * subpixel_px / (f_px *
-    baseline_m), with f_px the focal length [px] of the physical sensor, ``sensor_width_px``
-    wide across the render's HFOV (554.25 px for 640 px at 60 deg). The noise per pixel is
-    therefore that of one sensor whatever resolution is rendered (a smaller render acts as
-    a subsampled view of it). Defaults: baseline 0.12 m, subpixel 0.01 px, so sigma_z =
-    z^2 * 1.50e-4 /m: 0.015 m at 10 m, 0.034 m at 15 m, 0.060 m at 20 m. Pixels whose
-    depth jumps by more than ``edge_threshold_m`` to a 4-neighbour (object and car
-    edges, holes) drop out (0) with probability ``edge_dropout``; depth is then rounded
-    to ``quantize_mm`` (0 = no rounding). ``model="none"`` gives the exact depth.
-    """
-
-    model: str = "stereo"
-    baseline_m: float = 0.12  # [m]
-    subpixel_px: float = 0.01  # [px] disparity error (1 sigma)
-    sensor_width_px: int = 640  # [px] width of the physical sensor the law refers to
-    edge_threshold_m: float = 0.25  # [m] depth jump that marks an edge pixel
-    edge_dropout: float = 0.5  # probability an edge pixel has no return
-    quantize_mm: float = 1.0  # [mm] depth step; 0 = none
-
-    def __post_init__(self):
-        _check(self.model in NOISE_MODELS, "noise.model", self.model, f"one of {NOISE_MODELS}")
-        _check(self.baseline_m > 0, "noise.baseline_m", self.baseline_m, "> 0")
-        _check(self.subpixel_px >= 0, "noise.subpixel_px", self.subpixel_px, ">= 0")
-        _check(self.sensor_width_px > 0, "noise.sensor_width_px", self.sensor_width_px, "> 0")
-        _check(self.edge_threshold_m > 0, "noise.edge_threshold_m", self.edge_threshold_m, "> 0")
-        _check(
-            0.0 <= self.edge_dropout <= 1.0, "noise.edge_dropout", self.edge_dropout, "in [0, 1]"
-        )
-        _check(self.quantize_mm >= 0, "noise.quantize_mm", self.quantize_mm, ">= 0")
 
 
 @dataclass(frozen=True)
@@ -119,29 +79,29 @@ class RenderConfig:
     def __post_init__(self):
         for name in ("width", "height"):
             v = getattr(self, name)
-            _check(isinstance(v, int) and v > 0, name, v, "a positive integer")
-        _check(1.0 < self.hfov_deg < 179.0, "hfov_deg", self.hfov_deg, "in (1, 179)")
-        _check(self.max_range_m > 0, "max_range_m", self.max_range_m, "> 0")
-        _check(self.look in LOOKS, "look", self.look, f"one of {LOOKS}")
-        _check(isinstance(self.noise, NoiseConfig), "noise", self.noise, "a NoiseConfig")
+            check(isinstance(v, int) and v > 0, name, v, "a positive integer")
+        check(1.0 < self.hfov_deg < 179.0, "hfov_deg", self.hfov_deg, "in (1, 179)")
+        check(self.max_range_m > 0, "max_range_m", self.max_range_m, "> 0")
+        check(self.look in LOOKS, "look", self.look, f"one of {LOOKS}")
+        check(isinstance(self.noise, NoiseConfig), "noise", self.noise, "a NoiseConfig")
         s = np.asarray(self.sun_direction, dtype=float)
-        _check(
+        check(
             s.shape == (3,) and np.all(np.isfinite(s)) and s[2] > 0,
             "sun_direction",
             self.sun_direction,
             "3 finite numbers pointing up (z > 0)",
         )
-        _check(0.0 <= self.ambient <= 1.0, "ambient", self.ambient, "in [0, 1]")
-        _check(
+        check(0.0 <= self.ambient <= 1.0, "ambient", self.ambient, "in [0, 1]")
+        check(
             0.0 <= self.texture_amplitude < 1.0,
             "texture_amplitude",
             self.texture_amplitude,
             "in [0, 1)",
         )
-        _check(self.texture_cell_m > 0, "texture_cell_m", self.texture_cell_m, "> 0")
-        _check(self.rgb_noise_sigma >= 0, "rgb_noise_sigma", self.rgb_noise_sigma, ">= 0")
+        check(self.texture_cell_m > 0, "texture_cell_m", self.texture_cell_m, "> 0")
+        check(self.rgb_noise_sigma >= 0, "rgb_noise_sigma", self.rgb_noise_sigma, ">= 0")
         snow = tuple(self.snow_range)
-        _check(
+        check(
             len(snow) == 2 and 0.0 < snow[0] <= snow[1] <= 1.0,
             "snow_range",
             self.snow_range,
@@ -170,36 +130,6 @@ class CarState:
         T[:3, :3] = camera.rotation_rpy(self.roll, self.pitch, self.yaw)
         T[:3, 3] = (self.x, self.y, self.z)
         return T
-
-
-@dataclass(frozen=True)
-class CarGeometry:
-    """What labels and posing need to know about the car body (body frame, [m])."""
-
-    length: float
-    width: float
-    center_height: float  # the labelled centre is this high above the chassis origin
-    front_point: tuple[float, float, float]  # front keypoint (bumper centre)
-    rear_point: tuple[float, float, float]
-    front_axle_m: float = FRONT_AXLE_M
-    rear_axle_m: float = REAR_AXLE_M
-    track_m: float = TRACK_M
-
-
-def default_car_geometry() -> CarGeometry:
-    """The Prius of ``datasets/meshes.py``."""
-    from uavguide.datasets import meshes  # lazy: meshes is a sibling that may import render
-
-    return CarGeometry(
-        length=float(meshes.CAR_LENGTH),
-        width=float(meshes.CAR_WIDTH),
-        center_height=float(meshes.CAR_CENTER_HEIGHT),
-        front_point=tuple(float(v) for v in meshes.CAR_FRONT_POINT),
-        rear_point=tuple(float(v) for v in meshes.CAR_REAR_POINT),
-        front_axle_m=float(meshes.CAR_FRONT_AXLE_X),
-        rear_axle_m=-float(meshes.CAR_REAR_AXLE_X),  # meshes gives it as a negative x
-        track_m=float(meshes.CAR_TRACK),
-    )
 
 
 @dataclass
@@ -276,30 +206,6 @@ def _texture_tile(seed: int) -> np.ndarray:
     return tile.astype(np.float32).reshape(-1)
 
 
-@functools.cache
-def _gauss_table(n: int) -> np.ndarray:
-    """Standard-normal quantiles at the centres of n equal-probability bins, float32."""
-    from scipy.special import ndtri
-
-    return ndtri((np.arange(n) + 0.5) / n).astype(np.float32)
-
-
-def _std_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
-    """float32 standard normals via a 65536-level inverse-CDF table (tails cut at 4.3 sigma).
-
-    ``rng.standard_normal(dtype=float32)`` costs ~4 ms for 640x480 on this machine; raw
-    bytes plus one table gather cost a fraction of that.
-    """
-    n = int(np.prod(shape))
-    idx = np.frombuffer(rng.bytes(2 * n), dtype=np.uint16)
-    return np.take(_gauss_table(65536), idx).reshape(shape)
-
-
-def _uniform_u8(rng: np.random.Generator, shape) -> np.ndarray:
-    """Uniform uint8 indices, cheap enough for one per pixel and channel."""
-    return np.frombuffer(rng.bytes(int(np.prod(shape))), dtype=np.uint8).reshape(shape)
-
-
 def _check_outputs(outputs: tuple) -> None:
     bad = [o for o in outputs if o not in OUTPUTS]
     if bad:
@@ -316,11 +222,13 @@ class Renderer:
     """Ray-cast depth, RGB and semantic mask of ``world`` (anything with ``meshes()`` and
     ``ground_height(x, y)``) from drone poses.
 
-    ``car`` (a MeshPart in the body frame) and ``car_geometry`` default to the Prius of
-    ``datasets/meshes.py``.
+    ``car`` (a MeshPart in the body frame) defaults to ``meshes.car_mesh()``, the mesh of
+    ``car_geometry`` (a ``uavguide.car.Car``: axles and track pose it on the ground),
+    which defaults to ``PRIUS``.
     """
 
-    def __init__(self, world, config: RenderConfig | None = None, car=None, car_geometry=None):
+    def __init__(self, world, config: RenderConfig | None = None, car=None,
+                 car_geometry: Car = PRIUS):  # fmt: skip
         self.world = world
         self.config = config = config if config is not None else RenderConfig()
         # Open3D threads per ray cast; 0 = all cores. Any value gives the same image.
@@ -332,21 +240,14 @@ class Renderer:
         sun = np.asarray(config.sun_direction, dtype=np.float32)
         self._sun = sun / np.linalg.norm(sun)
         # RGB sensor noise: a 256-level normal table (tails cut at 2.9 sigma) [8-bit levels]
-        self._rgb_noise_table = np.float32(config.rgb_noise_sigma) * _gauss_table(256)
-        # Stereo law constant: sigma_z = z^2 * _stereo_k  [1/m]
-        nz = config.noise
-        f_sensor = camera.intrinsics_for(nz.sensor_width_px, nz.sensor_width_px, config.hfov_deg)
-        self._stereo_k = nz.subpixel_px / (f_sensor.fx * nz.baseline_m)
+        self._rgb_noise_table = np.float32(config.rgb_noise_sigma) * gauss_table(256)
+        self._stereo_k = stereo_k(config.noise, config.hfov_deg)  # [1/m]
 
         parts = list(world.meshes())
         if not parts:
             raise ValueError("world.meshes() returned no mesh parts")
-        if car is None or car_geometry is None:
-            from uavguide.datasets import meshes  # lazy, see default_car_geometry
-
-            car = car if car is not None else meshes.car_mesh()
-            car_geometry = car_geometry if car_geometry is not None else default_car_geometry()
-        self.car_geometry: CarGeometry = car_geometry
+        car = car if car is not None else car_mesh()
+        self.car_geometry = car_geometry
         self._car_vertices = np.asarray(car.vertices, dtype=np.float32)
         self._car_triangles = np.asarray(car.triangles, dtype=np.uint32)
         self._car_normals_body = _triangle_normals(self._car_vertices, self._car_triangles)
@@ -396,6 +297,19 @@ class Renderer:
             scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, -1]], np.float32)))
             self._scene_built, self._static_mesh = scene, None
         return self._scene_built
+
+    def build_scene(self) -> None:
+        """Build the static scene (and its BVH) now rather than at the first cast."""
+        _ = self._scene
+
+    def sharing_scene(self, config: RenderConfig) -> Renderer:
+        """A ``Renderer`` of this world with ``config`` that casts in this renderer's scene
+        (the camera must be the same; the scene is the costly part, and the look only
+        colours its hits)."""
+        new = Renderer(self.world, config, car_geometry=self.car_geometry)
+        new.cast_threads = self.cast_threads
+        new._scene_built, new._static_mesh = self._scene, None
+        return new
 
     def _build_tables(self, parts, car, normals: np.ndarray) -> None:
         """Per-triangle tables, static triangles first, then the car's, then one 'sky' row
@@ -648,35 +562,8 @@ class Renderer:
     def _depth_and_mask(self, t, tri, rng, outputs: tuple, sigma_scale: float = 1.0):
         """(depth (H, W) float32 [m] in range with noise, mask or None) of a cast's hits."""
         depth = np.where(t <= self.config.max_range_m, t, np.float32(0.0))  # inf > max_range
-        depth = self._depth_noise(depth, rng, sigma_scale)
+        depth = depth_noise(depth, self.config.noise, self._stereo_k, rng, sigma_scale)
         return depth, (np.take(self._sem, tri) if "mask" in outputs else None)
-
-    def _depth_noise(self, depth: np.ndarray, rng: np.random.Generator,
-                     sigma_scale: float = 1.0) -> np.ndarray:  # fmt: skip
-        nz = self.config.noise
-        if nz.model == "none":
-            return depth
-        valid = depth > 0
-        # edges on the clean depth: a jump to any 4-neighbour (holes count as jumps)
-        edge = np.zeros(depth.shape, dtype=bool)
-        jx = np.abs(np.diff(depth, axis=1)) > nz.edge_threshold_m
-        jy = np.abs(np.diff(depth, axis=0)) > nz.edge_threshold_m
-        edge[:, 1:] |= jx
-        edge[:, :-1] |= jx
-        edge[1:, :] |= jy
-        edge[:-1, :] |= jy
-        sigma = depth * depth * np.float32(self._stereo_k * sigma_scale)
-        noisy = depth + sigma * _std_normal_u16(rng, depth.shape)
-        noisy = np.maximum(noisy, np.float32(0.0))
-        if nz.edge_dropout > 0:
-            idx = np.flatnonzero(edge & valid)
-            drop = idx[rng.random(len(idx)) < nz.edge_dropout]
-            noisy.reshape(-1)[drop] = 0.0
-        if nz.quantize_mm > 0:
-            q = np.float32(nz.quantize_mm * 1e-3)
-            noisy = np.round(noisy / q) * q
-        noisy[~valid] = 0.0
-        return noisy.astype(np.float32, copy=False)
 
     def _shade_rgb(self, rays: np.ndarray, t, finite, tri, rng) -> np.ndarray:
         """(H, W, 3) uint8: shaded colour of the hit triangle * world texture + sensor noise."""
@@ -689,7 +576,7 @@ class Renderer:
             tex += np.float32(1.0)
             rgb *= tex[..., None]
         if cfg.rgb_noise_sigma > 0:
-            rgb += np.take(self._rgb_noise_table, _uniform_u8(rng, rgb.shape))
+            rgb += np.take(self._rgb_noise_table, uniform_u8(rng, rgb.shape))
         return np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)  # truncation rounds
 
     def _texture(self, rays: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -709,334 +596,3 @@ class Renderer:
         iy = (b + bias).astype(np.int32) & m
         # the tile at its first use (0.13 s): depth-only and winter renderers never need it
         return np.take(_texture_tile(self.config.texture_seed), (ix << _TILE_BITS) | iy)
-
-
-# -- a renderer in its own process ----------------------------------------------------------
-def _send_quietly(conn, obj) -> None:
-    """Send ``obj``; a child that died first is reported by the next receive instead."""
-    with contextlib.suppress(BrokenPipeError, EOFError, OSError):
-        conn.send(obj)
-
-
-def _pose_tuple(pose: camera.Pose) -> tuple:
-    return (pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw)
-
-
-def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
-    """Child process: render the frames asked for over ``conn`` until it sends None."""
-    try:
-        if world is None:  # sent after the start (see RenderProcess.__init__)
-            world = conn.recv()
-        renderer = Renderer(world, config)
-        renderer.cast_threads = cast_threads
-        _ = renderer._scene  # built now, not at the first frame
-        rng = np.random.default_rng(config.seed)
-        conn.send(("ready", None))
-    except BaseException as e:  # reported to the parent, which raises
-        conn.send(("error", f"{type(e).__name__}: {e}"))
-        return
-    while True:
-        job = conn.recv()
-        if job is None:
-            return
-        kind, pose, arg = job
-        try:
-            if kind == "cpu":  # this process's CPU seconds so far (the caller's accounting)
-                conn.send(("cpu", time.process_time()))
-            elif kind == "cast":  # the scene alone, for the parent to finish
-                window, threads = arg
-                renderer.cast_threads = cast_threads if threads is None else threads
-                c = renderer.cast_scene(camera.Pose(*pose), window=window)
-                conn.send(("cast", (c.t, c.tri, c.window)))
-            elif kind == "configure":  # frames from now on: another look, noise and seed
-                renderer = _renderer_sharing_scene(renderer, world, arg)
-                rng = np.random.default_rng(arg.seed)
-                conn.send(("configured", None))
-            else:
-                outputs, window, car, binning = arg
-                renderer.cast_threads = cast_threads
-                renderer.set_car(*(car if car is not None else (None,)))  # None: no car
-                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window,
-                                    binning=binning)  # fmt: skip
-                conn.send(("frame", f))
-        except BaseException as e:  # reported to the parent
-            conn.send(("error", f"{type(e).__name__}: {e}"))
-
-
-def _renderer_sharing_scene(renderer: Renderer, world, config: RenderConfig) -> Renderer:
-    """A ``Renderer`` of ``world`` with ``config`` that casts in ``renderer``'s scene (the
-    same camera; the scene is the costly part, and the look only colours its hits)."""
-    new = Renderer(world, config)
-    new.cast_threads = renderer.cast_threads
-    new._scene_built, new._static_mesh = renderer._scene, None
-    return new
-
-
-class RenderProcess:
-    """A ``Renderer`` of ``world`` in a child process, so that one frame renders while the
-    caller works on the previous one: Open3D's ray casting holds the GIL, so a thread
-    would not overlap. ``submit(pose, outputs)`` starts a frame, ``result()`` waits for it
-    (a ``Frame``; no car). The child draws noise from its own generator seeded with
-    ``config.seed``, in submission order: the same frames as ``Renderer(world,
-    config).render(pose)`` with no rng argument, in the same order. ``submit_cast(pose,
-    window)`` / ``result_cast()`` cast only the scene (the drone pose decides it), for the
-    caller's own ``Renderer.finish`` to add the car where it is by then and the noise
-    from the caller's generator. ``cast_threads``: Open3D threads of the child's casts
-    (1 leaves the other core to the caller)."""
-
-    def __init__(self, world, config: RenderConfig | None = None, cast_threads: int = 1):
-        """Start the process; ``world=None`` starts it without one (its imports then
-        overlap the caller building the world): hand it over with ``provide_world``."""
-        from uavguide import spawn
-
-        self.config = config if config is not None else RenderConfig()
-        self.K = self.config.intrinsics.K
-        ctx = spawn.context()
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, None, self.config, cast_threads),
-                                 daemon=True, name="uavguide-render")  # fmt: skip
-        with spawn.main_hidden():  # the child needs only uavguide's modules
-            self._proc.start()
-        child.close()
-        self._sender = None
-        self._pending: camera.Pose | None = None
-        self._pending_kind = ""
-        self._ready = False  # the child builds its scene while the caller goes on
-        if world is not None:
-            self.provide_world(world)
-
-    def provide_world(self, world) -> None:
-        """Hand the child its world (once). It goes over the pipe from a thread: a write
-        of megabytes blocks until the child reads it, after its own imports (about a
-        second), and this process has its own set-up to do meanwhile. A ``World`` goes
-        with its meshes if they are built (tens of MB; the child then skips building
-        them), else without."""
-        import threading
-
-        if self._sender is not None:
-            raise RuntimeError("RenderProcess.provide_world: the world was given already")
-        self._sender = threading.Thread(target=_send_quietly,
-                                        args=(self._conn, world),
-                                        daemon=True, name="uavguide-render-send")  # fmt: skip
-        self._sender.start()
-
-    def wait_ready(self) -> None:
-        """Block until the child has built its renderer (raises its start-up error)."""
-        if not self._ready:
-            if self._sender is None:
-                raise RuntimeError("RenderProcess: no world was given (provide_world)")
-            self._receive("ready")
-            self._sender.join()
-            self._ready = True
-
-    def _receive(self, expect: str):
-        try:
-            kind, payload = self._conn.recv()
-        except EOFError:
-            raise RuntimeError("render process died") from None
-        if kind == "error":
-            raise RuntimeError(f"render process: {payload}")
-        if kind != expect:
-            raise RuntimeError(f"render process sent {kind!r}, expected {expect!r}")
-        return payload
-
-    def configure(self, config: RenderConfig) -> None:
-        """Render the frames submitted from now on with ``config``'s look, noise and seed
-        (a fresh noise generator seeded ``config.seed``, as a new ``Renderer``'s), in the
-        scene the child has; its camera must be this process's (``check_casts_for``).
-        The child builds that renderer while the caller goes on: the next job waits."""
-        self.check_casts_for(config)
-        if self._pending is not None:
-            raise RuntimeError("RenderProcess.configure: the previous job was not collected")
-        self.wait_ready()
-        self._conn.send(("configure", None, config))
-        self._pending, self._pending_kind = config, "configured"  # a job in flight too
-        self.config = config
-
-    def _collect_configure(self) -> None:
-        if self._pending_kind == "configured" and self._pending is not None:
-            self._pending = None
-            self._receive("configured")
-
-    def submit(self, pose: camera.Pose, outputs=("depth",), window=None, car=None,
-               binning: int = 1) -> None:  # fmt: skip
-        """Start a frame (``Renderer.render``); ``result()`` collects it. ``window``
-        (u0, v0, w, h) or None; ``car`` (x, y, yaw) puts the car there for this frame (as
-        ``Renderer.set_car``), None renders none; ``binning`` as ``Renderer.render``'s."""
-        self._collect_configure()
-        if self._pending is not None:
-            raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
-        self.wait_ready()
-        win = None if window is None else tuple(int(v) for v in window)
-        car = None if car is None else tuple(float(v) for v in car)
-        self._conn.send(("frame", _pose_tuple(pose), (tuple(outputs), win, car, int(binning))))
-        self._pending = pose
-        self._pending_kind = "frame"
-
-    def submit_cast(self, pose: camera.Pose, window=None, threads: int | None = None) -> None:
-        """Start the scene's cast of a frame (``Renderer.cast_scene``: no car, no noise;
-        ``window`` (u0, v0, w, h) or None); ``result_cast()`` collects it. ``threads``:
-        Open3D threads for this cast (None: the process's ``cast_threads``)."""
-        self._collect_configure()
-        if self._pending is not None:
-            raise RuntimeError("RenderProcess.submit_cast: the previous job was not collected")
-        self.wait_ready()
-        win = None if window is None else tuple(int(v) for v in window)
-        self._conn.send(("cast", _pose_tuple(pose), (win, threads)))
-        self._pending = pose
-        self._pending_kind = "cast"
-
-    def result_cast(self) -> SceneCast:
-        """The ``SceneCast`` of the last ``submit_cast`` (waits for it); finish it with
-        the parent's ``Renderer.finish``."""
-        if self._pending is None or self._pending_kind != "cast":
-            raise RuntimeError("RenderProcess.result_cast: no cast was submitted")
-        pose, self._pending = self._pending, None
-        t, tri, window = self._receive("cast")
-        return SceneCast(t=t, tri=tri, pose=pose, window=window)
-
-    def result(self) -> Frame:
-        if self._pending is None or self._pending_kind != "frame":
-            raise RuntimeError("RenderProcess.result: no frame was submitted")
-        self._pending = None
-        return self._receive("frame")
-
-    def check_casts_for(self, config: RenderConfig) -> None:
-        """Raise unless this process casts the frames of ``config`` (its camera: the
-        look, noise and seed of a cast do not matter, they are added by ``finish``)."""
-        mine, theirs = self.config, config
-        keys = ("width", "height", "hfov_deg")
-        bad = [k for k in keys if getattr(mine, k) != getattr(theirs, k)]
-        if bad:
-            raise ValueError(f"render process casts a {mine.width}x{mine.height} "
-                             f"{mine.hfov_deg} deg camera, not {theirs.width}x{theirs.height}"
-                             f" {theirs.hfov_deg} deg ({', '.join(bad)} differ)")  # fmt: skip
-
-    def cpu_seconds(self) -> float:
-        """The render process's CPU time so far [s] (user + system, all its threads):
-        the difference of two calls is what a flight cost it. Call it between frames
-        (a ``configure`` in flight is collected first)."""
-        self._collect_configure()
-        if self._pending is not None:
-            raise RuntimeError("RenderProcess.cpu_seconds: a job is in flight")
-        self.wait_ready()
-        self._conn.send(("cpu", None, None))
-        return float(self._receive("cpu"))
-
-    def drain(self) -> None:
-        """Collect and drop a job still in flight (the process can then take new ones)."""
-        if self._pending is not None and self._proc is not None:
-            self._pending = None
-            self._receive(self._pending_kind)
-
-    def release(self, owned: bool) -> None:
-        """Done with it: close it if the caller ``owned`` it, else leave it ready for its
-        owner (a job still in flight is collected and dropped)."""
-        if owned:
-            self.close()
-        else:
-            self.drain()
-
-    def close(self) -> None:
-        if self._proc is None:
-            return
-        try:
-            if self._pending is not None:
-                self._conn.recv()
-            if self._sender is None:  # never given a world: it waits for one
-                self._proc.terminate()
-            else:
-                self.wait_ready()  # a child still starting would miss the stop
-            self._conn.send(None)
-        except (BrokenPipeError, EOFError, OSError, RuntimeError):
-            pass
-        self._proc.join(timeout=5.0)
-        if self._proc.is_alive():
-            self._proc.terminate()
-        self._conn.close()
-        self._proc = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-# -- labels --------------------------------------------------------------------------------
-def _polygon_fraction_inside(poly: np.ndarray, width: int, height: int) -> float:
-    """Share of a convex polygon's area (N, 2) inside the image [0, W] x [0, H]."""
-    import cv2
-
-    area = abs(cv2.contourArea(poly.astype(np.float32)))
-    if area <= 1e-9:
-        return 1.0
-    img = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float32)
-    inter, _ = cv2.intersectConvexConvex(poly.astype(np.float32), img)
-    return float(np.clip(inter / area, 0.0, 1.0))
-
-
-def car_labels(frame: Frame, geometry: CarGeometry | None = None) -> dict | None:
-    """Detection labels of the car in ``frame`` (needs its mask); None if no car pixel.
-
-    bbox: COCO [x, y, w, h] of the car pixels (continuous coordinates: x = min column,
-    w = max column + 1 - x). obb: [cx, cy, w, h, angle] of the body's length x width
-    rectangle at the centre height (w along the length [px], angle = heading). heading:
-    image angle atan2(-(vf - vr), uf - ur) of the projected front and rear keypoints
-    (full 360 deg, correct under roll and pitch). center: [u, v] of the centre.
-    keypoints: [uf, vf, 2|1, ur, vr, 2|1] (2 inside the image, 1 outside).
-    visible_fraction: car pixels / the unoccluded car's pixels, times the share of the
-    projected footprint inside the image (an estimate at the border). area: car pixels.
-    """
-    if frame.mask is None:
-        raise ValueError("car_labels needs a frame rendered with outputs including 'mask'")
-    if frame.car is None:
-        return None
-    ys, xs = np.nonzero(frame.mask == SEM_CAR)
-    if len(xs) == 0:
-        return None
-    g = geometry if geometry is not None else default_car_geometry()
-    h, w = frame.mask.shape
-    T_cam_world = camera.invert_transform(frame.T_world_cam)
-    hl, hw, hc = g.length / 2.0, g.width / 2.0, g.center_height
-    body = np.array(
-        [
-            [0.0, 0.0, hc],  # centre
-            g.front_point,
-            g.rear_point,
-            [hl, 0.0, hc],  # front and rear edge centres of the rectangle
-            [-hl, 0.0, hc],
-            [0.0, hw, hc],  # left and right
-            [0.0, -hw, hc],
-            [hl, hw, hc],  # rectangle corners, in order
-            [-hl, hw, hc],
-            [-hl, -hw, hc],
-            [hl, -hw, hc],
-        ]
-    )
-    pts = camera.transform_points(frame.car.world_from_body(), body)
-    uv, _ = camera.project(pts, frame.K, T_cam_world)
-    (uc, vc), (uf, vf), (ur, vr) = uv[0], uv[1], uv[2]
-    heading = wrap_angle(math.atan2(-(vf - vr), uf - ur))
-    obb_w = float(np.linalg.norm(uv[3] - uv[4]))
-    obb_h = float(np.linalg.norm(uv[5] - uv[6]))
-
-    def vis(u, v):
-        return 2 if (0.0 <= u < w and 0.0 <= v < h) else 1
-
-    x0, y0 = int(xs.min()), int(ys.min())
-    area = int(len(xs))
-    inside = _polygon_fraction_inside(uv[7:11], w, h)
-    if frame.car_pixels_unoccluded > 0:
-        visible = min(1.0, area / frame.car_pixels_unoccluded) * inside
-    else:
-        visible = inside
-    return {
-        "bbox": [float(x0), float(y0), float(xs.max() + 1 - x0), float(ys.max() + 1 - y0)],
-        "obb": [float(uc), float(vc), obb_w, obb_h, float(heading)],
-        "heading": float(heading),
-        "center": [float(uc), float(vc)],
-        "keypoints": [float(uf), float(vf), vis(uf, vf), float(ur), float(vr), vis(ur, vr)],
-        "visible_fraction": float(visible),
-        "area": area,
-    }

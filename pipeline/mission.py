@@ -109,7 +109,7 @@ def run_mission(
                 sm = _mapping_module()
                 cfg = map_config if map_config is not None else sm.MappingConfig()
                 if cfg.latency_ticks and follow_config.render_async:
-                    from uavguide.datasets.render import RenderProcess
+                    from uavguide.datasets.render_process import RenderProcess
 
                     # it starts (imports) while this process builds the world
                     proc = RenderProcess(None, sm.render_config(cfg), cast_threads=1)

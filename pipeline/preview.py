@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 
 from uavguide.config import atomic_write_json, save_yaml
-from uavguide.datasets.render import RenderConfig, Renderer, car_labels
+from uavguide.datasets.labels import car_labels
+from uavguide.datasets.render import RenderConfig, Renderer
 from uavguide.datasets.world import load_world
 from uavguide.perception.camera import Pose
 

@@ -150,7 +150,8 @@ def test_localize_rendered_frames_from_label_detections():
     """Rendered winter frames (stereo depth noise, slopes, random drone offsets/yaw): a
     detection made from the truth labels (box, centre pixel, image heading) localises the
     car chassis centre within 0.1 m and its heading within 1 deg."""
-    from uavguide.datasets.render import RenderConfig, Renderer, car_labels
+    from uavguide.datasets.labels import car_labels
+    from uavguide.datasets.render import RenderConfig, Renderer
     from uavguide.datasets.world import World, WorldConfig
 
     world = World(WorldConfig(seed=5, length_min_m=120.0, length_max_m=120.0, n_trees=60,

@@ -5,16 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from uavguide.car import PRIUS
 from uavguide.datasets.meshes import (
-    CAR_CENTER_HEIGHT,
-    CAR_FRONT_POINT,
-    CAR_HEIGHT,
-    CAR_LENGTH,
-    CAR_REAR_POINT,
-    CAR_WIDTH,
     ICO_FACES,
     ICO_VERTS,
-    SEM_CAR,
     MeshPart,
     car_mesh,
     cone_z,
@@ -23,6 +17,9 @@ from uavguide.datasets.meshes import (
     signed_volume,
     trees_part,
 )
+from uavguide.rules import SEM_CAR
+
+CAR_LENGTH, CAR_WIDTH, CAR_HEIGHT = PRIUS.length_m, PRIUS.width_m, PRIUS.height_m
 
 
 def _edges_closed(tris: np.ndarray) -> bool:
@@ -32,10 +29,11 @@ def _edges_closed(tris: np.ndarray) -> bool:
     return len(directed) == len(e) and all((b, a) in directed for a, b in directed)
 
 
-def test_constants():
-    assert (CAR_LENGTH, CAR_WIDTH, CAR_HEIGHT, CAR_CENTER_HEIGHT) == (4.5, 1.8, 1.5, 0.75)
-    assert CAR_FRONT_POINT == (2.25, 0.0, 0.75)
-    assert CAR_REAR_POINT == (-2.25, 0.0, 0.75)
+def test_car_description():
+    assert (CAR_LENGTH, CAR_WIDTH, CAR_HEIGHT, PRIUS.centre_height_m) == (4.5, 1.8, 1.5, 0.75)
+    assert PRIUS.front_point == (2.25, 0.0, 0.75)
+    assert PRIUS.rear_point == (-2.25, 0.0, 0.75)
+    assert PRIUS.front_axle_m + PRIUS.rear_axle_m == pytest.approx(PRIUS.wheelbase_m)
 
 
 def test_car_dimensions_and_semantics():
@@ -52,6 +50,7 @@ def test_car_dimensions_and_semantics():
     up_area = np.maximum(normal[:, 2], 0.0)
     a = car.albedo
     red = (a[:, 0] > 0.6) & (a[:, 1] < 0.2) & (a[:, 2] < 0.2)
+    assert np.any(np.all(a == np.float32(PRIUS.paint), axis=1))  # the body wears the paint
     assert up_area[red].sum() > 0.6 * up_area.sum()
 
 

@@ -9,28 +9,16 @@ import numpy as np
 import pytest
 
 from uavguide.angles import wrap_angle
-from uavguide.datasets.render import (
-    SEM_CAR,
-    SEM_GROUND,
-    SEM_ROAD,
-    CarGeometry,
-    NoiseConfig,
-    RenderConfig,
-    Renderer,
-    car_labels,
-    crop_frame,
-)
+from uavguide.car import Car
+from uavguide.datasets.labels import car_labels
+from uavguide.datasets.noise import NoiseConfig
+from uavguide.datasets.render import RenderConfig, Renderer, crop_frame
 from uavguide.perception import camera
+from uavguide.rules import SEM_CAR, SEM_GROUND, SEM_OBJECT, SEM_ROAD
 
 EXACT = NoiseConfig(model="none")
 CAR_L, CAR_W, CAR_H = 4.5, 1.8, 1.5  # [m] the test's box car
-GEOM = CarGeometry(
-    length=CAR_L,
-    width=CAR_W,
-    center_height=0.75,
-    front_point=(CAR_L / 2, 0.0, 0.75),
-    rear_point=(-CAR_L / 2, 0.0, 0.75),
-)
+GEOM = Car(length_m=CAR_L, width_m=CAR_W, height_m=CAR_H, centre_height_m=0.75)
 
 
 @dataclass(frozen=True)
@@ -419,7 +407,7 @@ def test_bad_outputs_and_missing_mask():
 
 def test_world1_with_the_prius():
     """Integration: a real world and car mesh give a labelled car on the road."""
-    from uavguide.datasets.world import SEM_OBJECT, load_world
+    from uavguide.datasets.world import load_world
 
     world = load_world("world1")
     r = Renderer(world, RenderConfig(width=320, height=240))
@@ -467,7 +455,7 @@ def test_config_round_trips_through_uavguide_config():
 def test_render_process_gives_the_renderers_frames():
     """A RenderProcess renders the same frames (noise included) as a Renderer with the
     same config and its own seeded generator, in submission order."""
-    from uavguide.datasets.render import RenderProcess
+    from uavguide.datasets.render_process import RenderProcess
     from uavguide.datasets.world import World, WorldConfig
 
     world = World(WorldConfig(seed=3, length_min_m=80.0, length_max_m=80.0, n_trees=5,

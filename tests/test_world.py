@@ -10,16 +10,9 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from uavguide.datasets.world import (
-    NAMED_WORLDS,
-    SEM_GROUND,
-    SEM_OBJECT,
-    SEM_ROAD,
-    World,
-    WorldConfig,
-    load_world,
-    road_centerline,
-)
+from uavguide.datasets.centerline import road_centerline
+from uavguide.datasets.world import NAMED_WORLDS, World, WorldConfig, load_world
+from uavguide.rules import SEM_GROUND, SEM_OBJECT, SEM_ROAD
 
 SEEDS = list(range(15))
 RADIUS_TOL = 0.97  # measured circumradius over a 1 m baseline vs the configured minimum

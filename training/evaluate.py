@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.perception.camera import pixel_to_camera
+from uavguide.rules import SEM_CAR
 
 CATEGORY_ID = 1  # "ugv"
-SEM_CAR = 2  # semantic id of car pixels in the dataset masks (datasets/world.py)
 METHODS = ("learned", "seed-yolo-contour", "seed-contour")
 # Detections kept for AP: low enough that the PR curve reaches high recall.
 AP_SCORE_THRESHOLD = 0.01

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from uavguide.config import atomic_write_json
-from uavguide.datasets.world import SEM_CAR, SEM_ROAD
+from uavguide.rules import SEM_CAR, SEM_ROAD
 
 METHODS = ("plane", "learned")
 SUBSETS = ("all", "centre_on_road")

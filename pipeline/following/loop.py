@@ -299,9 +299,9 @@ def detection_window(uv, z_m: float, fx: float, diag_m: float, margin_px: int, m
 
 
 def _car_box_corners() -> np.ndarray:
-    from uavguide.datasets import meshes
+    from uavguide.car import PRIUS
 
-    hl, hw, h = meshes.CAR_LENGTH / 2, meshes.CAR_WIDTH / 2, meshes.CAR_HEIGHT
+    hl, hw, h = PRIUS.length_m / 2, PRIUS.width_m / 2, PRIUS.height_m
     return np.array([[sx * hl, sy * hw, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0, h)])
 
 
@@ -342,7 +342,9 @@ class FollowLoop:
 
     def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None,
                  render_process=None):  # fmt: skip
-        from uavguide.datasets.render import NoiseConfig, RenderConfig, RenderProcess
+        from uavguide.datasets.noise import NoiseConfig
+        from uavguide.datasets.render import RenderConfig
+        from uavguide.datasets.render_process import RenderProcess
 
         self.world, self.cfg = world, cfg
         self.dt = 1.0 / cfg.control_hz

@@ -1532,7 +1532,8 @@ class _Camera:
     by ``finish``. Noise is drawn in tick order either way: flights are repeatable."""
 
     def __init__(self, world, rc, seed: int, latency_ticks: int, proc=None):
-        from uavguide.datasets.render import Renderer, RenderProcess
+        from uavguide.datasets.render import Renderer
+        from uavguide.datasets.render_process import RenderProcess
 
         self.proc, self.renderer, self.rng = None, None, None
         self.job, self.pending = None, None
@@ -1583,7 +1584,8 @@ def flight_binning(guidance: Guidance, cfg: MappingConfig) -> int:
 
 def render_config(cfg: MappingConfig):
     """The mapping camera's ``RenderConfig`` (summer look)."""
-    from uavguide.datasets.render import NoiseConfig, RenderConfig
+    from uavguide.datasets.noise import NoiseConfig
+    from uavguide.datasets.render import RenderConfig
 
     return RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                         look="summer", noise=NoiseConfig(model=cfg.noise_model),
@@ -1632,7 +1634,7 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
                                                worker_cpu), T_est, seen.k))  # fmt: skip
     timer.lap("map")
     if frame.mask is not None:
-        from uavguide.datasets.world import SEM_ROAD
+        from uavguide.rules import SEM_ROAD
 
         iou = _iou(seg.mask, frame.mask == SEM_ROAD)
         if iou is not None:
