@@ -60,7 +60,7 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
 
 def _road_map(world_name: str, world, out: Path):
     try:
-        from uavguide.perception.road.mapper import load_map
+        from uavguide.perception.road.map_file import load_map
         from uavguide.pipeline.mapping import flight as summer_mapping
     except ImportError:
         return fixture_map(world), "fixture"

@@ -57,7 +57,7 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
 
 
 def _segmenters() -> list[tuple[str, object]]:
-    from uavguide.perception.road.plane import RoadPlaneConfig, RoadPlaneSegmenter
+    from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 
     out = [("plane", RoadPlaneSegmenter(RoadPlaneConfig()))]
     if importlib.util.find_spec("uavguide.perception.road.learned") is not None:
@@ -68,6 +68,43 @@ def _segmenters() -> list[tuple[str, object]]:
         except RuntimeError as e:  # no model file yet
             print(f"bench_road: learned segmenter skipped ({e})")
     return out
+
+
+def time_plane_segmenter(frames, config=None, repeats: int = 1) -> dict:
+    """Time ``RoadPlaneSegmenter.segment`` (``config``: a ``RoadPlaneConfig``, default
+    when None) on frames: objects with .depth, .K, .T_world_cam or tuples
+    (depth, K[, T_world_cam]). Returns ms statistics, ok share and resolution."""
+    from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
+
+    seg = RoadPlaneSegmenter(config or RoadPlaneConfig())
+    items = []
+    for f in frames:
+        if isinstance(f, (tuple, list)):
+            items.append((f[0], f[1], f[2] if len(f) > 2 else None))
+        else:
+            items.append((f.depth, f.K, getattr(f, "T_world_cam", None)))
+    if not items:
+        raise ValueError("time_plane_segmenter needs at least one frame")
+    seg.segment(*items[0])  # warm-up: ray cache, Open3D start-up
+    times, oks = [], []
+    for _ in range(max(1, repeats)):
+        for depth, K, T in items:
+            t0 = time.perf_counter()
+            r = seg.segment(depth, K, T)
+            times.append((time.perf_counter() - t0) * 1e3)
+            oks.append(r.ok)
+    ts = np.asarray(times)
+    h, w = np.asarray(items[0][0]).shape
+    return {
+        "frames": len(items),
+        "runs": len(ts),
+        "resolution": f"{w}x{h}",
+        "mean_ms": float(ts.mean()),
+        "median_ms": float(np.median(ts)),
+        "p95_ms": float(np.percentile(ts, 95)),
+        "max_ms": float(ts.max()),
+        "ok_share": float(np.mean(oks)),
+    }
 
 
 def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:

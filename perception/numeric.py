@@ -1,4 +1,4 @@
-"""Small numeric helpers for the per-tick hot paths (numpy only)."""
+"""Small numeric helpers for the hot paths (numpy only): medians as ``np.median`` gives them."""
 
 from __future__ import annotations
 
@@ -24,3 +24,17 @@ def median(values) -> np.floating:
     if n % 2:
         return p[k]
     return (p[k - 1] + p[k]) / 2
+
+
+def run_medians(x: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median`` of each run ``x[st : st + n]`` (runs of consecutive rows that cover
+    x; per column of a 2-D x), the same numbers, from one sort per column: the middle
+    element of a sorted run, or the mean of the two middle ones."""
+    group = np.repeat(np.arange(len(starts)), counts)
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
+    cols = x.reshape(len(x), -1)
+    out = np.empty((len(starts), cols.shape[1]), dtype=x.dtype)
+    for j in range(cols.shape[1]):
+        srt = cols[np.lexsort((cols[:, j], group)), j]
+        out[:, j] = (srt[lo] + srt[hi]) / 2
+    return out.reshape((len(starts), *x.shape[1:]))

@@ -186,7 +186,7 @@ def test_config_rejects_bad_values():
 def test_follow_command_line_on_a_saved_map(short_world, tmp_path, monkeypatch):
     """``uavguide follow`` end to end: a saved (validated) map, --state truth, --set."""
     from uavguide.datasets import world as world_module
-    from uavguide.perception.road.mapper import save_map
+    from uavguide.perception.road.map_file import save_map
     from uavguide.pipeline.following import loop as winter_following
 
     save_map(tmp_path / "map.json", fixture_map(short_world))

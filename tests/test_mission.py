@@ -55,7 +55,7 @@ def test_aggregate_row():
 
 
 def test_mission_on_an_existing_map_writes_both_sections(patched_worlds, tmp_path):
-    from uavguide.perception.road.mapper import save_map
+    from uavguide.perception.road.map_file import save_map
 
     save_map(tmp_path / "map.json", fixture_map(patched_worlds))
     cfg = FollowConfig(state="truth", max_distance_m=40.0)
@@ -68,7 +68,7 @@ def test_mission_on_an_existing_map_writes_both_sections(patched_worlds, tmp_pat
 
 
 def test_mission_batch_command_line(patched_worlds, tmp_path, capsys):
-    from uavguide.perception.road.mapper import save_map
+    from uavguide.perception.road.map_file import save_map
 
     save_map(tmp_path / "map.json", fixture_map(patched_worlds))
     rc = mission.main(["--worlds", "seed:1..2", "--out", str(tmp_path / "batch"), "--map",

@@ -22,7 +22,7 @@ from uavguide.perception.road.learned import (
     model_info,
     resolve_model_path,
 )
-from uavguide.perception.road.plane import REASON_NO_EDGES, RoadSegmentation
+from uavguide.perception.road.segmentation import REASON_NO_EDGES, RoadSegmentation
 from uavguide.training import evaluate_road, train_road
 
 FRAMES = 6

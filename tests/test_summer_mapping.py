@@ -15,7 +15,7 @@ import pytest
 
 from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.world import World, WorldConfig
-from uavguide.perception.road.mapper import load_map
+from uavguide.perception.road.map_file import load_map
 from uavguide.pipeline.mapping import flight as sm
 
 METRIC_KEYS = (

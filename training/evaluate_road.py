@@ -119,7 +119,7 @@ def summarize(rows: list[dict]) -> dict:
 
 def make_segmenters(methods, model_path, threads: int) -> dict:
     from uavguide.perception.road.learned import RoadModelSegmenter
-    from uavguide.perception.road.plane import RoadPlaneSegmenter
+    from uavguide.perception.road.plane_segmenter import RoadPlaneSegmenter
 
     out = {}
     for m in methods:

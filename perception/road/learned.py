@@ -10,24 +10,24 @@ its own functions:
 
     from uavguide.perception.road.learned import RoadModelSegmenter
     seg = RoadModelSegmenter("models/road_segmenter.onnx").segment(depth, K, T_world_cam)
-    seg.mask, seg.edges_world, seg.center_world   # a road_plane.RoadSegmentation
+    seg.mask, seg.edges_world, seg.center_world   # a segmentation.RoadSegmentation
 
 1. Mask = logit > ``threshold`` (from the model's metadata), depth dropouts included (the
    network bridges them; a road with holes has false edges). The car is
    labelled road in training (it occupies the road surface), so the mask runs under it
    and the road's edges are not cut at a car.
-2. Plane: least squares (``road_plane.fit_plane_lsq``, stereo-noise weights 1 / z^4) on a
+2. Plane: least squares (``plane.fit_plane_lsq``, stereo-noise weights 1 / z^4) on a
    strided cloud of mask pixels, refit on the pixels within ``plane_band_m`` of it (the car
-   and mask errors are not road surface), then ``road_plane.fit_surface`` (the along-road
+   and mask errors are not road surface), then ``plane.fit_surface`` (the along-road
    correction of graded bends), as the plane segmenter's final refit.
-3. Edges, centre line and world points: ``RoadPlaneSegmenter.add_edges`` (cross sections,
+3. Edges, centre line and world points: ``edges.add_edges`` (cross sections,
    sub-pixel edges, back-projection onto the surface) on the learned mask.
    ``segment(..., sections=False)`` stops after step 2's plane (no surface, no cross
    sections, and so no no-edges test): mask, plane and heights, which is all a flight's
    guidance reads (a third less time a frame).
 
 Errors: a missing, corrupt or foreign model file (or one made with other preprocessing)
-raises ``ModelError`` (from ``perception.onnx_runtime``) naming the file; a depth frame
+raises ``ModelError`` (from ``perception.detection.runtime``) naming the file; a depth frame
 that is not (H, W) float metres or a bad K raises ``ModelError`` too. A frame without
 road comes back ``ok=False`` with a reason, as from the plane segmenter.
 
@@ -61,23 +61,22 @@ from ..detection.runtime import (
     read_metadata,
 )
 from ..preprocess import PREPROCESS_META, make_input, resize_to_input
-from .plane import (
+from .edges import add_edges
+from .mask import depth_noise_sigma
+from .plane import RoadSurface, fit_plane_lsq, fit_surface, orient_plane
+from .plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
+from .segmentation import (
     REASON_NO_DEPTH,
     REASON_OK,
     REASON_TOO_FEW,
-    RoadPlaneConfig,
-    RoadPlaneSegmenter,
     RoadSegmentation,
-    RoadSurface,
-    fit_plane_lsq,
-    fit_surface,
-    orient_plane,
+    failed_segmentation,
 )
 
 MODEL_FORMAT = "uavguide-road-segmenter-onnx"
 MODEL_FORMAT_VERSION = 1
 DEFAULT_MODEL = "models/road_segmenter.onnx"
-# road-specific metadata_props keys (the shared ones are onnx_runtime.META_*)
+# road-specific metadata_props keys (the shared ones are detection.runtime.META_*)
 META_OUTPUT_STRIDE = "output_stride"  # input px per output px
 META_THRESHOLD = "threshold"  # logit threshold of the mask (0 = probability 0.5)
 META_OUTPUT_LAYOUT = "output_layout"
@@ -344,7 +343,7 @@ def _session(path: Path, threads: int):
 
 @dataclass(frozen=True)
 class RoadModelGeometry:
-    """Knobs of the geometry after the network (plane refit; the edges are road_plane's)."""
+    """Knobs of the geometry after the network (plane refit; the edges are ``edges.add_edges``)."""
 
     fit_points: int = 1500  # strided mask pixels in the plane fit (3000: 1 ms more, <= 2 cm)
     plane_band_m: float = 0.15  # refit on mask pixels this close to the first plane [m]
@@ -389,7 +388,8 @@ class RoadModelSegmenter:
         self.output_names: list[str] = list(m[META_OUTPUT_NAMES])
         self._check_graph()
         self.geometry = geometry
-        # The plane segmenter lends its ray cache, noise law and edge tracing.
+        # The plane segmenter lends its ray cache and its config (depth limits, noise law,
+        # edge tracing).
         self._plane = RoadPlaneSegmenter(plane_config or RoadPlaneConfig())
 
     # -------------------------------------------------------------- validation
@@ -507,7 +507,7 @@ class RoadModelSegmenter:
             valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
         n_valid = int(valid.sum())
         if n_valid < max(c.min_valid_share * h * w, 50):
-            return self._plane.failed(REASON_NO_DEPTH, (h, w), t0, T=T)
+            return failed_segmentation(REASON_NO_DEPTH, (h, w), t0, T=T)
         # The network's mask as it is: its receptive field bridges depth dropouts (edges of
         # the car, noise), which would otherwise leave holes; the geometry uses valid depth.
         mask = logits > self.threshold
@@ -515,7 +515,7 @@ class RoadModelSegmenter:
         share = float(road_pts.sum()) / n_valid
         if share < self.geometry.min_inlier_share:
             reason = REASON_NO_ROAD if not mask.any() else REASON_TOO_FEW
-            return self._plane.failed(reason, (h, w), t0, share=share, T=T)
+            return failed_segmentation(reason, (h, w), t0, share=share, T=T)
 
         rays = self._plane.rays_for(K, h, w)  # (H, W, 3) float32, z = 1
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
@@ -533,8 +533,9 @@ class RoadModelSegmenter:
             inlier_share=share,
             T_world_cam=T,
         )
-        if sections:  # road_plane's cross sections, back-projection, no-edges test
-            self._plane.add_edges(seg, K, T)
+        if sections:  # the plane segmenter's cross sections, back-projection, no-edges test
+            add_edges(seg, K, T, trace_step_px=c.trace_step_px, edge_step_px=c.edge_step_px,
+                      tangent_halfwin=c.tangent_halfwin)  # fmt: skip
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 
@@ -547,7 +548,7 @@ class RoadModelSegmenter:
         sub = mask[::stride, ::stride]
         z = depth[::stride, ::stride][sub].astype(float)  # (N,)
         pts = rays[::stride, ::stride][sub].astype(float) * z[:, None]  # (N, 3)
-        sigma = self._plane._sigma(z)  # (N,) stereo noise [m]
+        sigma = depth_noise_sigma(z, self._plane.config.noise_sigma_coeff)  # (N,) stereo noise [m]
         wgt = 1.0 / np.maximum(sigma, 1e-3) ** 2
         plane = orient_plane(fit_plane_lsq(pts, wgt), up)
         for _ in range(2):  # drop the car (1.5 m up) and stray mask pixels, refit

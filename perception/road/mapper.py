@@ -1,6 +1,7 @@
 """Road map from per-frame road observations: stitched, cleaned, smoothed centre line.
 
-    from uavguide.perception.road.mapper import RoadMapper, MapperConfig, save_map, load_map
+    from uavguide.perception.road.mapper import RoadMapper, MapperConfig, centerline_errors
+    from uavguide.perception.road.map_file import save_map, load_map
     mapper = RoadMapper(MapperConfig(), world="world1")
     for frame in flight:                                  # in flight order
         seg = segmenter.segment(frame.depth, frame.K, frame.T_world_cam)
@@ -9,7 +10,7 @@
     save_map("runs/map/map.json", road_map)               # atomic JSON (docs/MAP.md)
     centerline_errors(road_map.centerline, world.centerline)   # scoring against the truth
 
-``add`` takes a ``RoadSegmentation`` (perception/road_plane.py: paired left/right edge
+``add`` takes a ``RoadSegmentation`` (``segmentation.py``: paired left/right edge
 points in the camera frame) and the pose the frame was taken from; frames with
 ``ok=False`` are counted and skipped.
 
@@ -41,15 +42,10 @@ points in the camera frame) and the pose the frame was taken from; frames with
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import json
 import logging
 import math
-import os
-import tempfile
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import UnivariateSpline
@@ -58,14 +54,10 @@ from scipy.spatial import cKDTree
 
 from uavguide.perception import camera
 
+from ..numeric import run_medians
+from .map_file import RoadMap
+
 log = logging.getLogger(__name__)
-
-MAP_FORMAT = "uavguide-road-map"
-MAP_VERSION = 1
-
-
-class MapError(ValueError):
-    """A map file is missing, unreadable or invalid; the message names the file and field."""
 
 
 @dataclass(frozen=True)
@@ -108,23 +100,6 @@ class MapperConfig:
                 raise ValueError(f"MapperConfig.{name} must be positive")
         if not 0 < self.min_width_m < self.max_width_m:
             raise ValueError("MapperConfig needs 0 < min_width_m < max_width_m")
-
-
-@dataclass
-class RoadMap:
-    """Centre line sampled every ``spacing_m`` with road widths (world frame, metres)."""
-
-    centerline: np.ndarray  # (N, 3) [m]
-    s: np.ndarray  # (N,) xy arc length from the first sample [m]
-    width: float  # median road width [m]
-    widths: np.ndarray  # (N,) road width per sample [m]
-    world: str = ""
-    settings: dict = field(default_factory=dict)
-    version: int = MAP_VERSION
-
-    @property
-    def length(self) -> float:
-        return float(self.s[-1]) if len(self.s) else 0.0
 
 
 @dataclass
@@ -344,8 +319,8 @@ class RoadMapper:
         ok = counts >= c.min_bin_points
         if ok.sum() < 4:
             ok = counts >= 1
-        bs = _run_medians(s, starts, counts)[ok]
-        bp = _run_medians(pts, starts, counts)[ok]
+        bs = run_medians(s, starts, counts)[ok]
+        bp = run_medians(pts, starts, counts)[ok]
         bw = np.sqrt(counts[ok].astype(float))
         # The median of n points has ~1.25 sigma / sqrt(n) noise: weights = 1 / that.
         wts = bw / (1.25 * sigma)
@@ -469,7 +444,7 @@ def _foot(line: np.ndarray, xy) -> tuple[int, float]:
     return i, float(t[i])
 
 
-def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: float):
+def arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: float):
     """The line (N, 3) with its last ``taper_m`` before the foot of ``end`` (xy) replaced
     by a circular arc: heading and curvature are a straight-line fit of the heading over
     the ``fit_m`` before, z continues its slope there. The arc runs on to where it passes
@@ -525,17 +500,17 @@ def _arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: f
 
 
 def _cut_ends(line, widths, start, end, c: MapperConfig):
-    """The line cut at the known start and end: an end the arc (``_arc_end``) handled is
+    """The line cut at the known start and end: an end the arc (``arc_end``) handled is
     cut there already (at its along-road position, which is not always its foot);
     ``_trim`` cuts the others at their feet."""
     trim_start, trim_end = start, end
     if end is not None and c.end_taper_m > 0:
-        arc, arc_w = _arc_end(line, widths, end, c.end_taper_m, c.end_fit_m)
+        arc, arc_w = arc_end(line, widths, end, c.end_taper_m, c.end_fit_m)
         if arc is not line:  # (the same object back: too short for an arc)
             line, widths, trim_end = arc, arc_w, None
     if start is not None and c.end_taper_m > 0:  # the same at the start, line reversed
         rev = line[::-1]
-        arc, arc_w = _arc_end(rev, widths[::-1], start, c.end_taper_m, c.end_fit_m)
+        arc, arc_w = arc_end(rev, widths[::-1], start, c.end_taper_m, c.end_fit_m)
         if arc is not rev:
             line, widths, trim_start = arc[::-1].copy(), arc_w[::-1].copy(), None
     if trim_start is not None or trim_end is not None:
@@ -560,152 +535,6 @@ def _trim(line: np.ndarray, widths: np.ndarray, start, end):
     new_w = np.concatenate([[widths[i0]], w_inner, [widths[min(i1 + 1, len(widths) - 1)]]])
     keep = np.r_[True, np.linalg.norm(np.diff(new_line[:, :2], axis=0), axis=1) > 1e-6]
     return new_line[keep], new_w[keep]
-
-
-# ---------------------------------------------------------------------- files
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
-
-
-def map_to_dict(road_map: RoadMap) -> dict:
-    """The JSON document of a map (docs/MAP.md)."""
-    return {
-        "format": MAP_FORMAT,
-        "version": MAP_VERSION,
-        "world": road_map.world,
-        "units": "m",
-        "spacing_m": float(np.median(np.diff(road_map.s))) if len(road_map.s) > 1 else 0.0,
-        "length_m": road_map.length,
-        "width": float(road_map.width),
-        "centerline": [[round(float(v), 6) for v in p] for p in road_map.centerline],
-        "s": [round(float(v), 6) for v in road_map.s],
-        "widths": [round(float(v), 6) for v in road_map.widths],
-        "settings": _jsonable(road_map.settings),
-    }
-
-
-def save_map(path, road_map: RoadMap) -> Path:
-    """Write the map as JSON atomically (temp file in the same folder, fsync, os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = json.dumps(map_to_dict(road_map), indent=1).encode("utf-8")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    return path
-
-
-def _is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _field(doc: dict, name: str, key: str, what: str, check) -> object:
-    if key not in doc:
-        raise MapError(f"{name}: missing field '{key}' ({what})")
-    value = doc[key]
-    if not check(value):
-        raise MapError(f"{name}: field '{key}' must be {what}")
-    return value
-
-
-def map_from_dict(doc, name: str = "map") -> RoadMap:
-    """Validate a map document; errors name ``name`` (the file) and the field."""
-    if not isinstance(doc, dict):
-        raise MapError(f"{name}: a map file holds a JSON object, got {type(doc).__name__}")
-    fmt = doc.get("format", MAP_FORMAT)
-    if fmt != MAP_FORMAT:
-        raise MapError(f"{name}: field 'format' must be {MAP_FORMAT!r}, got {fmt!r}")
-    version = _field(
-        doc, name, "version", "an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)
-    )
-    if version > MAP_VERSION or version < 1:
-        raise MapError(f"{name}: field 'version' is {version}; this reader knows 1..{MAP_VERSION}")
-    pts = _field(
-        doc,
-        name,
-        "centerline",
-        "a list of [x, y, z] points (at least 2)",
-        lambda v: (
-            isinstance(v, list)
-            and len(v) >= 2
-            and all(isinstance(p, list) and len(p) == 3 and all(_is_num(x) for x in p) for p in v)
-        ),
-    )
-    n = len(pts)
-    s = _field(
-        doc,
-        name,
-        "s",
-        f"a list of {n} non-decreasing numbers (one per centre-line point)",
-        lambda v: (
-            isinstance(v, list)
-            and len(v) == n
-            and all(_is_num(x) for x in v)
-            and bool(np.all(np.diff(np.asarray(v, float)) >= 0))
-        ),
-    )
-    widths = _field(
-        doc,
-        name,
-        "widths",
-        f"a list of {n} positive numbers (one per centre-line point)",
-        lambda v: isinstance(v, list) and len(v) == n and all(_is_num(x) and x > 0 for x in v),
-    )
-    width = _field(doc, name, "width", "a positive number [m]", lambda v: _is_num(v) and v > 0)
-    world = _field(doc, name, "world", "a string", lambda v: isinstance(v, str))
-    settings = _field(doc, name, "settings", "an object", lambda v: isinstance(v, dict))
-    return RoadMap(
-        centerline=np.asarray(pts, dtype=float),
-        s=np.asarray(s, dtype=float),
-        width=float(width),
-        widths=np.asarray(widths, dtype=float),
-        world=world,
-        settings=settings,
-        version=version,
-    )
-
-
-def load_map(path) -> RoadMap:
-    """Read and validate a map file; a MapError names the file and the bad field."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise MapError(f"{path}: cannot read map file ({e.strerror or e})") from e
-    except UnicodeDecodeError as e:
-        raise MapError(f"{path}: not a text (UTF-8 JSON) file") from e
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise MapError(
-            f"{path}: not valid JSON (truncated or corrupt?) at line {e.lineno} "
-            f"column {e.colno}: {e.msg}"
-        ) from e
-    return map_from_dict(doc, str(path))
 
 
 # ---------------------------------------------------------------------- scoring
@@ -749,17 +578,3 @@ def centerline_errors(map_points, true_points, radius_m: float = 1.0) -> dict:
         "rms": float(np.sqrt((both**2).mean())),
         "coverage": float(np.mean(d_tm <= radius_m)),
     }
-
-
-def _run_medians(x: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """``np.median`` of each run ``x[st : st + n]`` (runs of consecutive rows that cover
-    x; per column of a 2-D x), the same numbers, from one sort per column: the middle
-    element of a sorted run, or the mean of the two middle ones."""
-    group = np.repeat(np.arange(len(starts)), counts)
-    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
-    cols = x.reshape(len(x), -1)
-    out = np.empty((len(starts), cols.shape[1]), dtype=x.dtype)
-    for j in range(cols.shape[1]):
-        srt = cols[np.lexsort((cols[:, j], group)), j]
-        out[:, j] = (srt[lo] + srt[hi]) / 2
-    return out.reshape((len(starts), *x.shape[1:]))

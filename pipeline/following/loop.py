@@ -244,7 +244,7 @@ def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 
     a summer map (the product maps the road from depth: ``pipeline.summer_mapping``).
 
     Following needs only ``.centerline`` (N, 3) of a map."""
-    from uavguide.perception.road.mapper import RoadMap
+    from uavguide.perception.road.map_file import RoadMap
 
     rng = np.random.default_rng(seed)
     s = np.append(np.arange(0.0, world.length, spacing_m), world.length)
@@ -261,7 +261,7 @@ def fixture_map(world, noise_m: float = 0.03, seed: int = 0, spacing_m: float = 
 
 def load_road_map(path: str | Path):
     """``perception.mapping.load_map`` (validated); imported lazily (another module)."""
-    from uavguide.perception.road.mapper import load_map
+    from uavguide.perception.road.map_file import load_map
 
     return load_map(path)
 

@@ -117,8 +117,9 @@ from uavguide.config import (
 from uavguide.control.drone import DroneLimits, DroneModel
 from uavguide.perception import camera
 from uavguide.perception.numeric import median
-from uavguide.perception.road.mapper import MapperConfig, RoadMapper, centerline_errors, save_map
-from uavguide.perception.road.plane import RoadPlaneConfig, RoadPlaneSegmenter
+from uavguide.perception.road.map_file import save_map
+from uavguide.perception.road.mapper import MapperConfig, RoadMapper, centerline_errors
+from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.pipeline.report import Plotter, map_plot_args, plot_map, warm_pyplot
 from uavguide.pipeline.runtime import cv2_threads, lower_thread_priority
 

@@ -1,24 +1,16 @@
-"""Road map builder: a winding road with hairpins from noisy overlapping frames; map files."""
+"""Road map builder: a winding road with hairpins from noisy overlapping frames; scoring."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
 import pytest
 
 from uavguide.perception import camera
-from uavguide.perception.road.mapper import (
-    MapError,
-    MapperConfig,
-    RoadMap,
-    RoadMapper,
-    centerline_errors,
-    load_map,
-    save_map,
-)
-from uavguide.perception.road.plane import RoadSegmentation
+from uavguide.perception.road.map_file import load_map, save_map
+from uavguide.perception.road.mapper import MapperConfig, RoadMapper, arc_end, centerline_errors
+from uavguide.perception.road.segmentation import RoadSegmentation
 
 WIDTH = 7.0  # [m]
 
@@ -148,92 +140,23 @@ def test_pose_or_T_and_skipped_frames():
         RoadMapper().build()
 
 
-def test_pose_gives_same_world_points_as_its_transform():
+def test_pose_gives_same_map_as_its_transform():
     frames, _ = flight(np.random.default_rng(2), spacing=5.0, wrong_arm=())
-    seg, T = frames[3]
-    pose = camera.Pose(*T[:3, 3], 0.0, 0.0, 0.0)
-    T_pose = camera.world_from_camera(pose)
     a, b = RoadMapper(), RoadMapper()
-    a.add(seg, pose)
-    b.add(seg, T_pose)
-    assert np.allclose(a._frames[0].center, b._frames[0].center)
+    for seg, T in frames:
+        pose = camera.Pose(*T[:3, 3], 0.0, 0.0, 0.0)
+        a.add(seg, pose)
+        b.add(seg, camera.world_from_camera(pose))
+    assert a.n_points == b.n_points > 0
+    assert np.allclose(a.build().centerline, b.build().centerline)
 
 
 # ---------------------------------------------------------------------- files
-def small_map() -> RoadMap:
-    s = np.arange(0.0, 10.01, 0.5)
-    line = np.stack([s, 0.1 * s**2 / 10, 5.0 - 0.05 * s], 1)
-    return RoadMap(line, s, 7.0, np.full(len(s), 7.0), "world1", {"note": "test", "n": 3})
-
-
-def test_save_load_round_trip(tmp_path):
-    path = save_map(tmp_path / "runs" / "map.json", small_map())
-    assert path.exists()
-    assert [p.name for p in path.parent.iterdir()] == ["map.json"]  # no temp file left
-    back = load_map(path)
-    ref = small_map()
-    assert np.allclose(back.centerline, ref.centerline, atol=1e-6)
-    assert np.allclose(back.s, ref.s) and np.allclose(back.widths, ref.widths)
-    assert back.width == 7.0 and back.world == "world1" and back.settings["n"] == 3
-    doc = json.loads(path.read_text())
-    assert doc["version"] == 1 and doc["units"] == "m" and doc["spacing_m"] == 0.5
-    # Overwriting keeps the file whole.
-    save_map(path, ref)
-    assert load_map(path).length == pytest.approx(10.0)
-
-
 def test_built_map_round_trip(tmp_path, built):
     road_map, _, _ = built
     back = load_map(save_map(tmp_path / "map.json", road_map))
     assert np.allclose(back.centerline, road_map.centerline, atol=1e-6)
     assert back.settings["mapper"]["spacing_m"] == 0.5
-
-
-def write(tmp_path, doc_or_text) -> str:
-    path = tmp_path / "map.json"
-    text = doc_or_text if isinstance(doc_or_text, str) else json.dumps(doc_or_text)
-    path.write_text(text)
-    return str(path)
-
-
-@pytest.mark.parametrize(
-    "edit, message",
-    [
-        (lambda d: d.pop("centerline"), "missing field 'centerline'"),
-        (lambda d: d.update(centerline="abc"), "field 'centerline' must be a list of [x, y, z]"),
-        (lambda d: d["centerline"].__setitem__(2, [1.0, 2.0]), "field 'centerline' must be"),
-        (lambda d: d["centerline"].__setitem__(0, [1.0, "x", 2.0]), "'centerline'"),
-        (lambda d: d.update(s=d["s"][:-1]), "field 's' must be a list of 21"),
-        (lambda d: d.update(s=d["s"][::-1]), "non-decreasing"),
-        (lambda d: d.update(widths=[-1.0] * 21), "field 'widths' must be"),
-        (lambda d: d.update(width="7"), "field 'width' must be a positive number"),
-        (lambda d: d.pop("version"), "missing field 'version'"),
-        (lambda d: d.update(version=99), "field 'version' is 99"),
-        (lambda d: d.update(world=3), "field 'world' must be a string"),
-        (lambda d: d.update(settings=[]), "field 'settings' must be an object"),
-        (lambda d: d.update(format="other"), "field 'format'"),
-    ],
-)
-def test_bad_map_fields_name_file_and_field(tmp_path, edit, message):
-    doc = json.loads(save_map(tmp_path / "good.json", small_map()).read_text())
-    edit(doc)
-    path = write(tmp_path, doc)
-    with pytest.raises(MapError) as info:
-        load_map(path)
-    assert message in str(info.value)
-    assert str(info.value).startswith(path)
-
-
-def test_truncated_and_missing_files(tmp_path):
-    text = save_map(tmp_path / "good.json", small_map()).read_text()
-    path = write(tmp_path, text[: len(text) // 2])
-    with pytest.raises(MapError, match="not valid JSON"):
-        load_map(path)
-    with pytest.raises(MapError, match="a JSON object"):
-        load_map(write(tmp_path, "[1, 2]"))
-    with pytest.raises(MapError, match="nothere.json: cannot read"):
-        load_map(tmp_path / "nothere.json")
-    assert issubclass(MapError, ValueError)
 
 
 # ---------------------------------------------------------------------- scoring
@@ -266,9 +189,7 @@ def test_build_trims_to_known_start_and_end(built):
 
 def test_arc_end_replaces_a_drifting_end_with_the_circle():
     """A line on a 40 m circle whose last 2.5 m drift 0.8 m sideways (the cuts at a
-    mask's rounded end): ``_arc_end`` puts its last 3 m back on the circle."""
-    from uavguide.perception.road.mapper import _arc_end
-
+    mask's rounded end): ``arc_end`` puts its last 3 m back on the circle."""
     r = 40.0
     s = np.arange(0.0, 60.0 + 1e-9, 0.5)
     a = s / r
@@ -277,31 +198,12 @@ def test_arc_end_replaces_a_drifting_end_with_the_circle():
     normal = np.column_stack([-np.sin(a), np.cos(a)])  # towards the centre (left)
     bent = line.copy()
     bent[:, :2] += drift[:, None] * normal
-    out, widths = _arc_end(bent, np.full(len(s), 7.0), line[-1, :2], taper_m=3.0, fit_m=10.0)
+    out, widths = arc_end(bent, np.full(len(s), 7.0), line[-1, :2], taper_m=3.0, fit_m=10.0)
     assert len(out) == len(widths)
     dist = np.abs(np.hypot(out[:, 0], out[:, 1] - r) - r)  # off the true circle [m]
     assert dist.max() < 0.03
     assert np.linalg.norm(out[-1, :2] - line[-1, :2]) < 0.05  # reaches the end's foot
     assert out[-1, 2] == pytest.approx(line[-1, 2], abs=0.01)  # z continues its slope
     short = bent[:20]  # shorter than taper + fit: unchanged
-    same, _ = _arc_end(short, np.full(20, 7.0), short[-1, :2], 3.0, 10.0)
+    same, _ = arc_end(short, np.full(20, 7.0), short[-1, :2], 3.0, 10.0)
     np.testing.assert_array_equal(same, short)
-
-
-def test_run_medians_are_numpys_medians_of_each_run():
-    """The fit's bin medians in one sort per column: the same numbers as np.median on each
-    run (odd and even runs, ties, 1-D and 2-D, float32 and float64)."""
-    from uavguide.perception.road.mapper import _run_medians
-
-    rng = np.random.default_rng(0)
-    for dtype in (np.float64, np.float32):
-        counts = rng.integers(1, 9, size=400)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        x = rng.normal(size=(int(counts.sum()), 3)).astype(dtype)
-        x[5:12] = 1.0  # ties inside runs
-        runs = list(zip(starts, counts, strict=True))
-        want = np.array([np.median(x[s : s + n], axis=0) for s, n in runs])
-        got = _run_medians(x, starts, counts)
-        assert got.dtype == want.dtype and np.array_equal(got, want)
-        want1 = np.array([np.median(x[s : s + n, 1]) for s, n in runs])
-        assert np.array_equal(_run_medians(x[:, 1], starts, counts), want1)
