@@ -133,3 +133,17 @@ def test_predict_returns_detections_and_keeps_mode():
     assert len(dets) == 3 and all(isinstance(d, Detections) for d in dets)
     assert all(len(d) <= 4 for d in dets)
     assert all(d.boxes.shape[1] == 4 and d.centers.shape[1] == 2 for d in dets)
+
+
+def test_default_decode_params_are_decodes_unless_the_checkpoint_names_them():
+    from uavguide.perception.detection.decode import MAX_DETECTIONS, NMS_IOU, SCORE_THRESHOLD
+    from uavguide.perception.detection.factory import default_decode_params
+
+    base = {
+        "score_threshold": SCORE_THRESHOLD,
+        "nms_iou": NMS_IOU,
+        "max_detections": MAX_DETECTIONS,
+    }
+    assert default_decode_params() == default_decode_params({}) == base
+    ckpt = {"train_config": {"score_threshold": 0.4, "eval": {"nms_iou": 0.6, "other": 1}}}
+    assert default_decode_params(ckpt) == {**base, "score_threshold": 0.4, "nms_iou": 0.6}

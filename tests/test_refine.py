@@ -171,16 +171,11 @@ def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
 
 
 @pytest.mark.parametrize("true_deg, centre", [(0.0, (10.0, 60.0)), (0.0, (150.0, 60.0))])
-def test_a_cut_car_pointed_the_wrong_way_is_turned_by_its_shape(true_deg, centre):
-    """The network's heading 170 deg off: with the direction check on, the visible end's
-    height (bonnet or cabin) says which end it is; off (the default), the network's
-    direction stays."""
+def test_a_cut_car_keeps_the_networks_front(true_deg, centre):
+    """The network's heading 170 deg off: the blob gives the body axis, the network's
+    direction says which end is the front, so the heading comes out 180 deg off."""
     h, depth, box = cut_case(true_deg, centre)
     net = math.radians(true_deg + 170.0)
-    on = RefineConfig(check_direction=True)
-    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), on)
-    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
-    assert not DEFAULT_REFINE.check_direction
     heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
     assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
 

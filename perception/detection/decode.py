@@ -40,6 +40,11 @@ BOX = slice(1, 5)
 HEADING = slice(5, 7)
 CENTER = slice(7, 9)
 
+# decode's defaults; a checkpoint's training config may name its own (factory).
+SCORE_THRESHOLD = 0.3  # objectness (sigmoid) a detection needs
+NMS_IOU = 0.5  # boxes overlapping a better one by more than this IoU are dropped
+MAX_DETECTIONS = 10  # per image, best first
+
 
 @dataclass
 class Detections:
@@ -164,9 +169,9 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarr
 def decode(
     outputs: Sequence[np.ndarray],
     strides: Sequence[int],
-    score_threshold: float = 0.3,
-    nms_iou: float = 0.5,
-    max_detections: int = 10,
+    score_threshold: float = SCORE_THRESHOLD,
+    nms_iou: float = NMS_IOU,
+    max_detections: int = MAX_DETECTIONS,
 ) -> list[Detections]:
     """Raw outputs per stride, each (B, 9, H / s, W / s) -> one ``Detections`` per image.
 

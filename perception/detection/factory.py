@@ -7,25 +7,24 @@ a frame (RGB uint8, depth [m]) and return ``Detections`` in frame pixels.
 
 from __future__ import annotations
 
-import inspect
 import math
 from pathlib import Path
 
 import numpy as np
 
 from .baselines import ContourConfig, contour_axis_in_box, find_car_contour
-from .decode import Detections, decode
+from .decode import MAX_DETECTIONS, NMS_IOU, SCORE_THRESHOLD, Detections
 from .refine import DEFAULT_REFINE, RefineConfig
 from .runtime import FrameDetector, ModelError, OnnxDetector, check_frame, training_hfov_deg
 
 
 def default_decode_params(ckpt: dict | None = None) -> dict:
     """score_threshold, nms_iou, max_detections: the checkpoint's training config where it
-    names them, else ``decode``'s own defaults (one source of truth for the numbers)."""
+    names them, else ``decode``'s own defaults (``decode.SCORE_THRESHOLD`` etc.)."""
     params = {
-        k: v.default
-        for k, v in inspect.signature(decode).parameters.items()
-        if k in ("score_threshold", "nms_iou", "max_detections")
+        "score_threshold": SCORE_THRESHOLD,
+        "nms_iou": NMS_IOU,
+        "max_detections": MAX_DETECTIONS,
     }
     train = (ckpt or {}).get("train_config") or {}
     for section in (train, train.get("eval") or {}):

@@ -48,8 +48,7 @@ class DetectorConfig:
     stage_channels: tuple[int, int, int, int] = (32, 64, 128, 256)  # at width_mult 1.0
     head_channels: int = 32
     # > 0: each head's 3x3 conv reads a 1x1 conv's head_reduce channels instead of the
-    # neck's (80 at P3 for width 0.25); 0: the 3x3 reads the neck directly (models before
-    # session 16)
+    # neck's (80 at P3 for width 0.25); 0: the 3x3 reads the neck directly
     head_reduce: int = 0
     leaky_slope: float = 0.1
     prior_prob: float = 0.01  # initial objectness probability (bias init)

@@ -27,9 +27,6 @@ principal axis is the cut's, and the network's heading and centre are guesses fr
 part of the car (test split: 16 px mean centre error, 37 deg heading, against 1.3 px and
 0.7 deg on whole cars). ``complete_cut_car`` uses what is left that is certain: the
 blob's contour away from the border is the car's outline, a rectangle seen from above.
-The visible end's height profile tells bonnet from cabin, so front from back
-(``_end_kind``, ``check_direction``; off by default since session 13's detector, whose own
-front/back on cut cars is the better of the two).
 The direction of its edges modulo 90 deg gives the body axis; of the four directions the
 one nearest the network's heading is kept, unless the blob is wider across it than the
 car can be or an axis it shows whole is not the car's size that way (a strip along the
@@ -45,9 +42,9 @@ since the oblique view near the border shows the car's sides down to the ground 
 label's box holds every car pixel. The network's boxes of cut cars are loose (val split:
 AP50:95 0.875 on cut cars against 0.985 on whole ones; 0.966 with these boxes), and of a
 strip a few pixels thick about twice as thick as the strip. Whole cars get their blob's
-box too (``whole_box``, since session 16): the network of session 16 boxes them looser
-than their blob (val split, whole cars AP50:95 0.933 against 0.980); session 13's was
-tighter (0.986 against 0.980), so for such a model set it off. At the border, depth
+box too (``whole_box``): the shipped network boxes them looser than their blob (val
+split, whole cars AP50:95 0.933 against 0.980); for a model whose boxes are tighter than
+the blob's (0.986 against 0.980 measured on one), set it off. At the border, depth
 dropouts next to the blob link its parts (``cut_box_bridge``): a strip a few pixels thick is
 all edge, and an edge dropout across it would leave the box only its larger part. Given
 the frame's RGB, the car's paint (``car_paint``: the saturated red of the simulated car)
@@ -99,38 +96,25 @@ class RefineConfig:
     min_end_share: float = 0.6  # and this share of the end's points
     width_slack: float = 1.15  # a blob wider than this x the car's width is not seen across
     seen_tol: float = 0.2  # an axis seen whole is the car's length (width) within this share
-    # front or back of a cut car from its body's height in from a visible end
-    # (``_end_kind``; datasets/meshes.py: a low bonnet, a Kamm tail before the cabin).
-    # Off by default since session 13's detector, which tells front from back on cut cars
-    # better than this cue: val heading mean 3.17 deg off against 3.82 on (test: 1.93
-    # either way). With the detector of sessions 6-12 the cue was right on 15 of the 18
-    # cut cars where the two disagreed: turn it on for such a model (docs/DETECTOR.md)
-    check_direction: bool = False
-    band_m: tuple[float, float] = (0.8, 1.2)  # [m] in from the end
-    tip_m: float = 0.4  # [m] the end's first this much
-    cabin_min_m: float = 1.15  # a band this high (or this much above the tip) is the cabin
-    cabin_drop_min_m: float = 0.28
-    bonnet_max_m: float = 1.0  # a band this low and this little above the tip is the bonnet
-    bonnet_drop_max_m: float = 0.22
     # boxes of cars cut by the border (``cut_car_box``): the extents of their blob taken
     # this low, since at the border the oblique view shows the car's sides down to the
-    # ground (val split, AP 0.961 -> 0.982; docs/DETECTOR.md, session 14)
+    # ground (val split, AP 0.961 -> 0.982; docs/DETECTOR.md)
     cut_box: bool = True
     box_margin_px: float = 3.0  # [px] boxes this near the image border get their blob's box
     box_min_height_m: float = 0.15  # [m] car pixels for the box: this high above the local ground
     box_min_pixels: int = 5  # a strip of a car at the border may have only a few dozen
-    # every other box (whole cars) gets its blob's box as well, taken as above (session 16's
-    # detector: val AP 0.932 -> 0.977; off for session 13's, 0.982 -> 0.977)
+    # every other box (whole cars) gets its blob's box as well, taken as above (shipped
+    # detector: val AP 0.932 -> 0.977; a detector with tighter boxes lost, 0.982 -> 0.977)
     whole_box: bool = True
     # at the border, depth dropouts (edge pixels without a return) next to the blob link its
-    # parts, so a strip a dropout cuts keeps its whole box (session 18: val_slivers AP
-    # 0.927 -> 0.936, 53 boxes better, 4 worse; val 0.977 -> 0.977). Not for whole cars:
-    # there it lost (session 17: val 0.977 -> 0.973)
+    # parts, so a strip a dropout cuts keeps its whole box (val_slivers AP 0.927 -> 0.936,
+    # 53 boxes better, 4 worse; val 0.977 -> 0.977). Not for whole cars: there it loses
+    # (val 0.977 -> 0.973)
     cut_box_bridge: bool = True
     # at the border, the car's paint marks car pixels too, whatever their height: a strip of
     # a car's side there lies partly under box_min_height_m, within the depth noise of the
-    # ground (session 19: val_slivers AP 0.936 -> 0.953, 123 boxes better, none worse; val
-    # 0.977 -> 0.977, 26 better, none worse). Whole cars' boxes did not change their AP.
+    # ground (val_slivers AP 0.936 -> 0.953, 123 boxes better, none worse; val 0.977 ->
+    # 0.977, 26 better, none worse). Whole cars' boxes keep their AP with it.
     cut_box_colour: bool = True
     # [8-bit] paint: red minus the larger of green and blue above this (``car_paint``). The
     # car's albedo (datasets/meshes.py CAR_ALBEDO, saturated red) gives 80-95 in sun and
@@ -378,37 +362,6 @@ def _ends(b: _CutBlob, axis: np.ndarray, config: RefineConfig):
     return float(p.min()), float(p.max()), is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
 
 
-def _end_kind(b: _CutBlob, distance: np.ndarray, config: RefineConfig) -> str | None:
-    """ "front", "rear" or None (unsure) for a visible end of the blob, ``distance`` [px]
-    of each blob pixel from it: the body 0.8-1.2 m in (``band_m``) is the bonnet (0.8-0.97
-    m above the local ground, 0.13-0.2 m above the end's first 0.4 m) or the cabin (1.0-1.45
-    m, 0.3-0.5 m above its end); 5-95 % ranges on the val split's cut cars."""
-    near, far = (x * b.px_per_m for x in config.band_m)
-    band = (distance >= near) & (distance < far)
-    tip = distance < config.tip_m * b.px_per_m
-    if band.sum() < 5 or tip.sum() < 5:
-        return None
-    level = float(median(b.heights[band]))
-    drop = level - float(median(b.heights[tip]))
-    if level > config.cabin_min_m or drop > config.cabin_drop_min_m:
-        return "rear"
-    if level < config.bonnet_max_m and drop < config.bonnet_drop_max_m:
-        return "front"
-    return None
-
-
-def _points_backwards(b: _CutBlob, along: np.ndarray, ends, config: RefineConfig) -> bool:
-    """Whether ``along`` (the front direction) points to the car's back: its front end
-    looks like a back, or its back like a front (``_end_kind``), and neither disagrees."""
-    lo, hi, lo_edge, hi_edge = ends
-    p = b.pts @ along
-    front = _end_kind(b, hi - p, config) if hi_edge else None
-    back = _end_kind(b, p - lo, config) if lo_edge else None
-    if front == "front" or back == "rear":
-        return False
-    return front == "rear" or back == "front"
-
-
 def complete_cut_car(
     height: np.ndarray,
     depth: np.ndarray,
@@ -453,9 +406,6 @@ def complete_cut_car(
         return None
     alpha = candidates[fitting[0]]
     ends = _ends(b, _unit(alpha), config)
-    if config.check_direction and _points_backwards(b, _unit(alpha), ends, config):
-        alpha += math.pi
-        ends = _ends(b, _unit(alpha), config)
     along, across = _unit(alpha), _unit(alpha + math.pi / 2)
 
     def centre_on(e, size_px: float, current: float) -> float:

@@ -293,7 +293,7 @@ class OnnxDetector(FrameDetector):
         self.in_channels: int = int(m[META_IN_CHANNELS])
         self.input_size: tuple[int, int] = (int(m[META_INPUT_SIZE][0]), int(m[META_INPUT_SIZE][1]))
         self.strides: tuple[int, ...] = tuple(int(s) for s in m[META_STRIDES])
-        # None: the graph's H, W are fixed at input_size (exports before dynamic windows)
+        # None: the graph's H, W are fixed at input_size (an export without dynamic windows)
         wm = m.get(META_WINDOW_MULTIPLE)
         self.window_multiple: int | None = None if wm is None else int(wm)
         self.output_names: list[str] = list(m[META_OUTPUT_NAMES])
