@@ -101,7 +101,7 @@ def _models(model_path, tmp: Path):
         config = DetectorConfig.from_dict(meta["model_config"])
         return Path(model_path), Detector(config).eval(), config, str(model_path)
     if model_path is None:  # no trained model yet: the recipe's architecture, fresh weights
-        from uavguide.training.train_detector import TrainConfig
+        from uavguide.training.config import TrainConfig
 
         torch.manual_seed(0)
         config = TrainConfig().model

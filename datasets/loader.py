@@ -193,7 +193,7 @@ class DetectionDataset(Dataset):
 
     def use_plane_cache(self, store: dict | None) -> None:
         """Serve ``load_planes`` from ``store`` (index -> ``pack_planes(load_planes(i))``,
-        filled once, e.g. by ``training.train_detector.cache_planes``); None: decode again.
+        filled once, e.g. by ``training.data.cache_planes``); None: decode again.
         DataLoader workers started by fork share the store copy-on-write."""
         self._plane_cache = store
 

@@ -233,7 +233,7 @@ def test_bad_channels(root):
 def test_plane_cache_serves_the_same_items(root, monkeypatch):
     """``use_plane_cache`` (filled by the trainer's ``cache_planes``): the same items
     within float16 storage, without reading a frame file again."""
-    from uavguide.training.train_detector import cache_planes
+    from uavguide.training.data import cache_planes
 
     ds = DetectionDataset(root, channels="rgbd", input_size=INPUT)
     before = [ds[i] for i in range(len(ds))]

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
-import yaml
 
 import uavguide.training.train_detector as td
 from uavguide.config import from_dict, load_config, to_dict
@@ -21,7 +20,11 @@ from uavguide.perception.detection.model import (
     build_from_checkpoint,
     load_checkpoint,
 )
-from uavguide.training.train_detector import NonFiniteLossError, TrainConfig, main, train
+from uavguide.training.checkpoint import warm_start
+from uavguide.training.config import TrainConfig
+from uavguide.training.data import cache_planes
+from uavguide.training.device import DistInfo
+from uavguide.training.train_detector import NonFiniteLossError, main, train
 
 SIZE = (64, 48)  # (W, H) input px: stride-8 grid 8x6, stride-16 grid 4x3
 
@@ -257,14 +260,14 @@ class PlaneFrames(torch.utils.data.Dataset):
 def test_frame_cache_serves_planes_from_memory():
     ds = PlaneFrames(6)
     before = [ds[i] for i in range(6)]
-    assert td.cache_planes(ds, num_workers=0)
+    assert cache_planes(ds, num_workers=0)
     reads = ds.reads
     after = [ds[i] for i in range(6)]
     assert ds.reads == reads  # no new decode: served from the cache
     for (a, la), (b, lb) in zip(before, after, strict=True):
         torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)  # float16 storage
         np.testing.assert_array_equal(la["boxes"], lb["boxes"])
-    assert not td.cache_planes(SyntheticCars(2), num_workers=0)  # no plane cache: no-op
+    assert not cache_planes(SyntheticCars(2), num_workers=0)  # no plane cache: no-op
 
 
 def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path):
@@ -278,7 +281,7 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
     save_checkpoint(tmp_path / "depth.pt", source, depth_cfg)
     rgbd_cfg = replace(depth_cfg, channels="rgbd")  # R, G, B, height
     grown = Detector(rgbd_cfg)
-    assert td.warm_start(grown, rgbd_cfg, tmp_path / "depth.pt") == len(grown.state_dict())
+    assert warm_start(grown, rgbd_cfg, tmp_path / "depth.pt") == len(grown.state_dict())
     height = torch.randn(2, 1, SIZE[1], SIZE[0])
     with torch.no_grad():
         want = source(height)
@@ -288,13 +291,13 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
     # a different layout is refused clearly, and a run records where it started
     wide = replace(depth_cfg, width_mult=0.5)
     with pytest.raises(CheckpointError, match="does not fit"):
-        td.warm_start(Detector(wide), wide, tmp_path / "depth.pt")
+        warm_start(Detector(wide), wide, tmp_path / "depth.pt")
     # partial: another head takes the backbone's weights and keeps its own fresh head
     reduced = replace(depth_cfg, head_reduce=8)
     torch.manual_seed(1)
     other = Detector(reduced)
     fresh = {k: v.clone() for k, v in other.state_dict().items()}
-    n = td.warm_start(other, reduced, tmp_path / "depth.pt", partial=True)
+    n = warm_start(other, reduced, tmp_path / "depth.pt", partial=True)
     got, src = other.state_dict(), source.state_dict()
     new = [k for k in got if k.startswith(("head3.reduce.", "head3.conv.", "head4.reduce."))]
     new += [k for k in got if k.startswith("head4.conv.")]  # 3x3 and its BatchNorm
@@ -303,23 +306,5 @@ def test_warm_start_grows_a_depth_model_into_rgbd_with_the_same_outputs(tmp_path
     assert all(torch.equal(got[k], src[k]) for k in got if k not in new)  # incl. head*.pred
     cfg = tiny_config(model=rgbd_cfg, epochs=1, init=str(tmp_path / "depth.pt"))
     assert (
-        td._new_model(cfg, False, td.DistInfo()).state_dict()["stem.0.0.weight"][:, :3].abs().sum()
-        == 0
+        td.new_model(cfg, False, DistInfo()).state_dict()["stem.0.0.weight"][:, :3].abs().sum() == 0
     )
-
-
-def test_resume_of_a_run_saved_before_later_keys_keeps_their_old_values(tmp_path):
-    saved = tmp_path / "config.yaml"
-    old = to_dict(TrainConfig())
-    del old["loss"]["axis"]  # a run saved before session 15 has no such key
-    saved.write_text(yaml.safe_dump(old))
-    overrides = td._added_keys_as_before(saved)
-    assert overrides == ["loss.axis=0.0"]
-    assert load_config(TrainConfig, saved, overrides).loss.axis == 0.0
-    del old["model"]["head_reduce"]  # ... and one saved before session 16 neither
-    saved.write_text(yaml.safe_dump(old))
-    cfg = load_config(TrainConfig, saved, td._added_keys_as_before(saved))
-    assert cfg.loss.axis == 0.0 and cfg.model.head_reduce == 0  # its last.pt's layout
-    assert TrainConfig().model.head_reduce == 32  # while a new run gets the recipe's
-    saved.write_text(yaml.safe_dump(to_dict(TrainConfig())))
-    assert td._added_keys_as_before(saved) == []

@@ -9,8 +9,8 @@ height map is a valid scene: the camera looks straight down).
 
 Loss: BCE + soft Dice (over the batch) of the logits upsampled bilinearly to the
 target's resolution (what the runtime does with ``cv2.INTER_LINEAR``). AdamW (decay on
-conv weights only), linear warm-up then cosine per iteration (the detector's
-``make_optimizer`` / ``make_scheduler``), gradient clipping, a stop on a non-finite loss.
+conv weights only), linear warm-up then cosine per iteration (``training.optim``),
+gradient clipping, a stop on a non-finite loss.
 
 Run folder: ``config.yaml``, ``last.pt`` after every epoch, ``best.pt`` (best validation
 IoU; without ``--val`` the latest), ``results.csv``; all atomic, checkpoints loadable with
@@ -57,16 +57,12 @@ from uavguide.perception.detection.model import (
 from uavguide.perception.preprocess import PREPROCESS_META
 from uavguide.perception.road import learned as rm
 
+from .data import load_data_config, seed_everything
+from .device import available_cores
 from .evaluate_road import iou_f1, road_truth
 from .export import ATOL, OPSET, ExportError, export_verified, rendered_frames
-from .train_detector import (
-    NonFiniteLossError,
-    available_cores,
-    load_data_config,
-    make_optimizer,
-    make_scheduler,
-    seed_everything,
-)
+from .optim import make_optimizer, make_scheduler
+from .train_detector import NonFiniteLossError
 
 CHECKPOINT_FORMAT = "uavguide-road-segmenter"
 CHECKPOINT_VERSION = 1
