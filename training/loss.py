@@ -34,7 +34,7 @@ class LossConfig:
     l1: float = 1.0  # weight of the L1 error of the box distances [strides]
     obj: float = 1.0  # weight of the objectness BCE
     iou_aware: bool = True  # objectness target of a positive = IoU of its box (detached)
-    heading: float = 4.0  # weight of the heading loss (2.0 before session 15)
+    heading: float = 4.0  # weight of the heading loss
     # "l2": 0.5 |(sin, cos)_raw - (sin h, cos h)|^2 (= 1 - cos(error) on the unit circle,
     # and pulls the raw vector to unit length, which learns faster than "cos");
     # "cos": 1 - cos(error) of the normalised raw vector
@@ -42,7 +42,7 @@ class LossConfig:
     # weight of the heading's axis term (``axis_loss``, blind to front and back): it teaches
     # the car's axis while the direction is still a coin toss, when the direction term
     # alone is flat (its best guess for an unknown direction is v = 0)
-    axis: float = 1.0  # (0: off, as before session 15)
+    axis: float = 1.0  # 0: off
     center: float = 1.0  # weight of the L1 error of the car centre offset [strides]
 
     def __post_init__(self):
@@ -115,9 +115,14 @@ def axis_loss(head_vec: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
 
 
 def _targets_to(targets: Sequence[dict], device) -> list[dict]:
+    """Boxes, headings and centres as float32 on ``device``; copies from pinned memory
+    (the loader's ``pin_memory`` on CUDA) run asynchronously."""
     keys = ("boxes", "headings", "centers")
     return [
-        {k: torch.as_tensor(t[k], dtype=torch.float32, device=device) for k in keys}
+        {
+            k: torch.as_tensor(t[k]).to(device=device, dtype=torch.float32, non_blocking=True)
+            for k in keys
+        }
         for t in targets
     ]
 
