@@ -173,6 +173,16 @@ def test_non_finite_loss_stops_with_clear_error(tmp_path, data):
         train(cfg, train_set, tmp_path)
 
 
+def test_mixed_precision_run_trains_and_saves_float32_weights(tmp_path, data):
+    # bf16 autocast on the CPU runs the loop's mixed-precision path (no GPU needed)
+    train_set, _ = data
+    cfg = tiny_config(epochs=1, max_iters_per_epoch=3, amp="bf16")
+    summary = train(cfg, train_set, tmp_path)
+    assert all(math.isfinite(v) for v in summary["losses"].values())
+    model, ema = _weights(tmp_path / "last.pt")
+    assert all(v.dtype != torch.bfloat16 for v in (*model.values(), *ema.values()))
+
+
 def test_main_reports_bad_config(tmp_path, capsys):
     rc = main(["--data", str(tmp_path), "--out", str(tmp_path / "run"), "--set", "lr_typo=1"])
     assert rc == 1
