@@ -4,7 +4,7 @@
 resolution): frames rendered 17 m above the TRUE road every ``step_m`` of the named
 worlds, with the drone's yaw off the road's by up to 30 deg and up to 2 m sideways (the
 poses are truth: this is a benchmark, not the loop), scored against the rendered semantic
-mask. Then one row per mapping flight (``pipeline.summer_mapping.run_mapping``, default
+mask. Then one row per mapping flight (``pipeline.mapping``'s ``run_mapping``, default
 config), with the per-tick split of wall time.
 
 Run: ``.venv/bin/python -m benchmarks.run --only bench_road [--quick]``.
@@ -12,7 +12,6 @@ Run: ``.venv/bin/python -m benchmarks.run --only bench_road [--quick]``.
 
 from __future__ import annotations
 
-import importlib.util
 import tempfile
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ NOTE = (
     "binning=2), as the mapping flight renders its frames on straight road). Mapping rows: "
     "the whole closed-loop flight (render + segment + "
     "map + control at 10 Hz, 320x240), errors of the map's centre line vs the true one "
-    "(symmetric, perception.mapping.centerline_errors), coverage = share of the true line "
+    "(symmetric, perception.road.mapper.centerline_errors), coverage = share of the true line "
     "within 1 m of the map. realtime = simulated s / wall s of the loop; realtime_cpu = "
     "simulated s / CPU s of the process (the machine is shared: wall time counts others' "
     "work too). Bars: IoU >= 0.95 and <= 10 ms a frame; map error mean <= 0.2 m, max <= 0.6 "
@@ -58,15 +57,13 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
 
 def _segmenters() -> list[tuple[str, object]]:
     from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
+    from uavguide.pipeline.mapping.flight import MappingConfig, make_segmenter
 
     out = [("plane", RoadPlaneSegmenter(RoadPlaneConfig()))]
-    if importlib.util.find_spec("uavguide.perception.road.learned") is not None:
-        from uavguide.pipeline.mapping.flight import MappingConfig, make_segmenter
-
-        try:
-            out.append(("learned", make_segmenter(MappingConfig(segmenter="learned"))))
-        except RuntimeError as e:  # no model file yet
-            print(f"bench_road: learned segmenter skipped ({e})")
+    try:
+        out.append(("learned", make_segmenter(MappingConfig(segmenter="learned"))))
+    except RuntimeError as e:  # no model file
+        print(f"bench_road: learned segmenter skipped ({e})")
     return out
 
 
