@@ -1,4 +1,4 @@
-"""Refinement from the car's raised pixels (perception/refine.py): the heading of whole
+"""Refinement from the car's raised pixels (perception/detection/refine.py): the heading of whole
 cars, heading and centre of cars cut by the image border."""
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Raw detector outputs -> car detections (boxes, scores, headings, centres). Numpy only.
 
-This is THE decode: PyTorch evaluation (``perception.detector.predict``), ONNX Runtime
-(``perception.onnx_runtime``) and the tests all call :func:`decode`, so the meaning of
+This is THE decode: PyTorch evaluation (``detection.model.predict``), ONNX Runtime
+(``runtime.OnnxDetector``) and the tests all call :func:`decode`, so the meaning of
 the network's channels is defined here and nowhere else.
 
 Output layout of every stride level, ``(B, 9, H / s, W / s)``, see ``OUTPUT_CHANNELS``:

@@ -147,7 +147,7 @@ def make_frame_detector(
     refine: bool = True,
 ):
     """A frame detector for ``method`` ("learned", "seed-yolo-contour", "seed-contour");
-    ``refine``: the learned headings refined from depth (``perception/refine.py``)."""
+    ``refine``: the learned headings refined from depth (``perception/detection/refine.py``)."""
     if method == "seed-contour":
         return SeedContourDetector()
     if model is None:

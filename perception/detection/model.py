@@ -1,8 +1,8 @@
 """Compact anchor-free car detector (YOLO-tiny style) and its checkpoints.
 
 The network computes layers only: raw outputs at strides 8 and 16, each
-``(B, 9, H / s, W / s)`` with the channel layout ``perception.decode.OUTPUT_CHANNELS``.
-Label assignment, losses (``training/``) and decoding (``perception/decode.py``) are
+``(B, 9, H / s, W / s)`` with the channel layout ``perception.detection.decode.OUTPUT_CHANNELS``.
+Label assignment, losses (``training/``) and decoding (``perception/detection/decode.py``) are
 separate functions. Only ops that export cleanly to ONNX: Conv-BN-LeakyReLU, channel
 split, concat, max-pool (also stride-1 5x5 in SPPF), nearest upsample.
 

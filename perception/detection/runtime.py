@@ -5,7 +5,7 @@ The ``.onnx`` written by ``training/export.py`` is self-describing: its metadata
 normalisation (``preprocess.PREPROCESS_META``), strides, class names, output layout,
 decode defaults and the configs the model was trained with. ``OnnxDetector`` reads them,
 refuses a model whose preprocessing it does not know, and maps detections back to frame
-pixels. Decoding is ``perception.decode.decode``, the same as for PyTorch.
+pixels. Decoding is ``perception.detection.decode.decode``, the same as for PyTorch.
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ class FrameDetector:
     window_multiple, refine`` and implements ``run_raw``.
 
     ``refine`` (a ``refine.RefineConfig``, None = off): headings from the axis of the car's
-    raised pixels in the height map (``perception/refine.py``), whenever depth is given.
+    raised pixels in the height map (``perception/detection/refine.py``), whenever depth is given.
     """
 
     window_multiple: int | None = None
