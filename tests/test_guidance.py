@@ -1,0 +1,146 @@
+"""The mapping flight's guidance: circle crossings, the way on at a hairpin, and the end
+survey's verdicts (keep or replace the first estimate, the road's lip, a bend)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from test_road_end import lip_profile
+
+from uavguide.control.end_survey import Survey
+from uavguide.control.guidance import CameraView, Guidance, GuidanceConfig, State
+from uavguide.control.path import circle_crossings
+from uavguide.perception import camera
+from uavguide.perception.road.centreline import RoadView
+from uavguide.perception.road.road_end import LipConfig, RoadEndMeter, SurveyFrame
+
+CAMERA = CameraView(10.0, 60.0, 320, 240)
+K = camera.intrinsics_for(320, 240, 60.0).K
+
+
+def _guidance(x0=0.0, y0=0.0, yaw0=0.0, cfg=None) -> Guidance:
+    meter = RoadEndMeter(K, LipConfig())
+    return Guidance(cfg or GuidanceConfig(), CAMERA, meter, x0, y0, yaw0)
+
+
+def test_circle_crossings_of_a_line_and_a_hairpin():
+    s = np.linspace(-10, 10, 201)
+    line = np.column_stack([s, np.zeros_like(s)])  # centre line along +x
+    cr = circle_crossings(line, (0.0, 0.0), 3.0, 0.6, 6.0)
+    angles = sorted(round(math.degrees(c.angle)) % 360 for c in cr)
+    assert len(cr) == 2 and abs(angles[0] - 0) <= 4 and abs(angles[1] - 180) <= 4
+
+
+def test_the_way_on_at_a_hairpin_goes_into_the_bend():
+    """Hairpin of radius 5 around the origin: entry arm x = 5 (going +y), exit arm
+    x = -5. Flown up the entry arm to the bend, the command leads on into the bend, not
+    back down the arm."""
+    t = np.linspace(0, math.pi, 100)
+    arm = np.linspace(-20, 0, 80)
+    pts = np.concatenate([np.column_stack([np.full(80, 5.0), arm]),
+                          np.column_stack([5 * np.cos(t), 5 * np.sin(t)]),
+                          np.column_stack([np.full(80, -5.0), arm[::-1]])])  # fmt: skip
+    view = RoadView(pts, 17.0, 17.0, 0.0)  # no mask: no end in view
+    g = _guidance(5.0, -12.0, math.pi / 2)
+    cmd = None
+    for k, y in enumerate(np.arange(-12.0, 0.01, 0.5)):  # fly the entry arm up to the bend
+        cmd = g.step(0.1 * k, np.array([5.0, y]), math.pi / 2, view)
+    assert g.state is State.TRACK and cmd.state is State.TRACK
+    assert cmd.vy > 0.2  # on into the bend
+
+
+def _survey_mask(mask_end_x: float, width_m: float = 7.0):
+    """A nadir camera 17 m above flat ground z = 0 at x = 9, looking along +x, and the
+    road mask of a road along the x axis whose mask runs to ``mask_end_x``."""
+    pose = camera.Pose(9.0, 0.0, 17.0, 0.0, 0.0, 0.0)
+    T_world_cam = camera.world_from_camera(pose)
+    rays = camera.pixel_rays(K, 320, 240).reshape(-1, 3)  # camera frame, z = 1
+    world = camera.transform_points(T_world_cam, rays * 17.0)  # nadir: depth 17 m = ground
+    x, y = world[:, 0].reshape(240, 320), world[:, 1].reshape(240, 320)
+    return camera.invert_transform(T_world_cam), (np.abs(y) < width_m / 2) & (x < mask_end_x)
+
+
+def _surveying(g: Guidance, first_x: float, axis=None) -> None:
+    """The guidance as its end watch leaves it: a first end estimate at ``first_x`` and
+    the survey under way."""
+    cfg, d = g.cfg, np.array([1.0, 0.0])
+    raw = np.array([first_x, 0.0])
+    g.end_point = (raw, d)
+    g.survey = Survey(target=raw - cfg.survey_back_m * d, direction=d,
+                      start=raw - cfg.survey_rays_back_m * d, origin=raw, t0=0.0,
+                      axis=axis)  # fmt: skip
+    g.survey_result = {"first_estimate": [first_x, 0.0]}
+    g.state = State.SURVEY
+
+
+def _hover(g: Guidance, view: RoadView, frame, ticks: int = 200):
+    """Hover at x = 9 (the drone does not move here: it counts as arrived)."""
+    xy, cmd = np.array([9.0, 0.0]), None
+    for k in range(ticks):
+        if g.survey is not None:
+            g.survey.target = xy.copy()
+        cmd = g.step(0.1 * (k + 1), xy, 0.0, view, frame(k))
+        if g.state is not State.SURVEY:
+            break
+    return cmd
+
+
+@pytest.mark.parametrize("first_x, expect", [(9.7, "first"), (12.7, "survey")])
+def test_end_survey_keeps_or_replaces_the_first_estimate(first_x, expect):
+    """The survey mask ends at x = 13 (the road at 10 plus a 3 m cap). A first estimate
+    a cap's length before it is kept; one at the mask's end (the first segmenter took in
+    the cap too) is replaced by the mask's end less ``end_cap_m``: both give x ~ 10."""
+    g = _guidance()
+    T_cam_world, mask = _survey_mask(13.0)
+    _surveying(g, first_x)
+    view = RoadView(np.zeros((0, 2)), 17.0, 17.0, 0.0, mask, T_cam_world, K=K)
+    frame = SurveyFrame(mask, np.zeros(0), np.zeros(0), K=K, T_cam_world=T_cam_world,
+                        ground_z=0.0)  # fmt: skip
+    cmd = _hover(g, view, lambda k: frame)
+    assert cmd.state is State.END and g.survey_result["used"] == expect
+    assert g.survey_result["sights"] == g.cfg.survey_ticks
+    assert g.end_point[0][0] == pytest.approx(10.0 if expect == "survey" else first_x, abs=0.3)
+    assert g.survey_result["mask_end"][0] == pytest.approx(13.0, abs=0.3)
+
+
+def test_end_survey_cancels_when_the_road_goes_on():
+    """At a hairpin's exit the rays can leave the mask at its outer edge like at an end;
+    hovering there, the centre line in view runs on to a place not flown over, so the
+    survey gives the end up, tracking resumes and later sights there are ignored."""
+    g = _guidance()
+    T_cam_world, mask = _survey_mask(13.0)
+    _surveying(g, 10.0)
+    ridge = np.column_stack([np.full(40, 9.0), np.linspace(0.0, 12.0, 40)])  # turns left
+    view = RoadView(ridge, 17.0, 17.0, 0.0, mask, T_cam_world, K=K)
+    frame = SurveyFrame(mask, np.zeros(0), np.zeros(0), K=K, T_cam_world=T_cam_world,
+                        ground_z=0.0)  # fmt: skip
+    cmd = _hover(g, view, lambda k: frame, ticks=50)
+    assert g.state is State.TRACK and cmd.state is State.TRACK
+    assert g.end_point is None and g.survey_result["cancelled"] == 1
+    assert len(g.false_ends) == 1 and np.linalg.norm(g.false_ends[0] - (10.0, 0.0)) < 0.5
+
+
+def test_end_survey_uses_the_lip_when_it_sees_one():
+    g = _guidance(-20.0, 0.0, 0.0)
+    path = np.column_stack([np.arange(-20.0, 9.01, 0.5), np.zeros(59)])
+    axis = g.meter.axis_from_path(path, np.array([12.7, 0.0]), np.array([1.0, 0.0]))
+    assert axis is not None and axis.centre is None  # a line
+    T_cam_world, mask = _survey_mask(13.0)
+    _surveying(g, 12.7, axis=axis)  # the first segmenter took in the cap
+    view = RoadView(np.zeros((0, 2)), 17.0, 17.0, 0.0, mask, T_cam_world, K=K)
+    rng = np.random.default_rng(3)
+    origin = axis.origin[0]
+
+    def frame(k):
+        along, z = lip_profile(10.0 - origin, rng, n=4000)  # the road ends at x = 10
+        return SurveyFrame(mask, along, z, K=K, T_cam_world=T_cam_world, ground_z=0.0)
+
+    cmd = _hover(g, view, frame)
+    assert cmd.state is State.END and g.survey_result["used"] == "step"
+    # within two bins: past the end the level cap pulls the 4 % grade's fit (the lips
+    # found in flight lay within 0.23 m of the true end)
+    assert g.end_point[0][0] == pytest.approx(10.0, abs=0.25)
+    assert g.survey_result["step_drop_m"] == pytest.approx(0.03, abs=0.01)
+    assert g.survey_result["axis"] == "line"
