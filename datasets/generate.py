@@ -335,7 +335,9 @@ def annotation_record(index: int, labels: dict, car_state) -> dict:
 
 # ---------------------------------------------------------------------------- rendering
 class FrameRenderer:
-    """Renders frames of one dataset; holds one world (and its two looks) at a time."""
+    """Renders frames of one dataset. It holds one world at a time, with one renderer per
+    look sharing one scene (the scene's BVH is most of a renderer's cost), so frames
+    rendered world by world (``by_world``) build each world once."""
 
     def __init__(self, cfg: DatasetConfig, seed: int, split: str, root: Path, key: str):
         self.cfg, self.seed, self.split, self.root, self.key = cfg, seed, split, root, key
@@ -361,7 +363,10 @@ class FrameRenderer:
                 look=look,
                 noise=c.noise,
             )
-            self._renderers[look] = Renderer(self._world, rc)
+            other = next(iter(self._renderers.values()), None)
+            self._renderers[look] = (
+                other.sharing_scene(rc) if other is not None else Renderer(self._world, rc)
+            )
         return self._world, self._renderers[look]
 
     def world_of(self, index: int) -> str:
@@ -406,14 +411,19 @@ class FrameRenderer:
 
     def write(self, index: int) -> None:
         frame, labels, kind, altitude = self.render(index)
-        name = frame_name(index)
-        coco.write_rgb(self.root / "rgb" / name, frame.rgb)
-        coco.write_depth(self.root / "depth" / name, frame.depth)
-        coco.write_mask(self.root / "mask" / name, frame.mask)
+        write_frame_files(self.root, index, frame)
         image = image_record(index, frame, self.world_of(index), self.split, kind, altitude)
         anns = [annotation_record(index, labels, frame.car)] if labels is not None else []
         side = {"key": self.key, "image": image, "annotations": anns}
         cfgmod.atomic_write_text(sidecar_path(self.root, index), coco.dumps_json(side) + "\n")
+
+
+def write_frame_files(root: Path, index: int, frame) -> None:
+    """The frame's three PNGs (RGB, depth, mask), each written atomically."""
+    name = frame_name(index)
+    coco.write_rgb(root / "rgb" / name, frame.rgb)
+    coco.write_depth(root / "depth" / name, frame.depth)
+    coco.write_mask(root / "mask" / name, frame.mask)
 
 
 def read_sidecar(root: Path, index: int, key: str) -> dict | None:
@@ -436,36 +446,33 @@ def read_sidecar(root: Path, index: int, key: str) -> dict | None:
     return side
 
 
-# Worker process state (spawned workers build it once from the initializer's arguments).
-_WORKER: FrameRenderer | None = None
+def by_world(indices, n_worlds: int) -> list[int]:
+    """Frame indices in rendering order: world by world (frame i shows world
+    ``i % n_worlds``), each world's frames in increasing order."""
+    return sorted(indices, key=lambda i: (i % n_worlds, i))
 
 
-def _init_worker(cfg_dict: dict, seed: int, split: str, root: str, key: str) -> None:
-    global _WORKER
-    import cv2
-
-    cv2.setNumThreads(1)
-    cfg = cfgmod.from_dict(DatasetConfig, cfg_dict)
-    _WORKER = FrameRenderer(cfg, seed, split, Path(root), key)
+def split_even(items: list, parts: int) -> list[list]:
+    """``items`` cut into ``parts`` contiguous runs whose lengths differ by at most one."""
+    q, r = divmod(len(items), parts)
+    cuts = [k * q + min(k, r) for k in range(parts + 1)]
+    return [items[cuts[k] : cuts[k + 1]] for k in range(parts)]
 
 
-def _render_chunk(indices: list[int]) -> int:
-    for i in indices:
-        _WORKER.write(i)
-    return len(indices)
+def _work(cfg_dict: dict, seed: int, split: str, root: str, key: str, indices, queue) -> None:
+    """Worker process: write frames ``indices`` in order, putting 1 on ``queue`` per frame
+    (an error's text instead if one fails)."""
+    try:
+        import cv2
 
-
-def _chunks(indices: list[int], worlds: list[str], workers: int) -> list[list[int]]:
-    """Frame indices grouped by world (a worker loads each world once), in chunks."""
-    by_world: dict[int, list[int]] = {}
-    for i in indices:
-        by_world.setdefault(i % len(worlds), []).append(i)
-    size = max(1, min(16, math.ceil(len(indices) / max(1, 4 * workers))))
-    out = []
-    for k in sorted(by_world):
-        idx = by_world[k]
-        out += [idx[j : j + size] for j in range(0, len(idx), size)]
-    return out
+        cv2.setNumThreads(1)
+        cfg = cfgmod.from_dict(DatasetConfig, cfg_dict)
+        fr = FrameRenderer(cfg, seed, split, Path(root), key)
+        for i in indices:
+            fr.write(i)
+            queue.put(1)
+    except BaseException as e:  # reported to the parent, which raises
+        queue.put(f"{type(e).__name__}: {e}")
 
 
 # ---------------------------------------------------------------------------- driver
@@ -493,6 +500,32 @@ def _clean_tmp(root: Path) -> None:
                 p.unlink(missing_ok=True)
 
 
+def dataset_meta(cfg: DatasetConfig, seed: int, split: str, frames: int) -> dict:
+    """The content of a dataset's ``dataset.yaml`` (a shard adds its ``shard: K/N``)."""
+    ident = identity(cfg, seed, split)
+    worlds = split_worlds(cfg, split, seed)
+    return {"key": identity_key(ident), **ident, "frames": int(frames), "worlds": worlds}
+
+
+def check_meta(root: Path, meta: dict) -> None:
+    """Raise DatasetError unless ``root`` is new or holds the dataset (or shard) ``meta``."""
+    import yaml
+
+    path = root / coco.CONFIG_FILE
+    if not path.is_file():
+        return
+    old = yaml.safe_load(path.read_text()) or {}
+    if old.get("key") != meta["key"]:
+        raise coco.DatasetError(
+            f"{path}: {root} holds a dataset made with another config, seed or split "
+            f"(key {old.get('key')} != {meta['key']}); use a new --out"
+        )
+    if old.get("shard") != meta.get("shard"):
+        held, wanted = (f"shard {m['shard']}" if m.get("shard") else "a whole dataset"
+                        for m in (old, meta))  # fmt: skip
+        raise coco.DatasetError(f"{path}: {root} holds {held}, not {wanted}; use a new --out")
+
+
 def generate(
     out: str | Path,
     frames: int,
@@ -501,34 +534,40 @@ def generate(
     cfg: DatasetConfig | None = None,
     workers: int = 1,
     progress: bool = True,
+    shard: tuple[int, int] | None = None,
 ) -> dict:
-    """Render (or finish) a dataset in ``out``; returns a summary dict."""
+    """Render (or finish) a dataset in ``out``; returns a summary dict. ``shard`` (K, N)
+    renders only the K-th of N parts of it (``datasets/shards.py``; no annotations.json
+    until ``uavguide dataset merge``)."""
     cfg = cfg or DatasetConfig()
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
-    worlds = split_worlds(cfg, split, seed)
     check_world_overrides(cfg.world_overrides)
     root = Path(out)
-    ident = identity(cfg, seed, split)
-    key = identity_key(ident)
-    meta_path = root / coco.CONFIG_FILE
-    if meta_path.is_file():
-        import yaml
+    meta = dataset_meta(cfg, seed, split, frames)
+    key, worlds = meta["key"], meta["worlds"]
+    indices = list(range(frames))
+    if shard is not None:
+        from uavguide.datasets import shards
 
-        old = yaml.safe_load(meta_path.read_text()) or {}
-        if old.get("key") != key:
-            raise coco.DatasetError(
-                f"{meta_path}: {root} holds a dataset made with another config, seed or split "
-                f"(key {old.get('key')} != {key}); use a new --out"
-            )
-    meta = {"key": key, **ident, "frames": int(frames), "worlds": worlds}
-    cfgmod.save_yaml(meta_path, meta)
+        indices = shards.shard_frames(frames, len(worlds), *shard)
+        meta["shard"] = shards.shard_text(*shard)
+    check_meta(root, meta)
+    cfgmod.save_yaml(root / coco.CONFIG_FILE, meta)
     _clean_tmp(root)
-    todo = [i for i in range(frames) if read_sidecar(root, i, key) is None]
+    todo = [i for i in indices if read_sidecar(root, i, key) is None]
     t0 = time.perf_counter()
-    _run(cfg, seed, split, root, key, todo, worlds, workers, frames, progress)
+    _run(cfg, seed, split, root, key, todo, worlds, workers, len(indices), progress)
     elapsed = time.perf_counter() - t0
-    return _assemble(root, frames, key, meta, len(todo), elapsed)
+    if shard is not None:
+        return _summary(len(indices), len(todo), elapsed, shard=meta["shard"])
+    return assemble(root, frames, key, meta, len(todo), elapsed)
+
+
+def _summary(frames: int, rendered: int, elapsed: float, **more) -> dict:
+    fps = round(rendered / elapsed, 2) if rendered and elapsed > 0 else None
+    return {"frames": frames, "rendered": rendered, "seconds": round(elapsed, 2), "fps": fps,
+            **more}  # fmt: skip
 
 
 def _run(cfg, seed, split, root, key, todo, worlds, workers, frames, progress) -> None:
@@ -543,25 +582,57 @@ def _run(cfg, seed, split, root, key, todo, worlds, workers, frames, progress) -
         desc=f"dataset {split}",
     )
     try:
-        if not todo:
-            return
-        if workers <= 1:
+        order = by_world(todo, len(worlds))
+        if workers <= 1 or len(order) <= 1:
             fr = FrameRenderer(cfg, seed, split, root, key)
-            for i in todo:
+            for i in order:
                 fr.write(i)
                 bar.update(1)
             return
-        args = (cfgmod.to_dict(cfg), seed, split, str(root), key)
-        with spawn.main_hidden():  # the workers start here
-            pool = spawn.context().Pool(workers, initializer=_init_worker, initargs=args)
-        with pool:
-            for n in pool.imap_unordered(_render_chunk, _chunks(todo, worlds, workers)):
-                bar.update(n)
+        # Each worker takes a contiguous run of the world-ordered frames: it builds only
+        # the worlds of its run (a world split between two runs is built by both).
+        parts = [p for p in split_even(order, workers) if p]
+        _run_workers(cfgmod.to_dict(cfg), seed, split, str(root), key, parts, bar)
     finally:
         bar.close()
 
 
-def _assemble(root: Path, frames: int, key: str, meta: dict, rendered: int, elapsed: float):
+def _run_workers(cfg_dict, seed, split, root, key, parts, bar) -> None:
+    """Render ``parts`` (lists of frame indices) in one spawned process each."""
+    import queue as queue_mod
+
+    ctx = spawn.context()
+    q = ctx.Queue()
+    procs = [
+        ctx.Process(target=_work, args=(cfg_dict, seed, split, root, key, p, q), daemon=True)
+        for p in parts
+    ]
+    with spawn.main_hidden():  # the workers start here
+        for p in procs:
+            p.start()
+    left = sum(len(p) for p in parts)
+    try:
+        while left:
+            try:
+                msg = q.get(timeout=1.0)
+            except queue_mod.Empty:
+                if any(p.exitcode not in (None, 0) for p in procs):
+                    raise RuntimeError("a dataset worker died") from None
+                continue
+            if isinstance(msg, str):
+                raise RuntimeError(f"dataset worker: {msg}")
+            left -= msg
+            bar.update(msg)
+    finally:
+        for p in procs:
+            if left:
+                p.terminate()
+            p.join()
+
+
+def assemble(root: Path, frames: int, key: str, meta: dict, rendered: int, elapsed: float):
+    """Write ``annotations.json`` from the frames' sidecars, validate the dataset and
+    return its summary (``rendered`` frames in ``elapsed`` seconds this run)."""
     images, anns = [], []
     kinds = dict.fromkeys(KINDS, 0)
     for i in range(frames):
@@ -584,14 +655,7 @@ def _assemble(root: Path, frames: int, key: str, meta: dict, rendered: int, elap
     coco.write_annotations(ann_path, images, anns, info)
     coco.check_pycocotools(ann_path)
     coco.load_dataset(root)  # validates every record and file header
-    return {
-        "frames": frames,
-        "rendered": rendered,
-        "seconds": round(elapsed, 2),
-        "fps": round(rendered / elapsed, 2) if rendered and elapsed > 0 else None,
-        "annotations": len(anns),
-        **kinds,
-    }
+    return _summary(frames, rendered, elapsed, annotations=len(anns), **kinds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -613,14 +677,31 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a config value, e.g. --set width=320 --set height=240",
     )
+    p.add_argument(
+        "--shard",
+        default=None,
+        metavar="K/N",
+        help="render only the K-th of N parts (1 <= K <= N); join them with "
+        "'uavguide dataset merge' (docs/DATASET.md)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["merge"]:
+        from uavguide.datasets import shards
+
+        return shards.main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         cfg = cfgmod.load_config(DatasetConfig, args.config, args.overrides)
+        shard = None
+        if args.shard is not None:
+            from uavguide.datasets import shards
+
+            shard = shards.parse_shard(args.shard)
         summary = generate(
             args.out,
             args.frames,
@@ -629,10 +710,16 @@ def main(argv: list[str] | None = None) -> int:
             cfg=cfg,
             workers=args.workers,
             progress=not args.quiet,
+            shard=shard,
         )
     except (cfgmod.ConfigError, coco.DatasetError, ValueError) as e:
         print(f"uavguide dataset: error: {e}", file=sys.stderr)
         return 2
+    if shard is not None:
+        print(f"{args.out}: shard {summary['shard']}, {summary['frames']} frames, "
+              f"{summary['rendered']} rendered in {summary['seconds']} s "
+              f"({summary['fps']} frames/s)")  # fmt: skip
+        return 0
     print(
         f"{args.out}: {summary['frames']} frames ({summary['car']} car, {summary['border']} "
         f"border-cut, {summary['negative']} negative), {summary['rendered']} rendered in "

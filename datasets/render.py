@@ -224,11 +224,12 @@ class Renderer:
 
     ``car`` (a MeshPart in the body frame) defaults to ``meshes.car_mesh()``, the mesh of
     ``car_geometry`` (a ``uavguide.car.Car``: axles and track pose it on the ground),
-    which defaults to ``PRIUS``.
+    which defaults to ``PRIUS``. ``scene_of``: a renderer of the same world whose static
+    scene and triangle normals this one uses (``sharing_scene``).
     """
 
     def __init__(self, world, config: RenderConfig | None = None, car=None,
-                 car_geometry: Car = PRIUS):  # fmt: skip
+                 car_geometry: Car = PRIUS, scene_of: Renderer | None = None):  # fmt: skip
         self.world = world
         self.config = config = config if config is not None else RenderConfig()
         # Open3D threads per ray cast; 0 = all cores. Any value gives the same image.
@@ -247,14 +248,20 @@ class Renderer:
         if not parts:
             raise ValueError("world.meshes() returned no mesh parts")
         car = car if car is not None else car_mesh()
+        self._car_part = car
         self.car_geometry = car_geometry
         self._car_vertices = np.asarray(car.vertices, dtype=np.float32)
         self._car_triangles = np.asarray(car.triangles, dtype=np.uint32)
         self._car_normals_body = _triangle_normals(self._car_vertices, self._car_triangles)
         self._car_corners = self._bbox_corners(self._car_vertices)  # (8, 3) body frame
 
-        vertices, triangles = self._build_static(parts)
-        self._build_tables(parts, car, _triangle_normals(vertices, triangles))
+        if scene_of is None:
+            vertices, triangles = self._build_static(parts)
+            self._static_normals = _triangle_normals(vertices, triangles)  # (T, 3) float32
+        else:  # the scene is the costly part; the look only colours its hits
+            self.n_static, self._static_mesh = scene_of.n_static, None
+            self._scene_built, self._static_normals = scene_of._scene, scene_of._static_normals
+        self._build_tables(parts, car, self._static_normals)
         # The car's scene is built once, in its body frame; its rays are moved into that
         # frame per frame (a rigid move keeps t_hit), so set_car rebuilds nothing.
         self._car_scene = o3d.t.geometry.RaycastingScene()
@@ -306,9 +313,8 @@ class Renderer:
         """A ``Renderer`` of this world with ``config`` that casts in this renderer's scene
         (the camera must be the same; the scene is the costly part, and the look only
         colours its hits)."""
-        new = Renderer(self.world, config, car_geometry=self.car_geometry)
+        new = Renderer(self.world, config, self._car_part, self.car_geometry, scene_of=self)
         new.cast_threads = self.cast_threads
-        new._scene_built, new._static_mesh = self._scene, None
         return new
 
     def _build_tables(self, parts, car, normals: np.ndarray) -> None:
