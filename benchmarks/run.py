@@ -22,6 +22,7 @@ from uavguide.config import atomic_write_text
 # (module, title)
 BENCHMARKS = [
     ("benchmarks.bench_render", "Renderer (Open3D ray casting: depth + RGB + mask)"),
+    ("benchmarks.bench_dataset", "Dataset rendering (uavguide dataset, 320x240, 2 workers)"),
     ("benchmarks.bench_detector", "Detector (ONNX Runtime vs PyTorch eager, seed baselines)"),
     ("benchmarks.bench_road", "Road segmentation"),
     ("benchmarks.bench_calls", "Per-tick calls (steering, speed, bicycle, tracker)"),
