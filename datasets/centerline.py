@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from uavguide.angles import wrap_angle
 
@@ -62,8 +63,13 @@ def _contact_ok(xy: np.ndarray, s: np.ndarray, first_new: int, cfg: WorldConfig)
     old = np.flatnonzero(old_mask)[::2]
     if len(new) == 0 or len(old) == 0:
         return True
-    d = np.linalg.norm(xy[new][:, None, :] - xy[old][None, :, :], axis=-1)  # (n_new, n_old)
-    gap = s[new][:, None] - s[old][None, :]  # [m] along the road
+    # Candidate pairs within the larger threshold from a k-d tree (its radius a hair
+    # wider, so rounding never drops a pair); their distances then decide exactly.
+    reach = max(min_far, min_near) * (1.0 + 1e-9) + 1e-9  # [m]
+    near = cKDTree(xy[new]).sparse_distance_matrix(cKDTree(xy[old]), reach, output_type="ndarray")
+    i, j = new[near["i"]], old[near["j"]]
+    d = np.linalg.norm(xy[i] - xy[j], axis=-1)  # (pairs,) [m]
+    gap = s[i] - s[j]  # [m] along the road
     bad_far = (gap > cfg.contact_window_m) & (d < min_far)
     bad_near = (gap > 0.5 * cfg.contact_window_m) & (d < min_near)
     return not (bad_far.any() or bad_near.any())
