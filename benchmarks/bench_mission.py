@@ -61,10 +61,11 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
 def _road_map(world_name: str, world, out: Path):
     try:
         from uavguide.perception.road.map_file import load_map
-        from uavguide.pipeline.mapping import flight as summer_mapping
+        from uavguide.pipeline.mapping.cli import run_mapping
+        from uavguide.pipeline.mapping.config import MappingConfig
     except ImportError:
         return fixture_map(world), "fixture"
-    summer_mapping.run_mapping(world_name, out / "mapping", summer_mapping.MappingConfig())
+    run_mapping(world_name, out / "mapping", MappingConfig())
     return load_map(out / "mapping" / "map.json"), "summer"
 
 

@@ -57,7 +57,7 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
 
 def _segmenters() -> list[tuple[str, object]]:
     from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
-    from uavguide.pipeline.mapping.flight import MappingConfig, make_segmenter
+    from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
 
     out = [("plane", RoadPlaneSegmenter(RoadPlaneConfig()))]
     try:
@@ -137,7 +137,8 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
 
 
 def mapping_rows(worlds, out_dir: Path) -> list[dict]:
-    from uavguide.pipeline.mapping.flight import MappingConfig, run_mapping
+    from uavguide.pipeline.mapping.cli import run_mapping
+    from uavguide.pipeline.mapping.config import MappingConfig
 
     rows = []
     for name in worlds:

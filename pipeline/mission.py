@@ -3,7 +3,7 @@
 ``uavguide mission --world W --out RUN [--state perception|truth] [--video]
 [--map existing/map.json] [--set key=value ...] [--map-set key=value ...]``
 
-- ``RUN/mapping/``: the summer flight (``pipeline.summer_mapping.run_mapping``):
+- ``RUN/mapping/``: the summer flight (``pipeline.mapping.cli.run_mapping``):
   ``map.json``, its metrics and plots. With ``--map`` an existing map is used instead.
 - ``RUN/following/``: winter following on that map (``pipeline.winter_following``).
 - ``RUN/metrics.json``: ``{"world", "mapping": {...}, "following": {...},
@@ -34,6 +34,9 @@ from uavguide.pipeline.following.loop import (
     load_road_map,
     run_following,
 )
+from uavguide.pipeline.mapping.cli import run_mapping
+from uavguide.pipeline.mapping.config import MappingConfig
+from uavguide.pipeline.mapping.flight import render_config
 from uavguide.pipeline.report import Plotter, format_table
 
 ROW_KEYS = (
@@ -62,21 +65,9 @@ def expand_worlds(text: str) -> list[str]:
     return names
 
 
-def _mapping_module():
-    try:
-        from uavguide.pipeline.mapping import flight as summer_mapping
-    except ImportError as e:
-        raise RuntimeError(
-            "summer mapping (pipeline/summer_mapping.py) is not available: pass --map with "
-            f"an existing map.json ({e})"
-        ) from e
-    return summer_mapping
-
-
 def mapping_config(overrides: list[str] | None):
     """The summer mapping's config with ``--map-set`` overrides."""
-    sm = _mapping_module()
-    return apply_overrides(sm.MappingConfig(), overrides)
+    return apply_overrides(MappingConfig(), overrides)
 
 
 def _sim_seconds(metrics: dict) -> float:
@@ -106,13 +97,12 @@ def run_mission(
     with Plotter(background=True) as plotter:
         try:
             if map_path is None:
-                sm = _mapping_module()
-                cfg = map_config if map_config is not None else sm.MappingConfig()
-                if cfg.latency_ticks and follow_config.render_async:
+                cfg = map_config if map_config is not None else MappingConfig()
+                if cfg.render_async and follow_config.render_async:
                     from uavguide.datasets.render_process import RenderProcess
 
                     # it starts (imports) while this process builds the world
-                    proc = RenderProcess(None, sm.render_config(cfg), cast_threads=1)
+                    proc = RenderProcess(None, render_config(cfg), cast_threads=1)
             world = load_world(world_name)
             if proc is not None:
                 proc.provide_world(world)
@@ -121,7 +111,7 @@ def run_mission(
                 # the render process starts; with latency it renders only in that process
                 world.meshes()
             if map_path is None:
-                mapping = dict(sm.run_mapping(world, out / "mapping", cfg, render_process=proc,
+                mapping = dict(run_mapping(world, out / "mapping", cfg, render_process=proc,
                                               plotter=plotter))  # fmt: skip
                 map_path = out / "mapping" / "map.json"
             else:

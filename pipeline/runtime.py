@@ -1,13 +1,17 @@
-"""CPU sharing in the closed loops (2 cores: the render process takes one, the loop the
+"""Processes and priorities of the closed loops: a camera whose frames render in a child
+process (``LatentCamera``), a low-priority worker for work only needed after the loop
+(``Worker``), and CPU sharing (2 cores: the render process takes one, the loop the
 other). Measured side by side on world1 mapping flights (docs/BENCHMARKS.md): OpenCV's
 own worker threads and a map worker at normal priority each take CPU from the render
 and the loop, whose frames are the critical path."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import os
 import threading
+from dataclasses import dataclass
 
 import cv2
 
@@ -43,3 +47,118 @@ def idle_priority() -> None:
     except (AttributeError, OSError):
         with contextlib.suppress(AttributeError, OSError):
             os.nice(19)
+
+
+# ---------------------------------------------------------------------- the camera
+@dataclass
+class Seen:
+    """A rendered frame with its tick index and the pose estimate at its capture."""
+
+    frame: object
+    k: int
+    pose_est: object
+
+
+class LatentCamera:
+    """A loop's camera with one tick of latency: ``capture`` takes this tick's frame and
+    returns the previous one (None on the first tick) to act on now; ``finish`` collects
+    this tick's. Frames render in ``proc`` (a ``datasets.render.RenderProcess``, left
+    open for the caller) or, with none, in one of its own when ``in_process`` is False,
+    else here. Noise is drawn in tick order either way: the same frames."""
+
+    def __init__(self, world, rc, proc=None, in_process: bool = False):
+        from uavguide.datasets.render import Renderer
+        from uavguide.datasets.render_process import RenderProcess
+
+        self.proc, self.renderer = None, None
+        self.job: tuple | None = None  # (k, pose_est) of the frame rendering
+        self.frame = None  # the frame rendered here this tick
+        self.pending: Seen | None = None  # the frame to act on next tick
+        self.own = proc is None  # a given render process is the caller's to close
+        if proc is not None:
+            proc.check_casts_for(rc)
+            self.proc = proc
+        elif not in_process:
+            self.proc = RenderProcess(world, rc, cast_threads=1)
+        else:
+            self.renderer = Renderer(world, rc)  # its own generator, seeded with rc.seed
+        self.K = self.proc.K if self.proc is not None else self.renderer.K
+
+    def capture(self, pose_true, k: int, pose_est, outputs, binning: int = 1) -> Seen | None:
+        if self.proc is not None:
+            self.proc.submit(pose_true, outputs, binning=binning)
+        else:
+            self.frame = self.renderer.render(pose_true, outputs=outputs, binning=binning)
+        self.job = (k, pose_est)
+        return self.pending
+
+    def finish(self) -> None:
+        if self.job is not None:
+            k, pose_est = self.job
+            frame = self.proc.result() if self.proc is not None else self.frame
+            self.pending, self.job, self.frame = Seen(frame, k, pose_est), None, None
+
+    def wait_ready(self) -> None:
+        if self.proc is not None:
+            self.proc.wait_ready()
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.release(owned=self.own)
+
+    def render_cpu_s(self) -> float:
+        """The render process's CPU seconds so far (0 when frames render here)."""
+        return self.proc.cpu_seconds() if self.proc is not None else 0.0
+
+
+# ---------------------------------------------------------------------- the worker
+class Job:
+    """Work sent to a ``Worker``: its future, and its arguments until it is done (the
+    caller may cancel it and do it itself)."""
+
+    def __init__(self, future: concurrent.futures.Future, args: tuple):
+        self.args: tuple | None = args
+        self.future = future
+        self.future.add_done_callback(self._done)
+
+    def _done(self, _future) -> None:
+        self.args = None  # its inputs (a depth frame) are no longer needed
+
+
+class Worker:
+    """Work only needed after the loop, at lower priority: ``submit(fn, *args)`` returns a
+    ``Job``. ``in_process``: run each job here at once; else in one worker process started
+    with ``init(*initargs)`` from a thread at niceness ``MAP_WORKER_NICE`` (a child
+    inherits its starting thread's niceness, so even its imports take only CPU the loop
+    and the render process leave). ``fn``, ``init`` and the arguments must pickle."""
+
+    def __init__(self, init, initargs: tuple, in_process: bool = False):
+        self.pool = None
+        if in_process:
+            init(*initargs)
+            return
+        from uavguide import spawn
+
+        self.pool = concurrent.futures.ProcessPoolExecutor(
+            1, mp_context=spawn.context(), initializer=init, initargs=initargs
+        )
+
+        def start():
+            lower_thread_priority()
+            with spawn.main_hidden():
+                self.pool.submit(int)
+
+        starter = threading.Thread(target=start, name="worker-start")
+        starter.start()
+        starter.join()
+
+    def submit(self, fn, *args) -> Job:
+        if self.pool is not None:
+            return Job(self.pool.submit(fn, *args), args)
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        future.set_result(fn(*args))
+        return Job(future, args)
+
+    def shutdown(self, wait: bool = False) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=wait, cancel_futures=True)

@@ -1,0 +1,113 @@
+"""The mapping flight's configuration (saved as RUN/config.yaml) and its segmenters."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from uavguide.control.drone import DroneLimits
+from uavguide.control.guidance_config import GuidanceConfig
+from uavguide.perception.road.centreline import RoadViewConfig
+from uavguide.perception.road.mapper import MapperConfig
+from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
+from uavguide.perception.road.road_end import LipConfig
+
+SEGMENTERS = ("plane", "learned")
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Everything a mapping flight depends on. Nested: ``view`` (the centre line in a
+    frame), ``guidance`` (the state machine's gains and rules), ``lip`` (the end survey's
+    lip test), ``road`` (the plane segmenter), ``mapper`` (the map), ``drone`` (limits)."""
+
+    world: str = "world1"
+    segmenter: str = "learned"  # the flight's: "learned" (perception.road.learned) | "plane"
+    # The map's cross sections come from ``map_segmenter`` (the same model and frames when it
+    # is ``segmenter``), run on every ``map_every``-th frame while tracking: each frame sees
+    # ~25 m of road, so at 10 Hz and <= 6 m/s a third of the frames still sees every 0.5 m
+    # of road a dozen times. The plane segmenter's edges follow the road's few-cm step down
+    # to the ground beside it, which the learned mask now and then runs over (1-1.5 m for
+    # 10-20 m of world2: maps 0.5 m off there; ROAD.md "Which segmenter where").
+    map_segmenter: str = "plane"
+    map_every: int = 3  # [frames]
+    end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"
+    learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
+    # camera: 10-20 Hz, rendered small (same 60 deg field of view) for speed
+    camera_hz: float = 10.0
+    width: int = 320  # [px]
+    height: int = 240  # [px]
+    hfov_deg: float = 60.0
+    noise_model: str = "stereo"  # depth noise: "stereo" | "none"
+    # which cross sections go into the map: those whose midpoint is on the mask's medial
+    # axis (within ``section_tol_cells``), not behind the launch pad ...
+    section_tol_cells: float = 1.2  # [grid cells]
+    start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
+    end_margin_m: float = 0.5  # [m] sections farther past the recognised end go; < 0 off
+    # pose estimate (GPS/IMU stand-in): true pose + noise
+    pose_sigma_xy_m: float = 0.0  # [m] per axis
+    pose_sigma_yaw_deg: float = 0.0  # [deg]
+    pose_noise_tau_s: float = 0.0  # [s] Gauss-Markov correlation time; 0 = white
+    # run and scoring
+    seed: int = 0
+    max_time_s: float = 600.0  # [s] simulated
+    iou_every: int = 5  # render the truth mask every Nth frame for road_iou_mean; 0 = never
+    # While the drone tracks the road with no end in view, frames are read out binned
+    # b x b (Renderer.render(binning=b)): 1 / b^2 of the rays and the noise of a b x b
+    # mean, the same size and K. Both segmenters' IoU on them equals full frames'
+    # (docs/ROAD.md). Near the end, lost or launching: whole frames. 1 = always whole.
+    flight_binning: int = 2
+    # The command of tick k comes from the frame of tick k - 1, as on a real drone, where a
+    # frame is processed while the next is taken. True: the simulator renders frame k in a
+    # child process (datasets.render.RenderProcess, one core) while this one segments frame
+    # k - 1 (the other core); False: both here, one after the other (the same frames).
+    render_async: bool = True
+    # The map segmenter's frames (when it is not the flight's segmenter) are segmented in
+    # a worker process at lower priority: the map is built after the flight, so nothing
+    # waits for them, and the process takes the CPU the loop and the render process
+    # leave (a thread would share this process's GIL with the loop). False: here, in
+    # the loop (the same map).
+    map_async: bool = True
+    progress: bool = True  # tqdm bar over the road length
+    plot: bool = True  # RUN/map.png
+    view: RoadViewConfig = field(default_factory=RoadViewConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    lip: LipConfig = field(default_factory=LipConfig)
+    road: RoadPlaneConfig = field(default_factory=RoadPlaneConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    drone: DroneLimits = field(default_factory=DroneLimits)
+
+    def __post_init__(self):
+        def need(ok: bool, name: str, why: str):
+            if not ok:
+                raise ValueError(f"MappingConfig.{name}={getattr(self, name)!r}: {why}")
+
+        need(self.segmenter in SEGMENTERS, "segmenter", f"must be one of {SEGMENTERS}")
+        need(self.end_segmenter in SEGMENTERS, "end_segmenter", f"must be one of {SEGMENTERS}")
+        need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
+        need(self.map_every >= 1, "map_every", "must be >= 1")
+        b = self.flight_binning
+        need(
+            isinstance(b, int) and b >= 1 and self.width % b == 0 and self.height % b == 0,
+            "flight_binning",
+            f"must be an integer >= 1 dividing {self.width}x{self.height}",
+        )
+        need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
+        need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
+        need(1.0 <= self.camera_hz <= 50.0, "camera_hz", "must be in [1, 50] Hz")
+        need(self.max_time_s > 0, "max_time_s", "must be > 0")
+        for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s",
+                     "iou_every", "section_tol_cells", "start_clip_m"):  # fmt: skip
+            need(getattr(self, name) >= 0, name, "must be >= 0")
+
+
+def make_segmenter(cfg: MappingConfig, name: str | None = None):
+    """The road segmenter named ``name`` (default ``cfg.segmenter``); ``learned`` is
+    imported only when asked for (it loads ONNX Runtime)."""
+    if (name or cfg.segmenter) == "plane":
+        return RoadPlaneSegmenter(cfg.road)
+    from uavguide.perception.road.learned import RoadModelSegmenter
+
+    try:  # the model path is resolved (and checked) by the segmenter itself
+        return RoadModelSegmenter(cfg.learned_model, plane_config=cfg.road)
+    except (OSError, ValueError) as e:
+        raise RuntimeError(f"segmenter 'learned': {e} (set learned_model=...)") from e

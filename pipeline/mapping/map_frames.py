@@ -1,0 +1,207 @@
+"""What of the flight's frames goes into the map, and the map built from them.
+
+Every ``map_every``-th frame taken while tracking the road is segmented by
+``map_segmenter`` (in a low-priority worker process when it is not the flight's own) and
+goes to ``perception.road.mapper.RoadMapper`` after the flight, with only the cross
+sections worth keeping: the midpoint on the mask's medial axis along the section
+(``section_on_axis``: drops cuts across a hairpin or cut short by a hole), not behind the
+launch pad over the first ``start_clip_m``, not more than ``end_margin_m`` past the
+recognised end. ``build_map`` cuts the map at the launch pad and that end (the drone's own
+estimates, not truth).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from uavguide.perception import camera
+from uavguide.perception.road.centreline import mask_ridge, section_on_axis
+from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
+from uavguide.pipeline.runtime import Job, Worker
+
+
+@dataclasses.dataclass(frozen=True)
+class MapContext:
+    """What ``mappable`` needs of the guidance, as it was when the frame was taken."""
+
+    path_length: float  # [m] flown
+    launch_from: np.ndarray  # (2,) [m]
+    launch_yaw: float  # [rad]
+
+    @staticmethod
+    def of(guidance) -> MapContext:
+        return MapContext(guidance.path_length, np.array(guidance.launch_from, float),
+                          guidance.launch_yaw)  # fmt: skip
+
+
+def mappable(seg, distance, T_world_cam: np.ndarray, at: MapContext, cfg: MappingConfig):
+    """The segmentation with only the cross sections the map should take.
+
+    Dropped: sections whose midpoint is off the mask's medial axis (``section_on_axis``:
+    the segmenter's cuts across a hairpin), and, over the first ``start_clip_m`` of the
+    flight, sections behind the launch pad (the drone starts above the road's start, and
+    the flat ground just beyond a road's end joins the mask there). ``distance``: the
+    mask's ``MaskDistance`` (None: no medial-axis test); ``at``: the guidance then.
+    """
+    left, right = seg.edges_cam
+    if len(left) == 0:
+        return seg
+    keep = np.ones(len(left), bool)
+    if distance is not None:
+        keep &= section_on_axis(seg, distance, tol_cells=cfg.section_tol_cells)
+    if at.path_length < cfg.start_clip_m:
+        c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
+        yaw0 = at.launch_yaw
+        keep &= (c - at.launch_from) @ np.array([math.cos(yaw0), math.sin(yaw0)]) >= 0
+    if keep.all():
+        return seg
+    return _keep_sections(seg, keep)
+
+
+def _keep_sections(seg, keep: np.ndarray):
+    """The segmentation with only its cross sections where ``keep`` (M,) bool; the world
+    fields are dropped (the map moves the camera-frame edges with the frame's pose)."""
+    left, right = seg.edges_cam
+    return dataclasses.replace(
+        seg,
+        edges_px=(seg.edges_px[0][keep], seg.edges_px[1][keep]),
+        edges_cam=(left[keep], right[keep]),
+        center_px=seg.center_px[keep],
+        center_cam=seg.center_cam[keep],
+        edges_world=None,
+        center_world=None,
+    )
+
+
+def slim(seg):
+    """The segmentation without its images (kept for the map until the flight ends)."""
+    return dataclasses.replace(seg, mask=np.zeros((1, 1), bool), surface=None,
+                               height_above_plane=np.zeros((1, 1), np.float32))  # fmt: skip
+
+
+def clip_beyond_end(seg, T_world_cam, end, cfg: MappingConfig):
+    """(segmentation, number dropped): sections past the road end the drone recognised.
+
+    The end comes from its sights 4.5-6.5 m ahead (``Guidance._end_estimate``); from
+    nearer, the segmenter joins the flat ground beyond a road's end to the road, so later
+    frames see road there. Sections more than ``end_margin_m`` past it are dropped.
+    """
+    left, right = seg.edges_cam
+    if end is None or len(left) == 0 or cfg.end_margin_m < 0:
+        return seg, 0
+    point, direction = end
+    c = camera.transform_points(T_world_cam, 0.5 * (left + right))[:, :2]
+    rel = c - point
+    beyond = (rel @ direction > cfg.end_margin_m) & (np.linalg.norm(rel, axis=1) < 10.0)
+    if not beyond.any():
+        return seg, 0
+    keep = ~beyond
+    return _keep_sections(seg, keep), int(beyond.sum())
+
+
+def map_sections(map_model, depth, K, T_est, at: MapContext, cfg: MappingConfig,
+                 cpu: list | None = None):  # fmt: skip
+    """The map segmenter's mappable sections of one frame (without images), or None;
+    the CPU seconds of its thread are appended to ``cpu``."""
+    c0 = time.thread_time()
+    try:
+        mseg = map_model.segment(depth, K, T_est)
+        if not mseg.ok:
+            return None
+        ridge = mask_ridge(mseg.mask, mseg.plane[3], K, cfg.view)[1]
+        return slim(mappable(mseg, ridge, T_est, at, cfg))
+    finally:
+        if cpu is not None:
+            cpu.append(time.thread_time() - c0)
+
+
+# ---------------------------------------------------------------------- the map worker
+_WORKER: dict = {}  # in the map worker: its segmenter and config
+
+
+def _worker_start(cfg: MappingConfig) -> None:
+    """The map worker's start: OpenCV on one thread (two processes keep both cores busy)
+    and its own map segmenter."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    _WORKER["model"] = make_segmenter(cfg, cfg.map_segmenter)
+    _WORKER["cfg"] = cfg
+
+
+def _worker_job(depth, K, T_est, at) -> tuple:
+    """In the map worker: ``map_sections`` of one frame and its CPU seconds."""
+    cpu: list[float] = []
+    sections = map_sections(_WORKER["model"], depth, K, T_est, at, _WORKER["cfg"], cpu)
+    return sections, cpu[0]
+
+
+def start_map_worker(cfg: MappingConfig) -> Worker:
+    """The map segmenter's worker (``map_async``: a process at lower priority; else here)."""
+    return Worker(_worker_start, (cfg,), in_process=not cfg.map_async)
+
+
+def submit_map_frame(worker: Worker, depth, K, T_est, at: MapContext) -> Job:
+    return worker.submit(_worker_job, depth, K, T_est, at)
+
+
+def collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig) -> None:
+    """The map frames still in the worker when the flight ends: this process segments
+    the ones not started yet, from the last back, while the worker goes on from the
+    first (the worker lags behind the loop at its lower priority; so the backlog takes
+    both cores). Their sections replace the jobs in ``observations``, their CPU seconds
+    go into ``worker_cpu``."""
+    jobs = [i for i, (o, _, _) in enumerate(observations) if isinstance(o, Job)]
+    here = None
+    for i in reversed(jobs):
+        job = observations[i][0]
+        args = job.args
+        if args is None or not job.future.cancel():
+            break  # the worker has it (or had it): this one and all before it are its
+        if here is None:
+            here = make_segmenter(cfg, cfg.map_segmenter)
+        observations[i] = (map_sections(here, *args, cfg, worker_cpu), *observations[i][1:])
+    for i in jobs:
+        job = observations[i][0]
+        if isinstance(job, Job):
+            sections, cpu_s = job.future.result()
+            observations[i] = (sections, *observations[i][1:])
+            worker_cpu.append(cpu_s)
+
+
+# ---------------------------------------------------------------------- the map
+def build_map(mapper, start_xy, end_xy):
+    """``mapper.build`` cut at the launch pad (the drone took off above the road's start:
+    its own pose, not truth) and at the road end it recognised."""
+    return extend_to_start(mapper.build(start=start_xy, end=end_xy), start_xy)
+
+
+def extend_to_start(road_map, start_xy, max_gap_m: float = 2.0):
+    """The map's line continued straight back to level with the launch pad.
+
+    The drone took off above the road's start, but the first metre or so of road has
+    ragged cuts (the road's start edge) that the mapper drops, so the line may begin a
+    little after it. Only the pad's position ALONG the line's start tangent is used.
+    """
+    line = np.asarray(road_map.centerline, float)
+    if start_xy is None or len(line) < 5:
+        return road_map
+    tan = line[0, :2] - line[4, :2]
+    tan /= max(float(np.linalg.norm(tan)), 1e-9)  # (2,) pointing back, out of the line
+    gap = float((np.asarray(start_xy, float) - line[0, :2]) @ tan)
+    if not 0.05 < gap <= max_gap_m:
+        return road_map
+    step = float(np.median(np.diff(road_map.s))) if len(road_map.s) > 1 else 0.5
+    k = np.append(np.arange(step, gap, step), gap)[::-1]  # (n,) [m] back from line[0]
+    new = np.column_stack([line[0, :2] + k[:, None] * tan, np.full(len(k), line[0, 2])])
+    pts = np.vstack([new, line])
+    s_new = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts[:, :2], axis=0),
+                                                           axis=1))])  # fmt: skip
+    widths = np.concatenate([np.full(len(k), road_map.widths[0]), road_map.widths])
+    settings = dict(road_map.settings, start_extension_m=round(gap, 3))
+    return dataclasses.replace(road_map, centerline=pts, s=s_new, widths=widths,
+                               settings=settings)  # fmt: skip

@@ -1,0 +1,161 @@
+"""The mapping flight's scores, its flight log and the summary rows of a batch.
+
+Ground truth (the world's centre line, the rendered semantic mask, the terrain height)
+is used here only, to score; nothing here feeds back into the flight.
+
+Metrics: ``centerline_error_mean_m`` / ``_max_m`` / ``_rms_m`` and ``coverage``
+(``perception.road.mapper.centerline_errors`` against the true centre line),
+``road_iou_mean`` (segmentation vs the rendered truth mask every ``iou_every``-th frame),
+``flight_time_s`` (simulated), ``realtime_factor`` (simulated s per wall s of the loop;
+setup and map building are ``setup_s``/``build_s``), ``frames``, ``lost_events``,
+``segmenter``, ``map_segmenter``, ``end_survey`` (which estimate was used and how far each
+lay past the true end), ``completed`` (the end was recognised), ``end_error_m`` (the
+drone's final distance along the road to the true end), ``frames_binned`` (read out
+binned, ``flight_binning``), ``max_height_above_ground_m`` (true, the rule is 20 m),
+``tick_ms`` / ``tick_cpu_ms`` (split per tick; CPU of the loop's own thread),
+``map_worker_cpu_ms`` and ``render_process_cpu_ms`` (the map worker's and the render
+process's CPU per tick: with the loop's, what the flight asks of the machine's cores).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from uavguide.config import atomic_write_text
+from uavguide.perception.road.mapper import centerline_errors
+
+FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
+                  "height_true", "speed_cmd", "seg_ok")  # fmt: skip
+SUMMARY_KEYS = ("world", "road_length_m", "completed", "centerline_error_mean_m",
+                "centerline_error_max_m", "coverage", "road_iou_mean", "lost_events",
+                "flight_time_s", "realtime_factor")  # fmt: skip
+_SHORT = {"road_length_m": "length_m", "centerline_error_mean_m": "err_mean_m",
+          "centerline_error_max_m": "err_max_m", "road_iou_mean": "iou",
+          "flight_time_s": "flight_s", "realtime_factor": "realtime"}  # fmt: skip
+
+
+def iou(pred: np.ndarray, truth: np.ndarray) -> float | None:
+    """Intersection over union of two (H, W) bool masks; None when both are empty."""
+    union = int((pred | truth).sum())
+    if union == 0:
+        return None
+    return float((pred & truth).sum()) / union
+
+
+def with_true_heights(rows: np.ndarray, world) -> np.ndarray:
+    """The flight log with its ``height_true`` column (the drone's true height above the
+    ground below it: scoring only, so not computed in the loop)."""
+    if len(rows):
+        rows[:, 9] = rows[:, 3] - world.ground_height(rows[:, 1], rows[:, 2])
+    return rows
+
+
+def write_flight_csv(path: Path, rows: np.ndarray) -> None:
+    out = io.StringIO()
+    out.write(",".join(FLIGHT_COLUMNS) + "\n")
+    if len(rows):
+        np.savetxt(out, rows, delimiter=",", fmt="%.6g")
+    atomic_write_text(path, out.getvalue())
+
+
+def _end_error(world, rows: np.ndarray) -> float | None:
+    if not len(rows):
+        return None
+    s_end, _ = world.project_to_road(rows[-1, 1], rows[-1, 2])
+    return float(world.length - float(s_end))
+
+
+def _survey_scores(world, survey: dict) -> dict:
+    """The end survey's record, with how far [m] past the true end (along the road's last
+    direction) its first estimate, the survey mask's end and the end it settled on lay."""
+    out = dict(survey)
+    x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
+    d = np.array([math.cos(yaw), math.sin(yaw)])
+    for key in ("first_estimate", "mask_end", "end"):
+        if key in survey:
+            out[f"{key}_past_true_end_m"] = float((np.asarray(survey[key]) - (x, y)) @ d)
+    return out
+
+
+def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: float,
+                   t_world: float) -> dict:  # fmt: skip
+    """The metrics of one flight (``flight.fly``'s ``res``) and its map."""
+    timer, frames = res["timer"], max(1, res["frames"])
+    rows = res["rows"]
+    err = {"mean": None, "max": None, "rms": None, "coverage": 0.0}
+    if road_map is not None:
+        err = centerline_errors(road_map.centerline, world.centerline)
+    sim, wall = res["flight_time_s"], res["loop_wall_s"]
+    cpu = sum(timer.cpu.values())
+    heights = rows[:, 9] if len(rows) else np.zeros(0)
+    return {
+        "world": world.name,
+        "segmenter": cfg.segmenter,
+        "map_segmenter": cfg.map_segmenter,
+        "completed": res["final_state"] == "end",
+        "final_state": res["final_state"],
+        "road_length_m": float(world.length),
+        "map_length_m": float(road_map.length) if road_map is not None else 0.0,
+        "centerline_error_mean_m": err["mean"],
+        "centerline_error_max_m": err["max"],
+        "centerline_error_rms_m": err["rms"],
+        "coverage": err["coverage"],
+        "road_iou_mean": float(np.mean(res["ious"])) if res["ious"] else None,
+        "iou_frames": len(res["ious"]),
+        "flight_time_s": sim,
+        "realtime_factor": sim / wall if wall > 0 else None,
+        "realtime_factor_cpu": sim / cpu if cpu > 0 else None,
+        "frames": res["frames"],
+        "frames_binned": res["frames_binned"],
+        "frames_mapped": res["mapper"].n_frames,
+        "lost_events": res["lost_events"],
+        "end_error_m": _end_error(world, rows),
+        "end_survey": _survey_scores(world, res["end_survey"]),
+        "path_length_m": res["path_length_m"],
+        "max_height_above_ground_m": float(heights.max()) if len(heights) else None,
+        "min_height_above_ground_m": float(heights.min()) if len(heights) else None,
+        "tick_ms": {k: 1e3 * v / frames for k, v in timer.total.items()},
+        "tick_cpu_ms": {k: 1e3 * v / frames for k, v in timer.cpu.items()},
+        "map_worker_cpu_ms": 1e3 * res["worker_cpu_s"] / frames,
+        "render_process_cpu_ms": 1e3 * res["render_cpu_s"] / frames,
+        "loop_wall_s": wall,
+        "setup_s": res["setup_s"] + t_world,
+        "build_s": build_s,
+        "map_error": build_error,
+        "pose_noise": {
+            "sigma_xy_m": cfg.pose_sigma_xy_m,
+            "sigma_yaw_deg": cfg.pose_sigma_yaw_deg,
+            "tau_s": cfg.pose_noise_tau_s,
+        },  # fmt: skip
+    }
+
+
+def fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+def summary_row(metrics: dict) -> dict:
+    return {_SHORT.get(k, k): metrics.get(k, "") for k in SUMMARY_KEYS}
+
+
+def aggregate_row(rows: list[dict]) -> dict:
+    """Completed count; means of the errors and IoU; worst max error, coverage, realtime."""
+    agg: dict = {"world": f"all ({len(rows)})"}
+
+    def vals(k):
+        v = np.array([r[k] for r in rows if isinstance(r.get(k), (int, float))
+                      and not isinstance(r.get(k), bool)], float)  # fmt: skip
+        return v[np.isfinite(v)]
+
+    agg["length_m"] = float(vals("length_m").mean()) if len(vals("length_m")) else ""
+    agg["completed"] = f"{sum(bool(r['completed']) for r in rows)}/{len(rows)}"
+    for k, how in (("err_mean_m", np.mean), ("err_max_m", np.max), ("coverage", np.min),
+                   ("iou", np.mean), ("lost_events", np.sum), ("flight_s", np.mean),
+                   ("realtime", np.min)):  # fmt: skip
+        v = vals(k)
+        agg[k] = float(how(v)) if len(v) else ""
+    return agg

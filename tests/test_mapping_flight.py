@@ -1,0 +1,179 @@
+"""The summer mapping flight: config, CLI, the map worker, and closed-loop flights with bounds.
+
+The closed-loop flights use a short generated road (150 m, a 5.4 m hairpin at s = 133 m)
+so that they stay well under a minute on two shared cores.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from uavguide.config import ConfigError, apply_overrides, load_config
+from uavguide.datasets.world import World, WorldConfig
+from uavguide.perception.road.map_file import load_map
+from uavguide.pipeline.mapping import cli
+from uavguide.pipeline.mapping.cli import run_mapping
+from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
+from uavguide.pipeline.mapping.flight import TICK_PARTS, render_config
+from uavguide.pipeline.mapping.map_frames import (
+    MapContext,
+    collect_map_frames,
+    map_sections,
+    start_map_worker,
+    submit_map_frame,
+)
+
+METRIC_KEYS = (
+    "centerline_error_mean_m", "centerline_error_max_m", "centerline_error_rms_m", "coverage",
+    "road_iou_mean", "flight_time_s", "realtime_factor", "frames", "lost_events", "segmenter",
+    "completed", "tick_ms", "max_height_above_ground_m",
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def short_world():
+    cfg = WorldConfig(seed=9, length_min_m=150.0, length_max_m=150.0, descent_min_m=8.0,
+                      descent_max_m=8.0, n_trees=40, n_rocks=30)  # fmt: skip
+    return World(cfg, name="test-hairpin")
+
+
+@pytest.fixture(scope="module")
+def flight(short_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("map")
+    cfg = MappingConfig(progress=False)
+    return out, run_mapping(short_world, out, cfg)
+
+
+def test_config_file_matches_defaults_and_rejects_unknown_keys():
+    assert load_config(MappingConfig, "configs/mapping.yaml") == MappingConfig()
+    with pytest.raises(ConfigError, match="nope"):
+        apply_overrides(MappingConfig(), ["nope=1"])
+    with pytest.raises(ConfigError):
+        apply_overrides(MappingConfig(), ["guidance.max_height_m=25"])  # the 20 m rule
+    cfg = apply_overrides(MappingConfig(), ["road.fit_points=3000", "mapper.bin_m=1.0"])
+    assert cfg.road.fit_points == 3000 and cfg.mapper.bin_m == 1.0
+
+
+def test_cli_errors_are_clear(tmp_path, capsys, monkeypatch):
+    assert cli.main(["--world", "world1", "--out", str(tmp_path), "--set", "nope=1"]) == 2
+    assert "nope" in capsys.readouterr().err
+    rc = cli.main(["--world", "world1", "--out", str(tmp_path), "--segmenter", "learned",
+                   "--set", "learned_model=models/nope.onnx"])  # fmt: skip
+    assert rc == 2
+    assert "learned_model" in capsys.readouterr().err
+
+
+def test_batch_writes_rows_and_aggregate(tmp_path, monkeypatch, capsys):
+    def fake(name, out, cfg):
+        return {"world": name, "road_length_m": 100.0, "completed": name != "seed:2",
+                "centerline_error_mean_m": 0.1, "centerline_error_max_m": 0.3 + 0.1 * len(name),
+                "coverage": 0.99, "road_iou_mean": 0.9, "lost_events": 1, "flight_time_s": 20.0,
+                "realtime_factor": 6.0}  # fmt: skip
+
+    monkeypatch.setattr(cli, "run_mapping", fake)
+    rc = cli.main(["--worlds", "world1,seed:1..2", "--out", str(tmp_path)])
+    assert rc == 1  # seed:2 did not finish
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert [r["world"] for r in rows] == ["world1", "seed:1", "seed:2", "all (3)"]
+    assert rows[-1]["completed"] == "2/3" and rows[-1]["lost_events"] == 3
+    assert rows[-1]["err_max_m"] == pytest.approx(0.9)
+    assert "all (3)" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- closed loop
+def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
+    out, m = flight
+    assert m["completed"], m["final_state"]
+    assert m["coverage"] >= 0.95
+    assert m["centerline_error_mean_m"] <= 0.3
+    assert m["centerline_error_max_m"] <= 1.0
+    assert abs(m["end_error_m"]) <= 8.0  # stopped with the road's end in view
+    assert m["max_height_above_ground_m"] <= 20.0
+    assert m["lost_events"] <= 2
+
+
+def test_flight_outputs(flight, short_world):
+    out, m = flight
+    saved = json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(saved)
+    assert set(saved["tick_ms"]) == set(TICK_PARTS)
+    # the CPU each tick asked of the machine: the loop's thread, the map worker thread
+    # (a plane segmentation every map_every-th frame) and the render process (a cast)
+    assert 0 < saved["tick_cpu_ms"]["segment"] < saved["tick_ms"]["segment"] * 1.5
+    assert saved["map_worker_cpu_ms"] > 0 and saved["render_process_cpu_ms"] > 1.0
+    assert saved["segmenter"] == "learned" and saved["frames"] > 100
+    # the map's sections come from the plane segmenter on every map_every-th frame
+    assert saved["map_segmenter"] == "plane"
+    assert 0 < saved["frames_mapped"] <= saved["frames"] / MappingConfig().map_every + 1
+    road_map = load_map(out / "map.json")  # validated on load
+    assert road_map.world == "test-hairpin"
+    assert len(road_map.centerline) > 200 and road_map.length == pytest.approx(150.0, abs=5.0)
+    for name in ("map.png", "config.yaml", "log.txt", "flight.csv"):
+        assert (out / name).stat().st_size > 0
+    log_text = (out / "log.txt").read_text()
+    assert "road ends" in log_text and "surveying the end" in log_text
+    assert saved["end_survey"]["used"] in ("step", "first", "survey")
+    assert load_config(MappingConfig, out / "config.yaml").world == "test-hairpin"
+
+
+def test_the_flight_in_one_process_gives_the_same_map(flight, short_world, tmp_path):
+    """map_async only moves the map segmenter's frames to a worker process (and its
+    backlog, split with this one at the end), render_async the frames' rendering to a
+    render process: all in this process, the same map, the same file."""
+    out, _ = flight
+    cfg = MappingConfig(progress=False, plot=False, map_async=False, render_async=False)
+    run_mapping(short_world, tmp_path, cfg)
+    assert (tmp_path / "map.json").read_bytes() == (out / "map.json").read_bytes()
+
+
+def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
+    """At the flight's end the frames the worker has not started are segmented here, the
+    last first: every frame gets the sections the worker would give it, and both took
+    some (the worker is still starting when the flight 'ends' right after the jobs)."""
+    from uavguide.datasets.render import Renderer
+    from uavguide.perception import camera
+
+    cfg = MappingConfig(progress=False, plot=False)
+    renderer = Renderer(short_world, render_config(cfg))
+    here = make_segmenter(cfg, cfg.map_segmenter)
+    at = MapContext(100.0, np.zeros(2), 0.0)  # past the start clip
+    args = []
+    for s_m in np.arange(20.0, 130.0, 10.0):
+        x, y, z, yaw = (float(v) for v in short_world.road_point(s_m))
+        pose = camera.Pose(x, y, z + 17.0, 0.0, 0.0, yaw)
+        frame = renderer.render(pose, rng=int(s_m), outputs=("depth",))
+        args.append((frame.depth, frame.K, camera.world_from_camera(pose), at))
+    want = [map_sections(here, *a, cfg) for a in args]
+    worker = start_map_worker(cfg)
+    try:
+        obs = [(submit_map_frame(worker, *a), a[2], k) for k, a in enumerate(args)]
+        jobs = [o for o, _, _ in obs]
+        cpu: list[float] = []
+        collect_map_frames(obs, cpu, cfg)
+    finally:
+        worker.shutdown(wait=True)
+    assert len(cpu) == len(args) and all(c > 0 for c in cpu)
+    by_worker = sum(not j.future.cancelled() for j in jobs)
+    assert 1 <= by_worker < len(args)  # the first ones the worker's, the rest here
+    assert all(j.future.cancelled() for j in jobs[by_worker:])
+    assert sum(exp is not None and len(exp.edges_cam[0]) > 0 for exp in want) >= 5
+    for (got, _, _), exp in zip(obs, want, strict=True):
+        assert (got is None) == (exp is None)
+        if exp is not None:
+            for a, b in zip(got.edges_cam, exp.edges_cam, strict=True):
+                np.testing.assert_array_equal(a, b)
+
+
+def test_recovery_from_an_offset_start(short_world, tmp_path):
+    """Launched 9 m beside the road: no road below, so the drone climbs and searches; it
+    must find the road and map some of it, and say so in the log, without crashing."""
+    cfg = MappingConfig(progress=False, plot=False, max_time_s=30.0, iou_every=0)
+    m = run_mapping(short_world, tmp_path, cfg, start_offset=(0.0, 9.0))
+    text = (tmp_path / "log.txt").read_text()
+    assert "lost" in text or "off below" in text
+    assert "found again" in text or "-> track" in text
+    assert m["frames_mapped"] > 10
+    assert (tmp_path / "metrics.json").is_file()
