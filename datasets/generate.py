@@ -13,7 +13,9 @@ Reproducible and resumable: frame i's random draws come from
 depend on the worker count; each file is written atomically and a frame's JSON sidecar
 (``labels/NNNNNN.json``) is written last, so a frame with its sidecar is complete and a
 re-run skips it. ``annotations.json`` is assembled from the sidecars at the end.
-Format and seed ranges: docs/DATASET.md.
+Frames render world by world (``by_world``), each world's scene built once per worker.
+``--shard K/N`` renders one part of the dataset and ``uavguide dataset merge`` joins the
+parts (``datasets/shards.py``). Format, seed ranges and shards: docs/DATASET.md.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -31,8 +32,7 @@ import numpy as np
 
 from uavguide import config as cfgmod
 from uavguide import spawn
-from uavguide.angles import wrap_angle
-from uavguide.datasets import coco
+from uavguide.datasets import coco, sampling
 from uavguide.datasets.noise import NoiseConfig
 from uavguide.perception import camera
 from uavguide.rules import SEM_CAR
@@ -147,115 +147,6 @@ def check_world_overrides(overrides: tuple[str, ...]) -> None:
         from uavguide.datasets import world as wmod
 
         cfgmod.apply_overrides(wmod.WorldConfig(), list(overrides))
-
-
-# ---------------------------------------------------------------------------- sampling
-def _road_sample(world, rng: np.random.Generator, margin: float) -> tuple[float, ...]:
-    lo, hi = margin, max(margin, world.length - margin)
-    s = float(rng.uniform(lo, hi))
-    x, y, z, yaw = (float(v) for v in world.road_point(s))
-    return x, y, z, yaw
-
-
-def _angles(rng: np.random.Generator, cfg: DatasetConfig) -> tuple[float, float, float]:
-    rp = math.radians(cfg.roll_pitch_max_deg)
-    roll, pitch = (float(v) for v in rng.uniform(-rp, rp, size=2))
-    yaw = float(rng.uniform(-math.pi, math.pi))
-    return roll, pitch, yaw
-
-
-def _target_pixel(rng, cfg: DatasetConfig, kind: str, car_len_px: float) -> tuple[float, float]:
-    """Where the car centre should land in the image (continuous pixel coordinates)."""
-    w, h = cfg.width, cfg.height
-    if kind == "border":
-        edge = int(rng.integers(4))  # 0 left, 1 right, 2 top, 3 bottom
-        inside = float(rng.uniform(*cfg.border_cut_range)) * car_len_px
-        along = float(rng.uniform(0.0, w if edge >= 2 else h))
-        if edge == 0:
-            return inside, along
-        if edge == 1:
-            return w - inside, along
-        if edge == 2:
-            return along, inside
-        return along, h - inside
-    m = cfg.interior_margin * car_len_px
-    mu, mv = min(m, w / 2.0), min(m, h / 2.0)
-    return float(rng.uniform(mu, w - mu)), float(rng.uniform(mv, h - mv))
-
-
-def _drone_over_point(
-    world, p_world: np.ndarray, uv, angles, altitude: float, K: np.ndarray
-) -> camera.Pose:
-    """Drone pose with ``angles`` (roll, pitch, yaw) that sees ``p_world`` at pixel ``uv``
-    while ``altitude`` above the ground below it.
-
-    The camera sits at C(t) = p - t * ray (t = the point's z-depth); the nearest t with
-    C.z - ground(C.xy) = altitude is found by three rounds of a 64-point grid search
-    (robust on steep slopes, where a fixed-point iteration diverges)."""
-    roll, pitch, yaw = angles
-    R = camera.world_from_camera(camera.Pose(0.0, 0.0, 0.0, roll, pitch, yaw))[:3, :3]
-    ray = R @ np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])
-    lo, hi = 0.0, (altitude + 200.0) / max(-ray[2], 1e-3)  # [m] z-depth bracket
-    for _ in range(3):
-        t = np.linspace(lo, hi, 64)
-        c = p_world[None, :] - t[:, None] * ray[None, :]  # (64, 3)
-        excess = c[:, 2] - np.asarray(world.ground_height(c[:, 0], c[:, 1])) - altitude
-        above = np.flatnonzero(excess >= 0.0)
-        if len(above) == 0:
-            break  # never high enough in the bracket: keep the top of it
-        k = int(above[0])
-        lo, hi = (t[k - 1], t[k]) if k > 0 else (t[0], t[0])
-    t_best = hi
-    c = p_world - t_best * ray
-    return camera.Pose(float(c[0]), float(c[1]), float(c[2]), roll, pitch, yaw)
-
-
-def sample_frame(world, renderer, cfg: DatasetConfig, rng: np.random.Generator, kind: str):
-    """Place the car (or remove it) in ``renderer`` and return the drone pose."""
-    roll, pitch, yaw = _angles(rng, cfg)
-    altitude = float(rng.uniform(*cfg.altitude_m))
-    if kind == "negative":
-        x, y, _, road_yaw = _road_sample(world, rng, cfg.road_end_margin_m)
-        r = float(rng.uniform(0.0, cfg.negative_offset_m))
-        a = float(rng.uniform(-math.pi, math.pi))
-        x, y = x + r * math.cos(a), y + r * math.sin(a)
-        renderer.set_car(None)
-        g = float(np.asarray(world.ground_height(x, y)))
-        return camera.Pose(x, y, g + altitude, roll, pitch, yaw), None
-    x, y, _, road_yaw = _road_sample(world, rng, cfg.road_end_margin_m)
-    lat_max = max(0.0, min(cfg.car_lateral_max_m, world.road_width / 2.0 - 0.9))
-    lat = float(rng.uniform(-lat_max, lat_max))
-    cx, cy = x - math.sin(road_yaw) * lat, y + math.cos(road_yaw) * lat
-    if rng.random() < cfg.random_heading_share:
-        car_yaw = float(rng.uniform(-math.pi, math.pi))
-    else:
-        noise = math.radians(cfg.heading_noise_deg)
-        car_yaw = wrap_angle(road_yaw + float(rng.uniform(-noise, noise)))
-    state = renderer.set_car(cx, cy, car_yaw)
-    geo = renderer.car_geometry
-    centre = camera.transform_points(
-        state.world_from_body(), np.array([0.0, 0.0, geo.centre_height_m])
-    )
-    K = renderer.K
-    car_len_px = K[0, 0] * geo.length_m / max(altitude - geo.centre_height_m, 1.0)
-    uv = _target_pixel(rng, cfg, kind, car_len_px)
-    pose = _drone_over_point(world, centre, uv, (roll, pitch, yaw), altitude, K)
-    return pose, (cx, cy, car_yaw)
-
-
-def frame_kind(cfg: DatasetConfig, rng: np.random.Generator) -> str:
-    u = rng.random()
-    if u < cfg.negative_share:
-        return "negative"
-    if u < cfg.negative_share + cfg.border_cut_share:
-        return "border"
-    return "car"
-
-
-def frame_look(cfg: DatasetConfig, rng: np.random.Generator) -> str:
-    if cfg.look != "mixed":
-        return cfg.look
-    return "winter" if rng.random() < cfg.winter_share else "summer"
 
 
 # ---------------------------------------------------------------------------- records
@@ -382,14 +273,14 @@ class FrameRenderer:
         # The frame's look and kind are drawn once; each attempt re-draws the poses only,
         # so the kind shares hold whatever the re-draw rate.
         rng = np.random.default_rng([self.seed, code, index])
-        look = frame_look(cfg, rng)
-        kind = frame_kind(cfg, rng)
+        look = sampling.frame_look(cfg, rng)
+        kind = sampling.frame_kind(cfg, rng)
         for attempt in range(cfg.max_attempts):
             rng = np.random.default_rng([self.seed, code, index, attempt + 1])
             if attempt == cfg.max_attempts - 1:
                 kind = "negative"  # last resort: a clean negative always exists
             world, renderer = self._renderer(world_name, look)
-            pose, _ = sample_frame(world, renderer, cfg, rng, kind)
+            pose, _ = sampling.sample_frame(world, renderer, cfg, rng, kind)
             if renderer.car is not None:
                 above_car = pose.z - renderer.car.z  # [m]
                 lo, hi = cfg.altitude_m

@@ -12,7 +12,7 @@ import yaml
 
 from uavguide import config as cfgmod
 from uavguide.angles import wrap_angle
-from uavguide.datasets import coco, generate
+from uavguide.datasets import coco, generate, sampling
 from uavguide.perception import camera
 
 SEED = 1  # its 12 frames hold 6 interior cars, 4 border cuts and 2 negatives
@@ -160,10 +160,10 @@ def test_split_world_ranges_are_disjoint():
 def test_frame_kind_and_look_shares():
     cfg = generate.DatasetConfig()
     rngs = [np.random.default_rng([1, i]) for i in range(20000)]
-    kinds = [generate.frame_kind(cfg, r) for r in rngs]
+    kinds = [sampling.frame_kind(cfg, r) for r in rngs]
     assert abs(kinds.count("negative") / len(kinds) - cfg.negative_share) < 0.01
     assert abs(kinds.count("border") / len(kinds) - cfg.border_cut_share) < 0.01
-    looks = [generate.frame_look(cfg, r) for r in rngs[:4000]]
+    looks = [sampling.frame_look(cfg, r) for r in rngs[:4000]]
     assert abs(looks.count("winter") / len(looks) - 0.5) < 0.03
 
 
@@ -176,7 +176,7 @@ def test_drone_is_placed_to_see_the_point(base):
         ((10.0, 470.0), (0.05, -0.08, 2.0), 18.0),
         ((320.5, 240.5), (0, 0, 0), 10.0),
     ]:
-        pose = generate._drone_over_point(world, p, uv, angles, alt, K)
+        pose = sampling.drone_over_point(world, p, uv, angles, alt, K)
         got, _ = camera.project(p, K, camera.camera_from_world(pose))
         np.testing.assert_allclose(got, uv, atol=1e-6)
         assert pose.z - float(world.ground_height(pose.x, pose.y)) == pytest.approx(alt, abs=0.02)
