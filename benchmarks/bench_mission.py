@@ -1,7 +1,7 @@
 """Closed-loop missions: perception vs true state, the seed's speed law and gains vs ours.
 
 ``run(quick=False) -> list[dict]``: one row per (world, variant). Maps come from the
-summer mapping flight (``pipeline.summer_mapping.run_mapping``) when it is available,
+summer mapping flight (``pipeline.mapping``) when it is available,
 else from ``fixture_map`` (true centre line + noise), and the row says which. The
 perception rows use the shipped ``models/detector.onnx``; without it the seed-contour
 detector stands in (labelled ``seed-contour``).
@@ -15,7 +15,9 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-from uavguide.pipeline.following.loop import FollowConfig, fixture_map, run_following
+from benchmarks.fixtures import fixture_map
+from uavguide.pipeline.following.cli import run_following
+from uavguide.pipeline.following.config import FollowConfig
 
 NOTE = (
     "Following over the whole road at 20 Hz camera and control, 100 Hz physics, 320x240 "
@@ -24,12 +26,10 @@ NOTE = (
     "/ CPU s of the process (the machine is shared: wall time counts others' work too). "
     "ms columns: mean wall time per control tick (cpu_ms: CPU). 'full frames': every camera "
     "tick renders and searches the whole 320x240 frame (default: a window round the tracked "
-    "car). render_ms includes the wait for the render process (render_async, default with "
-    "latency_ticks=1: the next frame is rendered whole there while this process measures the "
-    "last one; 'no latency': a frame is measured in its own tick, its scene cast there and "
-    "finished here; 'render in-process': all here, one after the other). Bars: xt_rms <= "
-    "0.15 m, "
-    "xt_max <= 0.5 m, time_ratio <= 1.10, in_view 1.0, realtime >= 5."
+    "car). render_ms includes the wait for the render process (render_async, default: the "
+    "next frame is rendered whole there while this process measures the last one; 'render "
+    "in-process': all here, one after the other). Bars: xt_rms <= 0.15 m, xt_max <= 0.5 m, "
+    "time_ratio <= 1.10, in_view 1.0, realtime >= 5."
 )
 
 MODEL = Path("models/detector.onnx")
@@ -43,7 +43,6 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
         ("perception/" + method + ", full frames", {**perception, "window_margin_px": 0}),
         ("perception/" + method + ", network headings", {**perception, "refine_heading": False}),
         ("perception/" + method + ", render in-process", {**perception, "render_async": False}),
-        ("perception/" + method + ", no latency", {**perception, "latency_ticks": 0}),
         ("truth", {"state": "truth"}),
     ]
     if not quick:

@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-road": ("uavguide.training.train_road", "train the learned road segmenter"),
     "evaluate-road": ("uavguide.training.evaluate_road", "score the road segmenters side by side"),
     "map": ("uavguide.pipeline.mapping.cli", "summer mapping flight: map a road from depth"),
-    "follow": ("uavguide.pipeline.following.loop", "winter following: drive the car on a map"),
+    "follow": ("uavguide.pipeline.following.cli", "winter following: drive the car on a map"),
     "mission": ("uavguide.pipeline.mission", "mapping then following, with a report"),
 }
 

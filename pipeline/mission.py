@@ -28,12 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import ConfigError, apply_overrides, atomic_write_json, load_config
-from uavguide.pipeline.following.loop import (
-    DEFAULT_CONFIG,
-    FollowConfig,
-    load_road_map,
-    run_following,
-)
+from uavguide.pipeline.following.cli import load_road_map, make_detector, run_following
+from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.mapping.cli import run_mapping
 from uavguide.pipeline.mapping.config import MappingConfig
 from uavguide.pipeline.mapping.flight import render_config
@@ -106,9 +102,9 @@ def run_mission(
             world = load_world(world_name)
             if proc is not None:
                 proc.provide_world(world)
-            if proc is None or not follow_config.measures_late:
+            if proc is None or follow_config.state != "perception":
                 # the following renders here too (its renderer needs them): built now, while
-                # the render process starts; with latency it renders only in that process
+                # the render process starts; in perception mode it renders in that process
                 world.meshes()
             if map_path is None:
                 mapping = dict(run_mapping(world, out / "mapping", cfg, render_process=proc,
@@ -203,8 +199,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError, RuntimeError) as e:
         print(f"uavguide mission: {e}", file=sys.stderr)
         return 2
-    from uavguide.pipeline.following.loop import make_detector
-
     try:
         detector = make_detector(follow_cfg)  # loaded once for the whole batch
         if args.map:

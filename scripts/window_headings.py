@@ -20,12 +20,13 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
+from uavguide.car import PRIUS
 from uavguide.datasets.coco import load_dataset
 from uavguide.perception import camera
 from uavguide.perception.detection.runtime import OnnxDetector
+from uavguide.perception.detection.window import detection_window
 from uavguide.perception.preprocess import height_above_ground, make_input
-from uavguide.pipeline.following.loop import car_diagonal_m, detection_window
-from uavguide.training.evaluate import WHOLE_CAR_VISIBLE, heading_error_deg
+from uavguide.training.metrics import WHOLE_CAR_VISIBLE, heading_error_deg
 
 MATCH_PX = 20.0  # [px] a detection farther than this from the labelled centre is a miss
 
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     margins = [int(m) for m in args.margins.split(",")]
     ds = load_dataset(args.data)
     rng = np.random.default_rng(args.seed)
-    diag = car_diagonal_m()
+    diag = PRIUS.diagonal_m
     errors: dict[str, list] = {"whole frame": []}
     for m in margins:
         errors[f"window, margin {m} px"] = []

@@ -12,16 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmarks.fixtures import fixture_map
 from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.world import World, WorldConfig
-from uavguide.pipeline.following.loop import (
-    LOG_COLUMNS,
-    FollowConfig,
-    car_diagonal_m,
-    detection_window,
-    fixture_map,
-    run_following,
-)
+from uavguide.pipeline.following import cli
+from uavguide.pipeline.following.cli import run_following
+from uavguide.pipeline.following.config import FollowConfig
+from uavguide.pipeline.following.metrics import LOG_COLUMNS
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "detector.onnx"
@@ -110,16 +107,14 @@ def test_perception_in_the_loop_short_run(short_world, tmp_path):
 
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
-@pytest.mark.parametrize("latency", [0, 1])
-def test_the_render_process_gives_the_same_run(short_world, tmp_path, latency):
-    """render_async renders in a render process while this one measures: without latency
-    the next frame's scene (finished here), with it the whole next frame (scene, car,
-    noise, colour). The frames, and so the whole run, are the same as in-process."""
+def test_the_render_process_gives_the_same_run(short_world, tmp_path):
+    """render_async renders the whole next frame (scene, car, noise, colour) in a render
+    process while this one measures the last. The frames, and so the whole run, are the
+    same as in-process."""
     logs = []
     for ra in (False, True):
         cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
-                           max_distance_m=40.0, render_async=ra,
-                           latency_ticks=latency)  # fmt: skip
+                           max_distance_m=40.0, render_async=ra)  # fmt: skip
         m = run_following(short_world, fixture_map(short_world), cfg, tmp_path / str(ra))
         assert m["completed"], m["stop_reason"]
         assert m["window_rate"] > 0.5  # windows as well as full frames went through it
@@ -130,43 +125,24 @@ def test_the_render_process_gives_the_same_run(short_world, tmp_path, latency):
 
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
-def test_latency_measures_each_frame_a_tick_later(short_world, tmp_path):
-    """With latency_ticks=1 the frame of tick k is measured at tick k + 1: the first fix
-    (frame 0) reaches the estimate one tick later than without latency, and the
-    estimate is the track predicted to the tick's time, so it still meets the bounds."""
-    first = {}
-    for latency in (0, 1):
-        cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
-                           max_distance_m=60.0, render_async=False,
-                           latency_ticks=latency)  # fmt: skip
-        out = tmp_path / str(latency)
-        m = run_following(short_world, fixture_map(short_world), cfg, out)
-        assert m["completed"], m["stop_reason"]
-        assert m["position_error_mean_m"] <= 0.3 and m["cross_track_max_m"] <= 0.5
-        rows = np.genfromtxt(out / "log.csv", delimiter=",", names=True)
-        first[latency] = float(rows["t"][np.isfinite(rows["x_est"])][0])
-    dt = 1.0 / FollowConfig().control_hz
-    assert first[0] == 0.0 and first[1] == pytest.approx(dt)
+def test_each_frame_is_measured_a_tick_later(short_world, tmp_path):
+    """The frame of tick k is measured at tick k + 1: the first fix (frame 0) reaches the
+    estimate at the second tick, and the estimate is the track predicted to the tick's
+    time, so it still meets the bounds."""
+    cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
+                       max_distance_m=60.0, render_async=False)  # fmt: skip
+    m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
+    assert m["completed"], m["stop_reason"]
+    assert m["position_error_mean_m"] <= 0.3 and m["cross_track_max_m"] <= 0.5
+    rows = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
+    first = float(rows["t"][np.isfinite(rows["x_est"])][0])
+    assert first == pytest.approx(1.0 / FollowConfig().control_hz)
 
 
 def test_missing_model_is_a_clear_error(short_world, tmp_path):
     cfg = FollowConfig(world="test-short", state="perception", detector="no/such.onnx")
     with pytest.raises(FileNotFoundError, match="no/such.onnx"):
         run_following(short_world, fixture_map(short_world), cfg, tmp_path)
-
-
-def test_detection_window_is_the_cars_diagonal_plus_margins_inside_the_frame():
-    fx, size = 277.128, (320, 240)
-    diag = car_diagonal_m()
-    assert 4.8 < diag < 4.9  # 4.5 x 1.8 m body
-    # 17 m deep: 277 * 4.85 / 17 = 79 px, + 2 * 16 = 111 -> 112, centred on the car
-    assert detection_window((160.0, 120.0), 17.0, fx, diag, 16, 16, size) == (104, 64, 112, 112)
-    # at the frame's corner it is pushed inside, keeping its size
-    assert detection_window((3.0, 236.0), 17.0, fx, diag, 16, 16, size) == (0, 128, 112, 112)
-    # sides are multiples of the model's and never larger than the frame
-    u0, v0, w, h = detection_window((160.0, 120.0), 6.0, fx, diag, 16, 32, size)
-    assert w % 32 == 0 and h % 32 == 0 and h <= 224 and (u0, v0) == (160 - w // 2, 8)
-    assert detection_window((160.0, 120.0), 2.0, fx, diag, 16, 16, size) is None  # whole frame
 
 
 def test_config_rejects_bad_values():
@@ -178,8 +154,6 @@ def test_config_rejects_bad_values():
         apply_overrides(FollowConfig(), ["drone_height_m=25"])
     with pytest.raises(ConfigError, match="window_margin_px"):
         apply_overrides(FollowConfig(), ["window_margin_px=-1"])
-    with pytest.raises(ConfigError, match="latency_ticks"):
-        apply_overrides(FollowConfig(), ["latency_ticks=2"])
     assert apply_overrides(FollowConfig(), ["stanley.k_e=2.5"]).stanley.k_e == 2.5
 
 
@@ -187,18 +161,17 @@ def test_follow_command_line_on_a_saved_map(short_world, tmp_path, monkeypatch):
     """``uavguide follow`` end to end: a saved (validated) map, --state truth, --set."""
     from uavguide.datasets import world as world_module
     from uavguide.perception.road.map_file import save_map
-    from uavguide.pipeline.following import loop as winter_following
 
     save_map(tmp_path / "map.json", fixture_map(short_world))
     monkeypatch.setattr(world_module, "load_world", lambda name: short_world)
     out = tmp_path / "run2"
-    rc = winter_following.main(["--world", "test-short", "--map", str(tmp_path / "map.json"),
+    rc = cli.main(["--world", "test-short", "--map", str(tmp_path / "map.json"),
                                 "--out", str(out), "--state", "truth",
                                 "--set", "max_distance_m=40"])  # fmt: skip
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["completed"] and m["goal_m"] == pytest.approx(40.0, abs=1.0)
-    assert winter_following.main(["--map", "x.json", "--out", str(out), "--set", "bad=1"]) == 2
+    assert cli.main(["--map", "x.json", "--out", str(out), "--set", "bad=1"]) == 2
 
 
 class _WrongPlaceDetector:

@@ -7,10 +7,11 @@ import json
 
 import pytest
 
+from benchmarks.fixtures import fixture_map
 from uavguide import REPO_ROOT
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline import mission
-from uavguide.pipeline.following.loop import FollowConfig, fixture_map
+from uavguide.pipeline.following.config import FollowConfig
 
 HAS_MAPPING = importlib.util.find_spec("uavguide.pipeline.mapping.flight") is not None
 DETECTOR = REPO_ROOT / "models" / "detector.onnx"

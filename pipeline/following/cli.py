@@ -1,0 +1,142 @@
+"""``uavguide follow``: one winter following run on a saved summer map.
+
+``uavguide follow --world W --map RUN/map.json --out RUN2 [--state perception|truth]
+[--video] [--config configs/following.yaml] [--set key=value ...]``
+
+writes ``RUN2/{metrics.json, log.csv, config.yaml, trajectory.png, timeseries.png
+[, video.mp4]}`` (``pipeline.following.metrics`` describes the metrics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from uavguide.config import ConfigError, atomic_write_json, load_config, save_yaml
+from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
+from uavguide.pipeline.following.loop import FollowLoop
+from uavguide.pipeline.following.metrics import score_run, summary_row
+
+
+def load_road_map(path: str | Path):
+    """``perception.mapping.load_map`` (validated); imported lazily (another module)."""
+    from uavguide.perception.road.map_file import load_map
+
+    return load_map(path)
+
+
+def make_detector(cfg: FollowConfig):
+    """The frame detector of perception mode (clear error if the model is missing):
+    the ONNX model, or a seed baseline (``method``; axis-only headings)."""
+    if cfg.state != "perception":
+        return None
+    from uavguide.perception.detection.factory import make_frame_detector
+
+    if cfg.method == "seed-contour":
+        return make_frame_detector("seed-contour", None)
+    path = Path(cfg.detector)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"detector model {path} does not exist: train and export one (`uavguide train`, "
+            "`uavguide export`), use --set method=seed-contour, or run with --state truth"
+        )
+    return make_frame_detector(cfg.method, path, threads=cfg.detector_threads,
+                               refine=cfg.refine_heading)  # fmt: skip
+
+
+def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
+                  render_process=None, plotter=None) -> dict:  # fmt: skip
+    """One following run on ``road_map``; writes RUN2/{metrics.json, log.csv, config.yaml,
+    trajectory.png, timeseries.png[, video.mp4]} and returns the metrics. ``plotter``
+    (``report.Plotter``) draws both plots (a mission's at its end, when the caller closes
+    it); None: drawn here before returning."""
+    from uavguide.pipeline import report
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if detector is None:
+        detector = make_detector(config)
+    video = None
+    if config.video:
+        video = report.VideoWriter(
+            out / "video.mp4", config.camera_hz, (config.width, config.height)
+        )
+    try:
+        loop = None
+        loop = FollowLoop(world, road_map, config, detector=detector, video=video,
+                          render_process=render_process)  # fmt: skip
+        setup_s = time.perf_counter() - t0
+        raw = loop.run()
+    except BaseException:
+        if loop is not None:
+            loop.close()
+        if video is not None:
+            video.abort()
+        raise
+    if video is not None:
+        video.close()
+    metrics, log = score_run(world, loop, raw)
+    metrics["setup_s"] = setup_s
+    save_yaml(out / "config.yaml", config)
+    report.write_csv(out / "log.csv", log)
+    status = "completed" if metrics["completed"] else f"NOT completed ({raw['stop_reason']})"
+    title = (
+        f"{world.name} ({config.state}): {status} in {metrics['time_s']:.1f} s, cross-track "
+        f"rms {metrics['cross_track_rms_m']:.3f} m max {metrics['cross_track_max_m']:.3f} m"
+    )
+    car_xy = np.column_stack([log["x"], log["y"]])
+    plotter = plotter or report.Plotter()
+    plotter.submit(report.plot_trajectory, out / "trajectory.png", world.centerline,
+                   loop.map_xyz, car_xy, log["cross_track"], title,
+                   np.column_stack([log["drone_x"], log["drone_y"]]))  # fmt: skip
+    plotter.submit(report.plot_timeseries, out / "timeseries.png", log, title)
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="uavguide follow", description="Winter following: drive the car on a summer map."
+    )
+    parser.add_argument("--world", help="world name (world1..3, seed:N); default from config")
+    parser.add_argument("--map", required=True, help="RUN/map.json from `uavguide map`")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
+    parser.add_argument("--video", action="store_true", help="write video.mp4 of the drone view")
+    parser.add_argument("--config", default=None,
+                        help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="config override (repeatable)")  # fmt: skip
+    args = parser.parse_args(argv)
+    overrides = list(args.overrides)
+    if args.world:
+        overrides.append(f"world={args.world}")
+    if args.state:
+        overrides.append(f"state={args.state}")
+    if args.video:
+        overrides.append("video=true")
+    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    try:
+        cfg = load_config(FollowConfig, path, overrides)
+    except ConfigError as e:
+        print(f"uavguide follow: {e}", file=sys.stderr)
+        return 2
+    from uavguide.datasets.world import load_world
+    from uavguide.pipeline.report import format_table
+
+    try:
+        world = load_world(cfg.world)
+        road_map = load_road_map(args.map)
+        detector = make_detector(cfg)
+    except (ValueError, OSError) as e:  # MapError is a ValueError; a missing model an OSError
+        print(f"uavguide follow: {e}", file=sys.stderr)
+        return 2
+    metrics = run_following(world, road_map, cfg, args.out, detector=detector)
+    print(format_table([summary_row(metrics)]))
+    print(f"wrote {args.out}/metrics.json")
+    return 0 if metrics["completed"] else 1
