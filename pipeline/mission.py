@@ -5,7 +5,7 @@
 
 - ``RUN/mapping/``: the summer flight (``pipeline.mapping.cli.run_mapping``):
   ``map.json``, its metrics and plots. With ``--map`` an existing map is used instead.
-- ``RUN/following/``: winter following on that map (``pipeline.winter_following``).
+- ``RUN/following/``: winter following on that map (``pipeline.following.cli.run_following``).
 - ``RUN/metrics.json``: ``{"world", "mapping": {...}, "following": {...},
   "realtime_factor", "sim_s", "wall_s"}``; the realtime factor is the whole mission's
   simulated seconds (mapping flight + following) over its wall seconds, setup included.
@@ -108,7 +108,7 @@ def run_mission(
                 world.meshes()
             if map_path is None:
                 mapping = dict(run_mapping(world, out / "mapping", cfg, render_process=proc,
-                                              plotter=plotter))  # fmt: skip
+                                           plotter=plotter))  # fmt: skip
                 map_path = out / "mapping" / "map.json"
             else:
                 mapping = {"map": str(map_path), "note": "existing map, no mapping flight"}

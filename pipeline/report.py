@@ -323,8 +323,16 @@ def draw_overlay(
     path_uv: np.ndarray | None = None,
     estimate_uv=None,
     text: str = "",
+    window: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
-    """Drone view (RGB) with the detection box, heading arrow, planned path and estimate."""
+    """Drone view (RGB) with the detection box, heading arrow, planned path and estimate.
+
+    ``window``: (u0, v0, w, h) [px] the part of the view perception searched; ``box`` and
+    ``center`` are then in its pixels, and it is drawn grey."""
+    if window is not None:  # perception's window -> the view's pixels
+        off = np.array(window[:2], dtype=float)
+        box = None if box is None else np.asarray(box, float) + np.tile(off, 2)
+        center = None if center is None else np.asarray(center, float) + off
     out = np.ascontiguousarray(rgb).copy()
     if path_uv is not None and len(path_uv) > 1:
         pts = np.round(path_uv).astype(np.int32).reshape(-1, 1, 2)
@@ -344,6 +352,9 @@ def draw_overlay(
         )
     if text:
         cv2.putText(out, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1, cv2.LINE_AA)
+    if window is not None:
+        u0, v0, w, h = window
+        cv2.rectangle(out, (u0, v0), (u0 + w - 1, v0 + h - 1), (150, 150, 150), 1)
     return out
 
 

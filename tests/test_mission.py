@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import pytest
@@ -13,7 +12,6 @@ from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline import mission
 from uavguide.pipeline.following.config import FollowConfig
 
-HAS_MAPPING = importlib.util.find_spec("uavguide.pipeline.mapping.flight") is not None
 DETECTOR = REPO_ROOT / "models" / "detector.onnx"
 
 
@@ -89,7 +87,6 @@ def test_mission_reports_bad_options(tmp_path, capsys):
     assert "nope" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not HAS_MAPPING, reason="pipeline/summer_mapping.py has not landed yet")
 def _world_60m():
     return World(
         WorldConfig(

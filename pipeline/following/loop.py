@@ -439,17 +439,8 @@ class FollowLoop:
             p = np.array([estimate.x, estimate.y, z_car + self.cfg.localize.center_height_m])
             est_uv = camera.project(p, self.K, T_cw)[0]
         rgb = frame.rgb if frame.rgb is not None else np.zeros((*frame.depth.shape, 3), np.uint8)
-        box, center = (None, None) if meas is None else (meas.box, meas.center)
-        if window is not None:  # perception's window -> full-frame pixels
-            off = np.array(window[:2], dtype=float)
-            box = None if box is None else np.asarray(box, float) + np.tile(off, 2)
-            center = None if center is None else np.asarray(center, float) + off
-        img = draw_overlay(rgb, box, center,
-                           None if meas is None else meas.heading_image, uv, est_uv,
-                           f"t={t:5.1f}s v={self.car.state.v:4.1f}m/s")  # fmt: skip
-        if window is not None:  # what perception rendered and searched this tick
-            import cv2
-
-            u0, v0, w, h = window
-            cv2.rectangle(img, (u0, v0), (u0 + w - 1, v0 + h - 1), (150, 150, 150), 1)
+        box, center, heading = (None,) * 3 if meas is None else (
+            meas.box, meas.center, meas.heading_image)  # fmt: skip
+        img = draw_overlay(rgb, box, center, heading, uv, est_uv,
+                           f"t={t:5.1f}s v={self.car.state.v:4.1f}m/s", window)  # fmt: skip
         self.video.write(img)

@@ -46,9 +46,19 @@ LOG_COLUMNS = (
 )  # fmt: skip
 
 
-def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
-    """Metrics (see the module doc) and the per-tick log columns, from truth after the loop."""
-    cfg = loop.cfg
+def _rms(a: np.ndarray) -> float:
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a * a))) if len(a) else math.nan
+
+
+def _amax(a: np.ndarray) -> float:
+    a = a[np.isfinite(a)]
+    return float(np.max(np.abs(a))) if len(a) else math.nan
+
+
+def truth_log(world, vehicle, raw: dict) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """The per-tick log (``LOG_COLUMNS``, the camera ticks' columns joined on time, and
+    the true errors), with the course error and the estimate's heading error [rad]."""
     r = raw["rows"]
     log = {name: r[:, i] for i, name in enumerate(LOG_COLUMNS)}
     n = len(r)
@@ -56,7 +66,7 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
     s_true, lateral = np.atleast_1d(s_true), np.atleast_1d(lateral)
     road_yaw = np.atleast_1d(world.road_point(s_true)[3]) if n else np.zeros(0)
     heading_err = np.atleast_1d(wrap_angle(log["yaw"] - road_yaw)) if n else np.zeros(0)
-    vp = loop.vehicle
+    vp = vehicle
     slip = np.arctan(vp.rear_axle * np.tan(log["steer"]) / vp.wheelbase)  # [rad] at the centre
     course_err = np.atleast_1d(wrap_angle(heading_err + slip)) if n else np.zeros(0)
     pos_err = np.hypot(log["x_est"] - log["x"], log["y_est"] - log["y"])
@@ -73,6 +83,32 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
         log[name] = col
     log.update(s_true=s_true, cross_track=lateral, heading_err=heading_err, pos_err=pos_err,
                height_agl=height_agl)  # fmt: skip
+    return log, course_err, yaw_est_err
+
+
+def _min_time(world, goal_true: float) -> float:
+    """[s] physical minimum time from the start to ``goal_true`` [m] on the TRUE centre
+    line with the reference limits."""
+    true_path = Trajectory(world.centerline[:, :2])
+    ref = physical_profile(true_path, REFERENCE_LIMITS, ds=0.1, v_start=0.0)
+    keep = ref.s <= goal_true
+    return profile_time(np.append(ref.s[keep], goal_true),
+                        np.append(ref.v[keep], ref.speed(goal_true)))  # fmt: skip
+
+
+def _per_tick_ms(timer: dict, total_s: float, ticks: int) -> dict[str, float]:
+    ms = {k: 1e3 * v / ticks for k, v in timer.items()}
+    ms["total"] = 1e3 * total_s / ticks
+    return ms
+
+
+def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
+    """Metrics (see the module doc) and the per-tick log columns, from truth after the loop."""
+    cfg = loop.cfg
+    log, course_err, yaw_est_err = truth_log(world, loop.vehicle, raw)
+    n, cam = len(raw["rows"]), raw["cam"]
+    s_true, lateral = log["s_true"], log["cross_track"]
+    heading_err, pos_err, height_agl = log["heading_err"], log["pos_err"], log["height_agl"]
 
     # The goal on the true road: its end, or where the map's goal point projects for a
     # partial run. Errors are scored until the true car first reaches it; driving on past
@@ -85,11 +121,7 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
     end = int(hit[0]) + 1 if len(hit) else n  # ticks scored
     step = np.hypot(np.diff(log["x"]), np.diff(log["y"])) if n > 1 else np.zeros(0)
     overrun_m = float(step[end - 1 :].sum()) if len(hit) else 0.0
-    true_path = Trajectory(world.centerline[:, :2])
-    ref = physical_profile(true_path, REFERENCE_LIMITS, ds=0.1, v_start=0.0)
-    keep = ref.s <= goal_true
-    time_min = profile_time(np.append(ref.s[keep], goal_true),
-                            np.append(ref.v[keep], ref.speed(goal_true)))  # fmt: skip
+    time_min = _min_time(world, goal_true)
     scored = slice(0, end)
     lateral_s = lateral[scored]
     off_road = bool(end and np.any(np.abs(lateral_s) > world.road_width / 2.0))
@@ -98,19 +130,8 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
     time_s = float(log["t"][end - 1]) if len(hit) else float(raw["sim_s"])
     valid = np.isfinite(pos_err)
     ticks = max(1, n)
-    tick_ms = {k: 1e3 * v / ticks for k, v in raw["timer"].items()}
-    tick_ms["total"] = 1e3 * raw["wall_s"] / ticks
-    tick_cpu_ms = {k: 1e3 * v / ticks for k, v in raw["timer_cpu"].items()}
-    tick_cpu_ms["total"] = 1e3 * raw["cpu_s"] / ticks
-
-    def rms(a):
-        a = a[np.isfinite(a)]
-        return float(np.sqrt(np.mean(a * a))) if len(a) else math.nan
-
-    def amax(a):
-        a = a[np.isfinite(a)]
-        return float(np.max(np.abs(a))) if len(a) else math.nan
-
+    tick_ms = _per_tick_ms(raw["timer"], raw["wall_s"], ticks)
+    tick_cpu_ms = _per_tick_ms(raw["timer_cpu"], raw["cpu_s"], ticks)
     metrics = {
         "world": world.name,
         "state": cfg.state,
@@ -123,10 +144,10 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
         "time_ratio": time_s / time_min if time_min > 0 else math.nan,
         "distance_m": float(s_true[-1]) if n else 0.0,
         "goal_m": goal_true,
-        "cross_track_rms_m": rms(lateral_s),
-        "cross_track_max_m": amax(lateral_s),
-        "heading_error_rms_deg": math.degrees(rms(heading_err[scored])),
-        "course_error_rms_deg": math.degrees(rms(course_err[scored])),
+        "cross_track_rms_m": _rms(lateral_s),
+        "cross_track_max_m": _amax(lateral_s),
+        "heading_error_rms_deg": math.degrees(_rms(heading_err[scored])),
+        "course_error_rms_deg": math.degrees(_rms(course_err[scored])),
         "overrun_m": overrun_m,
         "loop_time_s": float(raw["sim_s"]),
         "detection_rate": float(cam[:, 1].mean()) if len(cam) else 0.0,
@@ -139,8 +160,8 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
         "mean_height_agl_m": float(np.mean(height_agl)) if n else math.nan,
         "position_error_mean_m": float(np.mean(pos_err[valid])) if valid.any() else math.nan,
         "position_error_max_m": float(np.max(pos_err[valid])) if valid.any() else math.nan,
-        "heading_estimate_error_rms_deg": math.degrees(rms(yaw_est_err)),
-        "speed_error_rms_mps": rms(log["v_est"] - log["v_true"]),
+        "heading_estimate_error_rms_deg": math.degrees(_rms(yaw_est_err)),
+        "speed_error_rms_mps": _rms(log["v_est"] - log["v_true"]),
         "max_speed_mps": float(np.max(log["v_true"])) if n else 0.0,
         "realtime_factor": time_s / raw["wall_s"] if raw["wall_s"] > 0 else math.nan,
         "wall_s": float(raw["wall_s"]),
