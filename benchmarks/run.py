@@ -25,6 +25,7 @@ BENCHMARKS = [
     ("benchmarks.bench_detector", "Detector (ONNX Runtime vs PyTorch eager, seed baselines)"),
     ("benchmarks.bench_road", "Road segmentation"),
     ("benchmarks.bench_calls", "Per-tick calls (steering, speed, bicycle, tracker)"),
+    ("benchmarks.bench_stanley", "Stanley recovery (speed x initial offset)"),
     ("benchmarks.bench_mission", "Closed-loop missions"),
 ]
 

@@ -1,21 +1,33 @@
-"""Stanley steering at the front axle, with curvature feed-forward and a gain schedule.
+"""Stanley steering at the front axle, with curvature feed-forward and a limited feedback.
 
 The law (Hoffmann et al. 2007; e > 0 left of the path, so the cross-track term steers
 back with a minus sign):
 
     heading_error    = wrap(yaw_path(s_f) - yaw)
     cross_track_term = -atan(k_e * (e_f - e_ref) / (k_s + v))
-    delta            = heading_error + cross_track_term                (plain Stanley)
+    feedback         = (heading_error - delta_ss(kappa(s_f))) + cross_track_term
+                       + k_yaw * (v * kappa - yaw_rate)
+    delta            = feedforward + clamp(feedback, +-atan(L * r_fb / v))
 
-where (s_f, e_f) is the projection of the front axle. For a kinematic car on a circle
-the heading error at the front axle equals the steady-state steer, so plain Stanley
-needs no feed-forward for constant curvature. With ``feedforward`` the steady-state
-part is taken from the curvature ``preview_s`` seconds ahead instead of from the
-heading error, which starts the (lagged, rate-limited) steering before a bend:
+where (s_f, e_f) is the projection of the front axle. Unclamped and without
+feed-forward (feedforward = delta_ss(kappa(s_f)), k_yaw = 0) this is plain Stanley,
+delta = heading_error + cross_track_term: for a kinematic car on a circle the heading
+error at the front axle equals the steady-state steer. With ``feedforward`` the
+steady-state part is taken from the curvature ``preview_s`` seconds ahead, which starts
+the (lagged, rate-limited) steering before a bend:
 
-    feedforward  = delta_ss(kappa(s_f + v * preview_s))
-    delta        = feedforward + (heading_error - delta_ss(kappa(s_f))) + cross_track_term
-                   + k_yaw * (v * kappa - yaw_rate)
+    feedforward = delta_ss(kappa(s_f + v * preview_s))
+
+Why the feedback is clamped: the heading term closes a yaw loop of gain v / L (5.2 rad/s
+at 15 m/s) through a steering that lags (tau 0.1 s) and moves at most rho = 1 rad/s.
+Taking back a steer deflection d takes d / rho seconds, during which the car still turns
+by about (v / L) d^2 / (2 rho) rad; once that exceeds the heading error d was correcting
+(d > 2 rho L / v, 0.38 rad at 15 m/s) every correction overshoots the last one, and a
+30 deg start at 15 m/s swings +-10 m for good (either the lag or the rate limit alone
+is stable). Clamping the feedback to atan(L r_fb / v) ~ r_fb L / v (with r_fb = rho:
+half that bound) keeps every correction one the steering can take back in time; it
+binds only for large errors at speed (0.30 rad at 9.6 m/s, 0.19 rad at 15 m/s), so
+normal tracking is unchanged.
 
 ``delta_ss`` is the exact kinematic steer of the reference point on a circle: with
 ``reference="front_axle"`` the front axle rides the path, delta_ss = asin(L kappa);
@@ -45,6 +57,10 @@ class StanleyGains:
     k_e: float = 1.5  # [1] cross-track gain
     k_s: float = 1.0  # [m/s] softening speed (keeps the term finite at standstill)
     k_yaw: float = 0.0  # [s] yaw-rate damping on (v kappa - yaw_rate); 0 = off
+    # [rad/s] r_fb: yaw rate the feedback (the steer beyond the path's steady steer) may
+    # ask for, limiting it to atan(L r_fb / v) so that the rate-limited steering can take
+    # it back before the yaw it causes overshoots (see the module doc); inf = no limit
+    yaw_rate_fb_max: float = 1.0
     feedforward: bool = False  # curvature feed-forward with preview (see the module doc)
     preview_s: float = 0.1  # [s] feed-forward curvature taken v * preview_s ahead
     reference: Literal["centre", "front_axle"] = "centre"  # point that rides the path
@@ -61,6 +77,11 @@ class StanleyGains:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"StanleyGains.{name}: must be a finite number >= 0, got {value}")
+        if not self.yaw_rate_fb_max > 0.0:  # inf allowed: no limit
+            raise ValueError(
+                "StanleyGains.yaw_rate_fb_max: must be > 0 (inf: no limit),"
+                f" got {self.yaw_rate_fb_max}"
+            )
         if self.reference not in ("centre", "front_axle"):
             raise ValueError(
                 f"StanleyGains.reference: expected 'centre' or 'front_axle', got {self.reference!r}"
@@ -72,7 +93,13 @@ class StanleyGains:
 
 
 SEED_GAINS = StanleyGains(
-    k_e=6.0, k_s=8.0, feedforward=False, preview_s=0.0, reference="front_axle", schedule="seed"
+    k_e=6.0,
+    k_s=8.0,
+    feedforward=False,
+    preview_s=0.0,
+    reference="front_axle",
+    schedule="seed",
+    yaw_rate_fb_max=math.inf,  # the seed's law as written
 )
 
 
@@ -114,8 +141,10 @@ class SteerCommand:
     cross_track_ref: float  # [m] offset the front axle is steered to (0 for "front_axle")
     heading_error: float  # [rad] wrap(yaw_path(s) - yaw)
     cross_track_term: float  # [rad]
-    feedforward: float  # [rad] steady-state steer from the previewed curvature
+    feedforward: float  # [rad] steady-state steer (of the previewed curvature with feedforward)
     yaw_damping: float  # [rad]
+    feedback: float  # [rad] the steer beyond the feed-forward, before its clamp
+    feedback_max: float  # [rad] the clamp of the feedback at this speed
 
 
 def stanley_steer(
@@ -145,21 +174,23 @@ def stanley_steer(
     heading_error = wrap_angle(yaw_path - yaw)
     cross_track_ref = front_axle_offset(kappa_c, vehicle, gains.reference)
     cross_track_term = -math.atan(k_e * (cross_track - cross_track_ref) / (k_s + v))
-    heading_term = heading_error
-    feedforward = 0.0
+    # the path's steady steer where the car is: the part of the law that is not feedback
+    kappa_ref = kappa_c if gains.reference == "centre" else kappa_f
+    steady = steady_steer(kappa_ref, vehicle, gains.reference)
+    feedforward = steady
     if gains.feedforward:
         # preview from the point that rides the path (the centre lies l_f behind s_f)
         s_ref = s_f - (vehicle.front_axle if gains.reference == "centre" else 0.0)
-        kappa_ref = kappa_c if gains.reference == "centre" else kappa_f
         kappa_ff = path.frame_scalar(s_ref + v * gains.preview_s)[3]
         feedforward = steady_steer(kappa_ff, vehicle, gains.reference)
-        heading_term = heading_error - steady_steer(kappa_ref, vehicle, gains.reference)
     yaw_damping = 0.0
     yaw_rate = getattr(state, "yaw_rate", None)
     if gains.k_yaw > 0.0 and yaw_rate is not None:
         yaw_damping = gains.k_yaw * (v * kappa_c - float(yaw_rate))
 
-    steer = feedforward + heading_term + cross_track_term + yaw_damping
+    feedback = (heading_error - steady) + cross_track_term + yaw_damping
+    feedback_max = math.atan(vehicle.wheelbase * gains.yaw_rate_fb_max / max(v, 1e-3))  # [rad]
+    steer = feedforward + max(-feedback_max, min(feedback_max, feedback))
     steer = max(-vehicle.max_steer, min(vehicle.max_steer, steer))
     if prev_steer is not None and dt is not None:
         max_change = vehicle.steer_rate_max * dt  # [rad]
@@ -173,6 +204,8 @@ def stanley_steer(
         cross_track_term=cross_track_term,
         feedforward=feedforward,
         yaw_damping=yaw_damping,
+        feedback=feedback,
+        feedback_max=feedback_max,
     )
 
 
