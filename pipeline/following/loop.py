@@ -95,7 +95,7 @@ from uavguide.control.drone import (
     FollowerGains,
     follow_command,
 )
-from uavguide.control.longitudinal import SpeedGains, speed_command
+from uavguide.control.longitudinal import SpeedController, SpeedGains
 from uavguide.control.speed_profile import (
     REFERENCE_LIMITS,
     SpeedLimits,
@@ -396,6 +396,7 @@ class FollowLoop:
         g0 = float(world.ground_height(x0, y0))
         self.drone = DroneModel(self.drone_limits, x0, y0, g0 + cfg.drone_height_m, yaw0)
         self.stanley = StanleyController(self.path, _stanley_gains(cfg), self.vehicle)
+        self.speed = SpeedController(self.profile, cfg.speed, self.vehicle)  # car at rest
         self.progress = PathProgress(self.path, s0=None)
         tracker_cfg = dataclasses.replace(cfg.tracker, lost_after_s=cfg.lost_timeout_s)
         self.tracker = CarTracker(tracker_cfg)
@@ -681,7 +682,7 @@ class FollowLoop:
             self.accel_cmd, self.v_ref = -cfg.stop_decel, 0.0
             # the car's own drive knows when it stands still (no perception needed)
             return "lost_track" if self.car.state.v <= 0.0 else None
-        spd = speed_command(estimate, s_est, self.profile, cfg.speed, self.vehicle)
+        spd = self.speed(estimate, s_est, self.dt)
         self.accel_cmd, self.v_ref = spd.accel, spd.v_des
         return None
 
