@@ -50,7 +50,7 @@ import numpy as np
 
 from uavguide.car import PRIUS
 from uavguide.control.drone import CameraView, DroneLimits, DroneModel, follow_command
-from uavguide.control.longitudinal import speed_command
+from uavguide.control.longitudinal import SpeedController
 from uavguide.control.speed_profile import SpeedLimits, physical_profile, seed_profile
 from uavguide.control.stanley import SEED_GAINS, StanleyController, StanleyGains
 from uavguide.control.trajectory import PathProgress, Trajectory
@@ -163,6 +163,7 @@ class FollowLoop:
         self.drone_limits = dataclasses.replace(DroneLimits(), max_substep_s=1.0 / cfg.physics_hz)
         self.follower = dataclasses.replace(cfg.follower, target_height_m=cfg.drone_height_m)
         self.stanley = StanleyController(self.path, _stanley_gains(cfg), self.vehicle)
+        self.speed = SpeedController(self.profile, cfg.speed, self.vehicle)  # car at rest
         self.progress = PathProgress(self.path, s0=None)
         self.sensor = CarSensor(detector, cfg, self.path, self.timer)
 
@@ -354,7 +355,7 @@ class FollowLoop:
             self.accel_cmd, self.v_ref = -cfg.stop_decel, 0.0
             # the car's own drive knows when it stands still (no perception needed)
             return "lost_track" if self.car.state.v <= 0.0 else None
-        spd = speed_command(estimate, s_est, self.profile, cfg.speed, self.vehicle)
+        spd = self.speed(estimate, s_est, self.dt)
         self.accel_cmd, self.v_ref = spd.accel, spd.v_des
         return None
 
