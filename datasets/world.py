@@ -40,6 +40,7 @@ from uavguide.datasets.meshes import (
     tree_footprint_radius,
     trees_part,
 )
+from uavguide.datasets.road_file import RoadPoints, given_centerline, read_road_file
 from uavguide.rules import SEM_GROUND, SEM_ROAD
 
 ROAD_SINK_M = 0.03  # [m] terrain under the road sits this far below the road mesh
@@ -378,12 +379,19 @@ COVERED_MARGIN_M = 0.25  # [m] terrain triangles this far inside the road's edge
 class World:
     """A generated mountain road with its terrain and objects (see module docstring)."""
 
-    def __init__(self, config: WorldConfig = WorldConfig(), name: str | None = None):
+    def __init__(self, config: WorldConfig = WorldConfig(), name: str | None = None,
+                 road: RoadPoints | None = None):  # fmt: skip
+        """A procedural road from ``config``, or the given ``road`` (a road file's points,
+        ``datasets/road_file.py``) with the terrain and objects drawn around it."""
         self.config = config
         self.name = name if name is not None else f"seed:{config.seed}"
+        self.source = road.path if road is not None else None  # the road file, if any
         rng = np.random.default_rng(config.seed)
         ds = config.sample_spacing_m
-        self.centerline, heading, kappa = draw_road(config, rng)  # (N, 3) [m], (N,), (N,)
+        if road is None:
+            self.centerline, heading, kappa = draw_road(config, rng)  # (N, 3) [m], (N,), (N,)
+        else:
+            self.centerline, heading, kappa = given_centerline(road, config, rng)
         xy = self.centerline[:, :2]
         seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])  # (N,) [m]
@@ -562,6 +570,7 @@ class World:
         z = self.centerline[:, 2]
         return {
             "name": self.name,
+            **({"source": self.source} if self.source is not None else {}),
             "seed": self.config.seed,
             "length_m": round(self.length, 2),
             # [m] a road without curves reports 10 km (JSON has no infinity)
@@ -575,13 +584,27 @@ class World:
         }
 
 
+def road_world(spec: str, name: str | None = None) -> World:
+    """The world around a road file: ``spec`` is ``PATH`` or ``PATH?key=value&...`` with
+    ``WorldConfig`` overrides (``seed`` draws the terrain and objects, default 0)."""
+    from uavguide.config import apply_overrides  # config reads YAML: imported when needed
+
+    path, _, query = spec.partition("?")
+    overrides = [kv for kv in query.split("&") if kv]
+    config = apply_overrides(WorldConfig(), overrides)
+    return World(config, name=name or f"road:{spec}", road=read_road_file(path))
+
+
 @functools.lru_cache(maxsize=8)
 def load_world(name: str) -> World:
-    """A named world ("world1", "world2", "world3") or "seed:N" with default settings."""
+    """A named world ("world1", "world2", "world3"), "seed:N" with default settings, or
+    "road:PATH" (see ``road_world``)."""
     if not isinstance(name, str):
         raise ValueError(f"world name must be a string, got {name!r}")
     if name in NAMED_WORLDS:
         return World(NAMED_WORLDS[name], name=name)
+    if name.startswith("road:") and len(name) > 5:
+        return road_world(name[5:], name=name)
     if name.startswith("seed:"):
         try:
             seed = int(name[5:])
@@ -590,4 +613,7 @@ def load_world(name: str) -> World:
         if seed >= 0:
             return World(dataclasses.replace(WorldConfig(), seed=seed), name=name)
     valid = ", ".join(NAMED_WORLDS)
-    raise ValueError(f"unknown world {name!r}: use one of {valid} or 'seed:N' (N >= 0 integer)")
+    raise ValueError(
+        f"unknown world {name!r}: use one of {valid}, 'seed:N' (N >= 0 integer) "
+        f"or 'road:PATH' (a CSV or GeoJSON road file)"
+    )
