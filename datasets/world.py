@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -593,6 +594,14 @@ def road_world(spec: str, name: str | None = None) -> World:
     overrides = [kv for kv in query.split("&") if kv]
     config = apply_overrides(WorldConfig(), overrides)
     return World(config, name=name or f"road:{spec}", road=read_road_file(path))
+
+
+def check_world_name(name: str) -> None:
+    """Raise ``ValueError`` now for a name ``load_world`` refuses: a command checks its
+    worlds before it starts. A road file is read and its road built here (``load_world``
+    caches the world); other worlds are not built."""
+    if not (name in NAMED_WORLDS or re.fullmatch(r"seed:\d+", str(name))):
+        load_world(name)
 
 
 @functools.lru_cache(maxsize=8)

@@ -178,7 +178,7 @@ def _safe_name(world: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="uavguide mission", description=__doc__.split("\n")[0])
     where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument("--world", help="one world (world1..3, seed:N)")
+    where.add_argument("--world", help="one world (world1..3, seed:N, road:PATH)")
     where.add_argument("--worlds", help="a batch, e.g. world1,world2,world3,seed:1..20")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
@@ -197,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append("video=true")
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
+        from uavguide.datasets.world import check_world_name
+
+        for name in worlds:
+            check_world_name(name)  # a bad road file fails now, in one line
         path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
         follow_cfg = load_config(FollowConfig, path, overrides)
         map_cfg = None if args.map else mapping_config(args.map_overrides)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -119,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("name", help="world1, world2, world3 or seed:N")
+    parser.add_argument("name", help="world1, world2, world3, seed:N or road:PATH")
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--frames", type=int, default=4, help="camera frames to show")
     parser.add_argument("--seed", type=int, default=0)
@@ -131,7 +132,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--size must look like 640x480, got {args.size!r}")
 
     t0 = time.perf_counter()
-    world = load_world(args.name)
+    try:
+        world = load_world(args.name)
+    except ValueError as e:  # a bad name or road file (RoadFileError names file and line)
+        print(f"uavguide world: {e}", file=sys.stderr)
+        return 2
     t_world = time.perf_counter() - t0
     args.out.mkdir(parents=True, exist_ok=True)
     facts = {"name": world.name, **world.summary(), "generation_s": round(t_world, 2)}

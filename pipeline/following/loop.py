@@ -1064,7 +1064,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="uavguide follow", description="Winter following: drive the car on a summer map."
     )
-    parser.add_argument("--world", help="world name (world1..3, seed:N); default from config")
+    parser.add_argument("--world", help="world (world1..3, seed:N, road:PATH); default from config")
     parser.add_argument("--map", required=True, help="RUN/map.json from `uavguide map`")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--state", choices=("perception", "truth"), help="car state source")

@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="uavguide map", description="Summer mapping flight: map a road from depth."
     )
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--world", help="world name (world1..3, seed:N); default from config")
+    where.add_argument("--world", help="world (world1..3, seed:N, road:PATH); default from config")
     where.add_argument("--worlds", help="a batch, e.g. world1,world2,world3,seed:1..20")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--segmenter", choices=SEGMENTERS, help="road segmenter")
@@ -175,6 +175,10 @@ def main(argv: list[str] | None = None) -> int:
             worlds = expand_worlds(args.worlds)
             cfg = dataclasses.replace(cfg, progress=False)
         make_segmenter(cfg)  # fail now, with a clear message, not inside the loop
+        from uavguide.datasets import world as world_module
+
+        for name in worlds or [cfg.world]:
+            world_module.check_world_name(name)  # a bad road file fails now, in one line
     except (ConfigError, ValueError, RuntimeError) as e:
         print(f"uavguide map: {e}", file=sys.stderr)
         return 2
