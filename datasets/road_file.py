@@ -25,6 +25,7 @@ profile drawn as for the procedural worlds.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 from dataclasses import dataclass
@@ -39,6 +40,8 @@ from uavguide.datasets.centerline import _elevation
 
 if TYPE_CHECKING:
     from uavguide.datasets.world import WorldConfig
+
+log = logging.getLogger(__name__)
 
 WGS84_A = 6378137.0  # [m] semi-major axis
 WGS84_E2 = 6.69437999014e-3  # [-] first eccentricity squared
@@ -326,7 +329,30 @@ def given_centerline(pts: RoadPoints, cfg: WorldConfig, rng: np.random.Generator
     else:
         z = np.interp(s_src, in_s, pts.z)
         z = _smooth_along(z, Z_SIGMA_M / ds)
-    return np.column_stack([xy, z]), heading, kappa
+    centerline = np.column_stack([xy, z])
+    _warn_steep_between(centerline, s, s_src, cfg.road_width_m, line_at, p)
+    return centerline, heading, kappa
+
+
+def _warn_steep_between(c, s, s_src, width: float, line_at, path: str) -> None:
+    """Log a warning where two parts of the road (more than 40 m apart along it, within
+    40 m in plan) differ in height by more than the ground between their edges is wide:
+    the terrain between them is then steeper than 1:1 (a cliff a drone's depth camera
+    sees beside the road)."""
+    sub = np.arange(0, len(c), 8)  # every 2 m is plenty
+    pairs = cKDTree(c[sub, :2]).query_pairs(40.0, output_type="ndarray")
+    if len(pairs) == 0:
+        return
+    i, j = sub[pairs[:, 0]], sub[pairs[:, 1]]
+    far = np.abs(s[j] - s[i]) > 40.0
+    i, j = i[far], j[far]
+    gap = np.maximum(np.linalg.norm(c[i, :2] - c[j, :2], axis=1) - width, 0.5)  # [m]
+    slope = np.abs(c[i, 2] - c[j, 2]) / gap
+    if len(slope) and slope.max() > 1.0:
+        k = int(np.argmax(slope))
+        log.warning("%s: the ground between the road at lines %d and %d rises %.1f m over "
+                    "%.1f m (steeper than 1:1)", path, line_at(s_src[i[k]]),
+                    line_at(s_src[j[k]]), abs(c[i[k], 2] - c[j[k], 2]), gap[k])  # fmt: skip
 
 
 def _smooth_along(v: np.ndarray, sigma: float) -> np.ndarray:

@@ -531,7 +531,14 @@ class World:
         ny, nx = t.z.shape
         lo = np.array([t.x0, t.y0])
         hi = lo + t.res * np.array([nx - 1, ny - 1])
-        pts = rng.uniform(lo + 2.0, hi - 2.0, size=(count * 4, 2))
+        if self.source is None:
+            pts = rng.uniform(lo + 2.0, hi - 2.0, size=(count * 4, 2))
+        else:  # a road file's bounding box can be mostly far from its road: draw beside it
+            s = rng.uniform(0.0, self.length, size=count * 4)
+            x, y, _, yaw = self.road_point(s)
+            off = rng.uniform(-1.0, 1.0, size=len(s)) * (self.road_width / 2.0 + 30.0)  # [m]
+            pts = np.column_stack([x - np.sin(yaw) * off, y + np.cos(yaw) * off])
+            pts = pts[np.all((pts >= lo + 2.0) & (pts <= hi - 2.0), axis=1)]
         sizes = rng.uniform(size_lo, size_hi, size=len(pts))
         dist, _ = self._tree.query(pts)
         edge = dist - self.road_width / 2.0  # [m] beyond the road edge (polyline vertices)

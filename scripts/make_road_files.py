@@ -3,7 +3,10 @@
     python scripts/make_road_files.py [--out configs/roads]
 
 - ``hairpin_1km.csv`` (x,y,z, a point every 2 m): about 1 km, a 7 m hairpin and a
-  12 m one, sweeping bends, 80 m of descent (mean grade 8 %, halved on the hairpins).
+  12 m one (165 deg each), bends of 30-60 m, 80 m of descent (mean grade 8 %, halved on
+  the hairpins).
+- ``wide_1500m.csv`` (x,y, a point every 5 m): 1.5 km, 1 km across, sweeping bends and
+  a 9 m hairpin; no heights (the world draws its elevation profile).
 - ``loop_small.geojson``: a LineString of ~240 m near Leh (lon, lat, alt), a point every
   ~10 m: two bends, 12 m of descent.
 """
@@ -17,19 +20,30 @@ from pathlib import Path
 import numpy as np
 
 # (length [m], radius [m], + left / - right / 0 straight)
+# A switchback: hairpins of 165 deg, so their legs diverge (15 deg) and the ground between
+# legs stays under a 1:2 slope (parallel legs would make a cliff as the road descends)
+HAIRPIN = math.radians(165.0)  # [rad]
 HAIRPIN_1KM = [
-    (80.0, 0.0, 0), (60.0, 40.0, 1), (90.0, 0.0, 0), (math.pi * 7.0, 7.0, -1),
-    (120.0, 0.0, 0), (50.0, 40.0, -1), (70.0, 0.0, 0), (math.pi * 12.0, 12.0, 1),
-    (110.0, 0.0, 0), (70.0, 60.0, 1), (100.0, 0.0, 0), (45.0, 30.0, -1), (150.0, 0.0, 0),
+    (40.0, 0.0, 0), (60.0, 60.0, -1), (150.0, 0.0, 0), (HAIRPIN * 7.0, 7.0, -1),
+    (150.0, 0.0, 0), (HAIRPIN * 12.0, 12.0, 1), (150.0, 0.0, 0), (60.0, 40.0, -1),
+    (100.0, 0.0, 0), (70.0, 60.0, 1), (100.0, 0.0, 0), (45.0, 30.0, -1), (30.0, 0.0, 0),
+]  # fmt: skip
+# 1.5 km, 1 km across (east-west): the size limit of a road file's world
+WIDE_1500M = [
+    (60.0, 0.0, 0), (80.0, 150.0, 1), (250.0, 0.0, 0), (160.0, 150.0, -1), (250.0, 0.0, 0),
+    (80.0, 150.0, 1), (200.0, 0.0, 0), (HAIRPIN * 9.0, 9.0, -1), (392.0, 0.0, 0),
 ]  # fmt: skip
 SMALL = [(40.0, 0.0, 0), (40.0, 30.0, 1), (60.0, 0.0, 0), (50.0, 20.0, -1), (50.0, 0.0, 0)]
 
 
 def plan(segments, step: float, yaw0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(points (n, 2) [m] every ``step`` metres, curvature (n,) [1/m]) of arcs and lines."""
-    kappa = np.concatenate(
-        [np.full(max(1, int(round(L / step))), (sign / r) if r else 0.0) for L, r, sign in segments]
-    )
+    parts = []
+    for length, r, sign in segments:
+        n = max(1, int(round(length / step)))
+        # the segment turns by exactly length / r whatever the rounding of n
+        parts.append(np.full(n, sign * length / r / (n * step) if r else 0.0))
+    kappa = np.concatenate(parts)
     heading = yaw0 + np.concatenate([[0.0], np.cumsum(kappa * step)])
     mid = 0.5 * (heading[1:] + heading[:-1])
     xy = np.concatenate(
@@ -50,6 +64,13 @@ def write_csv(path: Path) -> None:
     xy, kappa = plan(HAIRPIN_1KM, step, yaw0=math.radians(20.0))
     z = descent_profile(kappa, step, 80.0)
     lines = ["x,y,z"] + [f"{x:.3f},{y:.3f},{h:.3f}" for (x, y), h in zip(xy, z, strict=True)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_wide(path: Path) -> None:
+    step = 5.0  # [m]
+    xy, _ = plan(WIDE_1500M, step)
+    lines = ["x,y"] + [f"{x:.3f},{y:.3f}" for x, y in xy]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -79,8 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     write_csv(args.out / "hairpin_1km.csv")
+    write_wide(args.out / "wide_1500m.csv")
     write_geojson(args.out / "loop_small.geojson")
-    print(f"wrote {args.out}/hairpin_1km.csv, {args.out}/loop_small.geojson")
+    print(f"wrote hairpin_1km.csv, wide_1500m.csv, loop_small.geojson in {args.out}")
     return 0
 
 
