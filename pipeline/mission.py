@@ -197,13 +197,13 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append("video=true")
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
+        path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+        follow_cfg = load_config(FollowConfig, path, overrides)
+        map_cfg = None if args.map else mapping_config(args.map_overrides)
         from uavguide.datasets.world import check_world_name
 
         for name in worlds:
             check_world_name(name)  # a bad road file fails now, in one line
-        path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
-        follow_cfg = load_config(FollowConfig, path, overrides)
-        map_cfg = None if args.map else mapping_config(args.map_overrides)
     except (ConfigError, ValueError, RuntimeError) as e:
         print(f"uavguide mission: {e}", file=sys.stderr)
         return 2
