@@ -36,6 +36,21 @@ DEPTH_SCALE_MM = 1000.0  # 16UC1 depth: millimetres, 0 = no return
 JPEG_QUALITY = 90
 
 
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """JPEG bytes of an RGB (H, W, 3) uint8 image."""
+    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])  # fmt: skip
+    if not ok:
+        raise RuntimeError("bag: JPEG encoding of a camera frame failed")
+    return jpg.tobytes()
+
+
+def depth_to_mm(depth: np.ndarray) -> np.ndarray:
+    """(H, W) depth [m] (0 or NaN: no return) as uint16 millimetres, clipped to 65.535 m."""
+    mm = np.clip(np.nan_to_num(depth, nan=0.0) * DEPTH_SCALE_MM, 0, 65535)
+    return np.round(mm).astype(np.uint16)
+
+
 class BagError(ValueError):
     """A bag that cannot be read as asked (missing topic, unknown encoding)."""
 
@@ -80,11 +95,12 @@ class BagWriter:
     ``std_msgs/msg/Float64`` topic, ``path(t, "/map/centerline", xyz)`` a ``nav_msgs/msg/Path``.
     """
 
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, replace: bool = False):
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.folder = Path(folder)
-        if self.folder.exists():
+        self.replace = replace  # an existing bag there is swapped out once this one is whole
+        if self.folder.exists() and not replace:
             raise FileExistsError(f"bag {self.folder}: already exists (choose a new --out)")
         self._scratch = self.folder.with_name(f".{self.folder.name}.partial")
         if self._scratch.exists():
@@ -136,26 +152,35 @@ class BagWriter:
     ) -> None:
         """One camera frame: RGB (H, W, 3) uint8, depth (H, W) [m], its intrinsics K; with
         ``T_world_cam`` (4x4, OpenCV camera frame) also the map -> camera transform."""
-        shape = (rgb if rgb is not None else depth).shape[:2]
-        h, w = int(shape[0]), int(shape[1])
+        jpeg = None
         if rgb is not None:
-            ok, jpg = cv2.imencode(
-                ".jpg",
-                cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY],
-            )
-            if not ok:
-                raise RuntimeError("bag: JPEG encoding of a camera frame failed")
+            jpeg = encode_jpeg(rgb)
+        depth_mm = None if depth is None else depth_to_mm(depth)
+        self.camera_encoded(t, jpeg, depth_mm, K, (rgb if rgb is not None else depth).shape[:2],
+                            T_world_cam)  # fmt: skip
+
+    def camera_encoded(
+        self,
+        t: float,
+        jpeg: bytes | None,
+        depth_mm: np.ndarray | None,
+        K: np.ndarray,
+        shape: tuple[int, int],
+        T_world_cam: np.ndarray | None = None,
+    ) -> None:
+        """``camera`` for a frame already encoded: JPEG bytes and (H, W) uint16 [mm] depth
+        of ``shape`` (H, W)."""
+        h, w = int(shape[0]), int(shape[1])
+        if jpeg is not None:
             Msg = self.ts.types["sensor_msgs/msg/CompressedImage"]
             msg = Msg(
                 header=self._header(t, CAMERA_FRAME),
                 format="jpeg",
-                data=np.frombuffer(jpg.tobytes(), np.uint8),
+                data=np.frombuffer(jpeg, np.uint8),
             )
             self._write(TOPIC_RGB, Msg.__msgtype__, t, msg)
-        if depth is not None:
-            mm = np.clip(np.nan_to_num(depth, nan=0.0) * DEPTH_SCALE_MM, 0, 65535)
-            mm = np.ascontiguousarray(np.round(mm).astype("<u2"))
+        if depth_mm is not None:
+            mm = np.ascontiguousarray(depth_mm.astype("<u2"))
             Img = self.ts.types["sensor_msgs/msg/Image"]
             msg = Img(
                 header=self._header(t, CAMERA_FRAME),
@@ -277,8 +302,11 @@ class BagWriter:
         if not self._closed:
             self._writer.close()
             self._closed = True
+            old = self._scratch / "old"
+            if self.folder.exists():  # replace=True: the old bag goes only now
+                self.folder.rename(old)
             self._partial.rename(self.folder)
-            self._scratch.rmdir()
+            shutil.rmtree(self._scratch)
         return self.folder
 
     def abort(self) -> None:

@@ -179,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
     parser.add_argument("--video", action="store_true", help="drone-view video of following")
+    parser.add_argument("--bag", action="store_true", help="following/bag/: a ROS 2 bag (MCAP)")
     parser.add_argument("--map", help="use this map.json instead of a mapping flight")
     parser.add_argument("--config", help=f"following YAML (default {DEFAULT_CONFIG})")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
@@ -191,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"state={args.state}")
     if args.video:
         overrides.append("video=true")
+    if args.bag:
+        overrides.append("bag=true")
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
         path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import ConfigError, atomic_write_json, load_config, save_yaml
+from uavguide.pipeline.bag_export import FollowRecorder, write_following_bag
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.following.loop import FollowLoop
 from uavguide.pipeline.following.metrics import score_run, summary_row
@@ -66,10 +67,11 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
         video = report.VideoWriter(
             out / "video.mp4", config.camera_hz, (config.width, config.height)
         )
+    recorder = FollowRecorder() if config.bag else None
     try:
         loop = None
         loop = FollowLoop(world, road_map, config, detector=detector, video=video,
-                          render_process=render_process)  # fmt: skip
+                          recorder=recorder, render_process=render_process)  # fmt: skip
         setup_s = time.perf_counter() - t0
         raw = loop.run()
     except BaseException:
@@ -84,6 +86,10 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
     metrics["setup_s"] = setup_s
     save_yaml(out / "config.yaml", config)
     report.write_csv(out / "log.csv", log)
+    if recorder is not None:
+        t_bag = time.perf_counter()
+        write_following_bag(out / "bag", recorder, log, loop.map_xyz, world.centerline)
+        metrics["bag_write_s"] = time.perf_counter() - t_bag
     status = "completed" if metrics["completed"] else f"NOT completed ({raw['stop_reason']})"
     title = (
         f"{world.name} ({config.state}): {status} in {metrics['time_s']:.1f} s, cross-track "
@@ -108,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
     parser.add_argument("--video", action="store_true", help="write video.mp4 of the drone view")
+    parser.add_argument("--bag", action="store_true", help="write RUN/bag/, a ROS 2 bag (MCAP)")
     parser.add_argument("--config", default=None,
                         help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
     parser.add_argument("--set", dest="overrides", action="append", default=[],
@@ -120,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"state={args.state}")
     if args.video:
         overrides.append("video=true")
+    if args.bag:
+        overrides.append("bag=true")
     path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
     try:
         cfg = load_config(FollowConfig, path, overrides)

@@ -78,6 +78,7 @@ class FollowConfig:
     # run
     seed: int = 0
     video: bool = False
+    bag: bool = False  # RUN/bag/: the run as a ROS 2 bag (rosbag2, MCAP)
     max_time_s: float = 600.0  # [s] sim time limit
     max_distance_m: float = 0.0  # [m] stop after this much of the map (0: the whole road)
     end_tolerance_m: float = 2.0  # [m] true car within this of the goal counts as arrived

@@ -126,13 +126,14 @@ class _Timer:
 class FollowLoop:
     """One following run's state; ``run()`` drives it to the end and returns the raw log."""
 
-    def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None,
+    def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None, recorder=None,
                  render_process=None):  # fmt: skip
         from uavguide.datasets.noise import NoiseConfig
         from uavguide.datasets.render import RenderConfig
 
         self.world, self.cfg = world, cfg
         self.detector, self.video = detector, video
+        self.recorder = recorder  # ``bag_export.FollowRecorder``: the frames for a bag
         self.dt = 1.0 / cfg.control_hz
         self.timer = _Timer()
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
@@ -271,6 +272,8 @@ class FollowLoop:
             self.height_meas = None if g is None else self.drone.state.z - g
             if self.video is not None:
                 self._video_frame(frame, meas, estimate, t, seen.window)
+            if self.recorder is not None:
+                self.recorder.frame(t_frame, seen, meas)
         self.timer.lap("track")
         return estimate, lost
 
