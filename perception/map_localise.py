@@ -1,0 +1,409 @@
+"""Map-relative localisation: the winter drone's depth registered to the summer terrain.
+
+Frames. The drone believes its camera is at ``T_world_cam_est`` (GNSS/INS, its own day's
+error); the summer terrain (``perception/terrain.py``) lies in the summer flight's own
+estimated frame, the *map frame*. The offset (dx, dy, dz, dyaw) = map minus estimate moves
+the estimate into the map: the corrected camera pose has position t_est + (dx, dy, dz) and
+its rotation turned by dyaw about the vertical, so a point seen at p_est lands at
+Rz(dyaw) (p_est - t_est) + t_est + d in the map (the turn is about the drone, so a
+constant GNSS/INS bias is a constant offset and offsets compose by adding).
+
+Registration (``register_frame``), method ``"heightmap"`` (the default; docs/LOCALISATION.md
+has the measurements): the frame's returns, strided to ~``max_points``, are put in the
+world with the estimate; a coarse search over (dx, dy) on a ``coarse_step_m`` grid within
+``search_m`` scores each shift by the median absolute height difference to the terrain
+(dz its median), then Gauss-Newton on the heights, r_i = H(q_i) - (z_i + dz) with q_i the
+shifted and turned point, refines all four with Huber weights (the car, a new snow bank).
+Method ``"icp"``: Open3D point-to-plane ICP of the same points against the terrain's cells
+cropped around the drone, seeded with the coarse search; measured beside it.
+
+A poor registration is refused with a reason, never an exception for data reasons: too few
+points on known terrain, flat or featureless ground (the normal matrix does not pin down
+dx, dy, dyaw), a poor fit (rmse, inlier share), an offset past the gate.
+
+``MapLocaliser`` filters the offset between the GNSS/INS and the map frames over time
+(Kalman, one Gauss-Markov state per component matching the GNSS bias's tau), gates each
+registration against its prediction (Mahalanobis), and when registrations keep failing
+says so in the log, widens its gate and keeps the prediction: the offset then relaxes to
+zero (GNSS/INS alone) with the bias's correlation time, its variance growing to the prior.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from dataclasses import replace as _replace
+
+import numpy as np
+
+from uavguide.angles import wrap_angle
+from uavguide.perception import camera
+from uavguide.perception.terrain import TerrainMap, frame_points
+
+log = logging.getLogger(__name__)
+
+METHODS = ("heightmap", "icp")
+
+
+@dataclass(frozen=True)
+class LocaliserConfig:
+    """Registration and filter knobs (units in the comments)."""
+
+    method: str = "heightmap"  # "heightmap" (coarse search + Gauss-Newton) | "icp" (Open3D)
+    max_points: int = 2500  # frame returns used, strided evenly over the image
+    search_m: float = 3.0  # [m] coarse search half-width in x and y about the seed
+    coarse_step_m: float = 0.5  # [m] coarse search step
+    coarse_points: int = 600  # points scoring each coarse shift (a subset of max_points)
+    iterations: int = 12  # Gauss-Newton / ICP iterations at most
+    huber_m: float = 0.15  # [m] Huber threshold of the height residuals
+    inlier_m: float = 0.3  # [m] |residual| counted as an inlier (fitness)
+    icp_distance_m: float = 1.0  # [m] ICP correspondence distance
+    min_points: int = 300  # returns on known terrain needed
+    min_fitness: float = 0.6  # inlier share needed
+    max_rmse_m: float = 0.25  # [m] inlier rmse allowed
+    # Flat-ground test: the smallest eigenvalue of the normal matrix of (dx, dy, dyaw * L)
+    # per point (L = 5 m turns a yaw into a lever-arm shift), i.e. the mean squared
+    # terrain slope along the weakest direction; below it the offset is not observable.
+    min_information: float = 2e-3  # [1/1] mean squared slope
+    gate_m: float = 4.0  # [m] |(dx, dy)| of a single registration accepted at most
+    gate_yaw_deg: float = 4.0  # [deg] |dyaw| accepted at most
+    # filter: Gauss-Markov offset, the difference of two days' GNSS/INS biases
+    tau_s: float = 60.0  # [s] correlation time of the GNSS/INS bias
+    sigma_xy_m: float = 1.5  # [m] stationary sigma of dx, dy (two 1 m biases: sqrt 2)
+    sigma_z_m: float = 2.0  # [m] of dz
+    sigma_yaw_deg: float = 1.5  # [deg] of dyaw
+    meas_floor_xy_m: float = 0.1  # [m] least sigma given a registration's dx, dy
+    meas_floor_z_m: float = 0.05  # [m] of dz
+    meas_floor_yaw_deg: float = 0.3  # [deg] of dyaw
+    gate_chi2: float = 18.5  # Mahalanobis^2 gate, 4 dof (99.9 %)
+    fail_streak: int = 8  # failed registrations in a row before the filter says so
+    gate_widen: float = 4.0  # gate_chi2 multiplier while failing
+
+    def __post_init__(self):
+        def need(ok: bool, name: str, why: str):
+            if not ok:
+                raise ValueError(f"LocaliserConfig.{name} = {getattr(self, name)!r}: {why}")
+
+        need(self.method in METHODS, "method", f"must be one of {METHODS}")
+        for name in ("max_points", "coarse_points", "iterations", "min_points", "fail_streak"):
+            need(int(getattr(self, name)) >= 1, name, "must be >= 1")
+        for name in ("search_m", "huber_m", "inlier_m", "icp_distance_m", "max_rmse_m",
+                     "gate_m", "gate_yaw_deg", "tau_s", "sigma_xy_m", "sigma_z_m",
+                     "sigma_yaw_deg", "meas_floor_xy_m", "meas_floor_z_m",
+                     "meas_floor_yaw_deg", "gate_chi2", "coarse_step_m"):  # fmt: skip
+            need(float(getattr(self, name)) > 0, name, "must be > 0")
+        need(0.0 <= self.min_fitness <= 1.0, "min_fitness", "must be in [0, 1]")
+        need(self.min_information >= 0, "min_information", "must be >= 0")
+        need(self.gate_widen >= 1, "gate_widen", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One frame's registration: ``offset`` = map minus estimate (module docstring)."""
+
+    accepted: bool
+    reason: str  # "ok" or why not
+    offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # dx, dy, dz [m], dyaw [rad]
+    rmse_m: float = float("nan")  # [m] inlier height residual rms
+    n_points: int = 0  # returns on known terrain
+    fitness: float = 0.0  # inlier share of those
+    information: float = 0.0  # smallest normal-matrix eigenvalue (flat-ground test)
+    covariance: np.ndarray | None = field(default=None, compare=False)  # (4, 4) offset cov
+    time_ms: float = 0.0  # [ms] wall time of the call
+
+
+_LEVER_M = 5.0  # [m] a yaw's lever arm in the flat-ground test (about a frame's half-width)
+
+
+def register_frame(depth: np.ndarray, K: np.ndarray, T_world_cam_est: np.ndarray,
+                   terrain: TerrainMap, config: LocaliserConfig = LocaliserConfig(),
+                   seed_offset=(0.0, 0.0, 0.0, 0.0),
+                   search_m: float | None = None) -> Registration:  # fmt: skip
+    """Registers one depth frame (z-depth [m], 0 = none) seen from ``T_world_cam_est`` to
+    ``terrain``; the search starts at ``seed_offset`` (dx, dy, dz, dyaw), spans
+    ``search_m`` [m] about it (None: ``config.search_m``), and the returned offset is the
+    whole map-minus-estimate offset."""
+    t0 = time.perf_counter()
+    if search_m is not None:
+        config = _replace(config, search_m=float(search_m))
+    T = np.asarray(T_world_cam_est, dtype=float)
+    pts = frame_points(depth, K, T, config.max_points)
+    reg = _register_points(pts, T[:3, 3], terrain, config, np.asarray(seed_offset, float))
+    return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
+
+
+def _with(reg: Registration, **kw) -> Registration:
+    return _replace(reg, **kw)
+
+
+def _register_points(pts, pivot, terrain, cfg, seed) -> Registration:
+    if len(pts) < cfg.min_points:
+        return Registration(False, f"too few returns ({len(pts)} < {cfg.min_points})",
+                            n_points=len(pts))  # fmt: skip
+    # Crop the terrain to the frame's neighbourhood once: every lookup below is local.
+    lo = pts[:, :2].min(axis=0) + seed[:2] - cfg.search_m - 1.0
+    hi = pts[:, :2].max(axis=0) + seed[:2] + cfg.search_m + 1.0
+    local = terrain.crop(lo[0], hi[0], lo[1], hi[1])
+    if not local.known.any():
+        return Registration(False, "no known terrain under the frame")
+    coarse = _coarse_search(pts, pivot, local, cfg, seed)
+    if coarse is None:
+        return Registration(False, "too few returns on known terrain (coarse search)")
+    if cfg.method == "icp":
+        return _refine_icp(pts, pivot, local, cfg, coarse)
+    return _refine_heightmap(pts, pivot, local, cfg, coarse)
+
+
+def apply_offset(pts: np.ndarray, pivot: np.ndarray, offset) -> np.ndarray:
+    """Points (N, 3) in the estimate's frame -> the map frame (module docstring)."""
+    dx, dy, dz, dyaw = (float(v) for v in offset)
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    rel = pts[:, :2] - pivot[:2]
+    out = np.empty_like(pts)
+    out[:, 0] = c * rel[:, 0] - s * rel[:, 1] + pivot[0] + dx
+    out[:, 1] = s * rel[:, 0] + c * rel[:, 1] + pivot[1] + dy
+    out[:, 2] = pts[:, 2] + dz
+    return out
+
+
+def _coarse_search(pts, pivot, terrain, cfg, seed):
+    """Best (dx, dy, dz, dyaw) on the coarse grid about ``seed`` by median |dh|; None if
+    no shift leaves enough points on known terrain."""
+    step = max(1, len(pts) // cfg.coarse_points)
+    sub = apply_offset(pts[::step], pivot, (0.0, 0.0, 0.0, seed[3]))
+    n = int(round(cfg.search_m / cfg.coarse_step_m))
+    shifts = np.arange(-n, n + 1) * cfg.coarse_step_m
+    sx, sy = np.meshgrid(shifts + seed[0], shifts + seed[1])
+    sx, sy = sx.ravel(), sy.ravel()  # (S,)
+    h = terrain.height(sub[None, :, 0] + sx[:, None], sub[None, :, 1] + sy[:, None])  # (S, N)
+    dh = h - sub[None, :, 2]
+    ok = np.isfinite(dh)
+    count = ok.sum(axis=1)  # (S,)
+    enough = count >= max(cfg.min_points * len(sub) / max(len(pts), 1), 10)
+    if not enough.any():
+        return None
+    # median per shift by one sort (NaN sorts last); nanmedian loops in Python per row
+    srt = np.sort(dh, axis=1)
+    mid = np.clip(count // 2, 0, dh.shape[1] - 1)
+    dz = np.take_along_axis(srt, mid[:, None], axis=1)[:, 0]  # (S,)
+    # truncated L1: a shift is scored by its points' |dh - dz| capped at inlier_m, the
+    # points off known terrain counted at the cap
+    a = np.minimum(np.abs(dh - dz[:, None]), cfg.inlier_m)
+    cost = np.where(ok, a, cfg.inlier_m).mean(axis=1)
+    cost = np.where(enough, cost, np.inf)
+    b = int(np.argmin(cost))
+    return np.array([sx[b], sy[b], dz[b], seed[3]])
+
+
+def _residuals(pts, pivot, terrain, x):
+    """Height residuals r = H(q) - (z + dz) (N,) and their Jacobian (N, 4) at offset x."""
+    q = apply_offset(pts, pivot, x)
+    h, gx, gy = terrain.height_and_gradient(q[:, 0], q[:, 1])
+    r = h - q[:, 2]
+    # d q / d dyaw = Rz'(dyaw) (p - pivot) = (-(qy - py), qx - px) after the shift is removed
+    lx = q[:, 0] - pivot[0] - x[0]
+    ly = q[:, 1] - pivot[1] - x[1]
+    J = np.stack([gx, gy, -np.ones_like(gx), gx * -ly + gy * lx], axis=1)
+    return r, J
+
+
+def _refine_heightmap(pts, pivot, terrain, cfg, x0) -> Registration:
+    x = x0.copy()
+    for _ in range(cfg.iterations):
+        r, J = _residuals(pts, pivot, terrain, x)
+        ok = np.isfinite(r)
+        if ok.sum() < cfg.min_points:
+            return Registration(False, f"too few returns on known terrain ({int(ok.sum())})",
+                                n_points=int(ok.sum()))  # fmt: skip
+        r, J = r[ok], J[ok]
+        a = np.abs(r)
+        w = np.where(a <= cfg.huber_m, 1.0, cfg.huber_m / np.maximum(a, 1e-12))
+        A = (J * w[:, None]).T @ J
+        try:
+            step = np.linalg.solve(A + 1e-9 * np.eye(4), -(J * w[:, None]).T @ r)
+        except np.linalg.LinAlgError:
+            break
+        x = x + step
+        if np.all(np.abs(step[:3]) < 1e-4) and abs(step[3]) < 1e-5:
+            break
+    return _assess(pts, pivot, terrain, cfg, x)
+
+
+def _assess(pts, pivot, terrain, cfg, x) -> Registration:
+    """Quality of offset ``x``: the refusals of the module docstring, else accepted."""
+    r, J = _residuals(pts, pivot, terrain, x)
+    ok = np.isfinite(r)
+    n = int(ok.sum())
+    if n < cfg.min_points:
+        return Registration(False, f"too few returns on known terrain ({n} < {cfg.min_points})",
+                            n_points=n)  # fmt: skip
+    r, J = r[ok], J[ok]
+    inl = np.abs(r) <= cfg.inlier_m
+    fitness = float(inl.mean())
+    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("inf")
+    Ji = J[inl]
+    # the flat-ground test on (dx, dy, dyaw * L): mean squared slope along the weakest way
+    S = np.diag([1.0, 1.0, 1.0 / _LEVER_M])
+    Jh = Ji[:, [0, 1, 3]] @ S
+    info = float(np.linalg.eigvalsh(Jh.T @ Jh / max(len(Ji), 1))[0]) if len(Ji) else 0.0
+    A = Ji.T @ Ji
+    cov = np.linalg.pinv(A) * max(rmse, 1e-3) ** 2 if len(Ji) else None
+    offset = (float(x[0]), float(x[1]), float(x[2]), float(wrap_angle(x[3])))
+    reg = Registration(True, "ok", offset, rmse, n, fitness, info, cov)
+
+    def refuse(why: str) -> Registration:
+        return _with(reg, accepted=False, reason=why)
+
+    if fitness < cfg.min_fitness:
+        return refuse(f"poor fit: inlier share {fitness:.2f} < {cfg.min_fitness}")
+    if rmse > cfg.max_rmse_m:
+        return refuse(f"poor fit: rmse {rmse:.3f} m > {cfg.max_rmse_m} m")
+    if info < cfg.min_information:
+        return refuse(f"flat or featureless ground (information {info:.2e} < "
+                      f"{cfg.min_information:.1e})")  # fmt: skip
+    if math.hypot(x[0], x[1]) > cfg.gate_m or abs(offset[3]) > math.radians(cfg.gate_yaw_deg):
+        return refuse(f"offset past the gate ({x[0]:.2f}, {x[1]:.2f}) m, "
+                      f"{math.degrees(offset[3]):.2f} deg")  # fmt: skip
+    return reg
+
+
+def _refine_icp(pts, pivot, terrain, cfg, x0) -> Registration:
+    """Open3D point-to-plane ICP of the frame's points (after the coarse offset) against
+    the cropped terrain cells with their grid normals; the result as a 4-dof offset."""
+    import open3d as o3d
+
+    src = apply_offset(pts, pivot, x0)
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(terrain.points()))
+    tgt.normals = o3d.utility.Vector3dVector(terrain.normals())
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    res = o3d.pipelines.registration.registration_icp(
+        source, tgt, max_correspondence_distance=cfg.icp_distance_m, init=np.eye(4),
+        estimation_method=o3d.pipelines.registration.TransformationEstimationPointToPlane(
+            o3d.pipelines.registration.TukeyLoss(k=cfg.huber_m * 2)),
+        criteria=o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.iterations),
+    )  # fmt: skip
+    Tm = np.asarray(res.transformation)
+    dyaw = math.atan2(Tm[1, 0], Tm[0, 0])
+    # the pivot after the coarse shift, moved by the ICP transform
+    moved = Tm[:3, :3] @ (pivot + x0[:3]) + Tm[:3, 3]
+    x = np.array([*(moved - pivot), x0[3] + dyaw])
+    return _assess(pts, pivot, terrain, cfg, x)
+
+
+class MapLocaliser:
+    """Kalman filter of the offset (dx, dy, dz, dyaw) between the GNSS/INS estimate and the
+    map frame (module docstring): ``update`` registers a frame about the prediction and
+    fuses it, ``correct`` moves a pose estimate into the map frame."""
+
+    def __init__(self, terrain: TerrainMap, config: LocaliserConfig = LocaliserConfig()):
+        self.terrain = terrain
+        self.config = config
+        c = config
+        self._q = np.array([c.sigma_xy_m, c.sigma_xy_m, c.sigma_z_m,
+                            math.radians(c.sigma_yaw_deg)]) ** 2  # fmt: skip
+        self._r_floor = np.array([c.meas_floor_xy_m, c.meas_floor_xy_m, c.meas_floor_z_m,
+                                  math.radians(c.meas_floor_yaw_deg)]) ** 2  # fmt: skip
+        self.x = np.zeros(4)  # offset: dx, dy, dz [m], dyaw [rad]
+        self.P = np.diag(self._q)  # (4, 4) its covariance: the stationary prior
+        self.t: float | None = None  # [s] time of the state
+        self.updates = 0  # registrations tried
+        self.accepted = 0  # registrations fused
+        self.fail_streak = 0  # failed (refused or gated out) in a row
+        self.last: Registration | None = None
+
+    @property
+    def offset(self) -> tuple[float, float, float, float]:
+        return tuple(float(v) for v in self.x)
+
+    @property
+    def registration_rate(self) -> float:
+        """Share of the registrations tried that were fused (0 before any)."""
+        return self.accepted / self.updates if self.updates else 0.0
+
+    @property
+    def failing(self) -> bool:
+        """True while registrations keep failing: the gate is wide and GNSS/INS leads."""
+        return self.fail_streak >= self.config.fail_streak
+
+    def predict(self, t: float) -> None:
+        """Gauss-Markov step to time ``t`` [s]: the offset relaxes to 0 with tau, its
+        variance towards the prior."""
+        if self.t is not None and t > self.t:
+            phi = math.exp(-(t - self.t) / self.config.tau_s)
+            self.x = phi * self.x
+            self.P = phi**2 * self.P + (1.0 - phi**2) * np.diag(self._q)
+        if self.t is None or t > self.t:
+            self.t = float(t)
+
+    def search_radius_m(self) -> float:
+        """[m] coarse search half-width: 3 sigma of the predicted (dx, dy), at least 0.5 m."""
+        sd = math.sqrt(max(self.P[0, 0], self.P[1, 1]))
+        return float(np.clip(3.0 * sd + 0.25, 0.5, self.config.search_m))
+
+    def update(self, t: float, depth: np.ndarray, K: np.ndarray,
+               T_world_cam_est: np.ndarray) -> Registration:  # fmt: skip
+        """Predicts to ``t``, registers the frame about the prediction, gates and fuses it;
+        the Registration says whether it was fused and why not."""
+        self.predict(t)
+        reg = register_frame(depth, K, T_world_cam_est, self.terrain, self.config,
+                             seed_offset=self.x, search_m=self.search_radius_m())  # fmt: skip
+        if reg.accepted:
+            reg = self._fuse(reg)
+        self.updates += 1
+        self._count(reg)
+        self.last = reg
+        return reg
+
+    def _fuse(self, reg: Registration) -> Registration:
+        R = np.diag(self._r_floor)
+        if reg.covariance is not None and np.all(np.isfinite(reg.covariance)):
+            R = np.diag(np.maximum(np.diag(reg.covariance), self._r_floor))
+        y = np.array(reg.offset) - self.x
+        y[3] = wrap_angle(y[3])
+        S = self.P + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        gate = self.config.gate_chi2 * (self.config.gate_widen if self.failing else 1.0)
+        if d2 > gate:
+            return _with(reg, accepted=False,
+                         reason=f"outlier: Mahalanobis^2 {d2:.1f} > gate {gate:.1f}")  # fmt: skip
+        G = self.P @ np.linalg.inv(S)
+        self.x = self.x + G @ y
+        self.x[3] = wrap_angle(self.x[3])
+        self.P = (np.eye(4) - G) @ self.P
+        self.P = 0.5 * (self.P + self.P.T)
+        return reg
+
+    def _count(self, reg: Registration) -> None:
+        if reg.accepted:
+            self.accepted += 1
+            if self.failing:
+                log.info("map registration recovered after %d failures: offset "
+                         "(%.2f, %.2f, %.2f) m, %.2f deg", self.fail_streak,
+                         *self.x[:3], math.degrees(self.x[3]))  # fmt: skip
+            self.fail_streak = 0
+            return
+        self.fail_streak += 1
+        if self.fail_streak == self.config.fail_streak:
+            log.warning("map registration failing: %d in a row (last: %s); gate widened "
+                        "x%.0f, falling back to GNSS/INS", self.fail_streak, reg.reason,
+                        self.config.gate_widen)  # fmt: skip
+
+    def correct(self, pose_est: camera.Pose) -> camera.Pose:
+        """The drone pose estimate moved into the map frame (the offset added)."""
+        dx, dy, dz, dyaw = self.x
+        return camera.Pose(pose_est.x + dx, pose_est.y + dy, pose_est.z + dz,
+                           pose_est.roll, pose_est.pitch,
+                           float(wrap_angle(pose_est.yaw + dyaw)))  # fmt: skip
+
+    def correct_transform(self, T_world_cam_est: np.ndarray) -> np.ndarray:
+        """A camera (or body) 4x4 world transform moved into the map frame: turned by dyaw
+        about the vertical through its own position, then shifted."""
+        dx, dy, dz, dyaw = self.x
+        c, s = math.cos(dyaw), math.sin(dyaw)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        T = np.array(T_world_cam_est, dtype=float)
+        T[:3, :3] = Rz @ T[:3, :3]
+        T[:3, 3] += (dx, dy, dz)
+        return T
