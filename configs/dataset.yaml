@@ -59,3 +59,8 @@ worlds_test: 4
 test_named_worlds: [world1, world2, world3]
 worlds: []                  # non-empty: exactly these worlds, whatever the split
 world_overrides: []         # WorldConfig key=value for procedural worlds, e.g. [length_max_m=200]
+
+# The car's body paint (uavguide.car.parse_paint): red, white, black, silver, grey, blue,
+# green, yellow, orange, "r,g,b" in [0, 1], or random (a paint per frame, 15 % each white,
+# black and greys, the rest any hue; recorded per annotation as "paint").
+car_paint: random

@@ -32,6 +32,7 @@ import numpy as np
 
 from uavguide import config as cfgmod
 from uavguide import spawn
+from uavguide.car import check_paint, parse_paint
 from uavguide.datasets import coco, sampling
 from uavguide.datasets.noise import NoiseConfig
 from uavguide.perception import camera
@@ -46,6 +47,9 @@ WORLD_SEED_BASE = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
 MAX_WORLDS_PER_SPLIT = 1000
 LOOK_CHOICES = ("summer", "winter", "mixed")
 KINDS = ("car", "border", "negative")
+# Last word of a frame's paint seed [seed, split code, index, PAINT_STREAM]: the attempts
+# use 1..max_attempts, so the paint stream never meets theirs.
+PAINT_STREAM = 1_000_001
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,9 @@ class DatasetConfig:
     # key=value overrides of WorldConfig for the procedural ("seed:N") worlds, e.g.
     # ["length_min_m=120", "length_max_m=150"] for quick sets; named worlds ignore them.
     world_overrides: tuple[str, ...] = ()
+    # The car's body paint (uavguide.car.parse_paint): a name, "r,g,b" in [0, 1], or
+    # "random": a paint drawn per frame (its own seeded stream), recorded per annotation.
+    car_paint: str = "random"
 
     def __post_init__(self):
         def need(ok: bool, what: str):
@@ -104,6 +111,7 @@ class DatasetConfig:
         need(self.min_car_pixels >= 1 and self.max_attempts >= 1, "min_car_pixels, max_attempts")
         for n in ("worlds_train", "worlds_val", "worlds_test"):
             need(0 <= getattr(self, n) <= MAX_WORLDS_PER_SPLIT, f"{n} must be in [0, 1000]")
+        check_paint(self.car_paint)
 
 
 def split_worlds(cfg: DatasetConfig, split: str, seed: int) -> list[str]:
@@ -202,7 +210,7 @@ def image_record(index: int, frame, world: str, split: str, kind: str, altitude:
     )
 
 
-def annotation_record(index: int, labels: dict, car_state) -> dict:
+def annotation_record(index: int, labels: dict, car_state, paint) -> dict:
     kps = labels["keypoints"]
     return _r(
         {
@@ -220,6 +228,7 @@ def annotation_record(index: int, labels: dict, car_state) -> dict:
             "num_keypoints": int(sum(1 for v in kps[2::3] if v > 0)),
             "car_pose": _pose_dict(car_state),
             "visible_fraction": float(labels["visible_fraction"]),
+            "paint": [float(v) for v in paint],  # the body's albedo, r, g, b in [0, 1]
         }
     )
 
@@ -263,6 +272,12 @@ class FrameRenderer:
     def world_of(self, index: int) -> str:
         return self.worlds[index % len(self.worlds)]
 
+    def paint_of(self, index: int) -> tuple[float, float, float]:
+        """The car's paint in frame ``index``: ``cfg.car_paint``, or for "random" a draw
+        from its own stream, so a fixed paint leaves every other draw as it was."""
+        rng = np.random.default_rng([self.seed, SPLIT_CODE[self.split], index, PAINT_STREAM])
+        return parse_paint(self.cfg.car_paint, rng=rng)
+
     def render(self, index: int):
         """(frame, labels | None, kind, altitude) of frame ``index`` (deterministic)."""
         from uavguide.datasets.labels import car_labels
@@ -275,11 +290,14 @@ class FrameRenderer:
         rng = np.random.default_rng([self.seed, code, index])
         look = sampling.frame_look(cfg, rng)
         kind = sampling.frame_kind(cfg, rng)
+        paint = self.paint_of(index)
         for attempt in range(cfg.max_attempts):
             rng = np.random.default_rng([self.seed, code, index, attempt + 1])
             if attempt == cfg.max_attempts - 1:
                 kind = "negative"  # last resort: a clean negative always exists
             world, renderer = self._renderer(world_name, look)
+            if renderer.car_paint != paint:
+                renderer.set_car_paint(paint)
             pose, _ = sampling.sample_frame(world, renderer, cfg, rng, kind)
             if renderer.car is not None:
                 above_car = pose.z - renderer.car.z  # [m]
@@ -304,7 +322,8 @@ class FrameRenderer:
         frame, labels, kind, altitude = self.render(index)
         write_frame_files(self.root, index, frame)
         image = image_record(index, frame, self.world_of(index), self.split, kind, altitude)
-        anns = [annotation_record(index, labels, frame.car)] if labels is not None else []
+        paint = self.paint_of(index)
+        anns = [annotation_record(index, labels, frame.car, paint)] if labels is not None else []
         side = {"key": self.key, "image": image, "annotations": anns}
         cfgmod.atomic_write_text(sidecar_path(self.root, index), coco.dumps_json(side) + "\n")
 
@@ -575,6 +594,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="render only the K-th of N parts (1 <= K <= N); join them with "
         "'uavguide dataset merge' (docs/DATASET.md)",
     )
+    p.add_argument(
+        "--car-paint",
+        default=None,
+        metavar="SPEC",
+        help="the car's body paint: red, white, black, silver, grey, blue, green, yellow, "
+        "orange, 'r,g,b' in [0, 1], or random (default: the config's car_paint, random)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -587,7 +613,10 @@ def main(argv: list[str] | None = None) -> int:
         return shards.main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
-        cfg = cfgmod.load_config(DatasetConfig, args.config, args.overrides)
+        overrides = list(args.overrides)
+        if args.car_paint is not None:
+            overrides.append(f"car_paint={args.car_paint}")
+        cfg = cfgmod.load_config(DatasetConfig, args.config, overrides)
         shard = None
         if args.shard is not None:
             from uavguide.datasets import shards

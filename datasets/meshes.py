@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uavguide.car import PRIUS
+from uavguide.car import PRIUS, Car
 from uavguide.rules import SEM_CAR, SEM_OBJECT
 
 
@@ -233,11 +233,16 @@ _CAR_BOTTOM_Z = 0.18  # [m] underbody (ground clearance)
 _CAR_BELT_Z = 0.90  # [m] belt line: the greenhouse above it is narrower
 
 
-def car_mesh() -> MeshPart:
-    """Closed mesh of ``uavguide.car.PRIUS`` (its axles, wheels and paint) in the body
-    frame (x forward, y left, z up, origin on the ground below the chassis centre),
-    semantic SEM_CAR: painted body, dark glass and tyres. The side profile
-    (``_CAR_STATIONS``) spans the car's length, width and height."""
+_CAR_GLASS = (0.08, 0.09, 0.12)  # albedo of the windows
+_CAR_TYRE = (0.04, 0.04, 0.04)  # albedo of the tyres
+
+
+def car_mesh(car: Car = PRIUS, paint=None) -> MeshPart:
+    """Closed mesh of ``car`` (its axles, wheels and paint) in the body frame (x forward,
+    y left, z up, origin on the ground below the chassis centre), semantic SEM_CAR:
+    painted body, dark glass and tyres. ``paint`` (r, g, b) in [0, 1] overrides
+    ``car.paint``. The side profile (``_CAR_STATIONS``) spans the car's length, width and
+    height; ``car_body_rows`` says which triangles wear the paint."""
     rings = []
     for x, top, w, wt in _CAR_STATIONS:
         belt = min(_CAR_BELT_Z, top - 0.06)
@@ -258,14 +263,15 @@ def car_mesh() -> MeshPart:
     normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
     centre = tri.mean(axis=1)
     glass = (centre[:, 2] > _CAR_BELT_Z + 0.02) & (np.abs(normal[:, 2]) < 0.8)
-    body_a = np.tile(np.asarray(PRIUS.paint, dtype=np.float32), (len(body_t), 1))
-    body_a[glass] = (0.08, 0.09, 0.12)
+    paint = car.paint if paint is None else paint
+    body_a = np.tile(np.asarray(paint, dtype=np.float32), (len(body_t), 1))
+    body_a[glass] = _CAR_GLASS
     pieces = [(body_v, body_t, body_a)]
     ang = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
-    r, ww = PRIUS.wheel_radius_m, PRIUS.wheel_width_m  # [m]
-    for ax in (PRIUS.front_axle_m, -PRIUS.rear_axle_m):  # [m] axle x, body frame
+    r, ww = car.wheel_radius_m, car.wheel_width_m  # [m]
+    for ax in (car.front_axle_m, -car.rear_axle_m):  # [m] axle x, body frame
         for side in (1.0, -1.0):
-            yc = side * PRIUS.track_m / 2.0
+            yc = side * car.track_m / 2.0
             # Ring in the x-z plane, CCW about +y, extruded from y- to y+.
             ring = np.stack(
                 [
@@ -277,6 +283,13 @@ def car_mesh() -> MeshPart:
             )
             sec = np.stack([ring + [0, yc - ww / 2, 0], ring + [0, yc + ww / 2, 0]])
             wv, wt = loft(sec)
-            pieces.append((wv, wt, np.array([0.04, 0.04, 0.04])))
+            pieces.append((wv, wt, np.array(_CAR_TYRE)))
     v, t, a = merge(pieces)
     return make_part("car", v, t, SEM_CAR, a)
+
+
+def car_body_rows(part: MeshPart, paint) -> np.ndarray:
+    """(T,) bool: the triangles of a car mesh that wear ``paint`` (its body, not the glass
+    or the tyres), found by their albedo; a repaint (``Renderer.set_car_paint``) changes
+    these rows only."""
+    return np.all(part.albedo == np.asarray(paint, dtype=np.float32), axis=1)

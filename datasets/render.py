@@ -27,7 +27,7 @@ import open3d as o3d
 
 from uavguide.angles import wrap_angle
 from uavguide.car import PRIUS, Car
-from uavguide.datasets.meshes import car_mesh
+from uavguide.datasets.meshes import car_body_rows, car_mesh
 from uavguide.datasets.noise import (
     NoiseConfig,
     check,
@@ -247,9 +247,12 @@ class Renderer:
         parts = list(world.meshes())
         if not parts:
             raise ValueError("world.meshes() returned no mesh parts")
-        car = car if car is not None else car_mesh()
+        car = car if car is not None else car_mesh(car_geometry)
         self._car_part = car
         self.car_geometry = car_geometry
+        # (T_car,) bool: the painted body rows of the car's tables (set_car_paint)
+        self._car_body = car_body_rows(car, car_geometry.paint)
+        self.car_paint = tuple(float(v) for v in car_geometry.paint)
         self._car_vertices = np.asarray(car.vertices, dtype=np.float32)
         self._car_triangles = np.asarray(car.triangles, dtype=np.uint32)
         self._car_normals_body = _triangle_normals(self._car_vertices, self._car_triangles)
@@ -415,6 +418,21 @@ class Renderer:
         )
         self.car = state
         return state
+
+    def set_car_paint(self, paint) -> None:
+        """Paint the car's body (r, g, b) in [0, 1], in every look (snow covers the world,
+        not the car); the glass and tyres keep theirs. The car's colour table is reshaded
+        at once, so a placed car shows the new paint in the next frame."""
+        rgb = np.clip(np.asarray(paint, dtype=np.float32).reshape(3), 0.0, 1.0)
+        self.car_paint = tuple(float(v) for v in rgb)
+        self._car_albedo = self._car_albedo.copy()
+        self._car_albedo[self._car_body] = rgb
+        if self.car is not None:
+            self.set_car(self.car.x, self.car.y, self.car.yaw)
+        else:
+            self._colour[self._car_offset : self._miss] = self._shaded(
+                self._car_albedo, self._car_normals_body, snow=False
+            )
 
     def _car_window(self, T_cam_world, K, W: int, H: int) -> tuple[int, int, int, int] | None:
         """Pixel rectangle (u0, u1, v0, v1) of a W x H image with intrinsics K holding the

@@ -204,3 +204,36 @@ def test_the_mean_errors_come_with_a_bootstrap_interval():
     a = np.random.default_rng(1).normal(5.0, 1.0, 400)
     lo, hi = mean_ci95(a)
     assert lo < a.mean() < hi and hi - lo == pytest.approx(2 * 1.96 / 20, rel=0.15)
+
+
+def test_quarter_in_view_and_slivers_are_headline_groups_with_counts():
+    gt = make_gt()
+    gt["annotations"][0]["visible_fraction"] = 0.1  # image 1: a sliver, 40 deg off
+    res = perfect_results(gt)
+    res[0]["heading"] += math.radians(40.0)
+    m = score_detections(gt, res, depth_lookup=flat_depth)
+    q, s = m["quarter_in_view"], m["slivers"]
+    assert q["n_gt"] == 5 and s["n_gt"] == 1
+    assert q["heading_error_deg_mean"] == pytest.approx(0.0, abs=1e-9)
+    assert s["heading_error_deg_mean"] == pytest.approx(40.0)
+    assert m["heading_error_deg_mean"] == pytest.approx(40.0 / 6)  # the headline mixes both
+    assert q["AP50"] == pytest.approx(1.0) and "center_error_m_mean" in s
+    # no sliver in the split: the group says so with its count
+    gt["annotations"][0]["visible_fraction"] = 1.0
+    assert score_detections(gt, res)["slivers"]["n_gt"] == 0
+
+
+def test_per_paint_only_when_the_cars_wear_several_paints():
+    gt = make_gt()
+    res = perfect_results(gt)
+    assert "per_paint" not in score_detections(gt, res)  # no paint recorded
+    for a in gt["annotations"]:  # images 1-3 white, 4-6 near-red
+        a["paint"] = [0.88, 0.88, 0.88] if a["image_id"] <= 3 else [0.8, 0.1, 0.12]
+    res[3]["bbox"][0] += 60.0  # a red car missed at IoU 0.5
+    m = score_detections(gt, res)
+    assert set(m["per_paint"]) == {"white", "red"}
+    assert m["per_paint"]["white"]["n_gt"] == 3 and m["per_paint"]["white"]["recall"] == 1.0
+    assert m["per_paint"]["red"]["recall"] == pytest.approx(2 / 3)
+    for a in gt["annotations"]:
+        a["paint"] = [0.88, 0.88, 0.88]
+    assert "per_paint" not in score_detections(gt, res)  # one paint: the headline says it

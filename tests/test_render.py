@@ -530,3 +530,36 @@ def test_render_process_gives_the_renderers_frames():
 class _NoMeshes:
     def meshes(self):
         return []
+
+
+def test_set_car_paint_paints_the_body_in_both_looks():
+    """The car wears the paint it is given, summer and winter (snow covers the world, not
+    the car); glass and tyres keep theirs; a Car's own paint is the renderer's default."""
+    from dataclasses import replace as dc_replace
+
+    from uavguide.car import PAINTS, PRIUS
+    from uavguide.datasets.world import load_world
+
+    world = load_world("world1")
+    x, y, z, yaw = (float(np.ravel(v)[0]) for v in world.road_point(np.array([150.0])))
+    pose = camera.Pose(x, y, z + 15.0, yaw=yaw)
+    for look in ("summer", "winter"):
+        r = Renderer(world, RenderConfig(width=320, height=240, look=look, rgb_noise_sigma=0.0))
+        r.set_car(x, y, yaw)
+        red = r.render(pose, rng=0)
+        r.set_car_paint(PAINTS["blue"])
+        blue = r.render(pose, rng=0)
+        car = red.mask == SEM_CAR
+        assert car.sum() > 500
+        assert np.array_equal(red.rgb[~car], blue.rgb[~car]), look  # the world is unchanged
+        changed = np.any(red.rgb != blue.rgb, axis=-1)[car].mean()
+        assert 0.6 < changed < 1.0, look  # the body, not the windows and tyres
+        body = np.any(red.rgb != blue.rgb, axis=-1) & car
+        assert blue.rgb[body][:, 2].mean() > blue.rgb[body][:, 0].mean() + 40, look
+        assert red.rgb[body][:, 0].mean() > red.rgb[body][:, 2].mean() + 40, look
+        white_car = dc_replace(PRIUS, paint=PAINTS["white"])
+        w = Renderer(world, RenderConfig(width=320, height=240, look=look, rgb_noise_sigma=0.0),
+                     car_geometry=white_car)  # fmt: skip
+        w.set_car(x, y, yaw)
+        pixels = w.render(pose, rng=0).rgb[body].astype(int)
+        assert np.abs(pixels[:, 0] - pixels[:, 2]).max() < 6 and pixels.mean() > 120, look

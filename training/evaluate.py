@@ -65,7 +65,7 @@ def run_method(
     """
     from uavguide.perception.detection.decode import to_coco_results
     from uavguide.perception.detection.factory import make_frame_detector, reads_depth
-    from uavguide.training.predict import iter_dataset_frames
+    from uavguide.training.predict import DepthCheck, iter_dataset_frames
 
     # decode at a low threshold so that AP sees the whole PR curve
     det = make_frame_detector(
@@ -81,12 +81,15 @@ def run_method(
     elapsed = 0.0
     ran: list[int] = []
     need = (det.needs_rgb, reads_depth(det))
+    depth_check = DepthCheck()
     for image, rgb, depth in iter_dataset_frames(data, limit=limit, need=need):
+        depth_check.add(image["file_name"], depth)
         t0 = time.perf_counter()
         dets = det.detect(rgb=rgb, depth=depth)
         elapsed += time.perf_counter() - t0
         ran.append(int(image["id"]))
         results.extend(to_coco_results(dets, image["id"]))
+    depth_check.warn("uavguide evaluate", len(ran))
     ms = 1000.0 * elapsed / max(len(ran), 1)
     info = {"frames": len(ran), "image_ids": ran, "model": str(model) if model else None,
             "heading_refine": bool(refine and method == "learned")}  # fmt: skip
@@ -117,11 +120,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_args(args) -> None:
+    """Ranges and combinations, before any frame runs (a UsageError: exit 2, one line)."""
+    from uavguide.config import UsageError, check_arg, check_out_dir, check_unit_interval
+
+    if args.method != "seed-contour" and not args.model:
+        raise UsageError(f"--method {args.method} needs --model")
+    if args.method == "seed-contour" and args.model:
+        raise UsageError(
+            f"--model {args.model}: --method seed-contour uses no model (leave --model out, "
+            "or use --method learned / seed-yolo-contour)"
+        )
+    check_arg(args.limit is None or args.limit >= 1, "--limit", args.limit, "an integer >= 1")
+    check_arg(args.threads >= 1, "--threads", args.threads, "an integer >= 1")
+    check_unit_interval("--score-threshold", args.score_threshold)
+    check_unit_interval("--nms-iou", args.nms_iou, open_low=True)
+    check_unit_interval("--match-iou", args.match_iou, open_low=True)
+    check_out_dir(args.out)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.method != "seed-contour" and not args.model:
-        print(f"uavguide evaluate: --method {args.method} needs --model", file=sys.stderr)
-        return 2
+    check_args(args)
     data, out = Path(args.data), Path(args.out)
     try:
         gt, _ = load_ground_truth(data)
@@ -199,22 +219,30 @@ def _ci(m: dict, prefix: str, spec=".2f") -> str:
 def _summary(m: dict) -> str:
     unit = "deg (mod 180: axis only)" if m["heading_mod_180"] else "deg"
     return (
-        f"{m['method']}: AP {_fmt(m['AP'])}  AP50 {_fmt(m['AP50'])}  AP75 {_fmt(m['AP75'])}  "
-        f"P {_fmt(m['precision'])}  R {_fmt(m['recall'])} @ {m['score_threshold']:.2f}\n"
-        f"heading error mean {_fmt(m['heading_error_deg_mean'], '.2f')}"
-        f"{_ci(m, 'heading_error_deg')} / median "
-        f"{_fmt(m['heading_error_deg_median'], '.2f')} / p95 "
-        f"{_fmt(m['heading_error_deg_p95'], '.2f')} {unit}\n"
-        f"centre error {_fmt(m['center_error_px_mean'], '.2f')} px, "
-        f"{_fmt(m['center_error_m_mean'], '.3f')}{_ci(m, 'center_error_m', '.3f')} m;  "
-        f"{m['ms_per_frame']:.2f} ms/frame "
-        f"({m['frames']} frames)"
-    ) + "".join(
+        (
+            f"{m['method']}: AP {_fmt(m['AP'])}  AP50 {_fmt(m['AP50'])}  AP75 {_fmt(m['AP75'])}  "
+            f"P {_fmt(m['precision'])}  R {_fmt(m['recall'])} @ {m['score_threshold']:.2f}\n"
+            f"heading error mean {_fmt(m['heading_error_deg_mean'], '.2f')}"
+            f"{_ci(m, 'heading_error_deg')} / median "
+            f"{_fmt(m['heading_error_deg_median'], '.2f')} / p95 "
+            f"{_fmt(m['heading_error_deg_p95'], '.2f')} {unit}\n"
+            f"centre error {_fmt(m['center_error_px_mean'], '.2f')} px, "
+            f"{_fmt(m['center_error_m_mean'], '.3f')}{_ci(m, 'center_error_m', '.3f')} m;  "
+            f"{m['ms_per_frame']:.2f} ms/frame "
+            f"({m['frames']} frames)"
+        )
+        + "".join(
+            _group_line(name, g) for name, g in m.get("per_visibility", {}).items() if g["n_gt"]
+        )
+        + "".join(_group_line(f"paint {name}", g) for name, g in m.get("per_paint", {}).items())
+    )
+
+
+def _group_line(name: str, g: dict) -> str:
+    return (
         f"\n  {name} cars ({g['n_gt']}): AP {_fmt(g['AP'])}  AP50 {_fmt(g['AP50'])}  recall "
         f"{_fmt(g['recall'])}  heading {_fmt(g['heading_error_deg_mean'], '.2f')} deg  centre "
         f"{_fmt(g['center_error_m_mean'], '.3f')} m"
-        for name, g in m.get("per_visibility", {}).items()
-        if g["n_gt"]
     )
 
 

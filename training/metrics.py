@@ -11,7 +11,9 @@ Metrics:
 - on matched pairs: heading error [deg] (full-circle, or modulo 180 deg for methods that
   only give an axis), car-centre error [px] and [m] (both centre pixels back-projected
   with the depth at the true centre, falling back to the median depth of the car pixels);
-- the same per look (summer, winter), per world and per share of the car in view.
+- the same per look (summer, winter), per world, per share of the car in view (with the
+  cars at least a quarter in view and the border slivers as headline groups of their own)
+  and per paint class of the car when a dataset holds several.
 """
 
 from __future__ import annotations
@@ -342,7 +344,9 @@ def score_detections(
     heading_error_deg_{mean,mean_ci95,median,p95}, center_error_px_*, center_error_m_*
     (``*_mean_ci95``: the mean's 95 % bootstrap interval, ``mean_ci95``), heading_mod_180,
     pr_curve and (with ``breakdown``) per_look / per_world / per_visibility
-    (``_visibility_groups``).
+    (``_visibility_groups``), ``quarter_in_view`` and ``slivers`` (the headline figures
+    of the cars at least a quarter in view and of the rest, ``headline``, each with its
+    count ``n_gt``) and, when the cars wear several paints, per_paint (``_paint_groups``).
     """
     gt_dict, root = load_ground_truth(gt)
     root = Path(data_root) if data_root is not None else root
@@ -386,7 +390,40 @@ def score_detections(
         metrics["per_visibility"] = {
             g: score(ids)[0] for g, ids in _visibility_groups(gt_dict).items() if ids
         }
+        # The headline means mix two populations: the slivers' heading is a guess (no
+        # front, back or side in view) and a few of them decide a split's mean.
+        for key, group in (("quarter_in_view", "min_25"), ("slivers", "sliver")):
+            g = metrics["per_visibility"].get(group)
+            metrics[key] = headline(g) if g is not None else {"n_gt": 0, "n_images": 0}
+        paints = _paint_groups(gt_dict)
+        if len(paints) > 1:
+            metrics["per_paint"] = {g: score(ids)[0] for g, ids in sorted(paints.items())}
     return metrics
+
+
+HEADLINE_KEYS = ("AP", "AP50", "AP75", "precision", "recall", "heading_error_deg_mean",
+                 "heading_error_deg_median", "center_error_m_mean", "n_gt", "n_images")  # fmt: skip
+
+
+def headline(m: dict) -> dict:
+    """The headline figures of a metrics dict (``score_detections`` or a group of it)."""
+    return {k: m.get(k) for k in HEADLINE_KEYS}
+
+
+def _paint_groups(gt: dict) -> dict[str, list[int]]:
+    """Image ids by their car's paint class (``uavguide.car.paint_class`` of the
+    annotation's ``paint``; "unknown" without one); images without a car are in none."""
+    from uavguide.car import paint_class
+
+    groups: dict[str, list[int]] = {}
+    for a in gt["annotations"]:
+        if a.get("category_id", CATEGORY_ID) == CATEGORY_ID:
+            paint = a.get("paint")
+            name = paint_class(paint) if paint is not None else "unknown"
+            ids = groups.setdefault(name, [])
+            if a["image_id"] not in ids:
+                ids.append(a["image_id"])
+    return groups
 
 
 WHOLE_CAR_VISIBLE = 0.95  # visible_fraction from which a car counts as whole in view

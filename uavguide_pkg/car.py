@@ -7,6 +7,7 @@ chassis centre on the ground, x forward, y left, z up.
 
 from __future__ import annotations
 
+import colorsys
 import math
 from dataclasses import dataclass
 
@@ -45,3 +46,96 @@ class Car:
 
 
 PRIUS = Car()
+
+
+# -- paint ------------------------------------------------------------------------------
+# Named summer albedos of the body (linear [0, 1]); "red" is PRIUS.paint. White stays
+# below the snow's 0.92-0.97 so a white car on snow differs in shading only a little:
+# depth has to find it.
+PAINTS: dict[str, tuple[float, float, float]] = {
+    "red": PRIUS.paint,
+    "white": (0.88, 0.88, 0.88),
+    "black": (0.04, 0.04, 0.045),
+    "silver": (0.62, 0.63, 0.65),
+    "grey": (0.35, 0.35, 0.36),
+    "blue": (0.08, 0.18, 0.65),
+    "green": (0.10, 0.45, 0.15),
+    "yellow": (0.90, 0.75, 0.08),
+    "orange": (0.90, 0.40, 0.05),
+}
+RANDOM_PAINT = "random"
+# random_paint's mixture: achromatic shares (the common car colours and the hard cases on
+# snow and asphalt); the rest is chromatic with a uniform hue.
+WHITE_SHARE, BLACK_SHARE, GREY_SHARE = 0.15, 0.15, 0.15
+
+
+def random_paint(rng) -> tuple[float, float, float]:
+    """One body albedo drawn from a wide distribution (``rng``: a numpy Generator).
+
+    15 % white (value 0.75-0.95), 15 % black (0.02-0.12), 15 % greys and silvers (0.2-0.75),
+    each with saturation under 0.06; the other 55 % hue uniform on the circle, saturation
+    0.3-1 and value 0.2-0.95.
+    """
+    u = float(rng.random())
+    hue = float(rng.random())
+    if u < WHITE_SHARE:
+        sat, val = rng.uniform(0.0, 0.06), rng.uniform(0.75, 0.95)
+    elif u < WHITE_SHARE + BLACK_SHARE:
+        sat, val = rng.uniform(0.0, 0.06), rng.uniform(0.02, 0.12)
+    elif u < WHITE_SHARE + BLACK_SHARE + GREY_SHARE:
+        sat, val = rng.uniform(0.0, 0.06), rng.uniform(0.2, 0.75)
+    else:
+        sat, val = rng.uniform(0.3, 1.0), rng.uniform(0.2, 0.95)
+    r, g, b = colorsys.hsv_to_rgb(hue, float(sat), float(val))
+    return (round(r, 4), round(g, 4), round(b, 4))
+
+
+def parse_paint(spec, rng=None) -> tuple[float, float, float]:
+    """Body albedo (r, g, b) in [0, 1] from ``spec``: a name of ``PAINTS``, an ``r,g,b``
+    triple in [0, 1] (a string or a sequence), or ``random`` (drawn with ``rng``, a numpy
+    Generator or a seed). Raises ValueError naming the bad spec."""
+    if not isinstance(spec, str):
+        spec = ",".join(str(v) for v in spec)
+    key = spec.strip().lower()
+    if key in PAINTS:
+        return PAINTS[key]
+    if key == RANDOM_PAINT:
+        import numpy as np
+
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        return random_paint(gen)
+    parts = key.split(",")
+    try:
+        rgb = tuple(float(p) for p in parts)
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(0.0 <= v <= 1.0 for v in rgb):
+        raise ValueError(
+            f"car paint {spec!r}: expected one of {', '.join(PAINTS)}, 'random' or "
+            "an 'r,g,b' triple in [0, 1]"
+        )
+    return rgb
+
+
+def check_paint(spec: str) -> str:
+    """``spec`` if ``parse_paint`` accepts it (for configs and argparse), else ValueError."""
+    parse_paint(spec, rng=0)
+    return spec
+
+
+def paint_class(rgb) -> str:
+    """A coarse colour name of a body albedo, for grouping metrics: black, grey, silver,
+    white (saturation under 0.2), else a hue bin: red, orange, yellow, green, cyan, blue,
+    purple. Every name of ``PAINTS`` maps to itself."""
+    r, g, b = (float(v) for v in rgb)
+    hue, sat, val = colorsys.rgb_to_hsv(r, g, b)
+    if val < 0.15:
+        return "black"
+    if sat < 0.2:
+        return "white" if val >= 0.75 else "silver" if val >= 0.5 else "grey"
+    deg = 360.0 * hue
+    for name, top in (("red", 15), ("orange", 40), ("yellow", 70), ("green", 165),
+                      ("cyan", 195), ("blue", 260), ("purple", 330)):  # fmt: skip
+        if deg < top:
+            return name
+    return "red"
