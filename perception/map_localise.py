@@ -57,7 +57,9 @@ class LocaliserConfig:
     coarse_step_m: float = 0.5  # [m] coarse search step
     coarse_points: int = 600  # points scoring each coarse shift (a subset of max_points)
     iterations: int = 12  # Gauss-Newton / ICP iterations at most
-    huber_m: float = 0.15  # [m] Huber threshold of the height residuals
+    converged_m: float = 2e-3  # [m] a Gauss-Newton step below this (yaw: at 5 m) ends it
+    huber_m: float = 0.15  # [m] Huber threshold of the distances to the terrain
+    max_slope: float = 1.0  # [1/1] steeper terrain cells are left out of the fit
     inlier_m: float = 0.3  # [m] |residual| counted as an inlier (fitness)
     icp_distance_m: float = 1.0  # [m] ICP correspondence distance
     min_points: int = 300  # returns on known terrain needed
@@ -92,7 +94,8 @@ class LocaliserConfig:
         for name in ("search_m", "huber_m", "inlier_m", "icp_distance_m", "max_rmse_m",
                      "gate_m", "gate_yaw_deg", "tau_s", "sigma_xy_m", "sigma_z_m",
                      "sigma_yaw_deg", "meas_floor_xy_m", "meas_floor_z_m",
-                     "meas_floor_yaw_deg", "gate_chi2", "coarse_step_m"):  # fmt: skip
+                     "meas_floor_yaw_deg", "gate_chi2", "coarse_step_m", "converged_m",
+                     "max_slope"):  # fmt: skip
             need(float(getattr(self, name)) > 0, name, "must be > 0")
         need(0.0 <= self.min_fitness <= 1.0, "min_fitness", "must be in [0, 1]")
         need(self.min_information >= 0, "min_information", "must be >= 0")
@@ -218,15 +221,20 @@ def _refine_heightmap(pts, pivot, terrain, cfg, x0) -> Registration:
             return Registration(False, f"too few returns on known terrain ({int(ok.sum())})",
                                 n_points=int(ok.sum()))  # fmt: skip
         r, J = r[ok], J[ok]
-        a = np.abs(r)
-        w = np.where(a <= cfg.huber_m, 1.0, cfg.huber_m / np.maximum(a, 1e-12))
+        # point-to-plane: a vertical residual over a slope g is sqrt(1 + g^2) times the
+        # distance to the surface, so weigh by 1 / (1 + g^2); cells steeper than
+        # max_slope (tree and rock walls on a 0.5 m grid) carry no usable plane
+        g2 = J[:, 0] ** 2 + J[:, 1] ** 2
+        a = np.abs(r) / np.sqrt(1.0 + g2)
+        w = np.where(a <= cfg.huber_m, 1.0, cfg.huber_m / np.maximum(a, 1e-12)) / (1.0 + g2)
+        w = np.where(g2 <= cfg.max_slope**2, w, 0.0)
         A = (J * w[:, None]).T @ J
         try:
             step = np.linalg.solve(A + 1e-9 * np.eye(4), -(J * w[:, None]).T @ r)
         except np.linalg.LinAlgError:
             break
         x = x + step
-        if np.all(np.abs(step[:3]) < 1e-4) and abs(step[3]) < 1e-5:
+        if np.all(np.abs(step[:3]) < cfg.converged_m) and abs(step[3]) < cfg.converged_m / _LEVER_M:
             break
     return _assess(pts, pivot, terrain, cfg, x)
 

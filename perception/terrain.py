@@ -96,8 +96,8 @@ class TerrainMap:
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
         col = (x - self.x0) * (1.0 / self.res_m) + 1.0  # padded continuous coordinates
         row = (y - self.y0) * (1.0 / self.res_m) + 1.0
-        np.clip(col, 0.0, W + 0.5, out=col)
-        np.clip(row, 0.0, H + 0.5, out=row)
+        col = np.clip(col, 0.0, W + 0.5)
+        row = np.clip(row, 0.0, H + 0.5)
         j0 = col.astype(np.int64)
         i0 = row.astype(np.int64)
         fj = col - j0

@@ -1,0 +1,143 @@
+"""Map-relative localisation: registration of rendered frames to the summer terrain, and
+the offset filter."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from tests.test_terrain import ALTITUDE_M, fly_terrain
+from uavguide.datasets.render import RenderConfig, Renderer
+from uavguide.datasets.world import load_world
+from uavguide.perception import camera
+from uavguide.perception.map_localise import (
+    LocaliserConfig,
+    MapLocaliser,
+    register_frame,
+)
+from uavguide.perception.terrain import TerrainMap
+
+# the estimate minus the truth: (dx, dy, dz) [m], dyaw [rad]; the offset is its negative
+BIAS = (1.2, -0.8, 0.5, math.radians(1.0))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    world = load_world("world1")
+    renderer = Renderer(world, RenderConfig(width=160, height=120, seed=3))
+    return world, renderer, fly_terrain(world, renderer, np.arange(150.0, 262.0, 2.0))
+
+
+def true_pose(world, s: float) -> camera.Pose:
+    x, y, z, yaw = (float(v) for v in world.road_point(s))
+    return camera.Pose(x, y, z + ALTITUDE_M, 0.0, 0.0, yaw)
+
+
+def biased(pose: camera.Pose, bias=BIAS) -> camera.Pose:
+    dx, dy, dz, dyaw = bias
+    return camera.Pose(pose.x + dx, pose.y + dy, pose.z + dz, pose.roll, pose.pitch,
+                       pose.yaw + dyaw)  # fmt: skip
+
+
+# [deg] yaw tolerance: Open3D's ICP (the method measured beside) reaches 0.35 deg
+@pytest.mark.parametrize("method, yaw_tol_deg", [("heightmap", 0.25), ("icp", 0.4)])
+def test_registration_recovers_a_known_offset_and_rotation(scene, method, yaw_tol_deg):
+    world, renderer, terrain = scene
+    cfg = LocaliserConfig(method=method)
+    # s = 240 m is left out: little relief there (information 0.004), where the yaw is
+    # off by ~0.5 deg while x, y stay within 0.03 m (docs/LOCALISATION.md)
+    for s in (165.0, 190.0, 215.0, 250.0):
+        pose = true_pose(world, s)
+        f = renderer.render(pose, outputs=("depth",))  # stereo depth noise
+        T_est = camera.world_from_camera(biased(pose))
+        reg = register_frame(f.depth, f.K, T_est, terrain, cfg)
+        assert reg.accepted, (s, reg.reason)
+        dx, dy, dz, dyaw = reg.offset
+        assert math.hypot(dx + BIAS[0], dy + BIAS[1]) < 0.1, (s, reg.offset)
+        assert abs(dz + BIAS[2]) < 0.05, (s, reg.offset)
+        assert abs(math.degrees(dyaw + BIAS[3])) < yaw_tol_deg, (s, reg.offset)
+        assert 0.03 < reg.rmse_m < 0.1  # the stereo noise at 17 m, ~0.045 m
+        assert reg.fitness > 0.9 and reg.n_points > 1000
+
+
+def flat_frame(altitude=17.0, w=160, h=120):
+    """Depth of flat ground straight below (z-depth is the altitude everywhere), its K
+    and a flat terrain around it."""
+    K = camera.intrinsics_for(w, h).K
+    terrain = TerrainMap(-30.0, -30.0, 0.5, np.zeros((121, 121), np.float32))
+    T = camera.world_from_camera(camera.Pose(0.0, 0.0, altitude, 0.0, 0.0, 0.3))
+    return np.full((h, w), altitude, np.float32), K, T, terrain
+
+
+def test_flat_ground_is_refused_with_a_reason():
+    depth, K, T, terrain = flat_frame()
+    reg = register_frame(depth, K, T, terrain)
+    assert not reg.accepted
+    assert "flat" in reg.reason
+    assert abs(reg.offset[2]) < 1e-3  # the height still fits
+
+
+def test_no_returns_and_no_terrain_are_refused_not_raised():
+    depth, K, T, terrain = flat_frame()
+    reg = register_frame(np.zeros_like(depth), K, T, terrain)
+    assert not reg.accepted and "too few returns" in reg.reason
+    far = camera.world_from_camera(camera.Pose(500.0, 500.0, 17.0))
+    reg = register_frame(depth, K, far, terrain)
+    assert not reg.accepted and "terrain" in reg.reason
+    nan = TerrainMap(0.0, 0.0, 0.5, np.full((4, 4), np.nan, np.float32))
+    assert not register_frame(depth, K, T, nan).accepted
+
+
+def test_filter_converges_on_a_constant_bias_and_rejects_an_outlier(scene):
+    world, renderer, terrain = scene
+    loc = MapLocaliser(terrain, LocaliserConfig())
+    t = 0.0
+    for s in np.arange(165.0, 230.0, 2.5):  # 4 Hz at 10 m/s
+        pose = true_pose(world, s)
+        f = renderer.render(pose, outputs=("depth",))
+        loc.update(t, f.depth, f.K, camera.world_from_camera(biased(pose)))
+        t += 0.25
+    assert loc.registration_rate > 0.9
+    dx, dy, dz, dyaw = loc.offset
+    assert math.hypot(dx + BIAS[0], dy + BIAS[1]) < 0.06
+    assert abs(dz + BIAS[2]) < 0.03 and abs(math.degrees(dyaw + BIAS[3])) < 0.15
+    # the pose estimate moved into the map frame is the truth
+    fixed = loc.correct(biased(true_pose(world, 230.0)))
+    truth = true_pose(world, 230.0)
+    assert math.hypot(fixed.x - truth.x, fixed.y - truth.y) < 0.06
+    # a frame whose estimate jumps 2.5 m (a GNSS glitch) is not fused
+    before = loc.offset
+    pose = true_pose(world, 232.5)
+    f = renderer.render(pose, outputs=("depth",))
+    glitch = (BIAS[0] + 2.5, BIAS[1], BIAS[2], BIAS[3])
+    reg = loc.update(t, f.depth, f.K, camera.world_from_camera(biased(pose, glitch)))
+    assert not reg.accepted, reg
+    assert np.allclose(loc.offset[:3], before[:3], atol=0.01)
+
+
+def test_failing_registrations_are_logged_and_fall_back_to_gnss(caplog):
+    depth, K, T, terrain = flat_frame()
+    cfg = LocaliserConfig(fail_streak=3)
+    loc = MapLocaliser(terrain, cfg)
+    loc.x = np.array([0.5, -0.3, 0.1, 0.0])  # an offset learnt earlier
+    with caplog.at_level(logging.WARNING, logger="uavguide.perception.map_localise"):
+        for k in range(5):
+            reg = loc.update(1.0 * k, depth, K, T)
+            assert not reg.accepted
+    assert loc.failing and loc.registration_rate == 0.0
+    assert sum("map registration failing" in r.message for r in caplog.records) == 1
+    # GNSS/INS takes over: the offset relaxes to zero with tau, its variance grows
+    assert 0.0 < loc.offset[0] < 0.5
+    assert loc.P[0, 0] > 0.9 * LocaliserConfig().sigma_xy_m ** 2 * (1 - math.exp(-8 / 60))
+    pose = loc.correct(camera.Pose(1.0, 2.0, 3.0, 0.0, 0.0, 0.5))
+    assert pose.x == pytest.approx(1.0 + loc.offset[0]) and pose.yaw == pytest.approx(0.5)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="LocaliserConfig.method"):
+        LocaliserConfig(method="sift")
+    with pytest.raises(ValueError, match="LocaliserConfig.tau_s"):
+        LocaliserConfig(tau_s=0.0)
