@@ -66,6 +66,21 @@ def test_cli_errors_are_clear(tmp_path, capsys, monkeypatch):
     assert "learned_model" in capsys.readouterr().err
 
 
+def test_sensors_and_seed_options_set_the_config(tmp_path, monkeypatch):
+    seen = []
+
+    def fake(name, out, cfg):
+        seen.append(cfg)
+        return {"world": name, "completed": True, "tick_ms": {}}
+
+    monkeypatch.setattr(cli, "run_mapping", fake)
+    cli.main(["--world", "world1", "--out", str(tmp_path), "--sensors", "gnss", "--seed", "5"])
+    assert seen[-1].sensors.profile == "gnss" and seen[-1].sensors.seed == 5
+    assert seen[-1].seed == 5  # the depth noise's too
+    cli.main(["--world", "world1", "--out", str(tmp_path)])
+    assert seen[-1].sensors.profile == "sitl" and seen[-1].sensors.seed == 0
+
+
 def test_batch_writes_rows_and_aggregate(tmp_path, monkeypatch, capsys):
     def fake(name, out, cfg):
         return {"world": name, "road_length_m": 100.0, "completed": name != "seed:2",
@@ -85,11 +100,20 @@ def test_batch_writes_rows_and_aggregate(tmp_path, monkeypatch, capsys):
 
 # ---------------------------------------------------------------- closed loop
 def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
+    """With the default sensors (sitl: 0.3 m an axis) the map is in the summer estimate's
+    frame: its absolute error is the estimate's, its shape (after the best rigid fit to
+    the true road) is perception's."""
     out, m = flight
     assert m["completed"], m["final_state"]
+    assert m["sensors"] == "sitl" and m["pose_error_mean_m"] > 0.05
     assert m["coverage"] >= 0.95
-    assert m["centerline_error_mean_m"] <= 0.3
-    assert m["centerline_error_max_m"] <= 1.0
+    assert m["centerline_error_aligned_mean_m"] <= 0.2
+    assert m["centerline_error_aligned_max_m"] <= 1.0
+    assert m["centerline_error_mean_m"] <= 0.3 + 2.0 * 0.3
+    # the fit undoes the flight's mean pose error: the map sits where the estimate put it
+    rows = np.genfromtxt(out / "flight.csv", delimiter=",", names=True)
+    mean_err = [np.mean(rows["x_est"] - rows["x"]), np.mean(rows["y_est"] - rows["y"])]
+    np.testing.assert_allclose(m["map_alignment"]["shift_m"], -np.array(mean_err), atol=0.2)
     assert abs(m["end_error_m"]) <= 8.0  # stopped with the road's end in view
     assert m["max_height_above_ground_m"] <= 20.0
     assert m["lost_events"] <= 2

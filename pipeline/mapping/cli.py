@@ -1,7 +1,8 @@
 """``uavguide map``: fly the summer mapping flight over one world or a batch.
 
 ``uavguide map --world W --out RUN [--worlds world1,world2,seed:1..20]
-[--segmenter plane|learned] [--config configs/mapping.yaml] [--set key=value ...]``
+[--segmenter plane|learned] [--sensors ideal|sitl|gnss] [--seed N]
+[--config configs/mapping.yaml] [--set key=value ...]``
 
 Outputs in RUN: ``map.json`` (``perception.road.mapper.save_map``), ``metrics.json``
 (``pipeline.mapping.metrics``), ``map.png`` (the map over the true road, coloured by
@@ -18,7 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from uavguide.config import ConfigError, atomic_write_json, load_config, save_yaml
+from uavguide.config import ConfigError, atomic_write_json, find_config, load_config, save_yaml
+from uavguide.datasets.sensors import PROFILES
 from uavguide.perception.road.map_file import save_map
 from uavguide.pipeline.mapping.config import SEGMENTERS, MappingConfig, make_segmenter
 from uavguide.pipeline.mapping.flight import fly
@@ -29,6 +31,7 @@ from uavguide.pipeline.mapping.metrics import (
     flight_metrics,
     fmt,
     summary_row,
+    with_true_heights,
     write_flight_csv,
 )
 from uavguide.pipeline.report import Plotter, format_table, map_plot_args, plot_map
@@ -67,6 +70,13 @@ class _RunLog:
         return False
 
 
+def sensor_overrides(profile: str | None, seed: int | None) -> list[str]:
+    """``--set`` overrides of ``--sensors`` and ``--seed`` (the seed seeds the depth noise
+    and the pose estimate's errors alike), for the mapping and following configs."""
+    out = [] if profile is None else [f"sensors.profile={profile}"]
+    return out if seed is None else [*out, f"seed={seed}", f"sensors.seed={seed}"]
+
+
 def _world(world_or_name):
     if isinstance(world_or_name, str):
         from uavguide.datasets import world as world_module  # looked up at call time
@@ -97,6 +107,7 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
         t_world = time.perf_counter() - wall0
         res = fly(world, cfg, segmenter=segmenter, start_offset=start_offset,
                   render_process=render_process)  # fmt: skip
+        res["rows"] = with_true_heights(res["rows"], world)  # scoring: truth from here on
         t0 = time.perf_counter()
         road_map, build_error = None, ""
         try:
@@ -155,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     where.add_argument("--worlds", help="a batch, e.g. world1,world2,world3,seed:1..20")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--segmenter", choices=SEGMENTERS, help="road segmenter")
+    parser.add_argument("--sensors", choices=tuple(PROFILES),
+                        help="the drone's pose estimate (default sitl)")  # fmt: skip
+    parser.add_argument("--seed", type=int, help="seed of every noise draw (depth, pose)")
     parser.add_argument("--config", default=None,
                         help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
     parser.add_argument("--set", dest="overrides", action="append", default=[],
@@ -165,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"world={args.world}")
     if args.segmenter:
         overrides.append(f"segmenter={args.segmenter}")
-    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    overrides += sensor_overrides(args.sensors, args.seed)
+    path = find_config(args.config, DEFAULT_CONFIG, "uavguide map")
     try:
         cfg = load_config(MappingConfig, path, overrides)
         worlds = None

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from uavguide.control.drone import DroneLimits
 from uavguide.control.guidance_config import GuidanceConfig
+from uavguide.datasets.sensors import SensorsConfig
 from uavguide.perception.road.centreline import RoadViewConfig
 from uavguide.perception.road.mapper import MapperConfig
 from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
@@ -18,7 +19,8 @@ SEGMENTERS = ("plane", "learned")
 class MappingConfig:
     """Everything a mapping flight depends on. Nested: ``view`` (the centre line in a
     frame), ``guidance`` (the state machine's gains and rules), ``lip`` (the end survey's
-    lip test), ``road`` (the plane segmenter), ``mapper`` (the map), ``drone`` (limits)."""
+    lip test), ``road`` (the plane segmenter), ``mapper`` (the map), ``drone`` (limits),
+    ``sensors`` (the drone's pose estimate)."""
 
     world: str = "world1"
     segmenter: str = "learned"  # the flight's: "learned" (perception.road.learned) | "plane"
@@ -43,12 +45,11 @@ class MappingConfig:
     section_tol_cells: float = 1.2  # [grid cells]
     start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
     end_margin_m: float = 0.5  # [m] sections farther past the recognised end go; < 0 off
-    # pose estimate (GPS/IMU stand-in): true pose + noise
-    pose_sigma_xy_m: float = 0.0  # [m] per axis
-    pose_sigma_yaw_deg: float = 0.0  # [deg]
-    pose_noise_tau_s: float = 0.0  # [s] Gauss-Markov correlation time; 0 = white
+    # the drone's pose estimate (GNSS/INS; datasets.sensors): profile "ideal" | "sitl" |
+    # "gnss" and the seed of its errors (the summer flight draws its own)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
     # run and scoring
-    seed: int = 0
+    seed: int = 0  # the depth noise's
     max_time_s: float = 600.0  # [s] simulated
     iou_every: int = 5  # render the truth mask every Nth frame for road_iou_mean; 0 = never
     # While the drone tracks the road with no end in view, frames are read out binned
@@ -95,8 +96,9 @@ class MappingConfig:
         need(self.width > 0 and self.height > 0, "width", "camera size must be > 0")
         need(1.0 <= self.camera_hz <= 50.0, "camera_hz", "must be in [1, 50] Hz")
         need(self.max_time_s > 0, "max_time_s", "must be > 0")
-        for name in ("pose_sigma_xy_m", "pose_sigma_yaw_deg", "pose_noise_tau_s",
-                     "iou_every", "section_tol_cells", "start_clip_m"):  # fmt: skip
+        need(0 < self.hfov_deg < 180, "hfov_deg", "must be in (0, 180) deg")
+        need(self.seed >= 0, "seed", "must be an integer >= 0")
+        for name in ("iou_every", "section_tol_cells", "start_clip_m"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
 
 

@@ -4,9 +4,10 @@ The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
 
 1. **Sense.** Render depth at the drone's TRUE pose (320x240, the challenge camera's
    60 deg field of view; ``runtime.LatentCamera``: the command of tick k comes from the
-   frame of tick k - 1). The drone's own pose comes from the simulator, standing in for
-   GPS/IMU, optionally with noise (``pose_sigma_xy_m``, ``pose_sigma_yaw_deg``, white or
-   Gauss-Markov with ``pose_noise_tau_s``); everything below uses that ESTIMATED pose.
+   frame of tick k - 1). The drone knows its own pose only from its GNSS/INS estimate
+   (``datasets.sensors.PoseEstimator``, profile ``sensors.profile``: the summer flight's
+   own errors); everything below uses that ESTIMATED pose, and its autopilot flies the
+   velocity command on its velocity estimate.
 2. **Segment** the road with ``segmenter``: the learned one (``perception.road.learned``)
    by default, or ``perception.road.plane``'s plane fit (``--segmenter plane``).
 3. **Road geometry.** The centre line in view (``perception.road.centreline.road_view``:
@@ -17,10 +18,15 @@ The closed loop, each camera tick (``camera_hz``, 10 Hz by default):
    ``control.drone.DroneModel`` flies it. While it surveys the road's end, this loop
    measures the frame for it (``perception.road.road_end.SurveyFrame``).
 5. **Map.** Every ``map_every``-th frame taken while tracking goes to the map
-   (``pipeline.mapping.map_frames``), built after the flight.
+   (``pipeline.mapping.map_frames``), built after the flight, and to the terrain kept
+   beside it (``perception.terrain.TerrainBuilder``: the depth at the estimated pose, what
+   the winter drone registers its frames to). Map and terrain are in the summer
+   estimate's frame.
 
-Ground truth is used only to score (``pipeline.mapping.metrics``); the one exception is
-the start pose (the launch pad above the road's start).
+Ground truth renders the frames and scores the flight (``pipeline.mapping.metrics``);
+the one other use is the launch: the drone starts on the pad above the road's start
+(``PoseEstimator.launch_pose``: up to 1 m and 5 deg off it with ``gnss``), and believes
+its estimate of that pose.
 """
 
 from __future__ import annotations
@@ -33,9 +39,9 @@ import time
 
 import numpy as np
 
-from uavguide.angles import wrap_angle
 from uavguide.control.drone import DroneModel
 from uavguide.control.guidance import CameraView, Command, Guidance, State
+from uavguide.datasets.sensors import PoseEstimator
 from uavguide.perception import camera
 from uavguide.perception.road.centreline import road_view
 from uavguide.perception.road.mapper import RoadMapper
@@ -50,7 +56,7 @@ from uavguide.pipeline.mapping.map_frames import (
     start_map_worker,
     submit_map_frame,
 )
-from uavguide.pipeline.mapping.metrics import iou, with_true_heights
+from uavguide.pipeline.mapping.metrics import FLIGHT_COLUMNS, iou
 from uavguide.pipeline.report import warm_pyplot
 from uavguide.pipeline.runtime import LatentCamera, cv2_threads
 from uavguide.rules import MAX_HEIGHT_M, SEM_ROAD
@@ -77,25 +83,6 @@ class _Timer:
         self.total[name] += t - self._t
         self.cpu[name] += c - self._c
         self._t, self._c = t, c
-
-
-class _PoseNoise:
-    """Estimated pose = true pose + Gauss-Markov noise (white when tau = 0)."""
-
-    def __init__(self, cfg: MappingConfig, rng: np.random.Generator):
-        self.sig = np.array([cfg.pose_sigma_xy_m, cfg.pose_sigma_xy_m,
-                             math.radians(cfg.pose_sigma_yaw_deg)])  # fmt: skip
-        dt = 1.0 / cfg.camera_hz
-        self.a = math.exp(-dt / cfg.pose_noise_tau_s) if cfg.pose_noise_tau_s > 0 else 0.0
-        self.rng = rng
-        self.e = self.sig * rng.standard_normal(3) if self.sig.any() else np.zeros(3)
-
-    def estimate(self, x, y, z, yaw) -> camera.Pose:
-        if self.sig.any():
-            w = self.rng.standard_normal(3)
-            self.e = self.a * self.e + math.sqrt(1.0 - self.a**2) * self.sig * w
-        ex, ey, eyaw = self.e
-        return camera.Pose(x + ex, y + ey, z, 0.0, 0.0, wrap_angle(yaw + eyaw))
 
 
 def render_config(cfg: MappingConfig):
@@ -184,7 +171,10 @@ def _models(cfg: MappingConfig, segmenter=None):
 
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
         render_process=None) -> dict:  # fmt: skip
-    """Fly the mapping loop over ``world``; returns the raw results (mapper, log, timing).
+    """Fly the mapping loop over ``world``; returns the raw results (mapper, terrain
+    builder, log, timing). The log's ``height_true`` is NaN: scoring fills it in
+    (``metrics.with_true_heights``). Of ``world`` the flight reads its name, its length
+    (the progress bar) and the launch pad (``start_pose``); the frames render from it.
 
     ``start_offset`` (forward, left) [m] moves the drone off the launch pad (tests of
     the recovery); the guidance still believes the pad's yaw. ``render_process``: a
@@ -196,9 +186,11 @@ def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
         return _fly(world, cfg, segmenter, start_offset, render_process)
 
 
-def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process):
+def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process, estimator):
     """(camera, models, drone, guidance, setup seconds): the camera and the render
-    process start first, the models load meanwhile."""
+    process start first, the models load meanwhile. The drone starts where the
+    ``estimator`` puts the launch pad (plus ``start_offset``); the guidance starts from
+    the drone's estimate of that pose."""
     t_setup = time.perf_counter()
     cam = LatentCamera(world, render_config(cfg), render_process,
                        in_process=not cfg.render_async)  # fmt: skip
@@ -210,7 +202,8 @@ def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process):
     except BaseException:
         cam.close()
         raise
-    x0, y0, z0, yaw0 = (float(v) for v in world.start_pose)  # the launch pad (allowed)
+    # the launch pad (the simulator's truth: where the drone is put down)
+    x0, y0, z0, yaw0 = estimator.launch_pose(*(float(v) for v in world.start_pose))
     fwd, left = start_offset
     x0 += fwd * math.cos(yaw0) - left * math.sin(yaw0)
     y0 += fwd * math.sin(yaw0) + left * math.cos(yaw0)
@@ -218,15 +211,16 @@ def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process):
     drone = DroneModel(limits, x0, y0, z0 + cfg.guidance.target_height_m, yaw0)
     view = CameraView(cfg.camera_hz, cfg.hfov_deg, cfg.width, cfg.height)
     meter = RoadEndMeter(cam.K, cfg.lip)
-    guidance = Guidance(cfg.guidance, view, meter, x0, y0, yaw0)
+    est = estimator.estimate(camera.Pose(x0, y0, drone.state.z, 0.0, 0.0, yaw0), 0.0)  # at t=0
+    guidance = Guidance(cfg.guidance, view, meter, est.x, est.y, est.yaw)
     return cam, models, drone, guidance, time.perf_counter() - t_setup
 
 
 def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> dict:
+    estimator = PoseEstimator(cfg.sensors.profile, cfg.sensors.seed, "summer")
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
-                                                   render_process)  # fmt: skip
+                                                   render_process, estimator)  # fmt: skip
     K = cam.K
-    pose_noise = _PoseNoise(cfg, np.random.default_rng([cfg.seed, 1]))
     observations = []  # (segmentation without images, T_world_cam, frame index)
     dt = 1.0 / cfg.camera_hz
     bar = None
@@ -247,8 +241,8 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             timer.reset()
             st = drone.state
             score_iou = cfg.iou_every > 0 and k % cfg.iou_every == 0
-            pose_est = pose_noise.estimate(st.x, st.y, st.z, st.yaw)  # now
             pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
+            pose_est = estimator.estimate(pose_true, t)  # now
             outputs = ("depth", "mask") if score_iou else ("depth",)
             binning = flight_binning(guidance, cfg)
             n_binned += binning > 1
@@ -265,14 +259,15 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             height = math.nan if view is None or view.height_m is None else view.height_m
             seg_ok = float(seg is not None and seg.ok)
             rows.append((t, st.x, st.y, st.z, st.yaw, pose_est.x, pose_est.y, cmd.state.value,
-                         height, true_h, guidance.speed, seg_ok))  # fmt: skip
+                         height, true_h, guidance.speed, seg_ok, pose_est.z,
+                         pose_est.yaw))  # fmt: skip
             timer.lap("score")
             cam.finish()
             timer.lap("render")  # the wait for the frame rendering beside
             if cmd.state in (State.END, State.ABORT):
                 final_state = cmd.state.label
                 break
-            drone.step((cmd.vx, cmd.vy, cmd.vz), cmd.yaw_rate, dt)
+            drone.step(estimator.flown((cmd.vx, cmd.vy, cmd.vz)), cmd.yaw_rate, dt)
             timer.lap("control")
             t += dt
             k += 1
@@ -295,7 +290,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     mapper = _mapper(world, cfg, observations, guidance.end_point)
     return {
         "mapper": mapper,
-        "rows": with_true_heights(np.array(rows, dtype=float).reshape(-1, 12), world),
+        "rows": np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS)),  # no truth
         "ious": ious,
         "timer": timer,
         "frames": k + 1,

@@ -14,7 +14,12 @@ drone's final distance along the road to the true end), ``frames_binned`` (read 
 binned, ``flight_binning``), ``max_height_above_ground_m`` (true, the rule is 20 m),
 ``tick_ms`` / ``tick_cpu_ms`` (split per tick; CPU of the loop's own thread),
 ``map_worker_cpu_ms`` and ``render_process_cpu_ms`` (the map worker's and the render
-process's CPU per tick: with the loop's, what the flight asks of the machine's cores).
+process's CPU per tick: with the loop's, what the flight asks of the machine's cores),
+``sensors`` (the pose estimate's profile), ``pose_error_mean_m`` / ``_max_m`` (the
+estimate's horizontal error over the flight), ``centerline_error_aligned_mean_m`` /
+``_max_m`` (the same errors after the best rigid 2D fit of the map to the true road,
+``rigid_fit_2d``: the map is in the summer estimate's frame, and absolute error cannot
+beat the GNSS) and ``map_alignment`` (that fit: shift [m] and rotation [deg]).
 """
 
 from __future__ import annotations
@@ -29,13 +34,56 @@ from uavguide.config import atomic_write_text
 from uavguide.perception.road.mapper import centerline_errors
 
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
-                  "height_true", "speed_cmd", "seg_ok")  # fmt: skip
+                  "height_true", "speed_cmd", "seg_ok", "z_est", "yaw_est")  # fmt: skip
 SUMMARY_KEYS = ("world", "road_length_m", "completed", "centerline_error_mean_m",
                 "centerline_error_max_m", "coverage", "road_iou_mean", "lost_events",
                 "flight_time_s", "realtime_factor")  # fmt: skip
 _SHORT = {"road_length_m": "length_m", "centerline_error_mean_m": "err_mean_m",
           "centerline_error_max_m": "err_max_m", "road_iou_mean": "iou",
           "flight_time_s": "flight_s", "realtime_factor": "realtime"}  # fmt: skip
+
+
+def rigid_fit_2d(points_xy, true_line_xy, iterations: int = 100):
+    """(R (2, 2), t (2,)) of the best rigid 2D fit of ``points_xy`` (N, 2) to the polyline
+    ``true_line_xy`` (M, 2): R @ p + t lies on it in the least-squares sense. Iterated
+    closest points: each point is matched to the nearest point of the densified line, the
+    fit is Kabsch/Umeyama's (SVD of the cross-covariance, no scale), until it settles."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points_xy, dtype=float)[:, :2]
+    line = np.asarray(true_line_xy, dtype=float)[:, :2]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    q = np.union1d(s, np.arange(0.0, s[-1], 0.05))  # [m] every 5 cm along the line
+    tree = cKDTree(np.column_stack([np.interp(q, s, line[:, 0]), np.interp(q, s, line[:, 1])]))
+    R, t = np.eye(2), np.zeros(2)
+    for _ in range(iterations):
+        q = tree.data[tree.query(p @ R.T + t)[1]]  # matched true points (N, 2)
+        pm, qm = p.mean(axis=0), q.mean(axis=0)
+        U, _, Vt = np.linalg.svd((q - qm).T @ (p - pm))  # cross-covariance (2, 2)
+        D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])  # a rotation, not a reflection
+        R_new = U @ D @ Vt
+        t_new = qm - R_new @ pm
+        done = np.allclose(R_new, R, atol=1e-9) and np.allclose(t_new, t, atol=1e-6)
+        R, t = R_new, t_new
+        if done:
+            break
+    return R, t
+
+
+def aligned_errors(map_points, true_points) -> tuple[dict, np.ndarray, np.ndarray]:
+    """``centerline_errors`` of the map after ``rigid_fit_2d`` to the true line, with the
+    fit (R, t)."""
+    m = np.asarray(map_points, dtype=float)[:, :2]
+    R, t = rigid_fit_2d(m, true_points)
+    return centerline_errors(m @ R.T + t, true_points), R, t
+
+
+def _pose_errors(rows: np.ndarray) -> tuple[float | None, float | None]:
+    """Mean and max [m] of the pose estimate's horizontal error over the flight log."""
+    if not len(rows):
+        return None, None
+    e = np.hypot(rows[:, 5] - rows[:, 1], rows[:, 6] - rows[:, 2])
+    return float(e.mean()), float(e.max())
 
 
 def iou(pred: np.ndarray, truth: np.ndarray) -> float | None:
@@ -87,8 +135,13 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
     timer, frames = res["timer"], max(1, res["frames"])
     rows = res["rows"]
     err = {"mean": None, "max": None, "rms": None, "coverage": 0.0}
+    aligned, fit = {"mean": None, "max": None}, None
     if road_map is not None:
         err = centerline_errors(road_map.centerline, world.centerline)
+        aligned, R, t = aligned_errors(road_map.centerline, world.centerline)
+        fit = {"shift_m": [float(v) for v in t],
+               "rotation_deg": math.degrees(math.atan2(R[1, 0], R[0, 0]))}  # fmt: skip
+    pose_mean, pose_max = _pose_errors(rows)
     sim, wall = res["flight_time_s"], res["loop_wall_s"]
     cpu = sum(timer.cpu.values())
     heights = rows[:, 9] if len(rows) else np.zeros(0)
@@ -104,6 +157,13 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "centerline_error_max_m": err["max"],
         "centerline_error_rms_m": err["rms"],
         "coverage": err["coverage"],
+        "centerline_error_aligned_mean_m": aligned["mean"],
+        "centerline_error_aligned_max_m": aligned["max"],
+        "map_alignment": fit,
+        "sensors": cfg.sensors.profile,
+        "sensors_seed": cfg.sensors.seed,
+        "pose_error_mean_m": pose_mean,
+        "pose_error_max_m": pose_max,
         "road_iou_mean": float(np.mean(res["ious"])) if res["ious"] else None,
         "iou_frames": len(res["ious"]),
         "flight_time_s": sim,
@@ -126,11 +186,6 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "setup_s": res["setup_s"] + t_world,
         "build_s": build_s,
         "map_error": build_error,
-        "pose_noise": {
-            "sigma_xy_m": cfg.pose_sigma_xy_m,
-            "sigma_yaw_deg": cfg.pose_sigma_yaw_deg,
-            "tau_s": cfg.pose_noise_tau_s,
-        },  # fmt: skip
     }
 
 
