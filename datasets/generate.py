@@ -613,6 +613,9 @@ def main(argv: list[str] | None = None) -> int:
         return shards.main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
+        cfgmod.check_out_dir(args.out)
+        cfgmod.check_arg(args.frames >= 1, "--frames", args.frames, "an integer >= 1")
+        cfgmod.check_arg(args.workers >= 1, "--workers", args.workers, "an integer >= 1")
         overrides = list(args.overrides)
         if args.car_paint is not None:
             overrides.append(f"car_paint={args.car_paint}")

@@ -2,12 +2,18 @@
 
 Each subcommand lives in its own module as ``main(argv) -> int`` with its own argparse
 parser; this file only dispatches, so ``uavguide train --help`` shows the real options.
+Commands raise; this file prints the one-line error and picks the exit code
+(``pipeline/errors.py``: 2 usage, 1 runtime, 130 Ctrl-C). ``uavguide --debug COMMAND``
+prints the traceback too.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+import traceback
+
+from uavguide.pipeline.errors import EXIT_USAGE, classify
 
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -26,23 +32,42 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def usage() -> str:
-    lines = ["usage: uavguide COMMAND [options]", "", "commands:"]
+    lines = ["usage: uavguide [--debug] COMMAND [options]", "", "commands:"]
     lines += [f"  {name:<14} {help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "Run 'uavguide COMMAND --help' for a command's options."]
+    lines += [
+        "",
+        "Run 'uavguide COMMAND --help' for a command's options; --debug prints "
+        "the traceback of an error.",
+    ]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
+    debug = False
+    while argv[:1] == ["--debug"]:
+        debug, argv = True, argv[1:]
+    if argv[:1] in (["-h"], ["--help"]):
         print(usage())
         return 0
+    if not argv:
+        print(usage(), file=sys.stderr)
+        return EXIT_USAGE
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"uavguide: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
-        return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+        return EXIT_USAGE
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.main(rest) or 0)
+    except SystemExit:  # argparse's own usage errors (exit 2) and --help (exit 0)
+        raise
+    except BaseException as e:  # noqa: BLE001 - the one place errors become exit codes
+        code, message = classify(e, name)
+        if debug:
+            traceback.print_exc()
+        print(f"uavguide {name}: {message}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

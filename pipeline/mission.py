@@ -27,7 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from uavguide.config import ConfigError, apply_overrides, atomic_write_json, load_config
+from uavguide.config import (
+    ConfigError,
+    apply_overrides,
+    atomic_write_json,
+    find_config,
+    load_config,
+)
 from uavguide.pipeline.following.cli import load_road_map, make_detector, run_following
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.mapping.cli import run_mapping
@@ -196,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append("bag=true")
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
-        path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+        path = find_config(args.config, DEFAULT_CONFIG, "uavguide mission")
         follow_cfg = load_config(FollowConfig, path, overrides)
         map_cfg = None if args.map else mapping_config(args.map_overrides)
         from uavguide.datasets.world import check_world_name

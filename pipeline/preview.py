@@ -3,20 +3,31 @@
 Writes ``DIR/world.png`` (top view: terrain height, road, start and end),
 ``DIR/frames.png`` (camera frames in both looks: RGB | depth | mask, with the car's box
 and heading arrow drawn from the labels) and ``DIR/world.json`` (the world's facts).
+Everything is rendered and encoded in memory first, then each file is written atomically
+with ``world.json`` last: a failed write (full disk, read-only folder) leaves the old
+preview as it was and exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import math
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from uavguide.config import atomic_write_json, save_yaml
+from uavguide.config import (
+    RunError,
+    UsageError,
+    atomic_write_bytes,
+    atomic_write_json,
+    check_arg,
+    check_out_dir,
+    save_yaml,
+)
 from uavguide.datasets.labels import car_labels
 from uavguide.datasets.render import RenderConfig, Renderer
 from uavguide.datasets.world import load_world
@@ -54,7 +65,8 @@ def draw_label(img: np.ndarray, label: dict | None) -> np.ndarray:
     return out
 
 
-def top_view(world, path: Path) -> None:
+def top_view(world) -> bytes:
+    """The top view as PNG bytes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -82,8 +94,18 @@ def top_view(world, path: Path) -> None:
     ax.set_aspect("equal")
     ax.legend(loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
+    return buf.getvalue()
+
+
+def encode_png(rgb: np.ndarray, name: str) -> bytes:
+    """RGB (H, W, 3) uint8 -> PNG bytes; a RunError if OpenCV cannot encode it."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RunError(f"{name}: OpenCV could not encode the image as PNG")
+    return buf.tobytes()
 
 
 def preview_frames(world, n: int, seed: int, width: int, height: int) -> np.ndarray:
@@ -129,18 +151,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
-        parser.error(f"--size must look like 640x480, got {args.size!r}")
+        raise UsageError(f"--size {args.size}: expected WxH, e.g. 640x480") from None
+    check_arg(width >= 16 and height >= 16, "--size", args.size, "both sides >= 16 px")
+    check_arg(args.frames >= 1, "--frames", args.frames, "an integer >= 1")
+    check_arg(args.seed >= 0, "--seed", args.seed, "an integer >= 0")
+    check_out_dir(args.out)
 
     t0 = time.perf_counter()
-    try:
-        world = load_world(args.name)
-    except ValueError as e:  # a bad name or road file (RoadFileError names file and line)
-        print(f"uavguide world: {e}", file=sys.stderr)
-        return 2
+    world = load_world(args.name)  # a bad name or road file: ValueError naming it (exit 2)
     t_world = time.perf_counter() - t0
-    args.out.mkdir(parents=True, exist_ok=True)
     facts = {"name": world.name, **world.summary(), "generation_s": round(t_world, 2)}
-    atomic_write_json(args.out / "world.json", facts)
+    top_png = top_view(world)
+    grid = preview_frames(world, args.frames, args.seed, width, height)
+    frames_png = encode_png(grid, str(args.out / "frames.png"))
+    # Everything is in memory: now the writes, world.json last, so a folder whose
+    # world.json describes this world also holds its pictures.
+    atomic_write_bytes(args.out / "world.png", top_png)
+    atomic_write_bytes(args.out / "frames.png", frames_png)
     save_yaml(
         args.out / "config.yaml",
         {
@@ -151,9 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             "size": [width, height],
         },
     )
-    top_view(world, args.out / "world.png")
-    grid = preview_frames(world, args.frames, args.seed, width, height)
-    cv2.imwrite(str(args.out / "frames.png"), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    atomic_write_json(args.out / "world.json", facts)
     print(
         f"{world.name}: length {facts['length_m']:.0f} m, min radius "
         f"{facts['min_radius_m']:.1f} m, elevation range {facts['elevation_range_m']:.1f} m, "

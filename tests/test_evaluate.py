@@ -117,7 +117,8 @@ def test_evaluate_cli_seed_contour(tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert len(results) == 4 and {r["image_id"] for r in results} == {1, 2, 3, 4}
     assert (out / "pr_curve.png").stat().st_size > 1000
-    assert main(["--data", str(data), "--out", str(out), "--method", "learned"]) == 2  # no model
+    with pytest.raises(ValueError, match="needs --model"):  # a UsageError: the CLI exits 2
+        main(["--data", str(data), "--out", str(out), "--method", "learned"])
 
 
 def small_checkpoint(path, channels: str = "depth"):
@@ -177,7 +178,7 @@ def test_onnx_and_checkpoint_score_alike_and_predict(tmp_path):
     assert (one / "000002.png").is_file()
     lonely = tmp_path / "lonely.png"  # no depth beside it: a clear error
     lonely.write_bytes(frame.read_bytes())
-    assert predict.main(["--model", str(ckpt), "--source", str(lonely), "--out", str(one)]) == 1
+    assert predict.main(["--model", str(ckpt), "--source", str(lonely), "--out", str(one)]) == 2
 
 
 def record_depth_given(monkeypatch) -> list[bool]:

@@ -185,7 +185,7 @@ def test_mixed_precision_run_trains_and_saves_float32_weights(tmp_path, data):
 
 def test_main_reports_bad_config(tmp_path, capsys):
     rc = main(["--data", str(tmp_path), "--out", str(tmp_path / "run"), "--set", "lr_typo=1"])
-    assert rc == 1
+    assert rc == 2  # a usage error
     assert "lr_typo" in capsys.readouterr().err
 
 

@@ -66,6 +66,11 @@ class TrainConfig:
     init_partial: bool = False
 
     def __post_init__(self):
+        for name in ("epochs", "batch_size", "eval_interval"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: expected an integer >= 1")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr!r}: expected a learning rate > 0")
         if self.device not in DEVICES:
             raise ValueError(f"device {self.device!r} is not one of {list(DEVICES)}")
         if self.amp not in AMP_MODES:

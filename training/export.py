@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uavguide.config import FILE_MODE
 from uavguide.perception.detection import runtime as ort_meta
 from uavguide.perception.detection.decode import (
     OUTPUT_CHANNELS,
@@ -312,6 +313,7 @@ def export_verified(
         exporter = _torch_export(model, config, tmp, spatial_multiple)
         _write_metadata(tmp, metadata, doc_string)
         report = check(tmp)
+        os.chmod(tmp, FILE_MODE)  # mkstemp's 0600 -> what open() gives (umask-respecting)
         os.replace(tmp, out)
     finally:
         if tmp.exists():

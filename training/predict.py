@@ -83,6 +83,48 @@ def iter_source_frames(
         yield f.stem, i + 1, rgb, d
 
 
+# Plausible median depth of a frame [m]: the camera flies 15-20 m above the ground
+# (docs/DATASET.md); a median outside this is depth in another unit (cm), all holes, or
+# not a depth image at all.
+PLAUSIBLE_DEPTH_M = (3.0, 100.0)
+
+
+def depth_problem(depth: np.ndarray | None) -> str | None:
+    """Why a depth frame [m] looks wrong (None: plausible or no depth)."""
+    if depth is None:
+        return None
+    valid = np.asarray(depth) > 0
+    if not valid.any():
+        return "all-zero depth (no returns)"
+    median = float(np.median(np.asarray(depth)[valid]))
+    lo, hi = PLAUSIBLE_DEPTH_M
+    if not lo <= median <= hi:
+        return (
+            f"median depth {median:.2f} m, outside the plausible {lo:.0f}-{hi:.0f} m for a "
+            "camera 15-20 m above the ground (depth PNGs hold uint16 millimetres)"
+        )
+    return None
+
+
+class DepthCheck:
+    """Counts frames whose depth looks wrong; ``warn`` prints one stderr line if any."""
+
+    def __init__(self) -> None:
+        self.bad = 0
+        self.first: str | None = None
+
+    def add(self, name, depth) -> None:
+        why = depth_problem(depth)
+        if why is not None:
+            self.bad += 1
+            self.first = self.first or f"{name}: {why}"
+
+    def warn(self, prog: str, frames: int) -> None:
+        if self.bad:
+            print(f"{prog}: warning: {self.bad} of {frames} frames have implausible depth, "
+                  f"e.g. {self.first}", file=sys.stderr)  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- drawing
 def draw_detections(
     rgb: np.ndarray | None, depth: np.ndarray | None, dets: Detections, axis_only: bool = False
@@ -148,11 +190,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from uavguide.config import atomic_write_bytes, atomic_write_json
+    from uavguide.config import (
+        atomic_write_bytes,
+        atomic_write_json,
+        check_arg,
+        check_out_dir,
+        check_unit_interval,
+    )
     from uavguide.datasets.coco import DatasetError, encode_png
 
     args = build_parser().parse_args(argv)
     out = Path(args.out)
+    check_out_dir(out)
+    check_arg(args.threads >= 1, "--threads", args.threads, "an integer >= 1")
+    check_unit_interval("--score-threshold", args.score_threshold)
+    check_unit_interval("--nms-iou", args.nms_iou, open_low=True)
+    depth_check = DepthCheck()
     try:
         det = make_frame_detector(
             args.method, args.model, args.threads, args.score_threshold, args.nms_iou
@@ -164,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, image_id, rgb, depth in iter_source_frames(
             args.source, args.depth, det.needs_depth, use_depth=reads_depth(det)
         ):
+            depth_check.add(name, depth)
             dets = det.detect(rgb=rgb, depth=depth)
             img = draw_detections(rgb, depth, dets, getattr(det, "heading_is_axis", False))
             atomic_write_bytes(
@@ -174,7 +228,12 @@ def main(argv: list[str] | None = None) -> int:
             n += 1
     except (ModelError, FileNotFoundError, DatasetError, ValueError) as e:
         print(f"uavguide predict: {e}", file=sys.stderr)
-        return 1
+        return 2  # a bad model, source or value (pipeline/errors.py)
+    depth_check.warn("uavguide predict", n)
+    if not results:
+        print(f"uavguide predict: warning: no car found in {n} frames of {args.source} "
+              "(expected RGB frames: a frame .png, an rgb/ folder or a dataset folder)",
+              file=sys.stderr)  # fmt: skip
     atomic_write_json(out / "detections.json", results)
     print(f"{n} frames, {len(results)} detections -> {out}")
     return 0

@@ -367,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        overrides = list(args.set) + ([f"epochs={args.epochs}"] if args.epochs else [])
+        overrides = list(args.set) + ([] if args.epochs is None else [f"epochs={args.epochs}"])
         saved = Path(args.out) / "config.yaml"
         if args.resume and args.config is None and saved.is_file():
             cfg = load_config(TrainConfig, saved, overrides)  # the run's own recipe
@@ -395,7 +395,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             resume=args.resume,
             collate_fn=collate_detection,
         )
-    except (ConfigError, CheckpointError, OSError, NonFiniteLossError, ValueError) as e:
+    except (ConfigError, CheckpointError, ValueError) as e:  # the command is wrong: exit 2
+        print(f"uavguide train: error: {e}", file=sys.stderr)
+        return 2
+    except (OSError, NonFiniteLossError) as e:  # the run failed: exit 1
         print(f"uavguide train: error: {e}", file=sys.stderr)
         return 1
     finally:

@@ -30,6 +30,42 @@ class ConfigError(ValueError):
     """A config file or override is invalid."""
 
 
+class UsageError(ValueError):
+    """A command is wrong (an argument, value or input file): the CLI exits 2 with its
+    one-line message (``pipeline/errors.py`` holds the whole contract)."""
+
+
+class RunError(RuntimeError):
+    """A command was right but its run failed: the CLI exits 1."""
+
+
+def check_arg(ok: bool, flag: str, value, expected: str) -> None:
+    """A command-line range check: UsageError "--flag VALUE: expected ..." unless ``ok``."""
+    if not ok:
+        raise UsageError(f"{flag} {value}: expected {expected}")
+
+
+def check_unit_interval(flag: str, value: float | None, open_low: bool = False) -> None:
+    """``value`` (None: not given) in [0, 1], or (0, 1] with ``open_low``."""
+    if value is None:
+        return
+    ok = (value > 0.0 if open_low else value >= 0.0) and value <= 1.0
+    check_arg(ok, flag, value, f"a number in {'(' if open_low else '['}0, 1]")
+
+
+def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> None:
+    """Refuse an output folder that cannot be one before any work is done (a file, or a
+    path through a file); writability shows on the first write (an OSError: exit 1)."""
+    p = os.path.abspath(os.fspath(path))
+    if os.path.exists(p) and not os.path.isdir(p):
+        raise UsageError(f"{flag} {os.fspath(path)}: is a file, expected an output folder")
+    parent = os.path.dirname(p)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise UsageError(f"{flag} {os.fspath(path)}: {parent} is a file, expected a folder")
+
+
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
@@ -209,12 +245,66 @@ def load_config(
     return apply_overrides(cfg, overrides)
 
 
+def check_fields(cfg, rules: dict[str, tuple[typing.Callable[[Any], bool], str]]) -> None:
+    """Range checks for a config's ``__post_init__``: ``{field: (ok(value), expected)}``;
+    the first failing field raises a ConfigError naming the field, its value and the
+    expected range (``from_dict`` adds the file or ``--set`` it came from)."""
+    for name, (ok, expected) in rules.items():
+        value = getattr(cfg, name)
+        if not ok(value):
+            raise ConfigError(f"{name}={value!r}: expected {expected}")
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# Read once at import: os.umask can only be read by setting it, which races with other
+# threads creating files.
+_UMASK = _current_umask()
+FILE_MODE = 0o666 & ~_UMASK  # what open() gives a new file (0644 under umask 022)
+
+
+def repo_path(path: str | os.PathLike) -> Path:
+    """A default file path that works from any working directory: ``path`` as given if it
+    exists or is absolute, else the same relative path under the repository root
+    (``uavguide.REPO_ROOT``: models/, configs/) if it exists there, else as given (so
+    the error names what the user wrote)."""
+    from uavguide import REPO_ROOT
+
+    p = Path(path)
+    if p.is_absolute() or p.exists():
+        return p
+    in_repo = REPO_ROOT / p
+    return in_repo if in_repo.exists() else p
+
+
+def find_config(given: str | os.PathLike | None, default: str | os.PathLike, prog: str):
+    """The config file a command loads: ``--config`` if given, else ``default`` (looked up
+    with ``repo_path``) when it exists, else None (the dataclass defaults). Says which on
+    one stderr line, so a run never silently skips or picks up a file."""
+    import sys
+
+    path = Path(given) if given else repo_path(default)
+    if not given and not path.is_file():
+        print(f"{prog}: config: built-in defaults ({default} not found)", file=sys.stderr)
+        return None
+    print(f"{prog}: config: {path}", file=sys.stderr)
+    return path
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new, never half."""
+    """Write ``data`` to ``path`` so that readers see the old file or the new, never half.
+
+    The file gets the mode a plain ``open()`` would give (``FILE_MODE``, umask-respecting),
+    not ``mkstemp``'s private 0600, so other users and containers can read it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

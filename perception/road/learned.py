@@ -316,11 +316,9 @@ def model_info(model, config: RoadNetConfig) -> dict:
 def resolve_model_path(path: str | Path) -> Path:
     """``path`` as given if it exists; a relative one is also looked up in the repository
     root (so the default works from any working directory of a source checkout)."""
-    p = Path(path)
-    if p.is_file() or p.is_absolute():
-        return p
-    repo = Path(__file__).resolve().parents[1] / p
-    return repo if repo.is_file() else p
+    from uavguide.config import repo_path
+
+    return repo_path(path)
 
 
 def _session(path: Path, threads: int):

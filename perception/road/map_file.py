@@ -14,11 +14,12 @@ import contextlib
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from uavguide.config import atomic_write_bytes
 
 MAP_FORMAT = "uavguide-road-map"
 MAP_VERSION = 1
@@ -77,22 +78,12 @@ def map_to_dict(road_map: RoadMap) -> dict:
 
 
 def save_map(path, road_map: RoadMap) -> Path:
-    """Write the map as JSON atomically (temp file in the same folder, fsync, os.replace)."""
+    """Write the map as JSON atomically (``uavguide.config.atomic_write_bytes``: temp file in
+    the same folder, fsync, os.replace; the mode a plain open() gives), then fsync the
+    folder so the rename itself is durable."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = json.dumps(map_to_dict(road_map), indent=1).encode("utf-8")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):  # make the rename itself durable
+    atomic_write_bytes(path, json.dumps(map_to_dict(road_map), indent=1).encode("utf-8"))
+    with contextlib.suppress(OSError):
         dir_fd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dir_fd)
@@ -130,10 +121,10 @@ def map_from_dict(doc, name: str = "map") -> RoadMap:
         doc,
         name,
         "centerline",
-        "a list of [x, y, z] points (at least 2)",
+        "a list of [x, y, z] points (at least 3: a path needs a direction and a curvature)",
         lambda v: (
             isinstance(v, list)
-            and len(v) >= 2
+            and len(v) >= 3
             and all(isinstance(p, list) and len(p) == 3 and all(_is_num(x) for x in p) for p in v)
         ),
     )

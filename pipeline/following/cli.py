@@ -16,7 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from uavguide.config import ConfigError, atomic_write_json, load_config, save_yaml
+from uavguide.config import (
+    ConfigError,
+    atomic_write_json,
+    find_config,
+    load_config,
+    repo_path,
+    save_yaml,
+)
 from uavguide.pipeline.bag_export import FollowRecorder, write_following_bag
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.following.loop import FollowLoop
@@ -39,7 +46,7 @@ def make_detector(cfg: FollowConfig):
 
     if cfg.method == "seed-contour":
         return make_frame_detector("seed-contour", None)
-    path = Path(cfg.detector)
+    path = repo_path(cfg.detector)  # the default models/ works from any folder
     if not path.is_file():
         raise FileNotFoundError(
             f"detector model {path} does not exist: train and export one (`uavguide train`, "
@@ -129,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append("video=true")
     if args.bag:
         overrides.append("bag=true")
-    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    path = find_config(args.config, DEFAULT_CONFIG, "uavguide follow")
     try:
         cfg = load_config(FollowConfig, path, overrides)
     except ConfigError as e:
