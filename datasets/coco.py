@@ -363,6 +363,29 @@ class CocoDataset:
         return self.root / ANNOTATIONS_FILE
 
 
+def check_consistent(root: Path, config, info: dict, n_images: int) -> None:
+    """dataset.yaml, annotations.json and the frames on disk describe the same dataset,
+    else a DatasetError naming what disagrees (an interrupted extension leaves dataset.yaml
+    with the new size, annotations.json with the old and some new frames on disk)."""
+    if not isinstance(config, dict) or config.get("shard"):
+        return  # no generator record (a hand-made set), or a shard (merged later)
+    said, key = config.get("frames"), config.get("key")
+    on_disk = sum(1 for _ in (root / "rgb").glob("*.png")) if (root / "rgb").is_dir() else 0
+    problems = []
+    if key and info.get("key") and info["key"] != key:
+        problems.append(f"{CONFIG_FILE} has key {key}, {ANNOTATIONS_FILE} {info['key']}")
+    if isinstance(said, int) and said != n_images:
+        problems.append(f"{CONFIG_FILE} says {said} frames, {ANNOTATIONS_FILE} lists {n_images}")
+    if problems:
+        problems.append(f"rgb/ holds {on_disk} frames")
+        frames = said if isinstance(said, int) else on_disk
+        raise DatasetError(
+            f"{root}: inconsistent ({'; '.join(problems)}): an interrupted `uavguide dataset` "
+            f"run? Finish it with `uavguide dataset --out {root} --frames {frames}` (same "
+            "seed, split and config)"
+        )
+
+
 def load_dataset(root: str | os.PathLike, decode_images: bool = False) -> CocoDataset:
     """Read and validate a dataset folder.
 
@@ -396,6 +419,7 @@ def load_dataset(root: str | os.PathLike, decode_images: bool = False) -> CocoDa
             config = yaml.safe_load(cfg_path.read_text())
         except yaml.YAMLError as e:
             raise DatasetError(f"{cfg_path}: invalid YAML: {e}") from e
+    check_consistent(root, config, doc.get("info") or {}, len(images))
     return CocoDataset(
         root=root,
         images=sorted(images, key=lambda r: r["id"]),

@@ -417,12 +417,37 @@ def dataset_meta(cfg: DatasetConfig, seed: int, split: str, frames: int) -> dict
     return {"key": identity_key(ident), **ident, "frames": int(frames), "worlds": worlds}
 
 
+def _json_or_none(path: Path):
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def held_key(root: Path) -> str | None:
+    """The key the frames already in ``root`` were made with (annotations.json's, else the
+    first label sidecar's), None for an empty folder."""
+    doc = _json_or_none(root / coco.ANNOTATIONS_FILE)
+    if doc and (doc.get("info") or {}).get("key"):
+        return str(doc["info"]["key"])
+    first = min((root / "labels").glob("*.json"), default=None)
+    doc = _json_or_none(first) if first is not None else None
+    return str(doc["key"]) if doc and doc.get("key") else None
+
+
 def check_meta(root: Path, meta: dict) -> None:
     """Raise DatasetError unless ``root`` is new or holds the dataset (or shard) ``meta``."""
     import yaml
 
     path = root / coco.CONFIG_FILE
     if not path.is_file():
+        held = held_key(root)
+        if held is not None and held != meta["key"]:
+            raise coco.DatasetError(
+                f"{root}: has no {coco.CONFIG_FILE}, but its frames were made with another "
+                f"config, seed or split (key {held} != {meta['key']}); use a new --out"
+            )
         return
     old = yaml.safe_load(path.read_text()) or {}
     if old.get("key") != meta["key"]:

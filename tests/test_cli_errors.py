@@ -31,52 +31,36 @@ def files(tmp_path_factory):
     return d
 
 
-# (argv with {d} for the fixture folder, exit code, a phrase of the one stderr line)
+# command line ({d}: the fixture folder) -> (exit code, a phrase of the one stderr line)
+EVAL = "evaluate --data {d} --model m.onnx --out {d}/e"
+FOLLOW = "follow --map {d}/map5.json --out {d}/f"
 CASES = {
-    "unknown world": (["world", "world9", "--out", "{d}/o"], 2, "'world9'"),
-    "malformed seed": (["world", "seed:abc", "--out", "{d}/o"], 2, "'seed:abc'"),
-    "world --out a file": (["world", "world1", "--out", "{d}/afile"], 2, "is a file"),
-    "world --frames 0": (["world", "world1", "--out", "{d}/o", "--frames", "0"], 2, "--frames 0"),
-    "world --size": (["world", "world1", "--out", "{d}/o", "--size", "64"], 2, "--size 64"),
-    "dataset --out a file": (["dataset", "--out", "{d}/afile", "--frames", "1"], 2, "is a file"),
-    "dataset --frames 0": (["dataset", "--out", "{d}/ds", "--frames", "0"], 2, "--frames 0"),
-    "evaluate --limit 0": (["evaluate", "--data", "{d}", "--model", "m.onnx", "--out", "{d}/e",
-                            "--limit", "0"], 2, "--limit 0"),  # fmt: skip
-    "evaluate --limit -2": (["evaluate", "--data", "{d}", "--model", "m.onnx", "--out", "{d}/e",
-                             "--limit", "-2"], 2, "--limit -2"),  # fmt: skip
-    "evaluate --nms-iou -1": (["evaluate", "--data", "{d}", "--model", "m.onnx", "--out",
-                               "{d}/e", "--nms-iou", "-1"], 2, "--nms-iou -1"),  # fmt: skip
-    "evaluate --score-threshold 2": (["evaluate", "--data", "{d}", "--model", "m.onnx", "--out",
-                                      "{d}/e", "--score-threshold", "2"], 2,
-                                     "--score-threshold 2"),  # fmt: skip
-    "evaluate seed-contour with a model": (["evaluate", "--data", "{d}", "--method",
-                                            "seed-contour", "--model", "m.onnx", "--out",
-                                            "{d}/e"], 2, "uses no model"),  # fmt: skip
-    "evaluate --out a file": (["evaluate", "--data", "{d}", "--model", "m.onnx", "--out",
-                               "{d}/afile"], 2, "is a file"),  # fmt: skip
-    "predict corrupt .pt": (["predict", "--source", "{d}/afile", "--model", "{d}/bad.pt",
-                             "--out", "{d}/p"], 2, "bad.pt is corrupt"),  # fmt: skip
-    "predict --score-threshold 2": (["predict", "--source", "{d}", "--model", "m.onnx",
-                                     "--out", "{d}/p", "--score-threshold", "2"], 2,
-                                    "--score-threshold 2"),  # fmt: skip
-    "train batch_size=0": (["train", "--data", "{d}", "--out", "{d}/t", "--set",
-                            "batch_size=0"], 2, "batch_size=0"),  # fmt: skip
-    "train epochs=0": (["train", "--data", "{d}", "--out", "{d}/t", "--epochs", "0"], 2,
-                       "epochs=0"),  # fmt: skip
-    "map hfov_deg=0": (["map", "--world", "world1", "--out", "{d}/m", "--set", "hfov_deg=0"], 2,
-                       "hfov_deg=0"),  # fmt: skip
-    "follow two-point map": (["follow", "--map", "{d}/map2.json", "--out", "{d}/f", "--set",
-                              "state=truth"], 2, "at least 3"),  # fmt: skip
-    "follow corrupt onnx": (["follow", "--map", "{d}/map5.json", "--out", "{d}/f", "--set",
-                             "detector={d}/bad.onnx"], 2, "bad.onnx is corrupt"),  # fmt: skip
+    "world world9 --out {d}/o": (2, "'world9'"),
+    "world seed:abc --out {d}/o": (2, "'seed:abc'"),
+    "world world1 --out {d}/afile": (2, "is a file"),
+    "world world1 --out {d}/o --frames 0": (2, "--frames 0"),
+    "world world1 --out {d}/o --size 64": (2, "--size 64"),
+    "dataset --out {d}/afile --frames 1": (2, "is a file"),
+    "dataset --out {d}/ds --frames 0": (2, "--frames 0"),
+    f"{EVAL} --limit 0": (2, "--limit 0"),
+    f"{EVAL} --limit -2": (2, "--limit -2"),
+    f"{EVAL} --nms-iou -1": (2, "--nms-iou -1"),
+    f"{EVAL} --score-threshold 2": (2, "--score-threshold 2"),
+    f"{EVAL} --method seed-contour": (2, "uses no model"),
+    "evaluate --data {d} --model m.onnx --out {d}/afile": (2, "is a file"),
+    "predict --source {d}/afile --model {d}/bad.pt --out {d}/p": (2, "bad.pt is corrupt"),
+    "predict --source {d} --model m.onnx --out {d}/p --score-threshold 2": (2, "threshold 2"),
+    "train --data {d} --out {d}/t --set batch_size=0": (2, "batch_size=0"),
+    "train --data {d} --out {d}/t --epochs 0": (2, "epochs=0"),
+    "map --world world1 --out {d}/m --set hfov_deg=0": (2, "hfov_deg=0"),
+    "follow --map {d}/map2.json --out {d}/f --set state=truth": (2, "at least 3"),
+    "predict --source {d}/afile --model {d}/bad.onnx --out {d}/p": (2, "bad.onnx is corrupt"),
+    f"{FOLLOW} --set hfov_deg=0": (2, "hfov_deg="),
+    f"{FOLLOW} --set seed=-5": (2, "seed="),
+    f"{FOLLOW} --set path_smoothing=-1": (2, "path_smoothing="),
+    f"{FOLLOW} --set map_gate_m=-1": (2, "map_gate_m="),
+    f"{FOLLOW} --set min_score=5": (2, "min_score="),
 }
-for _key, _bad in [("hfov_deg", "0"), ("seed", "-5"), ("path_smoothing", "-1"),
-                   ("map_gate_m", "-1"), ("min_score", "5")]:  # fmt: skip
-    CASES[f"follow {_key}={_bad}"] = (
-        ["follow", "--map", "{d}/map5.json", "--out", "{d}/f", "--set", f"{_key}={_bad}"],
-        2,
-        f"{_key}=",
-    )
 
 
 def is_config_line(line: str) -> bool:
@@ -86,8 +70,8 @@ def is_config_line(line: str) -> bool:
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_error_is_one_line_with_its_exit_code(name, files, capsys):
-    argv, code, phrase = CASES[name]
-    argv = [a.replace("{d}", str(files)) for a in argv]
+    code, phrase = CASES[name]
+    argv = name.replace("{d}", str(files)).split()
     assert cli.main(argv) == code
     err = [line for line in capsys.readouterr().err.splitlines() if not is_config_line(line)]
     assert len(err) == 1, err
@@ -160,3 +144,26 @@ def test_atomic_writes_get_normal_permissions(tmp_path):
     atomic_write_text(tmp_path / "a.txt", "x")
     mode = os.stat(tmp_path / "a.txt").st_mode & 0o777
     assert mode == FILE_MODE and mode & 0o044  # group and others can read (umask 022)
+
+
+def test_dataset_state_disagreeing_is_refused(tmp_path):
+    """An interrupted extension (dataset.yaml with the new size, annotations.json with the
+    old) is refused by every reader; a rerun with another seed into a folder whose
+    dataset.yaml is gone is refused, not overwritten."""
+    import yaml
+
+    from uavguide.datasets import coco, generate
+
+    root = tmp_path / "ds"
+    generate.generate(root, 2, seed=0, cfg=generate.DatasetConfig(width=64, height=48),
+                      progress=False)  # fmt: skip
+    meta_path = root / coco.CONFIG_FILE
+    meta = yaml.safe_load(meta_path.read_text())
+    meta_path.write_text(yaml.safe_dump({**meta, "frames": 5}))
+    with pytest.raises(coco.DatasetError, match="says 5 frames, annotations.json lists 2"):
+        coco.load_dataset(root)
+    meta_path.unlink()
+    coco.load_dataset(root)  # no generator record: the annotations alone are consistent
+    with pytest.raises(coco.DatasetError, match="another config, seed or split"):
+        generate.generate(root, 2, seed=1, cfg=generate.DatasetConfig(width=64, height=48),
+                          progress=False)  # fmt: skip

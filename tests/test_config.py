@@ -1,6 +1,7 @@
 """Typed configs: YAML + overrides, unknown keys and wrong types are errors."""
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 
@@ -70,3 +71,36 @@ def test_yaml_errors(tmp_path):
 def test_atomic_write_leaves_no_temp(tmp_path):
     atomic_write_json(tmp_path / "x.json", {"a": 1})
     assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
+
+
+def test_default_paths_resolve_from_any_working_directory(tmp_path, monkeypatch, capsys):
+    from uavguide import REPO_ROOT
+    from uavguide.config import find_config, repo_path
+
+    monkeypatch.chdir(tmp_path)
+    assert repo_path("models/detector.onnx") == REPO_ROOT / "models" / "detector.onnx"
+    assert repo_path("nowhere/x.onnx") == Path("nowhere/x.onnx")  # named as the user wrote it
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "detector.onnx").write_bytes(b"local")
+    assert repo_path("models/detector.onnx") == Path("models/detector.onnx")  # cwd first
+    assert find_config(None, "configs/following.yaml", "prog") == (
+        REPO_ROOT / "configs" / "following.yaml"
+    )
+    assert find_config(None, "configs/none.yaml", "prog") is None
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"prog: config: {REPO_ROOT / 'configs' / 'following.yaml'}",
+                   "prog: config: built-in defaults (configs/none.yaml not found)"]  # fmt: skip
+
+
+def test_check_fields_names_the_field():
+    from uavguide.config import check_fields, from_dict
+
+    @dataclass(frozen=True)
+    class Cfg:
+        n: int = 1
+
+        def __post_init__(self):
+            check_fields(self, {"n": (lambda v: v >= 1, "an integer >= 1")})
+
+    with pytest.raises(ConfigError, match=r"n=0: expected an integer >= 1"):
+        from_dict(Cfg, {"n": 0})

@@ -171,7 +171,10 @@ def main(argv: list[str] | None = None) -> int:
             heading_mod_180=mod_180,
             data_root=data,
         )
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
+    except (FileNotFoundError, ValueError) as e:  # bad data, model or value: exit 2
+        print(f"uavguide evaluate: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # the run failed (e.g. inference): exit 1
         print(f"uavguide evaluate: {e}", file=sys.stderr)
         return 1
     from uavguide.config import atomic_write_json
