@@ -167,3 +167,51 @@ def test_dataset_state_disagreeing_is_refused(tmp_path):
     with pytest.raises(coco.DatasetError, match="another config, seed or split"):
         generate.generate(root, 2, seed=1, cfg=generate.DatasetConfig(width=64, height=48),
                           progress=False)  # fmt: skip
+
+
+def truth_map(name: str):
+    import numpy as np
+
+    from uavguide.datasets.world import load_world
+    from uavguide.perception.road.map_file import RoadMap
+
+    w = load_world(name)
+    c = np.asarray(w.centerline)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(c[:, :2], axis=0).T))])
+    return w, RoadMap(c, s, 6.0, np.full(len(s), 6.0), world=name)
+
+
+def test_follow_refuses_a_map_of_another_road(tmp_path, capsys):
+    from uavguide.perception.road.map_file import load_map, save_map
+    from uavguide.pipeline.following.cli import check_map_start
+
+    world1, map1 = truth_map("world1")
+    _, map2 = truth_map("world2")
+    save_map(tmp_path / "map.json", map2)
+    argv = ["follow", "--world", "world1", "--map", str(tmp_path / "map.json"), "--out",
+            str(tmp_path / "f"), "--state", "truth"]  # fmt: skip
+    assert cli.main(argv) == 2
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if not is_config_line(x)]
+    assert "the map of world2" in line and "launch pad" in line and "--allow-foreign-map" in line
+    check_map_start(map1, world1, allow=False)  # its own map: no word
+    check_map_start(load_map(tmp_path / "map.json"), world1, allow=True)  # warned, not refused
+    assert "warning" in capsys.readouterr().err
+
+
+def test_map_file_records_its_start_and_fingerprint(tmp_path):
+    import json
+
+    from uavguide.perception.road.map_file import MapError, load_map, save_map
+
+    _, map2 = truth_map("world2")
+    save_map(tmp_path / "map.json", map2)
+    doc = json.loads((tmp_path / "map.json").read_text())
+    assert doc["world"] == "world2" and doc["road_file"] == ""
+    assert set(doc["start"]) == {"x", "y", "z", "heading_deg"} and len(doc["fingerprint"]) == 16
+    doc["centerline"][5][0] += 0.5  # an edit
+    (tmp_path / "edited.json").write_text(json.dumps(doc))
+    with pytest.raises(MapError, match="'fingerprint'.*edited or corrupted"):
+        load_map(tmp_path / "edited.json")
+    del doc["fingerprint"], doc["start"], doc["road_file"]  # an older map loads
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    assert load_map(tmp_path / "old.json").world == "world2"

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -23,6 +24,13 @@ from uavguide.config import atomic_write_bytes
 
 MAP_FORMAT = "uavguide-road-map"
 MAP_VERSION = 1
+START_HEADING_M = 5.0  # [m] the start heading is the direction of the first 5 m
+# A map is of the road the car stands on if its start is this close to the launch pad
+# (the pose the operator sets the drone and car down at): the mapping flight's map starts
+# 0.04-0.12 m and 0.5-1.7 deg from it on world1-3, a GNSS-localised one within ~1 m and
+# 5 deg; the named worlds' starts differ by 85-166 deg in heading.
+START_TOLERANCE_M = 5.0
+START_TOLERANCE_DEG = 20.0
 
 
 class MapError(ValueError):
@@ -60,17 +68,56 @@ def _jsonable(x):
     return x
 
 
+def map_start(centerline: np.ndarray, s: np.ndarray) -> dict:
+    """Where a centre line starts: its first point [m] and the heading of its first
+    ``START_HEADING_M`` [deg, counter-clockwise from east]."""
+    c = np.asarray(centerline, float)
+    k = int(min(max(np.searchsorted(s, START_HEADING_M), 1), len(c) - 1))
+    heading = math.degrees(math.atan2(c[k, 1] - c[0, 1], c[k, 0] - c[0, 0]))
+    return {"x": round(float(c[0, 0]), 3), "y": round(float(c[0, 1]), 3),
+            "z": round(float(c[0, 2]), 3), "heading_deg": round(heading, 2)}  # fmt: skip
+
+
+def geometry_fingerprint(points: list) -> str:
+    """16 hex digits of SHA-256 over the centre line as written (``[[x, y, z], ...]``,
+    rounded to 1 µm): the same map file gives the same fingerprint, any edit another."""
+    return hashlib.sha256(np.asarray(points, dtype="<f8").tobytes()).hexdigest()[:16]
+
+
+def start_mismatch(road_map: RoadMap, pose, tol_m: float = START_TOLERANCE_M,
+                   tol_deg: float = START_TOLERANCE_DEG) -> str | None:  # fmt: skip
+    """Why ``road_map`` is not a map of the road whose start is ``pose`` (x, y, z, yaw
+    [rad]: the launch pad), or None when its start is within the tolerances."""
+    start = map_start(road_map.centerline, road_map.s)
+    x, y, _, yaw = pose
+    dist = math.hypot(start["x"] - x, start["y"] - y)
+    dh = (start["heading_deg"] - math.degrees(yaw) + 180.0) % 360.0 - 180.0
+    if dist <= tol_m and abs(dh) <= tol_deg:
+        return None
+    return (
+        f"the map of {road_map.world or 'an unnamed world'} starts at "
+        f"({start['x']:.1f}, {start['y']:.1f}) m heading {start['heading_deg']:.0f} deg, "
+        f"{dist:.1f} m and {abs(dh):.0f} deg from the launch pad ({x:.1f}, {y:.1f}) m heading "
+        f"{math.degrees(yaw):.0f} deg (tolerance {tol_m:g} m, {tol_deg:g} deg)"
+    )
+
+
 def map_to_dict(road_map: RoadMap) -> dict:
     """The JSON document of a map (docs/MAP.md)."""
+    centerline = [[round(float(v), 6) for v in p] for p in road_map.centerline]
+    world = road_map.world
     return {
         "format": MAP_FORMAT,
         "version": MAP_VERSION,
-        "world": road_map.world,
+        "world": world,
+        "road_file": world[len("road:") :] if world.startswith("road:") else "",
+        "start": map_start(road_map.centerline, road_map.s),
+        "fingerprint": geometry_fingerprint(centerline),
         "units": "m",
         "spacing_m": float(np.median(np.diff(road_map.s))) if len(road_map.s) > 1 else 0.0,
         "length_m": road_map.length,
         "width": float(road_map.width),
-        "centerline": [[round(float(v), 6) for v in p] for p in road_map.centerline],
+        "centerline": centerline,
         "s": [round(float(v), 6) for v in road_map.s],
         "widths": [round(float(v), 6) for v in road_map.widths],
         "settings": _jsonable(road_map.settings),
@@ -151,6 +198,11 @@ def map_from_dict(doc, name: str = "map") -> RoadMap:
     width = _field(doc, name, "width", "a positive number [m]", lambda v: _is_num(v) and v > 0)
     world = _field(doc, name, "world", "a string", lambda v: isinstance(v, str))
     settings = _field(doc, name, "settings", "an object", lambda v: isinstance(v, dict))
+    if "fingerprint" in doc and doc["fingerprint"] != geometry_fingerprint(pts):
+        raise MapError(
+            f"{name}: field 'fingerprint' {doc['fingerprint']!r} does not match the centre "
+            f"line ({geometry_fingerprint(pts)}): the file was edited or corrupted"
+        )
     return RoadMap(
         centerline=np.asarray(pts, dtype=float),
         s=np.asarray(s, dtype=float),

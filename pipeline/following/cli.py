@@ -18,6 +18,7 @@ import numpy as np
 
 from uavguide.config import (
     ConfigError,
+    UsageError,
     atomic_write_json,
     find_config,
     load_config,
@@ -35,6 +36,21 @@ def load_road_map(path: str | Path):
     from uavguide.perception.road.map_file import load_map
 
     return load_map(path)
+
+
+def check_map_start(road_map, world, allow: bool) -> None:
+    """Refuse (a UsageError, exit 2) a map whose start is not the launch pad where the
+    drone and car are set down (``map_file.start_mismatch``): a map of another road would
+    be driven off the road. ``allow`` (``--allow-foreign-map``) only warns."""
+    from uavguide.perception.road.map_file import start_mismatch
+
+    why = start_mismatch(road_map, world.start_pose)
+    if why is None:
+        return
+    if not allow:
+        raise UsageError(f"{why}: a map of another road? Map this one (`uavguide map --world "
+                         f"{world.name}`) or pass --allow-foreign-map")  # fmt: skip
+    print(f"uavguide follow: warning: {why} (--allow-foreign-map)", file=sys.stderr)
 
 
 def make_detector(cfg: FollowConfig):
@@ -126,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="config override (repeatable)")  # fmt: skip
+    parser.add_argument("--allow-foreign-map", action="store_true",
+                        help="drive a map whose start is not at the launch pad")  # fmt: skip
     args = parser.parse_args(argv)
     overrides = list(args.overrides)
     if args.world:
@@ -148,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         world = load_world(cfg.world)
         road_map = load_road_map(args.map)
+        check_map_start(road_map, world, args.allow_foreign_map)
         detector = make_detector(cfg)
     except (ValueError, OSError) as e:  # MapError is a ValueError; a missing model an OSError
         print(f"uavguide follow: {e}", file=sys.stderr)
