@@ -75,6 +75,9 @@ class RenderConfig:
     rgb_noise_sigma: float = 2.0  # [8-bit levels] per-pixel, per-channel sensor noise
     snow_range: tuple[float, float] = (0.92, 0.97)  # winter white, darkest and brightest
     seed: int = 0  # rng used when render() gets none
+    # the car's body albedo (r, g, b) in [0, 1] (``uavguide.car.parse_paint``); None: the
+    # car's own (``Car.paint``). In the config, so a render process paints it too.
+    car_paint: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         for name in ("width", "height"):
@@ -107,6 +110,10 @@ class RenderConfig:
             self.snow_range,
             "(low, high) with 0 < low <= high <= 1",
         )
+        if self.car_paint is not None:
+            p = np.asarray(self.car_paint, dtype=float)
+            check(p.shape == (3,) and bool(np.all((p >= 0) & (p <= 1))), "car_paint",
+                  self.car_paint, "None or (r, g, b) in [0, 1]")  # fmt: skip
 
     @property
     def intrinsics(self) -> camera.Intrinsics:
@@ -272,6 +279,8 @@ class Renderer:
             o3d.core.Tensor(self._car_vertices), o3d.core.Tensor(self._car_triangles)
         )
         self.car: CarState | None = None
+        if config.car_paint is not None:
+            self.set_car_paint(config.car_paint)
 
     # -- scene and per-triangle tables ---------------------------------------------------
     def _build_static(self, parts) -> tuple[np.ndarray, np.ndarray]:

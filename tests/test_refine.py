@@ -14,9 +14,9 @@ from uavguide.perception.detection.refine import (
     DEFAULT_REFINE,
     RefineConfig,
     blob_axis,
-    car_paint,
     complete_cut_car,
     cut_car_box,
+    ground_contrast,
     refine_detections,
     whole_car_centre,
 )
@@ -266,18 +266,27 @@ def test_depth_dropouts_do_not_split_a_strip_at_the_border():
     np.testing.assert_array_equal(split.boxes[0], [0.0, 54.0, 4.0, 70.0])
 
 
-def test_the_cars_paint_joins_a_strip_at_the_border_below_the_height_threshold():
+PAINTED = {"red": (200, 15, 12), "white": (200, 200, 200), "black": (10, 10, 11),
+           "blue": (20, 45, 160)}  # fmt: skip
+GROUNDS = {"road": (110, 108, 100), "snow": (240, 240, 240)}
+
+
+@pytest.mark.parametrize("paint", sorted(PAINTED))
+@pytest.mark.parametrize("ground", sorted(GROUNDS))
+def test_a_colour_unlike_the_ground_joins_a_strip_at_the_border(paint, ground):
     """A strip of a car's side at the left border whose lower half lies within the ground's
-    depth noise (0.05 m up, under ``box_min_height_m``): given the frame's RGB, its red
-    paint puts the whole strip in the box; without RGB, or with ``cut_box_colour`` off, the
-    box is the raised half. Paint away from the strip (a red pixel off the car) and the
-    paint of a whole car's box leave the boxes as they were."""
+    depth noise (0.05 m up, under ``box_min_height_m``): given the frame's RGB, its colour,
+    unlike the ground's whatever the paint, puts the whole strip in the box; without RGB,
+    or with ``cut_box_colour`` off, the box is the raised half. Paint away from the strip
+    and the paint of a whole car's box leave the boxes as they were."""
     h = ground_with_noise((120, 160), sigma_m=0.02)
     h[40:55, :4] += 0.3  # the raised half
     h[55:70, :4] += 0.05  # the low half: only its colour tells it from the ground
-    rgb = np.full((120, 160, 3), 110, np.uint8)  # grey road
-    rgb[40:70, :4] = (200, 15, 12)  # the car's paint
-    rgb[100, 150] = (200, 15, 12)  # a red pixel far from the car
+    rng = np.random.default_rng(0)
+    rgb = np.clip(np.add(GROUNDS[ground], rng.normal(0, 4, (120, 160, 3))), 0, 255)
+    rgb = rgb.astype(np.uint8)  # textured ground, sensor noise
+    rgb[40:70, :4] = PAINTED[paint]  # the car's paint
+    rgb[100, 150] = PAINTED[paint]  # a painted pixel far from the car
     net = [0.0, 34.0, 8.0, 76.0]
     whole = [0.0, 40.0, 4.0, 70.0]
     np.testing.assert_array_equal(refine_detections(dets(net, 0.3), h, rgb=rgb).boxes[0], whole)
@@ -291,18 +300,32 @@ def test_the_cars_paint_joins_a_strip_at_the_border_below_the_height_threshold()
     hw = car_height(30.0) + ground_with_noise((120, 160))
     loose = np.add(box_of(car_height(30.0)), [-2.0, -3.0, 2.0, 1.0])
     red = np.full((120, 160, 3), 110, np.uint8)
-    red[hw > 0.15] = (200, 15, 12)
-    red[10:14, 10:14] = (200, 15, 12)
+    red[hw > 0.15] = PAINTED[paint]
+    red[10:14, 10:14] = PAINTED[paint]
     np.testing.assert_array_equal(refine_detections(dets(loose, 0.5), hw, rgb=red).boxes,
                                   refine_detections(dets(loose, 0.5), hw).boxes)  # fmt: skip
 
 
-def test_car_paint_is_the_saturated_red_only():
-    rgb = np.array([[[200, 15, 12], [90, 40, 30], [255, 255, 255], [120, 110, 60],
-                     [60, 140, 50], [120, 70, 70]]], np.uint8)  # fmt: skip
-    np.testing.assert_array_equal(car_paint(rgb)[0], [True, True, False, False, False, True])
-    np.testing.assert_array_equal(car_paint(rgb, min_redness=60)[0],
-                                  [True, False, False, False, False, False])  # fmt: skip
+def test_ground_contrast_is_relative_to_the_ground_ring():
+    """Pixels unlike every colour of the ring (grass and asphalt both, textured) are found,
+    whatever their colour; a colour of the ring is not; without a ring, nothing is."""
+    rng = np.random.default_rng(1)
+    rgb = np.empty((40, 60, 3), np.float64)
+    rgb[:, :30] = (60, 75, 35)  # grass
+    rgb[:, 30:] = (105, 100, 95)  # asphalt
+    rgb = np.clip(rgb * rng.uniform(0.85, 1.15, (40, 60, 1)), 0, 255).astype(np.uint8)
+    local = np.zeros((40, 60), np.float32)
+    inner = (slice(15, 25), slice(20, 40))
+    for colour in [(200, 15, 12), (200, 200, 200), (10, 10, 11), (20, 45, 160)]:
+        img = rgb.copy()
+        img[inner] = colour
+        found = ground_contrast(img, local, (True, True, True, True))
+        assert found[inner].all() and found.sum() == 200, colour
+    img = rgb.copy()
+    img[inner] = (60, 75, 35)  # grass on the road: a ring colour, not a car
+    assert not ground_contrast(img, local, (True, True, True, True)).any()
+    high = np.full((40, 60), 0.5, np.float32)  # no ring pixel near the ground
+    assert not ground_contrast(img, high, (True, True, True, True)).any()
 
 
 def test_rgb_of_another_size_or_type_is_refused():
@@ -311,8 +334,8 @@ def test_rgb_of_another_size_or_type_is_refused():
         refine_detections(dets([0.0, 34.0, 8.0, 76.0], 0.3), h, rgb=np.zeros((60, 80, 3), np.uint8))
     with pytest.raises(ValueError, match="uint8"):
         refine_detections(dets([0.0, 34.0, 8.0, 76.0], 0.3), h, rgb=np.zeros((120, 160, 3)))
-    with pytest.raises(ValueError, match="car_min_redness"):
-        RefineConfig(car_min_redness=300)
+    with pytest.raises(ValueError, match="min_contrast"):
+        RefineConfig(min_contrast=500)
 
 
 def test_a_whole_cars_box_is_its_blobs_unless_whole_box_is_off():

@@ -407,6 +407,7 @@ def test_bad_outputs_and_missing_mask():
 
 def test_world1_with_the_prius():
     """Integration: a real world and car mesh give a labelled car on the road."""
+    from uavguide.car import PAINTS
     from uavguide.datasets.world import load_world
 
     world = load_world("world1")
@@ -428,16 +429,22 @@ def test_world1_with_the_prius():
     # car depth: its roof 1.5 m above the ground, seen from 17 m above the road
     car_depth = f.depth[(f.mask == SEM_CAR) & (f.depth > 0)]
     assert 15.0 < np.percentile(car_depth, 5) < 16.0
-    # the car's paint, what the refinement's ``car_paint`` finds at the border, in both looks:
-    # most of the car (not its windows and tyres), nothing of the world
-    from uavguide.perception.detection.refine import car_paint
+    # what the refinement's ``ground_contrast`` finds round the car, in both looks and for
+    # a red and a white car: most of the car (not all its windows and tyres), little else
+    from uavguide.perception.detection.refine import ground_contrast
+    from uavguide.perception.preprocess import height_above_ground
 
     winter = Renderer(world, RenderConfig(width=320, height=240, look="winter"))
     winter.set_car(x, y, yaw)
-    for look, g in (("summer", f), ("winter", winter.render(pose, rng=0))):
-        paint, car = car_paint(g.rgb), g.mask == SEM_CAR
-        assert paint[car].mean() > 0.6, look
-        assert not paint[~car].any(), look
+    crop = np.s_[max(by - 8, 0) : by + bh + 8, max(bx - 8, 0) : bx + bw + 8]
+    for paint in ("red", "white"):
+        for look, rr in (("summer", r), ("winter", winter)):
+            rr.set_car_paint(PAINTS[paint])
+            g = rr.render(pose, rng=0)
+            local = height_above_ground(g.depth)[crop]
+            found, car = ground_contrast(g.rgb[crop], local, (True,) * 4), g.mask[crop] == SEM_CAR
+            assert found[car].mean() > 0.6, (paint, look)
+            assert found[~car].mean() < 0.02, (paint, look)
 
 
 def test_config_round_trips_through_uavguide_config():
@@ -563,3 +570,11 @@ def test_set_car_paint_paints_the_body_in_both_looks():
         w.set_car(x, y, yaw)
         pixels = w.render(pose, rng=0).rgb[body].astype(int)
         assert np.abs(pixels[:, 0] - pixels[:, 2]).max() < 6 and pixels.mean() > 120, look
+        # RenderConfig.car_paint (what a render process gets) paints as set_car_paint does
+        rc = RenderConfig(width=320, height=240, look=look, rgb_noise_sigma=0.0,
+                          car_paint=PAINTS["blue"])  # fmt: skip
+        c = Renderer(world, rc)
+        c.set_car(x, y, yaw)
+        np.testing.assert_array_equal(c.render(pose, rng=0).rgb, blue.rgb)
+    with pytest.raises(ValueError, match="car_paint"):
+        RenderConfig(car_paint=(1.2, 0.0, 0.0))

@@ -116,10 +116,11 @@ class RefineConfig:
     # ground (val_slivers AP 0.936 -> 0.953, 123 boxes better, none worse; val 0.977 ->
     # 0.977, 26 better, none worse). Whole cars' boxes keep their AP with it.
     cut_box_colour: bool = True
-    # [8-bit] paint: red minus the larger of green and blue above this (``car_paint``). The
-    # car's albedo (datasets/meshes.py CAR_ALBEDO, saturated red) gives 80-95 in sun and
-    # shade; the worlds' ground, snow, trees and rocks at most 24 (val: 22 M pixels)
-    car_min_redness: int = 40
+    # ``ground_contrast``: a pixel unlike every colour of the ground ring round the crop
+    ground_band_m: float = 0.1  # [m] ring pixels this near the local ground are ground
+    min_contrast: float = 40.0  # [8-bit] RGB distance to the nearest ring colour, at least
+    contrast_spread: float = 3.0  # ... and this many times the ring's own spread
+    ring_samples: int = 256  # ring colours compared with (an even subsample)
 
     def __post_init__(self):
         if self.min_pixels < 5 or self.min_elongation < 1.0 or self.max_change_deg <= 0:
@@ -132,9 +133,11 @@ class RefineConfig:
             raise ValueError("RefineConfig: edge_step_px must be >= 1, min_end_share in (0, 1]")
         if self.box_min_pixels < 1 or self.box_margin_px < 0:
             raise ValueError("RefineConfig: box_min_pixels must be >= 1, box_margin_px >= 0")
-        if not 0 <= self.car_min_redness < 255:
+        if not 0 <= self.min_contrast < 442 or self.contrast_spread < 0 or self.ring_samples < 12:
             raise ValueError(
-                f"RefineConfig: car_min_redness must be in [0, 255), got {self.car_min_redness}"
+                "RefineConfig: min_contrast must be in [0, 442), contrast_spread >= 0, "
+                f"ring_samples >= 12, got {self.min_contrast}, {self.contrast_spread}, "
+                f"{self.ring_samples}"
             )
 
 
@@ -210,12 +213,49 @@ def _local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], b
     return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
 
 
-def car_paint(rgb: np.ndarray, min_redness: int = DEFAULT_REFINE.car_min_redness) -> np.ndarray:
-    """(H, W) bool: the pixels of RGB ``rgb`` (H, W, 3) uint8 that show the car's paint, a
-    saturated red: red minus the larger of green and blue above ``min_redness``. Windows,
-    tyres and lights are not paint."""
-    c = rgb.astype(np.int16)
-    return (c[..., 0] - np.maximum(c[..., 1], c[..., 2])) > min_redness
+def _ring(shape: tuple[int, int], open_sides, band: int) -> np.ndarray:
+    """(H, W) bool: the outer ``band`` pixels of a crop on its open sides (``_local_ground``)."""
+    ring = np.zeros(shape, bool)
+    left, top, right, bottom = open_sides
+    ring[:, :band] |= left
+    ring[:band, :] |= top
+    ring[:, shape[1] - band :] |= right
+    ring[shape[0] - band :, :] |= bottom
+    return ring
+
+
+def ground_contrast(
+    rgb: np.ndarray, local: np.ndarray, open_sides, config: RefineConfig = DEFAULT_REFINE, band=3
+) -> np.ndarray:
+    """(H, W) bool: the pixels of a crop's RGB ``rgb`` (H, W, 3) uint8 whose colour is
+    unlike the local ground's, whatever the car's paint: farther than a threshold from
+    every colour of the ground ring (the crop's outer ``band`` pixels on its open sides
+    that lie within ``ground_band_m`` of the local ground, ``local`` (H, W) [m] above it).
+    The threshold is ``min_contrast`` [8-bit, Euclidean RGB] or ``contrast_spread`` times
+    the ring's own spread (the 90th percentile of each ring colour's distance to its
+    nearest other ring colour), whichever is larger: a textured summer ring of grass and
+    asphalt is its own set of colours, a plain snow ring a tight one. None of the ring:
+    nothing."""
+    ring = _ring(local.shape, open_sides, band) & (np.abs(local) < config.ground_band_m)
+    out = np.zeros(local.shape, bool)
+    if ring.sum() < 12:
+        return out
+    ref = rgb[ring].astype(np.float32)  # (R, 3)
+    if len(ref) > config.ring_samples:  # an even subsample keeps the cost bounded
+        ref = ref[np.linspace(0, len(ref) - 1, config.ring_samples).astype(int)]
+    nn_ref = _nearest_sq(ref, ref, exclude_self=True)
+    spread = float(np.sqrt(np.percentile(nn_ref, 90)))  # [8-bit]
+    thr = max(config.min_contrast, config.contrast_spread * spread)
+    pix = rgb.reshape(-1, 3).astype(np.float32)
+    return (_nearest_sq(pix, ref) > thr * thr).reshape(local.shape)
+
+
+def _nearest_sq(a: np.ndarray, b: np.ndarray, exclude_self: bool = False) -> np.ndarray:
+    """(N,) squared distance of each row of ``a`` (N, 3) to its nearest row of ``b`` (M, 3)."""
+    d = (a * a).sum(1)[:, None] - 2.0 * (a @ b.T) + (b * b).sum(1)[None, :]  # (N, M)
+    if exclude_self:
+        np.fill_diagonal(d, np.inf)
+    return np.maximum(d.min(axis=1), 0.0)
 
 
 def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
@@ -240,7 +280,8 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     local = crop - ground if ground is not None else crop
     raised = local > min_height_m
     if rgb is not None:
-        raised |= car_paint(rgb[r0:r1, c0:c1], config.car_min_redness)
+        sides = (c0 > 0, r0 > 0, c1 < w, r1 < h)
+        raised |= ground_contrast(rgb[r0:r1, c0:c1], local, sides, config)
     raised = raised.astype(np.uint8)
     if bridge:  # depth dropouts (height exactly 0: ``height_above_ground``) next to raised
         # pixels link them; the blob stays its raised pixels
