@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "map": ("uavguide.pipeline.mapping.cli", "summer mapping flight: map a road from depth"),
     "follow": ("uavguide.pipeline.following.cli", "winter following: drive the car on a map"),
     "mission": ("uavguide.pipeline.mission", "mapping then following, with a report"),
+    "faults": ("uavguide.pipeline.faults", "the following under injected faults (faults.json)"),
 }
 
 
