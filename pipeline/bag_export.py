@@ -87,8 +87,8 @@ def _tf_frames(log: dict, i: int) -> dict[str, tuple[str, np.ndarray]]:
     x_est, y_est, yaw_est = log["x_est"][i], log["y_est"][i], log["yaw_est"][i]
     if all(math.isfinite(v) for v in (x_est, y_est, yaw_est)):
         frames["car_est"] = (bags.MAP_FRAME, pose(x_est, y_est, 0.0, yaw_est))
-    if "drone_x_est" in log:
-        est = [log[f"drone_{k}_est"][i] for k in ("x", "y", "z", "yaw")]
+    if "drone_x_est" in log:  # the drone's pose estimate; a column it lacks is the truth's
+        est = [log.get(f"drone_{k}_est", log[f"drone_{k}"])[i] for k in ("x", "y", "z", "yaw")]
         if all(math.isfinite(v) for v in est):
             frames["drone_est"] = (bags.MAP_FRAME, pose(*est))
     return frames

@@ -2,8 +2,10 @@
 
 ``uavguide predict --model M --source PATH --out DIR``: PATH is one RGB frame (its depth
 found beside it as in a dataset folder, ``../depth/<name>``, or given by ``--depth``), a
-folder of frames, or a dataset folder. Writes ``DIR/<frame>.png`` (box, heading arrow,
-score) and ``DIR/detections.json`` (COCO results, plus the frame's file name).
+folder of frames, a dataset folder, or a bag (a rosbag2 folder or a ROS 1 ``.bag``, with
+``--topic`` its image topic and ``--depth-topic`` a depth topic). Writes
+``DIR/<frame>.png`` (box, heading arrow, score) and ``DIR/detections.json`` (COCO results,
+plus the frame's file name and, from a bag, its ``stamp_ns``).
 
 The frame detectors themselves live in ``perception/detection/factory.py``.
 """
@@ -52,6 +54,38 @@ def _read_frame(rgb_path: Path, depth_path: Path | None, want_depth: bool, use_d
         )
     depth = read_depth(depth_path) if found and (want_depth or use_depth) else None
     return rgb, depth
+
+
+def is_bag(source: str | Path) -> bool:
+    """A rosbag2 folder (metadata.yaml) or a ROS 1 ``.bag`` file."""
+    source = Path(source)
+    return (source.is_dir() and (source / "metadata.yaml").is_file()) or (
+        source.is_file() and source.suffix == ".bag"
+    )
+
+
+def iter_bag_frames(source: str | Path, topic: str | None, depth_topic: str | None):
+    """(name, image id, rgb, depth, stamp [ns]) of each image on ``topic`` of a bag, with
+    the depth of ``depth_topic`` nearest in time (``datasets.bags.read_frames``)."""
+    from uavguide.datasets import bags
+
+    if topic is None:
+        topics = bags.bag_topics(source)
+        raise ValueError(f"bag {source}: give --topic, one of: {', '.join(sorted(topics))}")
+    for i, (stamp, rgb, depth) in enumerate(bags.read_frames(source, topic, depth_topic)):
+        yield f"{i:06d}", i, rgb, depth, stamp
+
+
+def _detect_any_size(det, rgb, depth):
+    """A frame at the model's input size (or resized to it), or a window of a frame at the
+    model's scale (sides multiples of its ``window_multiple``, as the loop's bags hold)."""
+    h, w = (rgb if rgb is not None else depth).shape[:2]
+    m = getattr(det, "window_multiple", None)
+    input_size = getattr(det, "input_size", None)
+    is_window = m and input_size and (w, h) != tuple(input_size) and w % m == 0 and h % m == 0
+    if is_window and w <= input_size[0] and h <= input_size[1]:
+        return det.detect_window(rgb=rgb, depth=depth)
+    return det.detect(rgb=rgb, depth=depth)
 
 
 def iter_source_frames(
@@ -177,7 +211,11 @@ def draw_detections(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uavguide predict", description=__doc__.split("\n")[0])
     p.add_argument("--model", help="detector .onnx or .pt checkpoint")
-    p.add_argument("--source", required=True, help="frame .png, folder of frames or dataset")
+    p.add_argument(
+        "--source", required=True, help="frame .png, frames folder, dataset, or a rosbag2/ROS 1 bag"
+    )
+    p.add_argument("--topic", help="bag source: the image topic (CompressedImage or Image)")
+    p.add_argument("--depth-topic", help="bag source: a depth topic (16UC1 mm or 32FC1 m)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--depth", help="depth PNG (uint16 mm) of a single --source frame")
     p.add_argument(
@@ -197,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         check_out_dir,
         check_unit_interval,
     )
+    from uavguide.datasets.bags import BagError
     from uavguide.datasets.coco import DatasetError, encode_png
 
     args = build_parser().parse_args(argv)
@@ -214,19 +253,31 @@ def main(argv: list[str] | None = None) -> int:
         n = 0
         import cv2
 
-        for name, image_id, rgb, depth in iter_source_frames(
-            args.source, args.depth, det.needs_depth, use_depth=reads_depth(det)
-        ):
+        if is_bag(args.source):
+            frames = iter_bag_frames(args.source, args.topic, args.depth_topic)
+        else:
+            frames = (
+                (*f, None)
+                for f in iter_source_frames(
+                    args.source, args.depth, det.needs_depth, use_depth=reads_depth(det)
+                )
+            )
+        for name, image_id, rgb, depth, stamp in frames:
+            if det.needs_depth and depth is None:
+                raise ValueError(
+                    f"frame {name} of {args.source}: the model needs depth (give --depth-topic)"
+                )
             depth_check.add(name, depth)
-            dets = det.detect(rgb=rgb, depth=depth)
+            dets = _detect_any_size(det, rgb, depth)
             img = draw_detections(rgb, depth, dets, getattr(det, "heading_is_axis", False))
             atomic_write_bytes(
                 out / f"{name}.png", encode_png(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             )
             for r in to_coco_results(dets, image_id):
-                results.append({**r, "file_name": name})
+                stamped = {} if stamp is None else {"stamp_ns": int(stamp)}
+                results.append({**r, "file_name": name, **stamped})
             n += 1
-    except (ModelError, FileNotFoundError, DatasetError, ValueError) as e:
+    except (ModelError, FileNotFoundError, DatasetError, ValueError, BagError) as e:
         print(f"uavguide predict: {e}", file=sys.stderr)
         return 2  # a bad model, source or value (pipeline/errors.py)
     depth_check.warn("uavguide predict", n)
