@@ -80,3 +80,14 @@ def test_dataset_paint_random_per_frame_and_fixed_paint_leaves_the_rest(tmp_path
     assert side["annotations"][0]["paint"] == pytest.approx(list(paints[0]))
     with pytest.raises(ValueError, match="'pink'"):
         renderer("pink")
+
+
+def test_follow_config_takes_one_paint():
+    from uavguide.pipeline.following.config import FollowConfig
+
+    assert FollowConfig().car_paint == "red"  # the Prius's own: runs stay as they were
+    assert FollowConfig(car_paint="0.2,0.3,0.4").car_paint == "0.2,0.3,0.4"
+    with pytest.raises(ValueError, match="one paint"):
+        FollowConfig(car_paint="random")  # a run's car wears one paint throughout
+    with pytest.raises(ValueError, match="'pink'"):
+        FollowConfig(car_paint="pink")

@@ -47,9 +47,10 @@ split, whole cars AP50:95 0.933 against 0.980); for a model whose boxes are tigh
 the blob's (0.986 against 0.980 measured on one), set it off. At the border, depth
 dropouts next to the blob link its parts (``cut_box_bridge``): a strip a few pixels thick is
 all edge, and an edge dropout across it would leave the box only its larger part. Given
-the frame's RGB, the car's paint (``car_paint``: the saturated red of the simulated car)
-joins the border blob whatever its height (``cut_box_colour``): the strip of a car's side
-at the border runs down to the ground, into the depth noise, where only colour tells it.
+the frame's RGB, pixels whose colour is unlike the local ground's (``ground_contrast``:
+far from every colour of the ground ring round the crop, whatever the car's paint) join
+the border blob whatever their height (``cut_box_colour``): the strip of a car's side at
+the border runs down to the ground, into the depth noise, where only colour tells it.
 
     from uavguide.perception.detection.refine import refine_detections
     dets = refine_detections(dets, height, depth, fx, rgb=rgb)   # in the height map's pixels
@@ -64,9 +65,17 @@ import cv2
 import numpy as np
 
 from uavguide.angles import wrap_angle
+from uavguide.car import PRIUS
 
 from ..numeric import median
 from .decode import Detections
+
+# The raised blob (pixels more than min_height_m up) against the body's length and width:
+# the nose and tail slope below the bonnet line and the pixel grid rounds the outline, so
+# the blob is 3 % shorter than the car; across, it is the body (whole cars of the val
+# split: median 4.37 m of 4.5 m, 1.81 m of 1.8 m; 5-95 % 4.20-4.53 m and 1.76-1.93 m).
+BLOB_LENGTH_SHARE = 0.97
+BLOB_WIDTH_SHARE = 1.0
 
 
 @dataclass(frozen=True)
@@ -80,10 +89,10 @@ class RefineConfig:
     min_pixels: int = 30
     min_elongation: float = 1.5  # sqrt(major / minor eigenvalue) of the blob
     max_change_deg: float = 25.0  # [deg] a larger correction is not trusted
-    # the car's blob above the local ground (whole and cut cars): its extents, the medians
-    # over the whole cars of the val split (4.20-4.53 m and 1.76-1.93 m, 5-95 %)
-    blob_length_m: float = 4.37
-    blob_width_m: float = 1.81
+    # the car's blob above the local ground (whole and cut cars): its extents, the car's
+    # (``uavguide.car.PRIUS``) times BLOB_LENGTH_SHARE and BLOB_WIDTH_SHARE
+    blob_length_m: float = PRIUS.length_m * BLOB_LENGTH_SHARE
+    blob_width_m: float = PRIUS.width_m * BLOB_WIDTH_SHARE
     center_ahead_m: float = 0.04  # the labelled centre lies this far ahead of the blob's middle
     crop_pad: float = 0.1  # the box is widened by this share of its longer side
     # whole cars' centres (``whole_car_centre``)
@@ -266,7 +275,8 @@ def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float
     local ground), or None. Raised: more than ``min_height_m`` (default
     ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them.
     ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``).
-    ``rgb`` (the frame, (H, W, 3) uint8): its car paint (``car_paint``) counts as raised,
+    ``rgb`` (the frame, (H, W, 3) uint8): colours unlike the ground's (``ground_contrast``)
+    count as raised,
     whatever its height (``cut_box_colour``)."""
     min_height_m = config.min_height_m if min_height_m is None else min_height_m
     min_pixels = config.min_pixels if min_pixels is None else min_pixels
