@@ -158,7 +158,7 @@ class FaultyCamera:
         self._spike_until = -1.0  # [s] frames taken before this arrive late
         self._spike_delay = 0.0
         self._next_spike = fault.latency_every_s if fault.latency_every_s > 0 else math.inf
-        self.lost = self.delayed = self.holed = 0
+        self.lost = self.delayed = self.holed = self.skipped = 0
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
@@ -173,6 +173,8 @@ class FaultyCamera:
         return self._inner.take(pose, window, car_pose, t, *args, **kwargs)
 
     def collect(self):
+        """The frame the loop gets this tick: frames arrive in order, a spike's late; of
+        several arriving at once the loop gets the newest (the older are stale)."""
         item = self._inner.collect()
         t = self._clock.t
         if item is not None:
@@ -182,16 +184,19 @@ class FaultyCamera:
                 item = None
             elif f.depth_holes > 0 and self._rng.random() < f.depth_holes:
                 item = self._holed(item)
-        if item is not None and t < self._spike_until:
-            self._late.append((t + self._spike_delay, item))
-            self.delayed += 1
-            item = None
-        if item is None and self._late and self._late[0][0] <= t:
-            return self._late.pop(0)[1]  # the oldest late frame, in order
-        if item is not None and self._late:  # arrived while late ones wait: queue behind
-            self._late.append((t, item))
-            return self._late.pop(0)[1]
-        return item
+        if item is not None:
+            late = t < self._spike_until
+            arrival = t + self._spike_delay if late else t
+            if self._late:  # in order: not before the frame taken before it
+                arrival = max(arrival, self._late[-1][0])
+            self.delayed += arrival > t
+            self._late.append((arrival, item))
+        due = [it for when, it in self._late if when <= t + 1e-9]
+        if not due:
+            return None
+        self._late = self._late[len(due) :]
+        self.skipped += len(due) - 1
+        return due[-1]
 
     def _holed(self, item):
         """The collected item with a rectangular hole (depth 0) over ``hole_share`` of
@@ -287,7 +292,7 @@ def run_case(world, road_map, cfg, name: str, fault: Fault, detector=None, seed:
                 "crashed": True, "error": f"{type(e).__name__}: {e}",
                 "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
     edge_m = float(world.road_width) / 2.0 - PRIUS.width_m / 2.0  # body past the road edge
-    counters = ("dropped", "decoys", "lost", "delayed", "holed")  # what was injected
+    counters = ("dropped", "decoys", "lost", "delayed", "skipped", "holed")  # what was injected
     counts = {f"{k}_{c}": getattr(p, c) for k, p in parts.items() for c in counters
               if hasattr(p, c)}  # fmt: skip
     return {

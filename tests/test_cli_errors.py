@@ -60,6 +60,8 @@ CASES = {
     f"{FOLLOW} --set path_smoothing=-1": (2, "path_smoothing="),
     f"{FOLLOW} --set map_gate_m=-1": (2, "map_gate_m="),
     f"{FOLLOW} --set min_score=5": (2, "min_score="),
+    "faults --world world1 --out {d}/x --cases nope": (2, "--cases 'nope'"),
+    "faults --world world1 --out {d}/afile": (2, "is a file"),
 }
 
 
