@@ -28,6 +28,7 @@ BENCHMARKS = [
     ("benchmarks.bench_calls", "Per-tick calls (steering, speed, bicycle, tracker)"),
     ("benchmarks.bench_stanley", "Stanley recovery (speed x initial offset)"),
     ("benchmarks.bench_mission", "Closed-loop missions"),
+    ("benchmarks.bench_sensing", "Sensing: missions with GNSS/INS poses, map localisation"),
 ]
 
 

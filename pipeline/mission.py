@@ -1,6 +1,7 @@
 """The whole mission: summer mapping, then winter following on that map.
 
 ``uavguide mission --world W --out RUN [--state perception|truth] [--video]
+[--sensors ideal|sitl|gnss] [--seed N|N,M|N..M] [--localisation map|gnss]
 [--map existing/map.json] [--set key=value ...] [--map-set key=value ...]``
 
 - ``RUN/mapping/``: the summer flight (``pipeline.mapping.cli.run_mapping``):
@@ -13,7 +14,9 @@
 ``--worlds world1,world2,seed:1..20`` runs a batch, one mission per world in
 ``RUN/<world>/``, and writes ``RUN/summary.json`` (one row per world + an aggregate row);
 the table is printed too. ``--set`` overrides the following config (FollowConfig),
-``--map-set`` the mapping config.
+``--map-set`` the mapping config. ``--sensors`` and ``--seed`` set both flights' (each
+flight draws its own errors from the seed); several seeds run one mission each, in
+``.../seed_N/``. ``RUN/metrics.json`` also names the ``sensors`` and the ``localisation``.
 """
 
 from __future__ import annotations
@@ -34,18 +37,45 @@ from uavguide.config import (
     find_config,
     load_config,
 )
-from uavguide.pipeline.following.cli import load_road_map, make_detector, run_following
+from uavguide.datasets.sensors import PROFILES
+from uavguide.pipeline.following.cli import (
+    load_map_terrain,
+    load_road_map,
+    make_detector,
+    run_following,
+)
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
-from uavguide.pipeline.mapping.cli import run_mapping
+from uavguide.pipeline.following.navigation import LOCALISATIONS
+from uavguide.pipeline.mapping.cli import run_mapping, sensor_overrides
 from uavguide.pipeline.mapping.config import MappingConfig
 from uavguide.pipeline.mapping.flight import render_config
 from uavguide.pipeline.report import Plotter, format_table
 
 ROW_KEYS = (
-    "world", "completed", "map_error_mean_m", "map_error_max_m", "time_s", "time_ratio",
-    "cross_track_rms_m", "cross_track_max_m", "detection_rate", "in_view_rate",
-    "min_altitude_margin_m", "position_error_mean_m", "realtime_factor",
+    "world", "completed", "map_error_mean_m", "map_error_max_m", "map_error_aligned_mean_m",
+    "map_error_aligned_max_m", "time_s", "time_ratio", "cross_track_rms_m",
+    "cross_track_max_m", "detection_rate", "in_view_rate", "min_altitude_margin_m",
+    "position_error_mean_m", "drone_position_error_mean_m", "registration_rate",
+    "realtime_factor",
 )  # fmt: skip
+
+
+def expand_seeds(text: str | None) -> list[int | None]:
+    """``"1,2,3"`` or ``"1..3"`` -> [1, 2, 3]; None (no ``--seed``) -> [None]: the configs'."""
+    if text is None:
+        return [None]
+    seeds: list[int | None] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        m = re.fullmatch(r"(\d+)(?:\.\.(\d+))?", part)
+        if not m:
+            raise ValueError(f"--seed {text!r}: expected N, N,M,... or N..M")
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if hi < lo:
+            raise ValueError(f"seed range {part!r}: end before start")
+        seeds += range(lo, hi + 1)
+    if not seeds:
+        raise ValueError(f"no seed in {text!r}")
+    return seeds
 
 
 def expand_worlds(text: str) -> list[str]:
@@ -121,9 +151,10 @@ def run_mission(
             if Path(map_path).is_file():
                 road_map = load_road_map(map_path)
                 follow_cfg = apply_overrides(follow_config, [f"world={world_name}"])
+                terrain = load_map_terrain(map_path, follow_cfg)  # the summer terrain
                 following = run_following(world, road_map, follow_cfg, out / "following",
                                           detector=detector, render_process=proc,
-                                          plotter=plotter)  # fmt: skip
+                                          plotter=plotter, terrain=terrain)  # fmt: skip
             else:  # the mapping flight built no map: nothing to follow
                 following = {"completed": False, "stop_reason": "no_map", "time_s": 0.0}
         finally:
@@ -135,6 +166,8 @@ def run_mission(
         "world": world_name,
         "mapping": mapping,
         "following": following,
+        "sensors": follow_config.sensors.profile,
+        "localisation": following.get("localisation", follow_config.localisation),
         "completed": bool(following["completed"]) and mapping.get("map_error", "") == "",
         "sim_s": sim,
         "wall_s": wall,
@@ -150,6 +183,8 @@ def mission_row(m: dict) -> dict:
     row["world"] = m["world"]
     row["map_error_mean_m"] = mp.get("centerline_error_mean_m", "")
     row["map_error_max_m"] = mp.get("centerline_error_max_m", "")
+    row["map_error_aligned_mean_m"] = mp.get("centerline_error_aligned_mean_m", "")
+    row["map_error_aligned_max_m"] = mp.get("centerline_error_aligned_max_m", "")
     row["completed"] = m["completed"]
     row["realtime_factor"] = m["realtime_factor"]
     return row
@@ -164,9 +199,11 @@ def aggregate_row(rows: list[dict]) -> dict:
         vals = vals[np.isfinite(vals)]
         if not len(vals):
             agg[k] = ""
-        elif k in ("cross_track_max_m", "time_ratio", "map_error_max_m"):
+        elif k in ("cross_track_max_m", "time_ratio", "map_error_max_m",
+                   "map_error_aligned_max_m"):  # fmt: skip
             agg[k] = float(vals.max())
-        elif k in ("min_altitude_margin_m", "in_view_rate", "detection_rate", "realtime_factor"):
+        elif k in ("min_altitude_margin_m", "in_view_rate", "detection_rate", "realtime_factor",
+                   "registration_rate"):  # fmt: skip
             agg[k] = float(vals.min())
         else:
             agg[k] = float(vals.mean())
@@ -175,6 +212,23 @@ def aggregate_row(rows: list[dict]) -> dict:
 
 def _safe_name(world: str) -> str:
     return world.replace(":", "_")
+
+
+def _run_all(worlds: list[str], runs: list[tuple], out: Path, args, detector) -> list[dict]:
+    """One mission per world and seed (``runs``: (seed, following config, mapping config));
+    RUN/, RUN/<world>/ in a batch, .../seed_N/ for several seeds; their table rows."""
+    rows = []
+    for name in worlds:
+        for seed, follow_cfg, map_cfg in runs:
+            label = name if seed is None or len(runs) == 1 else f"{name} seed {seed}"
+            run_dir = out if args.world else out / _safe_name(name)
+            if len(runs) > 1:
+                run_dir = run_dir / f"seed_{seed}"
+            print(f"== mission {label} -> {run_dir}", flush=True)
+            m = run_mission(name, run_dir, follow_cfg, map_cfg, args.map, detector=detector)
+            rows.append({**mission_row(m), "world": label})
+            print(format_table([rows[-1]]), flush=True)
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -187,24 +241,41 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--video", action="store_true", help="drone-view video of following")
     parser.add_argument("--bag", action="store_true", help="following/bag/: a ROS 2 bag (MCAP)")
     parser.add_argument("--map", help="use this map.json instead of a mapping flight")
+    parser.add_argument("--sensors", choices=tuple(PROFILES),
+                        help="the drone's pose estimate, both flights (default sitl)")  # fmt: skip
+    parser.add_argument("--seed", help="seed of every noise draw; N,M or N..M: one mission each")
+    parser.add_argument("--localisation", choices=LOCALISATIONS,
+                        help="winter: map (register to the summer terrain) or gnss")  # fmt: skip
     parser.add_argument("--config", help=f"following YAML (default {DEFAULT_CONFIG})")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="following config override")  # fmt: skip
     parser.add_argument("--map-set", dest="map_overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="mapping config override")  # fmt: skip
+    parser.add_argument("--car-paint", metavar="SPEC",
+                        help="the car's paint: red (default), white, black, silver, grey, blue, "
+                        "green, yellow, orange or r,g,b in [0, 1]")  # fmt: skip
     args = parser.parse_args(argv)
     overrides = list(args.overrides)
+    if args.car_paint:
+        overrides.append(f"car_paint={args.car_paint}")
     if args.state:
         overrides.append(f"state={args.state}")
     if args.video:
         overrides.append("video=true")
     if args.bag:
         overrides.append("bag=true")
+    if args.localisation:
+        overrides.append(f"localisation={args.localisation}")
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
+        seeds = expand_seeds(args.seed)
         path = find_config(args.config, DEFAULT_CONFIG, "uavguide mission")
-        follow_cfg = load_config(FollowConfig, path, overrides)
-        map_cfg = None if args.map else mapping_config(args.map_overrides)
+        # (seed, following config, mapping config) per seed: both flights' sensors alike
+        runs = [(seed, load_config(FollowConfig, path,
+                                   overrides + sensor_overrides(args.sensors, seed)),
+                 None if args.map else mapping_config(
+                     args.map_overrides + sensor_overrides(args.sensors, seed)))
+                for seed in seeds]  # fmt: skip
         from uavguide.datasets.world import check_world_name
 
         for name in worlds:
@@ -213,20 +284,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uavguide mission: {e}", file=sys.stderr)
         return 2
     try:
-        detector = make_detector(follow_cfg)  # loaded once for the whole batch
+        detector = make_detector(runs[0][1])  # loaded once for the whole batch
         if args.map:
             load_road_map(args.map)  # fail now, not after the first world
+            load_map_terrain(args.map, runs[0][1])
     except (ValueError, OSError) as e:
         print(f"uavguide mission: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    rows = []
-    for name in worlds:
-        run_dir = out if args.world else out / _safe_name(name)
-        print(f"== mission {name} -> {run_dir}", flush=True)
-        m = run_mission(name, run_dir, follow_cfg, map_cfg, args.map, detector=detector)
-        rows.append(mission_row(m))
-        print(format_table([rows[-1]]), flush=True)
+    rows = _run_all(worlds, runs, out, args, detector)
     if len(rows) > 1:
         table = [*rows, aggregate_row(rows)]
         atomic_write_json(out / "summary.json", {"rows": table})

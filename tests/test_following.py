@@ -1,7 +1,9 @@
 """Winter following closed loops on a short generated road (error bounds, safe stop, outputs).
 
 The map here is ``fixture_map``: the world's TRUE centre line plus smooth noise, a test
-fixture standing in for a summer map (the product path maps the road from depth).
+fixture standing in for a summer map (the product path maps the road from depth). It is
+in the world's frame, so these runs fly with ``ideal`` sensors, except the map-relative
+localisation's, whose map and terrain are moved into a summer estimate's frame.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import pytest
 
 from benchmarks.fixtures import fixture_map
 from uavguide.config import ConfigError, apply_overrides, load_config
+from uavguide.datasets.sensors import SensorsConfig
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline.following import cli
 from uavguide.pipeline.following.cli import run_following
@@ -38,8 +41,11 @@ def short_world():
     return World(cfg, name="test-short")
 
 
+IDEAL = SensorsConfig("ideal")  # the fixture map is in the world's frame
+
+
 def _cfg(**kw) -> FollowConfig:
-    return FollowConfig(world="test-short", state="truth", **kw)
+    return FollowConfig(world="test-short", state="truth", sensors=IDEAL, **kw)
 
 
 def test_truth_closed_loop_meets_error_bounds(short_world, tmp_path):
@@ -83,7 +89,7 @@ def test_perception_in_the_loop_with_the_seed_contour_detector(short_world, tmp_
     """Render -> seed-contour detector (no learned model; axis resolved against the track)
     -> localise -> track -> control: the whole perception path, bounded errors."""
     cfg = FollowConfig(world="test-short", state="perception", method="seed-contour",
-                       max_distance_m=80.0)  # fmt: skip
+                       max_distance_m=80.0, sensors=IDEAL)  # fmt: skip
     m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
     assert m["completed"], m["stop_reason"]
     assert m["detection_rate"] >= 0.95
@@ -96,7 +102,7 @@ def test_perception_in_the_loop_with_the_seed_contour_detector(short_world, tmp_
                     "(trained and exported by the lead); perception mode needs it")  # fmt: skip
 def test_perception_in_the_loop_short_run(short_world, tmp_path):
     cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
-                       max_distance_m=100.0)  # fmt: skip
+                       max_distance_m=100.0, sensors=IDEAL)  # fmt: skip
     m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
     assert m["completed"], m["stop_reason"]
     assert m["detection_rate"] >= 0.9
@@ -114,7 +120,7 @@ def test_the_render_process_gives_the_same_run(short_world, tmp_path):
     logs = []
     for ra in (False, True):
         cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
-                           max_distance_m=40.0, render_async=ra)  # fmt: skip
+                           max_distance_m=40.0, render_async=ra, sensors=IDEAL)  # fmt: skip
         m = run_following(short_world, fixture_map(short_world), cfg, tmp_path / str(ra))
         assert m["completed"], m["stop_reason"]
         assert m["window_rate"] > 0.5  # windows as well as full frames went through it
@@ -130,7 +136,7 @@ def test_each_frame_is_measured_a_tick_later(short_world, tmp_path):
     estimate at the second tick, and the estimate is the track predicted to the tick's
     time, so it still meets the bounds."""
     cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
-                       max_distance_m=60.0, render_async=False)  # fmt: skip
+                       max_distance_m=60.0, render_async=False, sensors=IDEAL)  # fmt: skip
     m = run_following(short_world, fixture_map(short_world), cfg, tmp_path)
     assert m["completed"], m["stop_reason"]
     assert m["position_error_mean_m"] <= 0.3 and m["cross_track_max_m"] <= 0.5
@@ -166,11 +172,15 @@ def test_follow_command_line_on_a_saved_map(short_world, tmp_path, monkeypatch):
     monkeypatch.setattr(world_module, "load_world", lambda name: short_world)
     out = tmp_path / "run2"
     rc = cli.main(["--world", "test-short", "--map", str(tmp_path / "map.json"),
-                                "--out", str(out), "--state", "truth",
+                                "--out", str(out), "--state", "truth", "--sensors", "ideal",
                                 "--set", "max_distance_m=40"])  # fmt: skip
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["completed"] and m["goal_m"] == pytest.approx(40.0, abs=1.0)
+    assert m["sensors"] == "ideal" and m["localisation"] == "gnss"  # nothing to register
+    # with real sensors and map localisation the terrain beside the map is needed
+    args = ["--world", "test-short", "--map", str(tmp_path / "map.json"), "--out", str(out)]
+    assert cli.main([*args, "--sensors", "gnss"]) == 2
     assert cli.main(["--map", "x.json", "--out", str(out), "--set", "bad=1"]) == 2
 
 
@@ -190,7 +200,7 @@ class _WrongPlaceDetector:
 
 
 def test_detections_off_the_map_are_rejected_and_the_car_never_moves(short_world, tmp_path):
-    cfg = FollowConfig(world="test-short", state="perception")
+    cfg = FollowConfig(world="test-short", state="perception", sensors=IDEAL)
     m = run_following(short_world, fixture_map(short_world), cfg, tmp_path,
                       detector=_WrongPlaceDetector())  # fmt: skip
     assert m["stop_reason"] == "no_initial_fix" and not m["completed"]
@@ -200,3 +210,56 @@ def test_detections_off_the_map_are_rejected_and_the_car_never_moves(short_world
 def test_config_file_matches_the_defaults():
     """configs/following.yaml (what `uavguide follow` and `mission` load) is the defaults."""
     assert load_config(FollowConfig, REPO / "configs" / "following.yaml") == FollowConfig()
+
+
+# ---------------------------------------------------------------- map-relative localisation
+SUMMER_FRAME = np.array([1.6, -1.1, 0.8])  # [m] the summer estimate's frame minus the world's
+
+
+def _summer_map_and_terrain(world):
+    """The fixture map and a terrain in a summer estimate's frame ``SUMMER_FRAME`` off the
+    world's: summer depth frames rendered every 3 m along the road at 17 m, placed at
+    the true pose plus that offset (a summer flight whose GNSS/INS was that far off)."""
+    import dataclasses
+
+    from uavguide.datasets.render import Renderer
+    from uavguide.perception import camera
+    from uavguide.perception.terrain import TerrainBuilder
+    from uavguide.pipeline.mapping.config import MappingConfig
+    from uavguide.pipeline.mapping.flight import render_config
+
+    renderer = Renderer(world, render_config(MappingConfig()))
+    builder = TerrainBuilder(res_m=0.5)
+    dx, dy, dz = SUMMER_FRAME
+    for s_m in np.arange(0.0, world.length, 3.0):
+        x, y, z, yaw = (float(v) for v in world.road_point(s_m))
+        true = camera.Pose(x, y, z + 17.0, 0.0, 0.0, yaw)
+        frame = renderer.render(true, rng=int(s_m), outputs=("depth",))
+        est = camera.Pose(x + dx, y + dy, z + 17.0 + dz, 0.0, 0.0, yaw)
+        builder.add(frame.depth, frame.K, camera.world_from_camera(est))
+    road_map = fixture_map(world)
+    return dataclasses.replace(
+        road_map, centerline=road_map.centerline + SUMMER_FRAME
+    ), builder.build()
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
+def test_map_localisation_puts_the_drone_in_the_maps_frame(short_world, tmp_path):
+    """The map is 2 m off the world (the summer estimate's frame) and the winter GNSS/INS
+    has its own error: registering to the summer terrain brings the drone, and so the car,
+    into the map's frame; with GNSS/INS alone the car follows a map 2 m off its road."""
+    road_map, terrain = _summer_map_and_terrain(short_world)
+    runs = {}
+    for loc in ("map", "gnss"):
+        cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
+                           max_distance_m=80.0, sensors=SensorsConfig("gnss", 3),
+                           localisation=loc)  # fmt: skip
+        runs[loc] = run_following(short_world, road_map, cfg, tmp_path / loc, terrain=terrain)
+    m, g = runs["map"], runs["gnss"]
+    assert m["localisation"] == "map" and m["registrations"] >= 10
+    assert m["registration_rate"] >= 0.5
+    assert m["drone_position_error_mean_m"] < 0.5 * g["drone_position_error_mean_m"]
+    assert m["completed"], m["stop_reason"]
+    assert m["cross_track_rms_m"] < g["cross_track_rms_m"]
+    assert (tmp_path / "map" / "registrations.csv").is_file()
+    assert g["registration_rate"] is None and g["registrations"] == 0

@@ -14,6 +14,7 @@ import pytest
 from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.perception.road.map_file import load_map
+from uavguide.perception.terrain import load_terrain
 from uavguide.pipeline.mapping import cli
 from uavguide.pipeline.mapping.cli import run_mapping
 from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
@@ -135,6 +136,12 @@ def test_flight_outputs(flight, short_world):
     road_map = load_map(out / "map.json")  # validated on load
     assert road_map.world == "test-hairpin"
     assert len(road_map.centerline) > 200 and road_map.length == pytest.approx(150.0, abs=5.0)
+    # the terrain beside the map, in its frame: known under the whole mapped road
+    terrain = load_terrain(out / "terrain.npz")
+    assert terrain.frames == saved["frames_mapped"]
+    h = terrain.height(road_map.centerline[:, 0], road_map.centerline[:, 1])
+    assert np.isfinite(h).mean() > 0.95
+    assert np.nanmedian(np.abs(h - road_map.centerline[:, 2])) < 0.3  # the road's surface
     for name in ("map.png", "config.yaml", "log.txt", "flight.csv"):
         assert (out / name).stat().st_size > 0
     log_text = (out / "log.txt").read_text()

@@ -8,11 +8,13 @@ import pytest
 
 from benchmarks.fixtures import fixture_map
 from uavguide import REPO_ROOT
+from uavguide.datasets.sensors import SensorsConfig
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline import mission
 from uavguide.pipeline.following.config import FollowConfig
 
 DETECTOR = REPO_ROOT / "models" / "detector.onnx"
+IDEAL = SensorsConfig("ideal")
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +59,11 @@ def test_mission_on_an_existing_map_writes_both_sections(patched_worlds, tmp_pat
     from uavguide.perception.road.map_file import save_map
 
     save_map(tmp_path / "map.json", fixture_map(patched_worlds))
-    cfg = FollowConfig(state="truth", max_distance_m=40.0)
+    cfg = FollowConfig(state="truth", max_distance_m=40.0, sensors=IDEAL)  # a map of the truth
     m = mission.run_mission("test-tiny", tmp_path / "run", cfg, map_path=tmp_path / "map.json")
     saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert set(saved) >= {"mapping", "following", "realtime_factor", "completed"}
+    assert set(saved) >= {"mapping", "following", "realtime_factor", "completed", "sensors",
+                          "localisation"}  # fmt: skip
     assert saved["following"]["completed"] and m["completed"]
     assert saved["following"]["cross_track_max_m"] <= 0.5
     assert (tmp_path / "run" / "following" / "trajectory.png").is_file()
@@ -71,7 +74,7 @@ def test_mission_batch_command_line(patched_worlds, tmp_path, capsys):
 
     save_map(tmp_path / "map.json", fixture_map(patched_worlds))
     rc = mission.main(["--worlds", "seed:1..2", "--out", str(tmp_path / "batch"), "--map",
-                       str(tmp_path / "map.json"), "--state", "truth",
+                       str(tmp_path / "map.json"), "--state", "truth", "--sensors", "ideal",
                        "--set", "max_distance_m=25"])  # fmt: skip
     assert rc == 0
     summary = json.loads((tmp_path / "batch" / "summary.json").read_text())
@@ -79,6 +82,26 @@ def test_mission_batch_command_line(patched_worlds, tmp_path, capsys):
     assert summary["rows"][-1]["completed"] == "2/2"
     assert "all (2)" in capsys.readouterr().out
     assert (tmp_path / "batch" / "seed_1" / "metrics.json").is_file()
+
+
+def test_mission_seeds_run_one_mission_each(patched_worlds, tmp_path, capsys):
+    from uavguide.perception.road.map_file import save_map
+
+    assert mission.expand_seeds("1,3..4") == [1, 3, 4] and mission.expand_seeds(None) == [None]
+    with pytest.raises(ValueError, match="seed"):
+        mission.expand_seeds("x")
+    save_map(tmp_path / "map.json", fixture_map(patched_worlds))
+    rc = mission.main(["--world", "test-tiny", "--out", str(tmp_path / "s"), "--map",
+                       str(tmp_path / "map.json"), "--state", "truth", "--sensors", "ideal",
+                       "--seed", "1,2", "--set", "max_distance_m=20"])  # fmt: skip
+    assert rc == 0
+    rows = json.loads((tmp_path / "s" / "summary.json").read_text())["rows"]
+    assert [r["world"] for r in rows] == ["test-tiny seed 1", "test-tiny seed 2", "all (2)"]
+    for seed in (1, 2):
+        saved = json.loads((tmp_path / "s" / f"seed_{seed}" / "metrics.json").read_text())
+        assert saved["sensors"] == "ideal"
+        cfg = (tmp_path / "s" / f"seed_{seed}" / "following" / "config.yaml").read_text()
+        assert f"seed: {seed}" in cfg
 
 
 def test_mission_reports_bad_options(tmp_path, capsys):
@@ -108,11 +131,11 @@ def test_mission_maps_then_follows(tmp_path, monkeypatch):
 
     short = _world_60m()
     monkeypatch.setattr(world_module, "load_world", lambda name: short)
-    cfg = FollowConfig(state="truth")
-    m = mission.run_mission(
-        "test-60m", tmp_path / "run", cfg, mission.mapping_config(["progress=false", "plot=false"])
-    )
+    cfg = FollowConfig(state="truth", sensors=IDEAL)  # the true car: in the world's frame
+    m = mission.run_mission("test-60m", tmp_path / "run", cfg, mission.mapping_config(
+        ["progress=false", "plot=false", "sensors.profile=ideal"]))  # fmt: skip
     assert (tmp_path / "run" / "mapping" / "map.json").is_file()
+    assert (tmp_path / "run" / "mapping" / "terrain.npz").is_file()  # beside the map
     assert m["following"]["completed"]
     assert m["following"]["cross_track_max_m"] <= 0.5
 
@@ -131,6 +154,8 @@ def test_mission_with_perception_shares_one_render_process_and_draws_its_plots(
     m = mission.run_mission("test-60m", tmp_path / "run", FollowConfig(),
                             mission.mapping_config(["progress=false"]))  # fmt: skip
     assert m["completed"] and m["following"]["state"] == "perception"
+    assert m["sensors"] == "sitl" and m["localisation"] == "map"  # the defaults
+    assert m["following"]["registration_rate"] > 0.5
     assert m["following"]["cross_track_max_m"] <= 0.5
     for part in ("mapping", "following"):
         assert m[part]["render_process_cpu_ms"] > 0.5

@@ -145,16 +145,17 @@ def test_config_section_is_checked():
 class SealedWorld:
     """The world as a loop's deciding code may see it: its name and the launch pad (where
     the simulator puts the drone down). Reading anything else (the road, the terrain's
-    heights, the true centre line) raises: rendering goes through a render process made
-    from the real world, scoring through the caller."""
+    heights, the true centre line) raises once ``sealed``; before, the simulator sets the
+    run up (the following launches the drone above the car's start). Rendering goes
+    through a render process made from the real world, scoring through the caller."""
 
     ALLOWED = ("name", "start_pose")
 
-    def __init__(self, world):
-        self._world = world
+    def __init__(self, world, sealed: bool = True):
+        self._world, self.sealed = world, sealed
 
     def __getattr__(self, name):
-        if name in SealedWorld.ALLOWED:
+        if name in SealedWorld.ALLOWED or not self.sealed:
             return getattr(self._world, name)
         raise AssertionError(f"a decision read the truth: world.{name}")
 
@@ -184,3 +185,33 @@ def test_the_mapping_flight_decides_without_the_truth(short_world):
     err = np.hypot(rows[:, 5] - rows[:, 1], rows[:, 6] - rows[:, 2])
     assert err.min() > 0.05  # the flight's own pose was never the true one
     assert np.isnan(rows[:, 9]).all()  # the true height above ground is scoring's
+
+
+def test_the_following_decides_without_the_truth(short_world):
+    """Two seconds of the winter loop (perception: the seed's contour detector) on a
+    sealed world after its set-up: it finds the car and drives it, and the drone's own
+    position in every tick's decision is the GNSS/INS estimate, never the truth."""
+    from benchmarks.fixtures import fixture_map
+    from uavguide.datasets.render_process import RenderProcess
+    from uavguide.pipeline.following.cli import make_detector
+    from uavguide.pipeline.following.config import FollowConfig
+    from uavguide.pipeline.following.loop import FollowLoop
+    from uavguide.pipeline.following.metrics import LOG_COLUMNS
+    from uavguide.pipeline.mapping.config import MappingConfig
+    from uavguide.pipeline.mapping.flight import render_config
+
+    cfg = FollowConfig(world="test-hairpin", state="perception", method="seed-contour",
+                       max_time_s=2.0, sensors=SensorsConfig("gnss", 1),
+                       localisation="gnss")  # fmt: skip
+    world = SealedWorld(short_world, sealed=False)
+    rc = render_config(MappingConfig())  # as a mission's: the following reconfigures it
+    with RenderProcess(short_world, rc, cast_threads=1) as proc:
+        loop = FollowLoop(world, fixture_map(short_world), cfg, detector=make_detector(cfg),
+                          render_process=proc)  # fmt: skip
+        world.sealed = True  # from the first tick on
+        raw = loop.run()
+    rows = {name: raw["rows"][:, i] for i, name in enumerate(LOG_COLUMNS)}
+    assert len(raw["rows"]) == 40 and raw["cam"][:, 1].mean() > 0.8  # fixes accepted
+    assert rows["v_true"][-1] > 0.5  # the car drives
+    err = np.hypot(rows["drone_x_est"] - rows["drone_x"], rows["drone_y_est"] - rows["drone_y"])
+    assert err.min() > 0.05

@@ -31,7 +31,8 @@ class DroneCamera:
             self.proc.configure(rc)  # whole frames there: rendered in this run's look
         # this process's renderer, built at its first use: with a render process never
         self._renderer = None
-        self._taken = None  # (frame, or None while the render process renders it; window; t)
+        # (frame, or None while the render process renders it; window; t; whole; tag)
+        self._taken = None
 
     def wait_ready(self) -> None:
         if self.proc is not None:
@@ -45,10 +46,14 @@ class DroneCamera:
             self._renderer = Renderer(self.world, self.rc)
         return self._renderer
 
-    def take(self, pose: camera.Pose, window, car_pose: tuple, t: float) -> None:
-        """Start the frame of view ``pose`` (``window``: perception's part of it, or None)
-        with the car at ``car_pose`` (x, y, yaw), taken at ``t``."""
-        cast_window = None if self.whole_views else window
+    def take(self, pose: camera.Pose, window, car_pose: tuple, t: float, whole: bool = False,
+             tag=None) -> None:  # fmt: skip
+        """Start the frame of view ``pose`` (the true pose; ``window``: perception's part of
+        it, or None) with the car at ``car_pose`` (x, y, yaw), taken at ``t``; ``whole``:
+        render the whole view even with a window (a frame to register to the map);
+        ``tag``: what the loop knew when it took the frame, handed back with it."""
+        whole = whole or self.whole_views
+        cast_window = None if whole else window
         frame = None
         if self.proc is not None:
             self.proc.submit(pose, self.outputs, window=cast_window, car=car_pose)
@@ -56,23 +61,23 @@ class DroneCamera:
             self.renderer.set_car(*car_pose)
             frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs,
                                          window=cast_window)  # fmt: skip
-        self._taken = (frame, window, t)
+        self._taken = (frame, window, t, whole, tag)
 
     def collect(self):
-        """The frame taken at the last tick as ``((frame, seen), its time)``, ``seen`` being
-        what perception reads of it (the frame, or its window cut from a whole view); None
-        when the last tick took none."""
+        """The frame taken at the last tick as ``((frame, seen), its time, its tag)``,
+        ``seen`` being what perception reads of it (the frame, or its window cut from a
+        whole view); None when the last tick took none."""
         if self._taken is None:
             return None
-        (frame, window, t_taken), self._taken = self._taken, None
+        (frame, window, t_taken, whole, tag), self._taken = self._taken, None
         if frame is None:
             frame = self.proc.result()
             self.timer.lap("render_wait")  # the render process still rendering
-        if self.whole_views and window is not None:
+        if whole and window is not None:
             from uavguide.datasets.render import crop_frame
 
-            return (frame, crop_frame(frame, window)), t_taken
-        return (frame, frame), t_taken
+            return (frame, crop_frame(frame, window)), t_taken, tag
+        return (frame, frame), t_taken, tag
 
     def cpu_seconds(self) -> float:
         """The render process's CPU time so far [s] (0 without one)."""

@@ -1,7 +1,11 @@
 """``uavguide follow``: one winter following run on a saved summer map.
 
 ``uavguide follow --world W --map RUN/map.json --out RUN2 [--state perception|truth]
-[--video] [--config configs/following.yaml] [--set key=value ...]``
+[--video] [--sensors ideal|sitl|gnss] [--seed N] [--localisation map|gnss]
+[--config configs/following.yaml] [--set key=value ...]``
+
+With ``--localisation map`` (the default) the summer terrain beside the map
+(``RUN/terrain.npz``) is read too.
 
 writes ``RUN2/{metrics.json, log.csv, config.yaml, trajectory.png, timeseries.png
 [, video.mp4]}`` (``pipeline.following.metrics`` describes the metrics).
@@ -25,10 +29,13 @@ from uavguide.config import (
     repo_path,
     save_yaml,
 )
+from uavguide.datasets.sensors import PROFILES
 from uavguide.pipeline.bag_export import FollowRecorder, write_following_bag
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.following.loop import FollowLoop
 from uavguide.pipeline.following.metrics import score_run, summary_row
+from uavguide.pipeline.following.navigation import LOCALISATIONS, REGISTRATION_COLUMNS
+from uavguide.pipeline.mapping.cli import sensor_overrides
 
 
 def load_road_map(path: str | Path):
@@ -72,12 +79,30 @@ def make_detector(cfg: FollowConfig):
                                refine=cfg.refine_heading)  # fmt: skip
 
 
+def load_map_terrain(map_path: str | Path, config: FollowConfig):
+    """The summer terrain beside ``map_path`` (terrain.npz) when the run registers to it
+    (``localisation="map"`` with sensors other than ``ideal``), else None; a missing or
+    bad file is an error naming it."""
+    from uavguide.datasets.sensors import profile
+
+    if config.localisation != "map" or profile(config.sensors.profile).exact:
+        return None
+    from uavguide.perception.terrain import load_terrain
+
+    path = Path(map_path).parent / "terrain.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no summer terrain beside the map (map it again with "
+                                "`uavguide map`, or follow with --localisation gnss)")  # fmt: skip
+    return load_terrain(path)
+
+
 def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
-                  render_process=None, plotter=None) -> dict:  # fmt: skip
+                  render_process=None, plotter=None, terrain=None) -> dict:  # fmt: skip
     """One following run on ``road_map``; writes RUN2/{metrics.json, log.csv, config.yaml,
     trajectory.png, timeseries.png[, video.mp4]} and returns the metrics. ``plotter``
     (``report.Plotter``) draws both plots (a mission's at its end, when the caller closes
-    it); None: drawn here before returning."""
+    it); None: drawn here before returning. ``terrain``: the summer terrain beside the
+    map (``load_map_terrain``), for ``localisation="map"``."""
     from uavguide.pipeline import report
 
     out = Path(out_dir)
@@ -94,7 +119,8 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
     try:
         loop = None
         loop = FollowLoop(world, road_map, config, detector=detector, video=video,
-                          recorder=recorder, render_process=render_process)  # fmt: skip
+                          recorder=recorder, render_process=render_process,
+                          terrain=terrain)  # fmt: skip
         setup_s = time.perf_counter() - t0
         raw = loop.run()
     except BaseException:
@@ -109,6 +135,10 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
     metrics["setup_s"] = setup_s
     save_yaml(out / "config.yaml", config)
     report.write_csv(out / "log.csv", log)
+    if len(raw["registrations"]):
+        regs = raw["registrations"]
+        report.write_csv(out / "registrations.csv",
+                         {k: regs[:, i] for i, k in enumerate(REGISTRATION_COLUMNS)})  # fmt: skip
     if recorder is not None:
         t_bag = time.perf_counter()
         write_following_bag(out / "bag", recorder, log, loop.map_xyz, world.centerline)
@@ -138,14 +168,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
     parser.add_argument("--video", action="store_true", help="write video.mp4 of the drone view")
     parser.add_argument("--bag", action="store_true", help="write RUN/bag/, a ROS 2 bag (MCAP)")
+    parser.add_argument("--sensors", choices=tuple(PROFILES),
+                        help="the drone's pose estimate (default sitl)")  # fmt: skip
+    parser.add_argument("--seed", type=int, help="seed of every noise draw (depth, pose)")
+    parser.add_argument("--localisation", choices=LOCALISATIONS,
+                        help="map: register to the summer terrain (default); gnss: no")  # fmt: skip
     parser.add_argument("--config", default=None,
                         help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="config override (repeatable)")  # fmt: skip
     parser.add_argument("--allow-foreign-map", action="store_true",
                         help="drive a map whose start is not at the launch pad")  # fmt: skip
+    parser.add_argument("--car-paint", metavar="SPEC",
+                        help="the car's paint: red (default), white, black, silver, grey, blue, "
+                        "green, yellow, orange or r,g,b in [0, 1]")  # fmt: skip
     args = parser.parse_args(argv)
     overrides = list(args.overrides)
+    if args.car_paint:
+        overrides.append(f"car_paint={args.car_paint}")
     if args.world:
         overrides.append(f"world={args.world}")
     if args.state:
@@ -154,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append("video=true")
     if args.bag:
         overrides.append("bag=true")
+    overrides += sensor_overrides(args.sensors, args.seed)
+    if args.localisation:
+        overrides.append(f"localisation={args.localisation}")
     path = find_config(args.config, DEFAULT_CONFIG, "uavguide follow")
     try:
         cfg = load_config(FollowConfig, path, overrides)
@@ -167,11 +210,12 @@ def main(argv: list[str] | None = None) -> int:
         world = load_world(cfg.world)
         road_map = load_road_map(args.map)
         check_map_start(road_map, world, args.allow_foreign_map)
+        terrain = load_map_terrain(args.map, cfg)
         detector = make_detector(cfg)
     except (ValueError, OSError) as e:  # MapError is a ValueError; a missing model an OSError
         print(f"uavguide follow: {e}", file=sys.stderr)
         return 2
-    metrics = run_following(world, road_map, cfg, args.out, detector=detector)
+    metrics = run_following(world, road_map, cfg, args.out, detector=detector, terrain=terrain)
     print(format_table([summary_row(metrics)]))
     print(f"wrote {args.out}/metrics.json")
     return 0 if metrics["completed"] else 1

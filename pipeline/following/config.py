@@ -9,10 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from uavguide.car import check_paint
 from uavguide.control.drone import FollowerGains
 from uavguide.control.longitudinal import SpeedGains
 from uavguide.control.stanley import StanleyGains
+from uavguide.datasets.sensors import SensorsConfig
 from uavguide.perception.localize import LocalizeConfig
+from uavguide.perception.map_localise import LocaliserConfig
 from uavguide.perception.tracker import TrackerConfig
 from uavguide.rules import MAX_HEIGHT_M, SPEED_CAP_MPS
 
@@ -39,6 +42,9 @@ class FollowConfig:
     height: int = 240  # [px]
     hfov_deg: float = 60.0
     noise_model: str = "stereo"  # depth noise: "stereo" | "none"
+    # the car's body paint: red, white, black, silver, grey, blue, green, yellow, orange or
+    # "r,g,b" in [0, 1] (uavguide.car.parse_paint); red is the Prius's own
+    car_paint: str = "red"
     # car control
     speed_profile: str = "physical"  # "physical" | "seed"
     gains: str = "default"  # "default" (``stanley`` below) | "seed" (the seed's gains)
@@ -75,8 +81,17 @@ class FollowConfig:
     # No lead: the default 0.3 s lead swings the aim point round hairpins and left the
     # car 5 m off the image centre at hairpin exits (world3); centred, it stays < 1 m.
     follower: FollowerGains = field(default_factory=lambda: FollowerGains(lead_s=0.0))
+    # The drone's own pose (pipeline/following/navigation.py): its GNSS/INS estimate
+    # (``sensors``: the winter flight draws its own errors), moved into the map's frame by
+    # registering every ``registration_every``-th camera frame (rendered whole) to the
+    # summer terrain (``localisation="map"``, ``registration``: perception.map_localise),
+    # or taken as it is (``"gnss"``, the ablation).
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    localisation: str = "map"  # "map" | "gnss"
+    registration_every: int = 5  # [camera frames] (4 Hz at 20 Hz: the bias drifts over ~60 s)
+    registration: LocaliserConfig = field(default_factory=LocaliserConfig)
     # run
-    seed: int = 0
+    seed: int = 0  # the depth noise's
     video: bool = False
     bag: bool = False  # RUN/bag/: the run as a ROS 2 bag (rosbag2, MCAP)
     max_time_s: float = 600.0  # [s] sim time limit
@@ -110,6 +125,8 @@ class FollowConfig:
         need(self.method in ("learned", "seed-contour", "seed-yolo-contour"), "method",
              "must be 'learned', 'seed-contour' or 'seed-yolo-contour'")  # fmt: skip
         need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
+        need(self.car_paint != "random", "car_paint", "must be one paint, not 'random'")
+        check_paint(self.car_paint)
         for name in ("camera_hz", "control_hz", "physics_hz", "speed_cap", "a_lat_max",
                      "a_accel", "a_brake", "lost_timeout_s", "stop_decel", "max_time_s",
                      "acquire_timeout_s"):  # fmt: skip
@@ -122,6 +139,8 @@ class FollowConfig:
         need(0 <= self.cap_margin < self.speed_cap, "cap_margin", "must be in [0, speed_cap)")
         need(self.window_margin_px >= 0, "window_margin_px", "must be >= 0 (0: full frames)")
         need(self.window_max_gap_s >= 0, "window_max_gap_s", "must be >= 0")
+        need(self.localisation in ("map", "gnss"), "localisation", "must be 'map' or 'gnss'")
+        need(self.registration_every >= 1, "registration_every", "must be >= 1")
         need(0 < self.hfov_deg < 180, "hfov_deg", "must be in (0, 180) deg")
         need(0 <= self.min_score <= 1, "min_score", "must be in [0, 1] (a detection score)")
         need(self.map_gate_m > 0, "map_gate_m", "must be > 0 m")

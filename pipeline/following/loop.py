@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uavguide.car import PRIUS
+from uavguide.car import PRIUS, parse_paint
 from uavguide.control.drone import CameraView, DroneLimits, DroneModel, follow_command
 from uavguide.control.longitudinal import SpeedController
 from uavguide.control.speed_profile import SpeedLimits, physical_profile, seed_profile
@@ -62,6 +62,7 @@ from uavguide.perception.tracker import CarTracker
 from uavguide.pipeline.following.camera import DroneCamera
 from uavguide.pipeline.following.config import FollowConfig
 from uavguide.pipeline.following.metrics import LOG_COLUMNS
+from uavguide.pipeline.following.navigation import REGISTRATION_COLUMNS, DroneNavigation
 from uavguide.pipeline.following.sensing import CarSensor, Measurement
 
 
@@ -127,7 +128,7 @@ class FollowLoop:
     """One following run's state; ``run()`` drives it to the end and returns the raw log."""
 
     def __init__(self, world, road_map, cfg: FollowConfig, detector=None, video=None, recorder=None,
-                 render_process=None):  # fmt: skip
+                 render_process=None, terrain=None):  # fmt: skip
         from uavguide.datasets.noise import NoiseConfig
         from uavguide.datasets.render import RenderConfig
 
@@ -138,7 +139,7 @@ class FollowLoop:
         self.timer = _Timer()
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                           look="winter", noise=NoiseConfig(model=cfg.noise_model),
-                          seed=cfg.seed)  # fmt: skip
+                          seed=cfg.seed, car_paint=parse_paint(cfg.car_paint))  # fmt: skip
         outputs = ("depth", "rgb") if video is not None or (
             detector is not None and detector.needs_rgb) else ("depth",)  # fmt: skip
         # first: a render process of its own starts while the rest sets up
@@ -169,11 +170,16 @@ class FollowLoop:
         self.sensor = CarSensor(detector, cfg, self.path, self.timer)
 
         # The simulator places the car at the road's start and launches the drone above it
-        # (truth, as a launch pad would); from here on the loop sees only its sensors.
+        # (truth, as a launch pad would: with ``gnss`` sensors up to 1 m and 5 deg off);
+        # from here on the loop sees only its sensors: its own pose is ``self.nav``'s
+        # estimate (``terrain``: the summer terrain, for ``localisation="map"``).
         x0, y0, z0, yaw0 = world.start_pose
         self.car = BicycleModel(self.vehicle, x0, y0, yaw0, 0.0)
         g0 = float(world.ground_height(x0, y0))
-        self.drone = DroneModel(self.drone_limits, x0, y0, g0 + cfg.drone_height_m, yaw0)
+        self.nav = DroneNavigation(cfg, terrain)
+        launch = self.nav.estimator.launch_pose(x0, y0, g0 + cfg.drone_height_m, yaw0)
+        self.drone = DroneModel(self.drone_limits, *launch)
+        self.nav.update(0.0, self.drone.state)
         tracker_cfg = dataclasses.replace(cfg.tracker, lost_after_s=cfg.lost_timeout_s)
         self.tracker = CarTracker(tracker_cfg)
         self.dead_reckoning = BicycleModel(self.vehicle)  # reset at every fresh estimate
@@ -182,7 +188,9 @@ class FollowLoop:
         self.last_fix_t: float | None = None  # [s] time of the frame of the last accepted fix
         self.tracker_t = 0.0  # [s] the time the tracker was predicted to
         self.next_camera_t = 0.0  # [s] the next camera tick
-        self.view_next = (self._camera_pose(), None)  # (pose, window) of the next frame: full
+        self.frames_taken = 0
+        # (true pose, window, whole) of the next frame: the first is full
+        self.view_next = (self._camera_pose(), None, False)
         self.height_meas: float | None = None  # [m] drone above the ground, last frame
         self.acquired = False  # the first fix is made
         self.stopping = False  # safe stop (latched)
@@ -227,6 +235,9 @@ class FollowLoop:
             "sim_s": t,
             "timer": dict(self.timer.total),
             "timer_cpu": dict(self.timer.cpu),
+            "navigation": self.nav.summary(),
+            "registrations": np.array(self.nav.records, dtype=float).reshape(
+                -1, len(REGISTRATION_COLUMNS)),  # fmt: skip
         }
 
     # ---------------------------------------------------------------- per tick
@@ -237,15 +248,19 @@ class FollowLoop:
         if t + 1e-9 >= self.next_camera_t:  # camera tick: this tick's frame is taken
             self.next_camera_t += 1.0 / self.cfg.camera_hz
             c = self.car.state
-            self.camera.take(*self.view_next, (c.x, c.y, c.yaw), t)
+            pose, window, whole = self.view_next
+            # the frame carries what the drone believed of its pose when it was taken
+            self.camera.take(pose, window, (c.x, c.y, c.yaw), t, whole=whole,
+                             tag=(self.nav.gnss_pose, whole))  # fmt: skip
+            self.frames_taken += 1
             self.timer.lap("render")  # the whole frame here, without a render process
         estimate, lost = self._sense(t, taken)
-        d = self._fly_drone(t)
+        d, d_est = self._fly_drone(t)
         reason = self._decide(t, estimate, lost)
         self.timer.lap("control")
         if reason is not None and reason != "lost_track":
             return reason  # ends before the tick is logged
-        self.rows.append(self._row(t, self.car.state, estimate, lost, d))
+        self.rows.append(self._row(t, self.car.state, estimate, lost, d, d_est))
         if reason is not None:
             return reason
         if not self.stopping and self.acquired and self.progress.progress >= self.goal_s:
@@ -261,15 +276,19 @@ class FollowLoop:
         frame = meas = None
         t_frame = t
         if taken is not None:
-            (frame, seen), t_frame = taken
-            meas = self._measure(seen, t_frame)
+            (frame, seen), t_frame, (gnss_pose, register) = taken
+            if register:  # a whole frame: registered to the summer terrain first
+                self.nav.register(t_frame, frame.depth, frame.K, gnss_pose)
+                self.timer.lap("register")
+            T_map = self.nav.frame_transform(gnss_pose)  # where the frame was, map frame
+            meas = self._measure(seen, T_map, t_frame)
         estimate, accepted, lost = self._estimate(meas, t, t_frame)
         if frame is not None:
             px = seen.depth.size / float(self.cfg.width * self.cfg.height)
             self.cam_rows.append((t_frame, accepted, self._in_view(frame), meas.n_detections,
                                   px))  # fmt: skip
-            g = ground_below_camera(seen.depth, seen.K, seen.T_world_cam, meas.box)
-            self.height_meas = None if g is None else self.drone.state.z - g
+            g = ground_below_camera(seen.depth, seen.K, T_map, meas.box)
+            self.height_meas = None if g is None else self.nav.state.z - g
             if self.video is not None:
                 self._video_frame(frame, meas, estimate, t, seen.window)
             if self.recorder is not None:
@@ -277,15 +296,16 @@ class FollowLoop:
         self.timer.lap("track")
         return estimate, lost
 
-    def _measure(self, seen, t_frame: float) -> Measurement:
-        """The measurement of a frame taken at ``t_frame``: perception's, or with true
-        state the true car pose now; none after ``drop_detections_after_s``."""
+    def _measure(self, seen, T_world_cam, t_frame: float) -> Measurement:
+        """The measurement of a frame taken at ``t_frame`` from ``T_world_cam`` (the
+        drone's estimate, map frame): perception's, or with true state the true car pose
+        now; none after ``drop_detections_after_s``."""
         if 0 <= self.cfg.drop_detections_after_s <= t_frame:
             return Measurement()
         if self.cfg.state == "truth":
             c = self.car.state
             return Measurement(xyyaw=(c.x, c.y, c.yaw), n_detections=1)
-        return self.sensor.measure(seen, self.tracker.state, self.progress.s)
+        return self.sensor.measure(seen, T_world_cam, self.tracker.state, self.progress.s)
 
     def _estimate(self, meas, t: float, t_frame: float):
         """Fuse the measurement of the frame taken at ``t_frame`` (the last tick: the track
@@ -364,35 +384,40 @@ class FollowLoop:
 
     # ---------------------------------------------------------------- the drone
     def _fly_drone(self, t: float):
-        """The drone's command and step for this tick, then the next camera tick's view;
-        returns the drone's state before the step."""
-        d = self.drone.state
-        dcmd = follow_command(d, self._drone_target(), self.follower, self.drone_limits,
+        """The drone's command (from its own estimate) and step for this tick, its estimate
+        after the step, then the next camera tick's view; returns the drone's true state
+        and its estimate before the step."""
+        d, d_est = self.drone.state, self.nav.state
+        dcmd = follow_command(d_est, self._drone_target(), self.follower, self.drone_limits,
                               self.height_meas, self.view)  # fmt: skip
-        self.drone.step((dcmd.vx, dcmd.vy, dcmd.vz), dcmd.yaw_rate, self.dt)
+        self.drone.step(self.nav.flown((dcmd.vx, dcmd.vy, dcmd.vz)), dcmd.yaw_rate, self.dt)
+        self.nav.update(t + self.dt, self.drone.state)  # the simulator's side: truth -> estimate
         if t + self.dt + 1e-9 >= self.next_camera_t:
             self._plan_view(t + self.dt)
         self.timer.lap("drone")
-        return d
+        return d, d_est
 
     def _drone_target(self):
         """What the drone follows this tick: the car as last estimated (dead reckoning
         from the last fix), or a hover before the first fix."""
         if self.last_fix_t is None:
-            d = self.drone.state
+            d = self.nav.state
             return _Hold(d.x, d.y, d.yaw)
         return self.dead_reckoning.state
 
     def _plan_view(self, t_next: float) -> None:
         """Choose the next camera tick's view (the drone's pose then: its command for this
-        tick is set) and the window perception will search in it."""
+        tick is set), the window perception will search in it (planned on the drone's
+        estimate), and whether it renders whole for the map registration."""
         window = None
         if self.cfg.state == "perception":
             predicted = _extrapolate(self.tracker.state, t_next - self.tracker_t)
             window = self._detection_window(t_next, predicted)
-        self.view_next = (self._camera_pose(), window)
+        whole = self.nav.registration_due(self.frames_taken)
+        self.view_next = (self._camera_pose(), window, whole)
 
     def _camera_pose(self) -> camera.Pose:
+        """The camera's TRUE pose: what the simulator renders from, never a decision."""
         d = self.drone.state
         return camera.Pose(d.x, d.y, d.z, 0.0, 0.0, d.yaw)
 
@@ -409,7 +434,7 @@ class FollowLoop:
             or t - self.last_fix_t > cfg.window_max_gap_s + 1e-9
         ):
             return None
-        T_cw = camera.camera_from_world(self._camera_pose())
+        T_cw = camera.camera_from_world(self.nav.pose)  # the estimate after the step
         uv, zc = camera.project(self.sensor.predicted_centre(predicted), self.K, T_cw)
         uv, zc = np.asarray(uv).reshape(2), float(np.asarray(zc).reshape(-1)[0])
         if zc <= 0.5:
@@ -418,13 +443,14 @@ class FollowLoop:
                                 cfg.window_margin_px, m, (cfg.width, cfg.height))  # fmt: skip
 
     # ---------------------------------------------------------------- outputs
-    def _row(self, t, car, est, lost, d) -> tuple:
+    def _row(self, t, car, est, lost, d, d_est) -> tuple:
         """This tick's log row (``LOG_COLUMNS``)."""
         nan = math.nan
         ex, ey, eyaw, ev = (nan,) * 4 if est is None else (est.x, est.y, est.yaw, est.v)
         h = nan if self.height_meas is None else self.height_meas
         return (t, car.x, car.y, car.yaw, car.v, car.steer, ex, ey, eyaw, ev, self.v_ref,
-                self.steer_cmd, self.accel_cmd, d.x, d.y, d.z, d.yaw, h, float(lost))  # fmt: skip
+                self.steer_cmd, self.accel_cmd, d.x, d.y, d.z, d.yaw, h, float(lost),
+                d_est.x, d_est.y)  # fmt: skip
 
     def _video_frame(self, frame, meas, estimate, t, window=None):
         """Draw the frame with the detection, the map ahead and the estimate; write it."""

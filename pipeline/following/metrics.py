@@ -25,7 +25,17 @@ Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
   excluded, reported as ``setup_s``); ``tick_ms``: the split per control tick;
   ``render_process_cpu_ms``: the render process's CPU per tick.
 - ``position_error_mean_m``/``_max_m``, ``heading_estimate_error_rms_deg``,
-  ``speed_error_rms_mps``: the estimate vs the true car.
+  ``speed_error_rms_mps``: the estimate vs the true car (the estimate is in the map's
+  frame, so this includes the frame's offset).
+- ``sensors``, ``localisation`` (``map``, or ``gnss``: the estimate as it is; ``ideal``
+  sensors register nothing): the drone's own pose (``navigation``).
+  ``drone_position_error_mean_m`` / ``_max_m``: the drone's position estimate (map frame)
+  against its true position, both in the map's frame: the map is in the summer
+  estimate's frame, so the best rigid 2D fit of the map to the true road
+  (``mapping.metrics.rigid_fit_2d``) takes the estimate into the world first.
+  ``registration_rate``: share of the registrations tried (every ``registration_every``-th
+  camera frame) that the localiser accepted (None without registration);
+  ``registrations``, ``register_ms`` (wall time of one).
 """
 
 from __future__ import annotations
@@ -37,12 +47,13 @@ import numpy as np
 from uavguide.angles import wrap_angle
 from uavguide.control.speed_profile import REFERENCE_LIMITS, physical_profile, profile_time
 from uavguide.control.trajectory import Trajectory
+from uavguide.pipeline.mapping.metrics import rigid_fit_2d
 from uavguide.rules import MAX_HEIGHT_M
 
 LOG_COLUMNS = (
     "t", "x", "y", "yaw", "v_true", "steer", "x_est", "y_est", "yaw_est", "v_est", "v_ref",
     "steer_cmd", "accel_cmd", "drone_x", "drone_y", "drone_z", "drone_yaw", "height_meas",
-    "lost",
+    "lost", "drone_x_est", "drone_y_est",
 )  # fmt: skip
 
 
@@ -177,13 +188,34 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
         # the machine's load): 0 when frames render in this process
         "render_process_cpu_ms": round(1e3 * raw.get("render_cpu_s", 0.0) / ticks, 3),
     }
+    metrics.update(_navigation_scores(world, loop, raw, log, scored))
     return metrics, log
+
+
+def _navigation_scores(world, loop, raw: dict, log: dict, scored: slice) -> dict:
+    """The drone's own pose: its error in the map's frame and the registration's figures."""
+    nav = raw.get("navigation", {})
+    out = {"sensors": loop.cfg.sensors.profile, "localisation": nav.get("localisation"),
+           "drone_position_error_mean_m": math.nan, "drone_position_error_max_m": math.nan,
+           "registration_rate": nav.get("registration_rate"),
+           "registrations": nav.get("registrations", 0),
+           "register_ms": nav.get("register_ms"),
+           "final_offset": nav.get("final_offset")}  # fmt: skip
+    est = np.column_stack([log["drone_x_est"], log["drone_y_est"]])[scored]
+    if len(est):
+        R, t = rigid_fit_2d(loop.map_xyz[:, :2], world.centerline[:, :2])  # map -> world
+        true = np.column_stack([log["drone_x"], log["drone_y"]])[scored]
+        err = np.linalg.norm(est @ R.T + t - true, axis=1)
+        out["drone_position_error_mean_m"] = float(err.mean())
+        out["drone_position_error_max_m"] = float(err.max())
+    return out
 
 
 SUMMARY_KEYS = (
     "world", "state", "completed", "time_s", "time_ratio", "cross_track_rms_m",
     "cross_track_max_m", "heading_error_rms_deg", "detection_rate", "in_view_rate",
-    "min_altitude_margin_m", "position_error_mean_m", "realtime_factor",
+    "min_altitude_margin_m", "position_error_mean_m", "drone_position_error_mean_m",
+    "registration_rate", "realtime_factor",
 )  # fmt: skip
 
 

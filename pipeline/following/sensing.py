@@ -37,17 +37,19 @@ class CarSensor:
         z = self.last_car_z + self.cfg.localize.center_height_m
         return np.array([predicted.x, predicted.y, z])
 
-    def measure(self, frame, predicted, s_progress: float | None) -> Measurement:
-        """Perception on ``frame`` (what it sees of a frame): detect, select the detection
-        nearest the ``predicted`` track, localise it and gate it on the map near the car's
-        progress ``s_progress`` [m] (None: not known yet)."""
+    def measure(self, frame, T_world_cam, predicted, s_progress: float | None) -> Measurement:
+        """Perception on ``frame`` (what it sees of a frame: its pixels and K) taken from
+        ``T_world_cam`` (4, 4: the drone's estimate in the map's frame, never the frame's
+        true pose): detect, select the detection nearest the ``predicted`` track, localise
+        it and gate it on the map near the car's progress ``s_progress`` [m] (None: not
+        known yet)."""
         cfg = self.cfg
         if frame.window is not None:
             dets = self.detector.detect_window(rgb=frame.rgb, depth=frame.depth)
         else:
             dets = self.detector.detect(rgb=frame.rgb, depth=frame.depth)
         self.timer.lap("detect")
-        T_cw = camera.invert_transform(frame.T_world_cam)
+        T_cw = camera.invert_transform(T_world_cam)
         pred_uv = None
         if predicted is not None and predicted.initialized and self.last_car_z is not None:
             pred_uv, _ = camera.project(self.predicted_centre(predicted), frame.K, T_cw)
@@ -56,7 +58,7 @@ class CarSensor:
             return Measurement(n_detections=len(dets))
         box, center = dets.boxes[i], dets.centers[i]
         heading = float(dets.headings[i])
-        fix = localize(box, center, heading, frame.depth, frame.K, frame.T_world_cam,
+        fix = localize(box, center, heading, frame.depth, frame.K, T_world_cam,
                        cfg.localize, score=float(dets.scores[i]))  # fmt: skip
         self.timer.lap("localize")
         m = Measurement(box=box, center=center, heading_image=heading, n_detections=len(dets))

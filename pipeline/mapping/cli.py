@@ -4,7 +4,8 @@
 [--segmenter plane|learned] [--sensors ideal|sitl|gnss] [--seed N]
 [--config configs/mapping.yaml] [--set key=value ...]``
 
-Outputs in RUN: ``map.json`` (``perception.road.mapper.save_map``), ``metrics.json``
+Outputs in RUN: ``map.json`` (``perception.road.mapper.save_map``), ``terrain.npz`` (the
+terrain the flight saw, in the map's frame: ``perception.terrain``), ``metrics.json``
 (``pipeline.mapping.metrics``), ``map.png`` (the map over the true road, coloured by
 error, and the drone's path), ``flight.csv``, ``config.yaml``, ``log.txt``. A batch
 writes one RUN/<world>/ each and RUN/summary.json.
@@ -22,6 +23,7 @@ from pathlib import Path
 from uavguide.config import ConfigError, atomic_write_json, find_config, load_config, save_yaml
 from uavguide.datasets.sensors import PROFILES
 from uavguide.perception.road.map_file import save_map
+from uavguide.perception.terrain import save_terrain
 from uavguide.pipeline.mapping.config import SEGMENTERS, MappingConfig, make_segmenter
 from uavguide.pipeline.mapping.flight import fly
 from uavguide.pipeline.mapping.map_frames import build_map
@@ -37,6 +39,8 @@ from uavguide.pipeline.mapping.metrics import (
 from uavguide.pipeline.report import Plotter, format_table, map_plot_args, plot_map
 
 log = logging.getLogger(__name__)
+
+TERRAIN_FILE = "terrain.npz"  # beside map.json: the terrain the summer flight saw
 
 DEFAULT_CONFIG = Path("configs/mapping.yaml")
 
@@ -112,6 +116,7 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
         road_map, build_error = None, ""
         try:
             road_map = build_map(res["mapper"], res["launch_xy"], res["end_point"])
+            save_terrain(out / TERRAIN_FILE, res["terrain"].build())  # first: a map has one
             save_map(out / "map.json", road_map)
         except ValueError as e:
             build_error = str(e)

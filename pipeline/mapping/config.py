@@ -45,6 +45,9 @@ class MappingConfig:
     section_tol_cells: float = 1.2  # [grid cells]
     start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
     end_margin_m: float = 0.5  # [m] sections farther past the recognised end go; < 0 off
+    # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
+    # depth in a height grid of this cell size, what the winter drone registers to
+    terrain_res_m: float = 0.5  # [m]
     # the drone's pose estimate (GNSS/INS; datasets.sensors): profile "ideal" | "sitl" |
     # "gnss" and the seed of its errors (the summer flight draws its own)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
@@ -86,6 +89,7 @@ class MappingConfig:
         need(self.end_segmenter in SEGMENTERS, "end_segmenter", f"must be one of {SEGMENTERS}")
         need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
         need(self.map_every >= 1, "map_every", "must be >= 1")
+        need(self.terrain_res_m > 0, "terrain_res_m", "must be > 0")
         b = self.flight_binning
         need(
             isinstance(b, int) and b >= 1 and self.width % b == 0 and self.height % b == 0,

@@ -36,6 +36,7 @@ import logging
 import math
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,6 +47,7 @@ from uavguide.perception import camera
 from uavguide.perception.road.centreline import road_view
 from uavguide.perception.road.mapper import RoadMapper
 from uavguide.perception.road.road_end import RoadEndMeter, SurveyFrame, end_profile
+from uavguide.perception.terrain import TerrainBuilder
 from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
 from uavguide.pipeline.mapping.map_frames import (
     MapContext,
@@ -128,9 +130,18 @@ def _survey_frame(guidance: Guidance, models, seg, view, depth, K, T_est,
     return SurveyFrame(mask, along, z, **on_ground)
 
 
-def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, ious, timer):
-    """Segment a frame, decide the command from it, keep its mappable part and IoU:
-    (command, segmentation, road view). ``seen``: a ``runtime.Seen``; ``xy_est``,
+@dataclass
+class MapInputs:
+    """What the flight keeps for the map: per map frame (its segmentation without images,
+    or the map worker's job; T_world_cam; frame index), and the terrain its depth saw."""
+
+    observations: list
+    terrain: TerrainBuilder
+
+
+def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs, ious, timer):
+    """Segment a frame, decide the command from it, keep its mappable part, its terrain
+    and IoU: (command, segmentation, road view). ``seen``: a ``runtime.Seen``; ``xy_est``,
     ``yaw_est``: the pose estimate now."""
     seg_model, _, map_model, worker = models
     frame = seen.frame
@@ -144,6 +155,8 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, observations, io
     timer.lap("control")
     if guidance.on_road and seg.ok and seen.k % cfg.map_every == 0:
         at = MapContext.of(guidance)
+        observations = kept.observations
+        kept.terrain.add(frame.depth, K, T_est)
         if map_model is seg_model:
             observations.append((slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
                                  seen.k))  # fmt: skip
@@ -221,7 +234,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
-    observations = []  # (segmentation without images, T_world_cam, frame index)
+    kept = MapInputs([], TerrainBuilder(res_m=cfg.terrain_res_m, world=world.name))
     dt = 1.0 / cfg.camera_hz
     bar = None
     if cfg.progress:
@@ -254,7 +267,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                 cmd = Command(0.0, 0.0, 0.0, 0.0, guidance.state, "waiting for a frame")
             else:
                 cmd, seg, view = _act_on(seen, t, xy_est, pose_est.yaw, guidance, models, K, cfg,
-                                         observations, ious, timer)  # fmt: skip
+                                         kept, ious, timer)  # fmt: skip
             true_h = math.nan  # scoring: filled in after the flight, all rows at once
             height = math.nan if view is None or view.height_m is None else view.height_m
             seg_ok = float(seg is not None and seg.ok)
@@ -277,7 +290,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         else:
             log.warning("flight stopped at max_time_s=%.0f s without reaching the end", t)
             final_state = "timeout"
-        collect_map_frames(observations, worker_cpu, cfg)  # their time belongs to the loop
+        collect_map_frames(kept.observations, worker_cpu, cfg)  # their time belongs to the loop
         render_cpu = cam.render_cpu_s() - render_cpu0
     finally:
         cam.close()
@@ -287,9 +300,10 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             bar.close()
     loop_wall = time.perf_counter() - wall0
     t_add = time.perf_counter()
-    mapper = _mapper(world, cfg, observations, guidance.end_point)
+    mapper = _mapper(world, cfg, kept.observations, guidance.end_point)
     return {
         "mapper": mapper,
+        "terrain": kept.terrain,
         "rows": np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS)),  # no truth
         "ious": ious,
         "timer": timer,
