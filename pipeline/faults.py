@@ -3,7 +3,8 @@
 ``uavguide faults --world W --out RUN [--map M] [--cases a,b] [--state perception|truth]``
 runs one following per fault case on the same map (``--map``, else a mapping flight into
 RUN/mapping/ first) and writes RUN/faults.json: a list of cases, each with ``name``,
-``fault`` (what was injected), ``completed``, ``safe_stop``, ``stop_reason``, ``crashed``
+``fault`` (what was injected), ``completed``, ``safe_stop`` (braked to a standstill after
+losing the track, or never started), ``stop_reason``, ``crashed``
 (the run raised), ``max_speed_mps``, ``over_cap``, ``cross_track_max_m``, ``off_road``
 and the run's time, plus RUN/faults.csv (the same, one line a case).
 
@@ -46,6 +47,7 @@ class Fault:
     burst_t0: float = -1.0  # [s] start of a dropout burst (< 0: none)
     burst_s: float = 0.0  # [s] its length
     decoy_m: float = 0.0  # [m] a decoy this far beside the car in every frame (0: none)
+    decoy_t0: float = 0.0  # [s] from when
     lost_frames: float = 0.0  # probability a whole frame is lost
     latency_every_s: float = 0.0  # [s] a latency spike this often (0: none)
     latency_s: tuple[float, float] = (0.1, 0.3)  # [s] its delay, drawn uniformly
@@ -56,6 +58,10 @@ class Fault:
     gust_t0: float = -1.0  # [s] start of a lateral gust on the drone (< 0: none)
     gust_s: float = 2.0  # [s] its length
     gust_mps: float = 3.0  # [m/s] its speed (left of the drone's heading)
+    gnss_jump_t: float = -1.0  # [s] the GNSS/INS position steps from here on (< 0: never)
+    gnss_jump_m: float = 2.0  # [m] by this much (east)
+    gnss_outage_t0: float = -1.0  # [s] start of a GNSS outage (< 0: none)
+    gnss_outage_s: float = 5.0  # [s] its length: the INS coasts on its last velocity
 
     def describe(self) -> str:
         """The injected faults in words (the non-default fields)."""
@@ -76,10 +82,21 @@ CASES: dict[str, Fault] = {
     "lost_frames_20": Fault(lost_frames=0.20),
     "latency_spikes": Fault(latency_every_s=2.0),
     "depth_holes_30": Fault(depth_holes=0.30),
-    "decoy_5m": Fault(decoy_m=5.0),
+    # a second car beside the road appears at speed: 5 m off it falls outside the ~112 px
+    # detection window round the tracked car; 2.5 m off (the next lane) inside it
+    "decoy_5m": Fault(decoy_m=5.0, decoy_t0=T0),
+    "decoy_2.5m": Fault(decoy_m=2.5, decoy_t0=T0),
+    "decoy_5m_at_start": Fault(decoy_m=5.0),  # there before the first fix
     "shove_1m": Fault(shove_t=T0),
     "gust_3mps": Fault(gust_t0=T0),
+    "gnss_jump_2m": Fault(gnss_jump_t=T0),
+    "gnss_outage_5s": Fault(gnss_outage_t0=T0),
 }
+
+
+# The loop's stop reasons that leave the car standing on the road: braked after losing
+# the track, or never started (no first fix).
+SAFE_STOPS = ("lost_track", "no_initial_fix")
 
 
 class FaultClock:
@@ -118,7 +135,9 @@ class FaultyDetector:
         if self._dropped_now():
             self.dropped += 1
             return Detections.empty()
-        if self._fault.decoy_m > 0 and len(dets.boxes) and depth is not None:
+        f = self._fault
+        decoy = f.decoy_m > 0 and self._clock.t >= f.decoy_t0
+        if decoy and len(dets.boxes) and depth is not None:
             dets = self._with_decoy(dets, depth)
         return dets
 
@@ -254,6 +273,39 @@ class GustedDrone:
         return self._inner.step(velocity, yaw_rate, dt, *args, **kwargs)
 
 
+class FaultyGnss:
+    """The drone's GNSS/INS estimator (``datasets.sensors.PoseEstimator``) with a position
+    step (``gnss_jump_m`` east from ``gnss_jump_t``) or an outage: for ``gnss_outage_s``
+    the position coasts from the last fix on the velocity estimated then (an INS without
+    aiding), and snaps back when the fixes return."""
+
+    def __init__(self, inner, fault: Fault):
+        self._inner, self._fault = inner, fault
+        self._last = None  # (t, pose, velocity) of the last estimate before the outage
+        self._velocity = (0.0, 0.0, 0.0)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def velocity(self, true_v):
+        self._velocity = self._inner.velocity(true_v)
+        return self._velocity
+
+    def estimate(self, true_pose, t: float):
+        f = self._fault
+        pose = self._inner.estimate(true_pose, t)
+        if f.gnss_jump_t >= 0 and t >= f.gnss_jump_t:
+            pose = dataclasses.replace(pose, x=pose.x + f.gnss_jump_m)
+        in_outage = f.gnss_outage_t0 >= 0 and f.gnss_outage_t0 <= t < f.gnss_outage_t0 + (
+            f.gnss_outage_s
+        )
+        if not in_outage:
+            self._last = (t, pose, self._velocity)
+            return pose
+        t0, p0, (vx, vy, _) = self._last
+        return dataclasses.replace(pose, x=p0.x + vx * (t - t0), y=p0.y + vy * (t - t0))
+
+
 def inject(loop, fault: Fault, seed: int = 0) -> dict:
     """Wrap a built ``FollowLoop``'s detector, camera, car and drone with ``fault``;
     returns the wrappers (their counters say what was injected)."""
@@ -266,6 +318,7 @@ def inject(loop, fault: Fault, seed: int = 0) -> dict:
         loop.detector = loop.sensor.detector = parts["detector"]
     parts["car"] = loop.car = ShovedCar(loop.car, fault, clock)
     parts["drone"] = loop.drone = GustedDrone(loop.drone, fault, clock)
+    parts["gnss"] = loop.nav.estimator = FaultyGnss(loop.nav.estimator, fault)
     return parts
 
 
@@ -298,12 +351,13 @@ def run_case(world, road_map, cfg, name: str, fault: Fault, detector=None, seed:
     return {
         **row,
         "completed": bool(m["completed"]),
-        "safe_stop": m["stop_reason"] == "lost_track",
+        "safe_stop": m["stop_reason"] in SAFE_STOPS,
         "stop_reason": m["stop_reason"],
         "crashed": False,
         "max_speed_mps": round(m["max_speed_mps"], 3),
         "over_cap": bool(m["max_speed_mps"] > SPEED_CAP_MPS),
         "cross_track_max_m": round(m["cross_track_max_m"], 3),
+        "cross_track_rms_m": round(m["cross_track_rms_m"], 3),
         "off_road": bool(m["cross_track_max_m"] > edge_m),
         "time_s": round(m["time_s"], 2),
         "distance_m": round(m["distance_m"], 1),
@@ -314,7 +368,7 @@ def run_case(world, road_map, cfg, name: str, fault: Fault, detector=None, seed:
 
 
 COLUMNS = ["name", "completed", "safe_stop", "stop_reason", "crashed", "max_speed_mps",
-           "over_cap", "cross_track_max_m", "off_road", "time_s", "distance_m",
+           "over_cap", "cross_track_max_m", "cross_track_rms_m", "off_road", "time_s", "distance_m",
            "detection_rate", "wall_s", "fault"]  # fmt: skip
 
 
@@ -329,16 +383,14 @@ def pick_cases(text: str | None) -> dict[str, Fault]:
     return {n: CASES[n] for n in names}
 
 
-def _map_for(world, args, out: Path):
-    """The map to fault: --map, else a mapping flight into RUN/mapping/."""
-    from uavguide.perception.road.map_file import load_map
-
+def _map_for(world, args, out: Path) -> Path:
+    """The map to fault: --map, else a mapping flight into RUN/mapping/ (its path)."""
     if args.map:
-        return load_map(args.map)
+        return Path(args.map)
     from uavguide.pipeline.mapping.cli import run_mapping
 
     run_mapping(world, out / "mapping")
-    return load_map(out / "mapping" / "map.json")
+    return out / "mapping" / "map.json"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -354,7 +406,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from uavguide.config import find_config, load_config
     from uavguide.datasets.world import load_world
-    from uavguide.pipeline.following.cli import make_detector
+    from uavguide.perception.road.map_file import load_map
+    from uavguide.pipeline.following.cli import check_map_start, load_map_terrain, make_detector
     from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 
     cases = pick_cases(args.cases)
@@ -363,11 +416,15 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_config(FollowConfig, path, [f"world={args.world}", f"state={args.state}",
                                            "render_async=false", *args.overrides])  # fmt: skip
     world = load_world(cfg.world)
-    road_map = _map_for(world, args, args.out)
+    map_path = _map_for(world, args, args.out)
+    road_map = load_map(map_path)
+    check_map_start(road_map, world, allow=False)
+    terrain = load_map_terrain(map_path, cfg)  # the summer terrain (localisation="map")
     detector = make_detector(cfg)
     rows = []
     for name, fault in cases.items():
-        row = run_case(world, road_map, cfg, name, fault, detector=detector, seed=args.seed)
+        row = run_case(world, road_map, cfg, name, fault, detector=detector, seed=args.seed,
+                       terrain=terrain)  # fmt: skip
         rows.append(row)
         print(f"{name:16s} completed={row['completed']!s:5s} stop={row['stop_reason']:14s} "
               f"xtrack_max={row.get('cross_track_max_m', math.nan):.2f} m "
