@@ -93,6 +93,17 @@ def _extrapolate(state, dt: float):
                                yaw=state.yaw + state.yaw_rate * dt)  # fmt: skip
 
 
+def _without_car(depth: np.ndarray, window) -> np.ndarray:
+    """The depth (H, W) [m] with the detection window (u0, v0, w, h) [px] round the tracked
+    car blanked (0: no return): the car is not in the summer terrain it is registered to."""
+    if window is None:
+        return depth
+    u0, v0, w, h = window
+    out = depth.copy()
+    out[v0 : v0 + h, u0 : u0 + w] = 0.0
+    return out
+
+
 @dataclass(frozen=True)
 class _Hold:
     """A still target for the drone follower (hover, or wait where the track was lost)."""
@@ -278,7 +289,8 @@ class FollowLoop:
         if taken is not None:
             (frame, seen), t_frame, (gnss_pose, register) = taken
             if register:  # a whole frame: registered to the summer terrain first
-                self.nav.register(t_frame, frame.depth, frame.K, gnss_pose)
+                depth = _without_car(frame.depth, seen.window)
+                self.nav.register(t_frame, depth, frame.K, gnss_pose)
                 self.timer.lap("register")
             T_map = self.nav.frame_transform(gnss_pose)  # where the frame was, map frame
             meas = self._measure(seen, T_map, t_frame)
