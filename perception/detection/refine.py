@@ -63,6 +63,7 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from uavguide.angles import wrap_angle
 from uavguide.car import PRIUS
@@ -252,19 +253,13 @@ def ground_contrast(
     ref = rgb[ring].astype(np.float32)  # (R, 3)
     if len(ref) > config.ring_samples:  # an even subsample keeps the cost bounded
         ref = ref[np.linspace(0, len(ref) - 1, config.ring_samples).astype(int)]
-    nn_ref = _nearest_sq(ref, ref, exclude_self=True)
-    spread = float(np.sqrt(np.percentile(nn_ref, 90)))  # [8-bit]
-    thr = max(config.min_contrast, config.contrast_spread * spread)
+    tree = cKDTree(ref)
+    nn_ref = tree.query(ref, k=2)[0][:, 1]  # (R,) [8-bit] to the nearest other ring colour
+    thr = max(config.min_contrast, config.contrast_spread * float(np.percentile(nn_ref, 90)))
     pix = rgb.reshape(-1, 3).astype(np.float32)
-    return (_nearest_sq(pix, ref) > thr * thr).reshape(local.shape)
-
-
-def _nearest_sq(a: np.ndarray, b: np.ndarray, exclude_self: bool = False) -> np.ndarray:
-    """(N,) squared distance of each row of ``a`` (N, 3) to its nearest row of ``b`` (M, 3)."""
-    d = (a * a).sum(1)[:, None] - 2.0 * (a @ b.T) + (b * b).sum(1)[None, :]  # (N, M)
-    if exclude_self:
-        np.fill_diagonal(d, np.inf)
-    return np.maximum(d.min(axis=1), 0.0)
+    # beyond thr the distance is inf: the k-d tree stops looking there
+    far = np.isinf(tree.query(pix, k=1, distance_upper_bound=thr)[0])
+    return far.reshape(local.shape)
 
 
 def _car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
