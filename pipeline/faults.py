@@ -61,7 +61,8 @@ class Fault:
     gnss_jump_t: float = -1.0  # [s] the GNSS/INS position steps from here on (< 0: never)
     gnss_jump_m: float = 2.0  # [m] by this much (east)
     gnss_outage_t0: float = -1.0  # [s] start of a GNSS outage (< 0: none)
-    gnss_outage_s: float = 5.0  # [s] its length: the INS coasts on its last velocity
+    gnss_outage_s: float = 5.0  # [s] its length: the INS coasts (error held, plus drift)
+    ins_bias_mps2: float = 0.1  # [m/s^2] accelerometer bias of the coasting INS (east)
 
     def describe(self) -> str:
         """The injected faults in words (the non-default fields)."""
@@ -276,20 +277,16 @@ class GustedDrone:
 class FaultyGnss:
     """The drone's GNSS/INS estimator (``datasets.sensors.PoseEstimator``) with a position
     step (``gnss_jump_m`` east from ``gnss_jump_t``) or an outage: for ``gnss_outage_s``
-    the position coasts from the last fix on the velocity estimated then (an INS without
-    aiding), and snaps back when the fixes return."""
+    the INS coasts without fixes: the error of the last fix is held and an accelerometer
+    bias ``ins_bias_mps2`` adds 0.5 b t^2 (1.25 m after 5 s at 0.1 m/s^2); the fixes
+    return after it (the error steps back)."""
 
     def __init__(self, inner, fault: Fault):
         self._inner, self._fault = inner, fault
-        self._last = None  # (t, pose, velocity) of the last estimate before the outage
-        self._velocity = (0.0, 0.0, 0.0)
+        self._last = None  # (t, error x, error y) [s, m] of the last fix before the outage
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
-
-    def velocity(self, true_v):
-        self._velocity = self._inner.velocity(true_v)
-        return self._velocity
 
     def estimate(self, true_pose, t: float):
         f = self._fault
@@ -300,10 +297,11 @@ class FaultyGnss:
             f.gnss_outage_s
         )
         if not in_outage:
-            self._last = (t, pose, self._velocity)
+            self._last = (t, pose.x - true_pose.x, pose.y - true_pose.y)
             return pose
-        t0, p0, (vx, vy, _) = self._last
-        return dataclasses.replace(pose, x=p0.x + vx * (t - t0), y=p0.y + vy * (t - t0))
+        t0, ex, ey = self._last
+        drift = 0.5 * f.ins_bias_mps2 * (t - t0) ** 2
+        return dataclasses.replace(pose, x=true_pose.x + ex + drift, y=true_pose.y + ey)
 
 
 def inject(loop, fault: Fault, seed: int = 0) -> dict:
