@@ -121,10 +121,10 @@ class RefineConfig:
     # 53 boxes better, 4 worse; val 0.977 -> 0.977). Not for whole cars: there it loses
     # (val 0.977 -> 0.973)
     cut_box_bridge: bool = True
-    # at the border, the car's paint marks car pixels too, whatever their height: a strip of
-    # a car's side there lies partly under box_min_height_m, within the depth noise of the
-    # ground (val_slivers AP 0.936 -> 0.953, 123 boxes better, none worse; val 0.977 ->
-    # 0.977, 26 better, none worse). Whole cars' boxes keep their AP with it.
+    # at the border, colours unlike the ground's (``ground_contrast``) mark car pixels too,
+    # whatever their height: a strip of a car's side there lies partly under
+    # box_min_height_m, within the depth noise of the ground (red val_slivers-like set,
+    # docs/DETECTOR.md: AP 0.946 without it, 0.976 with it; the red-only rule gave 0.964)
     cut_box_colour: bool = True
     # ``ground_contrast``: a pixel unlike every colour of the ground ring round the crop
     ground_band_m: float = 0.1  # [m] ring pixels this near the local ground are ground
