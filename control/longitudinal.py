@@ -13,9 +13,18 @@ The speed the law acts on is the larger of the estimate and the implied speed:
 where v_trusted is the last estimate whose standard deviation was at most
 ``trust_std_mps`` (or the car's start speed). The commands the car was sent are known
 without reading it, so a speed estimate that falls away (a track re-initialised at
-0 m/s while the car does 9.6) cannot make the controller accelerate past the profile:
-the acceleration is also limited to (v_top - v_implied) / dt, v_top the profile's top
-speed (under the cap).
+0 m/s while the car does 9.6) cannot make the controller accelerate past the profile.
+
+The cap is guarded by a bound that no estimate moves:
+
+    v_upper = v_start + sum(a_sent dt)     (the commands integrated from the start)
+    a      <= (v_top - max(v_implied, v_upper)) / dt
+
+v_top the profile's top speed (under the cap). A confident but biased-low estimate (the
+car's fixes move with the drone's pose corrections) re-anchors v_implied low; v_upper
+still is the speed the car was told to reach. A real car does not do exactly what it is
+told (a climb, a descent, wheel slip), so v_upper drifts from its speed over a run: it
+is a guard against the estimate, not an estimate, and it only ever lowers a command.
 """
 
 from __future__ import annotations
@@ -114,6 +123,7 @@ class SpeedController:
     ):
         self.profile, self.gains, self.vehicle = profile, gains, vehicle
         self.v_implied = float(v0)  # [m/s] the car's start speed (the loop starts at rest)
+        self.v_upper = float(v0)  # [m/s] the commands integrated from the start speed
         self.v_top = float(max(profile.v))  # [m/s] the profile's top speed (under the cap)
 
     def __call__(self, state, s: float, dt: float) -> SpeedCommand:
@@ -124,10 +134,12 @@ class SpeedController:
         cmd = speed_command(
             state, s, self.profile, self.gains, self.vehicle, v_implied=self.v_implied
         )
-        ceiling = (self.v_top - self.v_implied) / dt  # [m/s^2] reaches v_top in one tick
+        v_bound = max(self.v_implied, self.v_upper)
+        ceiling = (self.v_top - v_bound) / dt  # [m/s^2] reaches v_top in one tick
         if cmd.accel > ceiling:
             cmd = dataclasses.replace(cmd, accel=max(-self.vehicle.brake_max, ceiling))
         vp = self.vehicle
         accel_sent = max(-vp.brake_max, min(vp.accel_max, cmd.accel))  # as the car clamps it
         self.v_implied = max(0.0, self.v_implied + accel_sent * dt)
+        self.v_upper = max(0.0, self.v_upper + accel_sent * dt)
         return cmd

@@ -62,6 +62,13 @@ def tracker_like(state, is_bad):
     return Estimate(state.x, state.y, state.yaw, v, state.yaw_rate, cov)
 
 
+def confident_low(state, is_bad):
+    """Biased low by 0.8 m/s and sure of it (std 0.1 m/s), the whole run: the car's fixes
+    lag while the drone's pose estimate is corrected."""
+    cov = np.diag([0.01, 0.01, 1e-4, 0.01, 1e-3])
+    return Estimate(state.x, state.y, state.yaw, state.v - 0.8, state.yaw_rate, cov)
+
+
 def no_covariance(state, is_bad):
     """No covariance at all (dead reckoning from a wrong fix): never trusted."""
     return Estimate(state.x, state.y, state.yaw, 1.0 if is_bad else state.v,
@@ -74,7 +81,7 @@ def test_estimate_alone_goes_over_the_cap():
     assert speeds.max() > SPEED_CAP_MPS + 2.0
 
 
-@pytest.mark.parametrize("estimate_of", [tracker_like, no_covariance])
+@pytest.mark.parametrize("estimate_of", [tracker_like, no_covariance, confident_low])
 def test_speed_stays_under_the_cap(estimate_of):
     controller = None
 
