@@ -28,10 +28,12 @@ def test_detector_and_card_are_shipped():
 
 def test_shipped_detector_on_fresh_frames(tmp_path: Path):
     data = tmp_path / "fresh"
-    # Seed 977 is not one of the model card's data seeds; test split = unseen worlds.
+    # Seed 977 is not one of the model card's data seeds; test split = unseen worlds. The
+    # shipped model is trained on the red car (models/detector.md), so the frames are red.
     rc = generate_main(
         [
             "--out", str(data), "--frames", "24", "--seed", "977", "--split", "test",
+            "--car-paint", "red",
             "--workers", "1", "--quiet", "--set", "width=320", "--set", "height=240",
             "--set", "worlds_test=2", "--set", "test_named_worlds=[world1]",
         ]
