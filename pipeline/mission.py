@@ -35,10 +35,12 @@ from uavguide.config import (
     apply_overrides,
     atomic_write_json,
     find_config,
+    flag_overrides,
     load_config,
 )
 from uavguide.datasets.sensors import PROFILES
 from uavguide.pipeline.following.cli import (
+    FLAG_KEYS,
     load_map_terrain,
     load_road_map,
     make_detector,
@@ -255,17 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="the car's paint: red (default), white, black, silver, grey, blue, "
                         "green, yellow, orange or r,g,b in [0, 1]")  # fmt: skip
     args = parser.parse_args(argv)
-    overrides = list(args.overrides)
-    if args.car_paint:
-        overrides.append(f"car_paint={args.car_paint}")
-    if args.state:
-        overrides.append(f"state={args.state}")
-    if args.video:
-        overrides.append("video=true")
-    if args.bag:
-        overrides.append("bag=true")
-    if args.localisation:
-        overrides.append(f"localisation={args.localisation}")
+    keys = {k: v for k, v in FLAG_KEYS.items() if k != "world"}  # --world names the batch
+    overrides = list(args.overrides) + flag_overrides(args, keys)
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
         seeds = expand_seeds(args.seed)

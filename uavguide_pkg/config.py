@@ -199,6 +199,18 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
+def flag_overrides(args, keys: dict[str, str]) -> list[str]:
+    """``--set`` overrides of command-line flags: ``keys`` maps an argparse attribute to
+    its config key; a flag left unset (None, False) gives none, ``True`` gives ``key=true``."""
+    out = []
+    for attr, key in keys.items():
+        value = getattr(args, attr)
+        if value is None or value is False:
+            continue
+        out.append(f"{key}=true" if value is True else f"{key}={value}")
+    return out
+
+
 def apply_overrides(cfg: T, overrides: list[str] | None) -> T:
     """Return ``cfg`` with ``key=value`` overrides applied (nested keys with dots)."""
     data = to_dict(cfg)

@@ -25,6 +25,7 @@ from uavguide.config import (
     UsageError,
     atomic_write_json,
     find_config,
+    flag_overrides,
     load_config,
     repo_path,
     save_yaml,
@@ -36,6 +37,10 @@ from uavguide.pipeline.following.loop import FollowLoop
 from uavguide.pipeline.following.metrics import score_run, summary_row
 from uavguide.pipeline.following.navigation import LOCALISATIONS, REGISTRATION_COLUMNS
 from uavguide.pipeline.mapping.cli import sensor_overrides
+
+# command-line flags -> FollowConfig keys (``mission`` shares them)
+FLAG_KEYS = {"car_paint": "car_paint", "world": "world", "state": "state", "video": "video",
+             "bag": "bag", "localisation": "localisation"}  # fmt: skip
 
 
 def load_road_map(path: str | Path):
@@ -183,20 +188,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="the car's paint: red (default), white, black, silver, grey, blue, "
                         "green, yellow, orange or r,g,b in [0, 1]")  # fmt: skip
     args = parser.parse_args(argv)
-    overrides = list(args.overrides)
-    if args.car_paint:
-        overrides.append(f"car_paint={args.car_paint}")
-    if args.world:
-        overrides.append(f"world={args.world}")
-    if args.state:
-        overrides.append(f"state={args.state}")
-    if args.video:
-        overrides.append("video=true")
-    if args.bag:
-        overrides.append("bag=true")
+    overrides = list(args.overrides) + flag_overrides(args, FLAG_KEYS)
     overrides += sensor_overrides(args.sensors, args.seed)
-    if args.localisation:
-        overrides.append(f"localisation={args.localisation}")
     path = find_config(args.config, DEFAULT_CONFIG, "uavguide follow")
     try:
         cfg = load_config(FollowConfig, path, overrides)

@@ -248,7 +248,8 @@ class FollowLoop:
             "timer_cpu": dict(self.timer.cpu),
             "navigation": self.nav.summary(),
             "registrations": np.array(self.nav.records, dtype=float).reshape(
-                -1, len(REGISTRATION_COLUMNS)),  # fmt: skip
+                -1, len(REGISTRATION_COLUMNS)
+            ),  # fmt: skip
         }
 
     # ---------------------------------------------------------------- per tick
