@@ -1,9 +1,11 @@
-"""A following run as a ROS 2 bag (rosbag2, MCAP): ``uavguide follow/mission ... --bag``.
+"""A run as a ROS 2 bag (rosbag2, MCAP): ``uavguide map/follow/mission ... --bag``.
 
-During the loop, ``FollowRecorder.frame`` keeps each camera frame the detector saw (the
+During the loop, ``CameraRecorder.frame`` keeps each camera frame the loop acted on (the
 JPEG and the 16-bit depth, encoded at once so memory stays small) with its intrinsics,
-the camera pose it was rendered from and the detection the loop picked. After the run,
-``write_following_bag`` writes RUN/bag/ in time order on the simulation clock:
+the camera pose it was rendered from and, while following, the detection the loop
+picked. After the run, ``write_following_bag`` (or ``write_mapping_bag``: the summer
+flight's depth frames, the drone's true and estimated poses, the guidance's state and
+the map) writes RUN/bag/ in time order on the simulation clock. The following's topics:
 
 | topic | type | what |
 |---|---|---|
@@ -55,15 +57,15 @@ class _Shot:
 
 
 @dataclass
-class FollowRecorder:
+class CameraRecorder:
     """The camera frames of a following run, kept for its bag."""
 
     jpeg_quality: int = bags.JPEG_QUALITY
     shots: list[_Shot] = field(default_factory=list)
 
-    def frame(self, t: float, seen, meas) -> None:
-        """One camera frame as the detector saw it (``seen``: a ``datasets.render.Frame``,
-        maybe a window) and the loop's ``Measurement`` of it."""
+    def frame(self, t: float, seen, meas=None) -> None:
+        """One camera frame as the loop saw it (``seen``: a ``datasets.render.Frame``, maybe
+        a window) and, while following, the loop's ``Measurement`` of it."""
         jpeg = None if seen.rgb is None else bags.encode_jpeg(seen.rgb, self.jpeg_quality)
         depth_mm = bags.depth_to_mm(seen.depth)
         corners, headings = np.zeros((0, 4, 2)), np.zeros(0)
@@ -96,7 +98,7 @@ def _tf_frames(log: dict, i: int) -> dict[str, tuple[str, np.ndarray]]:
 
 def write_following_bag(
     folder: str | Path,
-    recorder: FollowRecorder,
+    recorder: CameraRecorder,
     log: dict,
     map_xyz: np.ndarray,
     road_xyz: np.ndarray | None = None,
@@ -128,3 +130,49 @@ def _write_shot(w: bags.BagWriter, s: _Shot) -> None:
     w.camera_encoded(s.t, s.jpeg, s.depth_mm, s.K, s.depth_mm.shape, s.T_world_cam)
     if len(s.corners):
         w.detections(s.t, s.corners, s.headings)
+
+
+FLIGHT_SCALARS = (  # (flight.csv column, topic)
+    ("state", "/drone/guidance_state"),  # control.guidance.State values
+    ("height_meas", "/drone/height_meas"),  # [m] above the ground below, from depth
+    ("speed_cmd", "/drone/speed_cmd"),  # [m/s]
+)
+
+
+def write_mapping_bag(
+    folder: str | Path,
+    recorder: CameraRecorder,
+    rows: np.ndarray,
+    columns: tuple[str, ...],
+    map_xyz: np.ndarray | None,
+    road_xyz: np.ndarray | None = None,
+) -> Path:
+    """Write the summer flight (``rows``: its flight log, ``columns`` its names) into the
+    rosbag2 folder ``folder``: depth frames, ``map`` -> ``drone`` / ``drone_est``, the
+    guidance's state, and the map's centre line (None: no map was built)."""
+    log = {name: rows[:, i] for i, name in enumerate(columns)}
+    events = [(s.t, 0, s) for s in recorder.shots]
+    events += [(float(t), 1, i) for i, t in enumerate(log["t"])]
+    events.sort(key=lambda e: (e[0], e[1]))
+    pose = bags.pose_matrix
+    with bags.BagWriter(folder, replace=True) as w:
+        if map_xyz is not None:
+            w.path(0.0, "/map/centerline", np.asarray(map_xyz, float))
+        if road_xyz is not None:
+            w.path(0.0, "/world/road", np.asarray(road_xyz, float))
+        for t, kind, item in events:
+            if kind == 0:
+                _write_shot(w, item)
+                continue
+            i = item
+            frames = {"drone": (bags.MAP_FRAME, pose(log["x"][i], log["y"][i], log["z"][i],
+                                                      log["yaw"][i]))}  # fmt: skip
+            est = [log[k][i] for k in ("x_est", "y_est", "z_est", "yaw_est")]
+            if all(math.isfinite(v) for v in est):
+                frames["drone_est"] = (bags.MAP_FRAME, pose(*est))
+            w.transforms(t, frames)
+            for column, topic in FLIGHT_SCALARS:
+                v = float(log[column][i])
+                if math.isfinite(v):
+                    w.scalar(t, topic, v)
+    return Path(folder)

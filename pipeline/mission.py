@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--state", choices=("perception", "truth"), help="car state source")
     parser.add_argument("--video", action="store_true", help="drone-view video of following")
-    parser.add_argument("--bag", action="store_true", help="following/bag/: a ROS 2 bag (MCAP)")
+    parser.add_argument("--bag", action="store_true", help="ROS 2 bags (mapping/, following/)")
     parser.add_argument("--map", help="use this map.json instead of a mapping flight")
     parser.add_argument("--sensors", choices=tuple(PROFILES),
                         help="the drone's pose estimate, both flights (default sitl)")  # fmt: skip
@@ -262,12 +262,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         worlds = [args.world] if args.world else expand_worlds(args.worlds)
         seeds = expand_seeds(args.seed)
+        map_flags = ["bag=true"] if args.bag else []  # both flights' bags
         path = find_config(args.config, DEFAULT_CONFIG, "uavguide mission")
         # (seed, following config, mapping config) per seed: both flights' sensors alike
         runs = [(seed, load_config(FollowConfig, path,
                                    overrides + sensor_overrides(args.sensors, seed)),
                  None if args.map else mapping_config(
-                     args.map_overrides + sensor_overrides(args.sensors, seed)))
+                     args.map_overrides + map_flags + sensor_overrides(args.sensors, seed)))
                 for seed in seeds]  # fmt: skip
         from uavguide.datasets.world import check_world_name
 

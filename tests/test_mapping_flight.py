@@ -44,7 +44,7 @@ def short_world():
 @pytest.fixture(scope="module")
 def flight(short_world, tmp_path_factory):
     out = tmp_path_factory.mktemp("map")
-    cfg = MappingConfig(progress=False)
+    cfg = MappingConfig(progress=False, bag=True)  # the bag only records: same flight
     return out, run_mapping(short_world, out, cfg)
 
 
@@ -208,3 +208,23 @@ def test_recovery_from_an_offset_start(short_world, tmp_path):
     assert "found again" in text or "-> track" in text
     assert m["frames_mapped"] > 10
     assert (tmp_path / "metrics.json").is_file()
+
+
+def test_the_flight_bag_reads_back_with_rosbags(flight):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    out, m = flight
+    with open(out / "flight.csv") as f:
+        n_rows = sum(1 for _ in f) - 1
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    with AnyReader([out / "bag"], default_typestore=store) as reader:
+        msgs = [(c.topic, t) for c, t, _ in reader.messages()]
+    count = {topic: sum(1 for t, _ in msgs if t == topic) for topic in {t for t, _ in msgs}}
+    assert count["/drone/guidance_state"] == n_rows
+    n_depth = count["/drone/camera/depth"]
+    assert n_depth == count["/drone/camera/camera_info"] and abs(n_depth - m["frames"] / 5) <= 2
+    assert count["/tf"] == n_rows + n_depth  # the drone each tick, the camera each frame
+    assert count["/map/centerline"] == 1 and count["/world/road"] == 1
+    stamps = [t for _, t in msgs]
+    assert stamps == sorted(stamps)

@@ -31,7 +31,7 @@ from uavguide.config import (
     save_yaml,
 )
 from uavguide.datasets.sensors import PROFILES
-from uavguide.pipeline.bag_export import FollowRecorder, write_following_bag
+from uavguide.pipeline.bag_export import CameraRecorder, write_following_bag
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.following.loop import FollowLoop
 from uavguide.pipeline.following.metrics import score_run, summary_row
@@ -120,7 +120,7 @@ def run_following(world, road_map, config: FollowConfig, out_dir, detector=None,
         video = report.VideoWriter(
             out / "video.mp4", config.camera_hz, (config.width, config.height)
         )
-    recorder = FollowRecorder() if config.bag else None
+    recorder = CameraRecorder() if config.bag else None
     try:
         loop = None
         loop = FollowLoop(world, road_map, config, detector=detector, video=video,

@@ -145,7 +145,7 @@ class FollowLoop:
 
         self.world, self.cfg = world, cfg
         self.detector, self.video = detector, video
-        self.recorder = recorder  # ``bag_export.FollowRecorder``: the frames for a bag
+        self.recorder = recorder  # ``bag_export.CameraRecorder``: the frames for a bag
         self.dt = 1.0 / cfg.control_hz
         self.timer = _Timer()
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,

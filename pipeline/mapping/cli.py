@@ -24,10 +24,12 @@ from uavguide.config import ConfigError, atomic_write_json, find_config, load_co
 from uavguide.datasets.sensors import PROFILES
 from uavguide.perception.road.map_file import save_map
 from uavguide.perception.terrain import save_terrain
+from uavguide.pipeline.bag_export import write_mapping_bag
 from uavguide.pipeline.mapping.config import SEGMENTERS, MappingConfig, make_segmenter
 from uavguide.pipeline.mapping.flight import fly
 from uavguide.pipeline.mapping.map_frames import build_map
 from uavguide.pipeline.mapping.metrics import (
+    FLIGHT_COLUMNS,
     SUMMARY_KEYS,
     aggregate_row,
     flight_metrics,
@@ -125,6 +127,12 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
         metrics = flight_metrics(world, cfg, res, road_map, build_error, build_s, t_world)
         rows = res["rows"]
         write_flight_csv(out / "flight.csv", rows)
+        if res["recorder"] is not None:
+            t_bag = time.perf_counter()
+            centerline = None if road_map is None else road_map.centerline
+            write_mapping_bag(out / "bag", res["recorder"], rows, FLIGHT_COLUMNS, centerline,
+                              world.centerline)  # fmt: skip
+            metrics["bag_write_s"] = time.perf_counter() - t_bag
         if cfg.plot:
             title = (f"{world.name}: map error mean {fmt(metrics['centerline_error_mean_m'])} m,"
                      f" max {fmt(metrics['centerline_error_max_m'])} m, coverage "
@@ -174,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sensors", choices=tuple(PROFILES),
                         help="the drone's pose estimate (default sitl)")  # fmt: skip
     parser.add_argument("--seed", type=int, help="seed of every noise draw (depth, pose)")
+    parser.add_argument("--bag", action="store_true", help="write RUN/bag/, a ROS 2 bag (MCAP)")
     parser.add_argument("--config", default=None,
                         help=f"YAML config (default {DEFAULT_CONFIG} if present)")  # fmt: skip
     parser.add_argument("--set", dest="overrides", action="append", default=[],
@@ -184,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"world={args.world}")
     if args.segmenter:
         overrides.append(f"segmenter={args.segmenter}")
+    if args.bag:
+        overrides.append("bag=true")
     overrides += sensor_overrides(args.sensors, args.seed)
     path = find_config(args.config, DEFAULT_CONFIG, "uavguide map")
     try:

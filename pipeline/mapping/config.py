@@ -72,6 +72,8 @@ class MappingConfig:
     # the loop (the same map).
     map_async: bool = True
     progress: bool = True  # tqdm bar over the road length
+    bag: bool = False  # RUN/bag/: the flight as a ROS 2 bag (rosbag2, MCAP)
+    bag_every: int = 5  # every 5th frame (2 Hz) into the bag: whole depth frames, 150 kB each
     plot: bool = True  # RUN/map.png
     view: RoadViewConfig = field(default_factory=RoadViewConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
@@ -88,6 +90,7 @@ class MappingConfig:
         need(self.segmenter in SEGMENTERS, "segmenter", f"must be one of {SEGMENTERS}")
         need(self.end_segmenter in SEGMENTERS, "end_segmenter", f"must be one of {SEGMENTERS}")
         need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
+        need(self.bag_every >= 1, "bag_every", "must be >= 1 (every n-th frame into the bag)")
         need(self.map_every >= 1, "map_every", "must be >= 1")
         need(self.terrain_res_m > 0, "terrain_res_m", "must be > 0")
         b = self.flight_binning

@@ -48,6 +48,7 @@ from uavguide.perception.road.centreline import road_view
 from uavguide.perception.road.mapper import RoadMapper
 from uavguide.perception.road.road_end import RoadEndMeter, SurveyFrame, end_profile
 from uavguide.perception.terrain import TerrainBuilder
+from uavguide.pipeline.bag_export import CameraRecorder
 from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
 from uavguide.pipeline.mapping.map_frames import (
     MapContext,
@@ -231,6 +232,7 @@ def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process, e
 
 def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> dict:
     estimator = PoseEstimator(cfg.sensors.profile, cfg.sensors.seed, "summer")
+    recorder = CameraRecorder() if cfg.bag else None  # the frames for RUN/bag/
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
@@ -268,6 +270,8 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             else:
                 cmd, seg, view = _act_on(seen, t, xy_est, pose_est.yaw, guidance, models, K, cfg,
                                          kept, ious, timer)  # fmt: skip
+                if recorder is not None and seen.k % cfg.bag_every == 0:
+                    recorder.frame(seen.k * dt, seen.frame)
             true_h = math.nan  # scoring: filled in after the flight, all rows at once
             height = math.nan if view is None or view.height_m is None else view.height_m
             seg_ok = float(seg is not None and seg.ok)
@@ -304,6 +308,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     return {
         "mapper": mapper,
         "terrain": kept.terrain,
+        "recorder": recorder,
         "rows": np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS)),  # no truth
         "ious": ious,
         "timer": timer,
