@@ -96,6 +96,31 @@ def _tf_frames(log: dict, i: int) -> dict[str, tuple[str, np.ndarray]]:
     return frames
 
 
+def _write_run(folder, recorder: CameraRecorder, log: dict, paths: dict, tick) -> Path:
+    """The bag of a run: ``paths`` (topic -> polyline, or None) at t = 0, then the camera
+    frames and the per-tick messages (``tick(writer, t, i)`` for log row i) in time order."""
+    events = [(s.t, 0, s) for s in recorder.shots]
+    events += [(float(t), 1, i) for i, t in enumerate(log["t"])]
+    events.sort(key=lambda e: (e[0], e[1]))  # a frame before the tick of the same time
+    with bags.BagWriter(folder, replace=True) as w:
+        for topic, xyz in paths.items():
+            if xyz is not None:
+                w.path(0.0, topic, np.asarray(xyz, float))
+        for t, kind, item in events:
+            if kind == 0:
+                _write_shot(w, item)
+            else:
+                tick(w, t, item)
+    return Path(folder)
+
+
+def _scalars(w: bags.BagWriter, t: float, log: dict, i: int, pairs) -> None:
+    for column, topic in pairs:
+        v = float(log[column][i]) if column in log else math.nan
+        if math.isfinite(v):
+            w.scalar(t, topic, v)
+
+
 def write_following_bag(
     folder: str | Path,
     recorder: CameraRecorder,
@@ -106,24 +131,13 @@ def write_following_bag(
     """Write the run (``log``: the scored per-tick columns, ``following.metrics.truth_log``)
     into the rosbag2 folder ``folder`` (a bag already there is replaced once this one is
     whole); returns it. Messages go out in time order."""
-    events: list[tuple[float, int, object]] = []  # (t, kind order, payload)
-    events += [(s.t, 0, s) for s in recorder.shots]
-    events += [(float(t), 1, i) for i, t in enumerate(log["t"])]
-    events.sort(key=lambda e: (e[0], e[1]))
-    with bags.BagWriter(folder, replace=True) as w:
-        w.path(0.0, "/map/centerline", np.asarray(map_xyz, float))
-        if road_xyz is not None:
-            w.path(0.0, "/world/road", np.asarray(road_xyz, float))
-        for t, kind, item in events:
-            if kind == 0:
-                _write_shot(w, item)
-                continue
-            w.transforms(t, _tf_frames(log, item))
-            for column, topic in SCALARS:
-                v = float(log[column][item]) if column in log else math.nan
-                if math.isfinite(v):
-                    w.scalar(t, topic, v)
-    return Path(folder)
+
+    def tick(w, t, i):
+        w.transforms(t, _tf_frames(log, i))
+        _scalars(w, t, log, i, SCALARS)
+
+    paths = {"/map/centerline": map_xyz, "/world/road": road_xyz}
+    return _write_run(folder, recorder, log, paths, tick)
 
 
 def _write_shot(w: bags.BagWriter, s: _Shot) -> None:
@@ -151,28 +165,16 @@ def write_mapping_bag(
     rosbag2 folder ``folder``: depth frames, ``map`` -> ``drone`` / ``drone_est``, the
     guidance's state, and the map's centre line (None: no map was built)."""
     log = {name: rows[:, i] for i, name in enumerate(columns)}
-    events = [(s.t, 0, s) for s in recorder.shots]
-    events += [(float(t), 1, i) for i, t in enumerate(log["t"])]
-    events.sort(key=lambda e: (e[0], e[1]))
     pose = bags.pose_matrix
-    with bags.BagWriter(folder, replace=True) as w:
-        if map_xyz is not None:
-            w.path(0.0, "/map/centerline", np.asarray(map_xyz, float))
-        if road_xyz is not None:
-            w.path(0.0, "/world/road", np.asarray(road_xyz, float))
-        for t, kind, item in events:
-            if kind == 0:
-                _write_shot(w, item)
-                continue
-            i = item
-            frames = {"drone": (bags.MAP_FRAME, pose(log["x"][i], log["y"][i], log["z"][i],
-                                                      log["yaw"][i]))}  # fmt: skip
-            est = [log[k][i] for k in ("x_est", "y_est", "z_est", "yaw_est")]
-            if all(math.isfinite(v) for v in est):
-                frames["drone_est"] = (bags.MAP_FRAME, pose(*est))
-            w.transforms(t, frames)
-            for column, topic in FLIGHT_SCALARS:
-                v = float(log[column][i])
-                if math.isfinite(v):
-                    w.scalar(t, topic, v)
-    return Path(folder)
+
+    def tick(w, t, i):
+        frames = {"drone": (bags.MAP_FRAME, pose(log["x"][i], log["y"][i], log["z"][i],
+                                                  log["yaw"][i]))}  # fmt: skip
+        est = [log[k][i] for k in ("x_est", "y_est", "z_est", "yaw_est")]
+        if all(math.isfinite(v) for v in est):
+            frames["drone_est"] = (bags.MAP_FRAME, pose(*est))
+        w.transforms(t, frames)
+        _scalars(w, t, log, i, FLIGHT_SCALARS)
+
+    paths = {"/map/centerline": map_xyz, "/world/road": road_xyz}
+    return _write_run(folder, recorder, log, paths, tick)
