@@ -1,10 +1,10 @@
 """Closed-loop missions: perception vs true state, the seed's speed law and gains vs ours.
 
-``run(quick=False) -> list[dict]``: one row per (world, variant). Maps come from the
-summer mapping flight (``pipeline.mapping``) when it is available,
-else from ``fixture_map`` (true centre line + noise), and the row says which. The
-perception rows use the shipped ``models/detector.onnx``; without it the seed-contour
-detector stands in (labelled ``seed-contour``).
+``run(quick=False) -> list[dict]``: one row per (world, variant). Each world's map comes
+from its summer mapping flight (``pipeline.mapping``) with the default sensors; the
+following registers to that flight's terrain. The perception rows use the shipped
+``models/detector.onnx``; without it the seed-contour detector stands in (labelled
+``seed-contour``).
 
 Run: ``.venv/bin/python -m benchmarks.run --only bench_mission [--quick]``.
 """
@@ -15,8 +15,7 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-from benchmarks.fixtures import fixture_map
-from uavguide.pipeline.following.cli import run_following
+from uavguide.pipeline.following.cli import load_map_terrain, run_following
 from uavguide.pipeline.following.config import FollowConfig
 
 NOTE = (
@@ -57,15 +56,15 @@ def _variants(quick: bool) -> list[tuple[str, dict]]:
     return rows
 
 
-def _road_map(world_name: str, world, out: Path):
-    try:
-        from uavguide.perception.road.map_file import load_map
-        from uavguide.pipeline.mapping.cli import run_mapping
-        from uavguide.pipeline.mapping.config import MappingConfig
-    except ImportError:
-        return fixture_map(world), "fixture"
+def _road_map(world_name: str, out: Path):
+    """The summer map of a mapping flight with the default sensors, and its map path."""
+    from uavguide.perception.road.map_file import load_map
+    from uavguide.pipeline.mapping.cli import run_mapping
+    from uavguide.pipeline.mapping.config import MappingConfig
+
     run_mapping(world_name, out / "mapping", MappingConfig())
-    return load_map(out / "mapping" / "map.json"), "summer"
+    path = out / "mapping" / "map.json"
+    return load_map(path), path
 
 
 def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
@@ -76,16 +75,17 @@ def run(quick: bool = False, out_dir: str | Path | None = None) -> list[dict]:
     rows = []
     for name in worlds:
         world = load_world(name)
-        road_map, source = _road_map(name, world, base / name.replace(":", "_"))
+        road_map, map_path = _road_map(name, base / name.replace(":", "_"))
         for label, changes in _variants(quick):
             cfg = dataclasses.replace(FollowConfig(world=name), **changes)
             out = base / name.replace(":", "_") / label.replace("/", "_").replace(", ", "_")
-            m = run_following(world, road_map, cfg, out)
+            terrain = load_map_terrain(map_path, cfg)  # the winter drone registers to it
+            m = run_following(world, road_map, cfg, out, terrain=terrain)
             ms = m["tick_ms"]
             rows.append({
                 "world": name,
                 "variant": label,
-                "map": source,
+                "sensors": cfg.sensors.profile,
                 "completed": m["completed"],
                 "time_s": m["time_s"],
                 "time_ratio": m["time_ratio"],

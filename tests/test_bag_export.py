@@ -12,7 +12,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from benchmarks.fixtures import fixture_map
+from tests.fixtures import fixture_map
 from uavguide.datasets import bags
 from uavguide.datasets.world import World, WorldConfig
 from uavguide.pipeline.following.cli import run_following

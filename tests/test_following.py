@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.fixtures import fixture_map
+from tests.fixtures import fixture_map
 from uavguide.config import ConfigError, apply_overrides, load_config
 from uavguide.datasets.sensors import SensorsConfig
 from uavguide.datasets.world import World, WorldConfig

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from benchmarks.fixtures import fixture_map
+from tests.fixtures import fixture_map
 from uavguide import REPO_ROOT
 from uavguide.datasets.sensors import SensorsConfig
 from uavguide.datasets.world import World, WorldConfig

@@ -191,7 +191,7 @@ def test_the_following_decides_without_the_truth(short_world):
     """Two seconds of the winter loop (perception: the seed's contour detector) on a
     sealed world after its set-up: it finds the car and drives it, and the drone's own
     position in every tick's decision is the GNSS/INS estimate, never the truth."""
-    from benchmarks.fixtures import fixture_map
+    from tests.fixtures import fixture_map
     from uavguide.datasets.render_process import RenderProcess
     from uavguide.pipeline.following.cli import make_detector
     from uavguide.pipeline.following.config import FollowConfig

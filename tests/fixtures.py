@@ -1,4 +1,4 @@
-"""Stand-ins for the product's inputs, for tests and benchmarks (not the product path)."""
+"""Stand-ins for the product's inputs, for tests (not the product path)."""
 
 from __future__ import annotations
 
