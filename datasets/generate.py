@@ -33,7 +33,7 @@ import numpy as np
 from uavguide import config as cfgmod
 from uavguide import spawn
 from uavguide.car import check_paint, parse_paint
-from uavguide.datasets import coco, sampling
+from uavguide.datasets import coco, folder_check, sampling
 from uavguide.datasets.noise import NoiseConfig
 from uavguide.perception import camera
 from uavguide.rules import SEM_CAR
@@ -417,50 +417,6 @@ def dataset_meta(cfg: DatasetConfig, seed: int, split: str, frames: int) -> dict
     return {"key": identity_key(ident), **ident, "frames": int(frames), "worlds": worlds}
 
 
-def _json_or_none(path: Path):
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return doc if isinstance(doc, dict) else None
-
-
-def held_key(root: Path) -> str | None:
-    """The key the frames already in ``root`` were made with (annotations.json's, else the
-    first label sidecar's), None for an empty folder."""
-    doc = _json_or_none(root / coco.ANNOTATIONS_FILE)
-    if doc and (doc.get("info") or {}).get("key"):
-        return str(doc["info"]["key"])
-    first = min((root / "labels").glob("*.json"), default=None)
-    doc = _json_or_none(first) if first is not None else None
-    return str(doc["key"]) if doc and doc.get("key") else None
-
-
-def check_meta(root: Path, meta: dict) -> None:
-    """Raise DatasetError unless ``root`` is new or holds the dataset (or shard) ``meta``."""
-    import yaml
-
-    path = root / coco.CONFIG_FILE
-    if not path.is_file():
-        held = held_key(root)
-        if held is not None and held != meta["key"]:
-            raise coco.DatasetError(
-                f"{root}: has no {coco.CONFIG_FILE}, but its frames were made with another "
-                f"config, seed or split (key {held} != {meta['key']}); use a new --out"
-            )
-        return
-    old = yaml.safe_load(path.read_text()) or {}
-    if old.get("key") != meta["key"]:
-        raise coco.DatasetError(
-            f"{path}: {root} holds a dataset made with another config, seed or split "
-            f"(key {old.get('key')} != {meta['key']}); use a new --out"
-        )
-    if old.get("shard") != meta.get("shard"):
-        held, wanted = (f"shard {m['shard']}" if m.get("shard") else "a whole dataset"
-                        for m in (old, meta))  # fmt: skip
-        raise coco.DatasetError(f"{path}: {root} holds {held}, not {wanted}; use a new --out")
-
-
 def generate(
     out: str | Path,
     frames: int,
@@ -487,7 +443,7 @@ def generate(
 
         indices = shards.shard_frames(frames, len(worlds), *shard)
         meta["shard"] = shards.shard_text(*shard)
-    check_meta(root, meta)
+    folder_check.check_meta(root, meta)
     cfgmod.save_yaml(root / coco.CONFIG_FILE, meta)
     _clean_tmp(root)
     todo = [i for i in indices if read_sidecar(root, i, key) is None]

@@ -22,7 +22,7 @@ from pathlib import Path
 import yaml
 
 from uavguide import config as cfgmod
-from uavguide.datasets import coco, generate
+from uavguide.datasets import coco, folder_check, generate
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -123,7 +123,7 @@ def merge(out: str | Path, shard_roots: list[str | Path]) -> dict:
                 raise coco.DatasetError(f"{root}: shard {k}/{n} is incomplete (frame {i}); "
                                         "finish it with its own command")  # fmt: skip
     dest = Path(out)
-    generate.check_meta(dest, meta)
+    folder_check.check_meta(dest, meta)
     cfgmod.save_yaml(dest / coco.CONFIG_FILE, meta)
     for k, root in sorted(by_k.items()):
         for i in parts[k]:
