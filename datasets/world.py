@@ -9,9 +9,10 @@ Generation (all seeded, vectorised numpy):
    road's overall uphill direction plus a harmonic membrane pinned to the road (ground
    rises on the uphill side of every road part, falls on the other, and runs smoothly
    between parts). Near the road (distance to the centre line from a cKDTree): the road
-   height (3 cm under the separate road mesh) on the road and a flat 0.8 m strip beside
-   it, then a shoulder (bank, ditch or nearly flush, varying in stretches), blended into
-   the mountainside. On top: mountains away from the road, undulation and small bumps.
+   height (the world's sink, 0-8 cm, under the separate road mesh) on the road and a
+   flat 0.8 m strip beside it, then a shoulder (bank, ditch or nearly flush, varying in
+   stretches; ``datasets/road_side.py`` draws the sink and the shoulder mix per world),
+   blended into the mountainside. On top: mountains away from the road, undulation and small bumps.
 3. **Objects.** Trees (3-10 m) and rocks (0.5-2 m) on the terrain, at least
    ``object_clearance_m`` from the road edge.
 
@@ -42,9 +43,9 @@ from uavguide.datasets.meshes import (
     trees_part,
 )
 from uavguide.datasets.road_file import RoadPoints, given_centerline, read_road_file
+from uavguide.datasets.road_side import Sides, draw_sides, near_road_height, road_side, smoothstep
 from uavguide.rules import SEM_GROUND, SEM_ROAD
 
-ROAD_SINK_M = 0.03  # [m] terrain under the road sits this far below the road mesh
 _MAX_TERRAIN_TRIANGLES = 2_300_000  # the terrain grid is coarsened beyond this
 
 
@@ -74,7 +75,11 @@ class WorldConfig:
     mountain_height_m: float = 40.0  # [m] tallest hills/mountains above the road
     n_mountains: int = 10
     bump_amplitude_m: float = 0.06  # [m] std of the small ground bumps
-    flush_fraction: float = 0.12  # fraction of shoulder stretches that are nearly flush
+    # The road's sides (``datasets/road_side.py``); None: drawn per world from the seed.
+    road_sink_m: float | None = None  # [m] terrain under the road this far below its mesh
+    flush_fraction: float | None = None  # share of shoulder stretches nearly flush
+    bank_max_m: float | None = None  # [m] the tallest bank of a stretch
+    ditch_max_m: float | None = None  # [m] the deepest ditch of a stretch
     n_trees: int = 350
     n_rocks: int = 250
     object_clearance_m: float = 1.5  # [m] objects keep this far from the road edge
@@ -114,103 +119,43 @@ class WorldConfig:
         need(self.mountain_height_m >= 0.0, "mountain_height_m", "must be >= 0")
         need(self.n_mountains >= 0, "n_mountains", "must be >= 0")
         need(self.bump_amplitude_m >= 0.0, "bump_amplitude_m", "must be >= 0")
-        need(0.0 <= self.flush_fraction <= 1.0, "flush_fraction", "must be in [0, 1]")
+        for name, lo, hi in (("road_sink_m", 0.0, 0.5), ("flush_fraction", 0.0, 1.0),
+                             ("bank_max_m", 0.2, 5.0), ("ditch_max_m", 0.2, 5.0)):  # fmt: skip
+            v = getattr(self, name)
+            need(v is None or lo <= v <= hi, name, f"must be None (drawn) or in [{lo}, {hi}]")
         need(self.n_trees >= 0, "n_trees", "must be >= 0")
         need(self.n_rocks >= 0, "n_rocks", "must be >= 0")
         need(self.object_clearance_m >= 0.0, "object_clearance_m", "must be >= 0")
 
 
-# Named worlds: fixed seeds picked by trying (see docs/WORLDS.md for their facts).
+# Named worlds: fixed seeds picked by trying (see docs/WORLDS.md for their facts), and
+# fixed sides: a 3 cm sink and the shoulder mix their maps and tests were measured on.
+_FIXED_SIDES = {"road_sink_m": 0.03, "flush_fraction": 0.12, "bank_max_m": 1.0,
+                "ditch_max_m": 0.8}  # fmt: skip
 NAMED_WORLDS: dict[str, WorldConfig] = {
     "world1": WorldConfig(
         seed=5, length_min_m=550.0, length_max_m=550.0, hairpin_radius_min_m=7.0,
-        hairpin_radius_max_m=12.0, descent_min_m=30.0, descent_max_m=30.0,
+        hairpin_radius_max_m=12.0, descent_min_m=30.0, descent_max_m=30.0, **_FIXED_SIDES,
     ),
     "world2": WorldConfig(
         seed=19, length_min_m=600.0, length_max_m=600.0, hairpin_radius_min_m=6.0,
-        hairpin_radius_max_m=10.0, descent_min_m=38.0, descent_max_m=38.0,
+        hairpin_radius_max_m=10.0, descent_min_m=38.0, descent_max_m=38.0, **_FIXED_SIDES,
     ),
     "world3": WorldConfig(
         seed=13, length_min_m=700.0, length_max_m=700.0, hairpin_radius_min_m=5.0,
         hairpin_radius_max_m=6.0, hairpin_prob=0.3, bend_prob=0.45, descent_min_m=50.0,
-        descent_max_m=50.0,
+        descent_max_m=50.0, **_FIXED_SIDES,
     ),
 }  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- terrain
-
-
-def _smoothstep(x):
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-def _stretch_values(rng, n: int, ds: float, draw, lo_m=20.0, hi_m=80.0, blend_m=6.0):
-    """Per-sample parameters (n, k) constant over random stretches, blended at the joins."""
-    out, i = [], 0
-    while i < n:
-        m = int(rng.uniform(lo_m, hi_m) / ds)
-        out.append(np.tile(np.asarray(draw(), dtype=float), (m, 1)))
-        i += m
-    vals = np.concatenate(out)[:n]
-    return ndimage.uniform_filter1d(vals, size=max(1, int(blend_m / ds)), axis=0, mode="nearest")
-
-
 @dataclass
 class _Terrain:
     x0: float  # [m] x of column 0
     y0: float  # [m] y of row 0
     res: float  # [m]
     z: np.ndarray  # (ny, nx) [m]
-
-
-@dataclass(frozen=True)
-class _RoadSide:
-    """Along-road terrain parameters, one row per centre-line sample."""
-
-    centerline: np.ndarray  # (n, 3) [m]
-    heading: np.ndarray  # (n,) [rad]
-    shoulder: np.ndarray  # (n, 4) bank height L, ditch depth L, bank R, ditch R [m]
-    half: float  # [m] half the road width
-    flat: float  # [m] strip beside the edge kept at road height
-
-
-def _road_side(cfg, rng, centerline, heading, ds, flat) -> _RoadSide:
-    def shoulder_draw():
-        out = []
-        for _side in range(2):
-            if rng.random() < cfg.flush_fraction:
-                out += [0.0, 0.0]  # nearly flush: no bank, no ditch
-            elif rng.random() < 0.5:
-                out += [rng.uniform(0.2, 1.0), 0.0]  # bank / kerb height [m]
-            else:
-                out += [0.0, rng.uniform(0.2, 0.8)]  # ditch depth [m]
-        return out
-
-    sh = _stretch_values(rng, len(centerline), ds, shoulder_draw)
-    return _RoadSide(centerline, heading, sh, cfg.road_width_m / 2.0, flat)
-
-
-def _near_road_height(rs: _RoadSide, px, py, dist, idx):
-    """Terrain from the nearest road point alone (road z + shoulder) and the distance
-    beyond the flat strip e [m]; all arrays shaped like ``px``."""
-    c = rs.centerline[idx]  # (..., 3)
-    th = rs.heading[idx]
-    dx, dy = px - c[..., 0], py - c[..., 1]
-    lateral = np.cos(th) * dy - np.sin(th) * dx  # [m] +left
-    along = np.cos(th) * dx + np.sin(th) * dy  # [m] forward
-    # Beyond the road's ends left and right meet across the extended centre line: blend
-    # their shoulders by the sine of the angle off that line so nothing steps there.
-    last = len(rs.centerline) - 1
-    beyond_end = np.where(idx == 0, np.maximum(-along, 0.0), 0.0)
-    beyond_end = np.where(idx == last, np.maximum(along, 0.0), beyond_end)
-    w_left = 0.5 * (1.0 + lateral / np.sqrt(lateral**2 + beyond_end**2 + 1e-6))
-    bank = w_left * rs.shoulder[idx, 0] + (1.0 - w_left) * rs.shoulder[idx, 2]
-    ditch = w_left * rs.shoulder[idx, 1] + (1.0 - w_left) * rs.shoulder[idx, 3]
-    e = dist - rs.half - rs.flat  # [m] distance beyond the flat strip
-    shoulder = bank * _smoothstep(e / 1.0) - ditch * np.exp(-(((e - 1.0) / 0.7) ** 2)) * (e > 0)
-    return c[..., 2] + shoulder, e
 
 
 def _harmonic_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -267,7 +212,7 @@ def _natural_terrain(cfg, rng, centerline, tree, gx, gy, res):
     return fine + k * (u[0] * px + u[1] * py), u
 
 
-def _build_terrain(cfg, rng, centerline, heading, tree, ds) -> _Terrain:
+def _build_terrain(cfg, sides: Sides, rng, centerline, heading, tree, ds) -> _Terrain:
     half = cfg.road_width_m / 2.0
     lo = centerline[:, :2].min(axis=0) - cfg.terrain_margin_m
     hi = centerline[:, :2].max(axis=0) + cfg.terrain_margin_m
@@ -281,7 +226,7 @@ def _build_terrain(cfg, rng, centerline, heading, tree, ds) -> _Terrain:
     gy = lo[1] + res * np.arange(ny)
     px, py = np.meshgrid(gx, gy)  # (ny, nx)
     flat = res * 1.5 + 0.05  # [m] strip beside the edge at road height (no poke-through)
-    rs = _road_side(cfg, rng, centerline, heading, ds, flat)
+    rs = road_side(sides, cfg.road_width_m, rng, centerline, heading, ds, flat)
     natural, _uphill = _natural_terrain(cfg, rng, centerline, tree, gx, gy, res)
 
     # Nearest centre-line point: exact (cKDTree) near the road, where the shoulders are;
@@ -299,8 +244,8 @@ def _build_terrain(cfg, rng, centerline, heading, tree, ds) -> _Terrain:
     d_n, i_n = tree.query(np.stack([px[near], py[near]], -1))
     dist[near], idx[near] = d_n, i_n
     base = natural.copy()
-    base_n, e_n = _near_road_height(rs, px[near], py[near], d_n, i_n)
-    w_n = _smoothstep((e_n - blend_lo) / (blend_hi - blend_lo))
+    base_n, e_n = near_road_height(rs, px[near], py[near], d_n, i_n)
+    w_n = smoothstep((e_n - blend_lo) / (blend_hi - blend_lo))
     base[near] = (1.0 - w_n) * base_n + w_n * natural[near]
     e = dist - half - flat  # [m] distance beyond the flat strip
 
@@ -313,11 +258,11 @@ def _build_terrain(cfg, rng, centerline, heading, tree, ds) -> _Terrain:
     seam[1:, :] |= np.abs(np.diff(idx, axis=0)) > jump
     seam &= e < blend_hi + 2.0
     to_seam = ndimage.distance_transform_edt(~seam) * res  # [m]
-    w_s = (1.0 - _smoothstep(to_seam / 5.0)) * _smoothstep((e - 0.2) / 1.5)  # not on the road
+    w_s = (1.0 - smoothstep(to_seam / 5.0)) * smoothstep((e - 0.2) / 1.5)  # not on the road
     base = (1.0 - w_s) * base + w_s * base_s
 
     # Hills and mountains: Gaussian bumps centred away from the road, mostly uphill.
-    far = _smoothstep((e - 3.0) / 20.0)  # 0 near the road, 1 from ~24 m beyond the edge
+    far = smoothstep((e - 3.0) / 20.0)  # 0 near the road, 1 from ~24 m beyond the edge
     hills = np.zeros_like(base)
     cand = rng.uniform(lo, hi, size=(cfg.n_mountains * 6, 2))
     d_m, i_m = tree.query(cand)
@@ -341,10 +286,10 @@ def _build_terrain(cfg, rng, centerline, heading, tree, ds) -> _Terrain:
     und = ndimage.map_coordinates(und_c / (und_c.std() + 1e-12), fine_rc, order=1)
     bumps = ndimage.gaussian_filter(rng.standard_normal((ny, nx)), 0.7 / res, mode="wrap")
     bumps *= cfg.bump_amplitude_m / (bumps.std() + 1e-12)
-    z = base + far * (hills + und) + _smoothstep(e / 1.5) * bumps
+    z = base + far * (hills + und) + smoothstep(e / 1.5) * bumps
 
     # On the road and the flat strip: exactly the road height, sunk under the road mesh.
-    road_z = centerline[idx, 2] - ROAD_SINK_M
+    road_z = centerline[idx, 2] - sides.road_sink_m
     z = np.where(e <= 0.0, road_z, z)
     return _Terrain(x0=float(gx[0]), y0=float(gy[0]), res=float(res), z=z.astype(np.float64))
 
@@ -403,7 +348,9 @@ class World:
         self._tree = cKDTree(xy)
         self.start_pose = self._pose_at(0)
         self.end_pose = self._pose_at(len(xy) - 1)
-        self._terrain = _build_terrain(config, rng, self.centerline, heading, self._tree, ds)
+        self.sides = draw_sides(config)  # the sink and the shoulder mix
+        self._terrain = _build_terrain(config, self.sides, rng, self.centerline, heading,
+                                       self._tree, ds)  # fmt: skip
         self._objects_rng_state = rng.bit_generator.state
         self._meshes: list[MeshPart] | None = None
         # load_world caches worlds, so callers share these arrays: keep them read-only.
@@ -490,9 +437,11 @@ class World:
 
     def _uncovered(self, terrain: MeshPart) -> MeshPart:
         """The terrain without the triangles the road covers: all three corners at least
-        ``COVERED_MARGIN_M`` inside the road's edges, between its ends and below its
-        surface (the terrain there lies 2-4 cm under it). No ray from above can reach
-        them (one would have to run that margin sideways inside the few-cm gap), and
+        ``COVERED_MARGIN_M`` inside the road's edges, between its ends and at most 2 cm
+        above its surface (the terrain there lies at the sink under it, +-1.25 cm where a
+        0.5 m cell meets a 10 % grade). No ray from above can reach them (one would have
+        to run that margin sideways inside the few-cm gap; on a flush road they would
+        poke through the road in steps), and
         a ray over the road then meets one surface instead of two: 14 % less casting
         time for a window over the road (docs/BENCHMARKS.md)."""
         v = terrain.vertices.astype(float)
@@ -504,7 +453,7 @@ class World:
         s, _, dist, before, after = self._project(v[idx, 0], v[idx, 1])
         road_z = np.interp(s, self.s, self.centerline[:, 2])
         under = np.zeros(len(v), dtype=bool)
-        under[idx] = (dist <= half) & ~before & ~after & (v[idx, 2] < road_z - 0.005)
+        under[idx] = (dist <= half) & ~before & ~after & (v[idx, 2] < road_z + 0.02)
         keep = ~under[terrain.triangles].all(axis=1)
         return dataclasses.replace(terrain, triangles=np.ascontiguousarray(terrain.triangles[keep]),
                                    albedo=np.ascontiguousarray(terrain.albedo[keep]))  # fmt: skip
@@ -589,6 +538,7 @@ class World:
             "max_grade": round(float(np.abs(self.grade()).max()), 4),
             "n_triangles": int(sum(m.n_triangles for m in meshes)),
             "terrain_res_m": self._terrain.res,
+            **self.sides.facts(),  # the sink and the shoulder mix
         }
 
 
