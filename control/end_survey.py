@@ -4,8 +4,9 @@ it, and the end survey (what it records while hovering, and its verdict).
 Beyond every road end lies a flat cap at road height about the road's half width long,
 and depth alone cannot tell it from road. Hovering near the first end estimate, the
 guidance records each frame's measurements (``Survey.record``); the verdict
-(``survey_verdict``) takes the road's 3 cm lip in the height profile along the road's axis
-when there is one, else the end segmenter's mask rule, else the first estimate.
+(``survey_verdict``) takes the road's lip (a few cm; none on a flush road) in the height
+profile along the road's axis when there is one, else the end segmenter's mask rule, else
+the first estimate.
 """
 
 from __future__ import annotations

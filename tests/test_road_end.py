@@ -43,12 +43,26 @@ def test_find_end_step_without_a_lip_finds_nothing():
     assert find_end_step(along, z, cfg) is None
     assert find_end_step(along[:50], z[:50], cfg) is None  # too few points
     # level ground that starts rising 12 % at x = 0.5 (beyond a cap's rim): between the
-    # two fits this concave kink "drops" 2-5 cm, but the fit after it is not level
+    # two fits this concave kink "drops" 2-5 cm, but the fit after it is not level, and
+    # a bend without a step fits it as well as a step does
     along = rng.uniform(-7.5, 6.5, 40000)
     z = 0.12 * np.maximum(along - 0.5, 0.0) + rng.normal(0.0, 0.04, len(along))
     assert find_end_step(along, z, cfg) is None
-    cfg_any = dataclasses.replace(cfg, cap_slope_max=1.0)
-    assert find_end_step(along, z, cfg_any) is not None  # what the level test rules out
+    assert find_end_step(along, z, dataclasses.replace(cfg, cap_slope_max=1.0)) is None
+    # a flush road at 4 % uphill meeting the level cap at x = 0.4: a kink, no lip
+    z = 0.04 * np.minimum(along, 0.4) + rng.normal(0.0, 0.04, len(along))
+    assert find_end_step(along, z, cfg) is None
+
+
+@pytest.mark.parametrize("sink", [0.02, 0.05, 0.08])
+def test_find_end_step_takes_no_step_size(sink):
+    """Lips of 2-8 cm at the end of a 4 % grade are found at their place and size."""
+    rng = np.random.default_rng(4)
+    along = rng.uniform(-7.5, 6.5, 40000)
+    z = 0.04 * np.minimum(along, -1.0) - sink * (along >= -1.0) + rng.normal(0.0, 0.04, 40000)
+    found = find_end_step(along, z, LipConfig())
+    assert found is not None
+    assert found[0] == pytest.approx(-1.0, abs=0.15) and found[1] == pytest.approx(sink, abs=0.01)
 
 
 def test_road_axis_follows_a_bend():

@@ -7,9 +7,13 @@ three rays along the road leave the mask inside the image at about the same dist
 Beyond every road end lies a flat cap at road height about the road's half width long,
 and depth alone cannot tell it from road, so the mapping flight measures the end again
 from nearly straight above (the end survey). Its first test is the road's lip: the road
-surface lies 3 cm above that level cap, so a height profile along the road's axis
+surface lies above that level cap by as much as it lies above the ground beside it
+(flush to ~8 cm, varying from world to world), so a height profile along the road's axis
 (``RoadAxis``: a circular arc or a line fitted to the path flown, else to the centre lines
-seen while hovering) steps down at the end (``end_profile``, ``find_end_step``).
+seen while hovering) steps down at the end (``end_profile``, ``find_end_step``). The test
+takes no step size: a lip is a drop onto a level fit that stands out of the profile's own
+roughness and that no bend without a step explains. A flush road has none, and the
+guidance falls back on the end segmenter's mask.
 ``RoadEndMeter`` bundles these for the guidance, which decides when to use them.
 """
 
@@ -26,18 +30,25 @@ from uavguide.perception.numeric import median
 
 @dataclass(frozen=True)
 class LipConfig:
-    """The road's lip in the survey's height profile. The road surface lies 3 cm above the
-    flat ground around it, the cap beyond the end included; averaged over the survey
-    frames, the height profile along the road (a strip of +-``lateral_m``) drops by that
-    step where the road ends: a drop of ``min_m`` to ``max_m`` between one-sided line fits
-    ``side_m`` long."""
+    """The road's lip in the survey's height profile. The road surface lies some cm (0 on
+    a flush road) above the flat ground around it, the cap beyond the end included;
+    averaged over the survey frames, the height profile along the road (a strip of
+    +-``lateral_m``) drops by that step where the road ends: a drop between one-sided line
+    fits ``side_m`` long of at least ``min_m`` and ``rough_k`` times the fits' own RMS
+    residual (the step stands out of the profile's roughness), at most ``max_m``."""
 
     lateral_m: float = 2.0  # [m]
     bin_m: float = 0.2  # [m] profile bins (medians)
     side_m: float = 1.5  # [m] line fits each side of a candidate edge
-    min_m: float = 0.018  # [m] smaller drops are noise or the road's own shape
-    max_m: float = 0.045  # [m] larger ones are a ditch or a bank, not the road's lip
-    # (the lips found on 23 worlds measured 2.1-3.1 cm; a 5.9 cm one was a bank)
+    min_m: float = 0.015  # [m] smaller drops are noise, the road's own shape or a kink
+    # (a 4 % grade meeting the level cap: the fits beside it "drop" ~1.2 cm); a road this
+    # nearly flush has its end from the mask rule
+    rough_k: float = 4.0  # a drop this many times the fits' RMS residual: a step, not
+    # bumps (the cap and the road are smooth; the ground past the cap's rim is not)
+    bend_k: float = 2.5  # a step must fit this many residual sigmas better than a bend
+    # without one (a graded road meeting the level cap bends, and its fits "drop" too)
+    max_m: float = 0.12  # [m] larger ones are a ditch or a bank, not the road's lip (a
+    # road laid on the ground: a few cm of gravel or asphalt, a kerb-high one at most)
     cap_slope_max: float = 0.03  # [m/m] the fit after a lip lies on the cap, which is
     # level: a steeper one is ground rising beyond the cap's rim (a concave kink gives a
     # "drop" between the two fits too: seen on seeds 8 and 19, slope 0.13-0.14)
@@ -260,9 +271,10 @@ def find_end_step(along, z, cfg: LipConfig) -> tuple[float, float] | None:
     Bin medians every ``bin_m``; at each candidate x (half-bin steps, outwards from the
     search range's start) a line is fitted to the bins ``side_m`` before and another to
     those after; the drop is the first minus the second at x (slopes and the road's grade
-    cancel). The first x whose drop is within [min_m, max_m] and whose fit after it is
-    level (|slope| <= ``cap_slope_max``: the cap) starts the edge; the edge is the
-    largest such drop within 1 m after it."""
+    cancel). The first x whose drop is within [min_m, max_m], ``rough_k`` times the two
+    fits' larger RMS residual, and whose fit after it is level (|slope| <=
+    ``cap_slope_max``: the cap) starts the edge; the edge is the largest such drop within
+    1 m after it. The step's size comes from the profile alone: a flush road has none."""
     lo, hi = cfg.search_m
     side, b = cfg.side_m, cfg.bin_m
     edges = np.arange(lo - side, hi + side + 1e-9, b)
@@ -278,26 +290,55 @@ def find_end_step(along, z, cfg: LipConfig) -> tuple[float, float] | None:
         if len(vals) >= 20:
             med[i] = median(vals)
     good = np.isfinite(med)
-    xs, drops, level = [], [], []
+    xs, drops, level, rough = [], [], [], []
     for x in np.arange(lo, hi, b / 2):
         L = good & (centres >= x - side) & (centres < x)
         R = good & (centres >= x) & (centres < x + side)
         if L.sum() < 4 or R.sum() < 4:
             continue
-        left = np.polyval(np.polyfit(centres[L], med[L], 1), x)
+        fit_l = np.polyfit(centres[L], med[L], 1)
         fit_r = np.polyfit(centres[R], med[R], 1)
         xs.append(x)
-        drops.append(left - np.polyval(fit_r, x))
+        drops.append(np.polyval(fit_l, x) - np.polyval(fit_r, x))
         level.append(abs(fit_r[0]) <= cfg.cap_slope_max)
-    xs, drops, level = np.array(xs), np.array(drops), np.array(level, bool)
-    ok = level & (drops <= cfg.max_m)
-    start = np.flatnonzero(ok & (drops >= cfg.min_m))
+        rough.append(max(_rms(med[L] - np.polyval(fit_l, centres[L])),
+                         _rms(med[R] - np.polyval(fit_r, centres[R]))))  # fmt: skip
+    xs, drops, level, rough = np.array(xs), np.array(drops), np.array(level, bool), np.array(rough)
+    ok = level & (drops <= cfg.max_m) & (drops >= cfg.rough_k * rough) & (drops >= cfg.min_m)
+    # a graded road meeting the level cap bends without a step, yet the two fits beside
+    # the bend "drop" (by ~1 cm at 4 %): a step that a bend explains as well is none
+    ok[ok] = [not _bend_explains(centres[good], med[good], x, side, cfg.bend_k) for x in xs[ok]]
+    start = np.flatnonzero(ok)
     if len(start) == 0:
         return None
     x0 = xs[start[0]]
     near = (xs >= x0) & (xs <= x0 + 1.0) & ok
     j = int(np.argmax(np.where(near, drops, -np.inf)))
     return float(xs[j]), float(drops[j])
+
+
+def _bend_explains(c: np.ndarray, m: np.ndarray, x: float, side: float, k: float) -> bool:
+    """Whether a continuous bend (two lines meeting at a knot anywhere within ``side`` of
+    ``x``) fits the bin medians ``m`` at ``c`` (those within ``side`` of ``x``) about as
+    well as two lines with a step at ``x``: the step's gain in squared residual is under
+    ``k``^2 times the step model's residual variance."""
+    w = np.abs(c - x) < side
+    c, m = c[w], m[w]
+    left = c < x
+
+    def rss(A):
+        sol, *_ = np.linalg.lstsq(A, m, rcond=None)
+        return float(np.sum((m - A @ sol) ** 2))
+
+    one = np.ones(len(c))
+    step = rss(np.column_stack([one, c - x, left, (c - x) * left]))
+    bend = min(rss(np.column_stack([one, np.minimum(c - q, 0.0), np.maximum(c - q, 0.0)]))
+               for q in np.arange(c[1], c[-2], 0.05))  # knots between bins too  # fmt: skip
+    return bend - step < k**2 * step / max(len(c) - 4, 1)
+
+
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(r**2)))
 
 
 class RoadEndMeter:
