@@ -62,6 +62,12 @@ class LocaliserConfig:
     max_slope: float = 1.0  # [1/1] steeper terrain cells are left out of the fit
     inlier_m: float = 0.3  # [m] |residual| counted as an inlier (fitness)
     icp_distance_m: float = 1.0  # [m] ICP correspondence distance
+    # Only returns whose search neighbourhood is all known terrain take part: against a
+    # terrain that ends inside the frame (the summer flight's last few frames), a shift
+    # that moves more returns onto known cells would otherwise score better and bias the
+    # fit towards where the terrain is (``perception.terrain_odometry``). Off: every
+    # return on known terrain at each shift (the whole summer terrain, winter).
+    overlap_only: bool = False
     min_points: int = 300  # returns on known terrain needed
     min_fitness: float = 0.6  # inlier share needed
     max_rmse_m: float = 0.25  # [m] inlier rmse allowed
@@ -151,12 +157,32 @@ def _register_points(pts, pivot, terrain, cfg, seed) -> Registration:
     local = terrain.crop(lo[0], hi[0], lo[1], hi[1])
     if not local.known.any():
         return Registration(False, "no known terrain under the frame")
+    if cfg.overlap_only:
+        pts = _inside_known(pts, pivot, local, seed, cfg.search_m + local.res_m)
+        if len(pts) < cfg.min_points:
+            return Registration(False, f"too few returns inside the known terrain ({len(pts)}"
+                                f" < {cfg.min_points})", n_points=len(pts))  # fmt: skip
     coarse = _coarse_search(pts, pivot, local, cfg, seed)
     if coarse is None:
         return Registration(False, "too few returns on known terrain (coarse search)")
     if cfg.method == "icp":
         return _refine_icp(pts, pivot, local, cfg, coarse)
     return _refine_heightmap(pts, pivot, local, cfg, coarse)
+
+
+def _inside_known(pts, pivot, terrain: TerrainMap, seed, margin_m: float) -> np.ndarray:
+    """The points (moved by ``seed``) at least ``margin_m`` inside the known cells."""
+    from scipy.ndimage import binary_erosion
+
+    r = int(np.ceil(margin_m / terrain.res_m))
+    inner = binary_erosion(terrain.known, np.ones((2 * r + 1, 2 * r + 1), bool))
+    q = apply_offset(pts, pivot, seed)
+    row, col = terrain.cell_of(q[:, 0], q[:, 1])
+    i, j = np.round(row).astype(np.int64), np.round(col).astype(np.int64)
+    H, W = inner.shape
+    ok = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+    ok[ok] = inner[i[ok], j[ok]]
+    return pts[ok]
 
 
 def apply_offset(pts: np.ndarray, pivot: np.ndarray, offset) -> np.ndarray:
@@ -305,7 +331,11 @@ class MapLocaliser:
     map frame (module docstring): ``update`` registers a frame about the prediction and
     fuses it, ``correct`` moves a pose estimate into the map frame."""
 
-    def __init__(self, terrain: TerrainMap, config: LocaliserConfig = LocaliserConfig()):
+    def __init__(self, terrain: TerrainMap | None, config: LocaliserConfig = LocaliserConfig(),
+                 start_known: bool = False):  # fmt: skip
+        """``start_known``: the offset is exactly zero at the first update (a frame defined
+        by the estimate itself, ``perception.terrain_odometry``), not the stationary prior.
+        ``terrain`` may be replaced between updates (the same frame, more of it seen)."""
         self.terrain = terrain
         self.config = config
         c = config
@@ -314,7 +344,7 @@ class MapLocaliser:
         self._r_floor = np.array([c.meas_floor_xy_m, c.meas_floor_xy_m, c.meas_floor_z_m,
                                   math.radians(c.meas_floor_yaw_deg)]) ** 2  # fmt: skip
         self.x = np.zeros(4)  # offset: dx, dy, dz [m], dyaw [rad]
-        self.P = np.diag(self._q)  # (4, 4) its covariance: the stationary prior
+        self.P = np.diag(self._q) * (0.0 if start_known else 1.0)  # (4, 4) its covariance
         self.t: float | None = None  # [s] time of the state
         self.updates = 0  # registrations tried
         self.accepted = 0  # registrations fused
@@ -344,6 +374,24 @@ class MapLocaliser:
             self.P = phi**2 * self.P + (1.0 - phi**2) * np.diag(self._q)
         if self.t is None or t > self.t:
             self.t = float(t)
+
+    def propagate(self, t: float, delta, var) -> None:
+        """Dead reckoning to ``t`` [s]: the offset moves by ``delta`` (dx, dy, dz [m], dyaw
+        [rad], ``DeadReckoning.step``: the GNSS/INS estimate's wander the velocity estimate
+        and the gyro see) and its variance grows by ``var``; it still relaxes to zero with
+        tau, its variance kept within the stationary prior. Used every tick in place of
+        ``predict``'s random walk, which the wander would otherwise have to be."""
+        self.x = self.x + np.asarray(delta, float)
+        self.x[3] = wrap_angle(self.x[3])
+        self.P = self.P + np.diag(np.asarray(var, float))
+        if self.t is not None and t > self.t:
+            phi = math.exp(-(t - self.t) / self.config.tau_s)
+            self.x = phi * self.x
+            self.P = phi**2 * self.P
+        if self.t is None or t > self.t:
+            self.t = float(t)
+        d = np.sqrt(np.minimum(np.diag(self.P), self._q) / np.maximum(np.diag(self.P), 1e-30))
+        self.P = d[:, None] * self.P * d[None, :]
 
     def search_radius_m(self) -> float:
         """[m] coarse search half-width: 3 sigma of the predicted (dx, dy), at least 0.5 m."""
@@ -415,3 +463,37 @@ class MapLocaliser:
         T[:3, :3] = Rz @ T[:3, :3]
         T[:3, 3] += (dx, dy, dz)
         return T
+
+
+class DeadReckoning:
+    """The offset's change between ticks from the drone's inertial side.
+
+    The offset map-minus-estimate moves when the GNSS/INS estimate wanders: between two
+    ticks the estimate moves by the drone's motion plus its error's change, while the
+    velocity estimate (its own, smaller error) and the gyro integrate the motion alone. So
+    the offset changes by -(estimate's change - integrated motion), known to the velocity
+    error's integral (variance ``sigma_v^2 tau_v`` a second: between the short-time
+    ``(sigma_v dt)^2`` and the long-run ``2 sigma_v^2 tau_v``) and the gyro's
+    (``gyro_sigma_dps^2`` a second)."""
+
+    def __init__(self, sigma_v_mps: float, tau_v_s: float, gyro_sigma_dps: float = 0.01):
+        self.var_v = max(sigma_v_mps, 1e-3) ** 2 * max(tau_v_s, 1e-3)  # [m^2/s]
+        self.var_yaw = math.radians(gyro_sigma_dps) ** 2  # [rad^2/s]
+        self._last: tuple | None = None
+
+    def step(self, t: float, pose_est: camera.Pose, v_est, yaw_rate: float):
+        """(delta (4,), var (4,)) of the offset since the last call, or None at the first
+        (``pose_est``: the GNSS/INS pose now; ``v_est`` its velocity estimate [m/s], the
+        motion integrated by the trapezoid rule; ``yaw_rate`` the gyro's mean rate [rad/s]
+        over the interval that ends now)."""
+        now = (float(t), np.array([pose_est.x, pose_est.y, pose_est.z]), float(pose_est.yaw),
+               np.asarray(v_est, float), float(yaw_rate))  # fmt: skip
+        last, self._last = self._last, now
+        if last is None or now[0] <= last[0]:
+            return None
+        dt = now[0] - last[0]
+        moved = now[1] - last[1] - 0.5 * (now[3] + last[3]) * dt  # the estimate's wander
+        turned = wrap_angle(now[2] - last[2] - now[4] * dt)
+        delta = np.array([-moved[0], -moved[1], -moved[2], -turned])
+        var = np.array([self.var_v, self.var_v, self.var_v, self.var_yaw]) * dt
+        return delta, var

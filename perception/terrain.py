@@ -203,22 +203,33 @@ class TerrainBuilder:
         """The median over frames of each cell's per-frame median; ValueError if empty."""
         if not self._cells:
             raise ValueError("TerrainBuilder.build: no frame added a point")
-        keys = np.concatenate(self._cells)
-        vals = np.concatenate(self._values)
+        terrain = self._grid(self._cells, self._values)
+        log.info(
+            "terrain: %d frames, %d cells known of a %dx%d grid at %.2f m",
+            self.frames, int(terrain.known.sum()), terrain.shape[1], terrain.shape[0],
+            self.res_m,
+        )  # fmt: skip
+        return terrain
+
+    def recent(self, n: int) -> TerrainMap | None:
+        """The terrain of the last ``n`` frames alone (what the summer flight registers its
+        next frame to, ``perception.terrain_odometry``); None before the first frame."""
+        if not self._cells or n < 1:
+            return None
+        return self._grid(self._cells[-n:], self._values[-n:])
+
+    def _grid(self, cells: list, values: list) -> TerrainMap:
+        keys = np.concatenate(cells)
+        vals = np.concatenate(values)
         cells, med = _group_median(keys[:, 0], keys[:, 1], vals)
         r0, c0 = cells.min(axis=0)
         r1, c1 = cells.max(axis=0)
         heights = np.full((r1 - r0 + 1, c1 - c0 + 1), np.nan, dtype=np.float32)
         heights[cells[:, 0] - r0, cells[:, 1] - c0] = med
-        terrain = TerrainMap(
+        return TerrainMap(
             float(c0 * self.res_m), float(r0 * self.res_m), self.res_m, heights,
             self.frames, self.world,
         )  # fmt: skip
-        log.info(
-            "terrain: %d frames, %d cells known of a %dx%d grid at %.2f m",
-            self.frames, len(med), heights.shape[1], heights.shape[0], self.res_m,
-        )  # fmt: skip
-        return terrain
 
 
 def frame_points(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,

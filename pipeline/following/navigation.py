@@ -7,9 +7,12 @@ GNSS/INS has errors of its own (another day: ``datasets.sensors.PoseEstimator`` 
 frame is rendered whole and registered to the terrain (``perception.map_localise
 .MapLocaliser``: a height-map registration seeded by the estimate, fused in a Kalman
 filter of the offset map-minus-estimate), and every pose the loop decides on is the
-estimate moved by the filtered offset. ``localisation="gnss"`` (the ablation) uses the
-GNSS/INS estimate as if it were in the map's frame. With ``ideal`` sensors both flights'
-estimates are the truth, so the map's frame is the world's: nothing is registered.
+estimate moved by the filtered offset. Between registrations the offset is carried by
+dead reckoning (``perception.map_localise.DeadReckoning``): the GNSS/INS estimate's wander
+is its change less the motion its velocity estimate and the gyro integrate.
+``localisation="gnss"`` (the ablation) uses the GNSS/INS estimate as if it were in the
+map's frame. With ``ideal`` sensors both flights' estimates are the truth, so the map's
+frame is the world's: nothing is registered.
 """
 
 from __future__ import annotations
@@ -41,14 +44,17 @@ class DroneNavigation:
         self.estimator = PoseEstimator(cfg.sensors.profile, cfg.sensors.seed, "winter")
         self.every = cfg.registration_every
         self.localiser = None
+        self.dead_reckoning = None  # between registrations: the velocity estimate and gyro
         self.mode = "gnss" if self.estimator.profile.exact else cfg.localisation
         if self.mode == "map" and terrain is None:  # the commands check for the file first
             log.warning("localisation 'map' without a summer terrain: GNSS/INS only")
             self.mode = "gnss"
         if self.mode == "map":
-            from uavguide.perception.map_localise import MapLocaliser
+            from uavguide.perception.map_localise import DeadReckoning, MapLocaliser
 
             self.localiser = MapLocaliser(terrain, cfg.registration)
+            p = self.estimator.profile  # the velocity estimate's error model (its spec)
+            self.dead_reckoning = DeadReckoning(p.sigma_v_mps, p.tau_v_s)
         elif cfg.localisation == "map":
             log.info("ideal sensors: both flights' estimates are exact, nothing to register")
         self.gnss_pose: camera.Pose | None = None  # the GNSS/INS estimate now
@@ -68,6 +74,12 @@ class DroneNavigation:
         self.gnss_pose = self.estimator.estimate(camera.Pose(d.x, d.y, d.z, 0.0, 0.0, d.yaw), t)
         self._velocity = self.estimator.velocity((d.vx, d.vy, d.vz))
         self._yaw_rate = d.yaw_rate  # the gyro's: its error is negligible at these rates
+        if self.dead_reckoning is not None:
+            step = self.dead_reckoning.step(t, self.gnss_pose, self._velocity, self._yaw_rate)
+            if step is None:
+                self.localiser.predict(t)
+            else:
+                self.localiser.propagate(t, *step)
         self._to_map()
 
     def _to_map(self) -> None:

@@ -11,6 +11,7 @@ from uavguide.perception.road.centreline import RoadViewConfig
 from uavguide.perception.road.mapper import MapperConfig
 from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.perception.road.road_end import LipConfig
+from uavguide.perception.terrain_odometry import OdometryConfig
 
 SEGMENTERS = ("plane", "learned")
 
@@ -48,6 +49,11 @@ class MappingConfig:
     # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
     # depth in a height grid of this cell size, what the winter drone registers to
     terrain_res_m: float = 0.5  # [m]
+    # Each map frame is registered to the terrain of the map frames just before it
+    # (perception.terrain_odometry) and the flight decides, maps and lays the terrain in
+    # that locally rigid frame; False: the GNSS/INS estimate as it is (the ablation).
+    self_registration: bool = True
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     # the drone's pose estimate (GNSS/INS; datasets.sensors): profile "ideal" | "sitl" |
     # "gnss" and the seed of its errors (the summer flight draws its own)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)

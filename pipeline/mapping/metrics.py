@@ -16,10 +16,13 @@ binned, ``flight_binning``), ``max_height_above_ground_m`` (true, the rule is 20
 ``map_worker_cpu_ms`` and ``render_process_cpu_ms`` (the map worker's and the render
 process's CPU per tick: with the loop's, what the flight asks of the machine's cores),
 ``sensors`` (the pose estimate's profile), ``pose_error_mean_m`` / ``_max_m`` (the
-estimate's horizontal error over the flight), ``centerline_error_aligned_mean_m`` /
-``_max_m`` (the same errors after the best rigid 2D fit of the map to the true road,
-``rigid_fit_2d``: the map is in the summer estimate's frame, and absolute error cannot
-beat the GNSS) and ``map_alignment`` (that fit: shift [m] and rotation [deg]).
+horizontal error of the estimate the flight decides on, the map's frame, over the
+flight), ``self_registration`` (the map frames registered to the frames before them,
+``perception.terrain_odometry``: counts, rate, ms a call; None when off or exact),
+``centerline_error_aligned_mean_m`` / ``_max_m`` (the same errors after the best rigid
+2D fit of the map to the true road, ``rigid_fit_2d``: the map is in the summer
+estimate's frame, and absolute error cannot beat the GNSS) and ``map_alignment`` (that
+fit: shift [m] and rotation [deg]).
 """
 
 from __future__ import annotations
@@ -164,6 +167,7 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "sensors_seed": cfg.sensors.seed,
         "pose_error_mean_m": pose_mean,
         "pose_error_max_m": pose_max,
+        "self_registration": (None if res.get("odometry") is None else res["odometry"].summary()),
         "road_iou_mean": float(np.mean(res["ious"])) if res["ious"] else None,
         "iou_frames": len(res["ious"]),
         "flight_time_s": sim,
