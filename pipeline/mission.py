@@ -254,8 +254,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--map-set", dest="map_overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="mapping config override")  # fmt: skip
     parser.add_argument("--car-paint", metavar="SPEC",
-                        help="the car's paint: red (default), white, black, silver, grey, blue, "
-                        "green, yellow, orange or r,g,b in [0, 1]")  # fmt: skip
+                        help="the car's paint: white, black, silver, grey, red, blue, green, "
+                        "yellow, orange, r,g,b in [0, 1], or world (default: red in "
+                        "world1-3, the world's own in seed:N and road:PATH)")  # fmt: skip
     args = parser.parse_args(argv)
     keys = {k: v for k, v in FLAG_KEYS.items() if k != "world"}  # --world names the batch
     overrides = list(args.overrides) + flag_overrides(args, keys)

@@ -85,9 +85,22 @@ def test_dataset_paint_random_per_frame_and_fixed_paint_leaves_the_rest(tmp_path
 def test_follow_config_takes_one_paint():
     from uavguide.pipeline.following.config import FollowConfig
 
-    assert FollowConfig().car_paint == "red"  # the Prius's own: runs stay as they were
+    assert FollowConfig().car_paint == "world"  # the world's own car
     assert FollowConfig(car_paint="0.2,0.3,0.4").car_paint == "0.2,0.3,0.4"
     with pytest.raises(ValueError, match="one paint"):
         FollowConfig(car_paint="random")  # a run's car wears one paint throughout
     with pytest.raises(ValueError, match="'pink'"):
         FollowConfig(car_paint="pink")
+
+
+def test_world_paint_is_red_in_named_worlds_and_the_worlds_own_elsewhere():
+    from uavguide.car import world_paint
+    from uavguide.pipeline.following.config import FollowConfig, car_paint_rgb
+
+    assert world_paint("world2") == PAINTS["red"]
+    seeds = [world_paint(f"seed:{i}") for i in range(1, 41)]
+    assert seeds == [world_paint(f"seed:{i}") for i in range(1, 41)]  # fixed per world
+    classes = Counter(paint_class(rgb) for rgb in seeds)
+    assert len(classes) >= 5, classes  # seed:N worlds have cars of many colours
+    assert car_paint_rgb(FollowConfig(world="seed:3")) == world_paint("seed:3")
+    assert car_paint_rgb(FollowConfig(world="seed:3", car_paint="white")) == PAINTS["white"]

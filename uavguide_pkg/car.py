@@ -117,6 +117,22 @@ def parse_paint(spec, rng=None) -> tuple[float, float, float]:
     return rgb
 
 
+WORLD_PAINT = "world"  # the paint of the world's own car (``world_paint``)
+
+
+def world_paint(world_name: str) -> tuple[float, float, float]:
+    """The car's paint in a world: the Prius's red in the named worlds (world1-3); in a
+    generated world (``seed:N``, ``road:PATH``, any name with a ':') one drawn by
+    ``random_paint`` from the world's name, so each has a car of its own colour."""
+    if ":" not in world_name:
+        return PAINTS["red"]
+    import zlib
+
+    import numpy as np
+
+    return random_paint(np.random.default_rng(zlib.crc32(world_name.encode())))
+
+
 def check_paint(spec: str) -> str:
     """``spec`` if ``parse_paint`` accepts it (for configs and argparse), else ValueError."""
     parse_paint(spec, rng=0)

@@ -185,8 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--allow-foreign-map", action="store_true",
                         help="drive a map whose start is not at the launch pad")  # fmt: skip
     parser.add_argument("--car-paint", metavar="SPEC",
-                        help="the car's paint: red (default), white, black, silver, grey, blue, "
-                        "green, yellow, orange or r,g,b in [0, 1]")  # fmt: skip
+                        help="the car's paint: white, black, silver, grey, red, blue, green, "
+                        "yellow, orange, r,g,b in [0, 1], or world (default: red in "
+                        "world1-3, the world's own in seed:N and road:PATH)")  # fmt: skip
     args = parser.parse_args(argv)
     overrides = list(args.overrides) + flag_overrides(args, FLAG_KEYS)
     overrides += sensor_overrides(args.sensors, args.seed)

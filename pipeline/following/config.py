@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from uavguide.car import check_paint
+from uavguide.car import WORLD_PAINT, check_paint, parse_paint, world_paint
 from uavguide.control.drone import FollowerGains
 from uavguide.control.longitudinal import SpeedGains
 from uavguide.control.stanley import StanleyGains
@@ -42,9 +42,10 @@ class FollowConfig:
     height: int = 240  # [px]
     hfov_deg: float = 60.0
     noise_model: str = "stereo"  # depth noise: "stereo" | "none"
-    # the car's body paint: red, white, black, silver, grey, blue, green, yellow, orange or
-    # "r,g,b" in [0, 1] (uavguide.car.parse_paint); red is the Prius's own
-    car_paint: str = "red"
+    # the car's body paint: red, white, black, silver, grey, blue, green, yellow, orange,
+    # "r,g,b" in [0, 1] (uavguide.car.parse_paint), or "world": the world's own car (red
+    # in world1-3, drawn from the name in seed:N and road:PATH worlds, car.world_paint)
+    car_paint: str = "world"
     # car control
     speed_profile: str = "physical"  # "physical" | "seed"
     gains: str = "default"  # "default" (``stanley`` below) | "seed" (the seed's gains)
@@ -126,7 +127,8 @@ class FollowConfig:
              "must be 'learned', 'seed-contour' or 'seed-yolo-contour'")  # fmt: skip
         need(self.noise_model in ("none", "stereo"), "noise_model", "must be 'none' or 'stereo'")
         need(self.car_paint != "random", "car_paint", "must be one paint, not 'random'")
-        check_paint(self.car_paint)
+        if self.car_paint != WORLD_PAINT:
+            check_paint(self.car_paint)
         for name in ("camera_hz", "control_hz", "physics_hz", "speed_cap", "a_lat_max",
                      "a_accel", "a_brake", "lost_timeout_s", "stop_decel", "max_time_s",
                      "acquire_timeout_s"):  # fmt: skip
@@ -147,3 +149,10 @@ class FollowConfig:
         need(self.path_smoothing >= 0, "path_smoothing", "must be >= 0 (0: interpolate)")
         need(self.seed >= 0, "seed", "must be an integer >= 0")
         need(self.detector_threads >= 1, "detector_threads", "must be >= 1")
+
+
+def car_paint_rgb(cfg: FollowConfig) -> tuple[float, float, float]:
+    """The car's body albedo (r, g, b) of a run: ``car_paint`` parsed, or the world's own."""
+    if cfg.car_paint == WORLD_PAINT:
+        return world_paint(cfg.world)
+    return parse_paint(cfg.car_paint)

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uavguide.car import PRIUS, parse_paint
+from uavguide.car import PRIUS
 from uavguide.control.drone import CameraView, DroneLimits, DroneModel, follow_command
 from uavguide.control.longitudinal import SpeedController
 from uavguide.control.speed_profile import SpeedLimits, physical_profile, seed_profile
@@ -60,7 +60,7 @@ from uavguide.perception.detection.window import car_box_corners, detection_wind
 from uavguide.perception.localize import ground_below_camera
 from uavguide.perception.tracker import CarTracker
 from uavguide.pipeline.following.camera import DroneCamera
-from uavguide.pipeline.following.config import FollowConfig
+from uavguide.pipeline.following.config import FollowConfig, car_paint_rgb
 from uavguide.pipeline.following.metrics import LOG_COLUMNS
 from uavguide.pipeline.following.navigation import REGISTRATION_COLUMNS, DroneNavigation
 from uavguide.pipeline.following.sensing import CarSensor, Measurement
@@ -150,7 +150,7 @@ class FollowLoop:
         self.timer = _Timer()
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
                           look="winter", noise=NoiseConfig(model=cfg.noise_model),
-                          seed=cfg.seed, car_paint=parse_paint(cfg.car_paint))  # fmt: skip
+                          seed=cfg.seed, car_paint=car_paint_rgb(cfg))  # fmt: skip
         outputs = ("depth", "rgb") if video is not None or (
             detector is not None and detector.needs_rgb) else ("depth",)  # fmt: skip
         # first: a render process of its own starts while the rest sets up

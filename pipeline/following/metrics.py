@@ -45,8 +45,10 @@ import math
 import numpy as np
 
 from uavguide.angles import wrap_angle
+from uavguide.car import paint_class
 from uavguide.control.speed_profile import REFERENCE_LIMITS, physical_profile, profile_time
 from uavguide.control.trajectory import Trajectory
+from uavguide.pipeline.following.config import car_paint_rgb
 from uavguide.pipeline.mapping.metrics import rigid_fit_2d
 from uavguide.rules import MAX_HEIGHT_M
 
@@ -189,6 +191,9 @@ def score_run(world, loop, raw: dict) -> tuple[dict, dict[str, np.ndarray]]:
         "render_process_cpu_ms": round(1e3 * raw.get("render_cpu_s", 0.0) / ticks, 3),
     }
     metrics.update(_navigation_scores(world, loop, raw, log, scored))
+    rgb = car_paint_rgb(loop.cfg)
+    metrics["car_paint"] = {"spec": loop.cfg.car_paint, "rgb": list(rgb),
+                            "class": paint_class(rgb)}  # fmt: skip
     return metrics, log
 
 
