@@ -20,6 +20,7 @@ their sources.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -128,11 +129,24 @@ class SensorsConfig:
 
     profile: str = "sitl"  # "ideal" | "sitl" | "gnss"
     seed: int = 0  # every flight draws its own errors from it (see ``PoseEstimator``)
+    # [m] > 0: the profile's horizontal sigma replaced (the GNSS sweep, docs/SENSING.md)
+    sigma_xy_m: float = 0.0
 
     def __post_init__(self):
         if self.profile not in PROFILES:
             raise ValueError(f"sensors.profile={self.profile!r}: must be one of "
                              f"{', '.join(PROFILES)}")  # fmt: skip
+        if not self.sigma_xy_m >= 0:
+            raise ValueError(f"sensors.sigma_xy_m={self.sigma_xy_m!r}: must be >= 0 "
+                             "(0: the profile's)")  # fmt: skip
+
+    def sensor_profile(self) -> SensorProfile:
+        """The profile, with ``sigma_xy_m`` in place of its own when set."""
+        p = PROFILES[self.profile]
+        if self.sigma_xy_m > 0:
+            p = dataclasses.replace(p, name=f"{p.name}@{self.sigma_xy_m:g}m",
+                                    sigma_xy_m=float(self.sigma_xy_m))  # fmt: skip
+        return p
 
 
 def gauss_markov_step(e: np.ndarray, dt: float, sigma: np.ndarray, tau: np.ndarray,

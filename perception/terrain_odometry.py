@@ -11,15 +11,14 @@ a blurred terrain and reads metre-sized shifts along the road out of it.
 (``perception.map_localise.register_frame``, the winter's height-map method) to the
 terrain of the last ``window`` map frames (``TerrainBuilder.recent``), each laid at its
 corrected pose, and filters the offset map-frame-minus-estimate with the winter's Kalman
-filter (``MapLocaliser``), here with one day's GNSS/INS error as its process (the profile's
-sigma and tau: the frame follows the estimate over minutes) and a registration's noise as
-small as a consecutive frame's fit allows. The offset starts at zero: the map's frame is
-the estimate's at the first frame. Every pose the summer flight decides on, the map's
-frames and the terrain are the estimate moved by that offset.
-
-The frame still follows the GNSS/INS on the scale of its correlation time, so the map keeps
-the estimate's absolute error (``centerline_error_mean_m``); what it loses is the jitter
-between neighbouring frames, which is what the winter registration needs.
+filter (``MapLocaliser``). Between map frames the offset is carried by dead reckoning
+(``DeadReckoning``: the estimate's wander is its change less what the velocity estimate
+and the gyro integrate), and it relaxes to zero with ``follow_tau_s``: the map's frame is
+the estimate's at the first frame, follows the GNSS/INS over tens of seconds, and is rigid
+over the seconds a spot stays in view. The map keeps the estimate's absolute error
+(``centerline_error_mean_m``); what it loses is the jitter between neighbouring frames,
+which is what the winter registration needs. Every pose the summer flight decides on, the
+map's frames and the terrain are the estimate moved by the offset.
 """
 
 from __future__ import annotations
@@ -55,12 +54,19 @@ class OdometryConfig:
     """The summer self-registration's knobs."""
 
     window: int = 8  # [map frames] the local terrain: ~2.4 s at 3.3 Hz, 14 m at 6 m/s
+    # [s] the map's frame follows the GNSS/INS on time scales beyond this (the offset's
+    # relaxation), and the registrations and dead reckoning within it: a spot stays in view
+    # ~2.5 s, and dead reckoning alone drifts ~0.45 m in 10 s (the ``gnss`` profile's
+    # velocity error), so the frame is rigid where it is seen and keeps GNSS's absolute error
+    follow_tau_s: float = 10.0
     min_frames: int = 2  # [map frames] in the window before a frame is registered
     registration: LocaliserConfig = field(default_factory=_consecutive)
 
     def __post_init__(self):
         if self.window < 1:
             raise ValueError(f"OdometryConfig.window = {self.window!r}: must be >= 1")
+        if not self.follow_tau_s > 0:
+            raise ValueError(f"OdometryConfig.follow_tau_s = {self.follow_tau_s!r}: must be > 0")
         if not 1 <= self.min_frames <= self.window:
             raise ValueError(f"OdometryConfig.min_frames = {self.min_frames!r}: must be in "
                              f"[1, window = {self.window}]")  # fmt: skip

@@ -141,3 +141,37 @@ def test_config_rejects_bad_values():
         LocaliserConfig(method="sift")
     with pytest.raises(ValueError, match="LocaliserConfig.tau_s"):
         LocaliserConfig(tau_s=0.0)
+
+
+def test_dead_reckoning_carries_the_offset_through_the_estimates_wander():
+    # The estimate wanders 0.1 m a tick (white increments); the velocity estimate and the
+    # gyro see the true motion: the corrected pose follows the truth plus the offset's
+    # start, not the wander, and its variance grows only by the velocity error's.
+    from uavguide.perception.map_localise import DeadReckoning
+
+    rng = np.random.default_rng(0)
+    loc = MapLocaliser(None, LocaliserConfig(), start_known=True)
+    dr = DeadReckoning(sigma_v_mps=0.1, tau_v_s=1.0)
+    err = np.zeros(4)
+    dt, v = 0.1, np.array([5.0, 1.0, 0.2])
+    first = None
+    for k in range(100):
+        t = k * dt
+        truth = camera.Pose(*(v * t), 0.0, 0.0, 0.3 + 0.05 * t)
+        err = err + rng.normal(0.0, 1.0, 4) * (0.1, 0.1, 0.1, math.radians(0.1))
+        est = camera.Pose(truth.x + err[0], truth.y + err[1], truth.z + err[2], 0.0, 0.0,
+                          truth.yaw + err[3])  # fmt: skip
+        step = dr.step(t, est, v, 0.05)
+        if step is None:
+            loc.predict(t)
+        else:
+            loc.propagate(t, *step)
+        c = loc.correct(est)
+        got = np.array([c.x - truth.x, c.y - truth.y, c.z - truth.z, c.yaw - truth.yaw])
+        first = got if first is None else first
+    # the estimate's own error has wandered off (0.47 m here); the corrected one stays near
+    # its start: it only leaks towards the estimate with the relaxation (tau 60 s)
+    assert np.linalg.norm(err[:2]) > 0.3
+    assert np.linalg.norm((got - first)[:3]) < 0.2 * np.linalg.norm((err - first)[:3])
+    assert abs(got[3] - first[3]) < 0.2 * abs(err[3] - first[3])
+    assert loc.P[0, 0] < 0.1**2 * 1.0 * 10.0  # sigma_v^2 tau_v a second, over 10 s

@@ -13,6 +13,7 @@ from uavguide.car import WORLD_PAINT, check_paint, parse_paint, world_paint
 from uavguide.control.drone import FollowerGains
 from uavguide.control.longitudinal import SpeedGains
 from uavguide.control.stanley import StanleyGains
+from uavguide.datasets.noise import NoiseConfig
 from uavguide.datasets.sensors import SensorsConfig
 from uavguide.perception.localize import LocalizeConfig
 from uavguide.perception.map_localise import LocaliserConfig
@@ -42,6 +43,8 @@ class FollowConfig:
     height: int = 240  # [px]
     hfov_deg: float = 60.0
     noise_model: str = "stereo"  # depth noise: "stereo" | "none"
+    # [px] the stereo model's disparity error (datasets.noise.NoiseConfig; the noise sweep)
+    noise_subpixel_px: float = NoiseConfig.subpixel_px
     # the car's body paint: red, white, black, silver, grey, blue, green, yellow, orange,
     # "r,g,b" in [0, 1] (uavguide.car.parse_paint), or "world": the world's own car (red
     # in world1-3, drawn from the name in seed:N and road:PATH worlds, car.world_paint)

@@ -149,8 +149,9 @@ class FollowLoop:
         self.dt = 1.0 / cfg.control_hz
         self.timer = _Timer()
         rc = RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
-                          look="winter", noise=NoiseConfig(model=cfg.noise_model),
-                          seed=cfg.seed, car_paint=car_paint_rgb(cfg))  # fmt: skip
+                          look="winter", seed=cfg.seed, car_paint=car_paint_rgb(cfg),
+                          noise=NoiseConfig(model=cfg.noise_model,
+                                            subpixel_px=cfg.noise_subpixel_px))  # fmt: skip
         outputs = ("depth", "rgb") if video is not None or (
             detector is not None and detector.needs_rgb) else ("depth",)  # fmt: skip
         # first: a render process of its own starts while the rest sets up

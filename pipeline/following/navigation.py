@@ -41,7 +41,7 @@ class DroneNavigation:
     frame; ``register`` fuses a whole frame's depth with the terrain."""
 
     def __init__(self, cfg, terrain=None):
-        self.estimator = PoseEstimator(cfg.sensors.profile, cfg.sensors.seed, "winter")
+        self.estimator = PoseEstimator(cfg.sensors.sensor_profile(), cfg.sensors.seed, "winter")
         self.every = cfg.registration_every
         self.localiser = None
         self.dead_reckoning = None  # between registrations: the velocity estimate and gyro

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from uavguide.control.drone import DroneLimits
 from uavguide.control.guidance_config import GuidanceConfig
+from uavguide.datasets.noise import NoiseConfig
 from uavguide.datasets.sensors import SensorsConfig
 from uavguide.perception.road.centreline import RoadViewConfig
 from uavguide.perception.road.mapper import MapperConfig
@@ -41,6 +42,8 @@ class MappingConfig:
     height: int = 240  # [px]
     hfov_deg: float = 60.0
     noise_model: str = "stereo"  # depth noise: "stereo" | "none"
+    # [px] the stereo model's disparity error (datasets.noise.NoiseConfig; the noise sweep)
+    noise_subpixel_px: float = NoiseConfig.subpixel_px
     # which cross sections go into the map: those whose midpoint is on the mask's medial
     # axis (within ``section_tol_cells``), not behind the launch pad ...
     section_tol_cells: float = 1.2  # [grid cells]
@@ -49,10 +52,12 @@ class MappingConfig:
     # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
     # depth in a height grid of this cell size, what the winter drone registers to
     terrain_res_m: float = 0.5  # [m]
-    # Each map frame is registered to the terrain of the map frames just before it
+    # True: each map frame is registered to the terrain of the map frames just before it
     # (perception.terrain_odometry) and the flight decides, maps and lays the terrain in
-    # that locally rigid frame; False: the GNSS/INS estimate as it is (the ablation).
-    self_registration: bool = True
+    # that frame. Measured on world1 with gnss sensors (docs/SENSING.md), it makes the
+    # winter's cross-track no better and the map worse (the frame drifts from the GNSS/INS
+    # by metres), so the default is the GNSS/INS estimate as it is.
+    self_registration: bool = False
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     # the drone's pose estimate (GNSS/INS; datasets.sensors): profile "ideal" | "sitl" |
     # "gnss" and the seed of its errors (the summer flight draws its own)

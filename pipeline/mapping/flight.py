@@ -96,8 +96,9 @@ def render_config(cfg: MappingConfig):
     from uavguide.datasets.render import RenderConfig
 
     return RenderConfig(width=cfg.width, height=cfg.height, hfov_deg=cfg.hfov_deg,
-                        look="summer", noise=NoiseConfig(model=cfg.noise_model),
-                        seed=cfg.seed)  # fmt: skip
+                        look="summer", seed=cfg.seed,
+                        noise=NoiseConfig(model=cfg.noise_model,
+                                          subpixel_px=cfg.noise_subpixel_px))  # fmt: skip
 
 
 def flight_binning(guidance: Guidance, cfg: MappingConfig) -> int:
@@ -245,7 +246,7 @@ def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process, e
 
 
 def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> dict:
-    estimator = PoseEstimator(cfg.sensors.profile, cfg.sensors.seed, "summer")
+    estimator = PoseEstimator(cfg.sensors.sensor_profile(), cfg.sensors.seed, "summer")
     recorder = CameraRecorder() if cfg.bag else None  # the frames for RUN/bag/
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
                                                    render_process, estimator)  # fmt: skip
@@ -356,7 +357,7 @@ def _odometry(cfg: MappingConfig, estimator: PoseEstimator) -> TerrainOdometry |
     if p.exact or not cfg.self_registration:
         return None
     filt = odometry_filter(cfg.odometry.registration, p.sigma_xy_m, p.sigma_z_m,
-                           p.sigma_yaw_deg, p.tau_xy_s)  # fmt: skip
+                           p.sigma_yaw_deg, cfg.odometry.follow_tau_s)  # fmt: skip
     return TerrainOdometry(cfg.odometry, filt, DeadReckoning(p.sigma_v_mps, p.tau_v_s))
 
 
