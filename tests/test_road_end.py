@@ -65,6 +65,19 @@ def test_find_end_step_takes_no_step_size(sink):
     assert found[0] == pytest.approx(-1.0, abs=0.15) and found[1] == pytest.approx(sink, abs=0.01)
 
 
+def test_find_end_step_on_a_steep_descent_onto_the_cap():
+    """A 10 % descent whose 3 cm lip is blurred over 0.2 m (as seen on seed 1): a convex
+    bend fits it about as well as a step, but a convex bend reads as a rise, not a drop,
+    so the lip stands."""
+    rng = np.random.default_rng(6)
+    along = rng.uniform(-7.5, 6.5, 40000)
+    ramp = np.clip((along + 1.1) / 0.2, 0.0, 1.0)  # the lip from x = -1.1 to -0.9
+    z = -0.1 * np.minimum(along, -1.0) - 0.03 * ramp + rng.normal(0.0, 0.04, 40000)
+    found = find_end_step(along, z, LipConfig())
+    assert found is not None and found[0] == pytest.approx(-1.0, abs=0.2)
+    assert found[1] == pytest.approx(0.03, abs=0.012)
+
+
 def test_road_axis_follows_a_bend():
     """Centre points on a 20 m circle before the estimate: the axis is that circle,
     (along, lateral) are arc length and offset, and ``point`` inverts them."""

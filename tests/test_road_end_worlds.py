@@ -12,7 +12,7 @@ import pytest
 from uavguide.control.end_survey import Survey, survey_verdict
 from uavguide.control.guidance_config import GuidanceConfig
 from uavguide.datasets.render import RenderConfig, Renderer
-from uavguide.datasets.world import World, WorldConfig
+from uavguide.datasets.world import World, WorldConfig, load_world
 from uavguide.perception import camera
 from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.perception.road.road_end import (
@@ -65,6 +65,37 @@ def test_the_lip_is_found_whatever_the_sink(sink_m):
     x, drop = found
     assert x == pytest.approx(-ESTIMATE_PAST_END_M, abs=0.3)
     assert 0.6 * sink_m <= drop <= 1.2 * sink_m  # pixels straddling the lip blur it
+
+
+@functools.lru_cache(maxsize=2)
+def _whole_world_profile(name: str):
+    """(world, along, z): the profile of 10 full frames (640 x 480) from 17 m above, 1 m
+    before an estimate ``ESTIMATE_PAST_END_M`` past the true end of a whole world."""
+    world = load_world(name)
+    end, d, z_end = _end(world)
+    first = end + ESTIMATE_PAST_END_M * d
+    r = Renderer(world, RenderConfig())
+    axis, cfg = RoadAxis(first, d), LipConfig()
+    along, z = [], []
+    for k in range(10):
+        pose = camera.Pose(first[0] - d[0] + 0.1 * k, first[1] - d[1], z_end + 17.0, 0.0, 0.0,
+                           math.atan2(d[1], d[0]))  # fmt: skip
+        depth = r.render(pose, rng=k, outputs=("depth",)).depth
+        a, h = end_profile(depth, r.K, camera.world_from_camera(pose), axis, cfg)
+        along.append(a)
+        z.append(h)
+    return world, np.concatenate(along), np.concatenate(z)
+
+
+def test_the_lip_of_a_steep_descent_onto_the_cap():
+    """seed:1 descends 10 % onto its cap and its 3.3 cm lip is blurred over a bin: a bend
+    fits it about as well as a step, but a descending (convex) bend reads as a rise
+    between one-sided fits, so it explains no drop and the lip stands."""
+    world, along, z = _whole_world_profile("seed:1")
+    found = find_end_step(along, z, LipConfig())
+    assert found is not None
+    assert found[0] == pytest.approx(-ESTIMATE_PAST_END_M, abs=0.3)
+    assert 0.6 * world.sides.road_sink_m <= found[1] <= 1.2 * world.sides.road_sink_m
 
 
 def _verdict(sink_m):

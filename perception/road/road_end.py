@@ -305,8 +305,8 @@ def find_end_step(along, z, cfg: LipConfig) -> tuple[float, float] | None:
                          _rms(med[R] - np.polyval(fit_r, centres[R]))))  # fmt: skip
     xs, drops, level, rough = np.array(xs), np.array(drops), np.array(level, bool), np.array(rough)
     ok = level & (drops <= cfg.max_m) & (drops >= cfg.rough_k * rough) & (drops >= cfg.min_m)
-    # a graded road meeting the level cap bends without a step, yet the two fits beside
-    # the bend "drop" (by ~1 cm at 4 %): a step that a bend explains as well is none
+    # a road rising onto the level cap bends without a step, yet the two fits beside the
+    # bend "drop" (by ~1 cm at 4 %): a step that such a bend explains as well is none
     ok[ok] = [not _bend_explains(centres[good], med[good], x, side, cfg.bend_k) for x in xs[ok]]
     start = np.flatnonzero(ok)
     if len(start) == 0:
@@ -318,23 +318,27 @@ def find_end_step(along, z, cfg: LipConfig) -> tuple[float, float] | None:
 
 
 def _bend_explains(c: np.ndarray, m: np.ndarray, x: float, side: float, k: float) -> bool:
-    """Whether a continuous bend (two lines meeting at a knot anywhere within ``side`` of
-    ``x``) fits the bin medians ``m`` at ``c`` (those within ``side`` of ``x``) about as
-    well as two lines with a step at ``x``: the step's gain in squared residual is under
-    ``k``^2 times the step model's residual variance."""
+    """Whether a concave bend (two lines meeting at a knot anywhere within ``side`` of
+    ``x``, the second less steep upwards) fits the bin medians ``m`` at ``c`` (those within
+    ``side`` of ``x``) about as well as two lines with a step at ``x``: the step's gain in
+    squared residual is under ``k``^2 times the step model's residual variance. Only a
+    concave bend reads as a drop between one-sided fits (a road rising onto the level
+    cap); a convex one (a road descending onto it) reads as a rise, so it explains no
+    drop, however well it fits a lip blurred over a bin."""
     w = np.abs(c - x) < side
     c, m = c[w], m[w]
     left = c < x
 
-    def rss(A):
+    def fit(A):
         sol, *_ = np.linalg.lstsq(A, m, rcond=None)
-        return float(np.sum((m - A @ sol) ** 2))
+        return float(np.sum((m - A @ sol) ** 2)), sol
 
     one = np.ones(len(c))
-    step = rss(np.column_stack([one, c - x, left, (c - x) * left]))
-    bend = min(rss(np.column_stack([one, np.minimum(c - q, 0.0), np.maximum(c - q, 0.0)]))
-               for q in np.arange(c[1], c[-2], 0.05))  # knots between bins too  # fmt: skip
-    return bend - step < k**2 * step / max(len(c) - 4, 1)
+    step, _ = fit(np.column_stack([one, c - x, left, (c - x) * left]))
+    bends = [fit(np.column_stack([one, np.minimum(c - q, 0.0), np.maximum(c - q, 0.0)]))
+             for q in np.arange(c[1], c[-2], 0.05)]  # knots between bins too  # fmt: skip
+    bend, sol = min(bends, key=lambda b: b[0])
+    return bool(sol[1] > sol[2]) and bend - step < k**2 * step / max(len(c) - 4, 1)
 
 
 def _rms(r: np.ndarray) -> float:
