@@ -43,8 +43,10 @@ class LipConfig:
     min_m: float = 0.015  # [m] smaller drops are noise, the road's own shape or a kink
     # (a 4 % grade meeting the level cap: the fits beside it "drop" ~1.2 cm); a road this
     # nearly flush has its end from the mask rule
-    rough_k: float = 4.0  # a drop this many times the fits' RMS residual: a step, not
-    # bumps (the cap and the road are smooth; the ground past the cap's rim is not)
+    rough_k: float = 5.0  # a drop this many times the fits' RMS residual: a step, not
+    # bumps (the cap and the road are smooth; the ground past the cap's rim is not) nor
+    # a bend (on 13 worlds' survey profiles 4 took seed 6's flush 9 % descent onto the cap
+    # for a 1.6 cm lip, 6 lost most real lips: a narrow margin)
     bend_k: float = 2.5  # a step must fit this many residual sigmas better than a bend
     # without one (a graded road meeting the level cap bends, and its fits "drop" too)
     max_m: float = 0.12  # [m] larger ones are a ditch or a bank, not the road's lip (a
