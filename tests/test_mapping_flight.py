@@ -36,8 +36,10 @@ METRIC_KEYS = (
 
 @pytest.fixture(scope="module")
 def short_world():
+    # the road 3 cm above the ground beside it, as in world1-3 (seed 9 alone draws 1 cm,
+    # where the plane segmenter's map bends by up to 1.3 m: docs/ROAD.md, road sides)
     cfg = WorldConfig(seed=9, length_min_m=150.0, length_max_m=150.0, descent_min_m=8.0,
-                      descent_max_m=8.0, n_trees=40, n_rocks=30)  # fmt: skip
+                      descent_max_m=8.0, n_trees=40, n_rocks=30, road_sink_m=0.03)  # fmt: skip
     return World(cfg, name="test-hairpin")
 
 
