@@ -67,9 +67,14 @@ class CarSensor:
         elif fix.ok:
             self.last_car_z = fix.z
             yaw = fix.yaw if math.isfinite(fix.yaw) else None
-            if yaw is not None and getattr(self.detector, "heading_is_axis", False):
-                yaw = resolve_axis(yaw, self._reference_yaw(predicted, fix))
-                m.heading_image = camera.image_heading(yaw, T_cw)  # resolved, for drawing
+            # From above, a dark car's front and back look alike now and then, and an
+            # axis-only detector gives no front at all: a heading more than 90 deg off the
+            # track's (or at the first fix the map's direction of travel) is turned round.
+            if yaw is not None:
+                resolved = resolve_axis(yaw, self._reference_yaw(predicted, fix))
+                if resolved != yaw:
+                    yaw = resolved
+                    m.heading_image = camera.image_heading(yaw, T_cw)  # for drawing
             m.xyyaw = (fix.x, fix.y, yaw)
         return m
 
@@ -84,8 +89,8 @@ class CarSensor:
         return abs(lateral) <= self.cfg.map_gate_m
 
     def _reference_yaw(self, predicted, fix) -> float:
-        """Heading an axis-only detection is resolved against: the track's, or before the
-        first fix the map's direction of travel where the car is (it drives forward)."""
+        """Heading a detection is resolved against (up to 180 deg): the track's, or before
+        the first fix the map's direction of travel where the car is (it drives forward)."""
         if predicted is not None and predicted.initialized:
             return predicted.yaw
         s, _ = self.path.project(fix.x, fix.y)
