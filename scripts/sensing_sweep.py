@@ -77,22 +77,34 @@ def plot(rows: list[dict], path: Path, world: str) -> None:
     for ax, name in zip(axes, axes_names, strict=True):
         rs = [r for r in rows if r["axis"] == name]
         x = [r["value"] for r in rs]
+        ok = [bool(r["completed"]) for r in rs]  # a mission that did not finish: marked, no values
+
+        def values(key, rs=rs, ok=ok):
+            return [r[key] if done and r[key] is not None else float("nan")
+                    for r, done in zip(rs, ok, strict=True)]  # fmt: skip
+
         for key, label, style in (("xt_rms_m", "cross-track RMS", "o-"),
                                   ("xt_max_m", "cross-track max", "s--"),
                                   ("map_err_mean_m", "map error mean", "^-"),
                                   ("drone_err_m", "drone error mean", "d:")):  # fmt: skip
-            ax.plot(x, [r[key] if r[key] is not None else float("nan") for r in rs], style,
-                    label=label)  # fmt: skip
+            ax.plot(x, values(key), style, label=label)
         ax.axhline(0.15, color="grey", lw=0.8, ls=":")
         ax.axhline(0.5, color="grey", lw=0.8, ls=":")
+        for v, done in zip(x, ok, strict=True):
+            if not done:
+                ax.annotate("not completed", (v, 0.0), xytext=(0, 12),
+                            textcoords="offset points", rotation=90, ha="center",
+                            va="bottom", fontsize=8, color="red")  # fmt: skip
         ax2 = ax.twinx()
-        ax2.plot(x, [r["reg_rate"] or 0.0 for r in rs], "k.-", alpha=0.5, label="reg. rate")
+        ax2.plot(x, values("reg_rate"), "k.-", alpha=0.5, label="reg. rate")
         ax2.set_ylim(0, 1.05)
         ax2.set_ylabel("registration rate")
         ax.set_xlabel(name)
         ax.set_ylabel("[m]")
+        ax.set_ylim(bottom=0.0)
         ax.set_xscale("log")
         ax.set_xticks(x, [f"{v:g}" for v in x])
+        ax.minorticks_off()
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper left")
     fig.suptitle(f"{world}, sensors gnss, map localisation: one mission per point")
