@@ -68,6 +68,13 @@ class LocaliserConfig:
     # fit towards where the terrain is (``perception.terrain_odometry``). Off: every
     # return on known terrain at each shift (the whole summer terrain, winter).
     overlap_only: bool = False
+    # The yaw is the offset's weakest part in a road corridor (the along-road shift and the
+    # turn trade off), while the filter knows it well from the gyro: the height-map fit
+    # takes the filter's yaw as a prior (``MapLocaliser.update``), weighed against the
+    # heights with this variance of a height residual [m^2] (0.05 m, times 25 for
+    # neighbouring points' correlation).
+    yaw_prior: bool = True
+    residual_var_m2: float = 0.0625
     min_points: int = 300  # returns on known terrain needed
     min_fitness: float = 0.6  # inlier share needed
     max_rmse_m: float = 0.25  # [m] inlier rmse allowed
@@ -101,7 +108,7 @@ class LocaliserConfig:
                      "gate_m", "gate_yaw_deg", "tau_s", "sigma_xy_m", "sigma_z_m",
                      "sigma_yaw_deg", "meas_floor_xy_m", "meas_floor_z_m",
                      "meas_floor_yaw_deg", "gate_chi2", "coarse_step_m", "converged_m",
-                     "max_slope"):  # fmt: skip
+                     "max_slope", "residual_var_m2"):  # fmt: skip
             need(float(getattr(self, name)) > 0, name, "must be > 0")
         need(0.0 <= self.min_fitness <= 1.0, "min_fitness", "must be in [0, 1]")
         need(self.min_information >= 0, "min_information", "must be >= 0")
@@ -128,18 +135,20 @@ _LEVER_M = 5.0  # [m] a yaw's lever arm in the flat-ground test (about a frame's
 
 def register_frame(depth: np.ndarray, K: np.ndarray, T_world_cam_est: np.ndarray,
                    terrain: TerrainMap, config: LocaliserConfig = LocaliserConfig(),
-                   seed_offset=(0.0, 0.0, 0.0, 0.0),
-                   search_m: float | None = None) -> Registration:  # fmt: skip
+                   seed_offset=(0.0, 0.0, 0.0, 0.0), search_m: float | None = None,
+                   yaw_sigma: float | None = None) -> Registration:  # fmt: skip
     """Registers one depth frame (z-depth [m], 0 = none) seen from ``T_world_cam_est`` to
     ``terrain``; the search starts at ``seed_offset`` (dx, dy, dz, dyaw), spans
     ``search_m`` [m] about it (None: ``config.search_m``), and the returned offset is the
-    whole map-minus-estimate offset."""
+    whole map-minus-estimate offset. ``yaw_sigma`` [rad]: the seed's yaw is a prior of
+    that sigma in the height-map fit (None: none)."""
     t0 = time.perf_counter()
     if search_m is not None:
         config = _replace(config, search_m=float(search_m))
     T = np.asarray(T_world_cam_est, dtype=float)
     pts = frame_points(depth, K, T, config.max_points)
-    reg = _register_points(pts, T[:3, 3], terrain, config, np.asarray(seed_offset, float))
+    reg = _register_points(pts, T[:3, 3], terrain, config, np.asarray(seed_offset, float),
+                           yaw_sigma)  # fmt: skip
     return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
 
 
@@ -147,7 +156,7 @@ def _with(reg: Registration, **kw) -> Registration:
     return _replace(reg, **kw)
 
 
-def _register_points(pts, pivot, terrain, cfg, seed) -> Registration:
+def _register_points(pts, pivot, terrain, cfg, seed, yaw_sigma=None) -> Registration:
     if len(pts) < cfg.min_points:
         return Registration(False, f"too few returns ({len(pts)} < {cfg.min_points})",
                             n_points=len(pts))  # fmt: skip
@@ -167,7 +176,8 @@ def _register_points(pts, pivot, terrain, cfg, seed) -> Registration:
         return Registration(False, "too few returns on known terrain (coarse search)")
     if cfg.method == "icp":
         return _refine_icp(pts, pivot, local, cfg, coarse)
-    return _refine_heightmap(pts, pivot, local, cfg, coarse)
+    prior = None if yaw_sigma is None else (float(seed[3]), float(yaw_sigma))
+    return _refine_heightmap(pts, pivot, local, cfg, coarse, prior)
 
 
 def _inside_known(pts, pivot, terrain: TerrainMap, seed, margin_m: float) -> np.ndarray:
@@ -238,8 +248,11 @@ def _residuals(pts, pivot, terrain, x):
     return r, J
 
 
-def _refine_heightmap(pts, pivot, terrain, cfg, x0) -> Registration:
+def _refine_heightmap(pts, pivot, terrain, cfg, x0, yaw_prior=None) -> Registration:
+    """Gauss-Newton from ``x0``; ``yaw_prior`` (yaw [rad], sigma [rad]) adds the term
+    (yaw - prior)^2 / sigma^2, in the heights' units (``residual_var_m2``)."""
     x = x0.copy()
+    lam = 0.0 if yaw_prior is None else cfg.residual_var_m2 / max(yaw_prior[1], 1e-6) ** 2
     for _ in range(cfg.iterations):
         r, J = _residuals(pts, pivot, terrain, x)
         ok = np.isfinite(r)
@@ -255,8 +268,12 @@ def _refine_heightmap(pts, pivot, terrain, cfg, x0) -> Registration:
         w = np.where(a <= cfg.huber_m, 1.0, cfg.huber_m / np.maximum(a, 1e-12)) / (1.0 + g2)
         w = np.where(g2 <= cfg.max_slope**2, w, 0.0)
         A = (J * w[:, None]).T @ J
+        rhs = -(J * w[:, None]).T @ r
+        if lam > 0.0:
+            A[3, 3] += lam
+            rhs[3] -= lam * wrap_angle(x[3] - yaw_prior[0])
         try:
-            step = np.linalg.solve(A + 1e-9 * np.eye(4), -(J * w[:, None]).T @ r)
+            step = np.linalg.solve(A + 1e-9 * np.eye(4), rhs)
         except np.linalg.LinAlgError:
             break
         x = x + step
@@ -403,8 +420,10 @@ class MapLocaliser:
         """Predicts to ``t``, registers the frame about the prediction, gates and fuses it;
         the Registration says whether it was fused and why not."""
         self.predict(t)
+        yaw_sigma = math.sqrt(self.P[3, 3]) if self.config.yaw_prior else None
         reg = register_frame(depth, K, T_world_cam_est, self.terrain, self.config,
-                             seed_offset=self.x, search_m=self.search_radius_m())  # fmt: skip
+                             seed_offset=self.x, search_m=self.search_radius_m(),
+                             yaw_sigma=yaw_sigma)  # fmt: skip
         if reg.accepted:
             reg = self._fuse(reg)
         self.updates += 1
