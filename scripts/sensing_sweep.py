@@ -2,6 +2,7 @@
 and the GNSS sigma varied, one at a time, drawn as one figure.
 
     .venv/bin/python scripts/sensing_sweep.py --out runs/sweep [--world world2] [--seed 0]
+        [--follow-set registration.yaw_prior=false]
 
 Depth noise: the stereo model's disparity error (``noise_subpixel_px``, both flights) at
 1x, 3x, 5x and 10x the default, sensors ``gnss``. GNSS: the horizontal sigma
@@ -48,7 +49,7 @@ def _row(name, axis, value, m: dict) -> dict:
             "realtime": m.get("realtime_factor")}  # fmt: skip
 
 
-def run(out: Path, world: str, seed: int) -> list[dict]:
+def run(out: Path, world: str, seed: int, follow_sets: list[str] = ()) -> list[dict]:
     rows = []
     for name, axis, value, sets in variants():
         run_dir = out / name
@@ -57,7 +58,7 @@ def run(out: Path, world: str, seed: int) -> list[dict]:
             m = json.loads(done.read_text())
         else:
             common = ["sensors.profile=gnss", f"sensors.seed={seed}", f"seed={seed}", *sets]
-            follow = apply_overrides(FollowConfig(), common)
+            follow = apply_overrides(FollowConfig(), [*common, *follow_sets])
             m = run_mission(world, run_dir, follow, mapping_config([*common, "progress=false"]))
         rows.append(_row(name, axis, value, m))
         print(rows[-1], flush=True)
@@ -121,9 +122,11 @@ def main() -> None:
     ap.add_argument("--world", default="world2")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--plot", type=Path, help="the figure's path (default OUT/sweep.png)")
+    ap.add_argument("--follow-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a following config override for every mission (repeatable)")  # fmt: skip
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = run(args.out, args.world, args.seed)
+    rows = run(args.out, args.world, args.seed, args.follow_set)
     buf = [",".join(COLUMNS)]
     buf += [",".join("" if r[c] is None else str(r[c]) for c in COLUMNS) for r in rows]
     atomic_write_bytes(args.out / "sweep.csv", ("\n".join(buf) + "\n").encode())
