@@ -410,6 +410,14 @@ class MapLocaliser:
         d = np.sqrt(np.minimum(np.diag(self.P), self._q) / np.maximum(np.diag(self.P), 1e-30))
         self.P = d[:, None] * self.P * d[None, :]
 
+    def advance(self, t: float, step) -> None:
+        """To ``t`` [s] by a ``DeadReckoning.step`` result, or by ``predict`` when it is None
+        (the first tick, nothing integrated yet)."""
+        if step is None:
+            self.predict(t)
+        else:
+            self.propagate(t, *step)
+
     def search_radius_m(self) -> float:
         """[m] coarse search half-width: 3 sigma of the predicted (dx, dy), at least 0.5 m."""
         sd = math.sqrt(max(self.P[0, 0], self.P[1, 1]))

@@ -125,11 +125,7 @@ class TerrainOdometry:
         map's frame; without dead reckoning, nothing (the next registration predicts)."""
         if self.dead_reckoning is None:
             return
-        step = self.dead_reckoning.step(t, pose_est, v_est, yaw_rate)
-        if step is None:
-            self.localiser.predict(t)
-        else:
-            self.localiser.propagate(t, *step)
+        self.localiser.advance(t, self.dead_reckoning.step(t, pose_est, v_est, yaw_rate))
 
     def correct(self, pose_est: camera.Pose) -> camera.Pose:
         return self.localiser.correct(pose_est)

@@ -161,11 +161,7 @@ def test_dead_reckoning_carries_the_offset_through_the_estimates_wander():
         err = err + rng.normal(0.0, 1.0, 4) * (0.1, 0.1, 0.1, math.radians(0.1))
         est = camera.Pose(truth.x + err[0], truth.y + err[1], truth.z + err[2], 0.0, 0.0,
                           truth.yaw + err[3])  # fmt: skip
-        step = dr.step(t, est, v, 0.05)
-        if step is None:
-            loc.predict(t)
-        else:
-            loc.propagate(t, *step)
+        loc.advance(t, dr.step(t, est, v, 0.05))
         c = loc.correct(est)
         got = np.array([c.x - truth.x, c.y - truth.y, c.z - truth.z, c.yaw - truth.yaw])
         first = got if first is None else first

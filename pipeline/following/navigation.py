@@ -76,10 +76,7 @@ class DroneNavigation:
         self._yaw_rate = d.yaw_rate  # the gyro's: its error is negligible at these rates
         if self.dead_reckoning is not None:
             step = self.dead_reckoning.step(t, self.gnss_pose, self._velocity, self._yaw_rate)
-            if step is None:
-                self.localiser.predict(t)
-            else:
-                self.localiser.propagate(t, *step)
+            self.localiser.advance(t, step)
         self._to_map()
 
     def _to_map(self) -> None:
