@@ -152,6 +152,19 @@ def register_frame(depth: np.ndarray, K: np.ndarray, T_world_cam_est: np.ndarray
     return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
 
 
+def register_points(pts: np.ndarray, pivot: np.ndarray, terrain: TerrainMap,
+                    config: LocaliserConfig = LocaliserConfig(),
+                    seed_offset=(0.0, 0.0, 0.0, 0.0), yaw_sigma: float | None = None
+                    ) -> Registration:  # fmt: skip
+    """``register_frame`` for a frame's world points (N, 3) put there by the estimate
+    already, turned about ``pivot`` (the camera's position): what the summer smoother
+    registers its kept frames with (``perception.flight_smoother``)."""
+    t0 = time.perf_counter()
+    reg = _register_points(np.asarray(pts, float), np.asarray(pivot, float), terrain, config,
+                           np.asarray(seed_offset, float), yaw_sigma)  # fmt: skip
+    return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
+
+
 def _with(reg: Registration, **kw) -> Registration:
     return _replace(reg, **kw)
 

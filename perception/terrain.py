@@ -186,7 +186,12 @@ class TerrainBuilder:
         """Adds one frame (z-depth [m], 0 = no return) seen from ``T_world_cam`` (the pose
         estimate); returns the number of cells it saw."""
         pts = frame_points(depth, K, T_world_cam, self.max_points)
-        centre = np.asarray(T_world_cam, float)[:2, 3]
+        return self.add_points(pts, np.asarray(T_world_cam, float)[:2, 3])
+
+    def add_points(self, pts: np.ndarray, centre) -> int:
+        """Adds one frame's world points (N, 3) [m] seen from above ``centre`` (x, y) [m];
+        returns the number of cells it saw."""
+        centre = np.asarray(centre, float)
         near = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) <= self.corridor_m
         pts = pts[near]
         if len(pts) == 0:

@@ -8,6 +8,7 @@ from uavguide.control.drone import DroneLimits
 from uavguide.control.guidance_config import GuidanceConfig
 from uavguide.datasets.noise import NoiseConfig
 from uavguide.datasets.sensors import SensorsConfig
+from uavguide.perception.flight_smoother import SmootherConfig
 from uavguide.perception.road.centreline import RoadViewConfig
 from uavguide.perception.road.mapper import MapperConfig
 from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
@@ -59,6 +60,12 @@ class MappingConfig:
     # by metres), so the default is the GNSS/INS estimate as it is.
     self_registration: bool = False
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    # True: after the flight its map frames are registered pairwise and their poses
+    # smoothed with the GNSS/INS error's model and dead reckoning
+    # (perception.flight_smoother); the map, the terrain and the road's end are laid with
+    # the smoothed poses. The flight itself decides on the estimate as it is.
+    smoothing: bool = True
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
     # the drone's pose estimate (GNSS/INS; datasets.sensors): profile "ideal" | "sitl" |
     # "gnss" and the seed of its errors (the summer flight draws its own)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
@@ -103,6 +110,8 @@ class MappingConfig:
         need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
         need(self.bag_every >= 1, "bag_every", "must be >= 1 (every n-th frame into the bag)")
         need(self.map_every >= 1, "map_every", "must be >= 1")
+        need(not (self.smoothing and self.self_registration), "smoothing",
+             "and self_registration exclude each other (set one of them false)")
         need(self.terrain_res_m > 0, "terrain_res_m", "must be > 0")
         b = self.flight_binning
         need(

@@ -44,6 +44,7 @@ from uavguide.control.drone import DroneModel
 from uavguide.control.guidance import CameraView, Command, Guidance, State
 from uavguide.datasets.sensors import PoseEstimator
 from uavguide.perception import camera
+from uavguide.perception.flight_smoother import FlightSmoother
 from uavguide.perception.map_localise import DeadReckoning
 from uavguide.perception.road.centreline import road_view
 from uavguide.perception.road.mapper import RoadMapper
@@ -144,6 +145,7 @@ class MapInputs:
     observations: list
     terrain: TerrainBuilder
     odometry: TerrainOdometry | None = None
+    smoother: FlightSmoother | None = None  # the frames kept for it; the terrain after it
 
     def to_map(self, pose_est: camera.Pose) -> camera.Pose:
         """A GNSS/INS pose estimate in the map's frame (the offset filtered so far)."""
@@ -172,7 +174,10 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
     if map_frame and seg.ok:
         at = MapContext.of(guidance)
         observations = kept.observations
-        kept.terrain.add(frame.depth, K, T_est)
+        if kept.smoother is not None:  # the terrain is laid after the flight
+            kept.smoother.add(seen.k / cfg.camera_hz, frame.depth, K, T_est)
+        else:
+            kept.terrain.add(frame.depth, K, T_est)
         if map_model is seg_model:
             observations.append((slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
                                  seen.k))  # fmt: skip
@@ -252,7 +257,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
     kept = MapInputs([], TerrainBuilder(res_m=cfg.terrain_res_m, world=world.name),
-                     _odometry(cfg, estimator))  # fmt: skip
+                     _odometry(cfg, estimator), _smoother(cfg, estimator))  # fmt: skip
     dt = 1.0 / cfg.camera_hz
     bar = None
     if cfg.progress:
@@ -277,6 +282,9 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             if kept.odometry is not None:  # the velocity estimate and the gyro's rate now
                 kept.odometry.propagate(t, pose_gnss, estimator.velocity((st.vx, st.vy, st.vz)),
                                         st.yaw_rate)  # fmt: skip
+            if kept.smoother is not None:
+                kept.smoother.tick(t, pose_gnss, estimator.velocity((st.vx, st.vy, st.vz)),
+                                   st.yaw_rate)  # fmt: skip
             pose_est = kept.to_map(pose_gnss)
             outputs = ("depth", "mask") if score_iou else ("depth",)
             binning = flight_binning(guidance, cfg)
@@ -324,11 +332,20 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             bar.close()
     loop_wall = time.perf_counter() - wall0
     t_add = time.perf_counter()
-    mapper = _mapper(world, cfg, kept.observations, guidance.end_point)
+    launch_xy, end_point = guidance.launch_from.copy(), guidance.end_point
+    smoothed = None
+    if kept.smoother is not None and kept.smoother.frames:
+        smoothed = kept.smoother.solve(cfg.terrain_res_m)
+        kept = _smoothed_inputs(kept, smoothed, cfg, world.name)
+        launch_xy = smoothed.point(launch_xy, 0.0)
+        if end_point is not None:
+            end_point = (smoothed.point(end_point[0], t), smoothed.direction(end_point[1], t))
+    mapper = _mapper(world, cfg, kept.observations, end_point)
     return {
         "mapper": mapper,
         "terrain": kept.terrain,
         "odometry": kept.odometry,
+        "smoothed": smoothed,
         "recorder": recorder,
         "rows": np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS)),  # no truth
         "ious": ious,
@@ -343,9 +360,9 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "setup_s": setup_s,
         "final_state": final_state,
         "lost_events": guidance.lost_events,
-        "launch_xy": guidance.launch_from.copy(),
+        "launch_xy": launch_xy,
         "end_survey": dict(guidance.survey_result),
-        "end_point": None if guidance.end_point is None else guidance.end_point[0].copy(),
+        "end_point": None if end_point is None else np.array(end_point[0], float),
         "path_length_m": guidance.path_length,
     }
 
@@ -359,6 +376,22 @@ def _odometry(cfg: MappingConfig, estimator: PoseEstimator) -> TerrainOdometry |
     filt = odometry_filter(cfg.odometry.registration, p.sigma_xy_m, p.sigma_z_m,
                            p.sigma_yaw_deg, cfg.odometry.follow_tau_s)  # fmt: skip
     return TerrainOdometry(cfg.odometry, filt, DeadReckoning(p.sigma_v_mps, p.tau_v_s))
+
+
+def _smoother(cfg: MappingConfig, estimator: PoseEstimator) -> FlightSmoother | None:
+    """The summer smoother (``cfg.smoothing``) of the profile's error; None with an exact
+    pose (nothing to smooth) or when switched off."""
+    p = estimator.profile
+    if p.exact or not cfg.smoothing:
+        return None
+    return FlightSmoother.for_profile(p, cfg.smoother)
+
+
+def _smoothed_inputs(kept: MapInputs, smoothed, cfg: MappingConfig, world: str) -> MapInputs:
+    """The map frames at their smoothed poses and the terrain laid with them."""
+    obs = [(seg, smoothed.transform(i, T), k) for i, (seg, T, k) in enumerate(kept.observations)]
+    terrain = kept.smoother.terrain(smoothed, cfg.terrain_res_m, world=world)
+    return dataclasses.replace(kept, observations=obs, terrain=terrain)
 
 
 def _mapper(world, cfg: MappingConfig, observations: list, end) -> RoadMapper:

@@ -19,6 +19,10 @@ process's CPU per tick: with the loop's, what the flight asks of the machine's c
 horizontal error of the estimate the flight decides on, the map's frame, over the
 flight), ``self_registration`` (the map frames registered to the frames before them,
 ``perception.terrain_odometry``: counts, rate, ms a call; None when off or exact),
+``smoother`` (the summer smoother, ``perception.flight_smoother``: frames, registrations
+tried and used, outliers dropped, ms a registration, seconds; None when off or exact) with
+``smoothed_pose_error_mean_m`` / ``_max_m`` (the map frames' smoothed horizontal
+positions against the truth),
 ``centerline_error_aligned_mean_m`` / ``_max_m`` (the same errors after the best rigid
 2D fit of the map to the true road, ``rigid_fit_2d``: the map is in the summer
 estimate's frame, and absolute error cannot beat the GNSS) and ``map_alignment`` (that
@@ -89,6 +93,17 @@ def _pose_errors(rows: np.ndarray) -> tuple[float | None, float | None]:
     return float(e.mean()), float(e.max())
 
 
+def _smoothed_errors(res: dict, cfg) -> tuple[float | None, float | None]:
+    """Mean and max [m] of the map frames' smoothed horizontal positions' error."""
+    sm, rows = res.get("smoothed"), res["rows"]
+    if sm is None or not len(rows):
+        return None, None
+    k = np.clip(np.round(sm.times * cfg.camera_hz).astype(int), 0, len(rows) - 1)
+    xy = sm.pivots[:, :2] + sm.corrections[:, :2]
+    e = np.hypot(xy[:, 0] - rows[k, 1], xy[:, 1] - rows[k, 2])
+    return float(e.mean()), float(e.max())
+
+
 def iou(pred: np.ndarray, truth: np.ndarray) -> float | None:
     """Intersection over union of two (H, W) bool masks; None when both are empty."""
     union = int((pred | truth).sum())
@@ -145,6 +160,7 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         fit = {"shift_m": [float(v) for v in t],
                "rotation_deg": math.degrees(math.atan2(R[1, 0], R[0, 0]))}  # fmt: skip
     pose_mean, pose_max = _pose_errors(rows)
+    smooth_mean, smooth_max = _smoothed_errors(res, cfg)
     sim, wall = res["flight_time_s"], res["loop_wall_s"]
     cpu = sum(timer.cpu.values())
     heights = rows[:, 9] if len(rows) else np.zeros(0)
@@ -168,6 +184,9 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "pose_error_mean_m": pose_mean,
         "pose_error_max_m": pose_max,
         "self_registration": (None if res.get("odometry") is None else res["odometry"].summary()),
+        "smoother": None if res.get("smoothed") is None else res["smoothed"].summary,
+        "smoothed_pose_error_mean_m": smooth_mean,
+        "smoothed_pose_error_max_m": smooth_max,
         "road_iou_mean": float(np.mean(res["ious"])) if res["ious"] else None,
         "iou_frames": len(res["ious"]),
         "flight_time_s": sim,
