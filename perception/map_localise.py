@@ -63,10 +63,10 @@ class LocaliserConfig:
     inlier_m: float = 0.3  # [m] |residual| counted as an inlier (fitness)
     icp_distance_m: float = 1.0  # [m] ICP correspondence distance
     # Only returns whose search neighbourhood is all known terrain take part: against a
-    # terrain that ends inside the frame (the summer flight's last few frames), a shift
-    # that moves more returns onto known cells would otherwise score better and bias the
-    # fit towards where the terrain is (``perception.terrain_odometry``). Off: every
-    # return on known terrain at each shift (the whole summer terrain, winter).
+    # terrain that ends inside the frame (one other frame's, ``perception.flight_smoother``),
+    # a shift that moves more returns onto known cells would otherwise score better and
+    # bias the fit towards where the terrain is. Off: every return on known terrain at each
+    # shift (the whole summer terrain, winter).
     overlap_only: bool = False
     # The yaw is the offset's weakest part in a road corridor (the along-road shift and the
     # turn trade off), while the filter knows it well from the gyro: the height-map fit
@@ -364,7 +364,7 @@ class MapLocaliser:
     def __init__(self, terrain: TerrainMap | None, config: LocaliserConfig = LocaliserConfig(),
                  start_known: bool = False):  # fmt: skip
         """``start_known``: the offset is exactly zero at the first update (a frame defined
-        by the estimate itself, ``perception.terrain_odometry``), not the stationary prior.
+        by the estimate itself), not the stationary prior.
         ``terrain`` may be replaced between updates (the same frame, more of it seen)."""
         self.terrain = terrain
         self.config = config

@@ -217,8 +217,8 @@ class TerrainBuilder:
         return terrain
 
     def recent(self, n: int) -> TerrainMap | None:
-        """The terrain of the last ``n`` frames alone (what the summer flight registers its
-        next frame to, ``perception.terrain_odometry``); None before the first frame."""
+        """The terrain of the last ``n`` frames alone (the summer smoother registers frames
+        to one other frame's, ``perception.flight_smoother``); None before the first frame."""
         if not self._cells or n < 1:
             return None
         return self._grid(self._cells[-n:], self._values[-n:])

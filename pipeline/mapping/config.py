@@ -13,7 +13,6 @@ from uavguide.perception.road.centreline import RoadViewConfig
 from uavguide.perception.road.mapper import MapperConfig
 from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.perception.road.road_end import LipConfig
-from uavguide.perception.terrain_odometry import OdometryConfig
 
 SEGMENTERS = ("plane", "learned")
 
@@ -53,13 +52,6 @@ class MappingConfig:
     # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
     # depth in a height grid of this cell size, what the winter drone registers to
     terrain_res_m: float = 0.5  # [m]
-    # True: each map frame is registered to the terrain of the map frames just before it
-    # (perception.terrain_odometry) and the flight decides, maps and lays the terrain in
-    # that frame. Measured on world1 with gnss sensors (docs/SENSING.md), it makes the
-    # winter's cross-track no better and the map worse (the frame drifts from the GNSS/INS
-    # by metres), so the default is the GNSS/INS estimate as it is.
-    self_registration: bool = False
-    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     # True: after the flight its map frames are registered pairwise and their poses
     # smoothed with the GNSS/INS error's model and dead reckoning
     # (perception.flight_smoother); the map, the terrain and the road's end are laid with
@@ -110,8 +102,6 @@ class MappingConfig:
         need(self.map_segmenter in SEGMENTERS, "map_segmenter", f"must be one of {SEGMENTERS}")
         need(self.bag_every >= 1, "bag_every", "must be >= 1 (every n-th frame into the bag)")
         need(self.map_every >= 1, "map_every", "must be >= 1")
-        need(not (self.smoothing and self.self_registration), "smoothing",
-             "and self_registration exclude each other (set one of them false)")
         need(self.terrain_res_m > 0, "terrain_res_m", "must be > 0")
         b = self.flight_binning
         need(

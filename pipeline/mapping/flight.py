@@ -45,12 +45,10 @@ from uavguide.control.guidance import CameraView, Command, Guidance, State
 from uavguide.datasets.sensors import PoseEstimator
 from uavguide.perception import camera
 from uavguide.perception.flight_smoother import FlightSmoother
-from uavguide.perception.map_localise import DeadReckoning
 from uavguide.perception.road.centreline import road_view
 from uavguide.perception.road.mapper import RoadMapper
 from uavguide.perception.road.road_end import RoadEndMeter, SurveyFrame, end_profile
 from uavguide.perception.terrain import TerrainBuilder
-from uavguide.perception.terrain_odometry import TerrainOdometry, odometry_filter
 from uavguide.pipeline.bag_export import CameraRecorder
 from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
 from uavguide.pipeline.mapping.map_frames import (
@@ -139,17 +137,12 @@ def _survey_frame(guidance: Guidance, models, seg, view, depth, K, T_est,
 class MapInputs:
     """What the flight keeps for the map: per map frame (its segmentation without images,
     or the map worker's job; T_world_cam; frame index), the terrain its depth saw, and the
-    self-registration that keeps the two in one locally rigid frame (None: the estimate
-    as it is)."""
+    smoother that keeps the frames until it lays both at their smoothed poses (None: the
+    estimate as it is)."""
 
     observations: list
     terrain: TerrainBuilder
-    odometry: TerrainOdometry | None = None
-    smoother: FlightSmoother | None = None  # the frames kept for it; the terrain after it
-
-    def to_map(self, pose_est: camera.Pose) -> camera.Pose:
-        """A GNSS/INS pose estimate in the map's frame (the offset filtered so far)."""
-        return pose_est if self.odometry is None else self.odometry.correct(pose_est)
+    smoother: FlightSmoother | None = None
 
 
 def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs, ious, timer):
@@ -159,11 +152,7 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
     seg_model, _, map_model, worker = models
     frame = seen.frame
     map_frame = guidance.on_road and seen.k % cfg.map_every == 0
-    if map_frame and kept.odometry is not None:  # the frame against the frames before it
-        dt = 1.0 / cfg.camera_hz
-        kept.odometry.register(seen.k * dt, frame.depth, K,
-                               camera.world_from_camera(seen.pose_est), kept.terrain)  # fmt: skip
-    T_est = camera.world_from_camera(kept.to_map(seen.pose_est))
+    T_est = camera.world_from_camera(seen.pose_est)
     # The guidance reads the mask and the plane; cross sections only where they are mapped
     seg = seg_model.segment(frame.depth, K, T_est, sections=map_model is seg_model)
     timer.lap("segment")
@@ -257,7 +246,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
     kept = MapInputs([], TerrainBuilder(res_m=cfg.terrain_res_m, world=world.name),
-                     _odometry(cfg, estimator), _smoother(cfg, estimator))  # fmt: skip
+                     _smoother(cfg, estimator))  # fmt: skip
     dt = 1.0 / cfg.camera_hz
     bar = None
     if cfg.progress:
@@ -278,18 +267,14 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             st = drone.state
             score_iou = cfg.iou_every > 0 and k % cfg.iou_every == 0
             pose_true = camera.Pose(st.x, st.y, st.z, 0.0, 0.0, st.yaw)
-            pose_gnss = estimator.estimate(pose_true, t)  # now
-            if kept.odometry is not None:  # the velocity estimate and the gyro's rate now
-                kept.odometry.propagate(t, pose_gnss, estimator.velocity((st.vx, st.vy, st.vz)),
-                                        st.yaw_rate)  # fmt: skip
-            if kept.smoother is not None:
-                kept.smoother.tick(t, pose_gnss, estimator.velocity((st.vx, st.vy, st.vz)),
+            pose_est = estimator.estimate(pose_true, t)  # now
+            if kept.smoother is not None:  # the velocity estimate and the gyro's rate now
+                kept.smoother.tick(t, pose_est, estimator.velocity((st.vx, st.vy, st.vz)),
                                    st.yaw_rate)  # fmt: skip
-            pose_est = kept.to_map(pose_gnss)
             outputs = ("depth", "mask") if score_iou else ("depth",)
             binning = flight_binning(guidance, cfg)
             n_binned += binning > 1
-            seen = cam.capture(pose_true, k, pose_gnss, outputs, binning)
+            seen = cam.capture(pose_true, k, pose_est, outputs, binning)
             timer.lap("render")
             xy_est = np.array([pose_est.x, pose_est.y])
             seg = view = None
@@ -344,7 +329,6 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     return {
         "mapper": mapper,
         "terrain": kept.terrain,
-        "odometry": kept.odometry,
         "smoothed": smoothed,
         "recorder": recorder,
         "rows": np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS)),  # no truth
@@ -365,17 +349,6 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "end_point": None if end_point is None else np.array(end_point[0], float),
         "path_length_m": guidance.path_length,
     }
-
-
-def _odometry(cfg: MappingConfig, estimator: PoseEstimator) -> TerrainOdometry | None:
-    """The self-registration (``cfg.self_registration``) with the profile's error as its
-    process; None with an exact pose (nothing to correct) or when switched off."""
-    p = estimator.profile
-    if p.exact or not cfg.self_registration:
-        return None
-    filt = odometry_filter(cfg.odometry.registration, p.sigma_xy_m, p.sigma_z_m,
-                           p.sigma_yaw_deg, cfg.odometry.follow_tau_s)  # fmt: skip
-    return TerrainOdometry(cfg.odometry, filt, DeadReckoning(p.sigma_v_mps, p.tau_v_s))
 
 
 def _smoother(cfg: MappingConfig, estimator: PoseEstimator) -> FlightSmoother | None:

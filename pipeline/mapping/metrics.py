@@ -17,9 +17,7 @@ binned, ``flight_binning``), ``max_height_above_ground_m`` (true, the rule is 20
 process's CPU per tick: with the loop's, what the flight asks of the machine's cores),
 ``sensors`` (the pose estimate's profile), ``pose_error_mean_m`` / ``_max_m`` (the
 horizontal error of the estimate the flight decides on, the map's frame, over the
-flight), ``self_registration`` (the map frames registered to the frames before them,
-``perception.terrain_odometry``: counts, rate, ms a call; None when off or exact),
-``smoother`` (the summer smoother, ``perception.flight_smoother``: frames, registrations
+flight), ``smoother`` (the summer smoother, ``perception.flight_smoother``: frames, registrations
 tried and used, outliers dropped, ms a registration, seconds; None when off or exact) with
 ``smoothed_pose_error_mean_m`` / ``_max_m`` (the map frames' smoothed horizontal
 positions against the truth),
@@ -183,7 +181,6 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "sensors_seed": cfg.sensors.seed,
         "pose_error_mean_m": pose_mean,
         "pose_error_max_m": pose_max,
-        "self_registration": (None if res.get("odometry") is None else res["odometry"].summary()),
         "smoother": None if res.get("smoothed") is None else res["smoothed"].summary,
         "smoothed_pose_error_mean_m": smooth_mean,
         "smoothed_pose_error_max_m": smooth_max,
