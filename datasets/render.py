@@ -474,8 +474,9 @@ class Renderer:
         ``binning=b`` (> 1): the frame read out binned b x b, as a sensor's binning mode
         gives it: one ray through the centre of each b x b block, the depth noise of the
         block's mean (sigma / b: b^2 independent pixels), each block's value repeated
-        over its pixels. Same size and K as the full frame, 1 / b^2 of the rays. Depth and
-        mask of whole frames without the car only (what a mapping flight reads)."""
+        over its pixels. Same size and K as the full frame, 1 / b^2 of the rays. Whole
+        frames without the car only (what a mapping flight reads); the colour is the
+        block centre's, its sensor noise also sigma / b."""
         if binning != 1:
             return self._render_binned(pose, rng, tuple(outputs), window, binning)
         return self.finish(self.cast_scene(pose, window), rng, outputs)
@@ -486,24 +487,27 @@ class Renderer:
             raise ValueError(f"binning: {b!r} must be a positive integer that divides the "
                              f"frame's {cfg.width}x{cfg.height}")  # fmt: skip
         _check_outputs(outputs)
-        if window is not None or self.car is not None or "rgb" in outputs:
-            raise ValueError("binning: whole frames, depth and mask, no car (window=None, "
-                             "set_car(None), outputs without 'rgb')")  # fmt: skip
+        if window is not None or self.car is not None:
+            raise ValueError("binning: whole frames, no car (window=None, set_car(None))")
         rng = self._rng if rng is None else _as_rng(rng)
         T_world_cam, T_cam_world, K, _ = self._view(pose, None)
         Kb = K.copy()
         Kb[:2] /= b  # pixel centres at +0.5 (camera.py): block j's centre is pixel b j + b / 2
-        hit = self._scene.cast_rays(self._rays(T_cam_world, Kb, None, b),
-                                    nthreads=self.cast_threads)  # fmt: skip
-        tri = np.minimum(hit["primitive_ids"].numpy(), self._miss) if "mask" in outputs else None
-        depth, mask = self._depth_and_mask(hit["t_hit"].numpy(), tri, rng, outputs, 1.0 / b)
+        rays = self._rays(T_cam_world, Kb, None, b)
+        hit = self._scene.cast_rays(rays, nthreads=self.cast_threads)
+        t = hit["t_hit"].numpy()
+        tri = (np.minimum(hit["primitive_ids"].numpy(), self._miss)
+               if "mask" in outputs or "rgb" in outputs else None)  # fmt: skip
+        depth, mask = self._depth_and_mask(t, tri, rng, outputs, 1.0 / b)
+        rgb = None
+        if "rgb" in outputs:
+            rgb = self._shade_rgb(rays.numpy(), t, np.isfinite(t), tri, rng, 1.0 / b)
 
         def full(a):
-            return np.repeat(np.repeat(a, b, axis=0), b, axis=1)
+            return None if a is None else np.repeat(np.repeat(a, b, axis=0), b, axis=1)
 
-        return Frame(depth=full(depth), rgb=None, mask=None if mask is None else full(mask),
-                     K=K.copy(), pose=pose, T_world_cam=T_world_cam, car=None,
-                     look=cfg.look)  # fmt: skip
+        return Frame(depth=full(depth), rgb=full(rgb), mask=full(mask), K=K.copy(), pose=pose,
+                     T_world_cam=T_world_cam, car=None, look=cfg.look)  # fmt: skip
 
     def _view(self, pose: camera.Pose, window):
         """(T_world_cam, T_cam_world, K, window) of a frame or window from ``pose``."""
@@ -598,8 +602,10 @@ class Renderer:
         depth = depth_noise(depth, self.config.noise, self._stereo_k, rng, sigma_scale)
         return depth, (np.take(self._sem, tri) if "mask" in outputs else None)
 
-    def _shade_rgb(self, rays: np.ndarray, t, finite, tri, rng) -> np.ndarray:
-        """(H, W, 3) uint8: shaded colour of the hit triangle * world texture + sensor noise."""
+    def _shade_rgb(self, rays: np.ndarray, t, finite, tri, rng,
+                   sigma_scale: float = 1.0) -> np.ndarray:  # fmt: skip
+        """(H, W, 3) uint8: shaded colour of the hit triangle * world texture + sensor noise
+        (``rgb_noise_sigma`` times ``sigma_scale``)."""
         cfg = self.config
         rgb = np.take(self._colour, tri, axis=0)  # (H, W, 3) [8-bit units + 0.5]
         if self._textured:
@@ -609,7 +615,8 @@ class Renderer:
             tex += np.float32(1.0)
             rgb *= tex[..., None]
         if cfg.rgb_noise_sigma > 0:
-            rgb += np.take(self._rgb_noise_table, uniform_u8(rng, rgb.shape))
+            noise = np.take(self._rgb_noise_table, uniform_u8(rng, rgb.shape))
+            rgb += noise if sigma_scale == 1.0 else noise * np.float32(sigma_scale)
         return np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)  # truncation rounds
 
     def _texture(self, rays: np.ndarray, t: np.ndarray) -> np.ndarray:

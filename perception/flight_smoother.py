@@ -231,7 +231,7 @@ class FlightSmoother:
                         np.array([f.pivot for f in self.frames]), summary)  # fmt: skip
 
     def terrain(self, smoothed: Smoothed, res_m: float, corridor_m: float = 12.0,
-                world: str = "") -> TerrainBuilder:
+                world: str = "") -> TerrainBuilder:  # fmt: skip
         """The kept frames laid into a terrain at their corrected poses."""
         builder = TerrainBuilder(res_m=res_m, corridor_m=corridor_m,
                                  max_points=self.config.max_points, world=world)  # fmt: skip
@@ -245,7 +245,8 @@ class FlightSmoother:
         cfg = self.config
         reg_cfg = cfg.registration
         floors = np.array([reg_cfg.meas_floor_xy_m, reg_cfg.meas_floor_xy_m,
-                           reg_cfg.meas_floor_z_m, math.radians(reg_cfg.meas_floor_yaw_deg)]) ** 2
+                           reg_cfg.meas_floor_z_m,
+                           math.radians(reg_cfg.meas_floor_yaw_deg)]) ** 2  # fmt: skip
         step = max(1, int(math.ceil(cfg.max_points / reg_cfg.max_points)))
         grids: dict[int, object] = {}
         edges, tried, total_ms = [], 0, 0.0
@@ -328,7 +329,7 @@ class FlightSmoother:
     def _chi2(self, edge, x: np.ndarray) -> float:
         """A registration term's Mahalanobis^2 at the corrections ``x`` (4N,)."""
         k, j, o, var = edge
-        ck, cj = x[4 * k:4 * k + 4], x[4 * j:4 * j + 4]
+        ck, cj = x[4 * k : 4 * k + 4], x[4 * j : 4 * j + 4]
         dx, dy = self.frames[k].pivot[:2] - self.frames[j].pivot[:2]
         pred = ck - cj + np.array([cj[3] * dy, -cj[3] * dx, 0.0, 0.0])
         return float(np.sum((pred - o) ** 2 / var))

@@ -23,8 +23,9 @@ TAUS = (60.0, 60.0, 60.0, 60.0)
 def _fly(steps: int = 30, jitter_m: float = 0.12, seed: int = 0, sigma_v: float = 0.1):
     """Frames straight down along world1 from s = 150 m, the estimate off by a random walk
     of ``jitter_m`` a frame in x, y and z (0.05 deg in yaw) on top of a 0.8 m bias. The
-    velocity estimate is the true velocity plus white noise of ``sigma_v``, the gyro exact. Returns the
-    smoother, its result and the estimate's error (estimate minus truth) per frame."""
+    velocity estimate is the true velocity plus white noise of ``sigma_v``, the gyro exact.
+    Returns the smoother, its result and the estimate's error (estimate minus truth) per
+    frame."""
     world = load_world("world1")
     renderer = Renderer(world, RenderConfig(width=160, height=120, seed=seed))
     rng = np.random.default_rng(seed)

@@ -280,6 +280,14 @@ def test_binned_frames_are_a_binned_readout_of_the_full_frame():
     assert np.percentile(diff, 95) < 1e-4 and diff.max() < 0.011
     road = full.mask == SEM_ROAD
     assert 0.05 < road.mean() < 0.9 and ((binned.mask == SEM_ROAD) ^ road).mean() < 0.02
+    # colour: the block centre's, repeated over the block, close to the full frame's
+    both = r.render(pose, rng=1, outputs=("depth", "rgb"))
+    rgb_bin = r.render(pose, rng=1, outputs=("depth", "rgb"), binning=2).rgb
+    assert rgb_bin.shape == both.rgb.shape and rgb_bin.dtype == np.uint8
+    rb = rgb_bin.reshape(75, 2, 100, 2, 3)
+    assert (rb == rb[:, :1, :, :1]).all()
+    mean_full = both.rgb.reshape(75, 2, 100, 2, 3).mean(axis=(1, 3))
+    assert np.median(np.abs(rb[:, 0, :, 0].astype(float) - mean_full)) < 6.0
     # noise: sigma / 2 per block, seeded
     noise = NoiseConfig(model="stereo", quantize_mm=0.0, edge_dropout=0.0)
     rn = renderer(noise=noise, width=320, height=240)
@@ -298,7 +306,6 @@ def test_binned_frames_are_a_binned_readout_of_the_full_frame():
     [
         (3, {}, "divides"),  # 160 is not a multiple of 3
         (0, {}, "positive integer"),
-        (2, {"outputs": ("depth", "rgb")}, "no car"),
         (2, {"window": (0, 0, 80, 60)}, "whole frames"),
     ],
 )

@@ -94,7 +94,7 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="multiples of 16"):
         RoadNetConfig(input_size=(100, 64))
     with pytest.raises(ValueError, match="inputs"):
-        RoadNetConfig(inputs=("height", "rgb"))
+        RoadNetConfig(inputs=("height", "normals"))
     with pytest.raises(ValueError, match="out_stride"):
         RoadNetConfig(out_stride=8)
     with pytest.raises(ValueError, match="unknown RoadNetConfig key"):
@@ -174,7 +174,8 @@ def test_shipped_model_finds_the_road(data, shipped):
     seg = shipped
     ious = []
     for img in ds.images:
-        r = seg.segment(ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"]))
+        r = seg.segment(ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"]),
+                        rgb=ds.rgb(img))  # fmt: skip
         ious.append(evaluate_road.iou_f1(r.mask, evaluate_road.road_truth(ds.mask(img)))[0])
         if r.ok:
             w = r.widths
@@ -190,7 +191,9 @@ def test_segment_without_sections_keeps_mask_and_plane(data, shipped):
     n_ok = 0
     for img in ds.images:
         depth, K, T = ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"])
-        full, lean = seg.segment(depth, K, T), seg.segment(depth, K, T, sections=False)
+        rgb = ds.rgb(img)
+        full = seg.segment(depth, K, T, rgb=rgb)
+        lean = seg.segment(depth, K, T, sections=False, rgb=rgb)
         assert np.array_equal(full.mask, lean.mask) and full.plane == lean.plane
         np.testing.assert_array_equal(full.height_above_plane, lean.height_above_plane)
         assert lean.center_px.shape == (0, 2) and lean.edges_world is None
@@ -237,6 +240,28 @@ def test_wrong_input_errors(run):
         seg.segment(np.ones((240, 320), np.float32), np.zeros((3, 3)))
     empty = seg.segment(np.zeros((240, 320), np.float32), K)  # no return at all
     assert not empty.ok and not empty.mask.any()
+
+
+def test_colour_model_trains_exports_and_needs_the_colour_frame(data, tmp_path):
+    # a model with the colour planes: 5 channels, export parity on the set's RGB-D frames,
+    # and a frame without colour is a clear error naming what the model needs
+    cfg = tiny_config(model=RoadNetConfig(inputs=("height", "tilt", "rgb"), input_size=(96, 64)),
+                      epochs=1, max_iters_per_epoch=2)  # fmt: skip
+    assert cfg.model.in_channels == 5
+    frames = train_road.load_frames(data, cfg.model, cfg.car_is_road)
+    assert frames.x.shape[1] == 5 and 0.0 <= frames.x[:, 2:].min() <= frames.x[:, 2:].max() <= 1.0
+    train_road.train(cfg, frames, tmp_path, val_frames=frames, data_config={"train": str(data)})
+    report = train_road.export_onnx(tmp_path / "best.pt", tmp_path / "rgb.onnx", data=data,
+                                    n_frames=2)  # fmt: skip
+    assert report["frames"] == 2
+    seg = RoadModelSegmenter(tmp_path / "rgb.onnx")
+    assert seg.needs_rgb and seg.channels == "rgbd" and seg.in_channels == 5
+    ds = load_dataset(data)
+    img = ds.images[0]
+    depth, K = ds.depth(img), np.array(img["K"])
+    with pytest.raises(ModelError, match="needs an RGB image"):
+        seg.segment(depth, K)
+    assert seg.segment(depth, K, rgb=ds.rgb(img)).mask.shape == depth.shape
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -155,11 +155,12 @@ def evaluate(
         K, T = np.asarray(img["K"], float), np.asarray(img["T_world_cam"], float)
         h, w = truth.shape
         centre.append(bool(truth[h // 2, w // 2]))
+        rgb = ds.rgb(img) if any(seg.needs_rgb for seg in segs.values()) else None
         for name, seg in segs.items():
             if i == 0:
-                seg.segment(depth, K, T)  # warm-up: ray cache, ORT / Open3D start-up
+                seg.segment(depth, K, T, rgb=rgb)  # warm-up: ray cache, ORT / Open3D start-up
             t0, c0 = time.perf_counter(), time.process_time()
-            r = seg.segment(depth, K, T)
+            r = seg.segment(depth, K, T, rgb=rgb)
             cpu_ms = (time.process_time() - c0) * 1e3
             ms = (time.perf_counter() - t0) * 1e3
             scores = frame_scores(r.mask, truth)

@@ -117,7 +117,8 @@ class RoadFrames:
 
 
 def _prepare(ds, img, inputs, input_size, car_is_road) -> tuple[np.ndarray, np.ndarray]:
-    x = rm.road_input(ds.depth(img), np.asarray(img["K"], float), inputs, input_size)  # (C, H, W)
+    rgb = ds.rgb(img) if "rgb" in inputs else None
+    x = rm.road_input(ds.depth(img), np.asarray(img["K"], float), inputs, input_size, rgb)
     truth = road_truth(ds.mask(img), car_is_road)  # (H, W) at the frame's resolution
     return x.astype(np.float16), truth.astype(np.uint8)
 
@@ -352,9 +353,9 @@ def build_metadata(ckpt: dict, config: rm.RoadNetConfig) -> dict:
         ort_meta.META_VERSION: rm.MODEL_FORMAT_VERSION,
         ort_meta.META_INPUT_NAME: ort_meta.INPUT_NAME,
         ort_meta.META_INPUT_LAYOUT: "NCHW",
-        ort_meta.META_CHANNELS: "depth",  # what a frame must provide
+        ort_meta.META_CHANNELS: rm.frame_channels(config.inputs),  # what a frame must provide
         rm.META_INPUTS: list(config.inputs),
-        rm.META_ROAD_PREPROCESS: rm.ROAD_PREPROCESS_META,
+        rm.META_ROAD_PREPROCESS: rm.road_preprocess_meta(config.inputs),
         ort_meta.META_IN_CHANNELS: config.in_channels,
         ort_meta.META_INPUT_SIZE: [int(w), int(h)],
         ort_meta.META_PREPROCESS: PREPROCESS_META,
@@ -382,16 +383,17 @@ def build_metadata(ckpt: dict, config: rm.RoadNetConfig) -> dict:
 
 
 def _parity_frames(data: str | Path | None, ckpt: dict, n: int) -> tuple[list, str]:
-    """(depth, K) of real frames for the parity check, and where they came from."""
+    """(depth, K, rgb) of real frames for the parity check, and where they came from."""
     from uavguide.datasets.coco import load_dataset
 
     dcfg = ckpt.get("data_config") or {}
     for root in (data, dcfg.get("val"), dcfg.get("train")):
         if root and (Path(root) / "annotations.json").is_file():
             ds = load_dataset(root)
-            frames = [(ds.depth(img), np.asarray(img["K"], float)) for img in ds.images[:n]]
+            frames = [(ds.depth(img), np.asarray(img["K"], float), ds.rgb(img))
+                      for img in ds.images[:n]]  # fmt: skip
             return frames, str(root)
-    frames = [(d, intrinsics_for(d.shape[1], d.shape[0]).K) for _, d in rendered_frames(n)]
+    frames = [(d, intrinsics_for(d.shape[1], d.shape[0]).K, rgb) for rgb, d in rendered_frames(n)]
     return frames, "rendered (no dataset found)"
 
 
@@ -399,7 +401,7 @@ def check_parity(onnx_path: Path, model, frames, atol: float = ATOL) -> dict:
     """ORT vs PyTorch logits on real frames (one batch: proves the dynamic batch axis) and
     the masks at the metadata threshold; raises ExportError on a mismatch."""
     seg = rm.RoadModelSegmenter(onnx_path, threads=1)
-    batch = np.stack([seg.preprocess(d, K) for d, K in frames])  # (B, C, H, W)
+    batch = np.stack([seg.preprocess(d, K, rgb) for d, K, rgb in frames])  # (B, C, H, W)
     ort_out = seg.run_raw(batch)
     with torch.inference_mode():
         pt_out = model(torch.from_numpy(batch)).numpy()

@@ -1,9 +1,12 @@
-"""Learned road segmenter: a tiny encoder-decoder on depth, run with ONNX Runtime.
+"""Learned road segmenter: a tiny encoder-decoder on depth (and colour), run with ONNX Runtime.
 
-The network sees two planes of the depth frame (``road_input``, notes below): the height
-above the fitted ground (the detector's depth channel, so altitude does not change it)
-and the local surface tilt (needs K), at ``input_size`` (160x128: a 320x240 frame at half
-size), and predicts a road logit at ``out_stride`` (2) of its input.
+The network sees planes of the frame (``road_input``, notes below): the height above the
+fitted ground (the detector's depth channel, so altitude does not change it), the local
+surface tilt (needs K) and, for a model trained with them, the frame's colour (``rgb``:
+a road laid flush with the ground beside it has no edge in depth), at ``input_size``
+(160x128: a 320x240 frame at half size), and predicts a road logit at ``out_stride`` (2)
+of its input. The model's metadata says which planes it takes; ``segment(..., rgb=...)``
+hands the colour to one that needs it.
 ``RoadModelSegmenter`` resizes the logits to the frame (bilinear, ``cv2.INTER_LINEAR``),
 thresholds them and then computes everything else as the plane segmenter does, with
 its own functions:
@@ -108,7 +111,10 @@ REASON_NO_ROAD = "no road in the mask"
 #   and tree crowns near 1. Depth is box-filtered (normalised over valid pixels, noise /
 #   TILT_SMOOTH_PX) before central differences TILT_STEP_PX apart; pixels with too little
 #   valid depth around get 1 (steep: no road evidence).
-ROAD_INPUTS = ("height", "tilt")
+# - "rgb": the colour frame's three channels / 255 (three planes, in R, G, B order), for
+#   the summer look: a gravel track level with the grass beside it differs only in colour.
+ROAD_INPUTS = ("height", "tilt", "rgb")
+PLANES = {"height": 1, "tilt": 1, "rgb": 3}  # network channels per input
 ROAD_PREPROCESS_VERSION = 1
 TILT_SMOOTH_PX = 7  # [frame px] box filter of the depth before differencing
 TILT_STEP_PX = 3  # [frame px] half the central-difference baseline
@@ -123,6 +129,25 @@ ROAD_PREPROCESS_META: dict = {
     "tilt_invalid": 1.0,
     "resize": "cv2.INTER_AREA, frame -> input_size (each plane at frame resolution first)",
 }
+RGB_PREPROCESS = "RGB uint8 (H, W, 3) / 255 as float32, R, G, B planes, resized like the others"
+
+
+def road_preprocess_meta(inputs) -> dict:
+    """The preprocessing record of a model taking ``inputs`` (ONNX metadata)."""
+    meta = dict(ROAD_PREPROCESS_META)
+    if "rgb" in inputs:
+        meta["rgb"] = RGB_PREPROCESS
+    return meta
+
+
+def input_channels(inputs) -> int:
+    """Network channels of the planes ``inputs``."""
+    return sum(PLANES[name] for name in inputs)
+
+
+def frame_channels(inputs) -> str:
+    """What a frame must provide for ``inputs``: "depth" or "rgbd"."""
+    return "rgbd" if "rgb" in inputs else "depth"
 
 
 def surface_tilt(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -159,10 +184,12 @@ def surface_tilt(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 def road_input(
     depth: np.ndarray,
     K: np.ndarray,
-    inputs: tuple[str, ...] = ROAD_INPUTS,
+    inputs: tuple[str, ...] = ("height", "tilt"),
     input_size: tuple[int, int] = (160, 128),
+    rgb: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Depth (H, W) [m] and K (3, 3) -> network input (C, h, w) float32, planes ``inputs``.
+    """Depth (H, W) [m], K (3, 3) and, when ``inputs`` has "rgb", the colour frame (H, W, 3)
+    uint8 -> network input (C, h, w) float32, planes ``inputs``.
 
     The one definition used by training, export parity and ``RoadModelSegmenter``.
     """
@@ -172,6 +199,12 @@ def road_input(
             planes.append(make_input(None, depth, "depth", input_size)[0])
         elif name == "tilt":
             planes.append(resize_to_input(surface_tilt(depth, K), input_size))
+        elif name == "rgb":
+            if rgb is None:
+                raise ValueError("road input 'rgb' needs the colour frame (rgb=None given)")
+            c = np.asarray(rgb, dtype=np.float32) * np.float32(1.0 / 255.0)
+            planes.extend(resize_to_input(np.ascontiguousarray(c[..., i]), input_size)
+                          for i in range(3))  # fmt: skip
         else:
             raise ValueError(f"unknown road input {name!r}; valid: {ROAD_INPUTS}")
     return np.ascontiguousarray(np.stack(planes), dtype=np.float32)
@@ -206,7 +239,7 @@ class RoadNetConfig:
 
     @property
     def in_channels(self) -> int:
-        return len(self.inputs)
+        return input_channels(self.inputs)
 
     @property
     def strides(self) -> tuple[int]:
@@ -377,9 +410,9 @@ class RoadModelSegmenter:
         self._check_metadata()
         m = self.metadata
         self.input_size = (int(m[META_INPUT_SIZE][0]), int(m[META_INPUT_SIZE][1]))
-        self.channels: str = m[META_CHANNELS]  # what the frame must provide: "depth"
+        self.channels: str = m[META_CHANNELS]  # what the frame must provide: "depth" | "rgbd"
         self.inputs: tuple[str, ...] = tuple(m[META_INPUTS])
-        self.in_channels = len(self.inputs)
+        self.in_channels = input_channels(self.inputs)
         self.out_stride = int(m[META_OUTPUT_STRIDE])
         self.default_threshold = float(m[META_THRESHOLD])
         self.threshold = self.default_threshold if threshold is None else float(threshold)
@@ -405,24 +438,26 @@ class RoadModelSegmenter:
             )
         if m.get(META_INPUT_LAYOUT, "NCHW") != "NCHW":
             raise ModelError(f"model file {p}: input layout {m[META_INPUT_LAYOUT]!r}, not NCHW")
-        if m[META_CHANNELS] != "depth":
-            raise ModelError(f"model file {p}: channels {m[META_CHANNELS]!r}, expected 'depth'")
         inputs = m[META_INPUTS]
         if (
             not isinstance(inputs, list)
             or not inputs
             or any(c not in ROAD_INPUTS for c in inputs)
-            or int(m[META_IN_CHANNELS]) != len(inputs)
+            or int(m[META_IN_CHANNELS]) != input_channels(inputs)
         ):
             raise ModelError(
                 f"model file {p}: inputs {inputs!r} ({m[META_IN_CHANNELS]} channels) are not "
                 f"planes of {ROAD_INPUTS}"
             )
+        if m[META_CHANNELS] != frame_channels(inputs):
+            raise ModelError(f"model file {p}: channels {m[META_CHANNELS]!r}, expected "
+                             f"{frame_channels(inputs)!r} for inputs {inputs}")  # fmt: skip
         road_pre = m[META_ROAD_PREPROCESS]
-        if road_pre != ROAD_PREPROCESS_META:
+        expected = road_preprocess_meta(inputs)
+        if road_pre != expected:
             got = road_pre if isinstance(road_pre, dict) else {}
-            keys = set(ROAD_PREPROCESS_META) | set(got)
-            diff = sorted(k for k in keys if got.get(k) != ROAD_PREPROCESS_META.get(k))
+            keys = set(expected) | set(got)
+            diff = sorted(k for k in keys if got.get(k) != expected.get(k))
             raise ModelError(
                 f"model file {p}: road preprocessing differs from this code's in {diff}; the "
                 "model needs the preprocessing it was trained with"
@@ -456,13 +491,20 @@ class RoadModelSegmenter:
             )
 
     # -------------------------------------------------------------- network
-    def preprocess(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """Depth (H, W) float [m], K (3, 3) -> network input (C, h, w) float32."""
-        check_frame(None, depth, self.channels, self.path.name)
+    @property
+    def needs_rgb(self) -> bool:
+        """The model takes the colour frame (``segment(..., rgb=...)``)."""
+        return "rgb" in self.inputs
+
+    def preprocess(self, depth: np.ndarray, K: np.ndarray, rgb=None) -> np.ndarray:
+        """Depth (H, W) float [m], K (3, 3) and the colour frame (H, W, 3) uint8 when the
+        model takes it -> network input (C, h, w) float32."""
+        check_frame(rgb, depth, self.channels, self.path.name)
         K = np.asarray(K, dtype=float)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ModelError(f"model {self.path.name}: K must be a (3, 3) intrinsic matrix")
-        return road_input(depth, K, self.inputs, self.input_size)
+        return road_input(depth, K, self.inputs, self.input_size,
+                          rgb if self.needs_rgb else None)  # fmt: skip
 
     def run_raw(self, batch: np.ndarray) -> np.ndarray:
         """(B, C, h, w) float32 inputs -> (B, 1, h / s, w / s) float32 logits."""
@@ -477,26 +519,30 @@ class RoadModelSegmenter:
             )
         return self.session.run(self.output_names, {self.input_name: batch})[0]
 
-    def logits(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """Depth (H, W) [m], K -> road logits (H, W) float32 at the frame's resolution."""
-        x = self.preprocess(depth, K)
+    def logits(self, depth: np.ndarray, K: np.ndarray, rgb=None) -> np.ndarray:
+        """Depth (H, W) [m], K (and the colour frame) -> road logits (H, W) float32 at the
+        frame's resolution."""
+        x = self.preprocess(depth, K, rgb)
         out = self.run_raw(x[None])[0, 0]  # (h / s, w / s)
         hh, ww = np.asarray(depth).shape
         # INTER_LINEAR with half-pixel centres = torch bilinear, align_corners=False (training)
         return cv2.resize(out, (ww, hh), interpolation=cv2.INTER_LINEAR)
 
-    def predict_mask(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """Depth (H, W) [m], K -> (H, W) bool road mask of the network alone (no geometry)."""
-        return self.logits(depth, K) > self.threshold
+    def predict_mask(self, depth: np.ndarray, K: np.ndarray, rgb=None) -> np.ndarray:
+        """Depth (H, W) [m], K (and the colour frame) -> (H, W) bool road mask of the
+        network alone (no geometry)."""
+        return self.logits(depth, K, rgb) > self.threshold
 
     # -------------------------------------------------------------- segment
-    def segment(self, depth, K, T_world_cam=None, sections: bool = True) -> RoadSegmentation:
+    def segment(self, depth, K, T_world_cam=None, sections: bool = True,
+                rgb=None) -> RoadSegmentation:  # fmt: skip
         """Road of one depth frame (H, W) [m] (0 = no return), intrinsics K (3, 3) and an
         optional camera pose (4, 4) for the world fields; see the module doc.
-        ``sections=False``: mask, plane and heights only (steps 1-2 without the surface)."""
+        ``sections=False``: mask, plane and heights only (steps 1-2 without the surface).
+        ``rgb``: the colour frame (H, W, 3) uint8, needed by a model that takes it."""
         t0 = time.perf_counter()
         c = self._plane.config
-        logits = self.logits(depth, K)  # checks the frame and K
+        logits = self.logits(depth, K, rgb)  # checks the frame and K
         depth = np.asarray(depth, dtype=np.float32)
         K = np.asarray(K, dtype=float).reshape(3, 3)
         T = None if T_world_cam is None else np.asarray(T_world_cam, dtype=float).reshape(4, 4)

@@ -276,7 +276,10 @@ class RoadPlaneSegmenter:
         z = pts[inl, 2]
         return orient_plane(fit_plane_lsq(pts[inl], 1.0 / np.maximum(z, 1.0) ** 4), up)
 
-    def segment(self, depth, K, T_world_cam=None, sections: bool = True) -> RoadSegmentation:
+    needs_rgb = False  # depth alone; ``segment`` takes and ignores ``rgb`` like the learned one
+
+    def segment(self, depth, K, T_world_cam=None, sections: bool = True,
+                rgb=None) -> RoadSegmentation:  # fmt: skip
         """Road of one depth frame (H, W) [m] (0 = no return) with intrinsics K (3, 3).
 
         ``T_world_cam`` (4, 4) is optional: it gives the world fields, and the true 'up'

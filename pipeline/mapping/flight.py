@@ -47,6 +47,7 @@ from uavguide.perception import camera
 from uavguide.perception.flight_smoother import FlightSmoother
 from uavguide.perception.road.centreline import road_view
 from uavguide.perception.road.mapper import RoadMapper
+from uavguide.perception.road.plane_segmenter import RoadPlaneSegmenter
 from uavguide.perception.road.road_end import RoadEndMeter, SurveyFrame, end_profile
 from uavguide.perception.terrain import TerrainBuilder
 from uavguide.pipeline.bag_export import CameraRecorder
@@ -113,8 +114,8 @@ def flight_binning(guidance: Guidance, cfg: MappingConfig) -> int:
     return cfg.flight_binning
 
 
-def _survey_frame(guidance: Guidance, models, seg, view, depth, K, T_est,
-                  lip) -> SurveyFrame | None:  # fmt: skip
+def _survey_frame(guidance: Guidance, models, seg, view, depth, K, T_est, lip,
+                  rgb=None) -> SurveyFrame | None:  # fmt: skip
     """While the end survey hovers: the end segmenter's road mask of this frame (the
     flight's own when the two are the same) and the profile along the road. Without an
     axis from the path flown, the frame itself, for the centre lines in view to give one
@@ -122,8 +123,8 @@ def _survey_frame(guidance: Guidance, models, seg, view, depth, K, T_est,
     if guidance.state is not State.SURVEY or guidance.survey is None:
         return None
     seg_model, end_model = models[0], models[1]
-    end_seg = seg if end_model is seg_model else end_model.segment(depth, K, T_est,
-                                                                    sections=False)  # fmt: skip
+    end_seg = (seg if end_model is seg_model
+               else end_model.segment(depth, K, T_est, sections=False, rgb=rgb))  # fmt: skip
     mask = end_seg.mask if end_seg.ok else None
     on_ground = {"K": K, "T_cam_world": view.T_cam_world, "ground_z": view.ground_z}
     axis = guidance.survey.axis
@@ -154,10 +155,12 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
     map_frame = guidance.on_road and seen.k % cfg.map_every == 0
     T_est = camera.world_from_camera(seen.pose_est)
     # The guidance reads the mask and the plane; cross sections only where they are mapped
-    seg = seg_model.segment(frame.depth, K, T_est, sections=map_model is seg_model)
+    seg = seg_model.segment(frame.depth, K, T_est, sections=map_model is seg_model,
+                            rgb=frame.rgb)  # fmt: skip
     timer.lap("segment")
     view = road_view(seg, frame.depth, K, T_est, cfg.view, cfg.guidance.target_height_m)
-    survey = _survey_frame(guidance, models, seg, view, frame.depth, K, T_est, cfg.lip)
+    survey = _survey_frame(guidance, models, seg, view, frame.depth, K, T_est, cfg.lip,
+                           frame.rgb)  # fmt: skip
     cmd = guidance.step(t, xy_est, yaw_est, view, survey)
     timer.lap("control")
     if map_frame and seg.ok:
@@ -171,8 +174,8 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
             observations.append((slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
                                  seen.k))  # fmt: skip
         else:  # the map's own segmenter on this frame, in the worker
-            observations.append((submit_map_frame(worker, frame.depth, K, T_est, at), T_est,
-                                 seen.k))  # fmt: skip
+            observations.append((submit_map_frame(worker, frame.depth, K, T_est, at, frame.rgb),
+                                 T_est, seen.k))  # fmt: skip
     timer.lap("map")
     if frame.mask is not None:
         v = iou(seg.mask, frame.mask == SEM_ROAD)
@@ -190,6 +193,17 @@ def _models(cfg: MappingConfig, segmenter=None):
     if cfg.map_segmenter == cfg.segmenter:
         return seg_model, end_model, seg_model, None
     return seg_model, end_model, None, start_map_worker(cfg)
+
+
+def needs_colour(cfg: MappingConfig, models) -> bool:
+    """Whether a segmenter of the flight takes the colour frame (a learned model trained
+    with it): then the camera renders it."""
+    if any(getattr(m, "needs_rgb", False) for m in models[:3] if m is not None):
+        return True
+    learned = [m for m in models[:2] if m is not None and not isinstance(m, RoadPlaneSegmenter)]
+    if models[3] is None or cfg.map_segmenter != "learned":
+        return False
+    return learned[0].needs_rgb if learned else make_segmenter(cfg, "learned").needs_rgb
 
 
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
@@ -245,6 +259,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
+    colour = needs_colour(cfg, models)
     kept = MapInputs([], TerrainBuilder(res_m=cfg.terrain_res_m, world=world.name),
                      _smoother(cfg, estimator))  # fmt: skip
     dt = 1.0 / cfg.camera_hz
@@ -271,7 +286,8 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             if kept.smoother is not None:  # the velocity estimate and the gyro's rate now
                 kept.smoother.tick(t, pose_est, estimator.velocity((st.vx, st.vy, st.vz)),
                                    st.yaw_rate)  # fmt: skip
-            outputs = ("depth", "mask") if score_iou else ("depth",)
+            outputs = ("depth", "rgb") if colour else ("depth",)
+            outputs += ("mask",) if score_iou else ()
             binning = flight_binning(guidance, cfg)
             n_binned += binning > 1
             seen = cam.capture(pose_true, k, pose_est, outputs, binning)

@@ -104,12 +104,13 @@ def clip_beyond_end(seg, T_world_cam, end, cfg: MappingConfig):
 
 
 def map_sections(map_model, depth, K, T_est, at: MapContext, cfg: MappingConfig,
-                 cpu: list | None = None):  # fmt: skip
+                 cpu: list | None = None, rgb=None):  # fmt: skip
     """The map segmenter's mappable sections of one frame (without images), or None;
-    the CPU seconds of its thread are appended to ``cpu``."""
+    the CPU seconds of its thread are appended to ``cpu``. ``rgb``: the colour frame,
+    for a segmenter that takes it."""
     c0 = time.thread_time()
     try:
-        mseg = map_model.segment(depth, K, T_est)
+        mseg = map_model.segment(depth, K, T_est, rgb=rgb)
         if not mseg.ok:
             return None
         ridge = mask_ridge(mseg.mask, mseg.plane[3], K, cfg.view)[1]
@@ -133,10 +134,10 @@ def _worker_start(cfg: MappingConfig) -> None:
     _WORKER["cfg"] = cfg
 
 
-def _worker_job(depth, K, T_est, at) -> tuple:
+def _worker_job(depth, K, T_est, at, rgb=None) -> tuple:
     """In the map worker: ``map_sections`` of one frame and its CPU seconds."""
     cpu: list[float] = []
-    sections = map_sections(_WORKER["model"], depth, K, T_est, at, _WORKER["cfg"], cpu)
+    sections = map_sections(_WORKER["model"], depth, K, T_est, at, _WORKER["cfg"], cpu, rgb)
     return sections, cpu[0]
 
 
@@ -145,8 +146,8 @@ def start_map_worker(cfg: MappingConfig) -> Worker:
     return Worker(_worker_start, (cfg,), in_process=not cfg.map_async)
 
 
-def submit_map_frame(worker: Worker, depth, K, T_est, at: MapContext) -> Job:
-    return worker.submit(_worker_job, depth, K, T_est, at)
+def submit_map_frame(worker: Worker, depth, K, T_est, at: MapContext, rgb=None) -> Job:
+    return worker.submit(_worker_job, depth, K, T_est, at, rgb)
 
 
 def collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig) -> None:
@@ -164,7 +165,9 @@ def collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig)
             break  # the worker has it (or had it): this one and all before it are its
         if here is None:
             here = make_segmenter(cfg, cfg.map_segmenter)
-        observations[i] = (map_sections(here, *args, cfg, worker_cpu), *observations[i][1:])
+        depth, K, T_est, at, rgb = args
+        observations[i] = (map_sections(here, depth, K, T_est, at, cfg, worker_cpu, rgb),
+                           *observations[i][1:])  # fmt: skip
     for i in jobs:
         job = observations[i][0]
         if isinstance(job, Job):
