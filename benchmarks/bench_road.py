@@ -52,7 +52,8 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
             dyaw = np.radians(rng.uniform(-30.0, 30.0))
             pose = camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + 17.0, 0.0, 0.0,
                                wrap_angle(yaw + dyaw))  # fmt: skip
-            yield name, renderer.render(pose, rng, outputs=("depth", "mask"), binning=binning)
+            yield name, renderer.render(pose, rng, outputs=("depth", "rgb", "mask"),
+                                        binning=binning)  # fmt: skip
 
 
 def _segmenters() -> list[tuple[str, object]]:
@@ -112,11 +113,12 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
         binning = b[0] if b else 1
         frames = list(_frames(worlds, step_m, width, height, binning=binning))
         for label, seg in _segmenters():
-            seg.segment(frames[0][1].depth, frames[0][1].K, frames[0][1].T_world_cam)  # warm-up
+            f0 = frames[0][1]
+            seg.segment(f0.depth, f0.K, f0.T_world_cam, rgb=f0.rgb)  # warm-up
             ious, ms, oks = [], [], []
             for _, f in frames:
                 t0 = time.perf_counter()
-                r = seg.segment(f.depth, f.K, f.T_world_cam)
+                r = seg.segment(f.depth, f.K, f.T_world_cam, rgb=f.rgb)
                 ms.append((time.perf_counter() - t0) * 1e3)
                 truth = f.mask == SEM_ROAD
                 union = (r.mask | truth).sum()

@@ -67,6 +67,10 @@ class GuidanceConfig:
     end_cap_m: float = 3.0  # [m] the survey mask's end lies this far past the road's (the
     # median of the three rays; 12 worlds from 0.5 m before to 1.5 m past the end: median
     # 3.0 m, spread 2.2-4.0 m by world, steady within one)
+    # [m] the same for an end segmenter that sees colour (the mapping flight puts it in
+    # place of end_cap_m): the ground beyond the end has the height of the road but not
+    # its colour, so that mask ends at the road's end (docs/ROAD.md)
+    end_cap_colour_m: float = 0.0
     axis_path_m: float = 20.0  # [m] the last path flown the lip's axis is fitted to ...
     axis_travel_min_m: float = 5.0  # [m] ... when it spans at least this
     # lost and the search
@@ -92,8 +96,8 @@ class GuidanceConfig:
         need(0 < self.speed_min <= self.speed_max, "speed_min", "must be in (0, speed_max]")
         need(self.survey_ticks >= 1, "survey_ticks", "must be >= 1")
         need(self.end_ticks >= 1, "end_ticks", "must be >= 1")
-        need(self.end_cap_m >= 0 and self.survey_back_m >= 0, "end_cap_m",
-             "end_cap_m and survey_back_m must be >= 0")  # fmt: skip
+        need(self.end_cap_m >= 0 and self.survey_back_m >= 0 and self.end_cap_colour_m >= 0,
+             "end_cap_m", "end_cap_m, end_cap_colour_m and survey_back_m must be >= 0")  # fmt: skip
         for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
                      "speed_up_rate", "speed_no_far", "survey_speed", "end_stop_m",

@@ -127,13 +127,13 @@ def test_flight_outputs(flight, short_world):
     saved = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(saved)
     assert set(saved["tick_ms"]) == set(TICK_PARTS)
-    # the CPU each tick asked of the machine: the loop's thread, the map worker thread
-    # (a plane segmentation every map_every-th frame) and the render process (a cast)
+    # the CPU each tick asked of the machine: the loop's thread (the learned segmenter, its
+    # sections on every map_every-th frame) and the render process (a cast and its colour)
     assert 0 < saved["tick_cpu_ms"]["segment"] < saved["tick_ms"]["segment"] * 1.5
-    assert saved["map_worker_cpu_ms"] > 0 and saved["render_process_cpu_ms"] > 1.0
+    assert saved["map_worker_cpu_ms"] == 0 and saved["render_process_cpu_ms"] > 1.0
     assert saved["segmenter"] == "learned" and saved["frames"] > 100
-    # the map's sections come from the plane segmenter on every map_every-th frame
-    assert saved["map_segmenter"] == "plane"
+    # the map's sections come from the flight's own segmenter on every map_every-th frame
+    assert saved["map_segmenter"] == "learned"
     assert 0 < saved["frames_mapped"] <= saved["frames"] / MappingConfig().map_every + 1
     road_map = load_map(out / "map.json")  # validated on load
     assert road_map.world == "test-hairpin"
@@ -169,7 +169,7 @@ def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
     from uavguide.datasets.render import Renderer
     from uavguide.perception import camera
 
-    cfg = MappingConfig(progress=False, plot=False)
+    cfg = MappingConfig(progress=False, plot=False, map_segmenter="plane")  # in the worker
     renderer = Renderer(short_world, render_config(cfg))
     here = make_segmenter(cfg, cfg.map_segmenter)
     at = MapContext(100.0, np.zeros(2), 0.0)  # past the start clip

@@ -215,7 +215,9 @@ def road_input(
 class RoadNetConfig:
     """Hyperparameters of the road network; checkpoints and ONNX metadata store them."""
 
-    inputs: tuple[str, ...] = ("height", "tilt")  # input planes, in order (ROAD_INPUTS)
+    # input planes, in order (ROAD_INPUTS): the colour sees a road laid flush with the ground
+    # beside it and the end of a road at ground level (docs/ROAD.md "Colour")
+    inputs: tuple[str, ...] = ("height", "tilt", "rgb")
     # (W, H) [px], multiples of 16: a 320x240 frame at half size (its height 120 -> 128);
     # 4x cheaper than full size and a receptive field that spans the frame
     input_size: tuple[int, int] = (160, 128)

@@ -155,7 +155,7 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
     map_frame = guidance.on_road and seen.k % cfg.map_every == 0
     T_est = camera.world_from_camera(seen.pose_est)
     # The guidance reads the mask and the plane; cross sections only where they are mapped
-    seg = seg_model.segment(frame.depth, K, T_est, sections=map_model is seg_model,
+    seg = seg_model.segment(frame.depth, K, T_est, sections=map_frame and map_model is seg_model,
                             rgb=frame.rgb)  # fmt: skip
     timer.lap("segment")
     view = road_view(seg, frame.depth, K, T_est, cfg.view, cfg.guidance.target_height_m)
@@ -193,6 +193,15 @@ def _models(cfg: MappingConfig, segmenter=None):
     if cfg.map_segmenter == cfg.segmenter:
         return seg_model, end_model, seg_model, None
     return seg_model, end_model, None, start_map_worker(cfg)
+
+
+def guidance_config(cfg: MappingConfig, models):
+    """The guidance's config for the flight's end segmenter: a mask from colour ends at the
+    road's end, not a cap's length past it (``end_cap_colour_m`` for ``end_cap_m``)."""
+    g = cfg.guidance
+    if getattr(models[1], "needs_rgb", False):
+        return dataclasses.replace(g, end_cap_m=g.end_cap_colour_m)
+    return g
 
 
 def needs_colour(cfg: MappingConfig, models) -> bool:
@@ -249,7 +258,7 @@ def _start(world, cfg: MappingConfig, segmenter, start_offset, render_process, e
     view = CameraView(cfg.camera_hz, cfg.hfov_deg, cfg.width, cfg.height)
     meter = RoadEndMeter(cam.K, cfg.lip)
     est = estimator.estimate(camera.Pose(x0, y0, drone.state.z, 0.0, 0.0, yaw0), 0.0)  # at t=0
-    guidance = Guidance(cfg.guidance, view, meter, est.x, est.y, est.yaw)
+    guidance = Guidance(guidance_config(cfg, models), view, meter, est.x, est.y, est.yaw)
     return cam, models, drone, guidance, time.perf_counter() - t_setup
 
 
