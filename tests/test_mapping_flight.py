@@ -127,13 +127,13 @@ def test_flight_outputs(flight, short_world):
     saved = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(saved)
     assert set(saved["tick_ms"]) == set(TICK_PARTS)
-    # the CPU each tick asked of the machine: the loop's thread (the learned segmenter, its
-    # sections on every map_every-th frame) and the render process (a cast and its colour)
+    # the CPU each tick asked of the machine: the loop's thread, the map worker thread
+    # (a plane segmentation every map_every-th frame) and the render process (a cast)
     assert 0 < saved["tick_cpu_ms"]["segment"] < saved["tick_ms"]["segment"] * 1.5
-    assert saved["map_worker_cpu_ms"] == 0 and saved["render_process_cpu_ms"] > 1.0
+    assert saved["map_worker_cpu_ms"] > 0 and saved["render_process_cpu_ms"] > 1.0
     assert saved["segmenter"] == "learned" and saved["frames"] > 100
-    # the map's sections come from the flight's own segmenter on every map_every-th frame
-    assert saved["map_segmenter"] == "learned"
+    # the map's sections come from the plane segmenter on every map_every-th frame
+    assert saved["map_segmenter"] == "plane"
     assert 0 < saved["frames_mapped"] <= saved["frames"] / MappingConfig().map_every + 1
     road_map = load_map(out / "map.json")  # validated on load
     assert road_map.world == "test-hairpin"
@@ -169,7 +169,7 @@ def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
     from uavguide.datasets.render import Renderer
     from uavguide.perception import camera
 
-    cfg = MappingConfig(progress=False, plot=False, map_segmenter="plane")  # in the worker
+    cfg = MappingConfig(progress=False, plot=False)
     renderer = Renderer(short_world, render_config(cfg))
     here = make_segmenter(cfg, cfg.map_segmenter)
     at = MapContext(100.0, np.zeros(2), 0.0)  # past the start clip
@@ -230,3 +230,33 @@ def test_the_flight_bag_reads_back_with_rosbags(flight):
     assert count["/map/centerline"] == 1 and count["/world/road"] == 1
     stamps = [t for _, t in msgs]
     assert stamps == sorted(stamps)
+
+
+def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
+    """With the colour road model the camera renders colour and the end survey takes no
+    cap off the mask's end; with depth models neither."""
+    from uavguide.pipeline.mapping.flight import _models, guidance_config, needs_colour
+
+    depth_cfg = MappingConfig(progress=False, plot=False, map_async=False)
+    colour_cfg = MappingConfig(progress=False, plot=False, map_async=False,
+                               learned_model="models/road_segmenter_rgbd.onnx",
+                               map_segmenter="learned")  # fmt: skip
+    for cfg, colour in ((depth_cfg, False), (colour_cfg, True)):
+        models = _models(cfg)
+        try:
+            assert needs_colour(cfg, models) is colour
+            cap = guidance_config(cfg, models).end_cap_m
+            assert cap == (cfg.guidance.end_cap_colour_m if colour else cfg.guidance.end_cap_m)
+        finally:
+            if models[3] is not None:
+                models[3].shutdown(wait=True)
+    # a depth flight whose map sections come from the colour model: colour, the cap kept
+    mixed = MappingConfig(progress=False, plot=False, map_async=False, segmenter="plane",
+                          end_segmenter="plane", map_segmenter="learned",
+                          learned_model="models/road_segmenter_rgbd.onnx")  # fmt: skip
+    models = _models(mixed)
+    try:
+        assert needs_colour(mixed, models)
+        assert guidance_config(mixed, models).end_cap_m == mixed.guidance.end_cap_m
+    finally:
+        models[3].shutdown(wait=True)

@@ -124,8 +124,7 @@ def test_tiny_run_lowers_loss_and_exports_with_parity(run):
     meta = RoadModelSegmenter(run["onnx"]).metadata
     assert meta["input_layout"] == "NCHW" and meta["input_size"] == [96, 64]
     assert meta["preprocess"]["height_scale_m"] > 0 and meta["output_stride"] == 2
-    assert meta["inputs"] == ["height", "tilt", "rgb"] and meta["train_config"]["lr"] == 1e-2
-    assert meta["channels"] == "rgbd" and meta["in_channels"] == 5
+    assert meta["inputs"] == ["height", "tilt"] and meta["train_config"]["lr"] == 1e-2
     assert meta["labels"]["car_is_road"] is True
 
 
@@ -150,8 +149,7 @@ def test_segment_returns_road_segmentation(run, data):
     img = ds.images[0]
     seg = RoadModelSegmenter(run["onnx"])
     depth, K, T = ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"])
-    rgb = ds.rgb(img)
-    r = seg.segment(depth, K, T, rgb=rgb)
+    r = seg.segment(depth, K, T)
     assert isinstance(r, RoadSegmentation)
     assert r.mask.shape == depth.shape and r.mask.dtype == bool
     assert r.height_above_plane.shape == depth.shape
@@ -159,7 +157,7 @@ def test_segment_returns_road_segmentation(run, data):
         left, right = r.edges_world
         assert left.shape == right.shape and left.shape[1] == 3
         assert r.center_world.shape == left.shape
-    no_pose = seg.segment(depth, K, rgb=rgb)
+    no_pose = seg.segment(depth, K)
     assert no_pose.edges_world is None and np.array_equal(no_pose.mask, r.mask)
 
 
@@ -183,6 +181,23 @@ def test_shipped_model_finds_the_road(data, shipped):
             w = r.widths
             assert 4.0 < np.median(w) < 10.0  # the road is 7 m wide
     assert np.mean(ious) > 0.8, ious
+
+
+def test_shipped_colour_model_finds_the_road_and_needs_colour(data):
+    path = resolve_model_path("models/road_segmenter_rgbd.onnx")
+    if not path.is_file():
+        pytest.skip("models/road_segmenter_rgbd.onnx is not shipped in this checkout")
+    seg = RoadModelSegmenter(path)
+    assert seg.needs_rgb and seg.inputs == ("height", "tilt", "rgb")
+    ds = load_dataset(data)
+    ious = []
+    for img in ds.images:
+        depth, K = ds.depth(img), np.array(img["K"])
+        r = seg.segment(depth, K, np.array(img["T_world_cam"]), rgb=ds.rgb(img))
+        ious.append(evaluate_road.iou_f1(r.mask, evaluate_road.road_truth(ds.mask(img)))[0])
+    assert np.mean(ious) > 0.9, ious
+    with pytest.raises(ModelError, match="needs an RGB image"):
+        seg.segment(depth, K)
 
 
 def test_segment_without_sections_keeps_mask_and_plane(data, shipped):
@@ -232,43 +247,38 @@ def test_missing_and_corrupt_model_errors(tmp_path, run):
 def test_wrong_input_errors(run):
     seg = RoadModelSegmenter(run["onnx"])
     K = np.eye(3)
-    rgb = np.zeros((240, 320, 3), np.uint8)
-    with pytest.raises(ModelError, match="needs an RGB image"):
-        seg.segment(np.ones((240, 320), np.float32), K)
-    with pytest.raises(ModelError, match="rgb must be uint8"):
-        seg.segment(np.ones((240, 320), np.float32), K, rgb=rgb.astype(np.float32))
     with pytest.raises(ModelError, match=r"\(H, W\)"):
-        seg.segment(np.zeros((240, 320, 3), np.float32), K, rgb=rgb)
+        seg.segment(np.zeros((240, 320, 3), np.float32), K)
     with pytest.raises(ModelError, match="float metres"):
-        seg.segment(np.zeros((240, 320), np.uint16), K, rgb=rgb)
-    with pytest.raises(ModelError, match="sizes differ"):
-        seg.segment(np.ones((120, 160), np.float32), K, rgb=rgb)
+        seg.segment(np.zeros((240, 320), np.uint16), K)
     with pytest.raises(ModelError, match="input must be"):
-        seg.run_raw(np.zeros((1, 5, 100, 100), np.float32))  # not the input size
+        seg.run_raw(np.zeros((1, 2, 100, 100), np.float32))  # not the input size
     with pytest.raises(ModelError, match="K must be"):
-        seg.segment(np.ones((240, 320), np.float32), np.zeros((3, 3)), rgb=rgb)
-    empty = seg.segment(np.zeros((240, 320), np.float32), K, rgb=rgb)  # no return at all
+        seg.segment(np.ones((240, 320), np.float32), np.zeros((3, 3)))
+    empty = seg.segment(np.zeros((240, 320), np.float32), K)  # no return at all
     assert not empty.ok and not empty.mask.any()
 
 
-def test_depth_only_model_trains_exports_and_takes_no_colour(data, tmp_path):
-    # a model without the colour planes (inputs height, tilt): 2 channels, export parity,
-    # and frames without colour are all it needs
-    cfg = tiny_config(model=RoadNetConfig(inputs=("height", "tilt"), input_size=(96, 64)),
+def test_colour_model_trains_exports_and_needs_the_colour_frame(data, tmp_path):
+    # a model with the colour planes: 5 channels, export parity on the set's RGB-D frames,
+    # and a frame without colour is a clear error naming what the model needs
+    cfg = tiny_config(model=RoadNetConfig(inputs=("height", "tilt", "rgb"), input_size=(96, 64)),
                       epochs=1, max_iters_per_epoch=2)  # fmt: skip
-    assert cfg.model.in_channels == 2
+    assert cfg.model.in_channels == 5
     frames = train_road.load_frames(data, cfg.model, cfg.car_is_road)
-    assert frames.x.shape[1] == 2
+    assert frames.x.shape[1] == 5 and 0.0 <= frames.x[:, 2:].min() <= frames.x[:, 2:].max() <= 1.0
     train_road.train(cfg, frames, tmp_path, val_frames=frames, data_config={"train": str(data)})
-    report = train_road.export_onnx(tmp_path / "best.pt", tmp_path / "d.onnx", data=data,
+    report = train_road.export_onnx(tmp_path / "best.pt", tmp_path / "rgb.onnx", data=data,
                                     n_frames=2)  # fmt: skip
     assert report["frames"] == 2
-    seg = RoadModelSegmenter(tmp_path / "d.onnx")
-    assert not seg.needs_rgb and seg.channels == "depth" and seg.in_channels == 2
+    seg = RoadModelSegmenter(tmp_path / "rgb.onnx")
+    assert seg.needs_rgb and seg.channels == "rgbd" and seg.in_channels == 5
     ds = load_dataset(data)
     img = ds.images[0]
     depth, K = ds.depth(img), np.array(img["K"])
-    assert seg.segment(depth, K).mask.shape == depth.shape
+    with pytest.raises(ModelError, match="needs an RGB image"):
+        seg.segment(depth, K)
+    assert seg.segment(depth, K, rgb=ds.rgb(img)).mask.shape == depth.shape
 
 
 # ----------------------------------------------------------------------------- evaluation

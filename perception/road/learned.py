@@ -215,9 +215,8 @@ def road_input(
 class RoadNetConfig:
     """Hyperparameters of the road network; checkpoints and ONNX metadata store them."""
 
-    # input planes, in order (ROAD_INPUTS): the colour sees a road laid flush with the ground
-    # beside it and the end of a road at ground level (docs/ROAD.md "Colour")
-    inputs: tuple[str, ...] = ("height", "tilt", "rgb")
+    # input planes, in order (ROAD_INPUTS); "rgb" adds the colour frame (configs/road_rgbd.yaml)
+    inputs: tuple[str, ...] = ("height", "tilt")
     # (W, H) [px], multiples of 16: a 320x240 frame at half size (its height 120 -> 128);
     # 4x cheaper than full size and a receptive field that spans the frame
     input_size: tuple[int, int] = (160, 128)

@@ -29,10 +29,12 @@ class MappingConfig:
     # The map's cross sections come from ``map_segmenter`` (the same model and frames when it
     # is ``segmenter``), run on every ``map_every``-th frame while tracking: each frame sees
     # ~25 m of road, so at 10 Hz and <= 6 m/s a third of the frames still sees every 0.5 m
-    # of road a dozen times. The learned segmenter sees colour and depth: its edges follow
-    # the road's own surface, on raised and flush roads alike (docs/ROAD.md "Which segmenter
-    # where"); "plane" takes the plane segmenter's edges (the road's step in depth).
-    map_segmenter: str = "learned"
+    # of road a dozen times. The plane segmenter's edges follow the road's few-cm step down
+    # to the ground beside it, which the depth-only learned mask now and then runs over
+    # (1-1.5 m for 10-20 m of world2: maps 0.5 m off there). With a learned model that sees
+    # colour (configs/mapping_rgbd.yaml) its own sections are the better ones (docs/ROAD.md
+    # "Which segmenter where").
+    map_segmenter: str = "plane"
     map_every: int = 3  # [frames]
     end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"
     learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
