@@ -72,8 +72,7 @@ class SmootherConfig:
 
     # each map frame is registered to the map frames this many frames before it (map
     # frames are ~0.3 s and ~1.8 m apart at 6 m/s; a frame sees ~15 m of ground). (1, 2, 4)
-    # measured as good on world2 (winter cross-track 0.119 against 0.118 m RMS) at 1.5x the
-    # time (docs/SENSING.md)
+    # flew the same on eight seed:N worlds at 1.5x the time (docs/MAP.md)
     neighbours: tuple[int, ...] = (1, 3)
     max_points: int = 5000  # returns kept per frame (the terrain's), strided over the image
     registration: LocaliserConfig = field(default_factory=_pairwise)
