@@ -18,7 +18,6 @@ camera-frame z of 1, so ``t_hit`` is already the z-depth. All camera maths comes
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from dataclasses import dataclass, field
 
@@ -36,6 +35,7 @@ from uavguide.datasets.noise import (
     stereo_k,
     uniform_u8,
 )
+from uavguide.datasets.texture import world_texture
 from uavguide.perception import camera
 from uavguide.rules import SEM_GROUND, SEM_ROAD
 
@@ -43,10 +43,6 @@ LOOKS = ("summer", "winter")
 OUTPUTS = ("depth", "rgb", "mask")
 
 _SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
-_TILE = 1024  # texture tile side [cells]; power of two so indices wrap with a bit mask
-_TILE_BITS = 10
-_CELL_BIAS = 65536.0  # [cells] added before truncating (a multiple of _TILE; float32 keeps
-# 1/128 cell there); texture coordinates below -_CELL_BIAS (-2.6 km) would mirror
 _NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
 
 
@@ -195,22 +191,6 @@ def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
     n = n / np.where(bad[:, None], 1.0, norm)
     n[bad] = (0.0, 0.0, 1.0)
     return n.astype(np.float32)
-
-
-@functools.cache
-def _texture_tile(seed: int) -> np.ndarray:
-    """(_TILE * _TILE,) float32 flat (row-major) wrapping value noise, std ~0.7: fine grain
-    (blur 1 cell) plus patches (blur 20 cells, ~1 m at the default cell), both made
-    periodic by filtering in the Fourier domain. One lookup a pixel gives both octaves.
-    Cached per seed and shared: treat as read-only."""
-    rng = np.random.default_rng(seed)
-    f = np.fft.fftfreq(_TILE)[:, None] ** 2 + np.fft.rfftfreq(_TILE)[None, :] ** 2
-    tile = np.zeros((_TILE, _TILE))
-    for sigma, weight in ((1.0, 0.45), (20.0, 0.55)):
-        spectrum = np.fft.rfft2(rng.standard_normal((_TILE, _TILE)))
-        t = np.fft.irfft2(spectrum * np.exp(-2.0 * (np.pi * sigma) ** 2 * f), s=(_TILE, _TILE))
-        tile += weight * (t - t.mean()) / t.std()
-    return tile.astype(np.float32).reshape(-1)
 
 
 def _check_outputs(outputs: tuple) -> None:
@@ -610,7 +590,7 @@ class Renderer:
         rgb = np.take(self._colour, tri, axis=0)  # (H, W, 3) [8-bit units + 0.5]
         if self._textured:
             tt = np.where(finite, t, np.float32(0.0))  # misses have gain 0: any point will do
-            tex = self._texture(rays, tt)  # (H, W)
+            tex = world_texture(rays, tt, cfg.texture_cell_m, cfg.texture_seed)  # (H, W)
             tex *= np.take(self._gain, tri)
             tex += np.float32(1.0)
             rgb *= tex[..., None]
@@ -618,21 +598,3 @@ class Renderer:
             noise = np.take(self._rgb_noise_table, uniform_u8(rng, rgb.shape))
             rgb += noise if sigma_scale == 1.0 else noise * np.float32(sigma_scale)
         return np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)  # truncation rounds
-
-    def _texture(self, rays: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Tiled value noise (both octaves in one tile) of the hit points -> (H, W) float32.
-
-        rays: (H, W, 6) origin and direction, t: (H, W) hit distance (direction units)."""
-        inv = np.float32(1.0 / self.config.texture_cell_m)
-        o = rays[0, 0, :3]  # pinhole: one origin
-        d = rays[..., 3:]
-        # texture coordinates [cells] of p = o + t d; mixing z in gives walls and trunks
-        # texture too, and it stays a function of the world point
-        a = (o[0] + 0.37 * o[2]) * inv + t * ((d[..., 0] + np.float32(0.37) * d[..., 2]) * inv)
-        b = (o[1] + 0.61 * o[2]) * inv + t * ((d[..., 1] + np.float32(0.61) * d[..., 2]) * inv)
-        m = _TILE - 1
-        bias = np.float32(_CELL_BIAS)  # keeps coordinates positive: truncation = floor
-        ix = (a + bias).astype(np.int32) & m
-        iy = (b + bias).astype(np.int32) & m
-        # the tile at its first use (0.13 s): depth-only and winter renderers never need it
-        return np.take(_texture_tile(self.config.texture_seed), (ix << _TILE_BITS) | iy)

@@ -50,6 +50,7 @@ from uavguide.perception.map_localise import (
     DeadReckoning,
     LocaliserConfig,
     apply_offset,
+    offset_transform,
     register_points,
 )
 from uavguide.perception.terrain import TerrainBuilder, frame_points
@@ -120,12 +121,7 @@ class Smoothed:
 
     def transform(self, k: int, T_world_cam: np.ndarray) -> np.ndarray:
         """Frame ``k``'s camera transform moved into the map's frame."""
-        tx, ty, tz, d = self.corrections[k]
-        c, s = math.cos(d), math.sin(d)
-        T = np.array(T_world_cam, dtype=float)
-        T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
-        T[:3, 3] += (tx, ty, tz)
-        return T
+        return offset_transform(T_world_cam, self.corrections[k])
 
     def nearest(self, t: float) -> int:
         """The map frame nearest in time to ``t`` [s]."""

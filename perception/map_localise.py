@@ -147,8 +147,7 @@ def register_frame(depth: np.ndarray, K: np.ndarray, T_world_cam_est: np.ndarray
         config = _replace(config, search_m=float(search_m))
     T = np.asarray(T_world_cam_est, dtype=float)
     pts = frame_points(depth, K, T, config.max_points)
-    reg = _register_points(pts, T[:3, 3], terrain, config, np.asarray(seed_offset, float),
-                           yaw_sigma)  # fmt: skip
+    reg = register_points(pts, T[:3, 3], terrain, config, seed_offset, yaw_sigma)
     return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
 
 
@@ -163,6 +162,18 @@ def register_points(pts: np.ndarray, pivot: np.ndarray, terrain: TerrainMap,
     reg = _register_points(np.asarray(pts, float), np.asarray(pivot, float), terrain, config,
                            np.asarray(seed_offset, float), yaw_sigma)  # fmt: skip
     return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
+
+
+def offset_transform(T_world_cam: np.ndarray, offset) -> np.ndarray:
+    """A camera (or body) 4x4 world transform moved by ``offset`` (dx, dy, dz, dyaw): turned
+    by dyaw about the vertical through its own position, then shifted (the module
+    docstring's convention, ``apply_offset`` for points)."""
+    dx, dy, dz, dyaw = (float(v) for v in offset)
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    T = np.array(T_world_cam, dtype=float)
+    T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+    T[:3, 3] += (dx, dy, dz)
+    return T
 
 
 def _with(reg: Registration, **kw) -> Registration:
@@ -496,13 +507,7 @@ class MapLocaliser:
     def correct_transform(self, T_world_cam_est: np.ndarray) -> np.ndarray:
         """A camera (or body) 4x4 world transform moved into the map frame: turned by dyaw
         about the vertical through its own position, then shifted."""
-        dx, dy, dz, dyaw = self.x
-        c, s = math.cos(dyaw), math.sin(dyaw)
-        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        T = np.array(T_world_cam_est, dtype=float)
-        T[:3, :3] = Rz @ T[:3, :3]
-        T[:3, 3] += (dx, dy, dz)
-        return T
+        return offset_transform(T_world_cam_est, self.x)
 
 
 class DeadReckoning:
