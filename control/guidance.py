@@ -53,7 +53,7 @@ from uavguide.control.end_survey import (
     survey_verdict,
 )
 from uavguide.control.guidance_config import CameraView, GuidanceConfig
-from uavguide.control.path import Crossing, FlownPath, circle_crossings
+from uavguide.control.path import Crossing, FlownPath, circle_crossings, local_direction
 
 log = logging.getLogger(__name__)
 
@@ -237,7 +237,10 @@ class Guidance:
         for r in (cfg.near_m, cfg.near_m + 1.5, cfg.near_m - 1.0):  # a ridge gap on one circle
             if near is None and r > 1.0:
                 near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
-        direction = np.array([math.cos(self.heading), math.sin(self.heading)])
+        # the end test looks along the centre line here, not along the last chord flown
+        # (near an end the chord swings by 10-30 deg as its far point reaches the cap)
+        direction = local_direction(ridge, p_near, cfg.end_axis_m,
+                                    [math.cos(self.heading), math.sin(self.heading)])  # fmt: skip
         end_d = self._end_ahead(view, p_near, direction)
         if end_d is not None:
             self.end_sights.append(EndSight(p_near + end_d * direction, direction.copy(), end_d, t))

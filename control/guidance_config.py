@@ -43,8 +43,9 @@ class GuidanceConfig:
     end_slow_m: float = 9.0  # [m] slow down when the road's end in view is nearer than this
     end_stop_m: float = 6.0  # [m] ... and stop this far before it (the segmenter takes the
     # flat ground beyond a road's end for road when the drone is nearer than ~5 m)
-    end_offset_m: float = 2.0  # [m] side rays of the end test (road_end_ahead)
+    end_offset_m: float = 2.0  # [m] outermost rays of the end test (road_end_ahead)
     end_spread_m: float = 1.5  # [m]
+    end_axis_m: float = 5.0  # [m] the end test's rays follow the centre line within this
     end_watch_ticks: int = 15  # hover at most this many ticks to confirm an end ...
     end_ignore_s: float = 1.0  # [s] end sights ignored after an unconfirmed watch
     end_sight_min_m: float = 4.5  # [m] the end's position comes from sights this far or more
@@ -101,7 +102,7 @@ class GuidanceConfig:
         for name in ("k_z", "clearance_m", "annulus_m", "bin_deg", "a_lat", "k_yaw",
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
                      "speed_up_rate", "speed_no_far", "survey_speed", "end_stop_m",
-                     "end_offset_m", "end_spread_m", "end_sight_min_m",
+                     "end_offset_m", "end_spread_m", "end_axis_m", "end_sight_min_m",
                      "end_watch_ticks"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("launch_m", "end_bias_m", "lost_slow_s", "lost_climb_s", "k_lat",

@@ -103,3 +103,17 @@ class FlownPath:
             return False
         d = self._xy[:n_old] - point
         return bool(np.min(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < radius_m**2)
+
+
+def local_direction(points: np.ndarray, centre, radius: float, fallback) -> np.ndarray:
+    """(2,) unit direction of the centre-line points (n, 2) within ``radius`` of ``centre``
+    (their principal axis), the sign of ``fallback``; ``fallback`` itself with fewer than
+    5 such points."""
+    fallback = np.asarray(fallback, float)
+    near = points[np.linalg.norm(points - np.asarray(centre, float), axis=1) <= radius]
+    if len(near) < 5:
+        return fallback
+    q = near - near.mean(axis=0)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    axis = vecs[:, 1]
+    return axis if axis @ fallback >= 0 else -axis

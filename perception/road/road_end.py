@@ -1,8 +1,8 @@
 """Where the road ends: the end test of one frame and the end survey's measurements.
 
 The end test (``road_end_ahead``): the road stops in view, it does not run out of it;
-three rays along the road leave the mask inside the image at about the same distance
-(a bend's outer edge leaves them at very different distances).
+rays along the road across its width leave the mask inside the image at about the same
+distance (a bend's outer edge leaves them at very different distances).
 
 Beyond every road end lies a flat cap at road height about the road's half width long,
 and depth alone cannot tell it from road, so the mapping flight measures the end again
@@ -80,25 +80,29 @@ def mask_end(mask, K, T_cam_world, ground_z: float, start, direction) -> float |
 
 
 def road_end_ahead(mask, K, T_cam_world, ground_z: float, start, direction,
-                   offset_m: float = 2.0, spread_m: float = 1.5) -> float | None:  # fmt: skip
+                   offset_m: float = 2.0, spread_m: float = 1.5,
+                   rays: int = 5) -> float | None:  # fmt: skip
     """Distance [m] ahead of ``start`` to where the road visibly ends, or None.
 
-    Three rays along ``direction``, through ``start`` and ``offset_m`` either side: at a
-    road's end all three leave the mask inside the image within ``spread_m`` of each
-    other (the end runs across the road); in a bend they leave it through the outer edge
-    at very different distances, and where the road runs out of the image they do not
-    leave it at all.
+    ``rays`` rays along ``direction``, evenly from ``offset_m`` on one side of ``start``
+    to ``offset_m`` on the other: at a road's end they all leave the mask inside the
+    image, and all but one within ``spread_m`` of each other (the end runs across the
+    road; one ray may leave early through a bite out of the mask's edge, seen at the
+    corners of world1's end); in a bend they leave it through the outer edge at
+    distances that grow steadily across the road, and where the road runs out of the
+    image they do not leave it at all. The distance is the rays' median.
     """
     direction = np.asarray(direction, float)
     normal = np.array([-direction[1], direction[0]])
     ends = []
-    for off in (0.0, -offset_m, offset_m):
+    for off in np.linspace(-offset_m, offset_m, rays):
         e = mask_end(mask, K, T_cam_world, ground_z, np.asarray(start) + off * normal,
                      direction)  # fmt: skip
         if e is None:
             return None
         ends.append(e)
-    if max(ends) - min(ends) > spread_m:
+    s = np.sort(ends)
+    if min(s[-2] - s[0], s[-1] - s[1]) > spread_m:
         return None
     return float(median(ends))
 
