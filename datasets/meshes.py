@@ -210,25 +210,6 @@ def rock_footprint_radius(size):
     return 0.6 * np.asarray(size)
 
 
-# Car side profile, rear to front: (x [m], roof/top height [m], body width [m],
-# width of the top surface [m]). Kamm tail at the back, roof peak set back, windscreen,
-# low sloping bonnet, low nose.
-_CAR_STATIONS = np.array(
-    [
-        [-2.25, 0.92, 1.62, 1.40],
-        [-2.17, 1.04, 1.74, 1.50],
-        [-2.00, 1.10, 1.80, 1.30],
-        [-1.55, 1.36, 1.80, 1.28],
-        [-1.00, 1.48, 1.80, 1.26],
-        [-0.45, 1.50, 1.80, 1.26],
-        [0.20, 1.38, 1.80, 1.30],
-        [0.75, 1.00, 1.80, 1.50],
-        [0.90, 0.96, 1.80, 1.66],
-        [1.50, 0.89, 1.80, 1.70],
-        [2.00, 0.80, 1.76, 1.62],
-        [2.25, 0.66, 1.56, 1.36],
-    ]
-)
 _CAR_BOTTOM_Z = 0.18  # [m] underbody (ground clearance)
 _CAR_BELT_Z = 0.90  # [m] belt line: the greenhouse above it is narrower
 
@@ -241,10 +222,10 @@ def car_mesh(car: Car = PRIUS, paint=None) -> MeshPart:
     """Closed mesh of ``car`` (its axles, wheels and paint) in the body frame (x forward,
     y left, z up, origin on the ground below the chassis centre), semantic SEM_CAR:
     painted body, dark glass and tyres. ``paint`` (r, g, b) in [0, 1] overrides
-    ``car.paint``. The side profile (``_CAR_STATIONS``) spans the car's length, width and
+    ``car.paint``. The side profile (``car.profile``) spans the car's length, width and
     height; ``car_body_rows`` says which triangles wear the paint."""
     rings = []
-    for x, top, w, wt in _CAR_STATIONS:
+    for x, top, w, wt in car.profile:
         belt = min(_CAR_BELT_Z, top - 0.06)
         # Ring around the x axis: loft() orients the faces outwards whatever the winding.
         ring = [

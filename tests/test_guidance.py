@@ -144,3 +144,65 @@ def test_end_survey_uses_the_lip_when_it_sees_one():
     assert g.end_point[0][0] == pytest.approx(10.0, abs=0.25)
     assert g.survey_result["step_drop_m"] == pytest.approx(0.03, abs=0.01)
     assert g.survey_result["axis"] == "line"
+
+
+def _end_view(x_cam: float, mask_fn):
+    """A nadir camera 17 m above flat ground z = 0 at (x_cam, 0), and the mask
+    ``mask_fn(x, y)`` of the ground under each pixel."""
+    pose = camera.Pose(x_cam, 0.0, 17.0, 0.0, 0.0, 0.0)
+    T_world_cam = camera.world_from_camera(pose)
+    rays = camera.pixel_rays(K, 320, 240).reshape(-1, 3)
+    world = camera.transform_points(T_world_cam, rays * 17.0)
+    x, y = world[:, 0].reshape(240, 320), world[:, 1].reshape(240, 320)
+    return camera.invert_transform(T_world_cam), mask_fn(x, y)
+
+
+def test_the_end_test_sees_an_end_with_a_bite_out_of_one_corner():
+    """A 7 m road along +x ending at x = 12 (a rounded cap of its half width beyond); a
+    bite 2.5 m deep out of one edge just before the end stops one ray early: the end is
+    still seen, at the median ray's distance; a second bite (two rays early) is no end."""
+    from uavguide.perception.road.road_end import road_end_ahead
+
+    def road(x, y, bites=()):
+        m = (np.abs(y) < 3.5) & ((x < 12.0) | (np.hypot(x - 12.0, y) < 3.5))
+        for y0, y1 in bites:
+            m &= ~((x > 9.5) & (x < 13.5) & (y > y0) & (y < y1))
+        return m
+
+    start, d = np.array([4.0, 0.0]), np.array([1.0, 0.0])
+    for bites in ((), ((1.6, 3.6),)):
+        T, mask = _end_view(9.0, lambda x, y, b=bites: road(x, y, b))
+        e = road_end_ahead(mask, K, T, 0.0, start, d)
+        assert e is not None and 11.0 < 4.0 + e < 16.0, bites
+    T, mask = _end_view(9.0, lambda x, y: road(x, y, ((1.6, 3.6), (-3.6, -1.6))))
+    assert road_end_ahead(mask, K, T, 0.0, start, d) is None
+
+
+def test_the_end_test_sees_no_end_in_a_bend():
+    """A 7 m road bending left with a 10 m radius ahead of the drone: the rays leave it in
+    view through its outer edge, farther the farther left (6-11 m): no end."""
+    from uavguide.perception.road.road_end import mask_end, road_end_ahead
+
+    def bend(x, y):  # straight up to x = 4, then a circle of radius 10 about (4, 10)
+        r = np.hypot(x - 4.0, y - 10.0)
+        straight = (x < 4.0) & (np.abs(y) < 3.5)
+        return straight | ((x >= 4.0) & (np.abs(r - 10.0) < 3.5) & (y < 10.0))
+
+    T, mask = _end_view(10.0, bend)
+    start, d = np.array([4.0, 0.0]), np.array([1.0, 0.0])
+    ends = [mask_end(mask, K, T, 0.0, start + [0.0, o], d) for o in np.linspace(-2, 2, 5)]
+    assert all(e is not None for e in ends) and ends == sorted(ends)  # all in view
+    assert road_end_ahead(mask, K, T, 0.0, start, d) is None
+
+
+def test_the_local_direction_follows_the_centre_line_not_the_fallback():
+    from uavguide.control.path import local_direction
+
+    s = np.linspace(-10, 10, 81)
+    line = np.column_stack([s, 0.3 * s])  # centre line at atan(0.3) = 16.7 deg
+    d = local_direction(line, (0.0, 0.0), 5.0, [math.cos(0.5), math.sin(0.5)])
+    assert math.degrees(math.atan2(d[1], d[0])) == pytest.approx(16.7, abs=0.1)
+    d = local_direction(line, (0.0, 0.0), 5.0, [-1.0, 0.0])  # the fallback's sign
+    assert d[0] < 0
+    far = local_direction(line, (50.0, 50.0), 5.0, [0.0, 1.0])  # no points near: fallback
+    assert far.tolist() == [0.0, 1.0]

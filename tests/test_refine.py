@@ -170,14 +170,33 @@ def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
     assert refine_detections(net, h, depth, FX, off).headings[0] == pytest.approx(0.3)
 
 
-@pytest.mark.parametrize("true_deg, centre", [(0.0, (10.0, 60.0)), (0.0, (150.0, 60.0))])
-def test_a_cut_car_keeps_the_networks_front(true_deg, centre):
-    """The network's heading 170 deg off: the blob gives the body axis, the network's
-    direction says which end is the front, so the heading comes out 180 deg off."""
+@pytest.mark.parametrize("true_deg, centre", [(0.0, (10.0, 60.0)), (0.0, (150.0, 60.0)),
+                                              (90.0, (80.0, 112.0))])  # fmt: skip
+def test_a_cut_car_gets_its_front_from_the_cars_profile(true_deg, centre):
+    """The network's heading 170 deg off. The blob gives the body axis; its top heights
+    (the car's high tail, low nose) say which end is the front, whichever end is cut.
+    With that off, the network's direction decides, so the heading comes out 180 deg off;
+    so it does on a blob with a level top, where the profile cannot tell."""
     h, depth, box = cut_case(true_deg, centre)
     net = math.radians(true_deg + 170.0)
     heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
+    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
+    off = RefineConfig(profile_front=False)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
     assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
+    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    heading, _ = complete_cut_car(level, depth, FX, box, net, np.array(centre))
+    assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
+
+
+def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
+    """Cut along its length, a car shows a strip of its side under the profile's width
+    share: its heights are the flank's, so the network's front stays."""
+    h = car_height(0.0, size=(160, 120), centre=(80.0, 2.0), ratio=CUT_RATIO)  # 1/4 of its width
+    depth = np.full(h.shape, Z_M, np.float32)
+    net = math.radians(170.0)
+    heading, _ = complete_cut_car(h, depth, FX, box_of(h), net, np.array([80.0, 2.0]))
+    assert wrapped_deg(heading) > 179.0
 
 
 def test_a_whole_cars_centre_comes_from_its_blob_unless_the_blob_is_not_the_cars():

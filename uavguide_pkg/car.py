@@ -11,6 +11,8 @@ import colorsys
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class Car:
@@ -28,11 +30,35 @@ class Car:
     wheel_width_m: float = 0.2  # [m]
     max_steer_rad: float = 0.6458  # [rad] road-wheel angle limit
     paint: tuple[float, float, float] = (0.85, 0.06, 0.05)  # summer albedo of the body
+    # side profile, rear to front: (x [m], roof/top height [m], body width [m], width of
+    # the top surface [m]); Kamm tail at the back, roof peak set back, windscreen, low
+    # sloping bonnet, low nose. The renderer lofts the body through these stations; the
+    # refinement tells a car's front from its back by them (``top_height``).
+    profile: tuple[tuple[float, float, float, float], ...] = (
+        (-2.25, 0.92, 1.62, 1.40),
+        (-2.17, 1.04, 1.74, 1.50),
+        (-2.00, 1.10, 1.80, 1.30),
+        (-1.55, 1.36, 1.80, 1.28),
+        (-1.00, 1.48, 1.80, 1.26),
+        (-0.45, 1.50, 1.80, 1.26),
+        (0.20, 1.38, 1.80, 1.30),
+        (0.75, 1.00, 1.80, 1.50),
+        (0.90, 0.96, 1.80, 1.66),
+        (1.50, 0.89, 1.80, 1.70),
+        (2.00, 0.80, 1.76, 1.62),
+        (2.25, 0.66, 1.56, 1.36),
+    )
 
     @property
     def diagonal_m(self) -> float:
         """[m] the body's diagonal in the ground plane."""
         return math.hypot(self.length_m, self.width_m)
+
+    def top_height(self, x):
+        """[m] the body's top above the ground at body-frame ``x`` [m] (a float or an
+        array), linear between the ``profile`` stations; the ends' heights beyond them."""
+        st = np.asarray(self.profile, dtype=float)
+        return np.interp(x, st[:, 0], st[:, 1])
 
     @property
     def front_point(self) -> tuple[float, float, float]:

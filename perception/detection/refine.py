@@ -66,7 +66,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from uavguide.angles import wrap_angle
-from uavguide.car import PRIUS
+from uavguide.car import PRIUS, Car
 
 from ..numeric import median
 from .decode import Detections
@@ -96,6 +96,20 @@ class RefineConfig:
     blob_width_m: float = PRIUS.width_m * BLOB_WIDTH_SHARE
     center_ahead_m: float = 0.04  # the labelled centre lies this far ahead of the blob's middle
     crop_pad: float = 0.1  # the box is widened by this share of its longer side
+    # front from back by the car's side profile (``profile_front``): a car seen over at
+    # least ``profile_min_m`` of its length from a visible end, its top heights (the
+    # ``profile_top_q`` quantile in ``profile_bin_m`` bins) fitting the profile the other
+    # way round better by ``profile_margin_m`` [m mean absolute] or more
+    profile_front: bool = True
+    profile_bin_m: float = 0.25
+    profile_min_m: float = 1.0
+    profile_window_m: float = 1.5  # [m] the tops compared lie this near the visible end
+    # (the tail rises to the roof within it, the nose stays low; farther on, a car cut at
+    # the border shows its roof shorter than it is)
+    profile_top_q: float = 90.0
+    profile_margin_m: float = 0.15
+    profile_min_width: float = 0.6  # share of the car's width the blob must span across
+    # (a strip along the car's side shows its flank, not its top)
     # whole cars' centres (``whole_car_centre``)
     whole_centre: bool = True
     size_tol: float = 0.1  # the blob's extents within this share of the sizes above
@@ -408,6 +422,57 @@ def _ends(b: _CutBlob, axis: np.ndarray, config: RefineConfig):
     return float(p.min()), float(p.max()), is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
 
 
+def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConfig = DEFAULT_REFINE,
+                  car: Car = PRIUS) -> int:  # fmt: skip
+    """Whether the car's front lies along ``along`` (+1), against it (-1) or cannot be told
+    (0), from its blob's pixel centres ``pts`` (N, 2) [px] and their ``heights`` (N,) [m
+    above the local ground], its ``ends`` along ``along`` (``_ends``: lo, hi [px], whether
+    each is car outline) and scale ``px_per_m``. From a visible end, the blob's top heights
+    (``profile_top_q`` quantile a ``profile_bin_m`` bin, up to ``profile_window_m`` from
+    it) are compared with the car's side
+    profile (``car.top_height``) both ways round: the tail is high (the roof peak set
+    back, 0.9-1.5 m), the nose low (0.66-1.0 m), whatever the paint. Decided when the
+    blob shows ``profile_min_m`` or more from that end and ``profile_min_width`` of the
+    car's width across (its top, not a strip of its flank), and one way fits better by
+    ``profile_margin_m`` [m, mean absolute difference]."""
+    lo, hi, lo_edge, hi_edge = ends
+    if not (lo_edge or hi_edge):
+        return 0
+    a = pts @ along
+    # s: [m] from the visible end; x_fwd: body x if the front lies along ``along``
+    half = 0.5 * config.blob_length_m
+    if lo_edge:
+        s = (a - lo) / px_per_m
+        x_fwd = s - half
+    else:
+        s = (hi - a) / px_per_m
+        x_fwd = half - s
+    if (float(s.max()) if len(s) else 0.0) < config.profile_min_m:
+        return 0
+    across = pts @ np.array([-along[1], along[0]])
+    if np.ptp(across) < config.profile_min_width * config.blob_width_m * px_per_m:
+        return 0
+    b = config.profile_bin_m
+    idx = np.floor(s / b).astype(int)
+    keep = (idx >= 0) & (s <= min(config.profile_window_m, config.blob_length_m))
+    tops, xs = [], []
+    for k in np.unique(idx[keep]):
+        sel = keep & (idx == k)
+        if sel.sum() >= 5:
+            tops.append(float(np.percentile(heights[sel], config.profile_top_q)))
+            xs.append(float(np.mean(x_fwd[sel])))
+    if len(tops) < config.profile_min_m / b:
+        return 0
+    tops, xs = np.array(tops), np.array(xs)
+    fwd = float(np.mean(np.abs(tops - car.top_height(xs))))
+    back = float(np.mean(np.abs(tops - car.top_height(-xs))))
+    if back <= fwd - config.profile_margin_m:
+        return -1
+    if fwd <= back - config.profile_margin_m:
+        return 1
+    return 0
+
+
 def complete_cut_car(
     height: np.ndarray,
     depth: np.ndarray,
@@ -452,6 +517,10 @@ def complete_cut_car(
         return None
     alpha = candidates[fitting[0]]
     ends = _ends(b, _unit(alpha), config)
+    if config.profile_front and profile_front(b.pts, b.heights, _unit(alpha), ends,
+                                              b.px_per_m, config) < 0:  # fmt: skip
+        alpha += math.pi  # the network's front is the car's back
+        ends = _ends(b, _unit(alpha), config)
     along, across = _unit(alpha), _unit(alpha + math.pi / 2)
 
     def centre_on(e, size_px: float, current: float) -> float:
