@@ -1,0 +1,190 @@
+"""The car as a raised blob in the height map (``preprocess.height_above_ground``).
+
+``car_blob``: the raised component with most pixels in a detection's box, taken above a
+plane fitted to the crop's open sides (``local_ground``: the global ground fit is off by
+a metre on steep slopes); ``blob_axis``: its principal axis modulo 180 deg;
+``blob_points``: its pixels in the frame and their scale. ``ground_contrast``: the pixels
+whose colour is unlike every colour of the ground ring round the crop, whatever the
+car's paint (they join a blob at the border, ``RefineConfig.cut_box_colour``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..numeric import median
+from .refine_config import DEFAULT_REFINE, RefineConfig
+
+
+def touches_border(box, shape, border_px: float) -> bool:
+    h, w = shape
+    x0, y0, x1, y1 = (float(b) for b in box)
+    return x0 < border_px or y0 < border_px or x1 > w - border_px or y1 > h - border_px
+
+
+def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) -> float | None:
+    """Image angle [rad] (the detector's convention: direction (cos h, -sin h) in (u, v))
+    of the major axis of the raised pixels in ``box`` (xyxy [px]), modulo pi; None when
+    the blob is too small, too round or the box touches the border."""
+    if touches_border(box, height.shape, config.border_px):
+        return None
+    h, w = height.shape
+    x0, y0, x1, y1 = (float(b) for b in box)
+    p = config.pad_px
+    c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
+    c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
+    vv, uu = np.nonzero(height[r0:r1, c0:c1] > config.min_height_m)
+    if len(uu) < config.min_pixels:
+        return None
+    du, dv = uu - uu.mean(), vv - vv.mean()
+    m20, m02, m11 = float(du @ du), float(dv @ dv), float(du @ dv)
+    spread = math.hypot(m20 - m02, 2.0 * m11)
+    lam1, lam2 = 0.5 * (m20 + m02 + spread), 0.5 * (m20 + m02 - spread)
+    if lam2 <= 0 or lam1 < config.min_elongation**2 * lam2:
+        return None
+    phi = 0.5 * math.atan2(2.0 * m11, m20 - m02)  # axis direction (cos phi, sin phi) in (u, v)
+    return -phi  # image v points down: heading h has direction (cos h, -sin h)
+
+
+def local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], band: int = 3):
+    """Height [m] of the ground under a crop of the height map, (H, W): a plane fitted to
+    the crop's outer ``band`` pixels on its open sides (left, top, right, bottom; those not
+    on the frame border, where a cut car runs through), twice dropping points more than
+    0.25 m above it (other raised things). The global ground fit of
+    ``height_above_ground`` is off by a metre on steep slopes. None when too little ring
+    is left."""
+    hh, ww = crop.shape
+    u, v = np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64)
+    left, top, right, bottom = open_sides
+    a, b = (band if left else 0), (ww - band if right else ww)  # top, bottom: corners once
+    sides = (
+        (left, crop[:, :band], u[:band], v),
+        (top, crop[:band, a:b], u[a:b], v[:band]),
+        (right, crop[:, ww - band :], u[ww - band :], v),
+        (bottom, crop[hh - band :, a:b], u[a:b], v[hh - band :]),
+    )
+    zs, us, vs = [], [], []
+    for is_open, z, su, sv in sides:
+        if is_open:
+            zs.append(z.ravel())
+            us.append(np.broadcast_to(su[None, :], z.shape).ravel())
+            vs.append(np.broadcast_to(sv[:, None], z.shape).ravel())
+    if not zs:
+        return None
+    z, A = np.concatenate(zs), np.stack([np.ones(sum(map(len, zs))), np.concatenate(us),
+                                         np.concatenate(vs)], 1)  # fmt: skip
+    finite = np.isfinite(z)
+    z = np.where(finite, z, 0.0)
+    keep = finite
+    for _ in range(3):
+        if keep.sum() < 12:
+            return None
+        Ak = A[keep]
+        coef = np.linalg.solve(Ak.T @ Ak + 1e-9 * np.eye(3), Ak.T @ z[keep])
+        keep = finite & (z - A @ coef <= 0.25)
+    return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
+
+
+def _ring(shape: tuple[int, int], open_sides, band: int) -> np.ndarray:
+    """(H, W) bool: the outer ``band`` pixels of a crop on its open sides (``local_ground``)."""
+    ring = np.zeros(shape, bool)
+    left, top, right, bottom = open_sides
+    ring[:, :band] |= left
+    ring[:band, :] |= top
+    ring[:, shape[1] - band :] |= right
+    ring[shape[0] - band :, :] |= bottom
+    return ring
+
+
+def ground_contrast(
+    rgb: np.ndarray, local: np.ndarray, open_sides, config: RefineConfig = DEFAULT_REFINE, band=3
+) -> np.ndarray:
+    """(H, W) bool: the pixels of a crop's RGB ``rgb`` (H, W, 3) uint8 whose colour is
+    unlike the local ground's, whatever the car's paint: farther than a threshold from
+    every colour of the ground ring (the crop's outer ``band`` pixels on its open sides
+    that lie within ``ground_band_m`` of the local ground, ``local`` (H, W) [m] above it).
+    The threshold is ``min_contrast`` [8-bit, Euclidean RGB] or ``contrast_spread`` times
+    the ring's own spread (the 90th percentile of each ring colour's distance to its
+    nearest other ring colour), whichever is larger: a textured summer ring of grass and
+    asphalt is its own set of colours, a plain snow ring a tight one. None of the ring:
+    nothing."""
+    ring = _ring(local.shape, open_sides, band) & (np.abs(local) < config.ground_band_m)
+    out = np.zeros(local.shape, bool)
+    if ring.sum() < 12:
+        return out
+    ref = rgb[ring].astype(np.float32)  # (R, 3)
+    if len(ref) > config.ring_samples:  # an even subsample keeps the cost bounded
+        ref = ref[np.linspace(0, len(ref) - 1, config.ring_samples).astype(int)]
+    tree = cKDTree(ref)
+    nn_ref = tree.query(ref, k=2)[0][:, 1]  # (R,) [8-bit] to the nearest other ring colour
+    thr = max(config.min_contrast, config.contrast_spread * float(np.percentile(nn_ref, 90)))
+    pix = rgb.reshape(-1, 3).astype(np.float32)
+    # beyond thr the distance is inf: the k-d tree stops looking there
+    far = np.isinf(tree.query(pix, k=1, distance_upper_bound=thr)[0])
+    return far.reshape(local.shape)
+
+
+def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
+              min_pixels: int | None = None, bridge: bool = False,
+              rgb: np.ndarray | None = None):  # fmt: skip
+    """The raised component (above the local ground) with most pixels inside ``box`` in a
+    crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
+    local ground), or None. Raised: more than ``min_height_m`` (default
+    ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them.
+    ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``).
+    ``rgb`` (the frame, (H, W, 3) uint8): colours unlike the ground's (``ground_contrast``)
+    count as raised,
+    whatever its height (``cut_box_colour``)."""
+    min_height_m = config.min_height_m if min_height_m is None else min_height_m
+    min_pixels = config.min_pixels if min_pixels is None else min_pixels
+    h, w = height.shape
+    x0, y0, x1, y1 = (float(b) for b in box)
+    p = max(4, int(config.crop_pad * max(x1 - x0, y1 - y0)))
+    c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
+    c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
+    crop = height[r0:r1, c0:c1]
+    ground = local_ground(crop, (c0 > 0, r0 > 0, c1 < w, r1 < h))
+    local = crop - ground if ground is not None else crop
+    raised = local > min_height_m
+    if rgb is not None:
+        sides = (c0 > 0, r0 > 0, c1 < w, r1 < h)
+        raised |= ground_contrast(rgb[r0:r1, c0:c1], local, sides, config)
+    raised = raised.astype(np.uint8)
+    if bridge:  # depth dropouts (height exactly 0: ``height_above_ground``) next to raised
+        # pixels link them; the blob stays its raised pixels
+        near = cv2.dilate(raised, np.ones((3, 3), np.uint8)).astype(bool)
+        link = (raised > 0) | (near & (crop == 0.0))
+        n, labels = cv2.connectedComponents(link.astype(np.uint8), connectivity=8)
+        labels[raised == 0] = 0
+    else:
+        n, labels = cv2.connectedComponents(raised, connectivity=8)
+    if n <= 1:
+        return None
+    bx0, by0 = max(0, int(math.floor(x0)) - c0), max(0, int(math.floor(y0)) - r0)
+    bx1, by1 = int(math.ceil(x1)) - c0, int(math.ceil(y1)) - r0
+    counts = np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)
+    counts[0] = 0
+    k = int(counts.argmax())
+    if counts[k] < min_pixels:
+        return None
+    return labels == k, (c0, r0), (c1, r1), local
+
+
+def blob_points(blob: np.ndarray, origin, depth: np.ndarray, fx: float):
+    """A blob's pixels in the frame: (rows, cols) in its crop, pixel centres (N, 2) (u, v),
+    and its scale fx / median depth [px per m]; None without valid depth."""
+    c0, r0 = origin
+    rows, cols = np.nonzero(blob)
+    z = depth[rows + r0, cols + c0]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) == 0:
+        return None
+    return rows, cols, np.stack([cols + c0 + 0.5, rows + r0 + 0.5], 1), fx / float(median(z))
+
+
+def unit(a: float) -> np.ndarray:
+    return np.array([math.cos(a), math.sin(a)])
