@@ -237,11 +237,16 @@ class Guidance:
         for r in (cfg.near_m, cfg.near_m + 1.5, cfg.near_m - 1.0):  # a ridge gap on one circle
             if near is None and r > 1.0:
                 near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
-        # the end test looks along the centre line here, not along the last chord flown
-        # (near an end the chord swings by 10-30 deg as its far point reaches the cap)
-        direction = local_direction(ridge, p_near, cfg.end_axis_m,
-                                    [math.cos(self.heading), math.sin(self.heading)])  # fmt: skip
+        # The end test looks along the centre line here (near an end the last chord flown
+        # swings by 10-30 deg as its far point reaches the cap), else along that chord: in a
+        # tight bend the centre line's axis here points into the bend, and the chord's rays
+        # meet the bend's outer edge, an "end" the survey then finds the road going on from.
+        heading = np.array([math.cos(self.heading), math.sin(self.heading)])
+        direction = local_direction(ridge, p_near, cfg.end_axis_m, heading)
         end_d = self._end_ahead(view, p_near, direction)
+        if end_d is None:
+            direction = heading
+            end_d = self._end_ahead(view, p_near, direction)
         if end_d is not None:
             self.end_sights.append(EndSight(p_near + end_d * direction, direction.copy(), end_d, t))
         if t < self.end_ignore_until and self.watch is None:
