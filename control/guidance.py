@@ -237,16 +237,7 @@ class Guidance:
         for r in (cfg.near_m, cfg.near_m + 1.5, cfg.near_m - 1.0):  # a ridge gap on one circle
             if near is None and r > 1.0:
                 near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
-        # The end test looks along the centre line here (near an end the last chord flown
-        # swings by 10-30 deg as its far point reaches the cap), else along that chord: in a
-        # tight bend the centre line's axis here points into the bend, and the chord's rays
-        # meet the bend's outer edge, an "end" the survey then finds the road going on from.
-        heading = np.array([math.cos(self.heading), math.sin(self.heading)])
-        direction = local_direction(ridge, p_near, cfg.end_axis_m, heading)
-        end_d = self._end_ahead(view, p_near, direction)
-        if end_d is None:
-            direction = heading
-            end_d = self._end_ahead(view, p_near, direction)
+        end_d, direction = self._end_test(view, ridge, p_near)
         if end_d is not None:
             self.end_sights.append(EndSight(p_near + end_d * direction, direction.copy(), end_d, t))
         if t < self.end_ignore_until and self.watch is None:
@@ -368,6 +359,22 @@ class Guidance:
         return self._lose(t, "no way on ahead, road not ending in view")
 
     # ---------------------------------------------------------------- the road's end
+    def _end_test(self, view: View, ridge: np.ndarray, p_near: np.ndarray):
+        """(distance [m] to the road's end in view or None, the direction looked along).
+
+        Along the centre line's axis near ``p_near`` first (near an end the last chord
+        flown swings by 10-30 deg as its far point reaches the cap), else along that
+        chord: in a tight bend the centre line's axis points into the bend, and the
+        chord's rays meet the bend's outer edge, an "end" the survey then finds the road
+        going on from."""
+        heading = np.array([math.cos(self.heading), math.sin(self.heading)])
+        direction = local_direction(ridge, p_near, self.cfg.end_axis_m, heading)
+        end_d = self._end_ahead(view, p_near, direction)
+        if end_d is None:
+            direction = heading
+            end_d = self._end_ahead(view, p_near, direction)
+        return end_d, direction
+
     def _end_ahead(self, view: View, p_near: np.ndarray, direction: np.ndarray):
         """Distance [m] from p_near to the road's end in view ahead, or None."""
         cfg = self.cfg

@@ -45,7 +45,8 @@ class GuidanceConfig:
     # flat ground beyond a road's end for road when the drone is nearer than ~5 m)
     end_offset_m: float = 2.0  # [m] outermost rays of the end test (road_end_ahead)
     end_spread_m: float = 1.5  # [m]
-    end_axis_m: float = 5.0  # [m] the end test's rays follow the centre line within this
+    end_axis_m: float = 5.0  # [m] the end test's rays follow the centre line's axis within
+    # this (else, where they see no end, the last chord flown)
     end_watch_ticks: int = 15  # hover at most this many ticks to confirm an end ...
     end_ignore_s: float = 1.0  # [s] end sights ignored after an unconfirmed watch
     end_sight_min_m: float = 4.5  # [m] the end's position comes from sights this far or more
