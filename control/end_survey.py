@@ -95,7 +95,9 @@ def survey_verdict(sv: Survey, first_end, result: dict, cfg, meter):
     The road's lip in the height profile if found; else, with enough sights of the end
     segmenter's mask end, the first estimate ``first_end`` when that mask ends
     ``survey_trust_gap_m`` or more past it (the first segmenter stopped at the road's
-    end), else the mask's end less ``end_cap_m``; else the first estimate. ``result``
+    end), the mask's end itself when it ends ``survey_stop_gap_m`` or more before it (the
+    survey mask stopped at the road's end), else the mask's end less ``end_cap_m``; else
+    the first estimate. ``result``
     (the metrics' record) is filled in; ``cfg``: a ``GuidanceConfig``; ``meter``: an
     ``EndMeter``."""
     d = sv.direction
@@ -134,6 +136,10 @@ def survey_verdict(sv: Survey, first_end, result: dict, cfg, meter):
             # the first estimate ends a cap's length before the survey mask: that
             # segmenter stopped at the road's end, not at the cap's
             end, used = first, "first"
+        elif gap <= -cfg.survey_stop_gap_m:
+            # the survey mask ends well before the first estimate: it stopped at the
+            # road's end, with no cap in it
+            end, used = (mask_end, d), "survey_mask"
         else:
             end, used = (mask_end - cfg.end_cap_m * d, d), "survey"
         result["used"] = used

@@ -445,6 +445,11 @@ class Guidance:
         the end survey."""
         cfg = self.cfg
         t0 = self.watch.start_t if self.watch is not None else self.last_watch.start_t
+        last = self.last_watch
+        if self.watch is not None and last is not None and t0 - last.t <= cfg.relapse_s:
+            # a watch begun right after an unconfirmed one watches the same end: its sights
+            # count too (the first one's from farther away, the second's from near)
+            t0 = last.start_t
         self.end_sights = [x for x in self.end_sights if x.t >= t0 - 1.0]
         self.end_point = self._end_estimate()
         self.watch = None

@@ -66,6 +66,10 @@ class GuidanceConfig:
     survey_rays_back_m: float = 4.0  # [m] the mask-end rays start this far before it
     survey_trust_gap_m: float = 2.0  # [m] the survey mask ends this much or more past the
     # first estimate -> the first one is kept (its mask stopped at the road's end)
+    survey_stop_gap_m: float = 1.0  # [m] the survey mask ends this much or more before the
+    # first estimate -> it has no cap in it: its end is the road's (dev seeds 21-32, sitl
+    # and gnss: where the cap rule ended the map within 0.4 m the gap was -0.73 m or more,
+    # where it ended it 2.6-3.2 m short -1.86 m or less)
     end_cap_m: float = 3.0  # [m] the survey mask's end lies this far past the road's (the
     # median of the three rays; 12 worlds from 0.5 m before to 1.5 m past the end: median
     # 3.0 m, spread 2.2-4.0 m by world, steady within one)
@@ -104,6 +108,7 @@ class GuidanceConfig:
                      "launch_speed", "search_speed", "search_spacing_m", "lost_timeout_s",
                      "speed_up_rate", "speed_no_far", "survey_speed", "end_stop_m",
                      "end_offset_m", "end_spread_m", "end_axis_m", "end_sight_min_m",
+                     "survey_stop_gap_m",
                      "end_watch_ticks"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("launch_m", "end_bias_m", "lost_slow_s", "lost_climb_s", "k_lat",

@@ -87,11 +87,15 @@ def _hover(g: Guidance, view: RoadView, frame, ticks: int = 200):
     return cmd
 
 
-@pytest.mark.parametrize("first_x, expect", [(9.7, "first"), (12.7, "survey")])
+@pytest.mark.parametrize(
+    "first_x, expect", [(9.7, "first"), (12.7, "survey"), (14.5, "survey_mask")]
+)
 def test_end_survey_keeps_or_replaces_the_first_estimate(first_x, expect):
     """The survey mask ends at x = 13 (the road at 10 plus a 3 m cap). A first estimate
     a cap's length before it is kept; one at the mask's end (the first segmenter took in
-    the cap too) is replaced by the mask's end less ``end_cap_m``: both give x ~ 10."""
+    the cap too) is replaced by the mask's end less ``end_cap_m``: both give x ~ 10. One
+    1.5 m past the mask's end says the survey mask stopped at the road's end: its end is
+    the road's (x ~ 13)."""
     g = _guidance()
     T_cam_world, mask = _survey_mask(13.0)
     _surveying(g, first_x)
@@ -101,7 +105,8 @@ def test_end_survey_keeps_or_replaces_the_first_estimate(first_x, expect):
     cmd = _hover(g, view, lambda k: frame)
     assert cmd.state is State.END and g.survey_result["used"] == expect
     assert g.survey_result["sights"] == g.cfg.survey_ticks
-    assert g.end_point[0][0] == pytest.approx(10.0 if expect == "survey" else first_x, abs=0.3)
+    want = {"first": first_x, "survey": 10.0, "survey_mask": 13.0}[expect]
+    assert g.end_point[0][0] == pytest.approx(want, abs=0.3)
     assert g.survey_result["mask_end"][0] == pytest.approx(13.0, abs=0.3)
 
 

@@ -148,7 +148,7 @@ def test_flight_outputs(flight, short_world):
         assert (out / name).stat().st_size > 0
     log_text = (out / "log.txt").read_text()
     assert "road ends" in log_text and "surveying the end" in log_text
-    assert saved["end_survey"]["used"] in ("step", "first", "survey")
+    assert saved["end_survey"]["used"] in ("step", "first", "survey", "survey_mask")
     assert load_config(MappingConfig, out / "config.yaml").world == "test-hairpin"
 
 
