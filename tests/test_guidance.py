@@ -211,3 +211,28 @@ def test_the_local_direction_follows_the_centre_line_not_the_fallback():
     assert d[0] < 0
     far = local_direction(line, (50.0, 50.0), 5.0, [0.0, 1.0])  # no points near: fallback
     assert far.tolist() == [0.0, 1.0]
+
+
+@pytest.mark.parametrize("gap_s, far_used", [(0.5, True), (5.0, False)])
+def test_a_watch_right_after_an_unconfirmed_one_takes_its_far_sights(gap_s, far_used):
+    """An end watched from 6 m and not confirmed, then, ``gap_s`` later, watched again
+    from 2.5 m and confirmed: right after, the first watch's far sights give the end's
+    position (less the bias); long after, only the near sights are there, and they do
+    not cut the map."""
+    from uavguide.control.end_survey import EndSight, EndWatch, WatchEnded
+
+    g = _guidance()
+    d = np.array([1.0, 0.0])
+    far = [EndSight(np.array([20.0 + 0.1 * k, 0.0]), d, 6.0, 1.0 + 0.1 * k) for k in range(3)]
+    t2 = 2.0 + gap_s  # the second watch begins
+    near = [EndSight(np.array([22.5, 0.0]), d, 2.5, t2 + 0.1 * k) for k in range(5)]
+    g.end_sights = far + near
+    g.last_watch = WatchEnded(2.0, 1.0)
+    g.watch = EndWatch(t2)
+    g._finish(t2 + 0.5, "road ends in view")
+    if far_used:
+        assert g.end_point is not None
+        assert g.end_point[0][0] == pytest.approx(20.1 - g.cfg.end_bias_m, abs=1e-6)
+    else:
+        assert g.end_point is None  # seen only from near
+    assert g.state is State.SURVEY
