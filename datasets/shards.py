@@ -22,7 +22,7 @@ from pathlib import Path
 import yaml
 
 from uavguide import config as cfgmod
-from uavguide.datasets import coco, folder_check, generate
+from uavguide.datasets import coco, folder_check, frame_files, generate
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -119,7 +119,7 @@ def merge(out: str | Path, shard_roots: list[str | Path]) -> dict:
     parts = {k: shard_frames(frames, len(meta["worlds"]), k, n) for k in by_k}
     for k, root in sorted(by_k.items()):  # all complete before anything is copied
         for i in parts[k]:
-            if generate.read_sidecar(root, i, key) is None:
+            if frame_files.read_sidecar(root, i, key) is None:
                 raise coco.DatasetError(f"{root}: shard {k}/{n} is incomplete (frame {i}); "
                                         "finish it with its own command")  # fmt: skip
     dest = Path(out)
@@ -127,7 +127,7 @@ def merge(out: str | Path, shard_roots: list[str | Path]) -> dict:
     cfgmod.save_yaml(dest / coco.CONFIG_FILE, meta)
     for k, root in sorted(by_k.items()):
         for i in parts[k]:
-            if generate.read_sidecar(dest, i, key) is None:
+            if frame_files.read_sidecar(dest, i, key) is None:
                 _copy_frame(root, dest, i)
     return generate.assemble(dest, frames, key, meta, 0, 0.0)
 
@@ -135,9 +135,9 @@ def merge(out: str | Path, shard_roots: list[str | Path]) -> dict:
 def _copy_frame(src: Path, dest: Path, index: int) -> None:
     """Copy a frame's files, each atomically, the sidecar last (so a kill leaves no frame
     that looks complete and is not)."""
-    name = generate.frame_name(index)
+    name = frame_files.frame_name(index)
     paths = [Path(sub) / name for sub in ("rgb", "depth", "mask")]
-    paths.append(generate.sidecar_path(Path("."), index))
+    paths.append(frame_files.sidecar_path(Path("."), index))
     for rel in paths:
         cfgmod.atomic_write_bytes(dest / rel, (src / rel).read_bytes())
 

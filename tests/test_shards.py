@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from uavguide.datasets import coco, generate, shards
+from uavguide.datasets import coco, frame_files, generate, shards
 
 FRAMES, SEED = 6, 3
 SETTINGS = [
@@ -68,7 +68,7 @@ def test_a_killed_shard_resumes_exactly(made, tmp_path):
     out = tmp_path / "s2"
     shutil.copytree(made["2"], out)
     first = shards.shard_frames(FRAMES, 2, 2, 2)[0]
-    (out / "rgb" / generate.frame_name(first)).unlink()
+    (out / "rgb" / frame_files.frame_name(first)).unlink()
     assert generate.main(args(out, "2/2")) == 0
     assert files_of(out) == files_of(made["2"])
 
