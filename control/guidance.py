@@ -370,7 +370,7 @@ class Guidance:
         heading = np.array([math.cos(self.heading), math.sin(self.heading)])
         direction = local_direction(ridge, p_near, self.cfg.end_axis_m, heading)
         end_d = self._end_ahead(view, p_near, direction)
-        if end_d is None:
+        if end_d is None and direction is not heading:  # (no centre line near: the chord)
             direction = heading
             end_d = self._end_ahead(view, p_near, direction)
         return end_d, direction

@@ -79,6 +79,21 @@ def mask_end(mask, K, T_cam_world, ground_z: float, start, direction) -> float |
     return None
 
 
+def ray_ends(mask, K, T_cam_world, ground_z: float, start, direction, offsets) -> list | None:
+    """``mask_end`` of rays along ``direction`` from ``start`` moved ``offsets`` [m] to its
+    left: their distances [m], or None unless all end in view."""
+    direction = np.asarray(direction, float)
+    normal = np.array([-direction[1], direction[0]])
+    ends = []
+    for off in offsets:
+        e = mask_end(mask, K, T_cam_world, ground_z, np.asarray(start) + off * normal,
+                     direction)  # fmt: skip
+        if e is None:
+            return None
+        ends.append(e)
+    return ends
+
+
 def road_end_ahead(mask, K, T_cam_world, ground_z: float, start, direction,
                    offset_m: float = 2.0, spread_m: float = 1.5,
                    rays: int = 5) -> float | None:  # fmt: skip
@@ -92,15 +107,10 @@ def road_end_ahead(mask, K, T_cam_world, ground_z: float, start, direction,
     distances that grow steadily across the road, and where the road runs out of the
     image they do not leave it at all. The distance is the rays' median.
     """
-    direction = np.asarray(direction, float)
-    normal = np.array([-direction[1], direction[0]])
-    ends = []
-    for off in np.linspace(-offset_m, offset_m, rays):
-        e = mask_end(mask, K, T_cam_world, ground_z, np.asarray(start) + off * normal,
-                     direction)  # fmt: skip
-        if e is None:
-            return None
-        ends.append(e)
+    ends = ray_ends(mask, K, T_cam_world, ground_z, start, direction,
+                    np.linspace(-offset_m, offset_m, rays))  # fmt: skip
+    if ends is None:
+        return None
     s = np.sort(ends)
     if min(s[-2] - s[0], s[-1] - s[1]) > spread_m:
         return None
@@ -132,11 +142,9 @@ class SurveyFrame:
         end in view (the cap is round: no spread test here)."""
         if self.mask is None or self.ground_z is None or self.T_cam_world is None:
             return None
-        normal = np.array([-direction[1], direction[0]])
-        ends = [mask_end(self.mask, self.K, self.T_cam_world, self.ground_z,
-                         start + off * normal, direction)
-                for off in (0.0, -offset_m, offset_m)]  # fmt: skip
-        if not all(e is not None for e in ends):
+        ends = ray_ends(self.mask, self.K, self.T_cam_world, self.ground_z, start,
+                        direction, (0.0, -offset_m, offset_m))  # fmt: skip
+        if ends is None:
             return None
         return start + float(np.median(ends)) * direction
 
