@@ -131,6 +131,9 @@ class SensorsConfig:
     seed: int = 0  # every flight draws its own errors from it (see ``PoseEstimator``)
     # [m] > 0: the profile's horizontal sigma replaced (the GNSS sweep, docs/SENSING.md)
     sigma_xy_m: float = 0.0
+    # [deg] set: the profile's roll and pitch sigma replaced, 0 included (what the tilt
+    # error costs, docs/SENSING.md); None: the profile's
+    sigma_tilt_deg: float | None = None
 
     def __post_init__(self):
         if self.profile not in PROFILES:
@@ -139,13 +142,20 @@ class SensorsConfig:
         if not self.sigma_xy_m >= 0:
             raise ValueError(f"sensors.sigma_xy_m={self.sigma_xy_m!r}: must be >= 0 "
                              "(0: the profile's)")  # fmt: skip
+        if self.sigma_tilt_deg is not None and not self.sigma_tilt_deg >= 0:
+            raise ValueError(f"sensors.sigma_tilt_deg={self.sigma_tilt_deg!r}: must be >= 0 "
+                             "(or unset: the profile's)")  # fmt: skip
 
     def sensor_profile(self) -> SensorProfile:
-        """The profile, with ``sigma_xy_m`` in place of its own when set."""
+        """The profile, with ``sigma_xy_m`` and ``sigma_tilt_deg`` in place of its own
+        when set."""
         p = PROFILES[self.profile]
         if self.sigma_xy_m > 0:
             p = dataclasses.replace(p, name=f"{p.name}@{self.sigma_xy_m:g}m",
                                     sigma_xy_m=float(self.sigma_xy_m))  # fmt: skip
+        if self.sigma_tilt_deg is not None:
+            p = dataclasses.replace(p, name=f"{p.name}@tilt{self.sigma_tilt_deg:g}deg",
+                                    sigma_tilt_deg=float(self.sigma_tilt_deg))  # fmt: skip
         return p
 
 

@@ -141,6 +141,20 @@ def test_config_section_is_checked():
         apply_overrides(MappingConfig(), ["sensors.profile=rtk"])
 
 
+def test_tilt_override_zeroes_roll_and_pitch_and_leaves_the_other_draws():
+    """``sensors.sigma_tilt_deg=0`` (what the tilt error costs): roll and pitch exact, every
+    other error drawn as with the profile's own tilt."""
+    base = SensorsConfig("gnss", 2).sensor_profile()
+    flat = apply_overrides(SensorsConfig("gnss", 2), ["sigma_tilt_deg=0"]).sensor_profile()
+    assert flat.sigma_tilt_deg == 0.0 and base.sigma_tilt_deg == PROFILES["gnss"].sigma_tilt_deg
+    a = _errors(PoseEstimator(base, seed=2, flight="winter"), 200, 0.5)
+    b = _errors(PoseEstimator(flat, seed=2, flight="winter"), 200, 0.5)
+    assert np.all(b[:, 3:5] == 0.0) and np.abs(a[:, 3:5]).max() > 0.0
+    np.testing.assert_array_equal(a[:, [0, 1, 2, 5, 6, 7, 8]], b[:, [0, 1, 2, 5, 6, 7, 8]])
+    with pytest.raises(ValueError, match="sensors.sigma_tilt_deg"):
+        SensorsConfig("gnss", sigma_tilt_deg=-0.1)
+
+
 # ---------------------------------------------------------------- truth reaches no decision
 class SealedWorld:
     """The world as a loop's deciding code may see it: its name and the launch pad (where
