@@ -75,6 +75,11 @@ class LocaliserConfig:
     # neighbouring points' correlation).
     yaw_prior: bool = True
     residual_var_m2: float = 0.0625
+    # The height-map fit also solves a small roll and pitch about the drone (the INS's
+    # tilt error: at 17 m, 0.3 deg tilts the ground by 9 cm across a frame), then folds
+    # them into the shift they give the ground below the drone (``_fold_tilt``): the
+    # offset stays 4-dof.
+    tilt: bool = False
     min_points: int = 300  # returns on known terrain needed
     min_fitness: float = 0.6  # inlier share needed
     max_rmse_m: float = 0.25  # [m] inlier rmse allowed
@@ -261,21 +266,38 @@ def _coarse_search(pts, pivot, terrain, cfg, seed):
 
 
 def _residuals(pts, pivot, terrain, x):
-    """Height residuals r = H(q) - (z + dz) (N,) and their Jacobian (N, 4) at offset x."""
-    q = apply_offset(pts, pivot, x)
+    """Height residuals r = H(q) - (z + dz) (N,) and their Jacobian (N, 4) at offset x;
+    with a 6-vector x (``LocaliserConfig.tilt``) also the small roll and pitch x[4:] [rad]
+    about the moved pivot, and a Jacobian (N, 6)."""
+    q = apply_offset(pts, pivot, x[:4])
+    lx = q[:, 0] - pivot[0] - x[0]
+    ly = q[:, 1] - pivot[1] - x[1]
+    lz = q[:, 2] - pivot[2] - x[2]
+    if len(x) == 6:  # roll a about x: (0, -lz, ly); pitch b about y: (lz, 0, -lx)
+        a, b = x[4], x[5]
+        q = q + np.stack([b * lz, -a * lz, a * ly - b * lx], axis=1)
     h, gx, gy = terrain.height_and_gradient(q[:, 0], q[:, 1])
     r = h - q[:, 2]
     # d q / d dyaw = Rz'(dyaw) (p - pivot) = (-(qy - py), qx - px) after the shift is removed
-    lx = q[:, 0] - pivot[0] - x[0]
-    ly = q[:, 1] - pivot[1] - x[1]
-    J = np.stack([gx, gy, -np.ones_like(gx), gx * -ly + gy * lx], axis=1)
-    return r, J
+    cols = [gx, gy, -np.ones_like(gx), gx * -ly + gy * lx]
+    if len(x) == 6:
+        cols += [gy * -lz - ly, gx * lz + lx]
+    return r, np.stack(cols, axis=1)
+
+
+def _fold_tilt(pts, pivot, x) -> np.ndarray:
+    """The 4-dof offset that moves the ground below the drone as the 6-dof ``x`` does: a
+    tilt about the drone shifts the nadir by its height above the ground times the angle,
+    which the shift then carries (the car is fixed near the nadir)."""
+    agl = float(np.median(pivot[2] - pts[:, 2]))  # [m] above the frame's ground
+    a, b = x[4], x[5]
+    return np.array([x[0] - b * agl, x[1] + a * agl, x[2], x[3]])
 
 
 def _refine_heightmap(pts, pivot, terrain, cfg, x0, yaw_prior=None) -> Registration:
     """Gauss-Newton from ``x0``; ``yaw_prior`` (yaw [rad], sigma [rad]) adds the term
     (yaw - prior)^2 / sigma^2, in the heights' units (``residual_var_m2``)."""
-    x = x0.copy()
+    x = np.r_[x0, 0.0, 0.0] if cfg.tilt else x0.copy()
     lam = 0.0 if yaw_prior is None else cfg.residual_var_m2 / max(yaw_prior[1], 1e-6) ** 2
     for _ in range(cfg.iterations):
         r, J = _residuals(pts, pivot, terrain, x)
@@ -297,11 +319,12 @@ def _refine_heightmap(pts, pivot, terrain, cfg, x0, yaw_prior=None) -> Registrat
             A[3, 3] += lam
             rhs[3] -= lam * wrap_angle(x[3] - yaw_prior[0])
         try:
-            step = np.linalg.solve(A + 1e-9 * np.eye(4), rhs)
+            step = np.linalg.solve(A + 1e-9 * np.eye(len(x)), rhs)
         except np.linalg.LinAlgError:
             break
         x = x + step
-        if np.all(np.abs(step[:3]) < cfg.converged_m) and abs(step[3]) < cfg.converged_m / _LEVER_M:
+        if np.all(np.abs(step[:3]) < cfg.converged_m) and np.all(
+                np.abs(step[3:]) < cfg.converged_m / _LEVER_M):  # fmt: skip
             break
     return _assess(pts, pivot, terrain, cfg, x)
 
@@ -324,7 +347,9 @@ def _assess(pts, pivot, terrain, cfg, x) -> Registration:
     Jh = Ji[:, [0, 1, 3]] @ S
     info = float(np.linalg.eigvalsh(Jh.T @ Jh / max(len(Ji), 1))[0]) if len(Ji) else 0.0
     A = Ji.T @ Ji
-    cov = np.linalg.pinv(A) * max(rmse, 1e-3) ** 2 if len(Ji) else None
+    cov = np.linalg.pinv(A)[:4, :4] * max(rmse, 1e-3) ** 2 if len(Ji) else None
+    if len(x) == 6:
+        x = _fold_tilt(pts, pivot, x)
     offset = (float(x[0]), float(x[1]), float(x[2]), float(wrap_angle(x[3])))
     reg = Registration(True, "ok", offset, rmse, n, fitness, info, cov)
 
