@@ -79,7 +79,7 @@ class LocaliserConfig:
     # tilt error: at 17 m, 0.3 deg tilts the ground by 9 cm across a frame), then folds
     # them into the shift they give the ground below the drone (``_fold_tilt``): the
     # offset stays 4-dof.
-    tilt: bool = False
+    tilt: bool = True
     min_points: int = 300  # returns on known terrain needed
     min_fitness: float = 0.6  # inlier share needed
     max_rmse_m: float = 0.25  # [m] inlier rmse allowed

@@ -16,6 +16,7 @@ from uavguide.perception import camera
 from uavguide.perception.map_localise import (
     LocaliserConfig,
     MapLocaliser,
+    apply_offset,
     register_frame,
 )
 from uavguide.perception.terrain import TerrainMap
@@ -42,16 +43,19 @@ def biased(pose: camera.Pose, bias=BIAS) -> camera.Pose:
                        pose.yaw + dyaw)  # fmt: skip
 
 
-# [deg] yaw tolerance: Open3D's ICP (the method measured beside) reaches 0.35 deg
-@pytest.mark.parametrize("method, yaw_tol_deg", [("heightmap", 0.25), ("icp", 0.4)])
-def test_registration_recovers_a_known_offset_and_rotation(scene, method, yaw_tol_deg):
+# [deg] yaw tolerance, a single frame without the loop's yaw prior: the 4-dof height-map
+# fit reaches 0.27 deg on these frames, with roll and pitch fitted too (the default) 0.36
+# deg, Open3D's ICP (the method measured beside) 0.29 deg
+@pytest.mark.parametrize("method, tilt, yaw_tol_deg",
+                         [("heightmap", False, 0.3), ("heightmap", True, 0.4), ("icp", False, 0.4)])
+def test_registration_recovers_a_known_offset_and_rotation(scene, method, tilt, yaw_tol_deg):
     world, renderer, terrain = scene
-    cfg = LocaliserConfig(method=method)
+    cfg = LocaliserConfig(method=method, tilt=tilt)
     # s = 240 m is left out: little relief there (information 0.004), where the yaw is
     # off by ~0.5 deg while x, y stay within 0.03 m (docs/LOCALISATION.md)
     for s in (165.0, 190.0, 215.0, 250.0):
         pose = true_pose(world, s)
-        f = renderer.render(pose, outputs=("depth",))  # stereo depth noise
+        f = renderer.render(pose, rng=int(s), outputs=("depth",))  # stereo noise, its own draw
         T_est = camera.world_from_camera(biased(pose))
         reg = register_frame(f.depth, f.K, T_est, terrain, cfg)
         assert reg.accepted, (s, reg.reason)
@@ -70,6 +74,35 @@ def flat_frame(altitude=17.0, w=160, h=120):
     terrain = TerrainMap(-30.0, -30.0, 0.5, np.zeros((121, 121), np.float32))
     T = camera.world_from_camera(camera.Pose(0.0, 0.0, altitude, 0.0, 0.0, 0.3))
     return np.full((h, w), altitude, np.float32), K, T, terrain
+
+
+def test_a_tilted_estimate_lands_the_ground_below_the_drone_with_the_tilt_fitted(scene):
+    """The estimate also 0.3 deg off in roll and in pitch (the `gnss` profile's sigma): a
+    4-dof fit cannot turn the frame's height ramp away; with roll and pitch fitted and
+    folded into the shift, the ground under the drone (where the car is fixed) lands
+    within 8 cm, and on average a third as far as without (0.03 against 0.12 m here)."""
+    world, renderer, terrain = scene
+    errors = {False: [], True: []}
+    for s, tilt in ((165.0, (0.3, -0.3)), (190.0, (-0.3, -0.3)), (215.0, (0.3, 0.3)),
+                    (250.0, (-0.3, 0.3))):  # fmt: skip
+        pose = true_pose(world, s)
+        f = renderer.render(pose, rng=int(s), outputs=("depth",))
+        b = biased(pose)
+        est = camera.Pose(b.x, b.y, b.z, *np.radians(tilt), b.yaw)
+        T_est = camera.world_from_camera(est)
+        h, w = f.depth.shape
+        d = float(f.depth[h // 2, w // 2])
+        ray = camera.pixel_rays(f.K, w, h)[h // 2, w // 2]
+        p_cam = np.r_[ray / ray[2] * d, 1.0]  # the nadir pixel's ground point, camera frame
+        p_true = (camera.world_from_camera(pose) @ p_cam)[:3]
+        p_est = (T_est @ p_cam)[:3]
+        for fit in (False, True):
+            reg = register_frame(f.depth, f.K, T_est, terrain, LocaliserConfig(tilt=fit))
+            assert reg.accepted, (s, fit, reg.reason)
+            q = apply_offset(p_est[None], T_est[:3, 3], reg.offset)[0]
+            errors[fit].append(math.hypot(*(q - p_true)[:2]))
+    assert max(errors[True]) < 0.08, errors
+    assert np.mean(errors[True]) < 0.5 * np.mean(errors[False]), errors
 
 
 def test_flat_ground_is_refused_with_a_reason():
