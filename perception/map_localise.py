@@ -13,7 +13,9 @@ has the measurements): the frame's returns, strided to ~``max_points``, are put 
 world with the estimate; a coarse search over (dx, dy) on a ``coarse_step_m`` grid within
 ``search_m`` scores each shift by the median absolute height difference to the terrain
 (dz its median), then Gauss-Newton on the heights, r_i = H(q_i) - (z_i + dz) with q_i the
-shifted and turned point, refines all four with Huber weights (the car, a new snow bank).
+shifted and turned point, refines all four with Huber weights (the car, a new snow bank),
+and with ``tilt`` a small roll and pitch about the drone too, folded into the shift they
+give the ground (``_fold_tilt``).
 Method ``"icp"``: Open3D point-to-plane ICP of the same points against the terrain's cells
 cropped around the drone, seeded with the coarse search; measured beside it.
 
@@ -76,9 +78,8 @@ class LocaliserConfig:
     yaw_prior: bool = True
     residual_var_m2: float = 0.0625
     # The height-map fit also solves a small roll and pitch about the drone (the INS's
-    # tilt error: at 17 m, 0.3 deg tilts the ground by 9 cm across a frame), then folds
-    # them into the shift they give the ground below the drone (``_fold_tilt``): the
-    # offset stays 4-dof.
+    # tilt error: at 17 m, 0.3 deg shifts the ground by 9 cm), then folds them into the
+    # shift they give the ground (``_fold_tilt``): the offset stays 4-dof.
     tilt: bool = True
     min_points: int = 300  # returns on known terrain needed
     min_fitness: float = 0.6  # inlier share needed
@@ -286,9 +287,10 @@ def _residuals(pts, pivot, terrain, x):
 
 
 def _fold_tilt(pts, pivot, x) -> np.ndarray:
-    """The 4-dof offset that moves the ground below the drone as the 6-dof ``x`` does: a
-    tilt about the drone shifts the nadir by its height above the ground times the angle,
-    which the shift then carries (the car is fixed near the nadir)."""
+    """The 4-dof offset that moves the ground as the 6-dof ``x`` does: horizontally a small
+    turn about the drone moves every point by the angle times its depth below the drone,
+    so on the ground, h below, a roll a and pitch b are the shift (a h, -b h) in y and x;
+    the height ramp they add across the frame is dropped (the car is fixed in x, y)."""
     agl = float(np.median(pivot[2] - pts[:, 2]))  # [m] above the frame's ground
     a, b = x[4], x[5]
     return np.array([x[0] - b * agl, x[1] + a * agl, x[2], x[3]])
