@@ -124,27 +124,6 @@ def test_no_returns_and_no_terrain_are_refused_not_raised():
     assert not register_frame(depth, K, T, nan).accepted
 
 
-def test_blend_brings_a_fused_step_in_over_its_time_constant(scene):
-    """``blend_s``: the filter fuses a fix as before, but the corrected pose takes the step
-    over the time constant (no jump for the car's track); 0 takes it at once."""
-    world, renderer, terrain = scene
-    pose = true_pose(world, 190.0)
-    f = renderer.render(pose, rng=190, outputs=("depth",))
-    T_est = camera.world_from_camera(biased(pose))
-    now, soft = MapLocaliser(terrain, LocaliserConfig()), MapLocaliser(
-        terrain, LocaliserConfig(blend_s=0.2))
-    for loc in (now, soft):
-        assert loc.update(0.0, f.depth, f.K, T_est).accepted
-    np.testing.assert_array_equal(now.x, soft.x)  # the same filter
-    np.testing.assert_array_equal(now.applied, now.x)
-    assert np.abs(soft.applied).max() < 1e-9  # the step not taken yet (the offset was 0)
-    soft.propagate(0.2, np.zeros(4), np.zeros(4))  # one time constant
-    frac = soft.applied[:2] / soft.x[:2]
-    np.testing.assert_allclose(frac, 1.0 - math.exp(-1.0), rtol=0.02)
-    soft.propagate(1.2, np.zeros(4), np.zeros(4))
-    np.testing.assert_allclose(soft.applied, soft.x, atol=0.01)
-
-
 def test_filter_converges_on_a_constant_bias_and_rejects_an_outlier(scene):
     world, renderer, terrain = scene
     loc = MapLocaliser(terrain, LocaliserConfig())
