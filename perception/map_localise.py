@@ -101,10 +101,6 @@ class LocaliserConfig:
     gate_chi2: float = 18.5  # Mahalanobis^2 gate, 4 dof (99.9 %)
     fail_streak: int = 8  # failed registrations in a row before the filter says so
     gate_widen: float = 4.0  # gate_chi2 multiplier while failing
-    # [s] > 0: a fused fix's step reaches the corrected pose over this time constant
-    # (``MapLocaliser.correct``), not at once: the car's track, fixed from that pose, sees
-    # no jump at each registration; the filter itself and its next search are unchanged
-    blend_s: float = 0.0
 
     def __post_init__(self):
         def need(ok: bool, name: str, why: str):
@@ -123,7 +119,6 @@ class LocaliserConfig:
         need(0.0 <= self.min_fitness <= 1.0, "min_fitness", "must be in [0, 1]")
         need(self.min_information >= 0, "min_information", "must be >= 0")
         need(self.gate_widen >= 1, "gate_widen", "must be >= 1")
-        need(self.blend_s >= 0, "blend_s", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -417,7 +412,6 @@ class MapLocaliser:
         self._r_floor = np.array([c.meas_floor_xy_m, c.meas_floor_xy_m, c.meas_floor_z_m,
                                   math.radians(c.meas_floor_yaw_deg)]) ** 2  # fmt: skip
         self.x = np.zeros(4)  # offset: dx, dy, dz [m], dyaw [rad]
-        self.lag = np.zeros(4)  # the part of the fused steps the corrected pose has yet to take
         self.P = np.diag(self._q) * (0.0 if start_known else 1.0)  # (4, 4) its covariance
         self.t: float | None = None  # [s] time of the state
         self.updates = 0  # registrations tried
@@ -446,7 +440,6 @@ class MapLocaliser:
             phi = math.exp(-(t - self.t) / self.config.tau_s)
             self.x = phi * self.x
             self.P = phi**2 * self.P + (1.0 - phi**2) * np.diag(self._q)
-            self._blend(t - self.t)
         if self.t is None or t > self.t:
             self.t = float(t)
 
@@ -463,15 +456,10 @@ class MapLocaliser:
             phi = math.exp(-(t - self.t) / self.config.tau_s)
             self.x = phi * self.x
             self.P = phi**2 * self.P
-            self._blend(t - self.t)
         if self.t is None or t > self.t:
             self.t = float(t)
         d = np.sqrt(np.minimum(np.diag(self.P), self._q) / np.maximum(np.diag(self.P), 1e-30))
         self.P = d[:, None] * self.P * d[None, :]
-
-    def _blend(self, dt: float) -> None:
-        b = self.config.blend_s
-        self.lag = self.lag * math.exp(-dt / b) if b > 0 else np.zeros(4)
 
     def advance(self, t: float, step) -> None:
         """To ``t`` [s] by a ``DeadReckoning.step`` result, or by ``predict`` when it is None
@@ -515,8 +503,6 @@ class MapLocaliser:
             return _with(reg, accepted=False,
                          reason=f"outlier: Mahalanobis^2 {d2:.1f} > gate {gate:.1f}")  # fmt: skip
         G = self.P @ np.linalg.inv(S)
-        if self.config.blend_s > 0:
-            self.lag = self.lag + G @ y
         self.x = self.x + G @ y
         self.x[3] = wrap_angle(self.x[3])
         self.P = (np.eye(4) - G) @ self.P
@@ -538,15 +524,9 @@ class MapLocaliser:
                         "x%.0f, falling back to GNSS/INS", self.fail_streak, reg.reason,
                         self.config.gate_widen)  # fmt: skip
 
-    @property
-    def applied(self) -> np.ndarray:
-        """The offset the corrected pose carries now: the filter's less the part of its
-        fused steps still being blended in (``blend_s``; none when 0)."""
-        return self.x - self.lag
-
     def correct(self, pose_est: camera.Pose) -> camera.Pose:
-        """The drone pose estimate moved into the map frame (the applied offset added)."""
-        dx, dy, dz, dyaw = self.applied
+        """The drone pose estimate moved into the map frame (the offset added)."""
+        dx, dy, dz, dyaw = self.x
         return camera.Pose(pose_est.x + dx, pose_est.y + dy, pose_est.z + dz,
                            pose_est.roll, pose_est.pitch,
                            float(wrap_angle(pose_est.yaw + dyaw)))  # fmt: skip
@@ -554,7 +534,7 @@ class MapLocaliser:
     def correct_transform(self, T_world_cam_est: np.ndarray) -> np.ndarray:
         """A camera (or body) 4x4 world transform moved into the map frame: turned by dyaw
         about the vertical through its own position, then shifted."""
-        return offset_transform(T_world_cam_est, self.applied)
+        return offset_transform(T_world_cam_est, self.x)
 
 
 class DeadReckoning:
