@@ -79,7 +79,8 @@ class LocaliserConfig:
     residual_var_m2: float = 0.0625
     # The height-map fit also solves a small roll and pitch about the drone (the INS's
     # tilt error: at 17 m, 0.3 deg shifts the ground by 9 cm), then folds them into the
-    # shift they give the ground (``_fold_tilt``): the offset stays 4-dof.
+    # shift they give the ground (``_fold_tilt``): the offset stays 4-dof. The filter
+    # fits them only once it holds a fix and is not failing (``MapLocaliser.update``).
     tilt: bool = True
     min_points: int = 300  # returns on known terrain needed
     min_fitness: float = 0.6  # inlier share needed
@@ -480,7 +481,13 @@ class MapLocaliser:
         the Registration says whether it was fused and why not."""
         self.predict(t)
         yaw_sigma = math.sqrt(self.P[3, 3]) if self.config.yaw_prior else None
-        reg = register_frame(depth, K, T_world_cam_est, self.terrain, self.config,
+        cfg = self.config
+        if cfg.tilt and (self.accepted == 0 or self.failing):
+            # no roll and pitch before the first fix or while failing: a wide search about
+            # an unknown offset is for the shift, and two more free angles let a frame
+            # over little relief fit a wrong one
+            cfg = _replace(cfg, tilt=False)
+        reg = register_frame(depth, K, T_world_cam_est, self.terrain, cfg,
                              seed_offset=self.x, search_m=self.search_radius_m(),
                              yaw_sigma=yaw_sigma)  # fmt: skip
         if reg.accepted:
