@@ -135,6 +135,7 @@ class Registration:
     information: float = 0.0  # smallest normal-matrix eigenvalue (flat-ground test)
     covariance: np.ndarray | None = field(default=None, compare=False)  # (4, 4) offset cov
     time_ms: float = 0.0  # [ms] wall time of the call
+    tilt: tuple[float, float] | None = None  # [rad] roll, pitch fitted and folded; None: not fitted
 
 
 _LEVER_M = 5.0  # [m] a yaw's lever arm in the flat-ground test (about a frame's half-width)
@@ -351,10 +352,11 @@ def _assess(pts, pivot, terrain, cfg, x) -> Registration:
     info = float(np.linalg.eigvalsh(Jh.T @ Jh / max(len(Ji), 1))[0]) if len(Ji) else 0.0
     A = Ji.T @ Ji
     cov = np.linalg.pinv(A)[:4, :4] * max(rmse, 1e-3) ** 2 if len(Ji) else None
-    if len(x) == 6:
+    tilt = (float(x[4]), float(x[5])) if len(x) == 6 else None
+    if tilt is not None:
         x = _fold_tilt(pts, pivot, x)
     offset = (float(x[0]), float(x[1]), float(x[2]), float(wrap_angle(x[3])))
-    reg = Registration(True, "ok", offset, rmse, n, fitness, info, cov)
+    reg = Registration(True, "ok", offset, rmse, n, fitness, info, cov, tilt=tilt)
 
     def refuse(why: str) -> Registration:
         return _with(reg, accepted=False, reason=why)

@@ -124,6 +124,21 @@ def test_no_returns_and_no_terrain_are_refused_not_raised():
     assert not register_frame(depth, K, T, nan).accepted
 
 
+def test_the_filter_fits_roll_and_pitch_only_once_it_holds_a_fix(scene):
+    """The first registration (a wide search about an unknown offset) fits the shift
+    alone; the next, about the fused offset, roll and pitch too."""
+    world, renderer, terrain = scene
+    loc = MapLocaliser(terrain, LocaliserConfig())
+    regs = []
+    for k, s in enumerate((190.0, 192.5)):
+        pose = true_pose(world, s)
+        f = renderer.render(pose, rng=int(s), outputs=("depth",))
+        regs.append(loc.update(0.25 * k, f.depth, f.K, camera.world_from_camera(biased(pose))))
+    assert regs[0].accepted and regs[0].tilt is None
+    assert regs[1].accepted and regs[1].tilt is not None
+    assert max(abs(v) for v in regs[1].tilt) < math.radians(0.2)  # the frames are level
+
+
 def test_filter_converges_on_a_constant_bias_and_rejects_an_outlier(scene):
     world, renderer, terrain = scene
     loc = MapLocaliser(terrain, LocaliserConfig())
