@@ -71,9 +71,11 @@ def main() -> int:
     print("|---|---|---|---|---|")
     for tilt, v in rows.items():
         r = np.array(v)
-        print(f"| {'6-dof, folded (tilt)' if tilt else '4-dof'} | {int(r[:, 0].sum())}/{len(r)} | "
-              f"{np.median(r[:, 1]):.3f} / {r[:, 1].max():.3f} | "
-              f"{np.median(r[:, 2]):.2f} / {r[:, 2].max():.2f} | {np.median(r[:, 3]):.1f} |")
+        print(
+            f"| {'6-dof, folded (tilt)' if tilt else '4-dof'} | {int(r[:, 0].sum())}/{len(r)} | "
+            f"{np.median(r[:, 1]):.3f} / {r[:, 1].max():.3f} | "
+            f"{np.median(r[:, 2]):.2f} / {r[:, 2].max():.2f} | {np.median(r[:, 3]):.1f} |"
+        )
     return 0
 
 

@@ -46,8 +46,10 @@ def biased(pose: camera.Pose, bias=BIAS) -> camera.Pose:
 # [deg] yaw tolerance, a single frame without the loop's yaw prior: the 4-dof height-map
 # fit reaches 0.27 deg on these frames, with roll and pitch fitted too (the default) 0.36
 # deg, Open3D's ICP (the method measured beside) 0.29 deg
-@pytest.mark.parametrize("method, tilt, yaw_tol_deg",
-                         [("heightmap", False, 0.3), ("heightmap", True, 0.4), ("icp", False, 0.4)])
+@pytest.mark.parametrize(
+    "method, tilt, yaw_tol_deg",
+    [("heightmap", False, 0.3), ("heightmap", True, 0.4), ("icp", False, 0.4)],
+)
 def test_registration_recovers_a_known_offset_and_rotation(scene, method, tilt, yaw_tol_deg):
     world, renderer, terrain = scene
     cfg = LocaliserConfig(method=method, tilt=tilt)
