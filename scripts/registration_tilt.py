@@ -22,8 +22,9 @@ from uavguide.datasets.world import load_world
 from uavguide.perception import camera
 from uavguide.perception.map_localise import LocaliserConfig, apply_offset, register_frame
 from uavguide.perception.terrain import TerrainBuilder
+from uavguide.pipeline.following.config import FollowConfig
 
-ALTITUDE_M = 17.0  # [m] the following flight's height above the ground
+ALTITUDE_M = FollowConfig().drone_height_m  # [m] the following flight's height above the ground
 BIAS = (1.2, -0.8, 0.5, math.radians(1.0))  # the estimate minus the truth
 
 

@@ -196,7 +196,8 @@ def complete_cut_car(
     if config.profile_front and profile_front(b.pts, b.heights, unit(alpha), ends,
                                               b.px_per_m, config) < 0:  # fmt: skip
         alpha += math.pi  # the network's front is the car's back
-        ends = _ends(b, unit(alpha), config)
+        lo, hi, lo_edge, hi_edge = ends
+        ends = (-hi, -lo, hi_edge, lo_edge)  # the same extent, seen the other way
     along, across = unit(alpha), unit(alpha + math.pi / 2)
 
     def centre_on(e, size_px: float, current: float) -> float:
