@@ -478,9 +478,13 @@ class MapLocaliser:
         return float(np.clip(3.0 * sd + 0.25, 0.5, self.config.search_m))
 
     def update(self, t: float, depth: np.ndarray, K: np.ndarray,
-               T_world_cam_est: np.ndarray) -> Registration:  # fmt: skip
+               T_world_cam_est: np.ndarray, since=None) -> Registration:  # fmt: skip
         """Predicts to ``t``, registers the frame about the prediction, gates and fuses it;
-        the Registration says whether it was fused and why not."""
+        the Registration says whether it was fused and why not. ``since`` (4,): the dead
+        reckoning the state has taken on after the frame (``propagate``'s deltas since
+        it was taken, None: none): the frame is registered about the offset it was taken
+        with, and its offset, moved on by ``since``, is fused into the state now."""
+        lag = np.zeros(4) if since is None else np.asarray(since, float)
         self.predict(t)
         yaw_sigma = math.sqrt(self.P[3, 3]) if self.config.yaw_prior else None
         cfg = self.config
@@ -490,20 +494,20 @@ class MapLocaliser:
             # over little relief fit a wrong one
             cfg = _replace(cfg, tilt=False)
         reg = register_frame(depth, K, T_world_cam_est, self.terrain, cfg,
-                             seed_offset=self.x, search_m=self.search_radius_m(),
+                             seed_offset=self.x - lag, search_m=self.search_radius_m(),
                              yaw_sigma=yaw_sigma)  # fmt: skip
         if reg.accepted:
-            reg = self._fuse(reg)
+            reg = self._fuse(reg, lag)
         self.updates += 1
         self._count(reg)
         self.last = reg
         return reg
 
-    def _fuse(self, reg: Registration) -> Registration:
+    def _fuse(self, reg: Registration, lag: np.ndarray) -> Registration:
         R = np.diag(self._r_floor)
         if reg.covariance is not None and np.all(np.isfinite(reg.covariance)):
             R = np.diag(np.maximum(np.diag(reg.covariance), self._r_floor))
-        y = np.array(reg.offset) - self.x
+        y = np.array(reg.offset) + lag - self.x
         y[3] = wrap_angle(y[3])
         S = self.P + R
         d2 = float(y @ np.linalg.solve(S, y))
@@ -540,10 +544,13 @@ class MapLocaliser:
                            pose_est.roll, pose_est.pitch,
                            float(wrap_angle(pose_est.yaw + dyaw)))  # fmt: skip
 
-    def correct_transform(self, T_world_cam_est: np.ndarray) -> np.ndarray:
+    def correct_transform(self, T_world_cam_est: np.ndarray, since=None) -> np.ndarray:
         """A camera (or body) 4x4 world transform moved into the map frame: turned by dyaw
-        about the vertical through its own position, then shifted."""
-        return offset_transform(T_world_cam_est, self.x)
+        about the vertical through its own position, then shifted. ``since`` (4,): as in
+        ``update``, for a transform estimated before the state's time: the offset it was
+        estimated with is the state's less the dead reckoning since."""
+        x = self.x if since is None else self.x - np.asarray(since, float)
+        return offset_transform(T_world_cam_est, x)
 
 
 class DeadReckoning:

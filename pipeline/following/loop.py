@@ -294,7 +294,7 @@ class FollowLoop:
                 depth = _without_car(frame.depth, seen.window)
                 self.nav.register(t_frame, depth, frame.K, gnss_pose)
                 self.timer.lap("register")
-            T_map = self.nav.frame_transform(gnss_pose)  # where the frame was, map frame
+            T_map = self.nav.frame_transform(gnss_pose, t_frame)  # where it was, map frame
             meas = self._measure(seen, T_map, t_frame)
         estimate, accepted, lost = self._estimate(meas, t, t_frame)
         if frame is not None:

@@ -18,6 +18,9 @@ frame is the world's: nothing is registered.
 from __future__ import annotations
 
 import logging
+from collections import deque
+
+import numpy as np
 
 from uavguide.control.drone import DroneState
 from uavguide.datasets.sensors import PoseEstimator
@@ -66,6 +69,9 @@ class DroneNavigation:
         self.registered = 0  # accepted
         self.register_s = 0.0  # [s] wall time of the registrations
         self.records: list[tuple] = []  # per registration, ``REGISTRATION_COLUMNS``
+        # the dead-reckoning steps of the last second, (t [s] it ends at, delta (4,)): a
+        # frame is measured a tick after it is taken, when the offset has moved on
+        self._steps: deque = deque()
 
     def update(self, t: float, true_state: DroneState) -> None:
         """The estimate at ``t`` [s] of a drone truly in ``true_state`` (the simulator's
@@ -77,6 +83,10 @@ class DroneNavigation:
         if self.dead_reckoning is not None:
             step = self.dead_reckoning.step(t, self.gnss_pose, self._velocity, self._yaw_rate)
             self.localiser.advance(t, step)
+            if step is not None:
+                self._steps.append((float(t), np.asarray(step[0], float)))
+                while self._steps[0][0] < t - 1.0:
+                    self._steps.popleft()
         self._to_map()
 
     def _to_map(self) -> None:
@@ -100,16 +110,29 @@ class DroneNavigation:
         """Whether camera frame ``frame_index`` is rendered whole and registered."""
         return self.localiser is not None and frame_index % self.every == 0
 
-    def frame_transform(self, gnss_pose: camera.Pose):
-        """T_world_cam (4, 4) in the map's frame of a frame taken at the GNSS/INS estimate
-        ``gnss_pose`` (the offset filtered so far applied)."""
+    def _since(self, t_frame: float) -> np.ndarray:
+        """(4,) the dead reckoning the offset took on after ``t_frame`` [s]."""
+        out = np.zeros(4)
+        for t, delta in self._steps:
+            if t > t_frame + 1e-9:
+                out += delta
+        return out
+
+    def frame_transform(self, gnss_pose: camera.Pose, t_frame: float):
+        """T_world_cam (4, 4) in the map's frame of a frame taken at ``t_frame`` [s] from the
+        GNSS/INS estimate ``gnss_pose``: the offset as it stood then (the filtered one
+        less the dead reckoning since; the estimate's own wander over a 20 Hz tick is
+        4 cm with the ``gnss`` profile, and would be read as the car's motion)."""
         T = camera.world_from_camera(gnss_pose)
-        return T if self.localiser is None else self.localiser.correct_transform(T)
+        if self.localiser is None:
+            return T
+        return self.localiser.correct_transform(T, since=self._since(t_frame))
 
     def register(self, t: float, depth, K, gnss_pose: camera.Pose) -> bool:
         """Register a whole frame taken at ``t`` [s] from the GNSS/INS estimate
         ``gnss_pose`` to the terrain and fuse it; True when accepted."""
-        reg = self.localiser.update(t, depth, K, camera.world_from_camera(gnss_pose))
+        reg = self.localiser.update(t, depth, K, camera.world_from_camera(gnss_pose),
+                                    since=self._since(t))  # fmt: skip
         self.registrations += 1
         self.registered += bool(reg.accepted)
         self.register_s += reg.time_ms / 1e3
