@@ -237,3 +237,29 @@ def test_a_yaw_prior_holds_the_yaw_and_leaves_the_shift_to_the_heights(scene):
     assert abs(held.offset[3] - seed[3]) < math.radians(0.02)  # the prior holds it
     for reg in (free, held):  # the shift comes from the heights either way
         assert math.hypot(reg.offset[0] + BIAS[0], reg.offset[1] + BIAS[1]) < 0.2, reg.offset
+
+
+def test_a_frame_is_placed_with_the_offset_it_was_taken_with(scene):
+    """The loop measures a frame a tick after taking it, when dead reckoning has moved the
+    offset by the GNSS/INS estimate's wander over the tick (4 cm with ``gnss``): the
+    frame's map pose is the one the drone held when it was taken, not the estimate then
+    moved by the next tick's offset."""
+    from uavguide.control.drone import DroneState
+    from uavguide.datasets.sensors import SensorsConfig
+    from uavguide.pipeline.following.config import FollowConfig
+    from uavguide.pipeline.following.navigation import DroneNavigation
+
+    _, _, terrain = scene
+    nav = DroneNavigation(FollowConfig(sensors=SensorsConfig(profile="gnss", seed=4)), terrain)
+    dt, v = 0.05, 8.0
+    wrong = []
+    for k in range(40):
+        t = k * dt
+        nav.update(t, DroneState(v * t, 0.0, 30.0, 0.2, vx=v))
+        taken, held = (t, nav.gnss_pose), nav.pose  # the frame's tag; where the drone was
+        nav.update(t + dt, DroneState(v * (t + dt), 0.0, 30.0, 0.2, vx=v))  # a tick later
+        T = nav.frame_transform(taken[1], taken[0])
+        assert np.allclose(T, camera.world_from_camera(held), atol=1e-9)
+        moved = nav.localiser.correct_transform(camera.world_from_camera(taken[1]))
+        wrong.append(np.linalg.norm(moved[:2, 3] - T[:2, 3]))
+    assert np.mean(wrong) > 0.02  # the wander the frame would otherwise carry

@@ -69,8 +69,9 @@ class DroneNavigation:
         self.registered = 0  # accepted
         self.register_s = 0.0  # [s] wall time of the registrations
         self.records: list[tuple] = []  # per registration, ``REGISTRATION_COLUMNS``
-        # the dead-reckoning steps of the last second, (t [s] it ends at, delta (4,)): a
-        # frame is measured a tick after it is taken, when the offset has moved on
+        # the offset's dead-reckoning steps of the last second, (t [s] each ends at, its
+        # change (4,)): a frame is measured a tick after it is taken, when the offset has
+        # moved on
         self._steps: deque = deque()
 
     def update(self, t: float, true_state: DroneState) -> None:
@@ -82,11 +83,11 @@ class DroneNavigation:
         self._yaw_rate = d.yaw_rate  # the gyro's: its error is negligible at these rates
         if self.dead_reckoning is not None:
             step = self.dead_reckoning.step(t, self.gnss_pose, self._velocity, self._yaw_rate)
+            before = self.localiser.x.copy()
             self.localiser.advance(t, step)
-            if step is not None:
-                self._steps.append((float(t), np.asarray(step[0], float)))
-                while self._steps[0][0] < t - 1.0:
-                    self._steps.popleft()
+            self._steps.append((float(t), self.localiser.x - before))
+            while self._steps[0][0] < t - 1.0:
+                self._steps.popleft()
         self._to_map()
 
     def _to_map(self) -> None:
