@@ -57,11 +57,15 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
                 rng = np.random.default_rng(arg.seed)
                 conn.send(("configured", None))
             else:
-                outputs, window, car, binning = arg
+                outputs, window, car, binning, whole_binning = arg
                 renderer.cast_threads = cast_threads
                 renderer.set_car(*(car if car is not None else (None,)))  # None: no car
                 f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window,
                                     binning=binning)  # fmt: skip
+                if whole_binning:  # and the whole view binned, depth only, no car
+                    renderer.set_car(None)
+                    f = (f, renderer.render(camera.Pose(*pose), rng=rng, outputs=("depth",),
+                                            binning=whole_binning))  # fmt: skip
                 conn.send(("frame", f))
         except BaseException as e:  # reported to the parent
             conn.send(("error", f"{type(e).__name__}: {e}"))
@@ -154,17 +158,21 @@ class RenderProcess:
             self._receive("configured")
 
     def submit(self, pose: camera.Pose, outputs=("depth",), window=None, car=None,
-               binning: int = 1) -> None:  # fmt: skip
+               binning: int = 1, whole_binning: int = 0) -> None:  # fmt: skip
         """Start a frame (``Renderer.render``); ``result()`` collects it. ``window``
         (u0, v0, w, h) or None; ``car`` (x, y, yaw) puts the car there for this frame (as
-        ``Renderer.set_car``), None renders none; ``binning`` as ``Renderer.render``'s."""
+        ``Renderer.set_car``), None renders none; ``binning`` as ``Renderer.render``'s.
+        ``whole_binning`` b > 0: the whole view is rendered too, binned b x b, depth
+        only and without the car, after the frame (its noise drawn next); ``result()``
+        then gives (frame, that whole frame)."""
         self._collect_configure()
         if self._pending is not None:
             raise RuntimeError("RenderProcess.submit: the previous frame was not collected")
         self.wait_ready()
         win = None if window is None else tuple(int(v) for v in window)
         car = None if car is None else tuple(float(v) for v in car)
-        self._conn.send(("frame", _pose_tuple(pose), (tuple(outputs), win, car, int(binning))))
+        job = (tuple(outputs), win, car, int(binning), int(whole_binning))
+        self._conn.send(("frame", _pose_tuple(pose), job))
         self._pending = pose
         self._pending_kind = "frame"
 
@@ -190,7 +198,9 @@ class RenderProcess:
         t, tri, window = self._receive("cast")
         return SceneCast(t=t, tri=tri, pose=pose, window=window)
 
-    def result(self) -> Frame:
+    def result(self) -> Frame | tuple[Frame, Frame]:
+        """The frame of the last ``submit`` (waits for it): a ``Frame``, or (frame, whole
+        binned frame) when it asked for ``whole_binning``."""
         if self._pending is None or self._pending_kind != "frame":
             raise RuntimeError("RenderProcess.result: no frame was submitted")
         self._pending = None

@@ -220,8 +220,9 @@ class FaultyCamera:
 
     def _holed(self, item):
         """The collected item with a rectangular hole (depth 0) over ``hole_share`` of
-        the perceived frame, at a random place."""
-        (frame, seen), *rest = item
+        the perceived frame, at a random place (in the registration's view too when that
+        is the same frame's)."""
+        (frame, seen, register), *rest = item
         depth = np.array(seen.depth, copy=True)
         h, w = depth.shape
         side = math.sqrt(self._fault.hole_share)
@@ -229,8 +230,11 @@ class FaultyCamera:
         v0, u0 = int(self._rng.integers(0, h - hh + 1)), int(self._rng.integers(0, w - ww + 1))
         depth[v0 : v0 + hh, u0 : u0 + ww] = 0.0
         holed = dataclasses.replace(seen, depth=depth)
+        if register is not None and frame is seen and register.depth.shape == depth.shape:
+            register = dataclasses.replace(register, depth=np.where(depth == 0, 0.0,
+                                                                    register.depth))  # fmt: skip
         self.holed += 1
-        return ((holed if frame is seen else frame, holed), *rest)
+        return ((holed if frame is seen else frame, holed, register), *rest)
 
 
 class ShovedCar:

@@ -263,3 +263,24 @@ def test_map_localisation_puts_the_drone_in_the_maps_frame(short_world, tmp_path
     assert m["cross_track_rms_m"] < g["cross_track_rms_m"]
     assert (tmp_path / "map" / "registrations.csv").is_file()
     assert g["registration_rate"] is None and g["registrations"] == 0
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="perception mode needs models/detector.onnx")
+def test_binned_registration_frames_give_the_same_run_in_the_render_process(short_world,
+                                                                           tmp_path):  # fmt: skip
+    """A frame to register is the detection window plus the whole view binned 2 x 2
+    (``register_binning``): rendered in the render process or here, the run is the
+    same, and its registrations are fused."""
+    road_map, terrain = _summer_map_and_terrain(short_world)
+    out = []
+    for ra in (False, True):
+        cfg = FollowConfig(world="test-short", state="perception", detector=str(MODEL),
+                           max_distance_m=40.0, render_async=ra,
+                           sensors=SensorsConfig("gnss", 3))  # fmt: skip
+        m = run_following(short_world, road_map, cfg, tmp_path / str(ra), terrain=terrain)
+        assert m["completed"], m["stop_reason"]
+        assert m["window_rate"] > 0.5 and m["registrations"] >= 5
+        assert m["registration_rate"] >= 0.8
+        files = ("log.csv", "registrations.csv")
+        out.append([(tmp_path / str(ra) / f).read_text() for f in files])
+    assert out[0] == out[1]

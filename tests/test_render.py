@@ -585,3 +585,31 @@ def test_set_car_paint_paints_the_body_in_both_looks():
         np.testing.assert_array_equal(c.render(pose, rng=0).rgb, blue.rgb)
     with pytest.raises(ValueError, match="car_paint"):
         RenderConfig(car_paint=(1.2, 0.0, 0.0))
+
+
+def test_a_binned_frames_registration_view_is_its_blocks_with_the_window_blanked():
+    """``registration_view`` of a 2 x 2 binned frame: one value a block at the blocks'
+    K (a ray through a block's centre is the full frame's through that block), the
+    blocks the detection window touches blanked."""
+    from uavguide.pipeline.following.camera import registration_view
+
+    world = PlaneWorld(z0=50.0, a=0.15, b=-0.1, road=True)
+    pose = camera.Pose(10.0, 2.0, 70.0, 0.05, 0.1, 1.0)
+    r = renderer(world, width=64, height=48)
+    r.set_car(None)
+    f = r.render(pose, outputs=("depth",), binning=2)
+    view = registration_view(f, (9, 4, 6, 7), binning=2)  # columns 9-14, rows 4-10
+    expected = f.depth[::2, ::2].copy()
+    expected[2:6, 4:8] = 0.0  # the blocks of rows 4-11, columns 8-15
+    np.testing.assert_array_equal(view.depth, expected)
+    assert (view.depth > 0).sum() == 24 * 32 - 16
+    # block (row 6, column 5) holds the full frame's pixels (12-13, 10-11): the ray
+    # through the full frame's point (11.0, 13.0), their common corner, is its centre's
+    p = camera.pixel_to_world(np.array([11.0]), np.array([13.0]), np.array([20.0]), f.K,
+                              f.T_world_cam)  # fmt: skip
+    uv, _ = camera.project(p, view.K, camera.invert_transform(f.T_world_cam))
+    np.testing.assert_allclose(np.asarray(uv).reshape(2), [5.5, 6.5], atol=1e-9)
+    # unbinned: the frame itself, the window's pixels blanked
+    whole = registration_view(r.render(pose, outputs=("depth",)), (9, 4, 6, 7))
+    assert whole.depth.shape == (48, 64) and np.all(whole.depth[4:11, 9:15] == 0)
+    assert (whole.depth > 0).sum() == 48 * 64 - 42

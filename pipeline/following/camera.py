@@ -1,9 +1,48 @@
 """The following drone's camera: each frame is taken at one control tick and measured at
-the next, rendered meanwhile in a render process (``datasets.render_process``) or here."""
+the next, rendered meanwhile in a render process (``datasets.render_process``) or here.
+
+A frame to register to the summer terrain is the whole view; perception reads only the
+detection window of it, and the registration ~2,100 of its pixels (strided to
+``LocaliserConfig.max_points``). With ``register_binning`` b > 1 such a frame is the
+window at full resolution (with the car) plus the whole view read out binned b x b
+(``Renderer.render``'s binning: one ray a block, the block mean's depth noise, as a
+depth camera's decimation filter gives it): the registration gets as many points from
+1 / b^2 of the rays. Either way the detection window's pixels are blanked in the
+registration's depth: the car is not in the summer terrain.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 from uavguide.perception import camera
+
+
+@dataclass
+class RegistrationView:
+    """What the map registration reads of a whole frame: its depth (H, W) [m] (0: no
+    return; the detection window round the car blanked) and intrinsics K (3, 3)."""
+
+    depth: np.ndarray
+    K: np.ndarray
+
+
+def registration_view(frame, window, binning: int = 1) -> RegistrationView:
+    """The registration's view of a whole ``frame`` (a ``Frame``, binned ``binning`` x
+    ``binning`` or not): at its blocks' resolution, with ``window`` (u0, v0, w, h) [px]
+    (None: nothing) blanked, every block it touches."""
+    b = int(binning)
+    depth, K = frame.depth, np.asarray(frame.K, float)
+    if b > 1:  # one value a block, repeated over its pixels: the blocks themselves
+        depth, K = depth[::b, ::b], K.copy()
+        K[:2] /= b  # block j's centre is pixel b j + b / 2 (pixel centres at +0.5)
+    depth = np.array(depth, dtype=np.float32, copy=True)
+    if window is not None:
+        u0, v0, w, h = (int(v) for v in window)
+        depth[v0 // b : -(-(v0 + h) // b), u0 // b : -(-(u0 + w) // b)] = 0.0
+    return RegistrationView(depth=depth, K=K)
 
 
 class DroneCamera:
@@ -13,14 +52,16 @@ class DroneCamera:
     ``rc``: the ``RenderConfig``; ``timer``: the loop's (the wait for the render process
     is its ``render_wait``); ``use_process``: render in ``render_process``, or in a render
     process of its own when that is None. With ``whole_views`` (a video) views render
-    whole and perception's window is cut out of them here."""
+    whole and perception's window is cut out of them here. ``register_binning`` (module
+    doc): a frame to register is the window plus the whole view binned so."""
 
     def __init__(self, world, rc, outputs, rng, timer, whole_views: bool,
-                 use_process: bool, render_process=None):  # fmt: skip
+                 use_process: bool, render_process=None, register_binning: int = 1):  # fmt: skip
         from uavguide.datasets.render_process import RenderProcess
 
         self.world, self.rc, self.outputs, self.rng, self.timer = world, rc, outputs, rng, timer
         self.whole_views = whole_views
+        self.register_binning = int(register_binning)
         # the render process starts first (or is the caller's: a mission's mapping flight
         # hands its own on); it builds its scene while the loop sets up
         self.proc, self.own_proc = None, render_process is None
@@ -31,7 +72,8 @@ class DroneCamera:
             self.proc.configure(rc)  # whole frames there: rendered in this run's look
         # this process's renderer, built at its first use: with a render process never
         self._renderer = None
-        # (frame, or None while the render process renders it; window; t; whole; tag)
+        # (frame, or None while the render process renders it; window; t; whole; tag;
+        # the binning of its whole view for the registration: 0 for none)
         self._taken = None
 
     def wait_ready(self) -> None:
@@ -52,32 +94,45 @@ class DroneCamera:
         it, or None) with the car at ``car_pose`` (x, y, yaw), taken at ``t``; ``whole``:
         render the whole view even with a window (a frame to register to the map);
         ``tag``: what the loop knew when it took the frame, handed back with it."""
-        whole = whole or self.whole_views
+        binned = whole and window is not None and not self.whole_views and (
+            self.register_binning > 1)  # fmt: skip
+        b = self.register_binning if binned else int(whole)
+        whole = (whole or self.whole_views) and not binned
         cast_window = None if whole else window
         frame = None
         if self.proc is not None:
-            self.proc.submit(pose, self.outputs, window=cast_window, car=car_pose)
+            self.proc.submit(pose, self.outputs, window=cast_window, car=car_pose,
+                             whole_binning=b if binned else 0)  # fmt: skip
         else:
             self.renderer.set_car(*car_pose)
             frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs,
                                          window=cast_window)  # fmt: skip
-        self._taken = (frame, window, t, whole, tag)
+            if binned:
+                self.renderer.set_car(None)
+                frame = (frame, self.renderer.render(pose, rng=self.rng, outputs=("depth",),
+                                                     binning=b))  # fmt: skip
+        self._taken = (frame, window, t, whole, tag, b)
 
     def collect(self):
-        """The frame taken at the last tick as ``((frame, seen), its time, its tag)``,
-        ``seen`` being what perception reads of it (the frame, or its window cut from a
-        whole view); None when the last tick took none."""
+        """The frame taken at the last tick as ``((frame, seen, register), its time, its
+        tag)``, ``seen`` being what perception reads of it (the frame, or its window cut
+        from a whole view), ``register`` the ``RegistrationView`` of a frame taken to
+        register (None otherwise); None when the last tick took none."""
         if self._taken is None:
             return None
-        (frame, window, t_taken, whole, tag), self._taken = self._taken, None
+        (frame, window, t_taken, whole, tag, b), self._taken = self._taken, None
         if frame is None:
             frame = self.proc.result()
             self.timer.lap("render_wait")  # the render process still rendering
+        if isinstance(frame, tuple):  # the window, and the whole view binned
+            frame, binned = frame
+            return (frame, frame, registration_view(binned, window, b)), t_taken, tag
+        register = registration_view(frame, window) if b else None
         if whole and window is not None:
             from uavguide.datasets.render import crop_frame
 
-            return (frame, crop_frame(frame, window)), t_taken, tag
-        return (frame, frame), t_taken, tag
+            return (frame, crop_frame(frame, window), register), t_taken, tag
+        return (frame, frame, register), t_taken, tag
 
     def cpu_seconds(self) -> float:
         """The render process's CPU time so far [s] (0 without one)."""

@@ -93,6 +93,11 @@ class FollowConfig:
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
     localisation: str = "map"  # "map" | "gnss"
     registration_every: int = 5  # [camera frames] (4 Hz at 20 Hz: the bias drifts over ~60 s)
+    # a frame to register: the detection window plus the whole view read out binned b x b
+    # (pipeline/following/camera.py; 1: the whole view at full resolution). At 2 the
+    # registration strides the blocks to as many points as the pixels at 1, a quarter
+    # of the rays rendered.
+    register_binning: int = 2
     registration: LocaliserConfig = field(default_factory=LocaliserConfig)
     # run
     seed: int = 0  # the depth noise's
@@ -146,6 +151,9 @@ class FollowConfig:
         need(self.window_max_gap_s >= 0, "window_max_gap_s", "must be >= 0")
         need(self.localisation in ("map", "gnss"), "localisation", "must be 'map' or 'gnss'")
         need(self.registration_every >= 1, "registration_every", "must be >= 1")
+        b = self.register_binning
+        need(b >= 1 and self.width % b == 0 and self.height % b == 0, "register_binning",
+             f"must be an integer >= 1 dividing the {self.width}x{self.height} frame")  # fmt: skip
         need(0 < self.hfov_deg < 180, "hfov_deg", "must be in (0, 180) deg")
         need(0 <= self.min_score <= 1, "min_score", "must be in [0, 1] (a detection score)")
         need(self.map_gate_m > 0, "map_gate_m", "must be > 0 m")

@@ -93,17 +93,6 @@ def _extrapolate(state, dt: float):
                                yaw=state.yaw + state.yaw_rate * dt)  # fmt: skip
 
 
-def _without_car(depth: np.ndarray, window) -> np.ndarray:
-    """The depth (H, W) [m] with the detection window (u0, v0, w, h) [px] round the tracked
-    car blanked (0: no return): the car is not in the summer terrain it is registered to."""
-    if window is None:
-        return depth
-    u0, v0, w, h = window
-    out = depth.copy()
-    out[v0 : v0 + h, u0 : u0 + w] = 0.0
-    return out
-
-
 @dataclass(frozen=True)
 class _Hold:
     """A still target for the drone follower (hover, or wait where the track was lost)."""
@@ -158,7 +147,8 @@ class FollowLoop:
         self.camera = DroneCamera(world, rc, outputs, np.random.default_rng(cfg.seed), self.timer,
                               whole_views=video is not None,
                               use_process=cfg.render_async and cfg.state == "perception",
-                              render_process=render_process)  # fmt: skip
+                              render_process=render_process,
+                              register_binning=cfg.register_binning)  # fmt: skip
         self.K = rc.intrinsics.K.copy()
         self.view = CameraView(hfov_deg=cfg.hfov_deg, width=cfg.width, height=cfg.height)
         self.corners_body = car_box_corners(PRIUS)  # (8, 3) [m] for the in-view score
@@ -289,10 +279,9 @@ class FollowLoop:
         frame = meas = None
         t_frame = t
         if taken is not None:
-            (frame, seen), t_frame, (gnss_pose, register) = taken
-            if register:  # a whole frame: registered to the summer terrain first
-                depth = _without_car(frame.depth, seen.window)
-                self.nav.register(t_frame, depth, frame.K, gnss_pose)
+            (frame, seen, reg_view), t_frame, (gnss_pose, register) = taken
+            if register and reg_view is not None:  # registered to the summer terrain first
+                self.nav.register(t_frame, reg_view.depth, reg_view.K, gnss_pose)
                 self.timer.lap("register")
             T_map = self.nav.frame_transform(gnss_pose, t_frame)  # where it was, map frame
             meas = self._measure(seen, T_map, t_frame)
