@@ -87,7 +87,7 @@ class FollowConfig:
     follower: FollowerGains = field(default_factory=lambda: FollowerGains(lead_s=0.0))
     # The drone's own pose (pipeline/following/navigation.py): its GNSS/INS estimate
     # (``sensors``: the winter flight draws its own errors), moved into the map's frame by
-    # registering every ``registration_every``-th camera frame (rendered whole) to the
+    # registering every ``registration_every``-th camera frame (its whole view) to the
     # summer terrain (``localisation="map"``, ``registration``: perception.map_localise),
     # or taken as it is (``"gnss"``, the ablation).
     sensors: SensorsConfig = field(default_factory=SensorsConfig)

@@ -4,15 +4,17 @@ map's frame by registering its depth frames to the summer terrain.
 The map (and the terrain beside it) is in the SUMMER estimate's frame; the winter drone's
 GNSS/INS has errors of its own (another day: ``datasets.sensors.PoseEstimator`` with
 ``flight="winter"``). With ``localisation="map"`` every ``registration_every``-th camera
-frame is rendered whole and registered to the terrain (``perception.map_localise
+frame's whole view is registered to the terrain (``perception.map_localise
 .MapLocaliser``: a height-map registration seeded by the estimate, fused in a Kalman
 filter of the offset map-minus-estimate), and every pose the loop decides on is the
 estimate moved by the filtered offset. Between registrations the offset is carried by
 dead reckoning (``perception.map_localise.DeadReckoning``): the GNSS/INS estimate's wander
-is its change less the motion its velocity estimate and the gyro integrate.
-``localisation="gnss"`` (the ablation) uses the GNSS/INS estimate as if it were in the
-map's frame. With ``ideal`` sensors both flights' estimates are the truth, so the map's
-frame is the world's: nothing is registered.
+is its change less the motion its velocity estimate and the gyro integrate. A frame is
+measured a tick after it is taken: it is placed, and registered, with the offset as it
+stood when it was taken (``frame_transform``, ``register``; docs/LOCALISATION.md "A
+frame's offset"). ``localisation="gnss"`` (the ablation) uses the GNSS/INS estimate as
+if it were in the map's frame. With ``ideal`` sensors both flights' estimates are the
+truth, so the map's frame is the world's: nothing is registered.
 """
 
 from __future__ import annotations
@@ -108,7 +110,8 @@ class DroneNavigation:
         return self.estimator.flown(command_v)
 
     def registration_due(self, frame_index: int) -> bool:
-        """Whether camera frame ``frame_index`` is rendered whole and registered."""
+        """Whether camera frame ``frame_index`` is registered (its whole view rendered for
+        it: ``camera.DroneCamera``)."""
         return self.localiser is not None and frame_index % self.every == 0
 
     def _since(self, t_frame: float) -> np.ndarray:
