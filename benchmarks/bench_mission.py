@@ -27,7 +27,10 @@ NOTE = (
     "tick renders and searches the whole 320x240 frame (default: a window round the tracked "
     "car). render_ms includes the wait for the render process (render_async, default: the "
     "next frame is rendered whole there while this process measures the last one; 'render "
-    "in-process': all here, one after the other). Bars: xt_rms <= 0.15 m, xt_max <= 0.5 m, "
+    "in-process': all here, one after the other). 'truth' rows drive on the car's true pose "
+    "in the world along a map laid in the summer flight's estimated frame (sitl: 0.1-0.4 m "
+    "off the world), so their cross-track includes the map's absolute error; the perception "
+    "rows localise in the map's frame. Bars: xt_rms <= 0.15 m, xt_max <= 0.5 m, "
     "time_ratio <= 1.10, in_view 1.0, realtime >= 5."
 )
 
