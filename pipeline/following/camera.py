@@ -91,9 +91,10 @@ class DroneCamera:
     def take(self, pose: camera.Pose, window, car_pose: tuple, t: float, whole: bool = False,
              tag=None) -> None:  # fmt: skip
         """Start the frame of view ``pose`` (the true pose; ``window``: perception's part of
-        it, or None) with the car at ``car_pose`` (x, y, yaw), taken at ``t``; ``whole``:
-        render the whole view even with a window (a frame to register to the map);
-        ``tag``: what the loop knew when it took the frame, handed back with it."""
+        it, or None) with the car at ``car_pose`` (x, y, yaw), taken at ``t``; ``whole``: a
+        frame to register to the map, its whole view rendered too (binned, with a window
+        and ``register_binning`` > 1; module doc); ``tag``: what the loop knew when it
+        took the frame, handed back with it."""
         binned = whole and window is not None and not self.whole_views and (
             self.register_binning > 1)  # fmt: skip
         b = self.register_binning if binned else int(whole)
