@@ -480,10 +480,10 @@ class MapLocaliser:
     def update(self, t: float, depth: np.ndarray, K: np.ndarray,
                T_world_cam_est: np.ndarray, since=None) -> Registration:  # fmt: skip
         """Predicts to ``t``, registers the frame about the prediction, gates and fuses it;
-        the Registration says whether it was fused and why not. ``since`` (4,): the dead
-        reckoning the state has taken on after the frame (``propagate``'s deltas since
-        it was taken, None: none): the frame is registered about the offset it was taken
-        with, and its offset, moved on by ``since``, is fused into the state now."""
+        the Registration says whether it was fused and why not. ``since`` (4,): how far
+        the state has moved (dead reckoning, relaxation) since the frame was taken (None:
+        not at all): the frame is registered about the offset it was taken with, and its
+        offset, moved on by ``since``, is fused into the state now."""
         lag = np.zeros(4) if since is None else np.asarray(since, float)
         self.predict(t)
         yaw_sigma = math.sqrt(self.P[3, 3]) if self.config.yaw_prior else None
@@ -548,7 +548,7 @@ class MapLocaliser:
         """A camera (or body) 4x4 world transform moved into the map frame: turned by dyaw
         about the vertical through its own position, then shifted. ``since`` (4,): as in
         ``update``, for a transform estimated before the state's time: the offset it was
-        estimated with is the state's less the dead reckoning since."""
+        estimated with is the state's less ``since``."""
         x = self.x if since is None else self.x - np.asarray(since, float)
         return offset_transform(T_world_cam_est, x)
 

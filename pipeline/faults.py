@@ -230,7 +230,9 @@ class FaultyCamera:
         v0, u0 = int(self._rng.integers(0, h - hh + 1)), int(self._rng.integers(0, w - ww + 1))
         depth[v0 : v0 + hh, u0 : u0 + ww] = 0.0
         holed = dataclasses.replace(seen, depth=depth)
-        if register is not None and frame is seen and register.depth.shape == depth.shape:
+        # the registration's view holes too when it reads these very pixels
+        own = register is not None and np.array_equal(register.K, seen.K)
+        if own and register.depth.shape == depth.shape:
             register = dataclasses.replace(register, depth=np.where(depth == 0, 0.0,
                                                                     register.depth))  # fmt: skip
         self.holed += 1

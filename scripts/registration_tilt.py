@@ -28,9 +28,9 @@ ALTITUDE_M = FollowConfig().drone_height_m  # [m] the following flight's height 
 BIAS = (1.2, -0.8, 0.5, math.radians(1.0))  # the estimate minus the truth
 
 
-def _pose(world, s: float, **kw) -> camera.Pose:
+def _pose(world, s: float) -> camera.Pose:
     x, y, z, yaw = (float(v) for v in world.road_point(s))
-    return camera.Pose(x, y, z + ALTITUDE_M, kw.get("roll", 0.0), kw.get("pitch", 0.0), yaw)
+    return camera.Pose(x, y, z + ALTITUDE_M, 0.0, 0.0, yaw)
 
 
 def main() -> int:

@@ -72,8 +72,9 @@ class DroneCamera:
             self.proc.configure(rc)  # whole frames there: rendered in this run's look
         # this process's renderer, built at its first use: with a render process never
         self._renderer = None
-        # (frame, or None while the render process renders it; window; t; whole; tag;
-        # the binning of its whole view for the registration: 0 for none)
+        # (frame, or None while the render process renders it; window; t; whole: rendered
+        # whole; tag; register: a frame to register; binned: its whole view rendered apart,
+        # binned)
         self._taken = None
 
     def wait_ready(self) -> None:
@@ -95,10 +96,9 @@ class DroneCamera:
         frame to register to the map, its whole view rendered too (binned, with a window
         and ``register_binning`` > 1; module doc); ``tag``: what the loop knew when it
         took the frame, handed back with it."""
-        binned = whole and window is not None and not self.whole_views and (
-            self.register_binning > 1)  # fmt: skip
-        b = self.register_binning if binned else int(whole)
-        whole = (whole or self.whole_views) and not binned
+        register, b = whole, self.register_binning
+        binned = register and window is not None and not self.whole_views and b > 1
+        whole = (register or self.whole_views) and not binned
         cast_window = None if whole else window
         frame = None
         if self.proc is not None:
@@ -112,7 +112,7 @@ class DroneCamera:
                 self.renderer.set_car(None)
                 frame = (frame, self.renderer.render(pose, rng=self.rng, outputs=("depth",),
                                                      binning=b))  # fmt: skip
-        self._taken = (frame, window, t, whole, tag, b)
+        self._taken = (frame, window, t, whole, tag, register, binned)
 
     def collect(self):
         """The frame taken at the last tick as ``((frame, seen, register), its time, its
@@ -121,14 +121,15 @@ class DroneCamera:
         register (None otherwise); None when the last tick took none."""
         if self._taken is None:
             return None
-        (frame, window, t_taken, whole, tag, b), self._taken = self._taken, None
+        (frame, window, t_taken, whole, tag, register, binned), self._taken = self._taken, None
         if frame is None:
             frame = self.proc.result()
             self.timer.lap("render_wait")  # the render process still rendering
-        if isinstance(frame, tuple):  # the window, and the whole view binned
-            frame, binned = frame
-            return (frame, frame, registration_view(binned, window, b)), t_taken, tag
-        register = registration_view(frame, window) if b else None
+        if binned:  # the window, and the whole view binned
+            frame, view = frame
+            view = registration_view(view, window, self.register_binning)
+            return (frame, frame, view), t_taken, tag
+        register = registration_view(frame, window) if register else None
         if whole and window is not None:
             from uavguide.datasets.render import crop_frame
 

@@ -254,7 +254,7 @@ class FollowLoop:
             pose, window, whole = self.view_next
             # the frame carries what the drone believed of its pose when it was taken
             self.camera.take(pose, window, (c.x, c.y, c.yaw), t, whole=whole,
-                             tag=(self.nav.gnss_pose, whole))  # fmt: skip
+                             tag=self.nav.gnss_pose)  # fmt: skip
             self.frames_taken += 1
             self.timer.lap("render")  # the whole frame here, without a render process
         estimate, lost = self._sense(t, taken)
@@ -279,8 +279,8 @@ class FollowLoop:
         frame = meas = None
         t_frame = t
         if taken is not None:
-            (frame, seen, reg_view), t_frame, (gnss_pose, register) = taken
-            if register and reg_view is not None:  # registered to the summer terrain first
+            (frame, seen, reg_view), t_frame, gnss_pose = taken
+            if reg_view is not None:  # a frame to register: to the summer terrain first
                 self.nav.register(t_frame, reg_view.depth, reg_view.K, gnss_pose)
                 self.timer.lap("register")
             T_map = self.nav.frame_transform(gnss_pose, t_frame)  # where it was, map frame
