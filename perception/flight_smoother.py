@@ -228,12 +228,13 @@ class FlightSmoother:
 
     def terrain(self, smoothed: Smoothed, res_m: float, corridor_m: float = 12.0,
                 world: str = "") -> TerrainBuilder:  # fmt: skip
-        """The kept frames laid into a terrain at their corrected poses."""
+        """The kept frames laid into a terrain at their corrected poses, dated by their
+        times (``TerrainMap.times``)."""
         builder = TerrainBuilder(res_m=res_m, corridor_m=corridor_m,
                                  max_points=self.config.max_points, world=world)  # fmt: skip
         for k, f in enumerate(self.frames):
             c = smoothed.corrections[k]
-            builder.add_points(apply_offset(f.points(), f.pivot, c), f.pivot[:2] + c[:2])
+            builder.add_points(apply_offset(f.points(), f.pivot, c), f.pivot[:2] + c[:2], f.t)
         return builder
 
     def _registrations(self, res_m: float, corridor_m: float):

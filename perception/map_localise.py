@@ -70,6 +70,12 @@ class LocaliserConfig:
     # bias the fit towards where the terrain is. Off: every return on known terrain at each
     # shift (the whole summer terrain, winter).
     overlap_only: bool = False
+    # On a dated terrain (``TerrainMap.times``) only the returns on the summer pass under
+    # the drone take part: where a switchback's other leg is in view, its ground was laid
+    # with another stretch of the GNSS/INS error (``TerrainMap.same_pass``). Cells' times
+    # run on smoothly along one pass (a map frame each ~0.3 s); two passes over one spot
+    # are tens of seconds apart. 0: all returns.
+    pass_gap_s: float = 5.0  # [s] a jump in the cells' times that starts another pass
     # The yaw is the offset's weakest part in a road corridor (the along-road shift and the
     # turn trade off), while the filter knows it well from the gyro: the height-map fit
     # takes the filter's yaw as a prior (``MapLocaliser.update``), weighed against the
@@ -119,6 +125,7 @@ class LocaliserConfig:
             need(float(getattr(self, name)) > 0, name, "must be > 0")
         need(0.0 <= self.min_fitness <= 1.0, "min_fitness", "must be in [0, 1]")
         need(self.min_information >= 0, "min_information", "must be >= 0")
+        need(self.pass_gap_s >= 0, "pass_gap_s", "must be >= 0 (0: all returns)")
         need(self.gate_widen >= 1, "gate_widen", "must be >= 1")
 
 
@@ -198,6 +205,12 @@ def _register_points(pts, pivot, terrain, cfg, seed, yaw_sigma=None) -> Registra
     local = terrain.crop(lo[0], hi[0], lo[1], hi[1])
     if not local.known.any():
         return Registration(False, "no known terrain under the frame")
+    if cfg.pass_gap_s > 0 and local.times is not None:
+        q = apply_offset(pts, pivot, seed)
+        pts = pts[local.same_pass(q[:, 0], q[:, 1], pivot[:2] + seed[:2], cfg.pass_gap_s)]
+        if len(pts) < cfg.min_points:
+            return Registration(False, f"too few returns on the summer pass under the drone "
+                                f"({len(pts)} < {cfg.min_points})", n_points=len(pts))  # fmt: skip
     if cfg.overlap_only:
         pts = _inside_known(pts, pivot, local, seed, cfg.search_m + local.res_m)
         if len(pts) < cfg.min_points:

@@ -9,6 +9,13 @@ frame's stray returns (an edge, a noise spike) and a passing object seen in few 
 not move it, while static trees and rocks, seen in every frame over them, stay: they are
 the features the winter registration (``perception/map_localise.py``) locks onto.
 
+A frame added with its time also dates its cells: ``TerrainMap.times`` holds each cell's
+median time over the frames that saw it. Where the road comes back near itself (a
+switchback's two legs), the flight saw the ground of each leg on a different pass, each
+laid with its own stretch of the GNSS/INS error, and the two may disagree by decimetres
+to a metre (height included). ``TerrainMap.same_pass`` picks the returns of a frame that
+lie on the pass under its centre, so a registration fits one rigid piece of the map.
+
 ``TerrainMap`` is the result: a bounding grid of heights, NaN where nothing was seen.
 ``save_terrain`` / ``load_terrain`` write and read it as ``terrain.npz`` beside map.json
 (format: docs/MAP.md, "## terrain.npz"): only the known cells are stored, so a 550 m road
@@ -49,6 +56,7 @@ class TerrainMap:
     heights: np.ndarray  # (H, W) float32 [m], NaN unknown
     frames: int = 0  # depth frames that went into it (informative)
     world: str = ""  # the world the terrain was flown in (informative)
+    times: np.ndarray | None = None  # (H, W) float32 [s] a cell's median time seen; None: undated
     _gradient: tuple = field(default=None, init=False, repr=False, compare=False)
     _padded: np.ndarray = field(default=None, init=False, repr=False, compare=False)
 
@@ -60,6 +68,12 @@ class TerrainMap:
             raise ValueError(f"res_m must be > 0, got {self.res_m}")
         h.setflags(write=False)
         object.__setattr__(self, "heights", h)
+        if self.times is not None:
+            t = np.asarray(self.times, dtype=np.float32)
+            if t.shape != h.shape:
+                raise ValueError(f"times must be shaped like heights {h.shape}, got {t.shape}")
+            t.setflags(write=False)
+            object.__setattr__(self, "times", t)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -162,7 +176,44 @@ class TerrainMap:
             self.heights[i0 : i1 + 1, j0 : j1 + 1],
             self.frames,
             self.world,
+            None if self.times is None else self.times[i0 : i1 + 1, j0 : j1 + 1],
         )
+
+    def time_at(self, x, y) -> np.ndarray:
+        """[s] the time of the cell nearest each (x, y); NaN off the grid, at an unknown
+        cell or on an undated terrain."""
+        x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+        out = np.full(x.shape, np.nan)
+        if self.times is None:
+            return out
+        row, col = self.cell_of(x, y)
+        i, j = np.round(row).astype(np.int64), np.round(col).astype(np.int64)
+        H, W = self.shape
+        ok = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+        out[ok] = self.times[i[ok], j[ok]]
+        return out
+
+    def same_pass(self, x, y, centre, gap_s: float, radius_m: float = 5.0) -> np.ndarray:
+        """(N,) bool: the points (x, y) [m] not on another pass than the one under
+        ``centre`` (x, y): their cells' times, sorted, split where they jump by more than
+        ``gap_s`` [s]; the pass is the run holding the median time of the points within
+        ``radius_m`` of the centre (of all, when none). Undated points count as on it
+        (all of them on an undated terrain)."""
+        t = self.time_at(x, y)
+        keep = np.ones(t.shape, dtype=bool)
+        dated = np.isfinite(t)
+        if not dated.any():
+            return keep
+        near = dated & (np.hypot(np.asarray(x) - centre[0], np.asarray(y) - centre[1]) <= radius_m)
+        t_c = float(np.median(t[near] if near.any() else t[dated]))
+        u = np.unique(t[dated])
+        cut = np.flatnonzero(np.diff(u) > gap_s)  # a run ends at u[cut], the next starts after
+        lo = u[cut + 1][u[cut + 1] <= t_c]
+        hi = u[cut][u[cut] >= t_c]
+        lo = lo.max() if len(lo) else u[0]
+        hi = hi.min() if len(hi) else u[-1]
+        keep[dated] = (t[dated] >= lo) & (t[dated] <= hi)
+        return keep
 
 
 class TerrainBuilder:
@@ -180,17 +231,20 @@ class TerrainBuilder:
         self.world = world
         self._cells: list[np.ndarray] = []  # per frame: (M, 2) int64 (row, col) cell keys
         self._values: list[np.ndarray] = []  # per frame: (M,) float32 median height [m]
+        self._times: list[float | None] = []  # per frame: its time [s], None: undated
         self.frames = 0
 
-    def add(self, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> int:
+    def add(self, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+            t: float | None = None) -> int:  # fmt: skip
         """Adds one frame (z-depth [m], 0 = no return) seen from ``T_world_cam`` (the pose
-        estimate); returns the number of cells it saw."""
+        estimate) at time ``t`` [s] (None: undated); returns the number of cells it saw."""
         pts = frame_points(depth, K, T_world_cam, self.max_points)
-        return self.add_points(pts, np.asarray(T_world_cam, float)[:2, 3])
+        return self.add_points(pts, np.asarray(T_world_cam, float)[:2, 3], t)
 
-    def add_points(self, pts: np.ndarray, centre) -> int:
-        """Adds one frame's world points (N, 3) [m] seen from above ``centre`` (x, y) [m];
-        returns the number of cells it saw."""
+    def add_points(self, pts: np.ndarray, centre, t: float | None = None) -> int:
+        """Adds one frame's world points (N, 3) [m] seen from above ``centre`` (x, y) [m]
+        at time ``t`` [s] (None: undated); returns the number of cells it saw. The terrain
+        is dated (``TerrainMap.times``) when every frame is."""
         centre = np.asarray(centre, float)
         near = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) <= self.corridor_m
         pts = pts[near]
@@ -201,6 +255,7 @@ class TerrainBuilder:
         keys, med = _group_median(row, col, pts[:, 2])
         self._cells.append(keys)
         self._values.append(med.astype(np.float32))
+        self._times.append(None if t is None else float(t))
         self.frames += 1
         return len(med)
 
@@ -208,7 +263,7 @@ class TerrainBuilder:
         """The median over frames of each cell's per-frame median; ValueError if empty."""
         if not self._cells:
             raise ValueError("TerrainBuilder.build: no frame added a point")
-        terrain = self._grid(self._cells, self._values)
+        terrain = self._grid(self._cells, self._values, self._times)
         log.info(
             "terrain: %d frames, %d cells known of a %dx%d grid at %.2f m",
             self.frames, int(terrain.known.sum()), terrain.shape[1], terrain.shape[0],
@@ -221,9 +276,9 @@ class TerrainBuilder:
         to one other frame's, ``perception.flight_smoother``); None before the first frame."""
         if not self._cells or n < 1:
             return None
-        return self._grid(self._cells[-n:], self._values[-n:])
+        return self._grid(self._cells[-n:], self._values[-n:], self._times[-n:])
 
-    def _grid(self, cells: list, values: list) -> TerrainMap:
+    def _grid(self, cells: list, values: list, times: list) -> TerrainMap:
         keys = np.concatenate(cells)
         vals = np.concatenate(values)
         cells, med = _group_median(keys[:, 0], keys[:, 1], vals)
@@ -231,9 +286,15 @@ class TerrainBuilder:
         r1, c1 = cells.max(axis=0)
         heights = np.full((r1 - r0 + 1, c1 - c0 + 1), np.nan, dtype=np.float32)
         heights[cells[:, 0] - r0, cells[:, 1] - c0] = med
+        dates = None
+        if all(t is not None for t in times):
+            frame_t = np.repeat(np.array(times, dtype=np.float64), [len(c) for c in values])
+            dated, t_med = _group_median(keys[:, 0], keys[:, 1], frame_t)
+            dates = np.full(heights.shape, np.nan, dtype=np.float32)
+            dates[dated[:, 0] - r0, dated[:, 1] - c0] = t_med
         return TerrainMap(
             float(c0 * self.res_m), float(r0 * self.res_m), self.res_m, heights,
-            self.frames, self.world,
+            self.frames, self.world, dates,
         )  # fmt: skip
 
 
@@ -279,11 +340,14 @@ def _group_median(row: np.ndarray, col: np.ndarray, z: np.ndarray):
 # -- terrain.npz ---------------------------------------------------------------------------
 def save_terrain(path: str | Path, terrain: TerrainMap) -> None:
     """Writes ``terrain`` to ``path`` (npz, compressed, atomically): the grid's geometry,
-    a bit mask of the known cells and their heights in row-major order."""
+    a bit mask of the known cells and their heights (and times, if dated) in row-major
+    order."""
     known = terrain.known
     buf = io.BytesIO()
+    dated = {} if terrain.times is None else {"times": terrain.times[known].astype(np.float32)}
     np.savez_compressed(
         buf,
+        **dated,
         format=np.array(FORMAT),
         version=np.array(VERSION, dtype=np.int64),
         origin=np.array([terrain.x0, terrain.y0], dtype=np.float64),
@@ -347,4 +411,18 @@ def load_terrain(path: str | Path) -> TerrainMap:
     frames = int(data["frames"]) if "frames" in data else 0
     world = str(data["world"]) if "world" in data else ""
     return TerrainMap(float(origin[0]), float(origin[1]), float(res), grid.reshape(H, W),
-                      frames, world)  # fmt: skip
+                      frames, world, _read_times(data, known, (H, W), bad))  # fmt: skip
+
+
+def _read_times(data: dict, known: np.ndarray, shape, bad) -> np.ndarray | None:
+    """The optional field 'times' as an (H, W) grid (None when absent)."""
+    if "times" not in data:
+        return None
+    t = data["times"]
+    n = int(known.sum())
+    if t.shape != (n,) or not np.all(np.isfinite(t)):
+        raise bad(f"field 'times' must hold {n} finite values (one per known cell) [s], "
+                  f"got shape {t.shape}")  # fmt: skip
+    times = np.full(known.shape, np.nan, dtype=np.float32)
+    times[known] = t
+    return times.reshape(shape)

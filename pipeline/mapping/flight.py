@@ -169,7 +169,7 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
         if kept.smoother is not None:  # the terrain is laid after the flight
             kept.smoother.add(seen.k / cfg.camera_hz, frame.depth, K, T_est)
         else:
-            kept.terrain.add(frame.depth, K, T_est)
+            kept.terrain.add(frame.depth, K, T_est, seen.k / cfg.camera_hz)
         if map_model is seg_model:
             observations.append((slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
                                  seen.k))  # fmt: skip
