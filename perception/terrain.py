@@ -180,40 +180,43 @@ class TerrainMap:
         )
 
     def time_at(self, x, y) -> np.ndarray:
-        """[s] the time of the cell nearest each (x, y); NaN off the grid, at an unknown
-        cell or on an undated terrain."""
+        """(..., 4) [s] the times of the four cells each (x, y)'s bilinear height reads
+        (``height``); NaN off the grid, at an unknown cell or on an undated terrain."""
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
-        out = np.full(x.shape, np.nan)
+        out = np.full((*x.shape, 4), np.nan)
         if self.times is None:
             return out
         row, col = self.cell_of(x, y)
-        i, j = np.round(row).astype(np.int64), np.round(col).astype(np.int64)
+        i0, j0 = np.floor(row).astype(np.int64), np.floor(col).astype(np.int64)
         H, W = self.shape
-        ok = (i >= 0) & (i < H) & (j >= 0) & (j < W)
-        out[ok] = self.times[i[ok], j[ok]]
+        for n, (di, dj) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            i, j = i0 + di, j0 + dj
+            ok = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+            out[..., n][ok] = self.times[i[ok], j[ok]]
         return out
 
     def same_pass(self, x, y, centre, gap_s: float, radius_m: float = 5.0) -> np.ndarray:
-        """(N,) bool: the points (x, y) [m] not on another pass than the one under
-        ``centre`` (x, y): their cells' times, sorted, split where they jump by more than
-        ``gap_s`` [s]; the pass is the run holding the median time of the points within
-        ``radius_m`` of the centre (of all, when none). Undated points count as on it
-        (all of them on an undated terrain)."""
-        t = self.time_at(x, y)
-        keep = np.ones(t.shape, dtype=bool)
+        """(N,) bool: the points (x, y) [m] whose heights are read from the pass under
+        ``centre`` (x, y) alone. The cells' times, sorted, split into passes where they
+        jump by more than ``gap_s`` [s]; the pass is the one that holds the median time
+        of the points within ``radius_m`` of the centre (of all, when none); a point is
+        kept when each dated cell of its four (``time_at``) is on it. Undated cells do
+        not count (an undated terrain keeps every point)."""
+        t = self.time_at(x, y)  # (N, 4)
         dated = np.isfinite(t)
         if not dated.any():
-            return keep
-        near = dated & (np.hypot(np.asarray(x) - centre[0], np.asarray(y) - centre[1]) <= radius_m)
-        t_c = float(np.median(t[near] if near.any() else t[dated]))
+            return np.ones(t.shape[0], dtype=bool)
+        near = np.hypot(np.asarray(x) - centre[0], np.asarray(y) - centre[1]) <= radius_m
+        t_c = float(np.median(t[near[:, None] & dated] if (near[:, None] & dated).any()
+                              else t[dated]))  # fmt: skip
         u = np.unique(t[dated])
-        cut = np.flatnonzero(np.diff(u) > gap_s)  # a run ends at u[cut], the next starts after
+        cut = np.flatnonzero(np.diff(u) > gap_s)  # a pass ends at u[cut], the next starts after
         lo = u[cut + 1][u[cut + 1] <= t_c]
         hi = u[cut][u[cut] >= t_c]
         lo = lo.max() if len(lo) else u[0]
         hi = hi.min() if len(hi) else u[-1]
-        keep[dated] = (t[dated] >= lo) & (t[dated] <= hi)
-        return keep
+        on = (t >= lo) & (t <= hi)
+        return np.all(on | ~dated, axis=1)
 
 
 class TerrainBuilder:
