@@ -205,7 +205,7 @@ def _register_points(pts, pivot, terrain, cfg, seed, yaw_sigma=None) -> Registra
     local = terrain.crop(lo[0], hi[0], lo[1], hi[1])
     if not local.known.any():
         return Registration(False, "no known terrain under the frame")
-    if cfg.pass_gap_s > 0 and local.times is not None:
+    if cfg.pass_gap_s > 0 and local.time_span() > cfg.pass_gap_s:  # else one pass in view
         q = apply_offset(pts, pivot, seed)
         pts = pts[local.same_pass(q[:, 0], q[:, 1], pivot[:2] + seed[:2], cfg.pass_gap_s)]
         if len(pts) < cfg.min_points:

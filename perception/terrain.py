@@ -195,6 +195,12 @@ class TerrainMap:
             out[..., n][ok] = self.times[i[ok], j[ok]]
         return out
 
+    def time_span(self) -> float:
+        """[s] the latest cell's time less the earliest's (0 on an undated terrain)."""
+        if self.times is None or not np.isfinite(self.times).any():
+            return 0.0
+        return float(np.nanmax(self.times) - np.nanmin(self.times))
+
     def same_pass(self, x, y, centre, gap_s: float, radius_m: float = 5.0) -> np.ndarray:
         """(N,) bool: the points (x, y) [m] whose heights are read from the pass under
         ``centre`` (x, y) alone. The cells' times, sorted, split into passes where they

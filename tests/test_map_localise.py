@@ -263,3 +263,31 @@ def test_a_frame_is_placed_with_the_offset_it_was_taken_with(scene):
         moved = nav.localiser.correct_transform(camera.world_from_camera(taken[1]))
         wrong.append(np.linalg.norm(moved[:2, 3] - T[:2, 3]))
     assert np.mean(wrong) > 0.02  # the wander the frame would otherwise carry
+
+
+def test_a_frame_over_two_passes_registers_to_the_pass_under_it(scene):
+    world, renderer, terrain = scene
+    H, W = terrain.shape
+    i, j = np.mgrid[:H, :W]
+    x, y = terrain.x0 + j * terrain.res_m, terrain.y0 + i * terrain.res_m
+    # the filter's prediction, 0.28 m off the true offset
+    seed = (-BIAS[0] + 0.2, -BIAS[1] - 0.2, -BIAS[2], -BIAS[3])
+    for s in (165.0, 215.0, 250.0):
+        pose = true_pose(world, s)
+        c, sn = math.cos(pose.yaw), math.sin(pose.yaw)
+        # the ground more than 3 m left of the road as another pass laid it, 30 s later
+        # with its own GNSS/INS error: 1.5 m along the road and 0.3 m up
+        other = -(x - pose.x) * sn + (y - pose.y) * c > 3.0
+        h = np.where(other, terrain.height(x - 1.5 * c, y - 1.5 * sn) + 0.3, terrain.heights)
+        times = np.where(other, 50.0, 20.0 + 0.01 * j)
+        two = TerrainMap(terrain.x0, terrain.y0, terrain.res_m, h.astype(np.float32),
+                         times=np.where(np.isfinite(h), times, np.nan))  # fmt: skip
+        f = renderer.render(pose, rng=int(s), outputs=("depth",))
+        T_est = camera.world_from_camera(biased(pose))
+        errors = []
+        for gap in (5.0, 0.0):  # the default; 0: every return, both passes
+            reg = register_frame(f.depth, f.K, T_est, two, LocaliserConfig(pass_gap_s=gap),
+                                 seed_offset=seed, search_m=1.0)  # fmt: skip
+            assert reg.accepted, (s, gap, reg.reason)
+            errors.append(math.hypot(reg.offset[0] + BIAS[0], reg.offset[1] + BIAS[1]))
+        assert errors[0] < 0.1 and errors[1] > 0.2, (s, errors)

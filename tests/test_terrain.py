@@ -126,6 +126,7 @@ def _good_fields(t: TerrainMap) -> dict:
         (dict(shape=np.array([40])), "field 'shape' must be 2 positive integers"),
         (dict(res_m=np.array(0.0)), "field 'res_m' must be one number > 0"),
         (dict(known=np.zeros(5, np.uint8)), "field 'known' must be 300 packed bytes"),
+        (dict(times=np.zeros(3, np.float32)), "field 'times' must hold 2400 finite values"),
     ],
 )
 def test_bad_terrain_files_name_the_field(tmp_path, change, message):
@@ -154,3 +155,47 @@ def test_missing_truncated_and_absent_files(tmp_path):
 def test_builder_needs_a_frame():
     with pytest.raises(ValueError, match="no frame"):
         TerrainBuilder().build()
+
+
+def _frame(x0: float, n: int = 20, z: float = 1.0) -> np.ndarray:
+    """Points (N, 3) on a level patch, an n x n grid at 0.5 m from (x0, 0)."""
+    i, j = np.mgrid[:n, :n]
+    return np.stack([x0 + 0.5 * j.ravel(), 0.5 * i.ravel(), np.full(n * n, z)], axis=1)
+
+
+def test_dated_frames_date_their_cells_and_the_dates_round_trip(tmp_path):
+    b = TerrainBuilder(res_m=0.5)
+    for t, x0 in ((1.0, 0.0), (2.0, 2.0), (3.0, 4.0)):  # each frame 2 m on from the last
+        b.add_points(_frame(x0), (x0 + 5.0, 5.0), t)
+    terrain = b.build()
+    # the cell at x = 1 m was seen at 1 s alone, at 3 m at 1 and 2 s, at 5 m by all three
+    assert terrain.time_at(1.0, 2.0)[0] == pytest.approx(1.0)
+    assert terrain.time_at(3.0, 2.0)[0] == pytest.approx(1.5)
+    assert terrain.time_at(5.0, 2.0)[0] == pytest.approx(2.0)
+    assert np.all(np.isnan(terrain.time_at(-20.0, 2.0)))  # off the grid
+    assert terrain.time_span() == pytest.approx(2.0)  # the last frame's cells alone: 3 s
+    path = tmp_path / "terrain.npz"
+    save_terrain(path, terrain)
+    np.testing.assert_array_equal(load_terrain(path).times, terrain.times)
+    b.add_points(_frame(6.0), (11.0, 5.0))  # one undated frame: the terrain is undated
+    assert b.build().times is None and b.build().time_span() == 0.0
+    save_terrain(path, b.build())
+    assert load_terrain(path).times is None
+
+
+def test_same_pass_keeps_the_returns_on_the_pass_under_the_centre():
+    b = TerrainBuilder(res_m=0.5, corridor_m=30.0)
+    for k in range(10):  # a pass along x at 0.3 s a frame ...
+        b.add_points(_frame(2.0 * k, n=8), (2.0 * k + 2.0, 2.0), 10.0 + 0.3 * k)
+    for k in range(10):  # ... and, 30 s later, the other leg beside it
+        b.add_points(_frame(2.0 * k, n=8) + (0.0, 4.0, 0.5), (2.0 * k + 2.0, 6.0), 40.0 + 0.3 * k)
+    terrain = b.build()
+    x, y = np.meshgrid(np.arange(1.0, 18.0, 0.5), np.arange(0.25, 7.5, 0.5))
+    x, y = x.ravel(), y.ravel()
+    first = terrain.same_pass(x, y, (9.0, 1.5), gap_s=5.0)
+    second = terrain.same_pass(x, y, (9.0, 6.0), gap_s=5.0)
+    assert np.all(y[first] <= 3.25) and np.all(y[second] >= 4.0)  # ends by a cell's read
+    assert first.sum() > 0.4 * len(x) and second.sum() > 0.4 * len(x)
+    assert terrain.same_pass(x, y, (9.0, 1.5), gap_s=60.0).all()  # one pass: all kept
+    undated = TerrainMap(terrain.x0, terrain.y0, terrain.res_m, terrain.heights)
+    assert undated.same_pass(x, y, (9.0, 1.5), gap_s=5.0).all()
