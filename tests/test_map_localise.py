@@ -191,6 +191,8 @@ def test_config_rejects_bad_values():
         LocaliserConfig(method="sift")
     with pytest.raises(ValueError, match="LocaliserConfig.tau_s"):
         LocaliserConfig(tau_s=0.0)
+    with pytest.raises(ValueError, match="LocaliserConfig.pass_gap_s"):
+        LocaliserConfig(pass_gap_s=-1.0)
 
 
 def test_dead_reckoning_carries_the_offset_through_the_estimates_wander():

@@ -144,6 +144,11 @@ def test_flight_outputs(flight, short_world):
     h = terrain.height(road_map.centerline[:, 0], road_map.centerline[:, 1])
     assert np.isfinite(h).mean() > 0.95
     assert np.nanmedian(np.abs(h - road_map.centerline[:, 2])) < 0.3  # the road's surface
+    # dated by the flight's clock: the road's cells seen in the order it was flown
+    t = terrain.time_at(road_map.centerline[:, 0], road_map.centerline[:, 1])[:, 0]
+    ok = np.isfinite(t)
+    assert ok.mean() > 0.95 and 0.0 <= np.nanmin(t) < np.nanmax(t) <= saved["flight_time_s"]
+    assert np.corrcoef(road_map.s[ok], t[ok])[0, 1] > 0.9
     for name in ("map.png", "config.yaml", "log.txt", "flight.csv"):
         assert (out / name).stat().st_size > 0
     log_text = (out / "log.txt").read_text()
