@@ -10,7 +10,7 @@ world. So the map's frame may keep the GNSS/INS's absolute error as long as it i
 over the seconds a spot stays in view.
 
 ``FlightSmoother`` keeps what it needs while the drone flies (``tick`` every camera tick:
-the dead-reckoned offset, ``map_localise.DeadReckoning``; ``add`` per map frame: its time,
+the dead-reckoned offset, ``map_filter.DeadReckoning``; ``add`` per map frame: its time,
 the camera pose the flight believed, its returns in the world at that pose) and, after the
 flight, ``solve`` finds per map frame k the correction c_k = (tx, ty, tz, d) into the map's
 frame (turned by d about the camera, then shifted: ``map_localise``'s offset convention),
@@ -46,8 +46,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uavguide.perception import camera
+from uavguide.perception.map_filter import DeadReckoning
 from uavguide.perception.map_localise import (
-    DeadReckoning,
     LocaliserConfig,
     apply_offset,
     offset_transform,

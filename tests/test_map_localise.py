@@ -13,12 +13,8 @@ from tests.test_terrain import ALTITUDE_M, fly_terrain
 from uavguide.datasets.render import RenderConfig, Renderer
 from uavguide.datasets.world import load_world
 from uavguide.perception import camera
-from uavguide.perception.map_localise import (
-    LocaliserConfig,
-    MapLocaliser,
-    apply_offset,
-    register_frame,
-)
+from uavguide.perception.map_filter import DeadReckoning, MapLocaliser
+from uavguide.perception.map_localise import LocaliserConfig, apply_offset, register_frame
 from uavguide.perception.terrain import TerrainMap
 
 # the estimate minus the truth: (dx, dy, dz) [m], dyaw [rad]; the offset is its negative
@@ -173,7 +169,7 @@ def test_failing_registrations_are_logged_and_fall_back_to_gnss(caplog):
     cfg = LocaliserConfig(fail_streak=3)
     loc = MapLocaliser(terrain, cfg)
     loc.x = np.array([0.5, -0.3, 0.1, 0.0])  # an offset learnt earlier
-    with caplog.at_level(logging.WARNING, logger="uavguide.perception.map_localise"):
+    with caplog.at_level(logging.WARNING, logger="uavguide.perception.map_filter"):
         for k in range(5):
             reg = loc.update(1.0 * k, depth, K, T)
             assert not reg.accepted
@@ -199,8 +195,6 @@ def test_dead_reckoning_carries_the_offset_through_the_estimates_wander():
     # The estimate wanders 0.1 m a tick (white increments); the velocity estimate and the
     # gyro see the true motion: the corrected pose follows the truth plus the offset's
     # start, not the wander, and its variance grows only by the velocity error's.
-    from uavguide.perception.map_localise import DeadReckoning
-
     rng = np.random.default_rng(0)
     loc = MapLocaliser(None, LocaliserConfig(), start_known=True)
     dr = DeadReckoning(sigma_v_mps=0.1, tau_v_s=1.0)

@@ -8,7 +8,7 @@ frame's whole view is registered to the terrain (``perception.map_localise
 .MapLocaliser``: a height-map registration seeded by the estimate, fused in a Kalman
 filter of the offset map-minus-estimate), and every pose the loop decides on is the
 estimate moved by the filtered offset. Between registrations the offset is carried by
-dead reckoning (``perception.map_localise.DeadReckoning``): the GNSS/INS estimate's wander
+dead reckoning (``perception.map_filter.DeadReckoning``): the GNSS/INS estimate's wander
 is its change less the motion its velocity estimate and the gyro integrate. A frame is
 measured a tick after it is taken: it is placed, and registered, with the offset as it
 stood when it was taken (``frame_transform``, ``register``; docs/LOCALISATION.md "A
@@ -55,7 +55,7 @@ class DroneNavigation:
             log.warning("localisation 'map' without a summer terrain: GNSS/INS only")
             self.mode = "gnss"
         if self.mode == "map":
-            from uavguide.perception.map_localise import DeadReckoning, MapLocaliser
+            from uavguide.perception.map_filter import DeadReckoning, MapLocaliser
 
             self.localiser = MapLocaliser(terrain, cfg.registration)
             p = self.estimator.profile  # the velocity estimate's error model (its spec)
