@@ -59,16 +59,25 @@ def _serve(conn, world, config: RenderConfig, cast_threads: int) -> None:
             else:
                 outputs, window, car, binning, whole_binning = arg
                 renderer.cast_threads = cast_threads
-                renderer.set_car(*(car if car is not None else (None,)))  # None: no car
-                f = renderer.render(camera.Pose(*pose), rng=rng, outputs=outputs, window=window,
-                                    binning=binning)  # fmt: skip
-                if whole_binning:  # and the whole view binned, depth only, no car
-                    renderer.set_car(None)
-                    f = (f, renderer.render(camera.Pose(*pose), rng=rng, outputs=("depth",),
-                                            binning=whole_binning))  # fmt: skip
+                f = render_frame(renderer, camera.Pose(*pose), rng, outputs, window, car,
+                                 binning, whole_binning)  # fmt: skip
                 conn.send(("frame", f))
         except BaseException as e:  # reported to the parent
             conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+def render_frame(renderer: Renderer, pose: camera.Pose, rng, outputs, window=None, car=None,
+                 binning: int = 1, whole_binning: int = 0):  # fmt: skip
+    """One frame as ``RenderProcess.submit`` asks for it, rendered by ``renderer`` (in the
+    child process, or in the caller's when it renders here): the car at ``car`` (x, y,
+    yaw; None: none), then with ``whole_binning`` b > 0 also the whole view binned b x b,
+    depth only and without the car, its noise drawn next; (frame, that whole frame) then."""
+    renderer.set_car(*(car if car is not None else (None,)))  # None: no car
+    f = renderer.render(pose, rng=rng, outputs=outputs, window=window, binning=binning)
+    if not whole_binning:
+        return f
+    renderer.set_car(None)
+    return f, renderer.render(pose, rng=rng, outputs=("depth",), binning=whole_binning)
 
 
 class RenderProcess:

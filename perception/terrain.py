@@ -213,8 +213,8 @@ class TerrainMap:
         if not dated.any():
             return np.ones(t.shape[0], dtype=bool)
         near = np.hypot(np.asarray(x) - centre[0], np.asarray(y) - centre[1]) <= radius_m
-        t_c = float(np.median(t[near[:, None] & dated] if (near[:, None] & dated).any()
-                              else t[dated]))  # fmt: skip
+        near_dated = near[:, None] & dated
+        t_c = float(np.median(t[near_dated] if near_dated.any() else t[dated]))
         u = np.unique(t[dated])
         cut = np.flatnonzero(np.diff(u) > gap_s)  # a pass ends at u[cut], the next starts after
         lo = u[cut + 1][u[cut + 1] <= t_c]

@@ -105,13 +105,10 @@ class DroneCamera:
             self.proc.submit(pose, self.outputs, window=cast_window, car=car_pose,
                              whole_binning=b if binned else 0)  # fmt: skip
         else:
-            self.renderer.set_car(*car_pose)
-            frame = self.renderer.render(pose, rng=self.rng, outputs=self.outputs,
-                                         window=cast_window)  # fmt: skip
-            if binned:
-                self.renderer.set_car(None)
-                frame = (frame, self.renderer.render(pose, rng=self.rng, outputs=("depth",),
-                                                     binning=b))  # fmt: skip
+            from uavguide.datasets.render_process import render_frame
+
+            frame = render_frame(self.renderer, pose, self.rng, self.outputs, cast_window,
+                                 car_pose, whole_binning=b if binned else 0)  # fmt: skip
         self._taken = (frame, window, t, whole, tag, register, binned)
 
     def collect(self):

@@ -4,9 +4,9 @@ map's frame by registering its depth frames to the summer terrain.
 The map (and the terrain beside it) is in the SUMMER estimate's frame; the winter drone's
 GNSS/INS has errors of its own (another day: ``datasets.sensors.PoseEstimator`` with
 ``flight="winter"``). With ``localisation="map"`` every ``registration_every``-th camera
-frame's whole view is registered to the terrain (``perception.map_localise
-.MapLocaliser``: a height-map registration seeded by the estimate, fused in a Kalman
-filter of the offset map-minus-estimate), and every pose the loop decides on is the
+frame's whole view is registered to the terrain (``perception.map_filter.MapLocaliser``:
+a height-map registration, ``perception.map_localise``, seeded by the estimate, fused in
+a Kalman filter of the offset map-minus-estimate), and every pose the loop decides on is the
 estimate moved by the filtered offset. Between registrations the offset is carried by
 dead reckoning (``perception.map_filter.DeadReckoning``): the GNSS/INS estimate's wander
 is its change less the motion its velocity estimate and the gyro integrate. A frame is
