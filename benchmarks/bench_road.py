@@ -25,7 +25,7 @@ NOTE = (
     "binning=2), as the mapping flight renders its frames on straight road). Mapping rows: "
     "the whole closed-loop flight (render + segment + "
     "map + control at 10 Hz, 320x240), errors of the map's centre line vs the true one "
-    "(symmetric, perception.road.mapper.centerline_errors), coverage = share of the true line "
+    "(symmetric, perception.road.map_errors.centerline_errors), coverage = share of the true line "
     "within 1 m of the map. realtime = simulated s / wall s of the loop; realtime_cpu = "
     "simulated s / CPU s of the process (the machine is shared: wall time counts others' "
     "work too). Bars: IoU >= 0.95 and <= 10 ms a frame; map error mean <= 0.2 m, max <= 0.6 "

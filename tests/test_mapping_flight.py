@@ -17,7 +17,7 @@ from uavguide.perception.road.map_file import load_map
 from uavguide.perception.terrain import load_terrain
 from uavguide.pipeline.mapping import cli
 from uavguide.pipeline.mapping.cli import run_mapping
-from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
+from uavguide.pipeline.mapping.config import MappingConfig, make_fill_segmenter, make_segmenter
 from uavguide.pipeline.mapping.flight import TICK_PARTS, render_config
 from uavguide.pipeline.mapping.map_frames import (
     MapContext,
@@ -176,15 +176,15 @@ def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
 
     cfg = MappingConfig(progress=False, plot=False)
     renderer = Renderer(short_world, render_config(cfg))
-    here = make_segmenter(cfg, cfg.map_segmenter)
+    here = make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)
     at = MapContext(100.0, np.zeros(2), 0.0)  # past the start clip
     args = []
     for s_m in np.arange(20.0, 130.0, 10.0):
         x, y, z, yaw = (float(v) for v in short_world.road_point(s_m))
         pose = camera.Pose(x, y, z + 17.0, 0.0, 0.0, yaw)
-        frame = renderer.render(pose, rng=int(s_m), outputs=("depth",))
-        args.append((frame.depth, frame.K, camera.world_from_camera(pose), at))
-    want = [map_sections(here, *a, cfg) for a in args]
+        frame = renderer.render(pose, rng=int(s_m), outputs=("depth", "rgb"))
+        args.append((frame.depth, frame.K, camera.world_from_camera(pose), at, frame.rgb))
+    want = [map_sections(here[0], *a[:4], cfg, rgb=a[4], fill_model=here[1]) for a in args]
     worker = start_map_worker(cfg)
     try:
         obs = [(submit_map_frame(worker, *a), a[2], k) for k, a in enumerate(args)]
@@ -197,12 +197,16 @@ def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
     by_worker = sum(not j.future.cancelled() for j in jobs)
     assert 1 <= by_worker < len(args)  # the first ones the worker's, the rest here
     assert all(j.future.cancelled() for j in jobs[by_worker:])
-    assert sum(exp is not None and len(exp.edges_cam[0]) > 0 for exp in want) >= 5
+    assert sum(exp is not None and len(exp.road.edges_cam[0]) > 0 for exp in want) >= 5
+    assert sum(exp is not None and len(exp.fill.edges_cam[0]) > 0 for exp in want) >= 5
     for (got, _, _), exp in zip(obs, want, strict=True):
         assert (got is None) == (exp is None)
         if exp is not None:
-            for a, b in zip(got.edges_cam, exp.edges_cam, strict=True):
-                np.testing.assert_array_equal(a, b)
+            for g, e in ((got.road, exp.road), (got.fill, exp.fill)):
+                assert (g is None) == (e is None)
+                if e is not None:
+                    for a, b in zip(g.edges_cam, e.edges_cam, strict=True):
+                        np.testing.assert_array_equal(a, b)
 
 
 def test_recovery_from_an_offset_start(short_world, tmp_path):
@@ -239,10 +243,18 @@ def test_the_flight_bag_reads_back_with_rosbags(flight):
 
 def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
     """With the colour road model the camera renders colour and the end survey takes no
-    cap off the mask's end; with depth models neither."""
+    cap off the mask's end; with depth models neither. The default map fill (a colour
+    model) renders colour and keeps the cap."""
     from uavguide.pipeline.mapping.flight import _models, guidance_config, needs_colour
 
-    depth_cfg = MappingConfig(progress=False, plot=False, map_async=False)
+    depth_cfg = MappingConfig(progress=False, plot=False, map_async=False, map_fill_model="")
+    fill_cfg = MappingConfig(progress=False, plot=False, map_async=False)
+    models = _models(fill_cfg)
+    try:
+        assert models[3] is not None and needs_colour(fill_cfg, models)
+        assert guidance_config(fill_cfg, models).end_cap_m == fill_cfg.guidance.end_cap_m
+    finally:
+        models[3].shutdown(wait=True)
     colour_cfg = MappingConfig(progress=False, plot=False, map_async=False,
                                learned_model="models/road_segmenter_rgbd.onnx",
                                map_segmenter="learned")  # fmt: skip

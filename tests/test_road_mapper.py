@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from uavguide.perception import camera
+from uavguide.perception.road.map_errors import centerline_errors
 from uavguide.perception.road.map_file import load_map, save_map
-from uavguide.perception.road.mapper import MapperConfig, RoadMapper, arc_end, centerline_errors
+from uavguide.perception.road.mapper import MapperConfig, RoadMapper, arc_end
 from uavguide.perception.road.segmentation import RoadSegmentation
 
 WIDTH = 7.0  # [m]
@@ -149,6 +150,59 @@ def test_pose_gives_same_map_as_its_transform():
         b.add(seg, camera.world_from_camera(pose))
     assert a.n_points == b.n_points > 0
     assert np.allclose(a.build().centerline, b.build().centerline)
+
+
+def _lateral(points, line, yaw):
+    """(arc length, lateral offset +left) [m] of points from the nearest line point."""
+    j = np.argmin(np.linalg.norm(points[:, None, :2] - line[None, :, :2], axis=2), axis=1)
+    d = points[:, :2] - line[j, :2]
+    return j * 0.1, -np.sin(yaw[j]) * d[:, 0] + np.cos(yaw[j]) * d[:, 1]
+
+
+def test_fill_sections_stand_in_where_a_flush_shoulder_widens_the_plane_ones():
+    """Over 100-165 m of the road a flush shoulder lets the left edge run 0.5-0.8 m
+    on (the width filter keeps those sections): the map drifts left there. A second
+    segmenter's sections (0.2 m right of the truth everywhere, to tell them apart) take
+    over there and only there."""
+    rng = np.random.default_rng(3)
+    frames, line = flight(rng, cut_share=0.0, gross_share=0.0, wrong_arm=())
+    _, _, yaw = winding_road()
+    normal = np.stack([-np.sin(yaw), np.cos(yaw)], 1)
+    plane, both = RoadMapper(), RoadMapper()
+    for seg, T in frames:
+        left, right = (camera.transform_points(T, e) for e in seg.edges_cam)
+        s, _ = _lateral(0.5 * (left + right), line, yaw)
+        j = np.round(s / 0.1).astype(int)
+        flush = (s >= 100.0) & (s < 165.0)
+        left[flush, :2] += rng.uniform(0.5, 0.8, (flush.sum(), 1)) * normal[j[flush]]
+        fl, fr = line[j].copy(), line[j].copy()
+        half = 3.45 + rng.normal(0, 0.05, (len(j), 1))
+        fl[:, :2] += (half - 0.2) * normal[j]
+        fr[:, :2] -= (half + 0.2) * normal[j]
+        plane.add(make_segmentation(left, right, T), T)
+        both.add(make_segmentation(left, right, T), T, fill=make_segmentation(fl, fr, T))
+    a, b = plane.build(), both.build()
+    sa, la = _lateral(a.centerline, line, yaw)
+    sb, lb = _lateral(b.centerline, line, yaw)
+    inside_a, inside_b = (sa > 105) & (sa < 160), (sb > 105) & (sb < 160)
+    assert np.mean(la[inside_a]) > 0.2  # the plane sections alone: drawn to the flush side
+    assert np.abs(lb[inside_b] + 0.2).max() < 0.08  # the fill's line there
+    assert b.settings["stats"]["n_filled"] > 0 and a.settings["stats"]["n_filled"] == 0
+    for lo, hi in ((10, 90), (175, 240)):  # elsewhere the plane sections' line, as it was
+        ka, kb = (sa > lo) & (sa < hi), (sb > lo) & (sb < hi)
+        assert abs(np.mean(la[ka]) - np.mean(lb[kb])) < 0.02
+        assert np.abs(la[ka]).max() < 0.15
+
+
+def test_fill_alone_in_a_frame_maps():
+    """A frame the map segmenter missed (None) may still bring the fill's sections."""
+    frames, _ = flight(np.random.default_rng(4), spacing=3.0, gross_share=0.0, wrong_arm=())
+    mapper = RoadMapper()
+    for i, (seg, T) in enumerate(frames):
+        mapper.add(None if i % 2 else seg, T, fill=seg)
+    assert mapper.n_frames == len(frames) and mapper.add(None, frames[0][1]) == 0
+    assert mapper.n_skipped == 1
+    assert mapper.build().settings["stats"]["n_filled"] > 0
 
 
 # ---------------------------------------------------------------------- files

@@ -1,6 +1,7 @@
 """Road map from per-frame road observations: stitched, cleaned, smoothed centre line.
 
-    from uavguide.perception.road.mapper import RoadMapper, MapperConfig, centerline_errors
+    from uavguide.perception.road.mapper import RoadMapper, MapperConfig
+    from uavguide.perception.road.map_errors import centerline_errors
     from uavguide.perception.road.map_file import save_map, load_map
     mapper = RoadMapper(MapperConfig(), world="world1")
     for frame in flight:                                  # in flight order
@@ -50,12 +51,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import UnivariateSpline
 from scipy.ndimage import median_filter
-from scipy.spatial import cKDTree
 
 from uavguide.perception import camera
 
 from ..numeric import run_medians
 from .map_file import RoadMap
+from .map_fill import fill_frame
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,11 @@ class MapperConfig:
     # the last point; with 5 m 0.31 / 0.32 m).
     end_taper_m: float = 3.0
     end_fit_m: float = 5.0
+    # Fill (``map_fill.py``; frames added with ``fill=``): sections off the median width by
+    # more than ``fill_tol_m`` give way to the fill segmenter's farther than ``fill_gap_m``
+    # from the frame's sections within it.
+    fill_tol_m: float = 0.4
+    fill_gap_m: float = 1.0
 
     def __post_init__(self):
         for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
@@ -108,6 +114,24 @@ class _Frame:
     center: np.ndarray  # (M, 3) world [m]
     width: np.ndarray  # (M,) [m]
     nadir: np.ndarray  # (2,) drone camera xy [m]
+    fill_center: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    fill_width: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # [m]
+
+
+def _sections(seg):
+    """The (left, right) camera-frame edges of a usable segmentation, else None."""
+    if seg is None or not seg.ok or len(seg.edges_cam[0]) == 0:
+        return None
+    return seg.edges_cam
+
+
+def _world_sections(edges, T: np.ndarray):
+    """Midpoints (M, 3) and widths (M,) in the world of camera-frame edges (or None)."""
+    if edges is None:
+        return np.zeros((0, 3)), np.zeros(0)
+    lw = camera.transform_points(T, edges[0])
+    rw = camera.transform_points(T, edges[1])
+    return 0.5 * (lw + rw), np.linalg.norm(lw - rw, axis=1)
 
 
 def _as_T(pose_or_T) -> np.ndarray:
@@ -137,30 +161,33 @@ class RoadMapper:
     def n_points(self) -> int:
         return sum(len(f.center) for f in self._frames)
 
-    def add(self, segmentation, pose_or_T=None, frame_index: int | None = None) -> int:
+    def add(self, segmentation, pose_or_T=None, frame_index: int | None = None,
+            fill=None) -> int:  # fmt: skip
         """Add one frame's RoadSegmentation; returns the number of cross sections taken.
 
         ``pose_or_T``: the drone ``camera.Pose`` or the (4, 4) T_world_cam of the frame;
         None uses ``segmentation.T_world_cam``. Frame indices count up by themselves
         (frames must come in flight order); pass ``frame_index`` to number them yourself.
+        ``fill``: another segmenter's RoadSegmentation of the same frame, whose sections
+        stand in where this one's are too wide (``map_fill.py``); ``segmentation`` may
+        then be None.
         """
         index = self._next_index if frame_index is None else int(frame_index)
         self._next_index = index + 1
-        left, right = segmentation.edges_cam
-        if not segmentation.ok or len(left) == 0:
+        road = _sections(segmentation)
+        more = _sections(fill)
+        if road is None and more is None:
             self.n_skipped += 1
             return 0
         if pose_or_T is None:
-            pose_or_T = segmentation.T_world_cam
+            pose_or_T = next(s.T_world_cam for s in (segmentation, fill) if s is not None)
         if pose_or_T is None:
             raise ValueError("RoadMapper.add needs the frame's pose (no T_world_cam given)")
         T = _as_T(pose_or_T)
-        lw = camera.transform_points(T, left)
-        rw = camera.transform_points(T, right)
-        self._frames.append(
-            _Frame(index, 0.5 * (lw + rw), np.linalg.norm(lw - rw, axis=1), T[:2, 3].copy())
-        )
-        return len(left)
+        center, width = _world_sections(road, T)
+        fill_center, fill_width = _world_sections(more, T)
+        self._frames.append(_Frame(index, center, width, T[:2, 3].copy(), fill_center, fill_width))
+        return len(width)
 
     # ------------------------------------------------------------------ build
     def build(self, start=None, end=None) -> RoadMap:
@@ -181,16 +208,27 @@ class RoadMapper:
             raise ValueError(f"RoadMapper.build: only {int(sane.sum())} plausible sections")
         w_med = float(np.median(width_all[sane]))
         tol = max(c.width_tolerance_m, c.width_tolerance_frac * w_med)
+        fill_all = np.concatenate([f.fill_width for f in frames])
+        fill_all = fill_all[(fill_all >= c.min_width_m) & (fill_all <= c.max_width_m)]
+        fill_med = float(np.median(fill_all)) if len(fill_all) else 0.0
+        fill_tol = max(c.width_tolerance_m, c.width_tolerance_frac * fill_med)
         keep_frames, narrow_frames = [], []
+        n_filled = 0
         for f in frames:
             k = np.abs(f.width - w_med) <= tol
-            keep_frames.append(_Frame(f.index, f.center[k], f.width[k], f.nadir))
+            if len(fill_all):
+                center, width, n = fill_frame(f.center, f.width, f.fill_center, f.fill_width,
+                                              w_med, fill_med, tol, fill_tol, c)  # fmt: skip
+                n_filled += n
+            else:
+                center, width = f.center[k], f.width[k]
+            keep_frames.append(_Frame(f.index, center, width, f.nadir))
             narrow = ~k & (f.width < w_med) & (f.width >= 0.5)
             narrow_frames.append(_Frame(f.index, f.center[narrow], f.width[narrow], f.nadir))
         has = [len(f.center) > 0 for f in keep_frames]
         keep_frames = [f for f, h in zip(keep_frames, has, strict=True) if h]
         narrow_frames = [f for f, h in zip(narrow_frames, has, strict=True) if h]
-        n_width_rejected = int(len(width_all) - sum(len(f.width) for f in keep_frames))
+        n_width_rejected = int(len(width_all) + n_filled - sum(len(f.width) for f in keep_frames))
 
         bb, bb_s, frame_s = self._backbone(keep_frames)
         pts, wid, s = self._project(keep_frames, bb, bb_s, frame_s)
@@ -227,6 +265,7 @@ class RoadMapper:
             "n_frames_skipped": self.n_skipped,
             "n_sections": int(len(width_all)),
             "n_width_rejected": n_width_rejected,
+            "n_filled": n_filled,
             "n_far_rejected": n_far,
             "n_outliers": int((~keep).sum()),
             "noise_sigma_m": round(float(sigma), 4),
@@ -535,46 +574,3 @@ def _trim(line: np.ndarray, widths: np.ndarray, start, end):
     new_w = np.concatenate([[widths[i0]], w_inner, [widths[min(i1 + 1, len(widths) - 1)]]])
     keep = np.r_[True, np.linalg.norm(np.diff(new_line[:, :2], axis=0), axis=1) > 1e-6]
     return new_line[keep], new_w[keep]
-
-
-# ---------------------------------------------------------------------- scoring
-def _densify(poly: np.ndarray, step: float) -> np.ndarray:
-    """Polyline (N, 2) with extra vertices so that no segment is longer than step."""
-    if len(poly) < 2:
-        return poly
-    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    q = np.union1d(s, np.arange(0.0, s[-1], step))
-    return np.stack([np.interp(q, s, poly[:, 0]), np.interp(q, s, poly[:, 1])], -1)
-
-
-def centerline_errors(map_points, true_points, radius_m: float = 1.0) -> dict:
-    """Symmetric xy distances between a map's centre line and the true one [m].
-
-    ``map_to_truth_*``: each map sample to the true polyline; ``truth_to_map_*``: points
-    every 0.1 m along the true line to the map polyline (this catches missing parts);
-    ``mean``/``rms`` over both sets together, ``max`` over both. ``coverage``: share of the
-    true line (by length) within ``radius_m`` of the map. Polylines are densified to
-    2 cm, so distances to the segments are exact to ~1 cm.
-    """
-    m = np.asarray(map_points, dtype=float)[:, :2]
-    t = np.asarray(true_points, dtype=float)[:, :2]
-    if len(m) < 2 or len(t) < 2:
-        raise ValueError("centerline_errors needs at least 2 points in each line")
-    m_dense, t_dense = _densify(m, 0.02), _densify(t, 0.02)
-    d_mt = cKDTree(t_dense).query(m)[0]
-    t_samples = _densify(t, 0.1)
-    d_tm = cKDTree(m_dense).query(t_samples)[0]
-    both = np.concatenate([d_mt, d_tm])
-    return {
-        "map_to_truth_mean": float(d_mt.mean()),
-        "map_to_truth_max": float(d_mt.max()),
-        "map_to_truth_rms": float(np.sqrt((d_mt**2).mean())),
-        "truth_to_map_mean": float(d_tm.mean()),
-        "truth_to_map_max": float(d_tm.max()),
-        "truth_to_map_rms": float(np.sqrt((d_tm**2).mean())),
-        "mean": float(both.mean()),
-        "max": float(both.max()),
-        "rms": float(np.sqrt((both**2).mean())),
-        "coverage": float(np.mean(d_tm <= radius_m)),
-    }

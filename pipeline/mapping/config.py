@@ -35,6 +35,11 @@ class MappingConfig:
     # colour (configs/mapping_rgbd.yaml) its own sections are the better ones (docs/ROAD.md
     # "Which segmenter where").
     map_segmenter: str = "plane"
+    # A learned colour model whose sections stand in for the plane segmenter's where those
+    # are wider than the road the plane sections show elsewhere (a flush shoulder: depth
+    # alone does not see the edge; perception.road.mapper, "Fill"). Run on the same map
+    # frames in the map worker; "" = off. Used only with map_segmenter "plane".
+    map_fill_model: str = "models/road_segmenter_rgbd.onnx"
     map_every: int = 3  # [frames]
     end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"
     learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
@@ -132,3 +137,20 @@ def make_segmenter(cfg: MappingConfig, name: str | None = None):
         return RoadModelSegmenter(cfg.learned_model, plane_config=cfg.road)
     except (OSError, ValueError) as e:
         raise RuntimeError(f"segmenter 'learned': {e} (set learned_model=...)") from e
+
+
+def uses_fill(cfg: MappingConfig) -> bool:
+    """Whether the map frames also get the fill model's sections (``map_fill_model``)."""
+    return cfg.map_segmenter == "plane" and bool(cfg.map_fill_model)
+
+
+def make_fill_segmenter(cfg: MappingConfig):
+    """The fill model's segmenter (``map_fill_model``), or None when it is off."""
+    if not uses_fill(cfg):
+        return None
+    from uavguide.perception.road.learned import RoadModelSegmenter
+
+    try:
+        return RoadModelSegmenter(cfg.map_fill_model, plane_config=cfg.road)
+    except (OSError, ValueError) as e:
+        raise RuntimeError(f"map_fill_model: {e} (set map_fill_model=... or '' for none)") from e

@@ -51,9 +51,15 @@ from uavguide.perception.road.plane_segmenter import RoadPlaneSegmenter
 from uavguide.perception.road.road_end import RoadEndMeter, SurveyFrame, end_profile
 from uavguide.perception.terrain import TerrainBuilder
 from uavguide.pipeline.bag_export import CameraRecorder
-from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
+from uavguide.pipeline.mapping.config import (
+    MappingConfig,
+    make_fill_segmenter,
+    make_segmenter,
+    uses_fill,
+)
 from uavguide.pipeline.mapping.map_frames import (
     MapContext,
+    MapSections,
     clip_beyond_end,
     collect_map_frames,
     mappable,
@@ -171,8 +177,8 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
         else:
             kept.terrain.add(frame.depth, K, T_est, seen.k / cfg.camera_hz)
         if map_model is seg_model:
-            observations.append((slim(mappable(seg, view.distance, T_est, at, cfg)), T_est,
-                                 seen.k))  # fmt: skip
+            sections = MapSections(slim(mappable(seg, view.distance, T_est, at, cfg)))
+            observations.append((sections, T_est, seen.k))
         else:  # the map's own segmenter on this frame, in the worker
             observations.append((submit_map_frame(worker, frame.depth, K, T_est, at, frame.rgb),
                                  T_est, seen.k))  # fmt: skip
@@ -190,7 +196,7 @@ def _models(cfg: MappingConfig, segmenter=None):
     seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
     end_model = (seg_model if cfg.end_segmenter == cfg.segmenter
                  else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
-    if cfg.map_segmenter == cfg.segmenter:
+    if cfg.map_segmenter == cfg.segmenter and not uses_fill(cfg):
         return seg_model, end_model, seg_model, None
     return seg_model, end_model, None, start_map_worker(cfg)
 
@@ -208,6 +214,8 @@ def needs_colour(cfg: MappingConfig, models) -> bool:
     """Whether a segmenter of the flight takes the colour frame (a learned model trained
     with it): then the camera renders it."""
     if any(getattr(m, "needs_rgb", False) for m in models[:3] if m is not None):
+        return True
+    if uses_fill(cfg) and make_fill_segmenter(cfg).needs_rgb:
         return True
     learned = [m for m in models[:2] if m is not None and not isinstance(m, RoadPlaneSegmenter)]
     if models[3] is None or cfg.map_segmenter != "learned":
@@ -396,12 +404,16 @@ def _mapper(world, cfg: MappingConfig, observations: list, end) -> RoadMapper:
     """The mapper with the flight's map frames, less the sections past the road's end."""
     mapper = RoadMapper(cfg.mapper, world=world.name)
     n_clipped = 0
-    for seg_m, T, k_obs in observations:
-        if seg_m is None:
+    for sections, T, k_obs in observations:
+        if sections is None:
             continue
-        seg_m, n = clip_beyond_end(seg_m, T, end, cfg)
-        n_clipped += n
-        mapper.add(seg_m, T, frame_index=k_obs)
+        road, fill = sections
+        if road is not None:
+            road, n = clip_beyond_end(road, T, end, cfg)
+            n_clipped += n
+        if fill is not None:
+            fill = clip_beyond_end(fill, T, end, cfg)[0]
+        mapper.add(road, T, frame_index=k_obs, fill=fill)
     if end is not None:
         log.info("road end at (%.1f, %.1f): %d sections beyond it left out", *end[0], n_clipped)
     return mapper

@@ -6,8 +6,11 @@ goes to ``perception.road.mapper.RoadMapper`` after the flight, with only the cr
 sections worth keeping: the midpoint on the mask's medial axis along the section
 (``section_on_axis``: drops cuts across a hairpin or cut short by a hole), not behind the
 launch pad over the first ``start_clip_m``, not more than ``end_margin_m`` past the
-recognised end. ``build_map`` cuts the map at the launch pad and that end (the drone's own
-estimates, not truth).
+recognised end. With ``map_fill_model`` the worker segments each map frame with that
+colour model too: a frame's ``MapSections`` hold both, and the mapper takes the colour
+model's sections where the plane sections are too wide (``RoadMapper.add(fill=...)``).
+``build_map`` cuts the map at the launch pad and that end (the drone's own estimates, not
+truth).
 """
 
 from __future__ import annotations
@@ -15,13 +18,22 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 from uavguide.perception import camera
 from uavguide.perception.road.centreline import mask_ridge, section_on_axis
-from uavguide.pipeline.mapping.config import MappingConfig, make_segmenter
+from uavguide.pipeline.mapping.config import MappingConfig, make_fill_segmenter, make_segmenter
 from uavguide.pipeline.runtime import Job, Worker
+
+
+class MapSections(NamedTuple):
+    """One map frame's mappable sections (segmentations without images, or None): the
+    map segmenter's and the fill model's (None without one)."""
+
+    road: object
+    fill: object = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,20 +116,28 @@ def clip_beyond_end(seg, T_world_cam, end, cfg: MappingConfig):
 
 
 def map_sections(map_model, depth, K, T_est, at: MapContext, cfg: MappingConfig,
-                 cpu: list | None = None, rgb=None):  # fmt: skip
-    """The map segmenter's mappable sections of one frame (without images), or None;
-    the CPU seconds of its thread are appended to ``cpu``. ``rgb``: the colour frame,
-    for a segmenter that takes it."""
+                 cpu: list | None = None, rgb=None, fill_model=None):  # fmt: skip
+    """One frame's ``MapSections`` (the map segmenter's mappable sections without images,
+    and the ``fill_model``'s where given), or None when neither sees the road; the CPU
+    seconds of its thread are appended to ``cpu``. ``rgb``: the colour frame, for a
+    segmenter that takes it."""
     c0 = time.thread_time()
     try:
-        mseg = map_model.segment(depth, K, T_est, rgb=rgb)
-        if not mseg.ok:
-            return None
-        ridge = mask_ridge(mseg.mask, mseg.plane[3], K, cfg.view)[1]
-        return slim(mappable(mseg, ridge, T_est, at, cfg))
+        road = _sections(map_model, depth, K, T_est, at, cfg, rgb)
+        fill = None if fill_model is None else _sections(fill_model, depth, K, T_est, at,
+                                                         cfg, rgb)  # fmt: skip
+        return None if road is None and fill is None else MapSections(road, fill)
     finally:
         if cpu is not None:
             cpu.append(time.thread_time() - c0)
+
+
+def _sections(model, depth, K, T_est, at: MapContext, cfg: MappingConfig, rgb):
+    mseg = model.segment(depth, K, T_est, rgb=rgb)
+    if not mseg.ok:
+        return None
+    ridge = mask_ridge(mseg.mask, mseg.plane[3], K, cfg.view)[1]
+    return slim(mappable(mseg, ridge, T_est, at, cfg))
 
 
 # ---------------------------------------------------------------------- the map worker
@@ -131,13 +151,15 @@ def _worker_start(cfg: MappingConfig) -> None:
 
     cv2.setNumThreads(1)
     _WORKER["model"] = make_segmenter(cfg, cfg.map_segmenter)
+    _WORKER["fill"] = make_fill_segmenter(cfg)
     _WORKER["cfg"] = cfg
 
 
 def _worker_job(depth, K, T_est, at, rgb=None) -> tuple:
     """In the map worker: ``map_sections`` of one frame and its CPU seconds."""
     cpu: list[float] = []
-    sections = map_sections(_WORKER["model"], depth, K, T_est, at, _WORKER["cfg"], cpu, rgb)
+    sections = map_sections(_WORKER["model"], depth, K, T_est, at, _WORKER["cfg"], cpu, rgb,
+                            _WORKER["fill"])  # fmt: skip
     return sections, cpu[0]
 
 
@@ -164,9 +186,10 @@ def collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig)
         if args is None or not job.future.cancel():
             break  # the worker has it (or had it): this one and all before it are its
         if here is None:
-            here = make_segmenter(cfg, cfg.map_segmenter)
+            here = make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)
         depth, K, T_est, at, rgb = args
-        observations[i] = (map_sections(here, depth, K, T_est, at, cfg, worker_cpu, rgb),
+        observations[i] = (map_sections(here[0], depth, K, T_est, at, cfg, worker_cpu, rgb,
+                                        here[1]),
                            *observations[i][1:])  # fmt: skip
     for i in jobs:
         job = observations[i][0]

@@ -4,7 +4,7 @@ Ground truth (the world's centre line, the rendered semantic mask, the terrain h
 is used here only, to score; nothing here feeds back into the flight.
 
 Metrics: ``centerline_error_mean_m`` / ``_max_m`` / ``_rms_m`` and ``coverage``
-(``perception.road.mapper.centerline_errors`` against the true centre line),
+(``perception.road.map_errors.centerline_errors`` against the true centre line),
 ``road_iou_mean`` (segmentation vs the rendered truth mask every ``iou_every``-th frame),
 ``flight_time_s`` (simulated), ``realtime_factor`` (simulated s per wall s of the loop;
 setup and map building are ``setup_s``/``build_s``), ``frames``, ``lost_events``,
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import atomic_write_text
-from uavguide.perception.road.mapper import centerline_errors
+from uavguide.perception.road.map_errors import centerline_errors
 
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
                   "height_true", "speed_cmd", "seg_ok", "z_est", "yaw_est")  # fmt: skip

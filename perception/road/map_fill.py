@@ -1,0 +1,65 @@
+"""Fill: another segmenter's cross sections where the map segmenter's are too wide.
+
+The plane segmenter (``plane_segmenter.py``) finds a road's edges in depth: the few-cm
+step down to the ground beside it, or the bank or ditch past the flat strip. Where a
+shoulder is nearly flush with a road nearly flush with the ground, nothing in depth marks
+that edge, and the section runs on over the shoulder until the mountainside bends away:
+too wide, and its midpoint moved towards the flush side by half the excess. Both edges
+are then equally far from that midpoint, so no fit of the plane sections alone can tell
+which edge is the road's.
+
+A colour model (``learned.py`` with ``models/road_segmenter_rgbd.onnx``) sees the road's
+surface itself. ``fill_frame`` keeps a frame's plane sections whose width (the median of
+the frame's sections within ``fill_gap_m``) is within ``fill_tol_m`` of the plane
+sections' median width over the flight (both edges found), and in the rest of
+the frame takes the colour model's sections instead: those of a plausible width (within
+the width tolerance of the colour sections' own median) farther than ``fill_gap_m`` from
+every kept plane section. Plane sections that pass the wider width filter but not
+``fill_tol_m`` stay where no colour section replaces them.
+
+    from uavguide.perception.road.map_fill import fill_frame
+    center, width, n_fill = fill_frame(center, width, fill_center, fill_width,
+                                       w_med, fill_med, tol, fill_tol, config)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def fill_frame(center, width, fill_center, fill_width, w_med, fill_med, tol, fill_tol, c):
+    """One frame's sections with the fill: (centres (M, 3), widths (M,), number filled).
+
+    ``center`` / ``width``: the map segmenter's sections (world [m]); ``fill_center`` /
+    ``fill_width``: the fill model's. ``w_med`` / ``fill_med``: the median widths of each
+    over the flight; ``tol`` / ``fill_tol``: the width filter's tolerance for each;
+    ``c``: the ``MapperConfig`` (``fill_tol_m``, ``fill_gap_m``).
+    """
+    keep = np.abs(width - w_med) <= tol  # the width filter
+    good = np.abs(_local_median(center, width, c.fill_gap_m) - w_med) <= c.fill_tol_m
+    fill_ok = np.abs(fill_width - fill_med) <= fill_tol
+    if not fill_ok.any():
+        return center[keep], width[keep], 0
+    fc = fill_center[fill_ok]
+    if good.any():
+        d_good = cKDTree(center[good, :2]).query(fc[:, :2])[0]
+        fill_ok[np.nonzero(fill_ok)[0]] = d_good > c.fill_gap_m
+        fc = fill_center[fill_ok]
+    if not fill_ok.any():
+        return center[keep], width[keep], 0
+    doubtful = keep & ~good
+    if doubtful.any():  # replaced where a fill section lies near
+        d_fill = cKDTree(fc[:, :2]).query(center[doubtful, :2])[0]
+        keep[np.nonzero(doubtful)[0]] = d_fill > c.fill_gap_m
+    return (np.concatenate([center[keep], fc]), np.concatenate([width[keep], fill_width[fill_ok]]),
+            int(fill_ok.sum()))  # fmt: skip
+
+
+def _local_median(center, width, radius_m: float):
+    """Each section's width as the median over the frame's sections within ``radius_m``
+    (the edge noise, 0.1-0.2 m a section, would let single sections pass the test)."""
+    if len(width) == 0:
+        return width
+    near = cKDTree(center[:, :2]).query_ball_point(center[:, :2], radius_m)
+    return np.array([np.median(width[n]) for n in near])
