@@ -49,7 +49,7 @@ from uavguide.pipeline.following.cli import (
 from uavguide.pipeline.following.config import DEFAULT_CONFIG, FollowConfig
 from uavguide.pipeline.following.navigation import LOCALISATIONS
 from uavguide.pipeline.mapping.cli import run_mapping, sensor_overrides
-from uavguide.pipeline.mapping.config import MappingConfig
+from uavguide.pipeline.mapping.config import MappingConfig, check_segmenters
 from uavguide.pipeline.mapping.flight import render_config
 from uavguide.pipeline.report import Plotter, format_table
 
@@ -275,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
 
         for name in worlds:
             check_world_name(name)  # a bad road file fails now, in one line
+        if runs[0][2] is not None:
+            check_segmenters(runs[0][2])  # ... and a bad road model
     except (ConfigError, ValueError, RuntimeError) as e:
         print(f"uavguide mission: {e}", file=sys.stderr)
         return 2

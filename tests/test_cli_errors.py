@@ -53,6 +53,11 @@ CASES = {
     "train --data {d} --out {d}/t --set batch_size=0": (2, "batch_size=0"),
     "train --data {d} --out {d}/t --epochs 0": (2, "epochs=0"),
     "map --world world1 --out {d}/m --set hfov_deg=0": (2, "hfov_deg=0"),
+    "map --world world1 --out {d}/m --set map_fill_model={d}/no.onnx": (2, "map_fill_model:"),
+    "mission --world world1 --out {d}/x --map-set map_fill_model={d}/no.onnx": (
+        2,
+        "map_fill_model:",
+    ),
     "follow --map {d}/map2.json --out {d}/f --set state=truth": (2, "at least 3"),
     "predict --source {d}/afile --model {d}/bad.onnx --out {d}/p": (2, "bad.onnx is corrupt"),
     f"{FOLLOW} --set hfov_deg=0": (2, "hfov_deg="),

@@ -18,7 +18,9 @@ points in the camera frame) and the pose the frame was taken from; frames with
 ``build``:
 1. Cross sections whose width (left-right distance) is implausible (outside
    [min_width_m, max_width_m], or off the median width by more than width_tolerance) are
-   dropped: an edge cut short by a hole in the mask, or a cut along a bend.
+   dropped: an edge cut short by a hole in the mask, or a cut along a bend. Where frames
+   came with a second segmenter's sections (``add(fill=...)``), those stand in for the
+   sections too wide to have found both edges (``map_fill.py``).
 2. Ordering. Frames come in flight order, so the road is ordered along a *backbone*: per
    frame, the centre point nearest the drone's nadir (the road below the drone), kept only
    where it moves on consistently with the drone (not onto another arm of a hairpin),

@@ -25,7 +25,7 @@ from uavguide.datasets.sensors import PROFILES
 from uavguide.perception.road.map_file import save_map
 from uavguide.perception.terrain import save_terrain
 from uavguide.pipeline.bag_export import write_mapping_bag
-from uavguide.pipeline.mapping.config import SEGMENTERS, MappingConfig, make_segmenter
+from uavguide.pipeline.mapping.config import SEGMENTERS, MappingConfig, check_segmenters
 from uavguide.pipeline.mapping.flight import fly
 from uavguide.pipeline.mapping.map_frames import build_map
 from uavguide.pipeline.mapping.metrics import (
@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
 
             worlds = expand_worlds(args.worlds)
             cfg = dataclasses.replace(cfg, progress=False)
-        make_segmenter(cfg)  # fail now, with a clear message, not inside the loop
+        check_segmenters(cfg)  # fail now, with a clear message, not inside the loop
         from uavguide.datasets import world as world_module
 
         for name in worlds or [cfg.world]:

@@ -154,3 +154,10 @@ def make_fill_segmenter(cfg: MappingConfig):
         return RoadModelSegmenter(cfg.map_fill_model, plane_config=cfg.road)
     except (OSError, ValueError) as e:
         raise RuntimeError(f"map_fill_model: {e} (set map_fill_model=... or '' for none)") from e
+
+
+def check_segmenters(cfg: MappingConfig) -> None:
+    """Load the flight's segmenter and the fill model once: a bad model file fails now,
+    in one line (RuntimeError), not inside the flight."""
+    make_segmenter(cfg)
+    make_fill_segmenter(cfg)
