@@ -159,39 +159,43 @@ def _lateral(points, line, yaw):
     return j * 0.1, -np.sin(yaw[j]) * d[:, 0] + np.cos(yaw[j]) * d[:, 1]
 
 
-def test_fill_sections_stand_in_where_a_flush_shoulder_widens_the_plane_ones():
-    """Over 100-165 m of the road a flush shoulder lets the left edge run 0.5-0.8 m
-    on (the width filter keeps those sections): the map drifts left there. A second
-    segmenter's sections (0.2 m right of the truth everywhere, to tell them apart) take
-    over there and only there."""
+def test_fill_sections_stand_in_where_the_plane_ones_are_off():
+    """Over 100-165 m of the road a flush shoulder lets the left edge run 0.5-0.8 m on
+    (the width filter keeps those sections), and over 190-220 m both edges sit 0.4 m to
+    the left at the right width: the plane map drifts left there. A second segmenter's
+    sections (on the true line, 0.03 m noise) take over there, and elsewhere most plane
+    sections stay."""
     rng = np.random.default_rng(3)
     frames, line = flight(rng, cut_share=0.0, gross_share=0.0, wrong_arm=())
     _, _, yaw = winding_road()
     normal = np.stack([-np.sin(yaw), np.cos(yaw)], 1)
     plane, both = RoadMapper(), RoadMapper()
+    n_fill = 0
     for seg, T in frames:
         left, right = (camera.transform_points(T, e) for e in seg.edges_cam)
         s, _ = _lateral(0.5 * (left + right), line, yaw)
         j = np.round(s / 0.1).astype(int)
         flush = (s >= 100.0) & (s < 165.0)
         left[flush, :2] += rng.uniform(0.5, 0.8, (flush.sum(), 1)) * normal[j[flush]]
-        fl, fr = line[j].copy(), line[j].copy()
-        half = 3.45 + rng.normal(0, 0.05, (len(j), 1))
-        fl[:, :2] += (half - 0.2) * normal[j]
-        fr[:, :2] -= (half + 0.2) * normal[j]
+        aside = (s >= 190.0) & (s < 220.0)
+        left[aside, :2] += 0.4 * normal[j[aside]]
+        right[aside, :2] += 0.4 * normal[j[aside]]
+        mid = line[j] + np.c_[rng.normal(0, 0.03, (len(j), 2)), np.zeros(len(j))]
+        fl, fr = mid.copy(), mid.copy()
+        fl[:, :2] += 3.45 * normal[j]
+        fr[:, :2] -= 3.45 * normal[j]
+        n_fill += len(j)
         plane.add(make_segmentation(left, right, T), T)
         both.add(make_segmentation(left, right, T), T, fill=make_segmentation(fl, fr, T))
     a, b = plane.build(), both.build()
     sa, la = _lateral(a.centerline, line, yaw)
     sb, lb = _lateral(b.centerline, line, yaw)
-    inside_a, inside_b = (sa > 105) & (sa < 160), (sb > 105) & (sb < 160)
-    assert np.mean(la[inside_a]) > 0.2  # the plane sections alone: drawn to the flush side
-    assert np.abs(lb[inside_b] + 0.2).max() < 0.08  # the fill's line there
-    assert b.settings["stats"]["n_filled"] > 0 and a.settings["stats"]["n_filled"] == 0
-    for lo, hi in ((10, 90), (175, 240)):  # elsewhere the plane sections' line, as it was
-        ka, kb = (sa > lo) & (sa < hi), (sb > lo) & (sb < hi)
-        assert abs(np.mean(la[ka]) - np.mean(lb[kb])) < 0.02
-        assert np.abs(la[ka]).max() < 0.15
+    for lo, hi, off in ((105, 160, 0.2), (195, 215, 0.3)):
+        assert np.mean(la[(sa > lo) & (sa < hi)]) > off  # the plane sections alone: drawn left
+        assert np.abs(lb[(sb > lo) & (sb < hi)]).max() < 0.08  # the fill's line there
+    assert np.abs(lb[(sb > 10) & (sb < 240)]).max() < 0.12
+    filled = b.settings["stats"]["n_filled"]
+    assert a.settings["stats"]["n_filled"] == 0 and 0 < filled < 0.6 * n_fill
 
 
 def test_fill_alone_in_a_frame_maps():

@@ -1,4 +1,4 @@
-"""Fill: another segmenter's cross sections where the map segmenter's are too wide.
+"""Fill: another segmenter's cross sections where the map segmenter's are off.
 
 The plane segmenter (``plane_segmenter.py``) finds a road's edges in depth: the few-cm
 step down to the ground beside it, or the bank or ditch past the flat strip. Where a
@@ -6,16 +6,23 @@ shoulder is nearly flush with a road nearly flush with the ground, nothing in de
 that edge, and the section runs on over the shoulder until the mountainside bends away:
 too wide, and its midpoint moved towards the flush side by half the excess. Both edges
 are then equally far from that midpoint, so no fit of the plane sections alone can tell
-which edge is the road's.
+which edge is the road's; and on a road flush along most of its length the median width
+the width filter measures against is itself too wide, so a section of that width may
+still sit 0.5 m to one side (seed:30: plane sections 0.55 m off over 40 m, at the
+median width).
 
 A colour model (``learned.py`` with ``models/road_segmenter_rgbd.onnx``) sees the road's
-surface itself. ``fill_frame`` keeps a frame's plane sections whose width (the median of
-the frame's sections within ``fill_gap_m``) is within ``fill_tol_m`` of the plane
-sections' median width over the flight (both edges found), and in the rest of
-the frame takes the colour model's sections instead: those of a plausible width (within
-the width tolerance of the colour sections' own median) farther than ``fill_gap_m`` from
-every kept plane section. Plane sections that pass the wider width filter but not
-``fill_tol_m`` stay where no colour section replaces them.
+surface itself; on this simulator's worlds its sections' midpoints lie within +-0.04 m
+of the true line (10-90 %), the plane sections' within +-0.12 m on a raised road.
+``fill_frame`` keeps a frame's plane sections whose width (the median of the frame's
+sections within ``fill_gap_m``) is within ``fill_tol_m`` of the plane sections' median
+width over the flight and whose midpoint lies within ``fill_agree_m`` of the nearest
+colour section's, and in the rest of the frame takes the colour model's sections
+instead: those of a plausible width (within the width tolerance of the colour sections'
+own median) farther than ``fill_gap_m`` from every kept plane section. Plane sections
+that pass the wider width filter but not these tests stay where no colour section
+replaces them, and where the colour model sees no road of a plausible width the plane
+sections are all there is.
 
     from uavguide.perception.road.map_fill import fill_frame
     center, width, n_fill = fill_frame(center, width, fill_center, fill_width,
@@ -34,13 +41,16 @@ def fill_frame(center, width, fill_center, fill_width, w_med, fill_med, tol, fil
     ``center`` / ``width``: the map segmenter's sections (world [m]); ``fill_center`` /
     ``fill_width``: the fill model's. ``w_med`` / ``fill_med``: the median widths of each
     over the flight; ``tol`` / ``fill_tol``: the width filter's tolerance for each;
-    ``c``: the ``MapperConfig`` (``fill_tol_m``, ``fill_gap_m``).
+    ``c``: the ``MapperConfig`` (``fill_tol_m``, ``fill_agree_m``, ``fill_gap_m``).
     """
     keep = np.abs(width - w_med) <= tol  # the width filter
     good = np.abs(_local_median(center, width, c.fill_gap_m) - w_med) <= c.fill_tol_m
     fill_ok = np.abs(fill_width - fill_med) <= fill_tol
     if not fill_ok.any():
         return center[keep], width[keep], 0
+    if c.fill_agree_m > 0 and good.any():  # a good width, but its midpoint off the fill's
+        d = cKDTree(fill_center[fill_ok, :2]).query(center[good, :2])[0]
+        good[np.nonzero(good)[0]] = d <= c.fill_agree_m
     fc = fill_center[fill_ok]
     if good.any():
         d_good = cKDTree(center[good, :2]).query(fc[:, :2])[0]

@@ -97,10 +97,12 @@ class MapperConfig:
     end_taper_m: float = 3.0
     end_fit_m: float = 5.0
     # Fill (``map_fill.py``; frames added with ``fill=``): sections off the median width by
-    # more than ``fill_tol_m`` give way to the fill segmenter's farther than ``fill_gap_m``
-    # from the frame's sections within it.
+    # more than ``fill_tol_m``, or whose midpoint lies more than ``fill_agree_m`` from the
+    # fill's nearest, give way to the fill segmenter's farther than ``fill_gap_m`` from
+    # the frame's sections that pass (0.15 m: chosen on dev worlds, docs/ROAD.md "Fill").
     fill_tol_m: float = 0.4
     fill_gap_m: float = 1.0
+    fill_agree_m: float = 0.15
 
     def __post_init__(self):
         for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
