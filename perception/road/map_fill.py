@@ -20,9 +20,10 @@ width over the flight and whose midpoint lies within ``fill_agree_m`` of the nea
 colour section's, and in the rest of the frame takes the colour model's sections
 instead: those of a plausible width (within the width tolerance of the colour sections'
 own median) farther than ``fill_gap_m`` from every kept plane section. Plane sections
-that pass the wider width filter but not these tests stay where no colour section
-replaces them, and where the colour model sees no road of a plausible width the plane
-sections are all there is.
+that pass the wider width filter but not these tests are dropped within ``fill_cover_m``
+of a plausible colour section (past a road's end the plane mask runs on over the level
+cap, where the colour one stops) and kept farther away: where the colour model sees no
+road of a plausible width the plane sections are all there is.
 
     from uavguide.perception.road.map_fill import fill_frame
     center, width, n_fill = fill_frame(center, width, fill_center, fill_width,
@@ -41,7 +42,8 @@ def fill_frame(center, width, fill_center, fill_width, w_med, fill_med, tol, fil
     ``center`` / ``width``: the map segmenter's sections (world [m]); ``fill_center`` /
     ``fill_width``: the fill model's. ``w_med`` / ``fill_med``: the median widths of each
     over the flight; ``tol`` / ``fill_tol``: the width filter's tolerance for each;
-    ``c``: the ``MapperConfig`` (``fill_tol_m``, ``fill_agree_m``, ``fill_gap_m``).
+    ``c``: the ``MapperConfig`` (``fill_tol_m``, ``fill_agree_m``, ``fill_gap_m``,
+    ``fill_cover_m``).
     """
     keep = np.abs(width - w_med) <= tol  # the width filter
     good = np.abs(_local_median(center, width, c.fill_gap_m) - w_med) <= c.fill_tol_m
@@ -51,7 +53,8 @@ def fill_frame(center, width, fill_center, fill_width, w_med, fill_med, tol, fil
     if c.fill_agree_m > 0 and good.any():  # a good width, but its midpoint off the fill's
         d = cKDTree(fill_center[fill_ok, :2]).query(center[good, :2])[0]
         good[np.nonzero(good)[0]] = d <= c.fill_agree_m
-    fc = fill_center[fill_ok]
+    all_fc = fill_center[fill_ok]
+    fc = all_fc
     if good.any():
         d_good = cKDTree(center[good, :2]).query(fc[:, :2])[0]
         fill_ok[np.nonzero(fill_ok)[0]] = d_good > c.fill_gap_m
@@ -59,9 +62,9 @@ def fill_frame(center, width, fill_center, fill_width, w_med, fill_med, tol, fil
     if not fill_ok.any():
         return center[keep], width[keep], 0
     doubtful = keep & ~good
-    if doubtful.any():  # replaced where a fill section lies near
-        d_fill = cKDTree(fc[:, :2]).query(center[doubtful, :2])[0]
-        keep[np.nonzero(doubtful)[0]] = d_fill > c.fill_gap_m
+    if doubtful.any():  # dropped where the fill sees road within fill_cover_m
+        d_fill = cKDTree(all_fc[:, :2]).query(center[doubtful, :2])[0]
+        keep[np.nonzero(doubtful)[0]] = d_fill > c.fill_cover_m
     return (np.concatenate([center[keep], fc]), np.concatenate([width[keep], fill_width[fill_ok]]),
             int(fill_ok.sum()))  # fmt: skip
 

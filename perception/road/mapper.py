@@ -99,10 +99,12 @@ class MapperConfig:
     # Fill (``map_fill.py``; frames added with ``fill=``): sections off the median width by
     # more than ``fill_tol_m``, or whose midpoint lies more than ``fill_agree_m`` from the
     # fill's nearest, give way to the fill segmenter's farther than ``fill_gap_m`` from
-    # the frame's sections that pass (0.15 m: chosen on dev worlds, docs/ROAD.md "Fill").
+    # the frame's sections that pass, and are dropped within ``fill_cover_m`` of the
+    # fill's (the last two chosen on dev worlds, docs/ROAD.md "Fill").
     fill_tol_m: float = 0.4
     fill_gap_m: float = 1.0
     fill_agree_m: float = 0.15
+    fill_cover_m: float = 3.0
 
     def __post_init__(self):
         for name in ("spacing_m", "bin_m", "backbone_step_m", "window_m"):
