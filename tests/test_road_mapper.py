@@ -10,6 +10,7 @@ import pytest
 from uavguide.perception import camera
 from uavguide.perception.road.map_errors import centerline_errors
 from uavguide.perception.road.map_file import load_map, save_map
+from uavguide.perception.road.map_fill import fill_frame
 from uavguide.perception.road.mapper import MapperConfig, RoadMapper, arc_end
 from uavguide.perception.road.segmentation import RoadSegmentation
 
@@ -196,6 +197,27 @@ def test_fill_sections_stand_in_where_the_plane_ones_are_off():
     assert np.abs(lb[(sb > 10) & (sb < 240)]).max() < 0.12
     filled = b.settings["stats"]["n_filled"]
     assert a.settings["stats"]["n_filled"] == 0 and 0 < filled < 0.6 * n_fill
+
+
+def test_fill_frame_keeps_agreeing_plane_sections_and_drops_the_rest_near_the_fill():
+    """Along a straight road (x 0-25 m) the plane sections agree with the colour ones up
+    to x = 10 and sit 0.5 m aside beyond; the colour sections stop at x = 15 (a road's
+    end, say). Kept: the agreeing plane sections; the colour ones where the plane's are
+    off; plane sections more than fill_cover_m past the last colour one."""
+    c = MapperConfig()
+    x = np.arange(0.0, 25.0, 0.25)
+    y = np.where(x < 10.0, 0.0, 0.5)
+    plane = np.c_[x, y, np.zeros_like(x)]
+    fx = np.arange(0.0, 15.0, 0.25)
+    fill = np.c_[fx, np.zeros_like(fx), np.zeros_like(fx)]
+    center, width, n = fill_frame(plane, np.full(len(x), 8.0), fill, np.full(len(fx), 7.0),
+                                  8.0, 7.0, 0.84, 0.84, c)  # fmt: skip
+    got = {(round(float(a), 2), round(float(b), 2)) for a, b in center[:, :2]}
+    assert all((float(a), 0.0) in got for a in x[x < 9.0])  # agreeing plane sections stay
+    assert n == int((fx > x[x < 10.0].max() + c.fill_gap_m).sum())  # the colour beyond
+    beyond = center[center[:, 1] == 0.5, 0]
+    gap = np.hypot(beyond - fx[-1], 0.5)  # to the last colour section
+    assert gap.min() > c.fill_cover_m and gap.min() < c.fill_cover_m + 0.3  # only past it
 
 
 def test_fill_alone_in_a_frame_maps():
