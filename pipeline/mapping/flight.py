@@ -212,7 +212,7 @@ def guidance_config(cfg: MappingConfig, models):
 
 def needs_colour(cfg: MappingConfig, models) -> bool:
     """Whether a segmenter of the flight takes the colour frame (a learned model trained
-    with it): then the camera renders it (``colour_every``)."""
+    with it): then the camera renders it."""
     if any(getattr(m, "needs_rgb", False) for m in models[:3] if m is not None):
         return True
     if uses_fill(cfg) and make_fill_segmenter(cfg).needs_rgb:
@@ -221,15 +221,6 @@ def needs_colour(cfg: MappingConfig, models) -> bool:
     if models[3] is None or cfg.map_segmenter != "learned":
         return False
     return learned[0].needs_rgb if learned else make_segmenter(cfg, "learned").needs_rgb
-
-
-def colour_every(cfg: MappingConfig, models) -> int:
-    """Every how many frames the camera renders colour: 1 when the flight's own
-    segmenters take it, ``map_every`` when only the map's do (only map frames reach
-    them), 0 for never."""
-    if any(getattr(m, "needs_rgb", False) for m in models[:2] if m is not None):
-        return 1
-    return cfg.map_every if needs_colour(cfg, models) else 0
 
 
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
@@ -285,7 +276,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
-    colour = colour_every(cfg, models)
+    colour = needs_colour(cfg, models)
     kept = MapInputs([], TerrainBuilder(res_m=cfg.terrain_res_m, world=world.name),
                      _smoother(cfg, estimator))  # fmt: skip
     dt = 1.0 / cfg.camera_hz
@@ -312,7 +303,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             if kept.smoother is not None:  # the velocity estimate and the gyro's rate now
                 kept.smoother.tick(t, pose_est, estimator.velocity((st.vx, st.vy, st.vz)),
                                    st.yaw_rate)  # fmt: skip
-            outputs = ("depth", "rgb") if colour and k % colour == 0 else ("depth",)
+            outputs = ("depth", "rgb") if colour else ("depth",)
             outputs += ("mask",) if score_iou else ()
             binning = flight_binning(guidance, cfg)
             n_binned += binning > 1
