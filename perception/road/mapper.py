@@ -20,7 +20,7 @@ points in the camera frame) and the pose the frame was taken from; frames with
    [min_width_m, max_width_m], or off the median width by more than width_tolerance) are
    dropped: an edge cut short by a hole in the mask, or a cut along a bend. Where frames
    came with a second segmenter's sections (``add(fill=...)``), those stand in for the
-   sections too wide to have found both edges (``map_fill.py``).
+   sections that did not find both edges (``map_fill.py``).
 2. Ordering. Frames come in flight order, so the road is ordered along a *backbone*: per
    frame, the centre point nearest the drone's nadir (the road below the drone), kept only
    where it moves on consistently with the drone (not onto another arm of a hairpin),
@@ -175,7 +175,7 @@ class RoadMapper:
         None uses ``segmentation.T_world_cam``. Frame indices count up by themselves
         (frames must come in flight order); pass ``frame_index`` to number them yourself.
         ``fill``: another segmenter's RoadSegmentation of the same frame, whose sections
-        stand in where this one's are too wide (``map_fill.py``); ``segmentation`` may
+        stand in where this one's are off (``map_fill.py``); ``segmentation`` may
         then be None.
         """
         index = self._next_index if frame_index is None else int(frame_index)

@@ -36,9 +36,9 @@ class MappingConfig:
     # "Which segmenter where").
     map_segmenter: str = "plane"
     # A learned colour model whose sections stand in for the plane segmenter's where those
-    # are wider than the road the plane sections show elsewhere (a flush shoulder: depth
-    # alone does not see the edge; perception.road.mapper, "Fill"). Run on the same map
-    # frames in the map worker; "" = off. Used only with map_segmenter "plane".
+    # are off: too wide, or aside of the colour sections' line (a flush shoulder: depth
+    # alone does not see the edge; perception/road/map_fill.py, docs/ROAD.md "Fill"). Run
+    # on the same map frames in the map worker; "" = off. Used with map_segmenter "plane".
     map_fill_model: str = "models/road_segmenter_rgbd.onnx"
     map_every: int = 3  # [frames]
     end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"

@@ -8,7 +8,7 @@ sections worth keeping: the midpoint on the mask's medial axis along the section
 launch pad over the first ``start_clip_m``, not more than ``end_margin_m`` past the
 recognised end. With ``map_fill_model`` the worker segments each map frame with that
 colour model too: a frame's ``MapSections`` hold both, and the mapper takes the colour
-model's sections where the plane sections are too wide (``RoadMapper.add(fill=...)``).
+model's sections where the plane sections are off (``RoadMapper.add(fill=...)``).
 ``build_map`` cuts the map at the launch pad and that end (the drone's own estimates, not
 truth).
 """
