@@ -197,10 +197,6 @@ def test_fill_sections_stand_in_where_the_plane_ones_are_off():
     assert np.abs(lb[(sb > 10) & (sb < 240)]).max() < 0.12
     filled = b.settings["stats"]["n_filled"]
     assert a.settings["stats"]["n_filled"] == 0 and 0 < filled < 0.6 * n_fill
-    # with a fill and known ends the arc reaches them: no straight extension
-    ends = both.build(start=line[0, :2], end=line[-1, :2])
-    assert ends.settings["stats"]["end_extension_m"] == [0.0, 0.0]
-    assert np.linalg.norm(ends.centerline[-1, :2] - line[-1, :2]) < 0.3
 
 
 def test_fill_frame_keeps_agreeing_plane_sections_and_drops_the_rest_near_the_fill():

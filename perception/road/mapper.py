@@ -260,12 +260,8 @@ class RoadMapper:
         curve = self._fit(pts[keep], s[keep], sigma)
         centerline, s_out, s_param = self._resample(curve, s[keep])
         widths = self._widths(s[keep], wid[keep], s_param, w_med)
-        # With a fill the colour sections reach a known end (its mask stops 0.05-0.2 m past
-        # it) and the arc takes the line there along its curvature: no straight extension.
-        arc = c.end_taper_m > 0 and len(fill_all) > 0
-        known = (arc and start is not None, arc and end is not None)
         centerline, widths, ext = self._extend_ends(
-            centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med, known
+            centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
         )
         centerline, widths = _cut_ends(centerline, widths, start, end, c)
         centerline, widths, s_out = _even(centerline, widths, c.spacing_m)
@@ -400,7 +396,7 @@ class RoadMapper:
         param = np.interp(s_out, arc, q)
         return curve(param), s_out, param
 
-    def _extend_ends(self, centerline, widths, s_range, narrow_pts, narrow_s, w_med, known):
+    def _extend_ends(self, centerline, widths, s_range, narrow_pts, narrow_s, w_med):
         """Continue the line straight to where the road was still seen at its two ends.
 
         Near a road end (or wherever the view of the road stops) the cuts run into the
@@ -409,10 +405,7 @@ class RoadMapper:
         to the farthest such point (at most ``end_extend_m``) that lies within half a road
         width of that tangent, less ``end_margin_m``: at a road's end the mask takes in
         part of the flat ground strip around it. Returns the line, widths and the two
-        extensions [m]. An end in ``known`` (start, end) is left as it is: the arc there
-        (``arc_end``) takes the line on to the known end along its curvature, where a
-        straight extension leaves a road that ends in a bend (seed:25: 2.6 m off at its
-        end with it, 0.76 m without).
+        extensions [m].
         """
         c = self.config
         step = c.spacing_m
@@ -421,8 +414,6 @@ class RoadMapper:
             return centerline, widths, ext
         parts_line, parts_w = [centerline], [widths]
         for end in (0, 1):
-            if known[end]:
-                continue
             p0 = centerline[0] if end == 0 else centerline[-1]
             p1 = (
                 centerline[min(10, len(centerline) - 1)]
