@@ -210,8 +210,8 @@ def test_fill_frame_keeps_agreeing_plane_sections_and_drops_the_rest_near_the_fi
     plane = np.c_[x, y, np.zeros_like(x)]
     fx = np.arange(0.0, 15.0, 0.25)
     fill = np.c_[fx, np.zeros_like(fx), np.zeros_like(fx)]
-    center, width, n = fill_frame(plane, np.full(len(x), 8.0), fill, np.full(len(fx), 7.0),
-                                  8.0, 7.0, 0.84, 0.84, c)  # fmt: skip
+    center, width, n = fill_frame(plane, np.full(len(x), 8.0), np.ones(len(x), bool), fill,
+                                  np.full(len(fx), 7.0), 8.0, 7.0, 0.84, c)  # fmt: skip
     got = {(round(float(a), 2), round(float(b), 2)) for a, b in center[:, :2]}
     assert all((float(a), 0.0) in got for a in x[x < 9.0])  # agreeing plane sections stay
     assert n == int((fx > x[x < 10.0].max() + c.fill_gap_m).sum())  # the colour beyond

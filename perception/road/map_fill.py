@@ -26,8 +26,8 @@ cap, where the colour one stops) and kept farther away: where the colour model s
 road of a plausible width the plane sections are all there is.
 
     from uavguide.perception.road.map_fill import fill_frame
-    center, width, n_fill = fill_frame(center, width, fill_center, fill_width,
-                                       w_med, fill_med, tol, fill_tol, config)
+    center, width, n_fill = fill_frame(center, width, keep, fill_center, fill_width,
+                                       w_med, fill_med, fill_tol, config)
 """
 
 from __future__ import annotations
@@ -36,37 +36,35 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def fill_frame(center, width, fill_center, fill_width, w_med, fill_med, tol, fill_tol, c):
+def fill_frame(center, width, keep, fill_center, fill_width, w_med, fill_med, fill_tol, c):
     """One frame's sections with the fill: (centres (M, 3), widths (M,), number filled).
 
-    ``center`` / ``width``: the map segmenter's sections (world [m]); ``fill_center`` /
-    ``fill_width``: the fill model's. ``w_med`` / ``fill_med``: the median widths of each
-    over the flight; ``tol`` / ``fill_tol``: the width filter's tolerance for each;
-    ``c``: the ``MapperConfig`` (``fill_tol_m``, ``fill_agree_m``, ``fill_gap_m``,
-    ``fill_cover_m``).
+    ``center`` / ``width``: the map segmenter's sections (world [m]) and ``keep`` the
+    width filter's verdict on them; ``fill_center`` / ``fill_width``: the fill model's.
+    ``w_med`` / ``fill_med``: the median widths of each over the flight; ``fill_tol``:
+    the width filter's tolerance for the fill's; ``c``: the ``MapperConfig``
+    (``fill_tol_m``, ``fill_agree_m``, ``fill_gap_m``, ``fill_cover_m``).
     """
-    keep = np.abs(width - w_med) <= tol  # the width filter
-    good = np.abs(_local_median(center, width, c.fill_gap_m) - w_med) <= c.fill_tol_m
     fill_ok = np.abs(fill_width - fill_med) <= fill_tol
     if not fill_ok.any():
         return center[keep], width[keep], 0
-    if c.fill_agree_m > 0 and good.any():  # a good width, but its midpoint off the fill's
-        d = cKDTree(fill_center[fill_ok, :2]).query(center[good, :2])[0]
-        good[np.nonzero(good)[0]] = d <= c.fill_agree_m
+    keep = keep.copy()
+    good = np.abs(_local_median(center, width, c.fill_gap_m) - w_med) <= c.fill_tol_m
     all_fc = fill_center[fill_ok]
-    fc = all_fc
-    if good.any():
-        d_good = cKDTree(center[good, :2]).query(fc[:, :2])[0]
+    if c.fill_agree_m > 0 and good.any():  # a good width, but its midpoint off the fill's
+        d = cKDTree(all_fc[:, :2]).query(center[good, :2])[0]
+        good[np.nonzero(good)[0]] = d <= c.fill_agree_m
+    if good.any():  # the fill only farther than fill_gap_m from the good sections
+        d_good = cKDTree(center[good, :2]).query(all_fc[:, :2])[0]
         fill_ok[np.nonzero(fill_ok)[0]] = d_good > c.fill_gap_m
-        fc = fill_center[fill_ok]
-    if not fill_ok.any():
-        return center[keep], width[keep], 0
+        if not fill_ok.any():
+            return center[keep], width[keep], 0
     doubtful = keep & ~good
     if doubtful.any():  # dropped where the fill sees road within fill_cover_m
         d_fill = cKDTree(all_fc[:, :2]).query(center[doubtful, :2])[0]
         keep[np.nonzero(doubtful)[0]] = d_fill > c.fill_cover_m
-    return (np.concatenate([center[keep], fc]), np.concatenate([width[keep], fill_width[fill_ok]]),
-            int(fill_ok.sum()))  # fmt: skip
+    return (np.concatenate([center[keep], fill_center[fill_ok]]),
+            np.concatenate([width[keep], fill_width[fill_ok]]), int(fill_ok.sum()))  # fmt: skip
 
 
 def _local_median(center, width, radius_m: float):

@@ -223,8 +223,8 @@ class RoadMapper:
         for f in frames:
             k = np.abs(f.width - w_med) <= tol
             if len(fill_all):
-                center, width, n = fill_frame(f.center, f.width, f.fill_center, f.fill_width,
-                                              w_med, fill_med, tol, fill_tol, c)  # fmt: skip
+                center, width, n = fill_frame(f.center, f.width, k, f.fill_center, f.fill_width,
+                                              w_med, fill_med, fill_tol, c)  # fmt: skip
                 n_filled += n
             else:
                 center, width = f.center[k], f.width[k]
