@@ -236,7 +236,8 @@ class Guidance:
         near = None
         for r in (cfg.near_m, cfg.near_m + 1.5, cfg.near_m - 1.0):  # a ridge gap on one circle
             if near is None and r > 1.0:
-                near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg))
+                near = self._pick_near(circle_crossings(ridge, xy, r, cfg.annulus_m, cfg.bin_deg),
+                                       p_near)  # fmt: skip
         end_d, direction = self._end_test(view, ridge, p_near)
         if end_d is not None:
             self.end_sights.append(EndSight(p_near + end_d * direction, direction.copy(), end_d, t))
@@ -532,11 +533,22 @@ class Guidance:
         return Command(0.0, 0.0, self._altitude(view), 0.0, State.TRACK, "end cancelled")
 
     # ---------------------------------------------------------------- the way on
-    def _pick_near(self, crossings: list[Crossing]) -> Crossing | None:
-        lim = math.radians(self.cfg.max_turn_deg)
-        ok = [c for c in crossings if _angle_diff(c.angle, self.heading) <= lim]
-        fresh = [c for c in ok if not self.path.visited(c.point, self.cfg.visited_m)]
-        pool = fresh or [c for c in ok if _angle_diff(c.angle, self.heading) <= math.pi / 4]
+    def _pick_near(self, crossings: list[Crossing], p_near: np.ndarray) -> Crossing | None:
+        """The way on: the crossing nearest the direction of travel that is not flown over
+        (within ``max_turn_deg``; while recovering, in any direction: the heading is then
+        that of where the road was lost, and at a hairpin the centre line's spur on the
+        bend's outer side can have turned it off the road); else a flown one within 45 deg
+        that does not lead back along the path flown from ``p_near``."""
+        cfg = self.cfg
+        lim = math.radians(cfg.max_turn_deg)
+        fresh = [c for c in crossings if not self.path.visited(c.point, cfg.visited_m)]
+        pool = [c for c in fresh if _angle_diff(c.angle, self.heading) <= lim]
+        if not pool and self.state in (State.LOST, State.ACQUIRE):
+            pool = fresh
+        if not pool:
+            here = self.path.along(p_near) - cfg.back_tol_m
+            pool = [c for c in crossings if _angle_diff(c.angle, self.heading) <= math.pi / 4
+                    and self.path.along(c.point) >= here]  # fmt: skip
         if not pool:
             return None
         return min(pool, key=lambda c: _angle_diff(c.angle, self.heading))

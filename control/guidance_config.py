@@ -25,6 +25,7 @@ class GuidanceConfig:
     max_turn_deg: float = 100.0  # [deg] the way on is within this of the direction of travel
     far_turn_deg: float = 80.0  # [deg] the far crossing continues the near one within this
     visited_m: float = 2.0  # [m] a crossing this near the path flown is behind
+    back_tol_m: float = 1.0  # [m] a flown crossing this far back along the path: not a way on
     acquire_m: float = 3.0  # [m] nearest centre point farther than this -> acquire
     turn_away_m: float = 3.0  # [m] a far crossing this far beside the line ahead: a bend
     # speed and steering
@@ -112,7 +113,7 @@ class GuidanceConfig:
                      "end_watch_ticks"):  # fmt: skip
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("launch_m", "end_bias_m", "lost_slow_s", "lost_climb_s", "k_lat",
-                     "lost_grace_ticks", "seen_memory_s", "relapse_s"):  # fmt: skip
+                     "lost_grace_ticks", "seen_memory_s", "relapse_s", "back_tol_m"):  # fmt: skip
             need(getattr(self, name) >= 0, name, "must be >= 0")
 
 

@@ -96,6 +96,11 @@ class FlownPath:
         """(H,) path length at each point [m]."""
         return self._s[: self._n]
 
+    def along(self, point: np.ndarray) -> float:
+        """[m] path length at the flown point nearest ``point``."""
+        d = self._xy[: self._n] - point
+        return float(self._s[int(np.argmin(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]))])
+
     def visited(self, point: np.ndarray, radius_m: float, recent_m: float = 1.0) -> bool:
         """Within ``radius_m`` of the path flown, leaving out its last ``recent_m``."""
         n_old = int(np.searchsorted(self._s[: self._n], self.length - recent_m))
