@@ -51,6 +51,42 @@ def test_the_way_on_at_a_hairpin_goes_into_the_bend():
     assert cmd.vy > 0.2  # on into the bend
 
 
+def _flown_line(heading: float) -> tuple[Guidance, RoadView]:
+    """Flown along the centre line y = 0 from x = -20 to 0, the heading then turned to
+    ``heading`` (a spur of the centre line at a hairpin's outer side can turn it)."""
+    s = np.linspace(-30, 30, 301)
+    view = RoadView(np.column_stack([s, np.zeros_like(s)]), 17.0, 17.0, 0.0)
+    g = _guidance(-20.0, 0.0, 0.0)
+    for k, x in enumerate(np.arange(-20.0, 0.01, 0.5)):
+        g.step(0.1 * k, np.array([x, 0.0]), 0.0, view)
+    assert g.state is State.TRACK and g.path_length > 15
+    g.heading = heading
+    return g, view
+
+
+@pytest.mark.parametrize("state", [State.LOST, State.ACQUIRE])
+def test_recovering_the_way_on_is_the_road_not_flown_whatever_the_heading(state):
+    """The unflown road lies 155 deg off the heading (over ``max_turn_deg``), the flown
+    road 25 deg: a search that finds the road takes the unflown way, not the way back."""
+    g, view = _flown_line(math.radians(155))
+    g.state = state
+    cmd = g.step(5.0, np.array([0.0, 0.0]), math.radians(155), view)
+    assert g.state is State.TRACK and cmd.vx > 0.5
+
+
+def test_a_flown_crossing_leading_back_is_not_a_way_on():
+    """Tracking with the heading turned back along the path flown, the only crossing
+    within 45 deg of it is flown road behind: no way on (the road is lost and the search
+    takes over), never a flight back along the road."""
+    g, view = _flown_line(math.radians(170))
+    cmds = [g.step(5.0 + 0.1 * k, np.array([0.0, 0.0]), math.radians(170), view)
+            for k in range(g.cfg.lost_grace_ticks + 1)]  # fmt: skip
+    assert all(c.note == "hold" and c.vx > 0.5 for c in cmds[:-1])  # the last velocity
+    assert g.state is State.LOST
+    cmd = g.step(5.5, np.array([0.0, 0.0]), math.radians(170), view)
+    assert g.state is State.TRACK and cmd.vx > 0.5  # found again: the way not flown
+
+
 def _survey_mask(mask_end_x: float, width_m: float = 7.0):
     """A nadir camera 17 m above flat ground z = 0 at x = 9, looking along +x, and the
     road mask of a road along the x axis whose mask runs to ``mask_end_x``."""
