@@ -38,10 +38,9 @@ class MappingConfig:
     # A learned colour model whose sections stand in for the plane segmenter's where those
     # are off: too wide, or aside of the colour sections' line (a flush shoulder: depth
     # alone does not see the edge; perception/road/map_fill.py, docs/ROAD.md "Fill"). Run
-    # on the same map frames in the map worker; "" = off (the default: the camera then
-    # renders colour on every frame, which draws other depth noise for the flight;
-    # configs/mapping_fill.yaml switches it on). Used with map_segmenter "plane".
-    map_fill_model: str = ""
+    # on the same map frames in the map worker (the camera renders colour on every frame);
+    # "" = off (--set map_fill_model=). Used with map_segmenter "plane".
+    map_fill_model: str = "models/road_segmenter_rgbd.onnx"
     map_every: int = 3  # [frames]
     end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"
     learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
