@@ -33,8 +33,6 @@ METRIC_KEYS = (
     "completed", "tick_ms", "max_height_above_ground_m",
 )  # fmt: skip
 
-FILL_MODEL = "models/road_segmenter_rgbd.onnx"  # configs/mapping_fill.yaml
-
 
 @pytest.fixture(scope="module")
 def short_world():
@@ -176,7 +174,7 @@ def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
     from uavguide.datasets.render import Renderer
     from uavguide.perception import camera
 
-    cfg = MappingConfig(progress=False, plot=False, map_fill_model=FILL_MODEL)
+    cfg = MappingConfig(progress=False, plot=False)  # with the fill (the default)
     renderer = Renderer(short_world, render_config(cfg))
     here = make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)
     at = MapContext(100.0, np.zeros(2), 0.0)  # past the start clip
@@ -245,13 +243,12 @@ def test_the_flight_bag_reads_back_with_rosbags(flight):
 
 def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
     """With the colour road model the camera renders colour and the end survey takes no
-    cap off the mask's end; with depth models neither. The map fill (a colour model in
-    the map worker) renders colour and keeps the cap."""
+    cap off the mask's end; with depth models and no fill neither. The map fill (a colour
+    model in the map worker, the default) renders colour and keeps the cap."""
     from uavguide.pipeline.mapping.flight import _models, guidance_config, needs_colour
 
-    depth_cfg = MappingConfig(progress=False, plot=False, map_async=False)
-    fill_cfg = MappingConfig(progress=False, plot=False, map_async=False,
-                             map_fill_model=FILL_MODEL)  # fmt: skip
+    depth_cfg = MappingConfig(progress=False, plot=False, map_async=False, map_fill_model="")
+    fill_cfg = MappingConfig(progress=False, plot=False, map_async=False)
     models = _models(fill_cfg)
     try:
         assert models[3] is not None and needs_colour(fill_cfg, models)
