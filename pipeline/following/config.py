@@ -59,7 +59,9 @@ class FollowConfig:
     a_accel: float = 2.5  # [m/s^2]
     a_brake: float = 4.0  # [m/s^2]
     seed_v_min: float = 1.0  # [m/s] floor of the seed's law (as written it stops on hairpins)
-    path_smoothing: float = 3.0  # lam of the map spline smoothing (0: interpolate the map)
+    # lam of the map spline smoothing (0: interpolate the map): a summer map wiggles by
+    # ~0.1 m over ~6 m where its sections change source (docs/CONTROL.md)
+    path_smoothing: float = 10.0
     stanley: StanleyGains = field(default_factory=StanleyGains)
     speed: SpeedGains = field(default_factory=SpeedGains)
     # perception
