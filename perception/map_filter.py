@@ -56,6 +56,8 @@ class MapLocaliser:
         self.updates = 0  # registrations tried
         self.accepted = 0  # registrations fused
         self.fail_streak = 0  # failed (refused or gated out) in a row
+        self.resets = 0  # restarts from fixes that agreed with each other, not the filter
+        self._gated: list[np.ndarray] = []  # innovations of the fixes gated out in a row
         self.last: Registration | None = None
 
     @property
@@ -134,6 +136,8 @@ class MapLocaliser:
                              yaw_sigma=yaw_sigma)  # fmt: skip
         if reg.accepted:
             reg = self._fuse(reg, lag)
+        else:
+            self._gated = []  # a refused registration breaks the row
         self.updates += 1
         self._count(reg)
         self.last = reg
@@ -149,14 +153,34 @@ class MapLocaliser:
         d2 = float(y @ np.linalg.solve(S, y))
         gate = self.config.gate_chi2 * (self.config.gate_widen if self.failing else 1.0)
         if d2 > gate:
-            why = f"outlier: Mahalanobis^2 {d2:.1f} > gate {gate:.1f}"
-            return _replace(reg, accepted=False, reason=why)
+            self._gated.append(y)
+            if not self._agreeing():
+                why = f"outlier: Mahalanobis^2 {d2:.1f} > gate {gate:.1f}"
+                return _replace(reg, accepted=False, reason=why)
+            log.warning("map registration: %d fixes in a row agree with each other, not with "
+                        "the filter (%.2f m off): the filter restarts from the prior",
+                        len(self._gated), float(np.linalg.norm(y[:2])))  # fmt: skip
+            self.resets += 1
+            self.P = np.diag(self._q)
+            S = self.P + R
+        self._gated = []
         G = self.P @ np.linalg.inv(S)
         self.x = self.x + G @ y
         self.x[3] = wrap_angle(self.x[3])
         self.P = (np.eye(4) - G) @ self.P
         self.P = 0.5 * (self.P + self.P.T)
         return reg
+
+    def _agreeing(self) -> bool:
+        """The last ``reset_after`` fixes were all gated out and their innovations (xy) lie
+        within ``reset_spread_m`` of their mean."""
+        n = int(self.config.reset_after)
+        if n <= 0 or len(self._gated) < n:
+            return False
+        y = np.array(self._gated[-n:])[:, :2]
+        return bool(
+            np.max(np.linalg.norm(y - y.mean(axis=0), axis=1)) <= self.config.reset_spread_m
+        )
 
     def _count(self, reg: Registration) -> None:
         if reg.accepted:

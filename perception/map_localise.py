@@ -104,6 +104,11 @@ class LocaliserConfig:
     gate_chi2: float = 18.5  # Mahalanobis^2 gate, 4 dof (99.9 %)
     fail_streak: int = 8  # failed registrations in a row before the filter says so
     gate_widen: float = 4.0  # gate_chi2 multiplier while failing
+    # fixes gated out in a row that agree with each other (innovations within
+    # reset_spread_m of their mean, xy) restart the filter from the prior: the filter, not
+    # they, is off (a wrong first fix at the road's start); 0 = never
+    reset_after: int = 6
+    reset_spread_m: float = 0.3  # [m]
 
     def __post_init__(self):
         def need(ok: bool, name: str, why: str):
@@ -123,6 +128,8 @@ class LocaliserConfig:
         need(self.min_information >= 0, "min_information", "must be >= 0")
         need(self.pass_gap_s >= 0, "pass_gap_s", "must be >= 0 (0: all returns)")
         need(self.gate_widen >= 1, "gate_widen", "must be >= 1")
+        need(int(self.reset_after) >= 0, "reset_after", "must be >= 0 (0: never)")
+        need(self.reset_spread_m > 0, "reset_spread_m", "must be > 0")
 
 
 @dataclass(frozen=True)

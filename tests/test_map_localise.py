@@ -287,3 +287,29 @@ def test_a_frame_over_two_passes_registers_to_the_pass_under_it(scene):
             assert reg.accepted, (s, gap, reg.reason)
             errors.append(math.hypot(reg.offset[0] + BIAS[0], reg.offset[1] + BIAS[1]))
         assert errors[0] < 0.1 and errors[1] > 0.2, (s, errors)
+
+
+@pytest.mark.parametrize("reset_after", [6, 0])
+def test_a_filter_locked_on_a_wrong_offset_restarts_from_fixes_that_agree(scene, reset_after):
+    """A wrong first fix leaves the filter sure of an offset 1.5 m off: the right fixes
+    that follow are gated out, and dead reckoning keeps its variance small. Six of them in
+    a row agreeing with each other restart the filter from the prior, and it holds the
+    true offset; without the restart it stays off for the whole stretch."""
+    world, renderer, terrain = scene
+    loc = MapLocaliser(terrain, LocaliserConfig(reset_after=reset_after))
+    truth = -np.array(BIAS)
+    loc.x = truth + np.array([1.5, 0.0, 0.0, 0.0])
+    loc.P = np.diag([0.05, 0.05, 0.05, math.radians(0.1)]) ** 2
+    t, gated = 0.0, 0
+    for s in np.arange(165.0, 195.0, 2.5):  # 3 s at 4 Hz
+        pose = true_pose(world, s)
+        f = renderer.render(pose, outputs=("depth",))
+        loc.propagate(t, np.zeros(4), np.full(4, 1e-6))  # the loop's dead reckoning
+        reg = loc.update(t, f.depth, f.K, camera.world_from_camera(biased(pose)))
+        gated += "outlier" in reg.reason
+        t += 0.25
+    err = math.hypot(loc.offset[0] - truth[0], loc.offset[1] - truth[1])
+    if reset_after:
+        assert loc.resets == 1 and gated == reset_after - 1 and err < 0.1
+    else:
+        assert loc.resets == 0 and err > 1.0

@@ -158,4 +158,5 @@ class DroneNavigation:
         if self.localiser is not None:
             dx, dy, dz, dyaw = self.localiser.offset
             out["final_offset"] = {"dx_m": dx, "dy_m": dy, "dz_m": dz, "dyaw_rad": dyaw}
+            out["filter_restarts"] = self.localiser.resets
         return out
