@@ -35,7 +35,8 @@ Metrics (``RUN2/metrics.json``; "true" = the simulator's car and world):
   (``mapping.metrics.rigid_fit_2d``) takes the estimate into the world first.
   ``registration_rate``: share of the registrations tried (every ``registration_every``-th
   camera frame) that the localiser accepted (None without registration);
-  ``registrations``, ``register_ms`` (wall time of one).
+  ``registrations``, ``register_ms`` (wall time of one); ``filter_restarts``: how often
+  fixes that agreed with each other, not with the filter, restarted it.
 """
 
 from __future__ import annotations
@@ -205,7 +206,8 @@ def _navigation_scores(world, loop, raw: dict, log: dict, scored: slice) -> dict
            "registration_rate": nav.get("registration_rate"),
            "registrations": nav.get("registrations", 0),
            "register_ms": nav.get("register_ms"),
-           "final_offset": nav.get("final_offset")}  # fmt: skip
+           "final_offset": nav.get("final_offset"),
+           "filter_restarts": nav.get("filter_restarts")}  # fmt: skip
     est = np.column_stack([log["drone_x_est"], log["drone_y_est"]])[scored]
     if len(est):
         R, t = rigid_fit_2d(loop.map_xyz[:, :2], world.centerline[:, :2])  # map -> world
