@@ -157,9 +157,9 @@ class MapLocaliser:
             if not self._agreeing():
                 why = f"outlier: Mahalanobis^2 {d2:.1f} > gate {gate:.1f}"
                 return _replace(reg, accepted=False, reason=why)
-            log.warning("map registration: %d fixes in a row agree with each other, not with "
-                        "the filter (%.2f m off): the filter restarts from the prior",
-                        len(self._gated), float(np.linalg.norm(y[:2])))  # fmt: skip
+            log.warning("t=%.2f s: map registration: %d fixes in a row agree with each other, "
+                        "not with the filter (%.2f m off): the filter restarts from the prior",
+                        self.t, len(self._gated), float(np.linalg.norm(y[:2])))  # fmt: skip
             self.resets += 1
             self.P = np.diag(self._q)
             S = self.P + R
