@@ -6,7 +6,8 @@ one Gauss-Markov state per component matching the GNSS bias's tau. It registers 
 about its prediction, gates the fix against it (Mahalanobis), and when registrations keep
 failing says so in the log, widens its gate and keeps the prediction: the offset then
 relaxes to zero (GNSS/INS alone) with the bias's correlation time, its variance growing to
-the prior. ``DeadReckoning`` carries the offset between registrations from the drone's
+the prior. Fixes gated out in a row that agree with each other restart it from the prior
+(the filter held a wrong fix). ``DeadReckoning`` carries the offset between registrations from the drone's
 velocity estimate and gyro. docs/LOCALISATION.md, "The filter".
 """
 
