@@ -7,8 +7,8 @@ about its prediction, gates the fix against it (Mahalanobis), and when registrat
 failing says so in the log, widens its gate and keeps the prediction: the offset then
 relaxes to zero (GNSS/INS alone) with the bias's correlation time, its variance growing to
 the prior. Fixes gated out in a row that agree with each other restart it from the prior
-(the filter held a wrong fix). ``DeadReckoning`` carries the offset between registrations from the drone's
-velocity estimate and gyro. docs/LOCALISATION.md, "The filter".
+(the filter held a wrong fix). ``DeadReckoning`` carries the offset between registrations
+from the drone's velocity estimate and gyro. docs/LOCALISATION.md, "The filter".
 """
 
 from __future__ import annotations
