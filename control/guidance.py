@@ -53,7 +53,15 @@ from uavguide.control.end_survey import (
     survey_verdict,
 )
 from uavguide.control.guidance_config import CameraView, GuidanceConfig
-from uavguide.control.path import Crossing, FlownPath, circle_crossings, local_direction
+from uavguide.control.path import (
+    Crossing,
+    FlownPath,
+    angle_diff,
+    circle_crossings,
+    local_direction,
+    pick_far,
+    pick_near,
+)
 
 log = logging.getLogger(__name__)
 
@@ -114,10 +122,6 @@ class Search:
     theta: float = 0.0  # [rad] the spiral's angle
     seen: np.ndarray | None = None  # (2,) road centre last seen while acquiring
     seen_t: float = -math.inf  # [s] when
-
-
-def _angle_diff(a: float, b: float) -> float:
-    return abs(wrap_angle(a - b))
 
 
 class Guidance:
@@ -534,38 +538,15 @@ class Guidance:
 
     # ---------------------------------------------------------------- the way on
     def _pick_near(self, crossings: list[Crossing], p_near: np.ndarray) -> Crossing | None:
-        """The way on: the crossing nearest the direction of travel that is not flown over
-        (within ``max_turn_deg``; while recovering, in any direction: the heading is then
-        that of where the road was lost, and at a hairpin the centre line's spur on the
-        bend's outer side can have turned it off the road); else a flown one within 45 deg
-        that does not lead back along the path flown from ``p_near``."""
+        """``path.pick_near`` with this flight's heading, path and state."""
         cfg = self.cfg
-        lim = math.radians(cfg.max_turn_deg)
-        fresh = [c for c in crossings if not self.path.visited(c.point, cfg.visited_m)]
-        pool = [c for c in fresh if _angle_diff(c.angle, self.heading) <= lim]
-        if not pool and self.state in (State.LOST, State.ACQUIRE):
-            pool = fresh
-        if not pool:
-            here = self.path.along(p_near) - cfg.back_tol_m
-            pool = [c for c in crossings if _angle_diff(c.angle, self.heading) <= math.pi / 4
-                    and self.path.along(c.point) >= here]  # fmt: skip
-        if not pool:
-            return None
-        return min(pool, key=lambda c: _angle_diff(c.angle, self.heading))
+        recovering = self.state in (State.LOST, State.ACQUIRE)
+        return pick_near(crossings, self.heading, self.path, p_near, recovering,
+                         math.radians(cfg.max_turn_deg), cfg.visited_m, cfg.back_tol_m)  # fmt: skip
 
     def _pick_far(self, crossings, near: Crossing, xy) -> Crossing | None:
-        """The far crossing that continues from the drone through the near one."""
-        d_near = near.point - xy
-        a_near = math.atan2(d_near[1], d_near[0])
-        best, best_cost = None, math.radians(self.cfg.far_turn_deg)
-        for c in crossings:
-            d = c.point - near.point
-            if np.linalg.norm(d) < 1e-6 or self.path.visited(c.point, self.cfg.visited_m):
-                continue
-            cost = _angle_diff(math.atan2(d[1], d[0]), a_near)
-            if cost < best_cost:
-                best, best_cost = c, cost
-        return best
+        return pick_far(crossings, near, xy, self.path, math.radians(self.cfg.far_turn_deg),
+                        self.cfg.visited_m)  # fmt: skip
 
     def _speed_and_yaw(self, xy, near: Crossing, far: Crossing | None, end_d: float | None):
         """Speed [m/s] from the curvature the crossings imply; yaw [rad] towards the far one.
@@ -577,7 +558,7 @@ class Guidance:
         if far is not None:
             to_far = far.point - xy
             chord_len = float(np.linalg.norm(to_far))
-            turn = _angle_diff(math.atan2(to_far[1], to_far[0]), self.heading)
+            turn = angle_diff(math.atan2(to_far[1], to_far[0]), self.heading)
             kappa = 2.0 * math.sin(min(turn, math.pi / 2)) / max(chord_len, 1e-3)  # [1/m]
             speed = min(speed, math.sqrt(cfg.a_lat / max(kappa, 1e-6)))
             yaw_des = math.atan2(to_far[1], to_far[0])

@@ -4,7 +4,8 @@ Around the drone, circles of a few metres cross the road's centre line in view i
 places (runs of angle bins): behind, ahead and, at a hairpin, possibly on the other arm.
 A thin centre line works in 5 m hairpins where the whole road mask would not: a circle
 around a point of a 7 m wide road only leaves the road beyond its half width, but it
-crosses the centre line at any radius.
+crosses the centre line at any radius. ``pick_near`` and ``pick_far`` choose the way on
+among the crossings, away from the path flown (``FlownPath``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from uavguide.angles import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -96,18 +99,64 @@ class FlownPath:
         """(H,) path length at each point [m]."""
         return self._s[: self._n]
 
+    def _d2(self, point: np.ndarray, n: int) -> np.ndarray:
+        """(n,) squared distances [m^2] from the first ``n`` flown points to ``point``."""
+        d = self._xy[:n] - point
+        return d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+
     def along(self, point: np.ndarray) -> float:
         """[m] path length at the flown point nearest ``point``."""
-        d = self._xy[: self._n] - point
-        return float(self._s[int(np.argmin(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]))])
+        return float(self._s[int(np.argmin(self._d2(point, self._n)))])
 
     def visited(self, point: np.ndarray, radius_m: float, recent_m: float = 1.0) -> bool:
         """Within ``radius_m`` of the path flown, leaving out its last ``recent_m``."""
         n_old = int(np.searchsorted(self._s[: self._n], self.length - recent_m))
         if n_old == 0:
             return False
-        d = self._xy[:n_old] - point
-        return bool(np.min(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < radius_m**2)
+        return bool(np.min(self._d2(point, n_old)) < radius_m**2)
+
+
+def angle_diff(a: float, b: float) -> float:
+    """|a - b| [rad], wrapped to [0, pi]."""
+    return abs(wrap_angle(a - b))
+
+
+def pick_near(crossings: list[Crossing], heading: float, path: FlownPath, p_near, recovering: bool,
+              max_turn: float, visited_m: float, back_tol_m: float) -> Crossing | None:  # fmt: skip
+    """The way on: the crossing nearest the direction of travel ``heading`` [rad] that is
+    not flown over (within ``max_turn`` [rad]; while ``recovering``, in any direction: the
+    heading is then that of where the road was lost, and at a hairpin the centre line's
+    spur on the bend's outer side can have turned it off the road); else a flown one within
+    45 deg that does not lead back along the path flown from ``p_near`` (more than
+    ``back_tol_m``)."""
+    fresh = [c for c in crossings if not path.visited(c.point, visited_m)]
+    pool = [c for c in fresh if angle_diff(c.angle, heading) <= max_turn]
+    if not pool and recovering:
+        pool = fresh
+    if not pool:
+        here = path.along(p_near) - back_tol_m
+        pool = [c for c in crossings if angle_diff(c.angle, heading) <= math.pi / 4
+                and path.along(c.point) >= here]  # fmt: skip
+    if not pool:
+        return None
+    return min(pool, key=lambda c: angle_diff(c.angle, heading))
+
+
+def pick_far(crossings: list[Crossing], near: Crossing, xy, path: FlownPath, max_turn: float,
+             visited_m: float) -> Crossing | None:  # fmt: skip
+    """The far crossing not flown over that continues from the drone at ``xy`` through
+    the ``near`` one most straightly (within ``max_turn`` [rad])."""
+    d_near = near.point - xy
+    a_near = math.atan2(d_near[1], d_near[0])
+    best, best_cost = None, max_turn
+    for c in crossings:
+        d = c.point - near.point
+        if np.linalg.norm(d) < 1e-6 or path.visited(c.point, visited_m):
+            continue
+        cost = angle_diff(math.atan2(d[1], d[0]), a_near)
+        if cost < best_cost:
+            best, best_cost = c, cost
+    return best
 
 
 def local_direction(points: np.ndarray, centre, radius: float, fallback) -> np.ndarray:
