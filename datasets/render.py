@@ -40,7 +40,11 @@ from uavguide.perception import camera
 from uavguide.rules import SEM_GROUND, SEM_ROAD
 
 LOOKS = ("summer", "winter")
-OUTPUTS = ("depth", "rgb", "mask")
+# "rgb_noise": the colour's sensor noise drawn from the frame's noise stream and dropped, the
+# colour not rendered. The stream then moves on as after an "rgb" frame: which frames of a
+# run render colour changes no frame's depth noise.
+IMAGES = ("depth", "rgb", "mask")
+OUTPUTS = IMAGES + ("rgb_noise",)
 
 _SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
 _NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
@@ -439,13 +443,14 @@ class Renderer:
         return (u0, u1, v0, v1)
 
     # -- rendering -----------------------------------------------------------------------
-    def render(self, pose: camera.Pose, rng=None, outputs=OUTPUTS, window=None,
+    def render(self, pose: camera.Pose, rng=None, outputs=IMAGES, window=None,
                binning: int = 1) -> Frame:  # fmt: skip
         """Render a frame from drone ``pose``. ``rng`` (Generator or seed; None: the
         renderer's own, seeded by ``config.seed``) draws the depth and sensor noise.
-        ``outputs`` picks rgb and mask; depth is always returned. ``window`` (u0, v0, w, h)
-        [px] renders only that part of the image (the same pixels a full frame has
-        there, less noise draws), its K the window's; rays are cast for it alone.
+        ``outputs`` picks rgb and mask (``OUTPUTS``); depth is always returned.
+        ``window`` (u0, v0, w, h) [px] renders only that part of the image (the same
+        pixels a full frame has there, less noise draws), its K the window's; rays are
+        cast for it alone.
 
         The same as ``finish(cast_scene(pose, window), rng, outputs)``: the scene's cast
         (the drone pose alone decides it) may run elsewhere (``RenderProcess.submit_cast``)
@@ -482,6 +487,8 @@ class Renderer:
         rgb = None
         if "rgb" in outputs:
             rgb = self._shade_rgb(rays.numpy(), t, np.isfinite(t), tri, rng, 1.0 / b)
+        elif "rgb_noise" in outputs:
+            self._skip_rgb_noise(t, rng)
 
         def full(a):
             return None if a is None else np.repeat(np.repeat(a, b, axis=0), b, axis=1)
@@ -521,7 +528,7 @@ class Renderer:
         tri = np.minimum(hit["primitive_ids"].numpy(), self._miss)  # (H, W) table rows
         return SceneCast(t=t, tri=tri, pose=pose, window=window, rays=rays)
 
-    def finish(self, cast: SceneCast, rng=None, outputs=OUTPUTS) -> Frame:
+    def finish(self, cast: SceneCast, rng=None, outputs=IMAGES) -> Frame:
         """A frame from the scene's cast: the car (at its pose now), depth range, noise,
         mask and colour. ``cast`` is consumed (its arrays are written in place)."""
         outputs = tuple(outputs)
@@ -540,6 +547,8 @@ class Renderer:
         rgb = None
         if "rgb" in outputs:
             rgb = self._shade_rgb(rays.numpy(), t, finite, tri, rng)
+        elif "rgb_noise" in outputs:
+            self._skip_rgb_noise(t, rng)
         return Frame(
             depth=depth,
             rgb=rgb,
@@ -581,6 +590,11 @@ class Renderer:
         depth = np.where(t <= self.config.max_range_m, t, np.float32(0.0))  # inf > max_range
         depth = depth_noise(depth, self.config.noise, self._stereo_k, rng, sigma_scale)
         return depth, (np.take(self._sem, tri) if "mask" in outputs else None)
+
+    def _skip_rgb_noise(self, t: np.ndarray, rng) -> None:
+        """Draw the colour noise ``_shade_rgb`` would draw for a cast ``t`` and drop it."""
+        if self.config.rgb_noise_sigma > 0:
+            uniform_u8(rng, t.shape + (3,))
 
     def _shade_rgb(self, rays: np.ndarray, t, finite, tri, rng,
                    sigma_scale: float = 1.0) -> np.ndarray:  # fmt: skip

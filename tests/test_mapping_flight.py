@@ -242,16 +242,17 @@ def test_the_flight_bag_reads_back_with_rosbags(flight):
 
 
 def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
-    """With the colour road model the camera renders colour and the end survey takes no
-    cap off the mask's end; with depth models and no fill neither. The map fill (a colour
-    model in the map worker, the default) renders colour and keeps the cap."""
-    from uavguide.pipeline.mapping.flight import _models, guidance_config, needs_colour
+    """With the colour road model the camera renders colour on every frame and the end
+    survey takes no cap off the mask's end; with depth models and no fill neither. The map
+    fill (a colour model in the map worker, the default) renders colour on the map frames
+    and keeps the cap."""
+    from uavguide.pipeline.mapping.flight import _models, colour_every, guidance_config
 
     depth_cfg = MappingConfig(progress=False, plot=False, map_async=False, map_fill_model="")
     fill_cfg = MappingConfig(progress=False, plot=False, map_async=False)
     models = _models(fill_cfg)
     try:
-        assert models[3] is not None and needs_colour(fill_cfg, models)
+        assert models[3] is not None and colour_every(fill_cfg, models) == fill_cfg.map_every
         assert guidance_config(fill_cfg, models).end_cap_m == fill_cfg.guidance.end_cap_m
     finally:
         models[3].shutdown(wait=True)
@@ -261,7 +262,7 @@ def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
     for cfg, colour in ((depth_cfg, False), (colour_cfg, True)):
         models = _models(cfg)
         try:
-            assert needs_colour(cfg, models) is colour
+            assert colour_every(cfg, models) == (1 if colour else 0)  # every frame, or none
             cap = guidance_config(cfg, models).end_cap_m
             assert cap == (cfg.guidance.end_cap_colour_m if colour else cfg.guidance.end_cap_m)
         finally:
@@ -273,7 +274,7 @@ def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
                           learned_model="models/road_segmenter_rgbd.onnx")  # fmt: skip
     models = _models(mixed)
     try:
-        assert needs_colour(mixed, models)
+        assert colour_every(mixed, models) == mixed.map_every
         assert guidance_config(mixed, models).end_cap_m == mixed.guidance.end_cap_m
     finally:
         models[3].shutdown(wait=True)

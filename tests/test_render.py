@@ -340,6 +340,25 @@ def test_determinism_of_full_frames():
     assert not np.array_equal(r.render(pose, rng=4).rgb, f1.rgb)
 
 
+@pytest.mark.parametrize("binning", [1, 2])
+def test_rgb_noise_moves_the_stream_as_a_colour_frame_does(binning):
+    """A frame rendered with "rgb_noise" has no colour, and the next frame's depth noise is
+    the same as after an "rgb" frame: which frames render colour changes no depth."""
+    r = renderer(PlaneWorld(z0=50.0, a=0.1, road=True), noise=NoiseConfig(), width=160,
+                 height=120)  # fmt: skip
+    pose = camera.Pose(1.0, 2.0, 70.0, 0.0, 0.0, 0.3)
+    runs = {}
+    for first in (("depth", "rgb"), ("depth", "rgb_noise"), ("depth",)):
+        rng = np.random.default_rng(7)
+        a = r.render(pose, rng=rng, outputs=first, binning=binning)
+        b = r.render(pose, rng=rng, outputs=("depth",), binning=binning)
+        assert (a.rgb is not None) == ("rgb" in first)
+        runs[first[-1]] = (a.depth, b.depth)
+    assert np.array_equal(runs["rgb"][0], runs["rgb_noise"][0])
+    assert np.array_equal(runs["rgb"][1], runs["rgb_noise"][1])
+    assert not np.array_equal(runs["rgb"][1], runs["depth"][1])  # the colour noise counts
+
+
 def test_window_renders_the_same_pixels_with_the_window_k():
     r = renderer(world=PlaneWorld(road=True), width=160, height=120)
     r.set_car(1.0, 0.5, 0.6)

@@ -210,17 +210,33 @@ def guidance_config(cfg: MappingConfig, models):
     return g
 
 
-def needs_colour(cfg: MappingConfig, models) -> bool:
-    """Whether a segmenter of the flight takes the colour frame (a learned model trained
-    with it): then the camera renders it."""
+def colour_every(cfg: MappingConfig, models) -> int:
+    """Every how many frames the camera renders colour: 1 when a segmenter of the flight
+    takes the colour frame (a learned model trained with it), ``map_every`` when only the
+    map's segmenters do (the fill model; a learned map segmenter): the map frames; 0 when
+    none does."""
     if any(getattr(m, "needs_rgb", False) for m in models[:3] if m is not None):
-        return True
+        return 1
     if uses_fill(cfg) and make_fill_segmenter(cfg).needs_rgb:
-        return True
+        return cfg.map_every
     learned = [m for m in models[:2] if m is not None and not isinstance(m, RoadPlaneSegmenter)]
     if models[3] is None or cfg.map_segmenter != "learned":
-        return False
-    return learned[0].needs_rgb if learned else make_segmenter(cfg, "learned").needs_rgb
+        return 0
+    needs = learned[0].needs_rgb if learned else make_segmenter(cfg, "learned").needs_rgb
+    return cfg.map_every if needs else 0
+
+
+def frame_outputs(k: int, every: int, cfg: MappingConfig, score_iou: bool) -> tuple:
+    """The outputs frame ``k`` renders (``datasets.render.OUTPUTS``): colour on every
+    ``every``-th frame (``colour_every``) and on the bag's frames, the colour's noise
+    drawn on the others (the depth noise stays that of a flight with colour on every
+    frame); the mask where the IoU is scored."""
+    outputs = ("depth",)
+    if every == 1 or (every > 1 and (k % every == 0 or (cfg.bag and k % cfg.bag_every == 0))):
+        outputs += ("rgb",)
+    elif every > 1:
+        outputs += ("rgb_noise",)
+    return outputs + (("mask",) if score_iou else ())
 
 
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
@@ -276,7 +292,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
     cam, models, drone, guidance, setup_s = _start(world, cfg, segmenter, start_offset,
                                                    render_process, estimator)  # fmt: skip
     K = cam.K
-    colour = needs_colour(cfg, models)
+    colour = colour_every(cfg, models)
     kept = MapInputs([], TerrainBuilder(res_m=cfg.terrain_res_m, world=world.name),
                      _smoother(cfg, estimator))  # fmt: skip
     dt = 1.0 / cfg.camera_hz
@@ -303,8 +319,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             if kept.smoother is not None:  # the velocity estimate and the gyro's rate now
                 kept.smoother.tick(t, pose_est, estimator.velocity((st.vx, st.vy, st.vz)),
                                    st.yaw_rate)  # fmt: skip
-            outputs = ("depth", "rgb") if colour else ("depth",)
-            outputs += ("mask",) if score_iou else ()
+            outputs = frame_outputs(k, colour, cfg, score_iou)
             binning = flight_binning(guidance, cfg)
             n_binned += binning > 1
             seen = cam.capture(pose_true, k, pose_est, outputs, binning)
