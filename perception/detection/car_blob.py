@@ -50,6 +50,9 @@ def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) ->
     return -phi  # image v points down: heading h has direction (cos h, -sin h)
 
 
+_RIDGE = 1e-9 * np.eye(3)  # keeps the 3 x 3 normal equations solvable
+
+
 def local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], band: int = 3):
     """Height [m] of the ground under a crop of the height map, (H, W): a plane fitted to
     the crop's outer ``band`` pixels on its open sides (left, top, right, bottom; those not
@@ -69,14 +72,17 @@ def local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], ba
     )
     zs, us, vs = [], [], []
     for is_open, z, su, sv in sides:
-        if is_open:
+        if is_open:  # z's pixels row by row: u runs fastest
             zs.append(z.ravel())
-            us.append(np.broadcast_to(su[None, :], z.shape).ravel())
-            vs.append(np.broadcast_to(sv[:, None], z.shape).ravel())
+            us.append(np.tile(su, len(sv)))
+            vs.append(np.repeat(sv, len(su)))
     if not zs:
         return None
-    z, A = np.concatenate(zs), np.stack([np.ones(sum(map(len, zs))), np.concatenate(us),
-                                         np.concatenate(vs)], 1)  # fmt: skip
+    z = np.concatenate(zs)
+    A = np.empty((len(z), 3))  # (1, u, v) per ring pixel
+    A[:, 0] = 1.0
+    A[:, 1] = np.concatenate(us)
+    A[:, 2] = np.concatenate(vs)
     finite = np.isfinite(z)
     z = np.where(finite, z, 0.0)
     keep = finite
@@ -84,7 +90,7 @@ def local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], ba
         if keep.sum() < 12:
             return None
         Ak = A[keep]
-        coef = np.linalg.solve(Ak.T @ Ak + 1e-9 * np.eye(3), Ak.T @ z[keep])
+        coef = np.linalg.solve(Ak.T @ Ak + _RIDGE, Ak.T @ z[keep])
         keep = finite & (z - A @ coef <= 0.25)
     return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
 
