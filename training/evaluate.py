@@ -244,7 +244,8 @@ def _summary(m: dict) -> str:
 def _group_line(name: str, g: dict) -> str:
     return (
         f"\n  {name} cars ({g['n_gt']}): AP {_fmt(g['AP'])}  AP50 {_fmt(g['AP50'])}  recall "
-        f"{_fmt(g['recall'])}  heading {_fmt(g['heading_error_deg_mean'], '.2f')} deg  centre "
+        f"{_fmt(g['recall'])}  heading {_fmt(g['heading_error_deg_mean'], '.2f')} deg "
+        f"({g.get('heading_flips', 0)} reversed)  centre "
         f"{_fmt(g['center_error_m_mean'], '.3f')} m"
     )
 

@@ -177,6 +177,7 @@ def match_greedy(gts: list[dict], dets: list[dict], match_iou: float) -> list[tu
     return pairs
 
 
+FLIP_DEG = 90.0  # [deg] a heading error past it: the car taken the wrong way round
 BOOTSTRAP_RESAMPLES = 2000  # for the means' 95 % intervals (``_stats``)
 
 
@@ -313,6 +314,8 @@ def _match_metrics(
         "n_gt": n_gt,
     }
     out.update(_stats(head, "heading_error_deg"))
+    # front and back confused: each such car adds 90-180 deg / n to the mean
+    out["heading_flips"] = sum(e > FLIP_DEG for e in head)
     out.update(_stats(cpx, "center_error_px"))
     out.update(_stats(cm, "center_error_m"))
     out["n_center_m"] = len(cm)
@@ -402,7 +405,8 @@ def score_detections(
 
 
 HEADLINE_KEYS = ("AP", "AP50", "AP75", "precision", "recall", "heading_error_deg_mean",
-                 "heading_error_deg_median", "center_error_m_mean", "n_gt", "n_images")  # fmt: skip
+                 "heading_error_deg_median", "heading_flips", "center_error_m_mean", "n_gt",
+                 "n_images")  # fmt: skip
 
 
 def headline(m: dict) -> dict:
