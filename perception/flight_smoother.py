@@ -57,6 +57,8 @@ from uavguide.perception.terrain import TerrainBuilder, frame_points
 
 log = logging.getLogger(__name__)
 
+CORRIDOR_M = 12.0  # [m] the half-width of the terrain grid each frame is laid in
+
 
 def _pairwise() -> LocaliserConfig:
     # One frame against another 0.3-1.2 s earlier: the same ground, so the fit is good to a
@@ -188,14 +190,17 @@ class FlightSmoother:
         return len(self.frames) - 1
 
     # ------------------------------------------------------------------ solve
-    def solve(self, res_m: float = 0.5, corridor_m: float = 12.0) -> Smoothed:
+    def solve(self, res_m: float = 0.5, corridor_m: float = CORRIDOR_M,
+              registered: dict | None = None) -> Smoothed:  # fmt: skip
         """Registers the kept frames pairwise and solves for their corrections (module
-        docstring); ``res_m`` / ``corridor_m``: the terrain grid each frame is laid in."""
+        docstring); ``res_m`` / ``corridor_m``: the terrain grid each frame is laid in;
+        ``registered``: frame -> ``frame_registrations``' result for frames registered
+        already (by the map worker, during the flight)."""
         t0 = time.perf_counter()
         n = len(self.frames)
         if n == 0:
             raise ValueError("FlightSmoother.solve: no map frame was kept")
-        edges, tried, reg_ms = self._registrations(res_m, corridor_m)
+        edges, tried, reg_ms = self._registrations(res_m, corridor_m, registered)
         t_reg = time.perf_counter() - t0
         used = list(range(len(edges)))
         x, dropped = None, 0
@@ -226,7 +231,7 @@ class FlightSmoother:
         return Smoothed(corr, np.array([f.t for f in self.frames]),
                         np.array([f.pivot for f in self.frames]), summary)  # fmt: skip
 
-    def terrain(self, smoothed: Smoothed, res_m: float, corridor_m: float = 12.0,
+    def terrain(self, smoothed: Smoothed, res_m: float, corridor_m: float = CORRIDOR_M,
                 world: str = "") -> TerrainBuilder:  # fmt: skip
         """The kept frames laid into a terrain at their corrected poses, dated by their
         times (``TerrainMap.times``)."""
@@ -237,47 +242,30 @@ class FlightSmoother:
             builder.add_points(apply_offset(f.points(), f.pivot, c), f.pivot[:2] + c[:2], f.t)
         return builder
 
-    def _registrations(self, res_m: float, corridor_m: float):
-        """(accepted terms (k, j, offset (4,), variance (4,)), tried, total ms)."""
-        cfg = self.config
-        reg_cfg = cfg.registration
-        floors = np.array([reg_cfg.meas_floor_xy_m, reg_cfg.meas_floor_xy_m,
-                           reg_cfg.meas_floor_z_m,
-                           math.radians(reg_cfg.meas_floor_yaw_deg)]) ** 2  # fmt: skip
-        step = max(1, int(math.ceil(cfg.max_points / reg_cfg.max_points)))
+    def registration_job(self, k: int) -> tuple:
+        """What frame ``k``'s registrations need (``frame_registrations``' arguments but
+        the grid sizes): frame k and the earlier frames it registers to. It pickles, so
+        the map worker may register frame k while the drone flies on."""
+        return k, self.frames[k], {k - n: self.frames[k - n] for n in self.config.neighbours
+                                   if k - n >= 0}, self.config  # fmt: skip
+
+    def _registrations(self, res_m: float, corridor_m: float, done: dict | None = None):
+        """(accepted terms (k, j, offset (4,), variance (4,)), tried, total ms) of every
+        frame; ``done``: frame -> ``frame_registrations``' result of the frames already
+        registered (in the map worker)."""
+        done = done or {}
         grids: dict[int, object] = {}
         edges, tried, total_ms = [], 0, 0.0
-        for k, fk in enumerate(self.frames):
-            pts = None
-            for nb in cfg.neighbours:
-                j = k - nb
-                if j < 0:
-                    continue
-                if j not in grids:
-                    b = TerrainBuilder(res_m=res_m, corridor_m=corridor_m)
-                    fj = self.frames[j]
-                    grids[j] = b.recent(1) if b.add_points(fj.points(), fj.pivot[:2]) else None
-                if grids[j] is None:
-                    continue
-                if pts is None:
-                    pts = fk.points()[::step]
-                fj = self.frames[j]
-                seed = fk.dr - fj.dr
-                var = np.maximum(fk.dr_var - fj.dr_var, 0.0)
-                search = float(np.clip(3.0 * math.sqrt(var[:2].max()) + 0.25, 0.5,
-                                       reg_cfg.search_m))  # fmt: skip
-                reg_c = reg_cfg if search == reg_cfg.search_m else _with_search(reg_cfg, search)
-                reg = register_points(pts, fk.pivot, grids[j], reg_c, seed,
-                                      yaw_sigma=math.sqrt(var[3] + floors[3]))  # fmt: skip
-                tried += 1
-                total_ms += reg.time_ms
-                if not reg.accepted:
-                    continue
-                cov = floors
-                if reg.covariance is not None and np.all(np.isfinite(reg.covariance)):
-                    cov = np.maximum(np.diag(reg.covariance), floors)
-                edges.append((k, j, np.array(reg.offset), cov))
-            for j in [j for j in grids if j <= k - max(cfg.neighbours) + 1]:
+        for k in range(len(self.frames)):
+            if k in done:
+                terms, n, ms = done[k]
+            else:
+                terms, n, ms = frame_registrations(*self.registration_job(k), res_m, corridor_m,
+                                                   grids)  # fmt: skip
+            edges += terms
+            tried += n
+            total_ms += ms
+            for j in [j for j in grids if j <= k - max(self.config.neighbours) + 1]:
                 del grids[j]  # no later frame registers to it
         return edges, tried, total_ms
 
@@ -336,3 +324,42 @@ def _with_search(cfg: LocaliserConfig, search_m: float) -> LocaliserConfig:
     from dataclasses import replace
 
     return replace(cfg, search_m=search_m)
+
+
+def frame_registrations(k: int, fk: _Frame, earlier: dict, config: SmootherConfig,
+                        res_m: float = 0.5, corridor_m: float = CORRIDOR_M,
+                        grids: dict | None = None):  # fmt: skip
+    """Frame ``k`` (``fk``) registered to each frame j of ``earlier`` (j -> frame), both at
+    their GNSS/INS poses: (accepted terms (k, j, offset (4,), variance (4,)), tried, total
+    ms). ``grids``: j -> frame j's terrain grid, filled in and reused (None: built here)."""
+    reg_cfg = config.registration
+    floors = np.array([reg_cfg.meas_floor_xy_m, reg_cfg.meas_floor_xy_m,
+                       reg_cfg.meas_floor_z_m,
+                       math.radians(reg_cfg.meas_floor_yaw_deg)]) ** 2  # fmt: skip
+    step = max(1, int(math.ceil(config.max_points / reg_cfg.max_points)))
+    grids = {} if grids is None else grids
+    edges, tried, total_ms = [], 0, 0.0
+    pts = None
+    for j, fj in earlier.items():  # in the order of ``neighbours``: the terms' order
+        if j not in grids:
+            b = TerrainBuilder(res_m=res_m, corridor_m=corridor_m)
+            grids[j] = b.recent(1) if b.add_points(fj.points(), fj.pivot[:2]) else None
+        if grids[j] is None:
+            continue
+        if pts is None:
+            pts = fk.points()[::step]
+        seed = fk.dr - fj.dr
+        var = np.maximum(fk.dr_var - fj.dr_var, 0.0)
+        search = float(np.clip(3.0 * math.sqrt(var[:2].max()) + 0.25, 0.5, reg_cfg.search_m))
+        reg_c = reg_cfg if search == reg_cfg.search_m else _with_search(reg_cfg, search)
+        reg = register_points(pts, fk.pivot, grids[j], reg_c, seed,
+                              yaw_sigma=math.sqrt(var[3] + floors[3]))  # fmt: skip
+        tried += 1
+        total_ms += reg.time_ms
+        if not reg.accepted:
+            continue
+        cov = floors
+        if reg.covariance is not None and np.all(np.isfinite(reg.covariance)):
+            cov = np.maximum(np.diag(reg.covariance), floors)
+        edges.append((k, j, np.array(reg.offset), cov))
+    return edges, tried, total_ms

@@ -125,6 +125,25 @@ class Job:
         self.args = None  # its inputs (a depth frame) are no longer needed
 
 
+def drain(jobs: list, here) -> list:
+    """The results of ``jobs`` (``Job``s, in submission order) once the loop is over: the
+    jobs the worker has not started are done here (``here(*job.args)``), from the last
+    back, while the worker goes on from the first (it lags behind the loop at its lower
+    priority; so the backlog takes both cores)."""
+    out: list = [None] * len(jobs)
+    mine = set()
+    for i in reversed(range(len(jobs))):
+        args = jobs[i].args
+        if args is None or not jobs[i].future.cancel():
+            break  # the worker has it (or had it): this one and all before it are its
+        out[i] = here(*args)
+        mine.add(i)
+    for i, job in enumerate(jobs):
+        if i not in mine:
+            out[i] = job.future.result()
+    return out
+
+
 class Worker:
     """Work only needed after the loop, at lower priority: ``submit(fn, *args)`` returns a
     ``Job``. ``in_process``: run each job here at once; else in one worker process started

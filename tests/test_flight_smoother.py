@@ -106,3 +106,23 @@ def test_smoother_config_errors():
         SmootherConfig(neighbours=(0,))
     with pytest.raises(ValueError, match="no map frame"):
         FlightSmoother(SIGMAS, TAUS, 0.1, 1.0).solve()
+
+
+def test_frames_registered_elsewhere_give_the_same_solution(flown):
+    """Registrations done one frame at a time from pickled jobs (as the map worker does
+    them while the drone flies) give the very corrections of the smoother's own pass."""
+    import pickle
+
+    from uavguide.perception.flight_smoother import frame_registrations
+
+    smoother, smoothed, _ = flown
+    done = {k: frame_registrations(*pickle.loads(pickle.dumps(smoother.registration_job(k))))
+            for k in range(0, len(smoother.frames), 2)}  # fmt: skip
+    again = smoother.solve(registered=done)
+    np.testing.assert_array_equal(again.corrections, smoothed.corrections)
+    assert again.summary["registrations"] == smoothed.summary["registrations"]
+    # a wrong result handed in is used: the solution does depend on it
+    k = max(k for k, (terms, _, _) in done.items() if terms)
+    done[k] = ([(t[0], t[1], t[2] + 0.5, t[3]) for t in done[k][0]], *done[k][1:])
+    assert not np.array_equal(smoother.solve(registered=done).corrections,
+                              smoothed.corrections)  # fmt: skip

@@ -62,10 +62,12 @@ from uavguide.pipeline.mapping.map_frames import (
     MapSections,
     clip_beyond_end,
     collect_map_frames,
+    collect_registrations,
     mappable,
     slim,
     start_map_worker,
     submit_map_frame,
+    submit_registrations,
 )
 from uavguide.pipeline.mapping.metrics import FLIGHT_COLUMNS, iou
 from uavguide.pipeline.report import warm_pyplot
@@ -145,11 +147,13 @@ class MapInputs:
     """What the flight keeps for the map: per map frame (its segmentation without images,
     or the map worker's job; T_world_cam; frame index), the terrain its depth saw, and the
     smoother that keeps the frames until it lays both at their smoothed poses (None: the
-    estimate as it is)."""
+    estimate as it is), with the map worker's jobs registering its frames (smoother frame
+    -> job)."""
 
     observations: list
     terrain: TerrainBuilder
     smoother: FlightSmoother | None = None
+    registrations: dict = dataclasses.field(default_factory=dict)
 
 
 def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs, ious, timer):
@@ -173,7 +177,10 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
         at = MapContext.of(guidance)
         observations = kept.observations
         if kept.smoother is not None:  # the terrain is laid after the flight
-            kept.smoother.add(seen.k / cfg.camera_hz, frame.depth, K, T_est)
+            i = kept.smoother.add(seen.k / cfg.camera_hz, frame.depth, K, T_est)
+            if worker is not None:  # registered to the frames before it, in the worker
+                kept.registrations[i] = submit_registrations(worker, kept.smoother, i,
+                                                             cfg.terrain_res_m)  # fmt: skip
         else:
             kept.terrain.add(frame.depth, K, T_est, seen.k / cfg.camera_hz)
         if map_model is seg_model:
@@ -357,18 +364,21 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             final_state = "timeout"
         collect_map_frames(kept.observations, worker_cpu, cfg)  # their time belongs to the loop
         render_cpu = cam.render_cpu_s() - render_cpu0
+        t_reg = time.perf_counter()  # the smoother's registrations: map building's time
+        registered = collect_registrations(kept.registrations)
+        reg_s = time.perf_counter() - t_reg
     finally:
         cam.close()
         if models[3] is not None:
             models[3].shutdown(wait=False)  # its results are in
         if bar is not None:
             bar.close()
-    loop_wall = time.perf_counter() - wall0
-    t_add = time.perf_counter()
+    loop_wall = time.perf_counter() - wall0 - reg_s
+    t_add = time.perf_counter() - reg_s
     launch_xy, end_point = guidance.launch_from.copy(), guidance.end_point
     smoothed = None
     if kept.smoother is not None and kept.smoother.frames:
-        smoothed = kept.smoother.solve(cfg.terrain_res_m)
+        smoothed = kept.smoother.solve(cfg.terrain_res_m, registered=registered)
         kept = _smoothed_inputs(kept, smoothed, cfg, world.name)
         launch_xy = smoothed.point(launch_xy, 0.0)
         if end_point is not None:

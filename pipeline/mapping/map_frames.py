@@ -10,7 +10,8 @@ recognised end. With ``map_fill_model`` the worker segments each map frame with 
 colour model too: a frame's ``MapSections`` hold both, and the mapper takes the colour
 model's sections where the plane sections are off (``RoadMapper.add(fill=...)``).
 ``build_map`` cuts the map at the launch pad and that end (the drone's own estimates, not
-truth).
+truth). With the summer smoother the worker also registers each map frame to the ones
+before it while the drone flies on (``submit_registrations``).
 """
 
 from __future__ import annotations
@@ -23,9 +24,10 @@ from typing import NamedTuple
 import numpy as np
 
 from uavguide.perception import camera
+from uavguide.perception.flight_smoother import FlightSmoother, frame_registrations
 from uavguide.perception.road.centreline import mask_ridge, section_on_axis
 from uavguide.pipeline.mapping.config import MappingConfig, make_fill_segmenter, make_segmenter
-from uavguide.pipeline.runtime import Job, Worker
+from uavguide.pipeline.runtime import Job, Worker, drain
 
 
 class MapSections(NamedTuple):
@@ -173,30 +175,39 @@ def submit_map_frame(worker: Worker, depth, K, T_est, at: MapContext, rgb=None) 
 
 
 def collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig) -> None:
-    """The map frames still in the worker when the flight ends: this process segments
-    the ones not started yet, from the last back, while the worker goes on from the
-    first (the worker lags behind the loop at its lower priority; so the backlog takes
-    both cores). Their sections replace the jobs in ``observations``, their CPU seconds
-    go into ``worker_cpu``."""
+    """The map frames still in the worker when the flight ends (``runtime.drain``: this
+    process segments those not started yet). Their sections replace the jobs in
+    ``observations``, their CPU seconds go into ``worker_cpu``."""
     jobs = [i for i, (o, _, _) in enumerate(observations) if isinstance(o, Job)]
-    here = None
-    for i in reversed(jobs):
-        job = observations[i][0]
-        args = job.args
-        if args is None or not job.future.cancel():
-            break  # the worker has it (or had it): this one and all before it are its
-        if here is None:
-            here = make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)
-        depth, K, T_est, at, rgb = args
-        observations[i] = (map_sections(here[0], depth, K, T_est, at, cfg, worker_cpu, rgb,
-                                        here[1]),
-                           *observations[i][1:])  # fmt: skip
-    for i in jobs:
-        job = observations[i][0]
-        if isinstance(job, Job):
-            sections, cpu_s = job.future.result()
-            observations[i] = (sections, *observations[i][1:])
-            worker_cpu.append(cpu_s)
+    models = []
+
+    def here(depth, K, T_est, at, rgb):
+        if not models:
+            models.extend((make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)))
+        cpu: list[float] = []
+        return map_sections(models[0], depth, K, T_est, at, cfg, cpu, rgb, models[1]), cpu[0]
+
+    done = drain([observations[i][0] for i in jobs], here)
+    for i, (sections, cpu_s) in zip(jobs, done, strict=True):
+        observations[i] = (sections, *observations[i][1:])
+        worker_cpu.append(cpu_s)
+
+
+# ------------------------------------------------------- the summer smoother's registrations
+def _registration_job(args: tuple, res_m: float) -> tuple:
+    """In the map worker: ``frame_registrations`` of one map frame."""
+    return frame_registrations(*args, res_m)
+
+
+def submit_registrations(worker: Worker, smoother: FlightSmoother, k: int, res_m: float) -> Job:
+    """Map frame ``k``'s registrations for the summer smoother, to the map worker."""
+    return worker.submit(_registration_job, smoother.registration_job(k), res_m)
+
+
+def collect_registrations(jobs: dict[int, Job]) -> dict[int, tuple]:
+    """Frame -> ``frame_registrations``' result of the registration jobs (``drain``)."""
+    frames = list(jobs)
+    return dict(zip(frames, drain([jobs[k] for k in frames], _registration_job), strict=True))
 
 
 # ---------------------------------------------------------------------- the map
