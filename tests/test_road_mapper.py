@@ -267,6 +267,19 @@ def test_build_trims_to_known_start_and_end(built):
     assert len(trimmed.widths) == len(trimmed.centerline) == len(trimmed.s)
 
 
+def test_with_config_rebuilds_the_same_frames_under_another_config(built):
+    import dataclasses
+
+    road_map, line, mapper = built
+    start, end = line[50, :2], line[-80, :2]
+    same = mapper.with_config(mapper.config).build(start=start, end=end)
+    np.testing.assert_array_equal(same.centerline, mapper.build(start=start, end=end).centerline)
+    other = mapper.with_config(dataclasses.replace(mapper.config, end_taper_m=0.0))
+    assert other.n_frames == mapper.n_frames and other.config.end_taper_m == 0.0
+    no_arc = other.build(start=start, end=end).centerline
+    assert no_arc.shape != same.centerline.shape or not np.array_equal(no_arc, same.centerline)
+
+
 def test_arc_end_replaces_a_drifting_end_with_the_circle():
     """A line on a 40 m circle whose last 2.5 m drift 0.8 m sideways (the cuts at a
     mask's rounded end): ``arc_end`` puts its last 3 m back on the circle."""

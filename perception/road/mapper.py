@@ -159,6 +159,13 @@ class RoadMapper:
         self._next_index = 0
         self.n_skipped = 0  # frames without a usable road
 
+    def with_config(self, config: MapperConfig) -> RoadMapper:
+        """A mapper of the same frames under another ``config`` (the frames are shared)."""
+        other = RoadMapper(config, self.world)
+        other._frames, other._next_index = self._frames, self._next_index
+        other.n_skipped = self.n_skipped
+        return other
+
     @property
     def n_frames(self) -> int:
         return len(self._frames)
