@@ -189,6 +189,21 @@ def test_a_cut_car_gets_its_front_from_the_cars_profile(true_deg, centre):
     assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
 
 
+def test_a_sliver_showing_its_last_metre_gets_its_front_from_the_profile():
+    """0.7 m of a car's high tail in from the left border (the rest out of the frame), the
+    network 170 deg off: two or three 0.25 m bins of its top say it is the tail, so the
+    heading turns round; a 1 m minimum (``profile_min_m``) would keep the network's."""
+    px_m = 60.0 / DEFAULT_REFINE.blob_length_m
+    centre = (0.7 * px_m - 30.0, 60.0)  # the car 60 px long, pointing right (+u)
+    h, depth, box = cut_case(0.0, centre)
+    net = math.radians(170.0)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
+    assert wrapped_deg(heading) < 1.0
+    one_metre = RefineConfig(profile_min_m=1.0)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), one_metre)
+    assert wrapped_deg(heading) > 179.0
+
+
 def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
     """Cut along its length, a car shows a strip of its side under the profile's width
     share: its heights are the flank's, so the network's front stays."""

@@ -38,7 +38,10 @@ class RefineConfig:
     # way round better by ``profile_margin_m`` [m mean absolute] or more
     profile_front: bool = True
     profile_bin_m: float = 0.25
-    profile_min_m: float = 1.0
+    # 0.5 m: the first two bins tell the tail (0.92-1.10 m) from the nose (0.66-0.80 m).
+    # On the val slivers sets (valsl_*, 1145 slivers) 133 taken the wrong way round against
+    # 144 with 1.0 m, no set worse; the cars a quarter in view the same (docs/DETECTOR.md)
+    profile_min_m: float = 0.5
     profile_window_m: float = 1.5  # [m] the tops compared lie this near the visible end
     # (the tail rises to the roof within it, the nose stays low; farther on, a car cut at
     # the border shows its roof shorter than it is)
