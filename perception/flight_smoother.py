@@ -11,10 +11,12 @@ over the seconds a spot stays in view.
 
 ``FlightSmoother`` keeps what it needs while the drone flies (``tick`` every camera tick:
 the dead-reckoned offset, ``map_filter.DeadReckoning``; ``add`` per map frame: its time,
-the camera pose the flight believed, its returns in the world at that pose) and, after the
-flight, ``solve`` finds per map frame k the correction c_k = (tx, ty, tz, d) into the map's
-frame (turned by d about the camera, then shifted: ``map_localise``'s offset convention),
-as one sparse weighted least-squares problem over three kinds of linear terms:
+the camera pose the flight believed, its returns in the world at that pose), registers
+each map frame to those before it (``frame_registrations``: the flight's map worker does
+it meanwhile, ``registration_job``) and, after the flight, ``solve`` finds per map frame k
+the correction c_k = (tx, ty, tz, d) into the map's frame (turned by d about the camera,
+then shifted: ``map_localise``'s offset convention), as one sparse weighted least-squares
+problem over three kinds of linear terms:
 
 - **the GNSS/INS error's model** (the sensor specification, ``SensorProfile``): per
   component a first-order Gauss-Markov process, c_0 ~ N(0, sigma^2) and

@@ -38,7 +38,7 @@ class MappingConfig:
     # A learned colour model whose sections stand in for the plane segmenter's where those
     # are off: too wide, or aside of the colour sections' line (a flush shoulder: depth
     # alone does not see the edge; perception/road/map_fill.py, docs/ROAD.md "Fill"). Run
-    # on the same map frames in the map worker (the camera renders colour on every frame);
+    # on the same map frames in the map worker (the camera renders colour on those frames);
     # "" = off (--set map_fill_model=). Used with map_segmenter "plane".
     map_fill_model: str = "models/road_segmenter_rgbd.onnx"
     map_every: int = 3  # [frames]
