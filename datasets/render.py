@@ -6,8 +6,9 @@ flat per-triangle tables (Lambert-shaded colour, texture gain, semantic id); onl
 ``t_hit`` and ``primitive_ids`` are read from Open3D. The car lives in its own small
 scene, built once in its body frame; its rows follow the static ones, and its rays are
 cast only inside the car's projected bounding box, keeping the nearer hit. Depth is
-always returned; ``outputs`` selects RGB and mask. Sensor noise: ``datasets/noise.py``;
-labels: ``datasets/labels.py``; in a child process: ``datasets/render_process.py``.
+always returned; ``outputs`` selects RGB and mask. Config and output names:
+``datasets/render_config.py``; sensor noise: ``datasets/noise.py``; labels:
+``datasets/labels.py``; in a child process: ``datasets/render_process.py``.
 
 Conventions (docs/ARCHITECTURE.md): depth is z-depth [m], float32, 0 = no return;
 ``create_rays_pinhole`` casts pixel (u, v) through K^-1 [u + 0.5, v + 0.5, 1] with a
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
@@ -28,96 +29,24 @@ from uavguide.angles import wrap_angle
 from uavguide.car import PRIUS, Car
 from uavguide.datasets.meshes import car_body_rows, car_mesh
 from uavguide.datasets.noise import (
-    NoiseConfig,
-    check,
     depth_noise,
     gauss_table,
     stereo_k,
     uniform_u8,
 )
+from uavguide.datasets.render_config import (  # noqa: F401 (re-exported)
+    IMAGES,
+    LOOKS,
+    OUTPUTS,
+    RenderConfig,
+    check_outputs,
+)
 from uavguide.datasets.texture import world_texture
 from uavguide.perception import camera
 from uavguide.rules import SEM_GROUND, SEM_ROAD
 
-LOOKS = ("summer", "winter")
-# "rgb_noise": the colour's sensor noise drawn from the frame's noise stream and dropped, the
-# colour not rendered. The stream then moves on as after an "rgb" frame: which frames of a
-# run render colour changes no frame's depth noise.
-IMAGES = ("depth", "rgb", "mask")
-OUTPUTS = IMAGES + ("rgb_noise",)
-
 _SKY_RGB = (0.62, 0.72, 0.86)  # colour of rays that hit nothing (rare looking down)
 _NEAR_M = 0.05  # [m] corners closer than this to the camera plane disable the car ray window
-
-
-@dataclass(frozen=True)
-class RenderConfig:
-    """Camera, look and noise of the rendered frames.
-
-    RGB = albedo * (ambient + (1 - ambient) * max(0, n . sun)) * (1 + texture * noise(p))
-    + sensor noise, where noise(p) is a value noise of the world hit point p (it sticks to
-    the ground as the camera moves) and the sensor noise is drawn per frame from the rng.
-    Winter: everything but the car is snow, white between ``snow_range`` with shading and
-    no texture; the car keeps its colour.
-    """
-
-    width: int = camera.DEFAULT_WIDTH  # [px]
-    height: int = camera.DEFAULT_HEIGHT  # [px]
-    hfov_deg: float = camera.DEFAULT_HFOV_DEG  # [deg]; other resolutions keep it
-    max_range_m: float = 100.0  # [m] depth past it is 0 (RGB and mask still see it)
-    look: str = "summer"
-    noise: NoiseConfig = field(default_factory=NoiseConfig)
-    sun_direction: tuple[float, float, float] = (0.35, 0.25, 0.90)  # towards the sun, world
-    ambient: float = 0.45  # share of light that does not depend on the normal
-    texture_amplitude: float = 0.25  # relative albedo modulation of the world texture
-    texture_cell_m: float = 0.04  # [m] finest texture cell (~a pixel at 20 m)
-    texture_seed: int = 0
-    rgb_noise_sigma: float = 2.0  # [8-bit levels] per-pixel, per-channel sensor noise
-    snow_range: tuple[float, float] = (0.92, 0.97)  # winter white, darkest and brightest
-    seed: int = 0  # rng used when render() gets none
-    # the car's body albedo (r, g, b) in [0, 1] (``uavguide.car.parse_paint``); None: the
-    # car's own (``Car.paint``). In the config, so a render process paints it too.
-    car_paint: tuple[float, float, float] | None = None
-
-    def __post_init__(self):
-        for name in ("width", "height"):
-            v = getattr(self, name)
-            check(isinstance(v, int) and v > 0, name, v, "a positive integer")
-        check(1.0 < self.hfov_deg < 179.0, "hfov_deg", self.hfov_deg, "in (1, 179)")
-        check(self.max_range_m > 0, "max_range_m", self.max_range_m, "> 0")
-        check(self.look in LOOKS, "look", self.look, f"one of {LOOKS}")
-        check(isinstance(self.noise, NoiseConfig), "noise", self.noise, "a NoiseConfig")
-        s = np.asarray(self.sun_direction, dtype=float)
-        check(
-            s.shape == (3,) and np.all(np.isfinite(s)) and s[2] > 0,
-            "sun_direction",
-            self.sun_direction,
-            "3 finite numbers pointing up (z > 0)",
-        )
-        check(0.0 <= self.ambient <= 1.0, "ambient", self.ambient, "in [0, 1]")
-        check(
-            0.0 <= self.texture_amplitude < 1.0,
-            "texture_amplitude",
-            self.texture_amplitude,
-            "in [0, 1)",
-        )
-        check(self.texture_cell_m > 0, "texture_cell_m", self.texture_cell_m, "> 0")
-        check(self.rgb_noise_sigma >= 0, "rgb_noise_sigma", self.rgb_noise_sigma, ">= 0")
-        snow = tuple(self.snow_range)
-        check(
-            len(snow) == 2 and 0.0 < snow[0] <= snow[1] <= 1.0,
-            "snow_range",
-            self.snow_range,
-            "(low, high) with 0 < low <= high <= 1",
-        )
-        if self.car_paint is not None:
-            p = np.asarray(self.car_paint, dtype=float)
-            check(p.shape == (3,) and bool(np.all((p >= 0) & (p <= 1))), "car_paint",
-                  self.car_paint, "None or (r, g, b) in [0, 1]")  # fmt: skip
-
-    @property
-    def intrinsics(self) -> camera.Intrinsics:
-        return camera.intrinsics_for(self.width, self.height, self.hfov_deg)
 
 
 @dataclass(frozen=True)
@@ -195,12 +124,6 @@ def _triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
     n = n / np.where(bad[:, None], 1.0, norm)
     n[bad] = (0.0, 0.0, 1.0)
     return n.astype(np.float32)
-
-
-def _check_outputs(outputs: tuple) -> None:
-    bad = [o for o in outputs if o not in OUTPUTS]
-    if bad:
-        raise ValueError(f"outputs: unknown {bad[0]!r}; valid: {list(OUTPUTS)}")
 
 
 def _as_rng(rng) -> np.random.Generator:
@@ -471,7 +394,7 @@ class Renderer:
         if not isinstance(b, int) or b < 1 or cfg.width % b or cfg.height % b:
             raise ValueError(f"binning: {b!r} must be a positive integer that divides the "
                              f"frame's {cfg.width}x{cfg.height}")  # fmt: skip
-        _check_outputs(outputs)
+        check_outputs(outputs)
         if window is not None or self.car is not None:
             raise ValueError("binning: whole frames, no car (window=None, set_car(None))")
         rng = self._rng if rng is None else _as_rng(rng)
@@ -532,7 +455,7 @@ class Renderer:
         """A frame from the scene's cast: the car (at its pose now), depth range, noise,
         mask and colour. ``cast`` is consumed (its arrays are written in place)."""
         outputs = tuple(outputs)
-        _check_outputs(outputs)
+        check_outputs(outputs)
         rng = self._rng if rng is None else _as_rng(rng)
         cfg = self.config
         T_world_cam, T_cam_world, K, window = self._view(cast.pose, cast.window)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import replace as _replace
 
 import numpy as np
@@ -58,7 +59,8 @@ class MapLocaliser:
         self.accepted = 0  # registrations fused
         self.fail_streak = 0  # failed (refused or gated out) in a row
         self.resets = 0  # restarts from fixes that agreed with each other, not the filter
-        self._gated: list[np.ndarray] = []  # innovations of the fixes gated out in a row
+        # innovations of the last fixes gated out in a row (as many as a restart looks at)
+        self._gated: deque[np.ndarray] = deque(maxlen=max(int(self.config.reset_after), 1))
         self.last: Registration | None = None
 
     @property
@@ -138,7 +140,7 @@ class MapLocaliser:
         if reg.accepted:
             reg = self._fuse(reg, lag)
         else:
-            self._gated = []  # a refused registration breaks the row
+            self._gated.clear()  # a refused registration breaks the row
         self.updates += 1
         self._count(reg)
         self.last = reg
@@ -164,7 +166,7 @@ class MapLocaliser:
             self.resets += 1
             self.P = np.diag(self._q)
             S = self.P + R
-        self._gated = []
+        self._gated.clear()
         G = self.P @ np.linalg.inv(S)
         self.x = self.x + G @ y
         self.x[3] = wrap_angle(self.x[3])
@@ -178,7 +180,7 @@ class MapLocaliser:
         n = int(self.config.reset_after)
         if n <= 0 or len(self._gated) < n:
             return False
-        y = np.array(self._gated[-n:])[:, :2]
+        y = np.array(self._gated)[:, :2]
         return bool(
             np.max(np.linalg.norm(y - y.mean(axis=0), axis=1)) <= self.config.reset_spread_m
         )

@@ -234,16 +234,17 @@ def colour_every(cfg: MappingConfig, models) -> int:
 
 
 def frame_outputs(k: int, every: int, cfg: MappingConfig, score_iou: bool) -> tuple:
-    """The outputs frame ``k`` renders (``datasets.render.OUTPUTS``): colour on every
+    """The outputs frame ``k`` renders (``datasets.render_config.OUTPUTS``): colour on every
     ``every``-th frame (``colour_every``) and on the bag's frames, the colour's noise
     drawn on the others (the depth noise stays that of a flight with colour on every
     frame); the mask where the IoU is scored."""
-    outputs = ("depth",)
-    if every == 1 or (every > 1 and (k % every == 0 or (cfg.bag and k % cfg.bag_every == 0))):
-        outputs += ("rgb",)
-    elif every > 1:
-        outputs += ("rgb_noise",)
-    return outputs + (("mask",) if score_iou else ())
+    if every == 0:
+        colour = ()
+    elif k % every == 0 or (cfg.bag and k % cfg.bag_every == 0):
+        colour = ("rgb",)
+    else:
+        colour = ("rgb_noise",)
+    return ("depth", *colour) + (("mask",) if score_iou else ())
 
 
 def fly(world, cfg: MappingConfig, segmenter=None, start_offset=(0.0, 0.0),
