@@ -6,6 +6,7 @@ so that they stay well under a minute on two shared cores.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -17,7 +18,12 @@ from uavguide.perception.road.map_file import load_map
 from uavguide.perception.terrain import load_terrain
 from uavguide.pipeline.mapping import cli
 from uavguide.pipeline.mapping.cli import run_mapping
-from uavguide.pipeline.mapping.config import MappingConfig, make_fill_segmenter, make_segmenter
+from uavguide.pipeline.mapping.config import (
+    MappingConfig,
+    make_fill_segmenter,
+    make_segmenter,
+    map_road_config,
+)
 from uavguide.pipeline.mapping.flight import TICK_PARTS, render_config
 from uavguide.pipeline.mapping.map_frames import (
     MapContext,
@@ -176,7 +182,8 @@ def test_map_backlog_is_split_between_the_worker_and_this_process(short_world):
 
     cfg = MappingConfig(progress=False, plot=False)  # with the fill (the default)
     renderer = Renderer(short_world, render_config(cfg))
-    here = make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)
+    mcfg = map_road_config(cfg)  # the map's segmenters: the edge test on
+    here = make_segmenter(mcfg, cfg.map_segmenter), make_fill_segmenter(mcfg)
     at = MapContext(100.0, np.zeros(2), 0.0)  # past the start clip
     args = []
     for s_m in np.arange(20.0, 130.0, 10.0):
@@ -278,3 +285,24 @@ def test_colour_segmenter_renders_colour_and_takes_no_end_cap():
         assert guidance_config(mixed, models).end_cap_m == mixed.guidance.end_cap_m
     finally:
         models[3].shutdown(wait=True)
+
+
+def test_the_map_edge_test_reaches_the_map_segmenters_only():
+    """``map_edge_max_angle_deg`` goes to the map's segmenters (``map_road_config``); the
+    flight's keep the road config's, so a map segmenter that differs only by it is not
+    the flight's own."""
+    from uavguide.pipeline.mapping.flight import _models
+
+    cfg = MappingConfig(segmenter="plane", map_segmenter="plane", map_fill_model="",
+                        map_async=False, map_edge_max_angle_deg=30.0)  # fmt: skip
+    assert map_road_config(cfg).road.edge_max_angle_deg == 30.0
+    assert cfg.road.edge_max_angle_deg == 0.0
+    flight_model, _, map_model, worker = _models(cfg)
+    assert flight_model.config.edge_max_angle_deg == 0.0
+    assert map_model is None and worker is not None  # the map frames go to the worker
+    worker.shutdown(wait=True)
+    same = dataclasses.replace(cfg, map_edge_max_angle_deg=0.0)
+    flight_model, _, map_model, worker = _models(same)
+    assert map_model is flight_model and worker is None
+    with pytest.raises(ValueError, match="map_edge_max_angle_deg"):
+        MappingConfig(map_edge_max_angle_deg=90.0)

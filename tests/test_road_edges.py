@@ -64,3 +64,42 @@ def test_an_empty_mask_has_no_edges():
     seg.mask = np.zeros((H, W), bool)
     add_edges(seg, K, None, **STEPS)
     assert not seg.ok and seg.reason == REASON_NO_EDGES and len(seg.center_px) == 0
+
+
+def ending_band_segmentation(end_v=70.0, end_slope=0.6, half_px=50.0) -> RoadSegmentation:
+    """A vertical road band (u in W/2 +- ``half_px``) from the image's bottom up to an end
+    edge across it at a slant: v = ``end_v`` + ``end_slope`` (u - W/2) (a road that ends
+    as it turns, seen from above), on the plane z = Z."""
+    vv, uu = np.mgrid[0:H, 0:W] + 0.5
+    mask = (np.abs(uu - W / 2) <= half_px) & (vv >= end_v + end_slope * (uu - W / 2))
+    plane = np.array([0.0, 0.0, -1.0, Z])
+    height = np.zeros((H, W), np.float32)
+    return RoadSegmentation(True, REASON_OK, mask, height, tuple(plane), RoadSurface.flat(plane))
+
+
+def test_the_edge_test_drops_the_cuts_into_a_road_end():
+    plain, tested = ending_band_segmentation(), ending_band_segmentation()
+    add_edges(plain, K, None, **STEPS)
+    add_edges(tested, K, None, **STEPS, edge_max_angle_deg=30.0)
+    off_plain = np.abs(plain.center_px[:, 0] - W / 2)  # [px] off the band's centre line
+    off_tested = np.abs(tested.center_px[:, 0] - W / 2)
+    # without the test the traced chain turns into the slanted end: cuts across the
+    # road's end, their midpoints far aside of the centre line
+    assert off_plain.max() > 10.0
+    assert off_tested.max() < 2.0  # with it, the cuts left are the road's own, up to
+    # where the end edge begins (its far corner at v = 70 + 0.6 * 50 = 100)
+    assert 100.0 <= tested.center_px[:, 1].min() < 100.0 + STEPS["edge_step_px"] * 3
+
+
+def test_the_edge_test_keeps_a_whole_band():
+    plain, tested = band_segmentation(), band_segmentation()
+    add_edges(plain, K, None, **STEPS)
+    add_edges(tested, K, None, **STEPS, edge_max_angle_deg=30.0)
+    # every cut away from the image border stays, the same
+    left, right = plain.edges_px
+    pts = np.concatenate([left, right])
+    margin = np.minimum.reduce([pts[:, 0], W - pts[:, 0], pts[:, 1], H - pts[:, 1]])
+    inner = (margin[: len(left)] > 5.0) & (margin[len(left) :] > 5.0)
+    kept = {tuple(p) for p in tested.center_px}
+    assert all(tuple(p) in kept for p in plain.center_px[inner])
+    assert inner.sum() >= len(plain.center_px) - 2

@@ -8,7 +8,9 @@ image centre the road is traced outwards run by run (overlap with the previous s
 so a hairpin's other arm is not taken), then every section is re-cut perpendicular to
 the local direction of the traced centre chain. The first and last mask pixels of each
 cut give the left and right edges (sub-pixel: where the bilinearly sampled mask crosses
-0.5); cuts that reach the image border are dropped. Edge pixels are back-projected onto
+0.5); cuts that reach the image border are dropped, and with ``edge_max_angle_deg`` those
+whose edge the mask's boundary meets far from square (a cut that runs into a road's end
+edge, or along a ragged one). Edge pixels are back-projected onto
 the road surface (not the noisy depth), then moved to the world with ``T_world_cam``.
 Continuous pixel (u, v) coordinates put pixel centres at (u + 0.5, v + 0.5).
 """
@@ -34,6 +36,7 @@ def add_edges(
     trace_step_px: float,
     edge_step_px: float,
     tangent_halfwin: int,
+    edge_max_angle_deg: float = 0.0,
 ) -> None:
     """Fill ``seg``'s edges, centre and direction from its mask and surface (in place):
     trace the mask's centre chain, cut it perpendicular, intersect the cuts' ends
@@ -42,13 +45,18 @@ def add_edges(
 
     ``trace_step_px``: spacing of the coarse sections that trace the road; ``edge_step_px``:
     spacing of the final cross sections; ``tangent_halfwin``: centre-chain neighbours
-    each side for the local direction (``RoadPlaneConfig``'s fields of these names)."""
-    _add_edges(seg, K, T, trace_step_px, edge_step_px, tangent_halfwin)
+    each side for the local direction; ``edge_max_angle_deg``: a cut is dropped where the
+    mask's boundary normal at either edge lies more than this off the cut (0: no test)
+    (``RoadPlaneConfig``'s fields of these names)."""
+    _add_edges(seg, K, T, trace_step_px, edge_step_px, tangent_halfwin, edge_max_angle_deg)
     if len(seg.center_px) == 0:
         seg.ok, seg.reason = False, REASON_NO_EDGES
 
 
-def _add_edges(seg, K, T, trace_step_px, edge_step_px, tangent_halfwin) -> None:
+EDGE_NORMAL_SIGMA_PX = 1.5  # [px] the mask's blur before its gradient (``edge_max_angle_deg``)
+
+
+def _add_edges(seg, K, T, trace_step_px, edge_step_px, tangent_halfwin, max_angle_deg) -> None:
     e1 = _principal_direction(seg.mask)
     if e1 is None:
         return
@@ -58,7 +66,8 @@ def _add_edges(seg, K, T, trace_step_px, edge_step_px, tangent_halfwin) -> None:
         return
     chain = _extend(_resample(chain, edge_step_px), trace_step_px, edge_step_px)
     reach = longest + 2 * trace_step_px  # cuts need not be longer than the runs [px]
-    left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, tangent_halfwin, reach)
+    left_px, right_px = _cut_perpendicular(seg.mask, chain, e1, tangent_halfwin, reach,
+                                           max_angle_deg)  # fmt: skip
     lc, ok_l = _on_surface(left_px, K, seg.surface)
     rc, ok_r = _on_surface(right_px, K, seg.surface)
     ok = ok_l & ok_r
@@ -180,12 +189,15 @@ def _extend(chain: np.ndarray, length: float, step: float) -> np.ndarray:
     return np.concatenate([chain[0] + k[::-1] * t0, chain, chain[-1] + k * t1])
 
 
-def _cut_perpendicular(mask, centres, e1, halfwin, reach=None):
+def _cut_perpendicular(mask, centres, e1, halfwin, reach=None, max_angle_deg: float = 0.0):
     """Cut the mask perpendicular to the local chain direction at each centre (S, 2).
 
     Along each cut, the mask is sampled bilinearly (1 px steps) outwards both ways; the
     edge is where it crosses 0.5, linearly interpolated (sub-pixel for straight edges).
-    Cuts whose edge is outside the image or that miss the road are dropped.
+    Cuts whose edge is outside the image or that miss the road are dropped, and with
+    ``max_angle_deg`` > 0 those where the boundary's normal (the gradient of the mask,
+    smoothed) at either edge lies more than that off the cut: near a road's end the
+    traced chain turns into the end edge and its cuts run across the road's end.
     Returns left, right (M, 2) [px], left as seen facing along the chain.
     """
     h, w = mask.shape
@@ -201,6 +213,11 @@ def _cut_perpendicular(mask, centres, e1, halfwin, reach=None):
     R = int(math.hypot(w, h)) + 2 if reach is None else int(min(reach, math.hypot(w, h))) + 2
     r = np.arange(0, R, dtype=float)
     mf = mask.astype(np.float32)
+    grad = None
+    if max_angle_deg > 0:
+        sm = cv2.GaussianBlur(mf, (0, 0), EDGE_NORMAL_SIGMA_PX)
+        grad = (cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3))
+        min_cos = math.cos(math.radians(max_angle_deg))
     rows = np.arange(n)
     out = []
     for sign in (1.0, -1.0):
@@ -214,7 +231,12 @@ def _cut_perpendicular(mask, centres, e1, halfwin, reach=None):
         v0, v1 = vals[rows, j - 1], vals[rows, j]
         frac = np.clip((v0 - 0.5) / np.maximum(v0 - v1, 1e-6), 0.0, 1.0)
         edge = (j - 1) + frac  # [px] from the centre
-        out.append((centres + sign * edge[:, None] * left_n, good))
+        at = centres + sign * edge[:, None] * left_n
+        if grad is not None:  # the boundary's normal there, against the cut's direction
+            g = np.stack([_remap(gk, at[None], cv2.INTER_LINEAR)[0] for gk in grad], -1)
+            gn = np.linalg.norm(g, axis=1)
+            good &= (gn > 1e-3) & (np.abs((g * left_n).sum(1)) >= min_cos * gn)
+        out.append((at, good))
     (left, gl), (right, gr) = out
     good = gl & gr
     return left[good], right[good]

@@ -478,7 +478,8 @@ class RoadModelSegmenter:
         )
         if sections:  # the plane segmenter's cross sections, back-projection, no-edges test
             add_edges(seg, K, T, trace_step_px=c.trace_step_px, edge_step_px=c.edge_step_px,
-                      tangent_halfwin=c.tangent_halfwin)  # fmt: skip
+                      tangent_halfwin=c.tangent_halfwin,
+                      edge_max_angle_deg=c.edge_max_angle_deg)  # fmt: skip
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 

@@ -134,6 +134,10 @@ class RoadPlaneConfig:
     trace_step_px: float = 16.0  # spacing of the coarse sections that trace the road [px]
     edge_step_px: float = 6.0  # spacing of the final cross sections along the road [px]
     tangent_halfwin: int = 3  # centre-chain neighbours each side for the local direction
+    # a cut is dropped where the mask's boundary meets it more than this far off square
+    # (``edges.add_edges``; a cut into a road's end edge); 0 = no test. The map's sections
+    # take it from ``MappingConfig.map_edge_max_angle_deg``
+    edge_max_angle_deg: float = 0.0
 
     def __post_init__(self):
         if self.ransac_n < 3:
@@ -144,6 +148,9 @@ class RoadPlaneConfig:
             raise ValueError(f"center_window must be in (0, 1], got {self.center_window}")
         if min(self.normal_window_px, self.normal_step_px, self.normal_grid_width) < 1:
             raise ValueError("normal_window_px, normal_step_px, normal_grid_width must be >= 1")
+        if not 0.0 <= self.edge_max_angle_deg < 90.0:
+            a = self.edge_max_angle_deg
+            raise ValueError(f"edge_max_angle_deg must be in [0, 90) deg, got {a}")
         if self.edge_step_px <= 0 or self.trace_step_px <= 0:
             raise ValueError("edge_step_px and trace_step_px must be positive")
 
@@ -370,6 +377,7 @@ class RoadPlaneSegmenter:
                 trace_step_px=c.trace_step_px,
                 edge_step_px=c.edge_step_px,
                 tangent_halfwin=c.tangent_halfwin,
+                edge_max_angle_deg=c.edge_max_angle_deg,
             )
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg

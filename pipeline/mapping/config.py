@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from uavguide.control.drone import DroneLimits
@@ -57,6 +58,13 @@ class MappingConfig:
     section_tol_cells: float = 1.2  # [grid cells]
     start_clip_m: float = 30.0  # [m] flown within which sections behind the launch pad go
     end_margin_m: float = 0.5  # [m] sections farther past the recognised end go; < 0 off
+    # the map's segmenters drop cuts whose edge the mask's boundary meets more than this
+    # far off square (``RoadPlaneConfig.edge_max_angle_deg``; the flight's own keep
+    # ``road``'s); 0 = no test. Near a road's end the traced chain turns into the end edge
+    # and its cuts there run across the road's end, their midpoints 1-3 m aside; 30 drops
+    # them, but the maps' last metres are then the arc's alone and the dev worlds' ends
+    # come out no better on the whole (docs/ROAD.md "The road's end")
+    map_edge_max_angle_deg: float = 0.0
     # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
     # depth in a height grid of this cell size, what the winter drone registers to
     terrain_res_m: float = 0.5  # [m]
@@ -123,6 +131,8 @@ class MappingConfig:
         need(self.max_time_s > 0, "max_time_s", "must be > 0")
         need(0 < self.hfov_deg < 180, "hfov_deg", "must be in (0, 180) deg")
         need(self.seed >= 0, "seed", "must be an integer >= 0")
+        need(0.0 <= self.map_edge_max_angle_deg < 90.0, "map_edge_max_angle_deg",
+             "must be in [0, 90) deg (0: no test)")  # fmt: skip
         for name in ("iou_every", "section_tol_cells", "start_clip_m"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
 
@@ -138,6 +148,13 @@ def make_segmenter(cfg: MappingConfig, name: str | None = None):
         return RoadModelSegmenter(cfg.learned_model, plane_config=cfg.road)
     except (OSError, ValueError) as e:
         raise RuntimeError(f"segmenter 'learned': {e} (set learned_model=...)") from e
+
+
+def map_road_config(cfg: MappingConfig) -> MappingConfig:
+    """``cfg`` whose road config has the map sections' edge test (``map_edge_max_angle_deg``):
+    the map's segmenters are made from it, the flight's from ``cfg`` itself."""
+    road = dataclasses.replace(cfg.road, edge_max_angle_deg=cfg.map_edge_max_angle_deg)
+    return dataclasses.replace(cfg, road=road)
 
 
 def uses_fill(cfg: MappingConfig) -> bool:

@@ -199,11 +199,13 @@ def _act_on(seen, t, xy_est, yaw_est, guidance, models, K, cfg, kept: MapInputs,
 
 def _models(cfg: MappingConfig, segmenter=None):
     """(flight segmenter, end segmenter, map segmenter or None, map worker or None). The
-    map segmenter is the flight's when they are the same, else the worker's."""
+    map segmenter is the flight's when they are the same (and cut the same,
+    ``map_road_config``), else the worker's."""
     seg_model = segmenter if segmenter is not None else make_segmenter(cfg)
     end_model = (seg_model if cfg.end_segmenter == cfg.segmenter
                  else make_segmenter(cfg, cfg.end_segmenter))  # fmt: skip
-    if cfg.map_segmenter == cfg.segmenter and not uses_fill(cfg):
+    same_sections = cfg.map_edge_max_angle_deg == cfg.road.edge_max_angle_deg
+    if cfg.map_segmenter == cfg.segmenter and not uses_fill(cfg) and same_sections:
         return seg_model, end_model, seg_model, None
     return seg_model, end_model, None, start_map_worker(cfg)
 

@@ -26,7 +26,12 @@ import numpy as np
 from uavguide.perception import camera
 from uavguide.perception.flight_smoother import FlightSmoother, frame_registrations
 from uavguide.perception.road.centreline import mask_ridge, section_on_axis
-from uavguide.pipeline.mapping.config import MappingConfig, make_fill_segmenter, make_segmenter
+from uavguide.pipeline.mapping.config import (
+    MappingConfig,
+    make_fill_segmenter,
+    make_segmenter,
+    map_road_config,
+)
 from uavguide.pipeline.runtime import Job, Worker, drain
 
 
@@ -148,12 +153,13 @@ _WORKER: dict = {}  # in the map worker: its segmenter and config
 
 def _worker_start(cfg: MappingConfig) -> None:
     """The map worker's start: OpenCV on one thread (two processes keep both cores busy)
-    and its own map segmenter."""
+    and its own map segmenters (``map_road_config``)."""
     import cv2
 
     cv2.setNumThreads(1)
-    _WORKER["model"] = make_segmenter(cfg, cfg.map_segmenter)
-    _WORKER["fill"] = make_fill_segmenter(cfg)
+    mcfg = map_road_config(cfg)
+    _WORKER["model"] = make_segmenter(mcfg, cfg.map_segmenter)
+    _WORKER["fill"] = make_fill_segmenter(mcfg)
     _WORKER["cfg"] = cfg
 
 
@@ -183,7 +189,8 @@ def collect_map_frames(observations: list, worker_cpu: list, cfg: MappingConfig)
 
     def here(depth, K, T_est, at, rgb):
         if not models:
-            models.extend((make_segmenter(cfg, cfg.map_segmenter), make_fill_segmenter(cfg)))
+            mcfg = map_road_config(cfg)
+            models.extend((make_segmenter(mcfg, cfg.map_segmenter), make_fill_segmenter(mcfg)))
         cpu: list[float] = []
         return map_sections(models[0], depth, K, T_est, at, cfg, cpu, rgb, models[1]), cpu[0]
 
