@@ -1,7 +1,8 @@
 """The map's ends against the mapper's end settings (docs/SENSING.md, "What falls short").
 
     .venv/bin/python scripts/map_end_study.py --worlds seed:21 seed:22 ... \
-        [--sensors gnss] [--seed 0] [--variant end_taper_m=0 --variant end_fit_m=10 ...]
+        [--sensors gnss] [--seed 0] [--variant end_taper_m=0 --variant end_fit_m=10 ...] \
+        [--set map_edge_max_angle_deg=30] [--sections]
 
 Flies the mapping flight over each world once (the mission's mapping config with
 ``--sensors``), then rebuilds its map from the same map frames under each variant's
@@ -96,6 +97,8 @@ def main(argv=None) -> None:
     p.add_argument("--worlds", nargs="+", required=True)
     p.add_argument("--sensors", default="gnss")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="mapping config overrides for the flights (repeatable)")  # fmt: skip
     p.add_argument("--variant", action="append", default=[],
                    help="MapperConfig overrides, comma-separated (repeatable)")  # fmt: skip
     p.add_argument("--good-m", type=float, default=0.15)
@@ -103,8 +106,9 @@ def main(argv=None) -> None:
                    help="the section midpoints' offsets by distance before the end")  # fmt: skip
     args = p.parse_args(argv)
     variants = ["", *args.variant]
-    cfg = mapping_config([f"sensors.profile={args.sensors}", f"sensors.seed={args.seed}",
-                          f"seed={args.seed}", "progress=false", "plot=false"])  # fmt: skip
+    base = [f"sensors.profile={args.sensors}", f"sensors.seed={args.seed}", f"seed={args.seed}",
+            "progress=false", "plot=false"]  # fmt: skip
+    cfg = mapping_config([*base, *args.set])
     scores: dict[str, list[float]] = {v: [] for v in variants}
     for name in args.worlds:
         world = load_world(name)
