@@ -1,0 +1,178 @@
+"""The road's end edge in a road mask, and a map line joined to the end it gives.
+
+    from uavguide.perception.road.end_edge import end_edge, road_end, join_end
+    edge = end_edge(seg, K)             # EndEdge in the camera frame, or None
+    end = road_end([(p, d, e.length_m, e.width_m), ...], near_xy)   # world xy, robust
+    line = join_end(centerline, *end[:2])                # the line's last metres to it
+
+A road's mask ends in an edge across the road. Where the traced centre chain runs into
+it, the cuts there run across the road's end (``edges.py``), but the edge itself is a
+measurement of the end: its midpoint is the end point, its normal the road's direction
+there, whether the road ends straight or in a bend. ``end_edge`` finds it among the
+mask's boundary points ahead of the chain's far end: a RANSAC line of boundary points
+whose outward normals (the smoothed mask's gradient) face along it, across the chain's
+direction. ``road_end`` takes the edges that frames near an end estimate saw whole (as
+long as the road is wide) and gives their median point and mean direction; ``join_end``
+replaces a line's last metres before that point by a cubic Hermite curve from the line
+(its tangent) to the point (the end's direction).
+
+Measured (docs/SENSING.md, "What falls short"): on frames rendered before the true ends
+of twelve dev worlds, the whole edges give the end within 0.04 m along and across
+(medians) and its direction within 0.8 deg (``scripts/end_edge_study.py``). Not used by
+the mapping flight yet.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from uavguide.perception import camera
+
+NEAR_M = 7.0  # [m] boundary points this near the chain's far end are candidates ...
+BEHIND_M = 4.0  # ... unless farther than this behind it along the chain (farther back,
+# a side's boundary outnumbers the end edge's points; an edge so slanted that its far
+# corner lies farther back is cut short there, and its midpoint moves toward the other)
+INLIER_M = 0.15  # [m] a boundary point this near the line is on it ...
+NORMAL_DEG = 30.0  # ... when its outward normal lies within this of the line's
+ACROSS_DEG = 70.0  # the line's normal within this of the chain's direction (an edge across)
+TRIALS = 300  # RANSAC pairs (a fixed seed: the same edge for the same mask)
+MIN_POINTS = 10
+BLUR_PX = 1.5  # [px] the mask's blur before its gradient
+
+
+@dataclass(frozen=True)
+class EndEdge:
+    """A mask's end edge in the camera frame (on the road surface)."""
+
+    point: np.ndarray  # (3,) the edge's midpoint [m]
+    direction: np.ndarray  # (3,) unit: the edge's normal, out of the road (its direction)
+    length_m: float  # the edge's length between its outermost points
+    width_m: float  # the median width of the frame's cross sections (nan without any)
+
+
+def _boundary(seg, K: np.ndarray):
+    """The mask's boundary just outside it, off the image border: camera points (B, 3) on
+    the road surface and unit outward normals (B, 3) along that surface."""
+    m = seg.mask.astype(np.uint8)
+    smooth = cv2.GaussianBlur(m.astype(np.float32), (0, 0), BLUR_PX)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1)
+    ring = (cv2.dilate(m, np.ones((3, 3), np.uint8)) - m) > 0
+    ring[:3, :] = ring[-3:, :] = False
+    ring[:, :3] = ring[:, -3:] = False
+    vv, uu = np.nonzero(ring)
+    out = -np.stack([gx[vv, uu], gy[vv, uu]], 1)  # the mask falls outward
+    out /= np.linalg.norm(out, axis=1)[:, None] + 1e-9
+    u, v = uu + 0.5, vv + 0.5
+    p, ok = seg.surface.intersect(camera.pixel_to_camera(u, v, 1.0, K))
+    q, ok_q = seg.surface.intersect(
+        camera.pixel_to_camera(u + 2.0 * out[:, 0], v + 2.0 * out[:, 1], 1.0, K)
+    )
+    ok &= ok_q
+    normals = q[ok] - p[ok]
+    return p[ok], normals / (np.linalg.norm(normals, axis=1)[:, None] + 1e-9)
+
+
+def end_edge(seg, K: np.ndarray) -> EndEdge | None:
+    """The end edge of ``seg``'s mask (a ``RoadSegmentation`` with its cross sections and
+    surface) ahead of its centre chain, in the camera frame; None where there is none."""
+    if not seg.ok or seg.surface is None or len(seg.center_cam) < 6:
+        return None
+    centres = seg.center_cam
+    c = centres - centres.mean(0)
+    fwd = np.linalg.eigh(c.T @ c)[1][:, 2]  # the chain's direction (3,)
+    if (centres[-1] - centres[0]) @ fwd < 0:
+        fwd = -fwd
+    far = centres[int(np.argmax(centres @ fwd))]
+    pts, normals = _boundary(seg, K)
+    near = ((pts - far) @ fwd > -BEHIND_M) & (np.linalg.norm(pts - far, axis=1) < NEAR_M)
+    pts, normals = pts[near], normals[near]
+    if len(pts) < MIN_POINTS:
+        return None
+    plane_normal = np.asarray(seg.plane[:3], float)  # the road's normal (camera frame)
+    rng = np.random.default_rng(0)
+    best = None
+    for _ in range(TRIALS):
+        i, j = rng.choice(len(pts), 2, replace=False)
+        d = pts[j] - pts[i]
+        if np.linalg.norm(d) < 1.0:
+            continue
+        d /= np.linalg.norm(d)
+        n = np.cross(plane_normal, d)  # across the line, in the road's plane
+        n /= max(float(np.linalg.norm(n)), 1e-9)
+        n = n if n @ fwd > 0 else -n
+        if n @ fwd < math.cos(math.radians(ACROSS_DEG)):
+            continue
+        on = (np.abs((pts - pts[i]) @ n) < INLIER_M) & (
+            normals @ n > math.cos(math.radians(NORMAL_DEG))
+        )
+        if best is None or on.sum() > best.sum():
+            best = on
+    if best is None or best.sum() < MIN_POINTS:
+        return None
+    x = pts[best]
+    mu = x.mean(0)
+    along = np.linalg.svd(x - mu)[2][0]
+    n = np.cross(plane_normal, along)
+    n /= max(float(np.linalg.norm(n)), 1e-9)
+    n = n if n @ fwd > 0 else -n
+    t = (x - mu) @ along
+    width = float(np.median(seg.widths)) if len(seg.widths) else math.nan
+    return EndEdge(mu + 0.5 * (t.min() + t.max()) * along, n, float(np.ptp(t)), width)
+
+
+def road_end(edges, near_xy, near_m: float = 6.0, min_share: float = 0.75,
+             max_share: float = 1.3):  # fmt: skip
+    """(point (2,), unit direction (2,), count) of the road's end from world end edges
+    ``edges`` [(point xy, direction xy, length [m], width [m]), ...]: those within
+    ``near_m`` of ``near_xy`` (an end estimate) seen whole (length within ``min_share``
+    to ``max_share`` of the width; a frame's border cuts the others, or another boundary
+    lines up with them), their median point and mean direction; None with fewer than 2."""
+    near_xy = np.asarray(near_xy, float)[:2]
+    whole = [(np.asarray(p, float)[:2], np.asarray(d, float)[:2]) for p, d, length, width in edges
+             if np.linalg.norm(np.asarray(p, float)[:2] - near_xy) < near_m
+             and min_share * width <= length <= max_share * width]  # fmt: skip
+    if len(whole) < 2:
+        return None
+    d = np.mean([d for _, d in whole], axis=0)
+    d /= max(float(np.linalg.norm(d)), 1e-9)
+    return np.median([p for p, _ in whole], axis=0), d, len(whole)
+
+
+def join_end(centerline: np.ndarray, point, direction, length_m: float = 6.0,
+             step_m: float = 0.1) -> np.ndarray:  # fmt: skip
+    """``centerline`` (N, 3) with its last ``length_m`` before the foot of ``point`` (xy)
+    replaced by a cubic Hermite curve from the line (its position and tangent there) to
+    ``point`` along ``direction`` (unit xy), at the line's height there; unchanged when
+    the line is shorter than that."""
+    line = np.asarray(centerline, float)
+    xy = line[:, :2]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    end = np.asarray(point, float)[:2]
+    seg = xy[1:] - xy[:-1]
+    t = np.clip(((end - xy[:-1]) * seg).sum(1) / np.maximum((seg**2).sum(1), 1e-12), 0.0, 1.0)
+    i = int(np.argmin(np.linalg.norm(xy[:-1] + t[:, None] * seg - end, axis=1)))
+    s_end = s[i] + t[i] * (s[i + 1] - s[i])
+    if i == len(line) - 2 and t[i] >= 1.0:  # beyond the line: along its last tangent
+        tan = seg[-1] / max(float(np.linalg.norm(seg[-1])), 1e-9)
+        s_end = s[-1] + max(0.0, float((end - xy[-1]) @ tan))
+    s0 = s_end - length_m
+    if s0 < 1.0:
+        return line
+    p0 = np.array([np.interp(s0, s, line[:, k]) for k in range(3)])
+    back = np.array([np.interp(s0 - 1.0, s, line[:, k]) for k in range(2)])
+    t0 = (p0[:2] - back) / max(float(np.linalg.norm(p0[:2] - back)), 1e-9)
+    d = np.asarray(direction, float)[:2]
+    d = d / max(float(np.linalg.norm(d)), 1e-9)
+    chord = float(np.linalg.norm(end - p0[:2]))
+    u = np.linspace(0.0, 1.0, max(4, int(math.ceil(chord / step_m)) + 1))[1:, None]
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    curve = h00 * p0[:2] + h10 * chord * t0 + h01 * end + h11 * chord * d
+    k0 = int(np.searchsorted(s, s0, side="right"))
+    tail = np.column_stack([curve, np.full(len(curve), p0[2])])
+    return np.vstack([line[:k0], p0[None], tail])
