@@ -300,3 +300,26 @@ def test_arc_end_replaces_a_drifting_end_with_the_circle():
     short = bent[:20]  # shorter than taper + fit: unchanged
     same, _ = arc_end(short, np.full(20, 7.0), short[-1, :2], 3.0, 10.0)
     np.testing.assert_array_equal(same, short)
+
+
+def test_build_joins_the_line_to_a_measured_end(built):
+    """``build(end_edge=(point, direction))``: the line's last ``end_join_m`` before the
+    point become a curve that ends there along the direction; the rest stays."""
+    _, line, mapper = built
+    start, end = line[50, :2], line[-80, :2]
+    plain = mapper.build(start=start, end=end)
+    tan = plain.centerline[-1, :2] - plain.centerline[-3, :2]
+    tan /= np.linalg.norm(tan)
+    left = np.array([-tan[1], tan[0]])
+    a = math.radians(8.0)
+    d = math.cos(a) * tan + math.sin(a) * left
+    point = plain.centerline[-1, :2] + 0.4 * left  # the measured end, 0.4 m aside
+    joined = mapper.build(start=start, end=end, end_edge=(point, d))
+    assert np.linalg.norm(joined.centerline[-1, :2] - point) < 1e-6
+    last = joined.centerline[-1, :2] - joined.centerline[-2, :2]
+    assert math.degrees(math.acos(last @ d / np.linalg.norm(last))) < 2.0
+    cut = plain.s[-1] - mapper.config.end_join_m - 0.5
+    n = int(np.searchsorted(plain.s, cut))
+    np.testing.assert_allclose(joined.centerline[:n], plain.centerline[:n], atol=1e-9)
+    assert np.allclose(np.diff(joined.s)[:-1], 0.5, atol=1e-6)
+    assert len(joined.widths) == len(joined.centerline) == len(joined.s)

@@ -18,8 +18,8 @@ replaces a line's last metres before that point by a cubic Hermite curve from th
 
 Measured (docs/SENSING.md, "What falls short"): on frames rendered before the true ends
 of twelve dev worlds, the whole edges give the end within 0.04 m along and across
-(medians) and its direction within 0.8 deg (``scripts/end_edge_study.py``). Not used by
-the mapping flight yet.
+(medians) and its direction within 0.8 deg (``scripts/end_edge_study.py``). The mapping
+flight's map takes its end from them with ``MappingConfig.map_end_edge`` (off by default).
 """
 
 from __future__ import annotations
@@ -176,3 +176,15 @@ def join_end(centerline: np.ndarray, point, direction, length_m: float = 6.0,
     k0 = int(np.searchsorted(s, s0, side="right"))
     tail = np.column_stack([curve, np.full(len(curve), p0[2])])
     return np.vstack([line[:k0], p0[None], tail])
+
+
+def join_end_widths(line: np.ndarray, widths: np.ndarray, point, direction,
+                    length_m: float = 6.0):  # fmt: skip
+    """``join_end`` of ``line`` (N, 3) with its ``widths`` (N,) carried along it (the
+    curve's points take the widths at their arc length, the last one's beyond)."""
+    joined = join_end(line, point, direction, length_m)
+    if joined is line:
+        return line, widths
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1))])
+    new = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(joined[:, :2], axis=0), axis=1))])
+    return joined, np.interp(np.minimum(new, arc[-1]), arc, widths)

@@ -57,6 +57,7 @@ from scipy.ndimage import median_filter
 from uavguide.perception import camera
 
 from ..numeric import run_medians
+from .end_edge import join_end_widths
 from .map_file import RoadMap
 from .map_fill import fill_frame
 
@@ -96,6 +97,9 @@ class MapperConfig:
     # the last point; with 5 m 0.31 / 0.32 m).
     end_taper_m: float = 3.0
     end_fit_m: float = 5.0
+    # with a measured end (``build(end_edge=...)``, the colour mask's end edge) the line's
+    # last this many metres before it are a curve to it (``end_edge.join_end``)
+    end_join_m: float = 6.0
     # Fill (``map_fill.py``; frames added with ``fill=``): sections off the median width by
     # more than ``fill_tol_m``, or whose midpoint lies more than ``fill_agree_m`` from the
     # fill's nearest, give way to the fill segmenter's farther than ``fill_gap_m`` from
@@ -203,9 +207,11 @@ class RoadMapper:
         return len(width)
 
     # ------------------------------------------------------------------ build
-    def build(self, start=None, end=None) -> RoadMap:
+    def build(self, start=None, end=None, end_edge=None) -> RoadMap:
         """Stitch, clean and fit all observations (see the module docstring).
 
+        ``end_edge``: (point xy, direction xy) of the road's end measured by its end edge
+        (``end_edge.road_end``): the line is joined to it over its last ``end_join_m``.
         ``start`` / ``end``: optional xy [m] where the road is known to begin / end, e.g.
         the drone's position at take-off above the road's start (the drone's own pose,
         not ground truth). The line is cut at their feet on it, so ground beyond a road
@@ -271,6 +277,9 @@ class RoadMapper:
             centerline, widths, curve.s_range, narrow_pts, narrow_s, w_med
         )
         centerline, widths = _cut_ends(centerline, widths, start, end, c)
+        if end_edge is not None:  # the line's last metres joined to the measured end
+            centerline, widths = join_end_widths(centerline, widths, *end_edge[:2],
+                                                 c.end_join_m)  # fmt: skip
         centerline, widths, s_out = _even(centerline, widths, c.spacing_m)
         width = float(np.median(wid[keep]))
         stats = {

@@ -65,6 +65,12 @@ class MappingConfig:
     # them, but the maps' last metres are then the arc's alone and the dev worlds' ends
     # come out no better on the whole (docs/SENSING.md, "What falls short")
     map_edge_max_angle_deg: float = 0.0
+    # the map's end from the colour mask's end edge: the fill model's frames that see it
+    # whole near the flight's end estimate give the end point and direction, and the
+    # line's last ``mapper.end_join_m`` are joined to them (perception/road/end_edge.py;
+    # needs the fill). Off: on 32 dev flights the ends within 0.5 m go 24 -> 30, but the
+    # missions are not yet measured with it (docs/SENSING.md, "What falls short")
+    map_end_edge: bool = False
     # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
     # depth in a height grid of this cell size, what the winter drone registers to
     terrain_res_m: float = 0.5  # [m]

@@ -68,6 +68,7 @@ from uavguide.pipeline.mapping.map_frames import (
     start_map_worker,
     submit_map_frame,
     submit_registrations,
+    world_end_edges,
 )
 from uavguide.pipeline.mapping.metrics import FLIGHT_COLUMNS, iou
 from uavguide.pipeline.report import warm_pyplot
@@ -387,6 +388,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         if end_point is not None:
             end_point = (smoothed.point(end_point[0], t), smoothed.direction(end_point[1], t))
     mapper = _mapper(world, cfg, kept.observations, end_point)
+    end_edges = world_end_edges(kept.observations) if cfg.map_end_edge else None
     return {
         "mapper": mapper,
         "terrain": kept.terrain,
@@ -408,6 +410,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "launch_xy": launch_xy,
         "end_survey": dict(guidance.survey_result),
         "end_point": None if end_point is None else np.array(end_point[0], float),
+        "end_edges": end_edges,
         "path_length_m": guidance.path_length,
     }
 
@@ -435,7 +438,7 @@ def _mapper(world, cfg: MappingConfig, observations: list, end) -> RoadMapper:
     for sections, T, k_obs in observations:
         if sections is None:
             continue
-        road, fill = sections
+        road, fill = sections.road, sections.fill
         if road is not None:
             road, n = clip_beyond_end(road, T, end, cfg)
             n_clipped += n

@@ -26,6 +26,7 @@ import numpy as np
 from uavguide.perception import camera
 from uavguide.perception.flight_smoother import FlightSmoother, frame_registrations
 from uavguide.perception.road.centreline import mask_ridge, section_on_axis
+from uavguide.perception.road.end_edge import end_edge, road_end
 from uavguide.pipeline.mapping.config import (
     MappingConfig,
     make_fill_segmenter,
@@ -37,10 +38,12 @@ from uavguide.pipeline.runtime import Job, Worker, drain
 
 class MapSections(NamedTuple):
     """One map frame's mappable sections (segmentations without images, or None): the
-    map segmenter's and the fill model's (None without one)."""
+    map segmenter's and the fill model's (None without one); with ``map_end_edge`` the
+    fill mask's end edge (``perception.road.end_edge.EndEdge``, camera frame) or None."""
 
     road: object
     fill: object = None
+    end_edge: object = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,21 +133,27 @@ def map_sections(map_model, depth, K, T_est, at: MapContext, cfg: MappingConfig,
     segmenter that takes it."""
     c0 = time.thread_time()
     try:
-        road = _sections(map_model, depth, K, T_est, at, cfg, rgb)
-        fill = None if fill_model is None else _sections(fill_model, depth, K, T_est, at,
-                                                         cfg, rgb)  # fmt: skip
-        return None if road is None and fill is None else MapSections(road, fill)
+        road, _ = _sections(map_model, depth, K, T_est, at, cfg, rgb)
+        fill, edge = (
+            (None, None)
+            if fill_model is None
+            else _sections(fill_model, depth, K, T_est, at, cfg, rgb, edge=cfg.map_end_edge)
+        )
+        return None if road is None and fill is None else MapSections(road, fill, edge)
     finally:
         if cpu is not None:
             cpu.append(time.thread_time() - c0)
 
 
-def _sections(model, depth, K, T_est, at: MapContext, cfg: MappingConfig, rgb):
+def _sections(model, depth, K, T_est, at: MapContext, cfg: MappingConfig, rgb,
+              edge: bool = False):  # fmt: skip
+    """(mappable sections without images or None, the mask's end edge or None)."""
     mseg = model.segment(depth, K, T_est, rgb=rgb)
     if not mseg.ok:
-        return None
+        return None, None
     ridge = mask_ridge(mseg.mask, mseg.plane[3], K, cfg.view)[1]
-    return slim(mappable(mseg, ridge, T_est, at, cfg))
+    found = end_edge(mseg, K) if edge else None
+    return slim(mappable(mseg, ridge, T_est, at, cfg)), found
 
 
 # ---------------------------------------------------------------------- the map worker
@@ -218,10 +227,31 @@ def collect_registrations(jobs: dict[int, Job]) -> dict[int, tuple]:
 
 
 # ---------------------------------------------------------------------- the map
-def build_map(mapper, start_xy, end_xy):
+def build_map(mapper, start_xy, end_xy, end_edges=None):
     """``mapper.build`` cut at the launch pad (the drone took off above the road's start:
-    its own pose, not truth) and at the road end it recognised."""
-    return extend_to_start(mapper.build(start=start_xy, end=end_xy), start_xy)
+    its own pose, not truth) and at the road end it recognised; with ``end_edges``
+    (world (point, direction, length, width) of the map frames' end edges,
+    ``world_end_edges``) its last metres joined to the end they measure near it
+    (``end_edge.road_end``), where enough of them saw it whole."""
+    measured = None
+    if end_edges and end_xy is not None:
+        measured = road_end(end_edges, end_xy)
+    return extend_to_start(mapper.build(start=start_xy, end=end_xy, end_edge=measured),
+                           start_xy)  # fmt: skip
+
+
+def world_end_edges(observations) -> list:
+    """The map frames' end edges (``MapSections.end_edge``) in the world of each frame's
+    pose: [(point xy, unit direction xy, length [m], width [m]), ...]."""
+    out = []
+    for sections, T, _ in observations:
+        edge = None if sections is None else sections.end_edge
+        if edge is None:
+            continue
+        p = camera.transform_points(T, edge.point[None])[0, :2]
+        d = (np.asarray(T)[:3, :3] @ edge.direction)[:2]
+        out.append((p, d / max(float(np.linalg.norm(d)), 1e-9), edge.length_m, edge.width_m))
+    return out
 
 
 def extend_to_start(road_map, start_xy, max_gap_m: float = 2.0):
