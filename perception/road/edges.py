@@ -53,7 +53,16 @@ def add_edges(
         seg.ok, seg.reason = False, REASON_NO_EDGES
 
 
-EDGE_NORMAL_SIGMA_PX = 1.5  # [px] the mask's blur before its gradient (``edge_max_angle_deg``)
+EDGE_NORMAL_SIGMA_PX = 1.5  # [px] the mask's blur before its gradient (``mask_gradient``)
+
+
+def mask_gradient(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d/du, d/dv) (H, W) float32 of a float mask blurred by ``EDGE_NORMAL_SIGMA_PX``:
+    it points into the mask, across its boundary."""
+    smooth = cv2.GaussianBlur(mask, (0, 0), EDGE_NORMAL_SIGMA_PX)
+    return cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(
+        smooth, cv2.CV_32F, 0, 1, ksize=3
+    )
 
 
 def _add_edges(seg, K, T, trace_step_px, edge_step_px, tangent_halfwin, max_angle_deg) -> None:
@@ -215,8 +224,7 @@ def _cut_perpendicular(mask, centres, e1, halfwin, reach=None, max_angle_deg: fl
     mf = mask.astype(np.float32)
     grad = None
     if max_angle_deg > 0:
-        sm = cv2.GaussianBlur(mf, (0, 0), EDGE_NORMAL_SIGMA_PX)
-        grad = (cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3))
+        grad = mask_gradient(mf)
         min_cos = math.cos(math.radians(max_angle_deg))
     rows = np.arange(n)
     out = []

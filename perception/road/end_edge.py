@@ -32,6 +32,9 @@ import numpy as np
 
 from uavguide.perception import camera
 
+from .edges import mask_gradient
+from .polyline import along, arc_lengths
+
 NEAR_M = 7.0  # [m] boundary points this near the chain's far end are candidates ...
 BEHIND_M = 4.0  # ... unless farther than this behind it along the chain (farther back,
 # a side's boundary outnumbers the end edge's points; an edge so slanted that its far
@@ -41,7 +44,6 @@ NORMAL_DEG = 30.0  # ... when its outward normal lies within this of the line's
 ACROSS_DEG = 70.0  # the line's normal within this of the chain's direction (an edge across)
 TRIALS = 300  # RANSAC pairs (a fixed seed: the same edge for the same mask)
 MIN_POINTS = 10
-BLUR_PX = 1.5  # [px] the mask's blur before its gradient
 
 
 @dataclass(frozen=True)
@@ -58,9 +60,7 @@ def _boundary(seg, K: np.ndarray):
     """The mask's boundary just outside it, off the image border: camera points (B, 3) on
     the road surface and unit outward normals (B, 3) along that surface."""
     m = seg.mask.astype(np.uint8)
-    smooth = cv2.GaussianBlur(m.astype(np.float32), (0, 0), BLUR_PX)
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1)
+    gx, gy = mask_gradient(m.astype(np.float32))
     ring = (cv2.dilate(m, np.ones((3, 3), np.uint8)) - m) > 0
     ring[:3, :] = ring[-3:, :] = False
     ring[:, :3] = ring[:, -3:] = False
@@ -150,17 +150,9 @@ def join_end(centerline: np.ndarray, point, direction, length_m: float = 6.0,
     ``point`` along ``direction`` (unit xy), at the line's height there; unchanged when
     the line is shorter than that."""
     line = np.asarray(centerline, float)
-    xy = line[:, :2]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    s = arc_lengths(line)
     end = np.asarray(point, float)[:2]
-    seg = xy[1:] - xy[:-1]
-    t = np.clip(((end - xy[:-1]) * seg).sum(1) / np.maximum((seg**2).sum(1), 1e-12), 0.0, 1.0)
-    i = int(np.argmin(np.linalg.norm(xy[:-1] + t[:, None] * seg - end, axis=1)))
-    s_end = s[i] + t[i] * (s[i + 1] - s[i])
-    if i == len(line) - 2 and t[i] >= 1.0:  # beyond the line: along its last tangent
-        tan = seg[-1] / max(float(np.linalg.norm(seg[-1])), 1e-9)
-        s_end = s[-1] + max(0.0, float((end - xy[-1]) @ tan))
-    s0 = s_end - length_m
+    s0 = along(line, s, end) - length_m
     if s0 < 1.0:
         return line
     p0 = np.array([np.interp(s0, s, line[:, k]) for k in range(3)])
@@ -185,6 +177,5 @@ def join_end_widths(line: np.ndarray, widths: np.ndarray, point, direction,
     joined = join_end(line, point, direction, length_m)
     if joined is line:
         return line, widths
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1))])
-    new = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(joined[:, :2], axis=0), axis=1))])
-    return joined, np.interp(np.minimum(new, arc[-1]), arc, widths)
+    arc = arc_lengths(line)
+    return joined, np.interp(np.minimum(arc_lengths(joined), arc[-1]), arc, widths)

@@ -60,6 +60,8 @@ from ..numeric import run_medians
 from .end_edge import join_end_widths
 from .map_file import RoadMap
 from .map_fill import fill_frame
+from .polyline import along, arc_lengths
+from .polyline import foot as _foot
 
 log = logging.getLogger(__name__)
 
@@ -494,30 +496,14 @@ def _even(line: np.ndarray, widths: np.ndarray, spacing: float):
     return out, np.interp(s, arc, widths), s
 
 
-def _foot(line: np.ndarray, xy) -> tuple[int, float]:
-    """Segment index i and fraction t of the point of polyline (N, 2+) nearest to xy."""
-    a, b = line[:-1, :2], line[1:, :2]
-    ab = b - a
-    t = np.clip(((np.asarray(xy, float)[:2] - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12),
-                0.0, 1.0)  # fmt: skip
-    d = np.linalg.norm(a + t[:, None] * ab - np.asarray(xy, float)[:2], axis=1)
-    i = int(np.argmin(d))
-    return i, float(t[i])
-
-
 def arc_end(line: np.ndarray, widths: np.ndarray, end, taper_m: float, fit_m: float):
     """The line (N, 3) with its last ``taper_m`` before the foot of ``end`` (xy) replaced
     by a circular arc: heading and curvature are a straight-line fit of the heading over
     the ``fit_m`` before, z continues its slope there. The arc runs on to where it passes
     ``end`` (also where the line stopped short of it).
     Lines too short for that are returned unchanged."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1))])
-    i, t = _foot(line, end)
-    s_end = arc[i] + t * (arc[i + 1] - arc[i])
-    if i == len(line) - 2 and t >= 1.0:  # beyond the line's last point: on along its tangent
-        tan = line[-1, :2] - line[-2, :2]
-        tan /= max(float(np.linalg.norm(tan)), 1e-9)
-        s_end = arc[-1] + max(0.0, float((np.asarray(end, float)[:2] - line[-1, :2]) @ tan))
+    arc = arc_lengths(line)
+    s_end = along(line, arc, end)
     s0 = s_end - taper_m
     if s0 < fit_m:
         return line, widths
