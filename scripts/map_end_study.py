@@ -11,7 +11,8 @@ it: the map fitted rigidly to the true road over the 40 m before its last 5 m (t
 drone registers to the map locally, so its absolute offset does not matter), then the
 largest lateral offset of the map over the road's last 5 m (map points past the true end
 are left out: the following scores none). Prints one row per world and variant and, per
-variant, the worlds within ``--good-m``.
+variant, the worlds within ``--good-m``. With ``--set map_end_edge=true`` each world also
+gets the map built from the same frames without the end edges.
 
 Each world's row also names how far its true road turns over its last 10 m (the maps'
 worst ends are roads that end in a bend), and with ``--sections`` the median lateral
@@ -130,9 +131,17 @@ def main(argv=None) -> None:
                         for (lo, hi), c in zip(BINS_M, cells, strict=True)
                     )
                     print(f"{'':10s} {src} sections, median |lateral| before the end: {text}")
+        if res["end_edges"] is not None:  # the same flight's map without its end edges
+            road_map = build_map(res["mapper"], res["launch_xy"], res["end_point"])
+            e = end_offset(road_map.centerline, world)
+            scores.setdefault("without end edges", []).append(e)
+            print(f"{name:10s} {'without end edges':28s} last {END_M:g} m: {e:.3f} m",
+                  flush=True)  # fmt: skip
     for v, es in scores.items():
         good = sum(e <= args.good_m for e in es)
         print(f"{v or 'default':28s} within {args.good_m:g} m: {good} of {len(es)}; "
+              f"within 0.3 / 0.5 m: {sum(e <= 0.3 for e in es)} / {sum(e <= 0.5 for e in es)}; "
+              f"mean {np.nanmean(es):.2f} m; "
               f"others {', '.join(f'{e:.2f}' for e in es if e > args.good_m)} m")  # fmt: skip
 
 

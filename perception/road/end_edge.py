@@ -95,28 +95,27 @@ def end_edge(seg, K: np.ndarray) -> EndEdge | None:
         return None
     plane_normal = np.asarray(seg.plane[:3], float)  # the road's normal (camera frame)
     rng = np.random.default_rng(0)
-    best = None
-    for _ in range(TRIALS):
-        i, j = rng.choice(len(pts), 2, replace=False)
-        d = pts[j] - pts[i]
-        if np.linalg.norm(d) < 1.0:
-            continue
-        d /= np.linalg.norm(d)
-        n = np.cross(plane_normal, d)  # across the line, in the road's plane
-        n /= max(float(np.linalg.norm(n)), 1e-9)
-        n = n if n @ fwd > 0 else -n
-        if n @ fwd < math.cos(math.radians(ACROSS_DEG)):
-            continue
-        on = (np.abs((pts - pts[i]) @ n) < INLIER_M) & (
-            normals @ n > math.cos(math.radians(NORMAL_DEG))
-        )
-        if best is None or on.sum() > best.sum():
-            best = on
-    if best is None or best.sum() < MIN_POINTS:
+    i = rng.integers(0, len(pts), TRIALS)  # TRIALS pairs of two different points
+    j = (i + rng.integers(1, len(pts), TRIALS)) % len(pts)
+    d = pts[j] - pts[i]  # every trial's line at once: (T, 3)
+    length = np.linalg.norm(d, axis=1)
+    d /= np.maximum(length, 1e-9)[:, None]
+    n = np.cross(plane_normal, d)  # across the line, in the road's plane
+    n /= np.maximum(np.linalg.norm(n, axis=1), 1e-9)[:, None]
+    n *= np.where(n @ fwd > 0, 1.0, -1.0)[:, None]
+    tried = (length >= 1.0) & (n @ fwd >= math.cos(math.radians(ACROSS_DEG)))
+    if not tried.any():
+        return None
+    i, n = i[tried], n[tried]
+    on = (np.abs(pts @ n.T - np.einsum("tk,tk->t", pts[i], n)) < INLIER_M) & (
+        normals @ n.T > math.cos(math.radians(NORMAL_DEG))
+    )  # (P, T)
+    best = on[:, int(np.argmax(on.sum(0)))]  # the first of the most inliers
+    if best.sum() < MIN_POINTS:
         return None
     x = pts[best]
     mu = x.mean(0)
-    along = np.linalg.svd(x - mu)[2][0]
+    along = np.linalg.svd(x - mu, full_matrices=False)[2][0]
     n = np.cross(plane_normal, along)
     n /= max(float(np.linalg.norm(n)), 1e-9)
     n = n if n @ fwd > 0 else -n
