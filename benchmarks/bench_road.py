@@ -21,7 +21,9 @@ import numpy as np
 NOTE = (
     "Segmentation rows: frames 17 m above the true road (yaw off by up to 30 deg, up to 2 m "
     "sideways), IoU of the road mask vs the rendered truth mask, ms = wall time of segment() "
-    "per frame (median / p95); 'binned 2x2': the frames read out binned (Renderer.render("
+    "per frame (median / p95); 'end edge': end_edge() on the learned (fill) mask, as the map "
+    "worker runs it on every map frame, edge_share = frames with an end edge; 'binned 2x2': "
+    "the frames read out binned (Renderer.render("
     "binning=2), as the mapping flight renders its frames on straight road). Mapping rows: "
     "the whole closed-loop flight (render + segment + "
     "map + control at 10 Hz, 320x240), errors of the map's centre line vs the true one "
@@ -106,6 +108,7 @@ def time_plane_segmenter(frames, config=None, repeats: int = 1) -> dict:
 
 
 def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
+    from uavguide.perception.road.end_edge import end_edge
     from uavguide.rules import SEM_ROAD
 
     rows = []
@@ -115,11 +118,15 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
         for label, seg in _segmenters():
             f0 = frames[0][1]
             seg.segment(f0.depth, f0.K, f0.T_world_cam, rgb=f0.rgb)  # warm-up
-            ious, ms, oks = [], [], []
+            ious, ms, oks, edge_ms, edges = [], [], [], [], 0
             for _, f in frames:
                 t0 = time.perf_counter()
                 r = seg.segment(f.depth, f.K, f.T_world_cam, rgb=f.rgb)
                 ms.append((time.perf_counter() - t0) * 1e3)
+                if label == "learned":  # the map worker's end edge on the fill mask
+                    t0 = time.perf_counter()
+                    edges += end_edge(r, f.K) is not None
+                    edge_ms.append((time.perf_counter() - t0) * 1e3)
                 truth = f.mask == SEM_ROAD
                 union = (r.mask | truth).sum()
                 ious.append(float((r.mask & truth).sum() / union) if union else 1.0)
@@ -135,6 +142,16 @@ def segmentation_rows(worlds, step_m: float, sizes) -> list[dict]:
                 "ms_median": float(np.median(ms)),
                 "ms_p95": float(np.percentile(ms, 95)),
             })  # fmt: skip
+            if edge_ms:
+                rows.append({
+                    "what": f"end edge on the {label} mask",
+                    "size": rows[-1]["size"],
+                    "worlds": ",".join(worlds),
+                    "frames": len(frames),
+                    "edge_share": edges / len(frames),
+                    "ms_median": float(np.median(edge_ms)),
+                    "ms_p95": float(np.percentile(edge_ms, 95)),
+                })  # fmt: skip
     return rows
 
 

@@ -56,23 +56,25 @@ class EndEdge:
     width_m: float  # the median width of the frame's cross sections (nan without any)
 
 
-def _boundary(seg, K: np.ndarray):
-    """The mask's boundary just outside it, off the image border: camera points (B, 3) on
-    the road surface and unit outward normals (B, 3) along that surface."""
+def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray):
+    """The mask's boundary just outside it, off the image border, near the chain's far end
+    ``far`` (``NEAR_M``, ``BEHIND_M`` along ``fwd``): camera points (B, 3) on the road
+    surface and unit outward normals (B, 3) along that surface."""
     m = seg.mask.astype(np.uint8)
-    gx, gy = mask_gradient(m.astype(np.float32))
     ring = (cv2.dilate(m, np.ones((3, 3), np.uint8)) - m) > 0
     ring[:3, :] = ring[-3:, :] = False
     ring[:, :3] = ring[:, -3:] = False
     vv, uu = np.nonzero(ring)
-    out = -np.stack([gx[vv, uu], gy[vv, uu]], 1)  # the mask falls outward
-    out /= np.linalg.norm(out, axis=1)[:, None] + 1e-9
     u, v = uu + 0.5, vv + 0.5
     p, ok = seg.surface.intersect(camera.pixel_to_camera(u, v, 1.0, K))
-    q, ok_q = seg.surface.intersect(
+    ok &= ((p - far) @ fwd > -BEHIND_M) & (np.linalg.norm(p - far, axis=1) < NEAR_M)
+    p, u, v, vv, uu = p[ok], u[ok], v[ok], vv[ok], uu[ok]
+    gx, gy = mask_gradient(m.astype(np.float32))
+    out = -np.stack([gx[vv, uu], gy[vv, uu]], 1)  # the mask falls outward
+    out /= np.linalg.norm(out, axis=1)[:, None] + 1e-9
+    q, ok = seg.surface.intersect(
         camera.pixel_to_camera(u + 2.0 * out[:, 0], v + 2.0 * out[:, 1], 1.0, K)
     )
-    ok &= ok_q
     normals = q[ok] - p[ok]
     return p[ok], normals / (np.linalg.norm(normals, axis=1)[:, None] + 1e-9)
 
@@ -88,9 +90,7 @@ def end_edge(seg, K: np.ndarray) -> EndEdge | None:
     if (centres[-1] - centres[0]) @ fwd < 0:
         fwd = -fwd
     far = centres[int(np.argmax(centres @ fwd))]
-    pts, normals = _boundary(seg, K)
-    near = ((pts - far) @ fwd > -BEHIND_M) & (np.linalg.norm(pts - far, axis=1) < NEAR_M)
-    pts, normals = pts[near], normals[near]
+    pts, normals = _boundary(seg, K, far, fwd)
     if len(pts) < MIN_POINTS:
         return None
     plane_normal = np.asarray(seg.plane[:3], float)  # the road's normal (camera frame)
