@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -126,6 +127,21 @@ def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
     assert abs(m["end_error_m"]) <= 8.0  # stopped with the road's end in view
     assert m["max_height_above_ground_m"] <= 20.0
     assert m["lost_events"] <= 2
+
+
+def test_the_map_ends_at_its_measured_end(flight, short_world):
+    """With the fill (the default) the map frames near the road's end see its end edge
+    whole, and the map's last point is the end they measure, near the true end."""
+    out, m = flight
+    edge = m["end_edge"]
+    assert edge["frames"] >= edge["whole"] >= 3
+    assert abs(edge["past_true_end_m"]) < 0.5 and abs(edge["across_m"]) < 0.5
+    line = load_map(out / "map.json").centerline[:, :2]
+    fit = m["map_alignment"]
+    a = math.radians(fit["rotation_deg"])
+    R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    last = R @ line[-1] + fit["shift_m"]
+    assert np.linalg.norm(last - short_world.centerline[-1, :2]) < 0.6
 
 
 def test_flight_outputs(flight, short_world):

@@ -19,7 +19,7 @@ replaces a line's last metres before that point by a cubic Hermite curve from th
 Measured (docs/SENSING.md, "What falls short"): on frames rendered before the true ends
 of twelve dev worlds, the whole edges give the end within 0.04 m along and across
 (medians) and its direction within 0.8 deg (``scripts/end_edge_study.py``). The mapping
-flight's map takes its end from them with ``MappingConfig.map_end_edge`` (off by default).
+flight's map takes its end from them (``MappingConfig.map_end_edge``, on by default).
 """
 
 from __future__ import annotations

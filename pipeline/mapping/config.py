@@ -68,9 +68,10 @@ class MappingConfig:
     # the map's end from the colour mask's end edge: the fill model's frames that see it
     # whole near the flight's end estimate give the end point and direction, and the
     # line's last ``mapper.end_join_m`` are joined to them (perception/road/end_edge.py;
-    # needs the fill). Off: on 32 dev flights the ends within 0.5 m go 24 -> 30, but the
-    # missions are not yet measured with it (docs/SENSING.md, "What falls short")
-    map_end_edge: bool = False
+    # needs the fill; without a frame that saw it whole the map ends as before). On the
+    # dev flights it puts the ends within 0.5 m of the road on 31 of 33, against 25
+    # without it (docs/SENSING.md, "The road's end")
+    map_end_edge: bool = True
     # the terrain kept beside the map (terrain.npz, perception.terrain): the map frames'
     # depth in a height grid of this cell size, what the winter drone registers to
     terrain_res_m: float = 0.5  # [m]

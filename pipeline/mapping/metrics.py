@@ -24,7 +24,9 @@ positions against the truth),
 ``centerline_error_aligned_mean_m`` / ``_max_m`` (the same errors after the best rigid
 2D fit of the map to the true road, ``rigid_fit_2d``: the map is in the summer
 estimate's frame, and absolute error cannot beat the GNSS) and ``map_alignment`` (that
-fit: shift [m] and rotation [deg]).
+fit: shift [m] and rotation [deg]), ``end_edge`` (the map's measured end, with
+``map_end_edge``: frames that found an end edge, the whole ones it took, and its point in
+that fit against the true end, ``past_true_end_m`` along and ``across_m``).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import atomic_write_text
+from uavguide.perception.road.end_edge import road_end
 from uavguide.perception.road.map_errors import centerline_errors
 
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
@@ -145,13 +148,32 @@ def _survey_scores(world, survey: dict) -> dict:
     return out
 
 
+def _end_edge_scores(world, res: dict, R, t) -> dict | None:
+    """The map's measured end (``end_edge.road_end`` of the flight's end edges near its
+    end estimate): how many frames found an edge, how many whole ones it took, and where
+    its point lies against the true end after the map's rigid fit ``R``, ``t``: metres past
+    the end along the road's last direction and across it (left +). None when off."""
+    edges = res.get("end_edges")
+    if edges is None:
+        return None
+    end = None if res["end_point"] is None else road_end(edges, res["end_point"])
+    out = {"frames": len(edges), "whole": 0 if end is None else int(end[2])}
+    if end is not None and R is not None:
+        x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
+        d = np.array([math.cos(yaw), math.sin(yaw)])
+        rel = R @ np.asarray(end[0], float) + t - (x, y)
+        out["past_true_end_m"] = float(rel @ d)
+        out["across_m"] = float(rel @ (-d[1], d[0]))
+    return out
+
+
 def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: float,
                    t_world: float) -> dict:  # fmt: skip
     """The metrics of one flight (``flight.fly``'s ``res``) and its map."""
     timer, frames = res["timer"], max(1, res["frames"])
     rows = res["rows"]
     err = {"mean": None, "max": None, "rms": None, "coverage": 0.0}
-    aligned, fit = {"mean": None, "max": None}, None
+    aligned, fit, R, t = {"mean": None, "max": None}, None, None, None
     if road_map is not None:
         err = centerline_errors(road_map.centerline, world.centerline)
         aligned, R, t = aligned_errors(road_map.centerline, world.centerline)
@@ -195,6 +217,7 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "lost_events": res["lost_events"],
         "end_error_m": _end_error(world, rows),
         "end_survey": _survey_scores(world, res["end_survey"]),
+        "end_edge": _end_edge_scores(world, res, R, t),
         "path_length_m": res["path_length_m"],
         "max_height_above_ground_m": float(heights.max()) if len(heights) else None,
         "min_height_above_ground_m": float(heights.min()) if len(heights) else None,
