@@ -1,4 +1,4 @@
-"""The road's end from the colour mask's end edge (docs/SENSING.md, "What falls short").
+"""The road's end from the colour mask's end edge (docs/SENSING.md, "The road's end").
 
     .venv/bin/python scripts/end_edge_study.py --worlds seed:64 seed:61 ... [--back 3 5 7 9]
 

@@ -1,4 +1,4 @@
-"""The map's ends against the mapper's end settings (docs/SENSING.md, "What falls short").
+"""The map's ends against the mapper's end settings (docs/SENSING.md, "The road's end").
 
     .venv/bin/python scripts/map_end_study.py --worlds seed:21 seed:22 ... \
         [--sensors gnss] [--seed 0] [--variant end_taper_m=0 --variant end_fit_m=10 ...] \
@@ -18,7 +18,7 @@ Each world's row also names how far its true road turns over its last 10 m (the 
 worst ends are roads that end in a bend), and with ``--sections`` the median lateral
 offset of the map frames' section midpoints (plane and fill, in the same local fit) by
 their distance before the true end: the sections of the last metres are the ones to
-look at (docs/SENSING.md, "The road's ends").
+look at (docs/SENSING.md, "The road's end").
 """
 
 from __future__ import annotations

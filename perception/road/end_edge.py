@@ -16,7 +16,7 @@ long as the road is wide) and gives their median point and mean direction; ``joi
 replaces a line's last metres before that point by a cubic Hermite curve from the line
 (its tangent) to the point (the end's direction).
 
-Measured (docs/SENSING.md, "What falls short"): on frames rendered before the true ends
+Measured (docs/SENSING.md, "The road's end"): on frames rendered before the true ends
 of twelve dev worlds, the whole edges give the end within 0.04 m along and across
 (medians) and its direction within 0.8 deg (``scripts/end_edge_study.py``). The mapping
 flight's map takes its end from them (``MappingConfig.map_end_edge``, on by default).

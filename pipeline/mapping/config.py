@@ -63,7 +63,7 @@ class MappingConfig:
     # ``road``'s); 0 = no test. Near a road's end the traced chain turns into the end edge
     # and its cuts there run across the road's end, their midpoints 1-3 m aside; 30 drops
     # them, but the maps' last metres are then the arc's alone and the dev worlds' ends
-    # come out no better on the whole (docs/SENSING.md, "What falls short")
+    # come out no better on the whole (docs/SENSING.md, "The road's end")
     map_edge_max_angle_deg: float = 0.0
     # the map's end from the colour mask's end edge: the fill model's frames that see it
     # whole near the flight's end estimate give the end point and direction, and the

@@ -140,12 +140,17 @@ def _survey_scores(world, survey: dict) -> dict:
     """The end survey's record, with how far [m] past the true end (along the road's last
     direction) its first estimate, the survey mask's end and the end it settled on lay."""
     out = dict(survey)
-    x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
-    d = np.array([math.cos(yaw), math.sin(yaw)])
+    end, d = _true_end(world)
     for key in ("first_estimate", "mask_end", "end"):
         if key in survey:
-            out[f"{key}_past_true_end_m"] = float((np.asarray(survey[key]) - (x, y)) @ d)
+            out[f"{key}_past_true_end_m"] = float((np.asarray(survey[key]) - end) @ d)
     return out
+
+
+def _true_end(world) -> tuple[np.ndarray, np.ndarray]:
+    """The true road's end point (2,) and its last direction (2,), unit."""
+    x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
+    return np.array([x, y]), np.array([math.cos(yaw), math.sin(yaw)])
 
 
 def _end_edge_scores(world, res: dict, R, t) -> dict | None:
@@ -159,9 +164,8 @@ def _end_edge_scores(world, res: dict, R, t) -> dict | None:
     end = None if res["end_point"] is None else road_end(edges, res["end_point"])
     out = {"frames": len(edges), "whole": 0 if end is None else int(end[2])}
     if end is not None and R is not None:
-        x, y, _, yaw = (np.asarray(v).item() for v in world.road_point(np.array([world.length])))
-        d = np.array([math.cos(yaw), math.sin(yaw)])
-        rel = R @ np.asarray(end[0], float) + t - (x, y)
+        true_end, d = _true_end(world)
+        rel = R @ np.asarray(end[0], float) + t - true_end
         out["past_true_end_m"] = float(rel @ d)
         out["across_m"] = float(rel @ (-d[1], d[0]))
     return out
