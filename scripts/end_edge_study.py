@@ -12,9 +12,9 @@ frame's median section width is marked cut (the frame's top border cuts it), one
 than 1.3 of it merged (the boundary of something else lines up with it). The summary
 takes the frames whose edge is neither.
 
-The map's end today is the flight's end estimate (a point on a straight sight line from
-behind) and an arc that extrapolates the line's last curvature; this measures what a
-map end built on the end edge would start from. Truth only scores here.
+This measures the edge alone, from the true pose; the mapping flight takes its map's end
+from the same edges in its own map frames (``MappingConfig.map_end_edge``). Truth only
+scores here.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from uavguide.datasets.render import Renderer
 from uavguide.datasets.world import load_world
 from uavguide.perception import camera
 from uavguide.perception.road.end_edge import end_edge
+from uavguide.perception.road.polyline import arc_lengths
 from uavguide.pipeline.mapping.config import make_fill_segmenter
 from uavguide.pipeline.mapping.flight import render_config
 from uavguide.pipeline.mission import mapping_config
@@ -48,8 +49,7 @@ def main(argv=None) -> None:
         world = load_world(name)
         renderer = Renderer(world, render_config(cfg))
         line = world.centerline
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, :2], axis=0),
-                                                            axis=1))])  # fmt: skip
+        s = arc_lengths(line)
         tan = line[-1, :2] - line[-2, :2]
         tan /= np.linalg.norm(tan)
         left = np.array([-tan[1], tan[0]])

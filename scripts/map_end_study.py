@@ -119,7 +119,7 @@ def main(argv=None) -> None:
         for v in variants:
             mcfg = apply_overrides(cfg.mapper, [kv for kv in v.split(",") if kv])
             road_map = build_map(res["mapper"].with_config(mcfg), res["launch_xy"],
-                                 res["end_point"], res["end_edges"])  # fmt: skip
+                                 res["end_point"], res["measured_end"])  # fmt: skip
             e = end_offset(road_map.centerline, world)
             scores[v].append(e)
             print(f"{name:10s} {v or 'default':28s} last {END_M:g} m: {e:.3f} m", flush=True)

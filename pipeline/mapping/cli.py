@@ -118,7 +118,7 @@ def run_mapping(world_name_or_world, out_dir, config: MappingConfig | None = Non
         road_map, build_error = None, ""
         try:
             road_map = build_map(res["mapper"], res["launch_xy"], res["end_point"],
-                                 res["end_edges"])  # fmt: skip
+                                 res["measured_end"])  # fmt: skip
             save_terrain(out / TERRAIN_FILE, res["terrain"].build())  # first: a map has one
             save_map(out / "map.json", road_map)
         except ValueError as e:

@@ -64,6 +64,7 @@ from uavguide.pipeline.mapping.map_frames import (
     collect_map_frames,
     collect_registrations,
     mappable,
+    measured_end,
     slim,
     start_map_worker,
     submit_map_frame,
@@ -389,6 +390,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             end_point = (smoothed.point(end_point[0], t), smoothed.direction(end_point[1], t))
     mapper = _mapper(world, cfg, kept.observations, end_point)
     end_edges = world_end_edges(kept.observations) if cfg.map_end_edge else None
+    end_xy = None if end_point is None else np.array(end_point[0], float)
     return {
         "mapper": mapper,
         "terrain": kept.terrain,
@@ -409,8 +411,9 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "lost_events": guidance.lost_events,
         "launch_xy": launch_xy,
         "end_survey": dict(guidance.survey_result),
-        "end_point": None if end_point is None else np.array(end_point[0], float),
+        "end_point": end_xy,
         "end_edges": end_edges,
+        "measured_end": measured_end(end_edges, end_xy),
         "path_length_m": guidance.path_length,
     }
 

@@ -227,17 +227,21 @@ def collect_registrations(jobs: dict[int, Job]) -> dict[int, tuple]:
 
 
 # ---------------------------------------------------------------------- the map
-def build_map(mapper, start_xy, end_xy, end_edges=None):
+def build_map(mapper, start_xy, end_xy, measured=None):
     """``mapper.build`` cut at the launch pad (the drone took off above the road's start:
-    its own pose, not truth) and at the road end it recognised; with ``end_edges``
-    (world (point, direction, length, width) of the map frames' end edges,
-    ``world_end_edges``) its last metres joined to the end they measure near it
-    (``end_edge.road_end``), where enough of them saw it whole."""
-    measured = None
-    if end_edges and end_xy is not None:
-        measured = road_end(end_edges, end_xy)
+    its own pose, not truth) and at the road end it recognised; with ``measured``
+    (``measured_end``) its last metres joined to that end."""
     return extend_to_start(mapper.build(start=start_xy, end=end_xy, end_edge=measured),
                            start_xy)  # fmt: skip
+
+
+def measured_end(end_edges, end_xy):
+    """The road's end that the map frames' end edges (``world_end_edges``) measure near the
+    flight's end estimate ``end_xy`` (``end_edge.road_end``: point, direction, the whole
+    edges it took), or None: no edges, no estimate, or too few seen whole."""
+    if not end_edges or end_xy is None:
+        return None
+    return road_end(end_edges, end_xy)
 
 
 def world_end_edges(observations) -> list:

@@ -38,7 +38,6 @@ from pathlib import Path
 import numpy as np
 
 from uavguide.config import atomic_write_text
-from uavguide.perception.road.end_edge import road_end
 from uavguide.perception.road.map_errors import centerline_errors
 
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
@@ -154,14 +153,13 @@ def _true_end(world) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _end_edge_scores(world, res: dict, R, t) -> dict | None:
-    """The map's measured end (``end_edge.road_end`` of the flight's end edges near its
-    end estimate): how many frames found an edge, how many whole ones it took, and where
-    its point lies against the true end after the map's rigid fit ``R``, ``t``: metres past
-    the end along the road's last direction and across it (left +). None when off."""
-    edges = res.get("end_edges")
+    """The map's measured end (the flight's ``measured_end``): how many frames found an
+    edge, how many whole ones it took, and where its point lies against the true end after
+    the map's rigid fit ``R``, ``t``: metres past the end along the road's last direction
+    and across it (left +). None when off."""
+    edges, end = res.get("end_edges"), res.get("measured_end")
     if edges is None:
         return None
-    end = None if res["end_point"] is None else road_end(edges, res["end_point"])
     out = {"frames": len(edges), "whole": 0 if end is None else int(end[2])}
     if end is not None and R is not None:
         true_end, d = _true_end(world)
