@@ -26,6 +26,12 @@ import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.spatial import cKDTree
 
+# A smoothed open path's ends: the circle of each end's curvature, fitted over its last
+# END_FIT_M [m] and continued END_REACH_M [m] (points END_STEP_M apart) past it.
+END_FIT_M = 8.0
+END_REACH_M = 8.0
+END_STEP_M = 0.5
+
 # 5-point Gauss-Legendre nodes/weights on [0, 1] for arc-length integration.
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(5)
 _GL_X = 0.5 * (_GL_X + 1.0)
@@ -69,6 +75,31 @@ def _clean_points(points_xy, closed: bool) -> np.ndarray:
     return np.vstack([pts, pts[:1]]) if closed else pts
 
 
+def _end_arc(pts: np.ndarray, fit_m: float, reach_m: float, step_m: float) -> np.ndarray:
+    """Points every ``step_m`` for ``reach_m`` [m] past the last of ``pts`` (N, 2), along
+    the circle of the end's curvature: a parabola fitted in least squares to the points
+    within ``fit_m`` of the end (chord length), in the frame of the chord that spans
+    them, gives the end's point, heading and curvature."""
+    u = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    near = pts[u >= u[-1] - fit_m]
+    if len(near) < 3:
+        near = pts[-3:]
+    d = near[-1] - near[0]
+    d = d / max(np.hypot(*d), 1e-9)
+    n = np.array([-d[1], d[0]])
+    x, y = (near - near[-1]) @ d, (near - near[-1]) @ n
+    c, b, a = np.polyfit(x, y, 2)  # y = a + b x + c x^2, the end at x = 0
+    theta = math.atan(b)
+    kappa = 2.0 * c / (1.0 + b * b) ** 1.5
+    sigma = np.arange(1, int(math.ceil(reach_m / step_m)) + 1) * step_m
+    phi = theta + kappa * sigma
+    if abs(kappa) > 1e-9:
+        ex, ey = (np.sin(phi) - math.sin(theta)) / kappa, (math.cos(theta) - np.cos(phi)) / kappa
+    else:
+        ex, ey = sigma * math.cos(theta), sigma * math.sin(theta)
+    return near[-1] + np.outer(ex, d) + np.outer(a + ey, n)
+
+
 def _resample_by_arc_length(spline, u: np.ndarray, knot_spacing: float, bc: str):
     """A new spline through points of ``spline`` equally spaced in its arc length."""
     u_fine, s_fine = _arc_length_table(spline, u, 8)
@@ -93,7 +124,9 @@ class Trajectory:
             open path (x(u), y(u) smoothed separately on chord length u); 0 interpolates
             exactly. Curvature is a second derivative: 5 cm of noise on points 0.5 m apart
             makes the interpolated curvature useless (speed profile ~2.6x slower); lam = 1
-            brings it back to within 0.02 1/m RMS while moving the line < 6 cm.
+            brings it back to within 0.02 1/m RMS while moving the line < 6 cm. A smoothed
+            path keeps the curvature its points show at its ends (``_end_arc``), so a
+            road that ends in a bend is driven as a bend to its last metre.
     """
 
     def __init__(
@@ -119,8 +152,16 @@ class Trajectory:
         # 1) spline on cumulative chord length u
         u = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
         if smoothing > 0.0:
-            sx = make_smoothing_spline(u, pts[:, 0], lam=smoothing)
-            sy = make_smoothing_spline(u, pts[:, 1], lam=smoothing)
+            # the smoothing spline is a natural one: its curvature falls to zero at its
+            # ends. Fitted through the ends' circles, continued ``END_REACH_M`` past them,
+            # and kept between them, the path holds a bend's curvature to its ends.
+            head = _end_arc(pts[::-1], END_FIT_M, END_REACH_M, END_STEP_M)[::-1]
+            tail = _end_arc(pts, END_FIT_M, END_REACH_M, END_STEP_M)
+            steps = END_STEP_M * np.arange(1, len(tail) + 1)
+            u_ext = np.concatenate([-steps[::-1], u, u[-1] + steps])
+            ext = np.vstack([head, pts, tail])
+            sx = make_smoothing_spline(u_ext, ext[:, 0], lam=smoothing)
+            sy = make_smoothing_spline(u_ext, ext[:, 1], lam=smoothing)
             u_d = np.linspace(0.0, u[-1], max(len(u), int(u[-1] / 0.25) + 2))
             spline = CubicSpline(u_d, np.column_stack([sx(u_d), sy(u_d)]), bc_type=bc)
             u = u_d

@@ -126,6 +126,21 @@ def test_spline_curvature_of_sampled_circle(radius):
     assert yaw == pytest.approx(np.pi / 2, abs=1e-3)
 
 
+def test_smoothed_path_keeps_a_bends_curvature_to_its_ends():
+    # a map of a bend: points 0.5 m apart on a 10 m radius, 3 cm of noise, smoothed as the
+    # following smooths its map (path_smoothing 10); a natural smoothing spline alone
+    # would straighten the last metres (curvature 0 at the ends)
+    radius, rng = 10.0, np.random.default_rng(0)
+    th = np.arange(0.0, 30.0, 0.5) / radius
+    pts = np.column_stack([radius * np.sin(th), radius * (1.0 - np.cos(th))])
+    path = Trajectory(pts + rng.normal(0.0, 0.03, pts.shape), smoothing=10.0)
+    assert path.length == pytest.approx(29.5, abs=0.2)
+    for s in (0.0, 0.5, 1.0, path.length - 1.0, path.length - 0.5, path.length):
+        assert path.curvature(s) == pytest.approx(1.0 / radius, rel=0.15), s
+    assert np.abs(path.position(path.length) - pts[-1]).max() < 0.05
+    assert np.abs(path.position(0.0) - pts[0]).max() < 0.05
+
+
 def test_projection_round_trip_and_sign():
     path = Trajectory(hairpin_road(6.0))
     rng = np.random.default_rng(0)
