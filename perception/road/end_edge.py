@@ -42,6 +42,8 @@ BEHIND_M = 4.0  # ... unless farther than this behind it along the chain (farthe
 INLIER_M = 0.15  # [m] a boundary point this near the line is on it ...
 NORMAL_DEG = 30.0  # ... when its outward normal lies within this of the line's
 ACROSS_DEG = 70.0  # the line's normal within this of the chain's direction (an edge across)
+EXTENT_M = 3.0  # [m] the edge found, its points are taken out to its corners this far
+GAP_M = 0.5  # [m] beyond the window, along the line without a gap over this
 TRIALS = 300  # RANSAC pairs (a fixed seed: the same edge for the same mask)
 MIN_POINTS = 10
 
@@ -56,9 +58,10 @@ class EndEdge:
     width_m: float  # the median width of the frame's cross sections (nan without any)
 
 
-def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray):
+def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray, near_m: float,
+              behind_m: float):  # fmt: skip
     """The mask's boundary just outside it, off the image border, near the chain's far end
-    ``far`` (``NEAR_M``, ``BEHIND_M`` along ``fwd``): camera points (B, 3) on the road
+    ``far`` (``near_m``, ``behind_m`` along ``fwd``): camera points (B, 3) on the road
     surface and unit outward normals (B, 3) along that surface."""
     m = seg.mask.astype(np.uint8)
     ring = (cv2.dilate(m, np.ones((3, 3), np.uint8)) - m) > 0
@@ -67,7 +70,7 @@ def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray):
     vv, uu = np.nonzero(ring)
     u, v = uu + 0.5, vv + 0.5
     p, ok = seg.surface.intersect(camera.pixel_to_camera(u, v, 1.0, K))
-    ok &= ((p - far) @ fwd > -BEHIND_M) & (np.linalg.norm(p - far, axis=1) < NEAR_M)
+    ok &= ((p - far) @ fwd > -behind_m) & (np.linalg.norm(p - far, axis=1) < near_m)
     p, u, v, vv, uu = p[ok], u[ok], v[ok], vv[ok], uu[ok]
     gx, gy = mask_gradient(m.astype(np.float32))
     out = -np.stack([gx[vv, uu], gy[vv, uu]], 1)  # the mask falls outward
@@ -77,6 +80,26 @@ def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray):
     )
     normals = q[ok] - p[ok]
     return p[ok], normals / (np.linalg.norm(normals, axis=1)[:, None] + 1e-9)
+
+
+def _span(inliers: np.ndarray, pts: np.ndarray, normals: np.ndarray, p0: np.ndarray,
+          n: np.ndarray, plane_normal: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The edge's points out to its corners: the boundary points ``pts`` (of the window
+    widened by ``EXTENT_M``) on the line through ``p0`` with normal ``n`` (RANSAC's test),
+    in the runs along it (no gap over ``GAP_M``) that hold the ``inliers``. The window
+    cuts a slanted edge's far corner short, and the edge's midpoint then moves toward the
+    near one."""
+    on = (np.abs((pts - p0) @ n) < INLIER_M) & (normals @ n > math.cos(math.radians(NORMAL_DEG)))
+    axis = np.cross(plane_normal, n)  # along the line, in the road's plane
+    axis /= max(float(np.linalg.norm(axis)), 1e-9)
+    t, t_in = np.sort((pts[on] - p0) @ axis), (inliers - p0) @ axis
+    runs = np.split(t, np.flatnonzero(np.diff(t) > GAP_M) + 1)
+    held = [r for r in runs if len(r) and r[-1] >= t_in.min() and r[0] <= t_in.max()]
+    if not held:
+        return inliers
+    lo, hi = min(min(r[0] for r in held), t_in.min()), max(max(r[-1] for r in held), t_in.max())
+    tx = (pts[on] - p0) @ axis
+    return pts[on][(tx >= lo) & (tx <= hi)]
 
 
 def end_edge(seg, K: np.ndarray) -> EndEdge | None:
@@ -90,9 +113,12 @@ def end_edge(seg, K: np.ndarray) -> EndEdge | None:
     if (centres[-1] - centres[0]) @ fwd < 0:
         fwd = -fwd
     far = centres[int(np.argmax(centres @ fwd))]
-    pts, normals = _boundary(seg, K, far, fwd)
-    if len(pts) < MIN_POINTS:
+    pts, normals = _boundary(seg, K, far, fwd, NEAR_M + EXTENT_M, BEHIND_M + EXTENT_M)
+    window = ((pts - far) @ fwd > -BEHIND_M) & (np.linalg.norm(pts - far, axis=1) < NEAR_M)
+    if window.sum() < MIN_POINTS:
         return None
+    wide_pts, wide_normals = pts, normals
+    pts, normals = pts[window], normals[window]
     plane_normal = np.asarray(seg.plane[:3], float)  # the road's normal (camera frame)
     rng = np.random.default_rng(0)
     i = rng.integers(0, len(pts), TRIALS)  # TRIALS pairs of two different points
@@ -110,10 +136,11 @@ def end_edge(seg, K: np.ndarray) -> EndEdge | None:
     on = (np.abs(pts @ n.T - np.einsum("tk,tk->t", pts[i], n)) < INLIER_M) & (
         normals @ n.T > math.cos(math.radians(NORMAL_DEG))
     )  # (P, T)
-    best = on[:, int(np.argmax(on.sum(0)))]  # the first of the most inliers
+    k = int(np.argmax(on.sum(0)))  # the first of the most inliers
+    best = on[:, k]
     if best.sum() < MIN_POINTS:
         return None
-    x = pts[best]
+    x = _span(pts[best], wide_pts, wide_normals, pts[i[k]], n[k], plane_normal)
     mu = x.mean(0)
     along = np.linalg.svd(x - mu, full_matrices=False)[2][0]
     n = np.cross(plane_normal, along)
