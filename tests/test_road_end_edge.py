@@ -30,6 +30,20 @@ def test_the_end_edge_of_a_slanted_road_end():
     assert edge.width_m == pytest.approx(100.0 * m_per_px, rel=0.03)
 
 
+def test_a_steeply_slanted_end_edge_is_taken_to_its_far_corner():
+    # a road that ends at 39 deg across: its far corner lies 2.6 m behind the edge's
+    # midpoint, beyond RANSAC's window round the chain's far end; the edge still runs
+    # corner to corner, its midpoint on the centre line (the window alone: 1.7 m off)
+    seg = ending_band_segmentation(end_v=110.0, end_slope=0.8, half_px=50.0)
+    add_edges(seg, K, None, **STEPS)
+    edge = end_edge(seg, K)
+    assert edge is not None
+    m_per_px = Z / K[0, 0]
+    mid = np.array([(W / 2 - K[0, 2]) * m_per_px, (110.0 - K[1, 2]) * m_per_px, Z])
+    assert np.linalg.norm(edge.point - mid) < 0.15
+    assert edge.length_m > 0.95 * math.hypot(100.0, 80.0) * m_per_px
+
+
 def test_a_band_that_leaves_the_frame_has_no_end_edge():
     seg = band_segmentation()
     add_edges(seg, K, None, **STEPS)

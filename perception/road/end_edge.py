@@ -11,14 +11,15 @@ measurement of the end: its midpoint is the end point, its normal the road's dir
 there, whether the road ends straight or in a bend. ``end_edge`` finds it among the
 mask's boundary points ahead of the chain's far end: a RANSAC line of boundary points
 whose outward normals (the smoothed mask's gradient) face along it, across the chain's
-direction. ``road_end`` takes the edges that frames near an end estimate saw whole (as
-long as the road is wide) and gives their median point and mean direction; ``join_end``
+direction, its points then taken out to the edge's corners. ``road_end`` takes the edges
+that frames near an end estimate saw whole (as long as the road is wide) and gives their
+median point and mean direction; ``join_end``
 replaces a line's last metres before that point by a cubic Hermite curve from the line
 (its tangent) to the point (the end's direction).
 
-Measured (docs/SENSING.md, "The road's end"): on frames rendered before the true ends
-of twelve dev worlds, the whole edges give the end within 0.04 m along and across
-(medians) and its direction within 0.8 deg (``scripts/end_edge_study.py``). The mapping
+Measured (docs/SENSING.md, "The road's end"): on frames rendered 3-9 m before the true
+ends of the 33 dev worlds, the 84 whole edges give the end within 0.04 m along and 0.03 m
+across (medians) and its direction within 0.2 deg (``scripts/end_edge_study.py``). The mapping
 flight's map takes its end from them (``MappingConfig.map_end_edge``, on by default).
 """
 
@@ -35,15 +36,15 @@ from uavguide.perception import camera
 from .edges import mask_gradient
 from .polyline import along, arc_lengths
 
-NEAR_M = 7.0  # [m] boundary points this near the chain's far end are candidates ...
+NEAR_M = 7.0  # [m] boundary points this near the chain's far end are RANSAC's ...
 BEHIND_M = 4.0  # ... unless farther than this behind it along the chain (farther back,
-# a side's boundary outnumbers the end edge's points; an edge so slanted that its far
-# corner lies farther back is cut short there, and its midpoint moves toward the other)
+# a side's boundary outnumbers the end edge's points)
 INLIER_M = 0.15  # [m] a boundary point this near the line is on it ...
 NORMAL_DEG = 30.0  # ... when its outward normal lies within this of the line's
 ACROSS_DEG = 70.0  # the line's normal within this of the chain's direction (an edge across)
-EXTENT_M = 3.0  # [m] the edge found, its points are taken out to its corners this far
-GAP_M = 0.5  # [m] beyond the window, along the line without a gap over this
+EXTENT_M = 3.0  # [m] the line found, its points are taken from the window widened by
+GAP_M = 0.5  # [m] this much, along it without a gap over this (``_span``: a slanted
+# edge's far corner lies outside the window)
 TRIALS = 300  # RANSAC pairs (a fixed seed: the same edge for the same mask)
 MIN_POINTS = 10
 
