@@ -13,9 +13,9 @@ mask's boundary points ahead of the chain's far end: a RANSAC line of boundary p
 whose outward normals (the smoothed mask's gradient) face along it, across the chain's
 direction, its points then taken out to the edge's corners. ``road_end`` takes the edges
 that frames near an end estimate saw whole (as long as the road is wide) and gives their
-median point and mean direction; ``join_end``
-replaces a line's last metres before that point by a cubic Hermite curve from the line
-(its tangent) to the point (the end's direction).
+median point and mean direction; ``join_end`` replaces a line's last metres before that
+point by a cubic Hermite curve from the line (its tangent) to the point (the end's
+direction).
 
 Measured (docs/SENSING.md, "The road's end"): on frames rendered 3-9 m before the true
 ends of the 33 dev worlds, the 84 whole edges give the end within 0.04 m along and 0.03 m
