@@ -12,36 +12,30 @@ from uavguide.perception.road.edges import add_edges
 from uavguide.perception.road.end_edge import end_edge, join_end, road_end
 
 
-def test_the_end_edge_of_a_slanted_road_end():
-    seg = ending_band_segmentation(end_v=70.0, end_slope=0.3, half_px=50.0)
+@pytest.mark.parametrize("end_v, slope, min_share", [
+    (70.0, 0.3, 0.85),
+    # 39 deg across: the far corner lies 2.6 m behind the edge's midpoint, beyond RANSAC's
+    # window round the chain's far end; the edge is still taken to it (the window alone
+    # puts the midpoint 1.7 m off)
+    (110.0, 0.8, 0.95),
+])  # fmt: skip
+def test_the_end_edge_of_a_slanted_road_end(end_v, slope, min_share):
+    seg = ending_band_segmentation(end_v=end_v, end_slope=slope, half_px=50.0)
     add_edges(seg, K, None, **STEPS)
     edge = end_edge(seg, K)
     assert edge is not None
     m_per_px = Z / K[0, 0]
-    # the end line v = 70 + 0.3 (u - W/2): its normal out of the road points image-up
-    want = np.array([0.3, -1.0]) / math.hypot(0.3, 1.0)
+    # the end line v = end_v + slope (u - W/2): its normal out of the road points image-up
+    want = np.array([slope, -1.0]) / math.hypot(slope, 1.0)
     assert np.degrees(np.arccos(edge.direction[:2] @ want)) < 2.0
     assert abs(edge.direction[2]) < 1e-6  # in the road's plane
-    # its midpoint: the band's centre line (u = W/2) on the end line (v = 70)
-    mid = np.array([(W / 2 - K[0, 2]) * m_per_px, (70.0 - K[1, 2]) * m_per_px, Z])
+    # its midpoint: the band's centre line (u = W/2) on the end line (v = end_v)
+    mid = np.array([(W / 2 - K[0, 2]) * m_per_px, (end_v - K[1, 2]) * m_per_px, Z])
     assert np.linalg.norm(edge.point - mid) < 0.15
-    full = math.hypot(100.0, 30.0) * m_per_px  # [m] corner to corner
-    assert 0.85 * full < edge.length_m <= full * 1.02
-    assert edge.width_m == pytest.approx(100.0 * m_per_px, rel=0.03)
-
-
-def test_a_steeply_slanted_end_edge_is_taken_to_its_far_corner():
-    # a road that ends at 39 deg across: its far corner lies 2.6 m behind the edge's
-    # midpoint, beyond RANSAC's window round the chain's far end; the edge still runs
-    # corner to corner, its midpoint on the centre line (the window alone: 1.7 m off)
-    seg = ending_band_segmentation(end_v=110.0, end_slope=0.8, half_px=50.0)
-    add_edges(seg, K, None, **STEPS)
-    edge = end_edge(seg, K)
-    assert edge is not None
-    m_per_px = Z / K[0, 0]
-    mid = np.array([(W / 2 - K[0, 2]) * m_per_px, (110.0 - K[1, 2]) * m_per_px, Z])
-    assert np.linalg.norm(edge.point - mid) < 0.15
-    assert edge.length_m > 0.95 * math.hypot(100.0, 80.0) * m_per_px
+    full = math.hypot(100.0, 100.0 * slope) * m_per_px  # [m] corner to corner
+    assert min_share * full < edge.length_m <= full * 1.02
+    if slope < 0.5:  # a steeper end cuts the sections near it: their median width is less
+        assert edge.width_m == pytest.approx(100.0 * m_per_px, rel=0.03)
 
 
 def test_a_band_that_leaves_the_frame_has_no_end_edge():
