@@ -75,12 +75,17 @@ def _clean_points(points_xy, closed: bool) -> np.ndarray:
     return np.vstack([pts, pts[:1]]) if closed else pts
 
 
+def _chord_lengths(pts: np.ndarray) -> np.ndarray:
+    """(N,) cumulative chord length [m] of the points (N, 2), 0 at the first."""
+    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+
+
 def _end_arc(pts: np.ndarray, fit_m: float, reach_m: float, step_m: float) -> np.ndarray:
     """Points every ``step_m`` for ``reach_m`` [m] past the last of ``pts`` (N, 2), along
     the circle of the end's curvature: a parabola fitted in least squares to the points
     within ``fit_m`` of the end (chord length), in the frame of the chord that spans
     them, gives the end's point, heading and curvature."""
-    u = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    u = _chord_lengths(pts)
     near = pts[u >= u[-1] - fit_m]
     if len(near) < 3:
         near = pts[-3:]
@@ -150,7 +155,7 @@ class Trajectory:
         bc = "periodic" if self.closed else "not-a-knot"
 
         # 1) spline on cumulative chord length u
-        u = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        u = _chord_lengths(pts)
         if smoothing > 0.0:
             # the smoothing spline is a natural one: its curvature falls to zero at its
             # ends. Fitted through the ends' circles, continued ``END_REACH_M`` past them,

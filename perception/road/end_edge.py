@@ -59,6 +59,12 @@ class EndEdge:
     width_m: float  # the median width of the frame's cross sections (nan without any)
 
 
+def _near(p: np.ndarray, far: np.ndarray, fwd: np.ndarray, near_m: float, behind_m: float):
+    """Which of the points ``p`` (B, 3) lie within ``near_m`` of the chain's far end ``far``
+    and less than ``behind_m`` behind it along ``fwd``."""
+    return ((p - far) @ fwd > -behind_m) & (np.linalg.norm(p - far, axis=1) < near_m)
+
+
 def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray, near_m: float,
               behind_m: float):  # fmt: skip
     """The mask's boundary just outside it, off the image border, near the chain's far end
@@ -71,7 +77,7 @@ def _boundary(seg, K: np.ndarray, far: np.ndarray, fwd: np.ndarray, near_m: floa
     vv, uu = np.nonzero(ring)
     u, v = uu + 0.5, vv + 0.5
     p, ok = seg.surface.intersect(camera.pixel_to_camera(u, v, 1.0, K))
-    ok &= ((p - far) @ fwd > -behind_m) & (np.linalg.norm(p - far, axis=1) < near_m)
+    ok &= _near(p, far, fwd, near_m, behind_m)
     p, u, v, vv, uu = p[ok], u[ok], v[ok], vv[ok], uu[ok]
     gx, gy = mask_gradient(m.astype(np.float32))
     out = -np.stack([gx[vv, uu], gy[vv, uu]], 1)  # the mask falls outward
@@ -93,14 +99,15 @@ def _span(inliers: np.ndarray, pts: np.ndarray, normals: np.ndarray, p0: np.ndar
     on = (np.abs((pts - p0) @ n) < INLIER_M) & (normals @ n > math.cos(math.radians(NORMAL_DEG)))
     axis = np.cross(plane_normal, n)  # along the line, in the road's plane
     axis /= max(float(np.linalg.norm(axis)), 1e-9)
-    t, t_in = np.sort((pts[on] - p0) @ axis), (inliers - p0) @ axis
-    runs = np.split(t, np.flatnonzero(np.diff(t) > GAP_M) + 1)
+    x = pts[on]
+    t, t_in = (x - p0) @ axis, (inliers - p0) @ axis
+    ts = np.sort(t)
+    runs = np.split(ts, np.flatnonzero(np.diff(ts) > GAP_M) + 1)
     held = [r for r in runs if len(r) and r[-1] >= t_in.min() and r[0] <= t_in.max()]
     if not held:
         return inliers
     lo, hi = min(min(r[0] for r in held), t_in.min()), max(max(r[-1] for r in held), t_in.max())
-    tx = (pts[on] - p0) @ axis
-    return pts[on][(tx >= lo) & (tx <= hi)]
+    return x[(t >= lo) & (t <= hi)]
 
 
 def end_edge(seg, K: np.ndarray) -> EndEdge | None:
@@ -114,12 +121,11 @@ def end_edge(seg, K: np.ndarray) -> EndEdge | None:
     if (centres[-1] - centres[0]) @ fwd < 0:
         fwd = -fwd
     far = centres[int(np.argmax(centres @ fwd))]
-    pts, normals = _boundary(seg, K, far, fwd, NEAR_M + EXTENT_M, BEHIND_M + EXTENT_M)
-    window = ((pts - far) @ fwd > -BEHIND_M) & (np.linalg.norm(pts - far, axis=1) < NEAR_M)
+    wide_pts, wide_normals = _boundary(seg, K, far, fwd, NEAR_M + EXTENT_M, BEHIND_M + EXTENT_M)
+    window = _near(wide_pts, far, fwd, NEAR_M, BEHIND_M)  # RANSAC's candidates
     if window.sum() < MIN_POINTS:
         return None
-    wide_pts, wide_normals = pts, normals
-    pts, normals = pts[window], normals[window]
+    pts, normals = wide_pts[window], wide_normals[window]
     plane_normal = np.asarray(seg.plane[:3], float)  # the road's normal (camera frame)
     rng = np.random.default_rng(0)
     i = rng.integers(0, len(pts), TRIALS)  # TRIALS pairs of two different points
