@@ -96,13 +96,20 @@ CUT_RATIO = DEFAULT_REFINE.blob_width_m / DEFAULT_REFINE.blob_length_m
 Z_M, FX = 20.0, 60.0 / DEFAULT_REFINE.blob_length_m * 20.0
 
 
+def depth_of(h: np.ndarray) -> np.ndarray:
+    """z-depth [m] of a height map over level ground seen straight down, its car's roof
+    (1.4 m) Z_M away: the height is the ground's z-depth minus the pixel's, as
+    ``height_above_ground`` has it."""
+    return (Z_M + 1.4 - h).astype(np.float32)
+
+
 def wrapped_deg(a: float) -> float:
     return math.degrees(abs((a + math.pi) % (2 * math.pi) - math.pi))
 
 
 def cut_case(true_deg, centre, size=(160, 120)):
     h = car_height(true_deg, size=size, centre=centre, ratio=CUT_RATIO)
-    return h, np.full(h.shape, Z_M, np.float32), box_of(h)
+    return h, depth_of(h), box_of(h)
 
 
 @pytest.mark.parametrize(
@@ -146,7 +153,7 @@ def test_an_axis_cut_at_both_ends_keeps_the_network_coordinate():
     """A car longer than the image is tall, across it: along the car both ends are cut, so
     the centre along it stays the network's, across it comes from the two sides."""
     h = car_height(90.0, size=(160, 40), centre=(80.0, 20.0), ratio=CUT_RATIO)
-    depth = np.full(h.shape, Z_M, np.float32)
+    depth = depth_of(h)
     net_centre = np.array([84.0, 23.0])
     heading, c = complete_cut_car(h, depth, FX, box_of(h), math.radians(80.0), net_centre)
     assert wrapped_deg(heading - math.pi / 2) < 1.0
@@ -165,7 +172,7 @@ def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
     kept = refine_detections(net, h)  # no depth: headings of whole cars only
     assert kept.headings[0] == pytest.approx(0.3) and np.all(kept.centers == net.centers)
     flat = np.zeros_like(h)
-    assert complete_cut_car(flat, depth, FX, box, 0.3, net.centers[0]) is None
+    assert complete_cut_car(flat, depth_of(flat), FX, box, 0.3, net.centers[0]) is None
     off = RefineConfig(complete_cut=False)
     assert refine_detections(net, h, depth, FX, off).headings[0] == pytest.approx(0.3)
 
@@ -185,7 +192,7 @@ def test_a_cut_car_gets_its_front_from_the_cars_profile(true_deg, centre):
     heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
     assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
     level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
-    heading, _ = complete_cut_car(level, depth, FX, box, net, np.array(centre))
+    heading, _ = complete_cut_car(level, depth_of(level), FX, box, net, np.array(centre))
     assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
 
 
@@ -208,7 +215,7 @@ def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
     """Cut along its length, a car shows a strip of its side under the profile's width
     share: its heights are the flank's, so the network's front stays."""
     h = car_height(0.0, size=(160, 120), centre=(80.0, 2.0), ratio=CUT_RATIO)  # 1/4 of its width
-    depth = np.full(h.shape, Z_M, np.float32)
+    depth = depth_of(h)
     net = math.radians(170.0)
     heading, _ = complete_cut_car(h, depth, FX, box_of(h), net, np.array([80.0, 2.0]))
     assert wrapped_deg(heading) > 179.0
@@ -218,8 +225,8 @@ def test_a_whole_cars_centre_comes_from_its_blob_unless_the_blob_is_not_the_cars
     true_deg, centre = 30.0, (80.0, 60.0)
     h = car_height(true_deg, centre=centre, ratio=CUT_RATIO)
     box = box_of(h)
-    depth = np.full(h.shape, Z_M, np.float32)
     h += np.float32(0.02) * np.arange(h.shape[1], dtype=np.float32)[None, :]  # a slope
+    depth = depth_of(h)
     a = math.radians(true_deg)
     ahead = DEFAULT_REFINE.center_ahead_m * FX / Z_M * np.array([math.cos(a), -math.sin(a)])
     c = whole_car_centre(h, depth, FX, box, a)
@@ -230,7 +237,7 @@ def test_a_whole_cars_centre_comes_from_its_blob_unless_the_blob_is_not_the_cars
     rock = np.zeros_like(h)
     cv2.circle(rock, (int(centre[0] + 34), int(centre[1] - 20)), 9, 1.2, -1)
     merged = h + rock
-    assert whole_car_centre(merged, depth, FX, box, a) is None
+    assert whole_car_centre(merged, depth_of(merged), FX, box, a) is None
     off = RefineConfig(whole_centre=False)
     kept = refine_detections(dets(box, a), h, depth, FX, off)
     assert np.allclose(kept.centers[0], dets(box, a).centers[0])
@@ -250,7 +257,7 @@ def test_a_cars_end_at_the_border_is_not_taken_for_its_side():
     border is the car's width, seen whole, so the car cannot lie along the border as the
     network (90 deg off) says."""
     h = car_height(90.0, centre=(80.0, 140.0), ratio=CUT_RATIO)
-    depth = np.full(h.shape, Z_M, np.float32)
+    depth = depth_of(h)
     heading, _ = complete_cut_car(h, depth, FX, box_of(h), 0.0, np.array([80.0, 115.0]))
     axis_err = math.degrees(abs((heading - math.pi / 2 + math.pi / 2) % math.pi - math.pi / 2))
     assert axis_err < 1.0  # modulo 180 deg: the strip shows neither bonnet nor cabin
@@ -382,3 +389,27 @@ def test_a_whole_cars_box_is_its_blobs_unless_whole_box_is_off():
     # a box without raised pixels under it stays the network's
     flat = ground_with_noise((120, 160))
     np.testing.assert_array_equal(refine_detections(dets(net, 0.5), flat).boxes[0], net)
+
+
+def test_the_local_ground_is_a_plane_in_inverse_depth_whatever_the_global_fit():
+    """A frame whose global ground fit is off by metres (across a valley or ridge): the
+    heights above it bend across a crop by more than a car stands, so a plane fitted to
+    them is not the ground round the car; a plane fitted in inverse depth is (a plane
+    under perspective), and the car's blob, box and centre come out right. The old way
+    (``ground_from_depth=False``) loses the car."""
+    true_deg, centre = 30.0, (80.0, 60.0)
+    car = car_height(true_deg, centre=centre, ratio=CUT_RATIO)
+    u = np.arange(car.shape[1], dtype=np.float64)[None, :] + 0.5
+    ground = 1.0 / (1 / 19.0 + (1 / 21.0 - 1 / 19.0) * u / car.shape[1])  # 19-21 m z-depth
+    depth = np.broadcast_to(ground - car, car.shape).astype(np.float32)
+    fitted = 1.0 / (1 / 15.0 + (1 / 80.0 - 1 / 15.0) * u / car.shape[1])  # the global fit's
+    height = np.broadcast_to(fitted - depth, car.shape).astype(np.float32)  # -4 to +32 m
+    box = box_of(car)
+    a = math.radians(true_deg)
+    ahead = DEFAULT_REFINE.center_ahead_m * FX / Z_M * np.array([math.cos(a), -math.sin(a)])
+    c = whole_car_centre(height, depth, FX, box, a)
+    assert c is not None and np.linalg.norm(c - ahead - np.array(centre)) < 1.5
+    assert np.allclose(cut_car_box(height, box, depth=depth), box)
+    old = RefineConfig(ground_from_depth=False)
+    assert whole_car_centre(height, depth, FX, box, a, old) is None
+    assert not np.allclose(cut_car_box(height, box, old, depth=depth), box)

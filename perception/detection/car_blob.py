@@ -1,8 +1,8 @@
 """The car as a raised blob in the height map (``preprocess.height_above_ground``).
 
 ``car_blob``: the raised component with most pixels in a detection's box, taken above a
-plane fitted to the crop's open sides (``local_ground``: the global ground fit is off by
-a metre on steep slopes); ``blob_axis``: its principal axis modulo 180 deg;
+plane fitted to the crop's open sides (``local_heights``: the global ground fit is off by
+metres across a valley or ridge); ``blob_axis``: its principal axis modulo 180 deg;
 ``blob_points``: its pixels in the frame and their scale. ``ground_contrast``: the pixels
 whose colour is unlike every colour of the ground ring round the crop, whatever the
 car's paint (they join a blob at the border, ``RefineConfig.cut_box_colour``).
@@ -53,50 +53,67 @@ def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) ->
 _RIDGE = 1e-9 * np.eye(3)  # keeps the 3 x 3 normal equations solvable
 
 
-def local_ground(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool], band: int = 3):
-    """Height [m] of the ground under a crop of the height map, (H, W): a plane fitted to
-    the crop's outer ``band`` pixels on its open sides (left, top, right, bottom; those not
-    on the frame border, where a cut car runs through), twice dropping points more than
-    0.25 m above it (other raised things). The global ground fit of
-    ``height_above_ground`` is off by a metre on steep slopes. None when too little ring
-    is left."""
-    hh, ww = crop.shape
-    u, v = np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64)
-    left, top, right, bottom = open_sides
-    a, b = (band if left else 0), (ww - band if right else ww)  # top, bottom: corners once
-    sides = (
-        (left, crop[:, :band], u[:band], v),
-        (top, crop[:band, a:b], u[a:b], v[:band]),
-        (right, crop[:, ww - band :], u[ww - band :], v),
-        (bottom, crop[hh - band :, a:b], u[a:b], v[hh - band :]),
-    )
-    zs, us, vs = [], [], []
-    for is_open, z, su, sv in sides:
-        if is_open:  # z's pixels row by row: u runs fastest
-            zs.append(z.ravel())
-            us.append(np.tile(su, len(sv)))
-            vs.append(np.repeat(sv, len(su)))
-    if not zs:
-        return None
-    z = np.concatenate(zs)
-    A = np.empty((len(z), 3))  # (1, u, v) per ring pixel
-    A[:, 0] = 1.0
-    A[:, 1] = np.concatenate(us)
-    A[:, 2] = np.concatenate(vs)
-    finite = np.isfinite(z)
-    z = np.where(finite, z, 0.0)
-    keep = finite
+def _fit_plane(A: np.ndarray, y: np.ndarray, height_of) -> np.ndarray | None:
+    """Least-squares coefficients of y = A @ coef (A (N, 3): 1, u, v of ring pixels), twice
+    dropping the pixels whose height above the fit, ``height_of(A @ coef)`` (N,) [m], is
+    more than 0.25 m: other raised things. None when fewer than 12 are left."""
+    keep = np.ones(len(y), bool)
+    coef = None
     for _ in range(3):
         if keep.sum() < 12:
             return None
         Ak = A[keep]
-        coef = np.linalg.solve(Ak.T @ Ak + _RIDGE, Ak.T @ z[keep])
-        keep = finite & (z - A @ coef <= 0.25)
-    return coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
+        coef = np.linalg.solve(Ak.T @ Ak + _RIDGE, Ak.T @ y[keep])
+        keep = height_of(A @ coef) <= 0.25
+    return coef
+
+
+def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
+                  depth: np.ndarray | None = None, band: int = 3):  # fmt: skip
+    """Heights [m] above the ground under a crop of the height map ``crop`` (H, W): a plane
+    fitted to the crop's outer ``band`` pixels on its open sides (left, top, right, bottom;
+    those not on the frame border, where a cut car runs through), twice dropping points
+    more than 0.25 m above it (other raised things). None when too little ring is left.
+
+    With the crop's ``depth`` (H, W) [m, z-depth; 0 where there is no return] the plane is
+    fitted where a plane under perspective is exact, 1 / z = a + b u + c v (as the frame's
+    global fit, ``preprocess.height_above_ground``), and a height is the ground's z-depth
+    minus the pixel's (0 without a return): the ground round the car is a plane whatever
+    the global fit. Without it the plane is fitted to ``crop``'s heights, which lie on a
+    plane only where the global fit is the local ground's plane (on a frame across a
+    valley or ridge it is off by metres, and a height above it bends across a crop by
+    more than a car stands)."""
+    hh, ww = crop.shape
+    rows, cols = np.nonzero(_ring(crop.shape, open_sides, band))
+    A = np.stack([np.ones(len(rows)), cols.astype(np.float64), rows.astype(np.float64)], 1)
+    u, v = np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64)
+    if depth is None:
+        z = crop[rows, cols].astype(np.float64)
+        finite = np.isfinite(z)
+        coef = _fit_plane(A[finite], z[finite], lambda pred: z[finite] - pred)
+        if coef is None:
+            return None
+        return crop - (coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None])
+    z = depth[rows, cols].astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    zv = z[valid]
+
+    def above(inv_pred):  # [m] a ring pixel above the plane; a plane behind it: inf
+        return np.where(inv_pred > 0, 1.0 / np.maximum(inv_pred, 1e-12) - zv, np.inf)
+
+    coef = _fit_plane(A[valid], 1.0 / zv, above)
+    if coef is None:
+        return None
+    inv_ground = coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
+    d = depth.astype(np.float64)
+    ok = (inv_ground > 0) & np.isfinite(d) & (d > 0)
+    out = np.zeros(crop.shape, np.float64)
+    out[ok] = 1.0 / inv_ground[ok] - d[ok]
+    return out
 
 
 def _ring(shape: tuple[int, int], open_sides, band: int) -> np.ndarray:
-    """(H, W) bool: the outer ``band`` pixels of a crop on its open sides (``local_ground``)."""
+    """(H, W) bool: the outer ``band`` pixels of a crop on its open sides (``local_heights``)."""
     ring = np.zeros(shape, bool)
     left, top, right, bottom = open_sides
     ring[:, :band] |= left
@@ -136,7 +153,7 @@ def ground_contrast(
 
 def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
               min_pixels: int | None = None, bridge: bool = False,
-              rgb: np.ndarray | None = None):  # fmt: skip
+              rgb: np.ndarray | None = None, depth: np.ndarray | None = None):  # fmt: skip
     """The raised component (above the local ground) with most pixels inside ``box`` in a
     crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
     local ground), or None. Raised: more than ``min_height_m`` (default
@@ -144,7 +161,9 @@ def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float 
     ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``).
     ``rgb`` (the frame, (H, W, 3) uint8): colours unlike the ground's (``ground_contrast``)
     count as raised,
-    whatever its height (``cut_box_colour``)."""
+    whatever its height (``cut_box_colour``). ``depth`` (the frame's z-depth [m]): the local
+    ground is fitted in inverse depth (``local_heights``), unless
+    ``config.ground_from_depth`` is off."""
     min_height_m = config.min_height_m if min_height_m is None else min_height_m
     min_pixels = config.min_pixels if min_pixels is None else min_pixels
     h, w = height.shape
@@ -153,11 +172,13 @@ def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float 
     c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
     c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
     crop = height[r0:r1, c0:c1]
-    ground = local_ground(crop, (c0 > 0, r0 > 0, c1 < w, r1 < h))
-    local = crop - ground if ground is not None else crop
+    sides = (c0 > 0, r0 > 0, c1 < w, r1 < h)
+    use_depth = depth is not None and config.ground_from_depth
+    local = local_heights(crop, sides, depth[r0:r1, c0:c1] if use_depth else None)
+    if local is None:
+        local = crop
     raised = local > min_height_m
     if rgb is not None:
-        sides = (c0 > 0, r0 > 0, c1 < w, r1 < h)
         raised |= ground_contrast(rgb[r0:r1, c0:c1], local, sides, config)
     raised = raised.astype(np.uint8)
     if bridge:  # depth dropouts (height exactly 0: ``height_above_ground``) next to raised

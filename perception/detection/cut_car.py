@@ -46,7 +46,7 @@ class _CutBlob:
 
 
 def _outline(height, depth, fx, box, config: RefineConfig) -> _CutBlob | None:
-    found = car_blob(height, box, config)
+    found = car_blob(height, box, config, depth=depth)
     if found is None:
         return None
     blob, (c0, r0), (c1, r1), local = found

@@ -75,16 +75,17 @@ __all__ = [
 
 
 def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, bridge=False,
-                rgb: np.ndarray | None = None):  # fmt: skip
+                rgb: np.ndarray | None = None, depth: np.ndarray | None = None):  # fmt: skip
     """Box (xyxy [px], float32) of a car (cut by the image border, or whole: ``whole_box``)
     from its detection ``box``: the extents of its blob above the local ground, taken
     ``box_min_height_m`` up; None without one. The network's box of a strip of a car a
     few pixels thick is about twice as thick and long as the strip (test split: the three
     cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34). ``bridge``:
     the blob's parts are linked across depth dropouts; ``rgb``: the car's paint is part of
-    the blob (``car_blob``)."""
+    the blob; ``depth``: the frame's z-depth [m], in which the local ground is fitted
+    (``car_blob``)."""
     found = car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels,
-                      bridge, rgb)  # fmt: skip
+                      bridge, rgb, depth)  # fmt: skip
     if found is None:
         return None
     blob, (c0, r0), _, _ = found
@@ -107,7 +108,7 @@ def whole_car_centre(
     the extents are the car's (within ``size_tol`` of ``blob_length_m`` x
     ``blob_width_m``, the scale from ``depth`` and ``fx``): a blob merged with something
     else keeps the network's centre."""
-    found = car_blob(height, box, config)
+    found = car_blob(height, box, config, depth=depth)
     if found is None:
         return None
     blob, origin, _, _ = found
@@ -126,10 +127,11 @@ def whole_car_centre(
 
 
 def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
-                rgb: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                rgb: np.ndarray | None = None, depth: np.ndarray | None = None):  # fmt: skip
     """``boxes`` (N, 4) with those within ``box_margin_px`` of the border (``cut_box``) and
     the others (``whole_box``) their blob's, ``cut_car_box``; a box without a blob stays.
-    ``rgb``: the frame, whose car paint joins the blobs at the border (``cut_box_colour``)."""
+    ``rgb``: the frame, whose car paint joins the blobs at the border (``cut_box_colour``);
+    ``depth``: its z-depth, for the local ground (``car_blob``)."""
     out = boxes.copy()
     for i, box in enumerate(boxes):
         at_border = touches_border(box, height.shape, config.box_margin_px)
@@ -137,7 +139,12 @@ def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
         if wanted:
             paint = rgb if at_border and config.cut_box_colour else None
             b = cut_car_box(
-                height, box, config, bridge=at_border and config.cut_box_bridge, rgb=paint
+                height,
+                box,
+                config,
+                bridge=at_border and config.cut_box_bridge,
+                rgb=paint,
+                depth=depth,
             )
             if b is not None:
                 out[i] = b
@@ -171,7 +178,7 @@ def refine_detections(
             raise ValueError(f"refine_detections: rgb must be uint8, got {rgb.dtype}")
     if len(dets) == 0:
         return dets
-    boxes = _blob_boxes(dets.boxes, height, config, rgb)
+    boxes = _blob_boxes(dets.boxes, height, config, rgb, depth)
     headings = dets.headings.astype(np.float64).copy()
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)

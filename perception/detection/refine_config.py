@@ -32,6 +32,10 @@ class RefineConfig:
     blob_width_m: float = PRIUS.width_m * BLOB_WIDTH_SHARE
     center_ahead_m: float = 0.04  # the labelled centre lies this far ahead of the blob's middle
     crop_pad: float = 0.1  # the box is widened by this share of its longer side
+    # the local ground round a box: a plane fitted in inverse depth, exact for a plane
+    # under perspective (off: fitted to the heights above the frame's global ground fit,
+    # which bend across a crop where that fit is off)
+    ground_from_depth: bool = True
     # front from back by the car's side profile (``profile_front``): a car seen over at
     # least ``profile_min_m`` of its length from a visible end, its top heights (the
     # ``profile_top_q`` quantile in ``profile_bin_m`` bins) fitting the profile the other
