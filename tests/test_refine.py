@@ -413,3 +413,21 @@ def test_the_local_ground_is_a_plane_in_inverse_depth_whatever_the_global_fit():
     old = RefineConfig(ground_from_depth=False)
     assert whole_car_centre(height, depth, FX, box, a, old) is None
     assert not np.allclose(cut_car_box(height, box, old, depth=depth), box)
+
+
+@pytest.mark.parametrize("true_deg", [0.0, 63.0, -140.0])
+def test_a_whole_car_gets_its_front_from_its_side_profile(true_deg):
+    """A whole car the network takes the wrong way round (170 deg off): the blob's axis
+    keeps the network's end, then its top over the whole length (high tail, low nose)
+    turns it round. With ``whole_front`` off it stays reversed, and so it does for a blob
+    with a level top, where the profile cannot tell."""
+    h = car_height(true_deg, ratio=CUT_RATIO)
+    box, net = box_of(h), math.radians(true_deg + 170.0)
+    out = refine_detections(dets(box, net), h, depth_of(h), FX)
+    assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) < 1.0
+    off = RefineConfig(whole_front=False)
+    out = refine_detections(dets(box, net), h, depth_of(h), FX, off)
+    assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) > 179.0
+    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    out = refine_detections(dets(box, net), level, depth_of(level), FX)
+    assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) > 179.0

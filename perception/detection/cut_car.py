@@ -130,7 +130,9 @@ def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConf
         return 0
     b = config.profile_bin_m
     idx = np.floor(s / b).astype(int)
-    keep = (idx >= 0) & (s <= min(config.profile_window_m, config.blob_length_m))
+    # both ends seen (a whole car): its whole length; else the window near the visible end
+    window = config.blob_length_m if (lo_edge and hi_edge) else config.profile_window_m
+    keep = (idx >= 0) & (s <= min(window, config.blob_length_m))
     tops, xs = [], []
     for k in np.unique(idx[keep]):
         sel = keep & (idx == k)

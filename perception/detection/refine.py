@@ -94,6 +94,49 @@ def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, 
                      r0 + rows.max() + 1.0], np.float32)  # fmt: skip
 
 
+def _whole_blob(height, depth, fx, box, heading: float, config: RefineConfig):
+    """A whole car's blob in ``box``: (pixel centres (N, 2), heights (N,) [m above the
+    local ground], px per m, its length and width along and across ``heading`` [m]), or
+    None without one."""
+    found = car_blob(height, box, config, depth=depth)
+    if found is None:
+        return None
+    blob, origin, _, local = found
+    pixels = blob_points(blob, origin, depth, fx)
+    if pixels is None:
+        return None
+    rows, cols, pts, px_per_m = pixels
+    along, across = unit(-heading), unit(-heading + math.pi / 2)
+    length, width = np.ptp(pts @ along) / px_per_m, np.ptp(pts @ across) / px_per_m
+    return pts, local[rows, cols], px_per_m, length, width
+
+
+def _car_sized(length: float, width: float, config: RefineConfig) -> bool:
+    """A blob's extents are the car's, within ``size_tol`` of ``blob_length_m`` x
+    ``blob_width_m``: not merged with something else."""
+    tol = config.size_tol
+    return (
+        abs(length / config.blob_length_m - 1) <= tol
+        and abs(width / config.blob_width_m - 1) <= tol
+    )
+
+
+def _car_long(length: float, width: float, config: RefineConfig) -> bool:
+    """A blob as long as the car (within ``size_tol``) and no wider than ``width_slack`` x
+    its width: its top along its length is the car's side profile."""
+    return (abs(length / config.blob_length_m - 1) <= config.size_tol
+            and width <= config.width_slack * config.blob_width_m)  # fmt: skip
+
+
+def _blob_centre(pts: np.ndarray, px_per_m: float, heading: float, config: RefineConfig):
+    """The middle of a blob's extents along and across ``heading``, ``center_ahead_m``
+    forward: (u, v) [px]."""
+    along, across = unit(-heading), unit(-heading + math.pi / 2)
+    pa, pc = pts @ along, pts @ across
+    a = 0.5 * (pa.min() + pa.max()) + config.center_ahead_m * px_per_m
+    return a * along + 0.5 * (pc.min() + pc.max()) * across
+
+
 def whole_car_centre(
     height: np.ndarray,
     depth: np.ndarray,
@@ -108,22 +151,39 @@ def whole_car_centre(
     the extents are the car's (within ``size_tol`` of ``blob_length_m`` x
     ``blob_width_m``, the scale from ``depth`` and ``fx``): a blob merged with something
     else keeps the network's centre."""
-    found = car_blob(height, box, config, depth=depth)
+    found = _whole_blob(height, depth, fx, box, heading, config)
+    if found is None or not _car_sized(found[3], found[4], config):
+        return None
+    return _blob_centre(found[0], found[2], heading, config)
+
+
+def whole_car_front(pts: np.ndarray, heights: np.ndarray, px_per_m: float, heading: float,
+                    config: RefineConfig = DEFAULT_REFINE) -> int:  # fmt: skip
+    """``profile_front`` of a whole car's blob (``_whole_blob``) along ``heading`` [rad]:
+    both ends are car outline, so its top heights over the whole length are compared with
+    the car's side profile both ways round (+1: the front lies along ``heading``, -1:
+    against it, 0: cannot be told)."""
+    along = unit(-heading)
+    a = pts @ along
+    return profile_front(pts, heights, along, (float(a.min()), float(a.max()), True, True),
+                         px_per_m, config)  # fmt: skip
+
+
+def _refine_whole(height, depth, fx, box, heading: float, centre, config: RefineConfig):
+    """(heading [rad], centre (u, v) [px]) of a whole car: turned round where its side
+    profile over its whole length says the front is its back (``whole_car_front``, the
+    blob as long as the car), its centre from its blob (``whole_car_centre``, the blob the
+    car's size); as given where the blob says nothing."""
+    found = _whole_blob(height, depth, fx, box, heading, config)
     if found is None:
-        return None
-    blob, origin, _, _ = found
-    pixels = blob_points(blob, origin, depth, fx)
-    if pixels is None:
-        return None
-    _, _, pts, px_per_m = pixels
-    along, across = unit(-heading), unit(-heading + math.pi / 2)
-    pa, pc = pts @ along, pts @ across
-    length, width = np.ptp(pa) / px_per_m, np.ptp(pc) / px_per_m
-    tol = config.size_tol
-    if abs(length / config.blob_length_m - 1) > tol or abs(width / config.blob_width_m - 1) > tol:
-        return None
-    a = 0.5 * (pa.min() + pa.max()) + config.center_ahead_m * px_per_m
-    return a * along + 0.5 * (pc.min() + pc.max()) * across
+        return heading, centre
+    pts, tops, px_per_m, length, width = found
+    profile = config.whole_front and _car_long(length, width, config)
+    if profile and whole_car_front(pts, tops, px_per_m, heading, config) < 0:
+        heading = float(wrap_angle(heading + math.pi))
+    if config.whole_centre and _car_sized(length, width, config):
+        centre = _blob_centre(pts, px_per_m, heading, config)
+    return heading, centre
 
 
 def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
@@ -183,7 +243,7 @@ def refine_detections(
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)
     complete = config.complete_cut and depth is not None and fx is not None
-    centre_whole = config.whole_centre and depth is not None and fx is not None
+    whole = (config.whole_centre or config.whole_front) and depth is not None and fx is not None
     for i, box in enumerate(dets.boxes):
         if complete and touches_border(box, height.shape, config.cut_margin_px):
             done = complete_cut_car(height, depth, fx, box, headings[i], centers[i], config)
@@ -196,9 +256,8 @@ def refine_detections(
             best = min((axis, axis + math.pi), key=lambda a: abs(float(wrap_angle(a - net))))
             if abs(float(wrap_angle(best - net))) <= limit:
                 headings[i] = float(wrap_angle(best))
-        if centre_whole and not touches_border(box, height.shape, config.border_px):
-            c = whole_car_centre(height, depth, fx, box, headings[i], config)
-            if c is not None:
-                centers[i] = c
+        if whole and not touches_border(box, height.shape, config.border_px):
+            headings[i], centers[i] = _refine_whole(height, depth, fx, box, float(headings[i]),
+                                                    centers[i], config)  # fmt: skip
     return replace(dets, boxes=boxes, headings=headings.astype(np.float32),
                    centers=centers.astype(np.float32))  # fmt: skip

@@ -41,6 +41,7 @@ class RefineConfig:
     # ``profile_top_q`` quantile in ``profile_bin_m`` bins) fitting the profile the other
     # way round better by ``profile_margin_m`` [m mean absolute] or more
     profile_front: bool = True
+    whole_front: bool = True  # the same for whole cars, over their whole length
     profile_bin_m: float = 0.25
     # 0.5 m: the first two bins tell the tail (0.92-1.10 m) from the nose (0.66-0.80 m).
     # On the val slivers sets (valsl_*, 1145 slivers) 133 taken the wrong way round against
