@@ -431,3 +431,16 @@ def test_a_whole_car_gets_its_front_from_its_side_profile(true_deg):
     level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
     out = refine_detections(dets(box, net), level, depth_of(level), FX)
     assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) > 179.0
+
+
+def test_the_profiles_bin_tops_are_numpys_percentiles():
+    from uavguide.perception.detection.cut_car import _bin_tops
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        n = int(rng.integers(0, 120))
+        idx, h, x = rng.integers(0, 10, n), rng.normal(size=n), rng.normal(size=n)
+        tops, xs = _bin_tops(idx, h, x, 90.0)
+        full = [k for k in np.unique(idx) if (idx == k).sum() >= 5]
+        assert np.allclose(tops, [np.percentile(h[idx == k], 90.0) for k in full], atol=1e-12)
+        assert np.allclose(xs, [x[idx == k].mean() for k in full], atol=1e-12)

@@ -98,6 +98,26 @@ def _ends(b: _CutBlob, axis: np.ndarray, config: RefineConfig):
     return float(p.min()), float(p.max()), is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
 
 
+def _bin_tops(idx: np.ndarray, heights: np.ndarray, x: np.ndarray, q: float, min_count=5):
+    """Per bin ``idx`` (N,) int with ``min_count`` or more points: the ``q`` percentile of
+    its ``heights`` (N,) (linear, as ``np.percentile``) and the mean of its ``x`` (N,); two
+    (K,) arrays in bin order."""
+    order = np.lexsort((heights, idx))  # by bin, then height
+    idx, h = idx[order], heights[order]
+    if len(idx) == 0:
+        return np.zeros(0), np.zeros(0)
+    _, start, count = np.unique(idx, return_index=True, return_counts=True)
+    sums = np.add.reduceat(x[order], start)
+    ok = count >= min_count
+    start, count, sums = start[ok], count[ok], sums[ok]
+    pos = (count - 1) * (q / 100.0)
+    lo = np.floor(pos).astype(int)
+    frac = pos - lo
+    hi = np.minimum(lo + 1, count - 1)
+    tops = h[start + lo] + frac * (h[start + hi] - h[start + lo])
+    return tops, sums / count
+
+
 def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConfig = DEFAULT_REFINE,
                   car: Car = PRIUS) -> int:  # fmt: skip
     """Whether the car's front lies along ``along`` (+1), against it (-1) or cannot be told
@@ -133,15 +153,9 @@ def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConf
     # both ends seen (a whole car): its whole length; else the window near the visible end
     window = config.blob_length_m if (lo_edge and hi_edge) else config.profile_window_m
     keep = (idx >= 0) & (s <= min(window, config.blob_length_m))
-    tops, xs = [], []
-    for k in np.unique(idx[keep]):
-        sel = keep & (idx == k)
-        if sel.sum() >= 5:
-            tops.append(float(np.percentile(heights[sel], config.profile_top_q)))
-            xs.append(float(np.mean(x_fwd[sel])))
+    tops, xs = _bin_tops(idx[keep], heights[keep], x_fwd[keep], config.profile_top_q)
     if len(tops) < config.profile_min_m / b:
         return 0
-    tops, xs = np.array(tops), np.array(xs)
     fwd = float(np.mean(np.abs(tops - car.top_height(xs))))
     back = float(np.mean(np.abs(tops - car.top_height(-xs))))
     if back <= fwd - config.profile_margin_m:
