@@ -11,6 +11,7 @@ car's paint (they join a blob at the border, ``RefineConfig.cut_box_colour``).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -64,7 +65,9 @@ def _fit_plane(A: np.ndarray, y: np.ndarray, height_of) -> np.ndarray | None:
             return None
         Ak = A[keep]
         coef = np.linalg.solve(Ak.T @ Ak + _RIDGE, Ak.T @ y[keep])
-        keep = height_of(A @ coef) <= 0.25
+        kept, keep = keep, height_of(A @ coef) <= 0.25
+        if np.array_equal(keep, kept):  # nothing dropped: the next fit is this one
+            break
     return coef
 
 
@@ -151,21 +154,23 @@ def ground_contrast(
     return far.reshape(local.shape)
 
 
-def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
-              min_pixels: int | None = None, bridge: bool = False,
-              rgb: np.ndarray | None = None, depth: np.ndarray | None = None):  # fmt: skip
-    """The raised component (above the local ground) with most pixels inside ``box`` in a
-    crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
-    local ground), or None. Raised: more than ``min_height_m`` (default
-    ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them.
-    ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``).
-    ``rgb`` (the frame, (H, W, 3) uint8): colours unlike the ground's (``ground_contrast``)
-    count as raised,
-    whatever its height (``cut_box_colour``). ``depth`` (the frame's z-depth [m]): the local
-    ground is fitted in inverse depth (``local_heights``), unless
-    ``config.ground_from_depth`` is off."""
-    min_height_m = config.min_height_m if min_height_m is None else min_height_m
-    min_pixels = config.min_pixels if min_pixels is None else min_pixels
+@dataclass(frozen=True)
+class BoxGround:
+    """The crop round a detection's box and its heights above the local ground
+    (``box_ground``), shared by every blob taken from that box."""
+
+    origin: tuple[int, int]  # (c0, r0) [px] the crop's first column and row in the frame
+    end: tuple[int, int]  # (c1, r1) [px] one past its last
+    crop: np.ndarray  # (h, w) [m] the frame's heights above its global ground fit
+    local: np.ndarray  # (h, w) [m] above the local ground (``local_heights``)
+    sides: tuple[bool, bool, bool, bool]  # left, top, right, bottom not on the frame border
+
+
+def box_ground(height: np.ndarray, box, config: RefineConfig,
+               depth: np.ndarray | None = None) -> BoxGround:  # fmt: skip
+    """The crop round ``box`` (xyxy [px], widened by ``crop_pad`` of its longer side, at
+    least 4 px) of ``height`` (H, W) [m] and its heights above the local ground, fitted in
+    inverse depth with ``depth`` (unless ``config.ground_from_depth`` is off)."""
     h, w = height.shape
     x0, y0, x1, y1 = (float(b) for b in box)
     p = max(4, int(config.crop_pad * max(x1 - x0, y1 - y0)))
@@ -175,8 +180,30 @@ def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float 
     sides = (c0 > 0, r0 > 0, c1 < w, r1 < h)
     use_depth = depth is not None and config.ground_from_depth
     local = local_heights(crop, sides, depth[r0:r1, c0:c1] if use_depth else None)
-    if local is None:
-        local = crop
+    return BoxGround((c0, r0), (c1, r1), crop, crop if local is None else local, sides)
+
+
+def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float | None = None,
+              min_pixels: int | None = None, bridge: bool = False,
+              rgb: np.ndarray | None = None, depth: np.ndarray | None = None,
+              ground: BoxGround | None = None):  # fmt: skip
+    """The raised component (above the local ground) with most pixels inside ``box`` in a
+    crop round it: (mask, crop origin (c0, r0), crop end (c1, r1), crop heights above the
+    local ground), or None. Raised: more than ``min_height_m`` (default
+    ``config.min_height_m``) up; at least ``min_pixels`` (``config.min_pixels``) of them.
+    ``bridge``: depth dropouts touching raised pixels link components (``cut_box_bridge``).
+    ``rgb`` (the frame, (H, W, 3) uint8): colours unlike the ground's (``ground_contrast``)
+    count as raised, whatever its height (``cut_box_colour``). ``depth`` (the frame's
+    z-depth [m]): the local ground is fitted in inverse depth (``local_heights``), unless
+    ``config.ground_from_depth`` is off. ``ground``: ``box_ground`` of the same box, when
+    already made."""
+    min_height_m = config.min_height_m if min_height_m is None else min_height_m
+    min_pixels = config.min_pixels if min_pixels is None else min_pixels
+    if ground is None:
+        ground = box_ground(height, box, config, depth)
+    (c0, r0), (c1, r1), crop, local, sides = (ground.origin, ground.end, ground.crop,
+                                              ground.local, ground.sides)  # fmt: skip
+    x0, y0, x1, y1 = (float(b) for b in box)
     raised = local > min_height_m
     if rgb is not None:
         raised |= ground_contrast(rgb[r0:r1, c0:c1], local, sides, config)

@@ -29,7 +29,7 @@ import numpy as np
 from uavguide.angles import wrap_angle
 from uavguide.car import PRIUS, Car
 
-from .car_blob import blob_points, car_blob, unit
+from .car_blob import BoxGround, blob_points, car_blob, unit
 from .refine_config import DEFAULT_REFINE, RefineConfig
 
 
@@ -45,8 +45,8 @@ class _CutBlob:
     px_per_m: float  # fx / the blob's median depth
 
 
-def _outline(height, depth, fx, box, config: RefineConfig) -> _CutBlob | None:
-    found = car_blob(height, box, config, depth=depth)
+def _outline(height, depth, fx, box, config: RefineConfig, ground=None) -> _CutBlob | None:
+    found = car_blob(height, box, config, depth=depth, ground=ground)
     if found is None:
         return None
     blob, (c0, r0), (c1, r1), local = found
@@ -173,14 +173,16 @@ def complete_cut_car(
     heading: float,
     center,
     config: RefineConfig = DEFAULT_REFINE,
+    ground: BoxGround | None = None,
 ) -> tuple[float, np.ndarray] | None:
     """(heading [rad], centre (u, v) [px]) of a car whose box (xyxy [px]) touches the border
     of ``height`` (H, W) [m above ground], from its blob's edges and the car's size and
     shape (module doc); ``depth`` (H, W) [m] and ``fx`` [px] give the size in pixels. None
     when the blob does not reach the border, is too small or shows too little edge; then
     the network's values stay. So it does when the blob is larger than the car could be
-    (merged with raised ground)."""
-    b = _outline(height, depth, fx, box, config)
+    (merged with raised ground). ``ground``: ``car_blob.box_ground`` of ``box``, when
+    already made."""
+    b = _outline(height, depth, fx, box, config, ground)
     theta = None if b is None or not b.at_border else _edge_axis(b, config)
     if theta is None:
         return None

@@ -54,7 +54,16 @@ import numpy as np
 
 from uavguide.angles import wrap_angle
 
-from .car_blob import blob_axis, blob_points, car_blob, ground_contrast, touches_border, unit
+from .car_blob import (
+    BoxGround,
+    blob_axis,
+    blob_points,
+    box_ground,
+    car_blob,
+    ground_contrast,
+    touches_border,
+    unit,
+)
 from .cut_car import complete_cut_car, profile_front
 from .decode import Detections
 from .refine_config import BLOB_LENGTH_SHARE, BLOB_WIDTH_SHARE, DEFAULT_REFINE, RefineConfig
@@ -75,7 +84,8 @@ __all__ = [
 
 
 def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, bridge=False,
-                rgb: np.ndarray | None = None, depth: np.ndarray | None = None):  # fmt: skip
+                rgb: np.ndarray | None = None, depth: np.ndarray | None = None,
+                ground: BoxGround | None = None):  # fmt: skip
     """Box (xyxy [px], float32) of a car (cut by the image border, or whole: ``whole_box``)
     from its detection ``box``: the extents of its blob above the local ground, taken
     ``box_min_height_m`` up; None without one. The network's box of a strip of a car a
@@ -83,9 +93,9 @@ def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, 
     cars it never found at IoU 0.5 were such strips, found at IoU 0.30-0.34). ``bridge``:
     the blob's parts are linked across depth dropouts; ``rgb``: the car's paint is part of
     the blob; ``depth``: the frame's z-depth [m], in which the local ground is fitted
-    (``car_blob``)."""
+    (``car_blob``); ``ground``: ``box_ground`` of ``box``, when already made."""
     found = car_blob(height, box, config, config.box_min_height_m, config.box_min_pixels,
-                      bridge, rgb, depth)  # fmt: skip
+                      bridge, rgb, depth, ground)  # fmt: skip
     if found is None:
         return None
     blob, (c0, r0), _, _ = found
@@ -94,11 +104,11 @@ def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, 
                      r0 + rows.max() + 1.0], np.float32)  # fmt: skip
 
 
-def _whole_blob(height, depth, fx, box, heading: float, config: RefineConfig):
+def _whole_blob(height, depth, fx, box, heading: float, config: RefineConfig, ground=None):
     """A whole car's blob in ``box``: (pixel centres (N, 2), heights (N,) [m above the
     local ground], px per m, its length and width along and across ``heading`` [m]), or
     None without one."""
-    found = car_blob(height, box, config, depth=depth)
+    found = car_blob(height, box, config, depth=depth, ground=ground)
     if found is None:
         return None
     blob, origin, _, local = found
@@ -169,12 +179,13 @@ def whole_car_front(pts: np.ndarray, heights: np.ndarray, px_per_m: float, headi
                          px_per_m, config)  # fmt: skip
 
 
-def _refine_whole(height, depth, fx, box, heading: float, centre, config: RefineConfig):
+def _refine_whole(height, depth, fx, box, heading: float, centre, config: RefineConfig,
+                  ground: BoxGround):  # fmt: skip
     """(heading [rad], centre (u, v) [px]) of a whole car: turned round where its side
     profile over its whole length says the front is its back (``whole_car_front``, the
     blob as long as the car), its centre from its blob (``whole_car_centre``, the blob the
     car's size); as given where the blob says nothing."""
-    found = _whole_blob(height, depth, fx, box, heading, config)
+    found = _whole_blob(height, depth, fx, box, heading, config, ground)
     if found is None:
         return heading, centre
     pts, tops, px_per_m, length, width = found
@@ -187,11 +198,11 @@ def _refine_whole(height, depth, fx, box, heading: float, centre, config: Refine
 
 
 def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
-                rgb: np.ndarray | None = None, depth: np.ndarray | None = None):  # fmt: skip
+                rgb: np.ndarray | None, depth: np.ndarray | None, grounds):  # fmt: skip
     """``boxes`` (N, 4) with those within ``box_margin_px`` of the border (``cut_box``) and
     the others (``whole_box``) their blob's, ``cut_car_box``; a box without a blob stays.
     ``rgb``: the frame, whose car paint joins the blobs at the border (``cut_box_colour``);
-    ``depth``: its z-depth, for the local ground (``car_blob``)."""
+    ``depth``: its z-depth, for the local ground; ``grounds``: ``box_ground`` per box."""
     out = boxes.copy()
     for i, box in enumerate(boxes):
         at_border = touches_border(box, height.shape, config.box_margin_px)
@@ -205,6 +216,7 @@ def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
                 bridge=at_border and config.cut_box_bridge,
                 rgb=paint,
                 depth=depth,
+                ground=grounds[i],
             )
             if b is not None:
                 out[i] = b
@@ -238,7 +250,9 @@ def refine_detections(
             raise ValueError(f"refine_detections: rgb must be uint8, got {rgb.dtype}")
     if len(dets) == 0:
         return dets
-    boxes = _blob_boxes(dets.boxes, height, config, rgb, depth)
+    # the crop round each network box and its local ground: every blob below reads it
+    grounds = [box_ground(height, box, config, depth) for box in dets.boxes]
+    boxes = _blob_boxes(dets.boxes, height, config, rgb, depth, grounds)
     headings = dets.headings.astype(np.float64).copy()
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)
@@ -246,7 +260,8 @@ def refine_detections(
     whole = (config.whole_centre or config.whole_front) and depth is not None and fx is not None
     for i, box in enumerate(dets.boxes):
         if complete and touches_border(box, height.shape, config.cut_margin_px):
-            done = complete_cut_car(height, depth, fx, box, headings[i], centers[i], config)
+            done = complete_cut_car(height, depth, fx, box, headings[i], centers[i], config,
+                                    grounds[i])  # fmt: skip
             if done is not None:
                 headings[i], centers[i] = done[0], done[1]
                 continue
@@ -258,6 +273,6 @@ def refine_detections(
                 headings[i] = float(wrap_angle(best))
         if whole and not touches_border(box, height.shape, config.border_px):
             headings[i], centers[i] = _refine_whole(height, depth, fx, box, float(headings[i]),
-                                                    centers[i], config)  # fmt: skip
+                                                    centers[i], config, grounds[i])  # fmt: skip
     return replace(dets, boxes=boxes, headings=headings.astype(np.float32),
                    centers=centers.astype(np.float32))  # fmt: skip
