@@ -55,9 +55,9 @@ _RIDGE = 1e-9 * np.eye(3)  # keeps the 3 x 3 normal equations solvable
 
 
 def _fit_plane(A: np.ndarray, y: np.ndarray, height_of) -> np.ndarray | None:
-    """Least-squares coefficients of y = A @ coef (A (N, 3): 1, u, v of ring pixels), twice
-    dropping the pixels whose height above the fit, ``height_of(A @ coef)`` (N,) [m], is
-    more than 0.25 m: other raised things. None when fewer than 12 are left."""
+    """Least-squares coefficients of y = A @ coef (A (N, 3): 1, u, v of ring pixels), up to
+    twice dropping the pixels whose height above the fit, ``height_of(A @ coef)`` (N,)
+    [m], is more than 0.25 m: other raised things. None when fewer than 12 are left."""
     keep = np.ones(len(y), bool)
     coef = None
     for _ in range(3):
