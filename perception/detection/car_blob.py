@@ -93,7 +93,8 @@ def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
     if depth is None:
         z = crop[rows, cols].astype(np.float64)
         finite = np.isfinite(z)
-        coef = _fit_plane(A[finite], z[finite], lambda pred: z[finite] - pred)
+        zf = z[finite]
+        coef = _fit_plane(A[finite], zf, lambda pred: zf - pred)
         if coef is None:
             return None
         return crop - (coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None])

@@ -102,10 +102,10 @@ def _bin_tops(idx: np.ndarray, heights: np.ndarray, x: np.ndarray, q: float, min
     """Per bin ``idx`` (N,) int with ``min_count`` or more points: the ``q`` percentile of
     its ``heights`` (N,) (linear, as ``np.percentile``) and the mean of its ``x`` (N,); two
     (K,) arrays in bin order."""
-    order = np.lexsort((heights, idx))  # by bin, then height
-    idx, h = idx[order], heights[order]
     if len(idx) == 0:
         return np.zeros(0), np.zeros(0)
+    order = np.lexsort((heights, idx))  # by bin, then height
+    idx, h = idx[order], heights[order]
     _, start, count = np.unique(idx, return_index=True, return_counts=True)
     sums = np.add.reduceat(x[order], start)
     ok = count >= min_count

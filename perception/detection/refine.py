@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -106,10 +107,20 @@ def cut_car_box(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE, 
                      r0 + rows.max() + 1.0], np.float32)  # fmt: skip
 
 
-def _whole_blob(height, depth, fx, box, heading: float, config: RefineConfig, ground=None):
-    """A whole car's blob in ``box``: (pixel centres (N, 2), heights (N,) [m above the
-    local ground], px per m, its length and width along and across ``heading`` [m]), or
-    None without one."""
+class _WholeBlob(NamedTuple):
+    """A whole car's blob (``_whole_blob``)."""
+
+    pts: np.ndarray  # (N, 2) pixel centres (u, v)
+    heights: np.ndarray  # (N,) [m] above the local ground
+    px_per_m: float
+    length: float  # [m] along the heading
+    width: float  # [m] across it
+
+
+def _whole_blob(height, depth, fx, box, heading: float, config: RefineConfig,
+                ground=None) -> _WholeBlob | None:  # fmt: skip
+    """A whole car's blob in ``box``, its extents along and across ``heading`` [rad]; None
+    without one."""
     found = car_blob(height, box, config, depth=depth, ground=ground)
     if found is None:
         return None
@@ -120,17 +131,15 @@ def _whole_blob(height, depth, fx, box, heading: float, config: RefineConfig, gr
     rows, cols, pts, px_per_m = pixels
     along, across = unit(-heading), unit(-heading + math.pi / 2)
     length, width = np.ptp(pts @ along) / px_per_m, np.ptp(pts @ across) / px_per_m
-    return pts, local[rows, cols], px_per_m, length, width
+    return _WholeBlob(pts, local[rows, cols], px_per_m, length, width)
 
 
 def _car_sized(length: float, width: float, config: RefineConfig) -> bool:
     """A blob's extents are the car's, within ``size_tol`` of ``blob_length_m`` x
     ``blob_width_m``: not merged with something else."""
     tol = config.size_tol
-    return (
-        abs(length / config.blob_length_m - 1) <= tol
-        and abs(width / config.blob_width_m - 1) <= tol
-    )
+    return (abs(length / config.blob_length_m - 1) <= tol
+            and abs(width / config.blob_width_m - 1) <= tol)  # fmt: skip
 
 
 def _car_long(length: float, width: float, config: RefineConfig) -> bool:
@@ -163,10 +172,10 @@ def whole_car_centre(
     the extents are the car's (within ``size_tol`` of ``blob_length_m`` x
     ``blob_width_m``, the scale from ``depth`` and ``fx``): a blob merged with something
     else keeps the network's centre."""
-    found = _whole_blob(height, depth, fx, box, heading, config)
-    if found is None or not _car_sized(found[3], found[4], config):
+    b = _whole_blob(height, depth, fx, box, heading, config)
+    if b is None or not _car_sized(b.length, b.width, config):
         return None
-    return _blob_centre(found[0], found[2], heading, config)
+    return _blob_centre(b.pts, b.px_per_m, heading, config)
 
 
 def whole_car_front(pts: np.ndarray, heights: np.ndarray, px_per_m: float, heading: float,
@@ -187,24 +196,23 @@ def _refine_whole(height, depth, fx, box, heading: float, centre, config: Refine
     profile over its whole length says the front is its back (``whole_car_front``, the
     blob as long as the car), its centre from its blob (``whole_car_centre``, the blob the
     car's size); as given where the blob says nothing."""
-    found = _whole_blob(height, depth, fx, box, heading, config, ground)
-    if found is None:
+    b = _whole_blob(height, depth, fx, box, heading, config, ground)
+    if b is None:
         return heading, centre
-    pts, tops, px_per_m, length, width = found
-    profile = config.whole_front and _car_long(length, width, config)
-    if profile and whole_car_front(pts, tops, px_per_m, heading, config) < 0:
+    profile = config.whole_front and _car_long(b.length, b.width, config)
+    if profile and whole_car_front(b.pts, b.heights, b.px_per_m, heading, config) < 0:
         heading = float(wrap_angle(heading + math.pi))
-    if config.whole_centre and _car_sized(length, width, config):
-        centre = _blob_centre(pts, px_per_m, heading, config)
+    if config.whole_centre and _car_sized(b.length, b.width, config):
+        centre = _blob_centre(b.pts, b.px_per_m, heading, config)
     return heading, centre
 
 
 def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
-                rgb: np.ndarray | None, depth: np.ndarray | None, grounds):  # fmt: skip
+                rgb: np.ndarray | None, grounds):  # fmt: skip
     """``boxes`` (N, 4) with those within ``box_margin_px`` of the border (``cut_box``) and
     the others (``whole_box``) their blob's, ``cut_car_box``; a box without a blob stays.
     ``rgb``: the frame, whose car paint joins the blobs at the border (``cut_box_colour``);
-    ``depth``: its z-depth, for the local ground; ``grounds``: ``box_ground`` per box."""
+    ``grounds``: ``box_ground`` per box (its crop and local ground)."""
     out = boxes.copy()
     for i, box in enumerate(boxes):
         at_border = touches_border(box, height.shape, config.box_margin_px)
@@ -217,7 +225,6 @@ def _blob_boxes(boxes: np.ndarray, height: np.ndarray, config: RefineConfig,
                 config,
                 bridge=at_border and config.cut_box_bridge,
                 rgb=paint,
-                depth=depth,
                 ground=grounds[i],
             )
             if b is not None:
@@ -254,7 +261,7 @@ def refine_detections(
         return dets
     # the crop round each network box and its local ground: every blob below reads it
     grounds = [box_ground(height, box, config, depth) for box in dets.boxes]
-    boxes = _blob_boxes(dets.boxes, height, config, rgb, depth, grounds)
+    boxes = _blob_boxes(dets.boxes, height, config, rgb, grounds)
     headings = dets.headings.astype(np.float64).copy()
     centers = dets.centers.copy()
     limit = math.radians(config.max_change_deg)
