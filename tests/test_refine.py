@@ -415,6 +415,43 @@ def test_the_local_ground_is_a_plane_in_inverse_depth_whatever_the_global_fit():
     assert not np.allclose(cut_car_box(height, box, old, depth=depth), box)
 
 
+def test_the_local_ground_is_the_road_not_a_plane_tilted_onto_the_slope_beside_it():
+    """A car on a level road whose edge falls away (0.2 m a pixel) under one side of the
+    crop's ring: a least-squares plane through all the ring tilts towards the slope, the
+    road on the other side stands above it and joins the blob; the plane of most support
+    (``ground_robust``) is the road's, and the car keeps its box and centre."""
+    car = car_height(0.0, ratio=CUT_RATIO)
+    u = np.arange(car.shape[1], dtype=np.float32)[None, :] + 0.5
+    h = (np.where(u < 50.0, -0.2 * (50.0 - u), 0.0) + car).astype(np.float32)
+    box, depth = box_of(car), depth_of(h)
+    assert np.allclose(cut_car_box(h, box, depth=depth), box)
+    c = whole_car_centre(h, depth, FX, box, 0.0)
+    assert c is not None and abs(c[1] - 60.0) < 0.5
+    tilted = RefineConfig(ground_robust=False)
+    assert not np.allclose(cut_car_box(h, box, tilted, depth=depth), box)
+    assert whole_car_centre(h, depth, FX, box, 0.0, tilted) is None
+
+
+@pytest.mark.parametrize("true_deg", [20.0, 35.0])
+def test_a_whole_cars_axis_is_its_blobs_not_that_of_a_rock_in_its_box(true_deg):
+    """A rock in a corner of the car's box, apart from the car: the axis of every raised
+    pixel in the box turns towards it (4-5 deg); the axis of the car's blob above the local
+    ground (``axis_from_ground``) is the car's."""
+    car = car_height(true_deg, ratio=CUT_RATIO)
+    box = box_of(car)
+    h = car.copy()
+    x0, y0 = int(box[0]), int(box[1])
+    assert not car[y0 : y0 + 8, x0 : x0 + 8].any()
+    h[y0 : y0 + 8, x0 : x0 + 8] = 1.0
+    net = math.radians(true_deg + 10.0)
+    out = refine_detections(dets(box, net), h, depth_of(h), FX)
+    assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) < 0.2
+    old = refine_detections(
+        dets(box, net), h, depth_of(h), FX, RefineConfig(axis_from_ground=False)
+    )
+    assert wrapped_deg(float(old.headings[0]) - math.radians(true_deg)) > 3.0
+
+
 @pytest.mark.parametrize("true_deg", [0.0, 63.0, -140.0])
 def test_a_whole_car_gets_its_front_from_its_side_profile(true_deg):
     """A whole car the network takes the wrong way round (170 deg off): the blob's axis

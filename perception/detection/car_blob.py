@@ -27,18 +27,28 @@ def touches_border(box, shape, border_px: float) -> bool:
     return x0 < border_px or y0 < border_px or x1 > w - border_px or y1 > h - border_px
 
 
-def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) -> float | None:
+def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE,
+              ground: BoxGround | None = None) -> float | None:  # fmt: skip
     """Image angle [rad] (the detector's convention: direction (cos h, -sin h) in (u, v))
     of the major axis of the raised pixels in ``box`` (xyxy [px]), modulo pi; None when
-    the blob is too small, too round or the box touches the border."""
+    the blob is too small, too round or the box touches the border. With ``ground``
+    (``box_ground`` of ``box``) the pixels are the car's blob above the local ground
+    (``car_blob``), as for its centre and front; without it, every pixel more than
+    ``min_height_m`` above the frame's global ground fit in the box widened by ``pad_px``."""
     if touches_border(box, height.shape, config.border_px):
         return None
-    h, w = height.shape
-    x0, y0, x1, y1 = (float(b) for b in box)
-    p = config.pad_px
-    c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
-    c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
-    vv, uu = np.nonzero(height[r0:r1, c0:c1] > config.min_height_m)
+    if ground is not None:
+        found = car_blob(height, box, config, ground=ground)
+        if found is None:
+            return None
+        vv, uu = np.nonzero(found[0])
+    else:
+        h, w = height.shape
+        x0, y0, x1, y1 = (float(b) for b in box)
+        p = config.pad_px
+        c0, r0 = max(0, int(math.floor(x0)) - p), max(0, int(math.floor(y0)) - p)
+        c1, r1 = min(w, int(math.ceil(x1)) + p), min(h, int(math.ceil(y1)) + p)
+        vv, uu = np.nonzero(height[r0:r1, c0:c1] > config.min_height_m)
     if len(uu) < config.min_pixels:
         return None
     du, dv = uu - uu.mean(), vv - vv.mean()
@@ -52,31 +62,63 @@ def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE) ->
 
 
 _RIDGE = 1e-9 * np.eye(3)  # keeps the 3 x 3 normal equations solvable
+RING_HYPOTHESES = 64  # plane hypotheses from ring triples (``_ring_inliers``)
+RING_BAND_M = 0.15  # [m] a ring pixel this near a hypothesis supports it
+# the triples' positions in the ring, as shares of its length: the same for every ring
+_RING_DRAWS = np.random.default_rng(0).random((RING_HYPOTHESES, 3))
 
 
-def _fit_plane(A: np.ndarray, y: np.ndarray, height_of) -> np.ndarray | None:
+def _ring_inliers(A: np.ndarray, y: np.ndarray, height_of) -> np.ndarray | None:
+    """(N,) bool: the ring pixels within ``RING_BAND_M`` of the plane, of those through
+    three of them (``RING_HYPOTHESES`` fixed triples, ``_RING_DRAWS``), with the most such
+    pixels; None when no triple gives a plane. ``A``, ``y``, ``height_of`` as ``_fit_plane``."""
+    tri = (_RING_DRAWS * len(y)).astype(int)  # (M, 3); a triple with a repeat is singular
+    M3 = A[tri]  # (M, 3, 3)
+    ok = np.abs(np.linalg.det(M3)) > 1e-9
+    if not ok.any():
+        return None
+    coefs = np.linalg.solve(M3[ok], y[tri[ok]][..., None])[..., 0]  # (M', 3)
+    support = np.abs(height_of(coefs @ A.T)) < RING_BAND_M  # (M', N)
+    return support[int(np.argmax(support.sum(axis=1)))]
+
+
+def _fit_plane(A: np.ndarray, y: np.ndarray, height_of, robust: bool = False) -> np.ndarray | None:
     """Least-squares coefficients of y = A @ coef (A (N, 3): 1, u, v of ring pixels), up to
     twice dropping the pixels whose height above the fit, ``height_of(A @ coef)`` (N,)
-    [m], is more than 0.25 m: other raised things. None when fewer than 12 are left."""
+    [m], is more than 0.25 m: other raised things. None when fewer than 12 are left.
+    ``robust``: the first fit is to the ring pixels on the plane of most support through
+    three of them (``_ring_inliers``), and pixels more than 0.25 m below a fit are dropped
+    too: a ring partly on the road and partly on the slope falling away beside it gives
+    the road's plane, not one tilted between the two. (A plane tilted through two
+    opposite sides of the ring, one on the road and one on the slope, can still have the
+    most support: the ring holds nothing between them.)"""
     keep = np.ones(len(y), bool)
+    if robust and len(y) >= 12:
+        inliers = _ring_inliers(A, y, height_of)
+        if inliers is not None and inliers.sum() >= 12:
+            keep = inliers
     coef = None
     for _ in range(3):
         if keep.sum() < 12:
             return None
         Ak = A[keep]
         coef = np.linalg.solve(Ak.T @ Ak + _RIDGE, Ak.T @ y[keep])
-        kept, keep = keep, height_of(A @ coef) <= 0.25
+        above = height_of(A @ coef)
+        kept, keep = keep, (np.abs(above) if robust else above) <= 0.25
         if np.array_equal(keep, kept):  # nothing dropped: the next fit is this one
             break
     return coef
 
 
 def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
-                  depth: np.ndarray | None = None, band: int = 3):  # fmt: skip
+                  depth: np.ndarray | None = None, band: int = 3,
+                  robust: bool = False):  # fmt: skip
     """Heights [m] above the ground under a crop of the height map ``crop`` (H, W): a plane
     fitted to the crop's outer ``band`` pixels on its open sides (left, top, right, bottom;
     those not on the frame border, where a cut car runs through), twice dropping points
     more than 0.25 m above it (other raised things). None when too little ring is left.
+    ``robust``: the plane of most support through three ring pixels first, and points
+    0.25 m below a fit dropped too (``_fit_plane``).
 
     With the crop's ``depth`` (H, W) [m, z-depth; 0 where there is no return] the plane is
     fitted where a plane under perspective is exact, 1 / z = a + b u + c v (as the frame's
@@ -94,7 +136,7 @@ def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
         z = crop[rows, cols].astype(np.float64)
         finite = np.isfinite(z)
         zf = z[finite]
-        coef = _fit_plane(A[finite], zf, lambda pred: zf - pred)
+        coef = _fit_plane(A[finite], zf, lambda pred: zf - pred, robust)
         if coef is None:
             return None
         return crop - (coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None])
@@ -105,7 +147,7 @@ def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
     def above(inv_pred):  # [m] a ring pixel above the plane; a plane behind it: inf
         return np.where(inv_pred > 0, 1.0 / np.maximum(inv_pred, 1e-12) - zv, np.inf)
 
-    coef = _fit_plane(A[valid], 1.0 / zv, above)
+    coef = _fit_plane(A[valid], 1.0 / zv, above, robust)
     if coef is None:
         return None
     inv_ground = coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
@@ -180,7 +222,9 @@ def box_ground(height: np.ndarray, box, config: RefineConfig,
     crop = height[r0:r1, c0:c1]
     sides = (c0 > 0, r0 > 0, c1 < w, r1 < h)
     use_depth = depth is not None and config.ground_from_depth
-    local = local_heights(crop, sides, depth[r0:r1, c0:c1] if use_depth else None)
+    local = local_heights(
+        crop, sides, depth[r0:r1, c0:c1] if use_depth else None, robust=config.ground_robust
+    )
     return BoxGround((c0, r0), (c1, r1), crop, crop if local is None else local, sides)
 
 

@@ -274,7 +274,7 @@ def refine_detections(
             if done is not None:
                 headings[i], centers[i] = done[0], done[1]
                 continue
-        axis = blob_axis(height, box, config)
+        axis = blob_axis(height, box, config, grounds[i] if config.axis_from_ground else None)
         if axis is not None:
             net = float(headings[i])
             best = min((axis, axis + math.pi), key=lambda a: abs(float(wrap_angle(a - net))))

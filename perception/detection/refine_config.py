@@ -36,6 +36,12 @@ class RefineConfig:
     # under perspective (off: fitted to the heights above the frame's global ground fit,
     # which bend across a crop where that fit is off)
     ground_from_depth: bool = True
+    # that plane through the ring's pixels of most support (``car_blob._fit_plane``
+    # ``robust``), not a least-squares fit to all of them
+    ground_robust: bool = True
+    # a whole car's axis from its blob above that local ground (``blob_axis`` with
+    # ``ground``); off: from every pixel in its box above the frame's global ground fit
+    axis_from_ground: bool = True
     # front from back by the car's side profile (``profile_front``): a car seen over at
     # least ``profile_min_m`` of its length from a visible end, its top heights (the
     # ``profile_top_q`` quantile in ``profile_bin_m`` bins) fitting the profile the other
