@@ -11,7 +11,7 @@ car's paint (they join a blob at the border, ``RefineConfig.cut_box_colour``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -207,6 +207,9 @@ class BoxGround:
     crop: np.ndarray  # (h, w) [m] the frame's heights above its global ground fit
     local: np.ndarray  # (h, w) [m] above the local ground (``local_heights``)
     sides: tuple[bool, bool, bool, bool]  # left, top, right, bottom not on the frame border
+    # ``car_blob``'s results without colour, by (box, min_height_m, min_pixels, bridge):
+    # a whole car's axis, centre and front read one blob
+    blobs: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 def box_ground(height: np.ndarray, box, config: RefineConfig,
@@ -241,11 +244,25 @@ def car_blob(height: np.ndarray, box, config: RefineConfig, min_height_m: float 
     count as raised, whatever its height (``cut_box_colour``). ``depth`` (the frame's
     z-depth [m]): the local ground is fitted in inverse depth (``local_heights``), unless
     ``config.ground_from_depth`` is off. ``ground``: ``box_ground`` of the same box, when
-    already made."""
+    already made; a blob taken without ``rgb`` is kept in it and found once."""
     min_height_m = config.min_height_m if min_height_m is None else min_height_m
     min_pixels = config.min_pixels if min_pixels is None else min_pixels
     if ground is None:
         ground = box_ground(height, box, config, depth)
+    key = None
+    if rgb is None:
+        key = (tuple(float(b) for b in box), float(min_height_m), int(min_pixels), bool(bridge))
+        if key in ground.blobs:
+            return ground.blobs[key]
+    found = _largest_in_box(ground, box, config, min_height_m, min_pixels, bridge, rgb)
+    if key is not None:
+        ground.blobs[key] = found
+    return found
+
+
+def _largest_in_box(ground: BoxGround, box, config: RefineConfig, min_height_m: float,
+                    min_pixels: int, bridge: bool, rgb: np.ndarray | None):  # fmt: skip
+    """``car_blob`` of a box's ``ground``: its raised component with most pixels in ``box``."""
     (c0, r0), (c1, r1), crop, local, sides = (ground.origin, ground.end, ground.crop,
                                               ground.local, ground.sides)  # fmt: skip
     x0, y0, x1, y1 = (float(b) for b in box)
