@@ -63,38 +63,44 @@ def blob_axis(height: np.ndarray, box, config: RefineConfig = DEFAULT_REFINE,
 
 _RIDGE = 1e-9 * np.eye(3)  # keeps the 3 x 3 normal equations solvable
 RING_HYPOTHESES = 64  # plane hypotheses from ring triples (``_ring_inliers``)
+RING_SCORE_SAMPLES = 128  # they are scored on this many ring pixels, evenly spaced
 RING_BAND_M = 0.15  # [m] a ring pixel this near a hypothesis supports it
 # the triples' positions in the ring, as shares of its length: the same for every ring
 _RING_DRAWS = np.random.default_rng(0).random((RING_HYPOTHESES, 3))
 
 
-def _ring_inliers(A: np.ndarray, y: np.ndarray, height_of) -> np.ndarray | None:
+def _ring_inliers(A: np.ndarray, y: np.ndarray, z: np.ndarray, height_of) -> np.ndarray | None:
     """(N,) bool: the ring pixels within ``RING_BAND_M`` of the plane, of those through
     three of them (``RING_HYPOTHESES`` fixed triples, ``_RING_DRAWS``), with the most such
-    pixels; None when no triple gives a plane. ``A``, ``y``, ``height_of`` as ``_fit_plane``."""
-    tri = (_RING_DRAWS * len(y)).astype(int)  # (M, 3); a triple with a repeat is singular
+    pixels of ``RING_SCORE_SAMPLES``; None when no triple gives a plane. ``A``, ``y``,
+    ``z``, ``height_of`` as ``_fit_plane``."""
+    n = len(y)
+    tri = (_RING_DRAWS * n).astype(int)  # (M, 3); a triple with a repeat is singular
     M3 = A[tri]  # (M, 3, 3)
     ok = np.abs(np.linalg.det(M3)) > 1e-9
     if not ok.any():
         return None
     coefs = np.linalg.solve(M3[ok], y[tri[ok]][..., None])[..., 0]  # (M', 3)
-    support = np.abs(height_of(coefs @ A.T)) < RING_BAND_M  # (M', N)
-    return support[int(np.argmax(support.sum(axis=1)))]
+    s = np.linspace(0, n - 1, min(n, RING_SCORE_SAMPLES)).astype(int)
+    support = np.abs(height_of(coefs @ A[s].T, z[s])) < RING_BAND_M  # (M', S)
+    best = coefs[int(np.argmax(support.sum(axis=1)))]
+    return np.abs(height_of(A @ best, z)) < RING_BAND_M
 
 
-def _fit_plane(A: np.ndarray, y: np.ndarray, height_of, robust: bool = False) -> np.ndarray | None:
+def _fit_plane(A: np.ndarray, y: np.ndarray, z: np.ndarray, height_of,
+               robust: bool = False) -> np.ndarray | None:  # fmt: skip
     """Least-squares coefficients of y = A @ coef (A (N, 3): 1, u, v of ring pixels), up to
-    twice dropping the pixels whose height above the fit, ``height_of(A @ coef)`` (N,)
-    [m], is more than 0.25 m: other raised things. None when fewer than 12 are left.
-    ``robust``: the first fit is to the ring pixels on the plane of most support through
-    three of them (``_ring_inliers``), and pixels more than 0.25 m below a fit are dropped
-    too: a ring partly on the road and partly on the slope falling away beside it gives
-    the road's plane, not one tilted between the two. (A plane tilted through two
-    opposite sides of the ring, one on the road and one on the slope, can still have the
-    most support: the ring holds nothing between them.)"""
+    twice dropping the pixels whose height above the fit, ``height_of(A @ coef, z)`` (N,)
+    [m] (``z`` (N,): the pixels' own values), is more than 0.25 m: other raised things.
+    None when fewer than 12 are left. ``robust``: the first fit is to the ring pixels on
+    the plane of most support through three of them (``_ring_inliers``), and pixels more
+    than 0.25 m below a fit are dropped too: a ring partly on the road and partly on the
+    slope falling away beside it gives the road's plane, not one tilted between the two.
+    (A plane tilted through two opposite sides of the ring, one on the road and one on
+    the slope, can still have the most support: the ring holds nothing between them.)"""
     keep = np.ones(len(y), bool)
     if robust and len(y) >= 12:
-        inliers = _ring_inliers(A, y, height_of)
+        inliers = _ring_inliers(A, y, z, height_of)
         if inliers is not None and inliers.sum() >= 12:
             keep = inliers
     coef = None
@@ -103,11 +109,22 @@ def _fit_plane(A: np.ndarray, y: np.ndarray, height_of, robust: bool = False) ->
             return None
         Ak = A[keep]
         coef = np.linalg.solve(Ak.T @ Ak + _RIDGE, Ak.T @ y[keep])
-        above = height_of(A @ coef)
+        above = height_of(A @ coef, z)
         kept, keep = keep, (np.abs(above) if robust else above) <= 0.25
         if np.array_equal(keep, kept):  # nothing dropped: the next fit is this one
             break
     return coef
+
+
+def _above_heights(pred: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """[m] pixels of height ``z`` above the plane of heights ``pred``."""
+    return z - pred
+
+
+def _above_inverse_depth(inv_pred: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """[m] pixels of z-depth ``z`` above the plane of inverse depth ``inv_pred``; a plane
+    behind them: inf."""
+    return np.where(inv_pred > 0, 1.0 / np.maximum(inv_pred, 1e-12) - z, np.inf)
 
 
 def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
@@ -136,18 +153,14 @@ def local_heights(crop: np.ndarray, open_sides: tuple[bool, bool, bool, bool],
         z = crop[rows, cols].astype(np.float64)
         finite = np.isfinite(z)
         zf = z[finite]
-        coef = _fit_plane(A[finite], zf, lambda pred: zf - pred, robust)
+        coef = _fit_plane(A[finite], zf, zf, _above_heights, robust)
         if coef is None:
             return None
         return crop - (coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None])
     z = depth[rows, cols].astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     zv = z[valid]
-
-    def above(inv_pred):  # [m] a ring pixel above the plane; a plane behind it: inf
-        return np.where(inv_pred > 0, 1.0 / np.maximum(inv_pred, 1e-12) - zv, np.inf)
-
-    coef = _fit_plane(A[valid], 1.0 / zv, above, robust)
+    coef = _fit_plane(A[valid], 1.0 / zv, zv, _above_inverse_depth, robust)
     if coef is None:
         return None
     inv_ground = coef[0] + coef[1] * u[None, :] + coef[2] * v[:, None]
