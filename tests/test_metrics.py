@@ -120,6 +120,11 @@ def test_per_visibility_splits_whole_and_cut_cars():
     v = score_detections(gt, res)["per_visibility"]
     assert v["sliver"]["n_gt"] == 1 and v["cut_25_95"]["n_gt"] == 1 and v["min_25"]["n_gt"] == 5
     assert v["sliver"]["heading_error_deg_mean"] == pytest.approx(30.0)
+    assert v["sliver_10_25"]["n_gt"] == 1 and "sliver_0_10" not in v
+    gt["annotations"][0]["visible_fraction"] = 0.05  # under 10 %: the other half
+    v = score_detections(gt, res)["per_visibility"]
+    assert v["sliver_0_10"]["n_gt"] == 1 and "sliver_10_25" not in v
+    assert v["sliver_0_10"]["heading_error_deg_mean"] == pytest.approx(30.0)
 
 
 def test_known_heading_offset():

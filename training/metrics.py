@@ -432,6 +432,9 @@ def _paint_groups(gt: dict) -> dict[str, list[int]]:
 
 WHOLE_CAR_VISIBLE = 0.95  # visible_fraction from which a car counts as whole in view
 SLIVER_VISIBLE = 0.25  # below this share in view a cut car is a sliver
+# slivers are split again here: under it a corner or a strip shows too little outline for
+# the cut-car completion (docs/DETECTOR.md, "What the heading bar asks")
+SLIVER_SPLIT_VISIBLE = 0.10
 
 
 def _visibility_groups(gt: dict) -> dict[str, list[int]]:
@@ -439,16 +442,18 @@ def _visibility_groups(gt: dict) -> dict[str, list[int]]:
     what the following loop sees: the drone keeps the car in the middle), ``cut`` (by the
     image border or hidden in part), ``no_car``; the cut ones again as ``cut_25_95``
     (0.25 <= visible < 0.95) and ``sliver`` (< 0.25: a strip, often without its front,
-    back or sides); and ``min_25`` = all images but the slivers' (the split as a benchmark
-    that leaves out cars mostly out of view would score it). AP of a group counts only its
-    images, so false positives on images without a car appear under ``no_car`` (and
-    ``min_25``) alone."""
+    back or sides), the slivers again as ``sliver_0_10`` and ``sliver_10_25`` (split at
+    ``SLIVER_SPLIT_VISIBLE``); and ``min_25`` = all images but the slivers' (the split as
+    a benchmark that leaves out cars mostly out of view would score it). AP of a group
+    counts only its images, so false positives on images without a car appear under
+    ``no_car`` (and ``min_25``) alone."""
     vis: dict[int, float] = {}
     for a in gt["annotations"]:
         if a.get("category_id", CATEGORY_ID) == CATEGORY_ID:
             v = float(a.get("visible_fraction", 1.0))
             vis[a["image_id"]] = min(vis.get(a["image_id"], 1.0), v)
-    names = ("whole", "cut", "no_car", "cut_25_95", "sliver", "min_25")
+    names = ("whole", "cut", "no_car", "cut_25_95", "sliver", "sliver_0_10", "sliver_10_25",
+             "min_25")  # fmt: skip
     groups: dict[str, list[int]] = {k: [] for k in names}
     for im in gt["images"]:
         v = vis.get(im["id"])
@@ -456,6 +461,10 @@ def _visibility_groups(gt: dict) -> dict[str, list[int]]:
         groups[key].append(im["id"])
         if key == "cut":
             groups["cut_25_95" if v >= SLIVER_VISIBLE else "sliver"].append(im["id"])
+            if v < SLIVER_VISIBLE:
+                groups["sliver_10_25" if v >= SLIVER_SPLIT_VISIBLE else "sliver_0_10"].append(
+                    im["id"]
+                )
         if v is None or v >= SLIVER_VISIBLE:
             groups["min_25"].append(im["id"])
     return groups
