@@ -1,11 +1,13 @@
 """The car as a raised blob in the height map (``preprocess.height_above_ground``).
 
 ``car_blob``: the raised component with most pixels in a detection's box, taken above a
-plane fitted to the crop's open sides (``local_heights``: the global ground fit is off by
-metres across a valley or ridge); ``blob_axis``: its principal axis modulo 180 deg;
-``blob_points``: its pixels in the frame and their scale. ``ground_contrast``: the pixels
-whose colour is unlike every colour of the ground ring round the crop, whatever the
-car's paint (they join a blob at the border, ``RefineConfig.cut_box_colour``).
+plane fitted to the crop's open sides (``local_heights``, the ring's plane of most
+support: the global ground fit is off by metres across a valley or ridge, and a
+least-squares plane tilts onto a slope beside the road); ``blob_axis``: its principal
+axis modulo 180 deg; ``blob_points``: its pixels in the frame and their scale.
+``ground_contrast``: the pixels whose colour is unlike every colour of the ground ring
+round the crop, whatever the car's paint (they join a blob at the border,
+``RefineConfig.cut_box_colour``).
 """
 
 from __future__ import annotations

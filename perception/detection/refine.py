@@ -4,9 +4,10 @@ completed from the car's known size and shape.
 
 The detector's heading head regresses (sin, cos) from a 320x240 frame: on whole cars its
 error is 2.4 deg median, 3.2 deg mean (test split). The car itself is a raised blob in
-the height map (``preprocess.height_above_ground``): the principal axis of its pixels
-more than ``min_height_m`` above the ground, inside the detection's box, gives the body
-axis to a fraction of a degree (0.3 deg median on the same cars), but only modulo 180 deg.
+the height map (``preprocess.height_above_ground``): the principal axis of its blob, the
+pixels more than ``min_height_m`` above the local ground round the detection's box
+(``car_blob.box_ground``; ``axis_from_ground``), gives the body axis to a fraction of a
+degree (0.3 deg median on the same cars), but only modulo 180 deg.
 The network resolves front from back: of the axis' two directions the one nearer its
 heading is kept, unless the blob's top along its whole length fits the car's side profile
 (high tail, low nose) the other way round (``whole_car_front``, ``whole_front``).
@@ -18,9 +19,9 @@ refined direction lies within ``max_change_deg`` of the network's (a tree or roc
 box would turn the axis). Otherwise the network's heading stays.
 
 A whole car's centre (``whole_car_centre``): the middle of its blob's extents along and
-across the heading, the blob taken above a plane fitted round it in inverse depth
-(``car_blob.box_ground``, made once a box and shared by all its blobs).
-On the test split's whole cars that is 0.033 m mean against the network's 0.063 m. It is
+across the heading, the blob taken above the ring's plane of most support round it, in
+inverse depth (``car_blob.box_ground``, made once a box and shared by all its blobs).
+On the test split's whole cars that is 0.033 m mean against the network's 0.075 m. It is
 used when the extents are the car's size, so a blob merged with a rock keeps the
 network's centre.
 
