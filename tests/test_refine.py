@@ -211,6 +211,26 @@ def test_a_sliver_showing_its_last_metre_gets_its_front_from_the_profile():
     assert wrapped_deg(heading) > 179.0
 
 
+@pytest.mark.parametrize("true_deg", [120.0, -120.0])
+def test_a_cars_corner_gets_its_axis_from_the_cars_profile(true_deg):
+    """A corner of a car's tail in from the left border (about 8 % of the car), the network
+    80 deg off: the two edges at right angles allow the axis either way, and the nearest
+    the network's is across the car; along the car the top rises as its tail does, so
+    the axis is the car's (``profile_axis``). With it off, or on a blob with a level top,
+    the axis stays across."""
+    centre = (-16.0, 60.0)
+    h, depth, box = cut_case(true_deg, centre)
+    net = math.radians(true_deg + 80.0)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
+    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
+    off = RefineConfig(profile_axis=False)
+    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
+    assert abs(wrapped_deg(heading - math.radians(true_deg)) - 90.0) < 1.0
+    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    heading, _ = complete_cut_car(level, depth_of(level), FX, box, net, np.array(centre))
+    assert abs(wrapped_deg(heading - math.radians(true_deg)) - 90.0) < 1.0
+
+
 def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
     """Cut along its length, a car shows a strip of its side under the profile's width
     share: its heights are the flank's, so the network's front stays."""

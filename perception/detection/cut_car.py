@@ -118,6 +118,39 @@ def _bin_tops(idx: np.ndarray, heights: np.ndarray, x: np.ndarray, q: float, min
     return tops, sums / count
 
 
+def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineConfig,
+                     car: Car) -> tuple[float, float] | None:  # fmt: skip
+    """(front along ``along``, front against it): the mean absolute difference [m] between
+    the blob's top heights from a visible end and the car's side profile lying each way
+    (``profile_front`` has the arguments); None when no end is car outline or the blob
+    shows under ``profile_min_m`` from it."""
+    lo, hi, lo_edge, hi_edge = ends
+    if not (lo_edge or hi_edge):
+        return None
+    a = pts @ along
+    # s: [m] from the visible end; x_fwd: body x if the front lies along ``along``
+    half = 0.5 * config.blob_length_m
+    if lo_edge:
+        s = (a - lo) / px_per_m
+        x_fwd = s - half
+    else:
+        s = (hi - a) / px_per_m
+        x_fwd = half - s
+    if (float(s.max()) if len(s) else 0.0) < config.profile_min_m:
+        return None
+    b = config.profile_bin_m
+    idx = np.floor(s / b).astype(int)
+    # both ends seen (a whole car): its whole length; else the window near the visible end
+    window = config.blob_length_m if (lo_edge and hi_edge) else config.profile_window_m
+    keep = (idx >= 0) & (s <= min(window, config.blob_length_m))
+    tops, xs = _bin_tops(idx[keep], heights[keep], x_fwd[keep], config.profile_top_q)
+    if len(tops) < config.profile_min_m / b:
+        return None
+    fwd = float(np.mean(np.abs(tops - car.top_height(xs))))
+    back = float(np.mean(np.abs(tops - car.top_height(-xs))))
+    return fwd, back
+
+
 def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConfig = DEFAULT_REFINE,
                   car: Car = PRIUS) -> int:  # fmt: skip
     """Whether the car's front lies along ``along`` (+1), against it (-1) or cannot be told
@@ -131,38 +164,48 @@ def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConf
     blob shows ``profile_min_m`` or more from that end and ``profile_min_width`` of the
     car's width across (its top, not a strip of its flank), and one way fits better by
     ``profile_margin_m`` [m, mean absolute difference]."""
-    lo, hi, lo_edge, hi_edge = ends
-    if not (lo_edge or hi_edge):
-        return 0
-    a = pts @ along
-    # s: [m] from the visible end; x_fwd: body x if the front lies along ``along``
-    half = 0.5 * config.blob_length_m
-    if lo_edge:
-        s = (a - lo) / px_per_m
-        x_fwd = s - half
-    else:
-        s = (hi - a) / px_per_m
-        x_fwd = half - s
-    if (float(s.max()) if len(s) else 0.0) < config.profile_min_m:
-        return 0
     across = pts @ np.array([-along[1], along[0]])
-    if np.ptp(across) < config.profile_min_width * config.blob_width_m * px_per_m:
+    if len(pts) == 0 or np.ptp(across) < config.profile_min_width * config.blob_width_m * px_per_m:
         return 0
-    b = config.profile_bin_m
-    idx = np.floor(s / b).astype(int)
-    # both ends seen (a whole car): its whole length; else the window near the visible end
-    window = config.blob_length_m if (lo_edge and hi_edge) else config.profile_window_m
-    keep = (idx >= 0) & (s <= min(window, config.blob_length_m))
-    tops, xs = _bin_tops(idx[keep], heights[keep], x_fwd[keep], config.profile_top_q)
-    if len(tops) < config.profile_min_m / b:
+    fits = _profile_misfits(pts, heights, along, ends, px_per_m, config, car)
+    if fits is None:
         return 0
-    fwd = float(np.mean(np.abs(tops - car.top_height(xs))))
-    back = float(np.mean(np.abs(tops - car.top_height(-xs))))
+    fwd, back = fits
     if back <= fwd - config.profile_margin_m:
         return -1
     if fwd <= back - config.profile_margin_m:
         return 1
     return 0
+
+
+def _profile_axis(b: _CutBlob, candidates: list[float], fitting: list[int],
+                  config: RefineConfig, car: Car = PRIUS) -> float:  # fmt: skip
+    """The body direction [rad] of a cut car: the first ``fitting`` one of the four
+    ``candidates`` (the nearest the network's), unless the first fitting one across it
+    is where the blob's top fits the car's side profile along that axis better, by
+    ``profile_axis_margin_m`` or more (``profile_axis``): a corner of a car shows two edges
+    at right angles, and from its visible end the top rises as the car's tail or nose
+    does only along the car."""
+    alpha = candidates[fitting[0]]
+    others = [candidates[q] for q in fitting if (q - fitting[0]) % 2]
+    if not config.profile_axis:
+        return alpha
+
+    def misfit(a: float) -> float | None:
+        best = None
+        for d in (a, a + math.pi):
+            fits = _profile_misfits(b.pts, b.heights, unit(d), _ends(b, unit(d), config),
+                                    b.px_per_m, config, car)  # fmt: skip
+            if fits is not None:
+                best = min(fits) if best is None else min(best, min(fits))
+        return best
+
+    if not others:
+        return alpha
+    cur, alt = misfit(alpha), misfit(others[0])
+    if cur is not None and alt is not None and alt < cur - config.profile_axis_margin_m:
+        return others[0]
+    return alpha
 
 
 def complete_cut_car(
@@ -209,7 +252,7 @@ def complete_cut_car(
     fitting = [q for q in order if fits(q)]
     if not fitting:  # larger than the car: merged with raised ground or another object
         return None
-    alpha = candidates[fitting[0]]
+    alpha = _profile_axis(b, candidates, fitting, config)
     ends = _ends(b, unit(alpha), config)
     if config.profile_front and profile_front(b.pts, b.heights, unit(alpha), ends,
                                               b.px_per_m, config) < 0:  # fmt: skip

@@ -60,6 +60,11 @@ class RefineConfig:
     profile_margin_m: float = 0.15
     profile_min_width: float = 0.6  # share of the car's width the blob must span across
     # (a strip along the car's side shows its flank, not its top)
+    # a cut car's axis: of the two at right angles that its edges and size allow, the one
+    # along which its top fits the side profile better by profile_axis_margin_m [m mean
+    # absolute] or more (``cut_car._profile_axis``; chosen on data/val_slivers)
+    profile_axis: bool = True
+    profile_axis_margin_m: float = 0.03
     # whole cars' centres (``whole_car_centre``)
     whole_centre: bool = True
     size_tol: float = 0.1  # the blob's extents within this share of the sizes above
