@@ -177,6 +177,18 @@ def test_a_cut_car_without_depth_or_raised_pixels_keeps_the_network():
     assert refine_detections(net, h, depth, FX, off).headings[0] == pytest.approx(0.3)
 
 
+def cut_heading_errors(true_deg, centre, net_off_deg, off: RefineConfig):
+    """[deg] ``complete_cut_car``'s heading error on a cut car (``cut_case``) whose network
+    heading is ``net_off_deg`` off: as it is, with the config ``off``, and on the same blob
+    with a level top (where no side profile can tell anything)."""
+    h, depth, box = cut_case(true_deg, centre)
+    net, truth = math.radians(true_deg + net_off_deg), math.radians(true_deg)
+    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    runs = ((h, depth, DEFAULT_REFINE), (h, depth, off), (level, depth_of(level), DEFAULT_REFINE))
+    return tuple(wrapped_deg(complete_cut_car(hh, dd, FX, box, net, np.array(centre), cfg)[0]
+                             - truth) for hh, dd, cfg in runs)  # fmt: skip
+
+
 @pytest.mark.parametrize("true_deg, centre", [(0.0, (10.0, 60.0)), (0.0, (150.0, 60.0)),
                                               (90.0, (80.0, 112.0))])  # fmt: skip
 def test_a_cut_car_gets_its_front_from_the_cars_profile(true_deg, centre):
@@ -184,16 +196,8 @@ def test_a_cut_car_gets_its_front_from_the_cars_profile(true_deg, centre):
     (the car's high tail, low nose) say which end is the front, whichever end is cut.
     With that off, the network's direction decides, so the heading comes out 180 deg off;
     so it does on a blob with a level top, where the profile cannot tell."""
-    h, depth, box = cut_case(true_deg, centre)
-    net = math.radians(true_deg + 170.0)
-    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
-    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
-    off = RefineConfig(profile_front=False)
-    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
-    assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
-    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
-    heading, _ = complete_cut_car(level, depth_of(level), FX, box, net, np.array(centre))
-    assert wrapped_deg(heading - math.radians(true_deg)) > 179.0
+    on, off, level = cut_heading_errors(true_deg, centre, 170.0, RefineConfig(profile_front=False))
+    assert on < 1.0 and off > 179.0 and level > 179.0
 
 
 def test_a_sliver_showing_its_last_metre_gets_its_front_from_the_profile():
@@ -218,17 +222,9 @@ def test_a_cars_corner_gets_its_axis_from_the_cars_profile(true_deg):
     the network's is across the car; along the car the top rises as its tail does, so
     the axis is the car's (``profile_axis``). With it off, or on a blob with a level top,
     the axis stays across."""
-    centre = (-16.0, 60.0)
-    h, depth, box = cut_case(true_deg, centre)
-    net = math.radians(true_deg + 80.0)
-    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre))
-    assert wrapped_deg(heading - math.radians(true_deg)) < 1.0
-    off = RefineConfig(profile_axis=False)
-    heading, _ = complete_cut_car(h, depth, FX, box, net, np.array(centre), off)
-    assert abs(wrapped_deg(heading - math.radians(true_deg)) - 90.0) < 1.0
-    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
-    heading, _ = complete_cut_car(level, depth_of(level), FX, box, net, np.array(centre))
-    assert abs(wrapped_deg(heading - math.radians(true_deg)) - 90.0) < 1.0
+    on, off, level = cut_heading_errors(true_deg, (-16.0, 60.0), 80.0,
+                                        RefineConfig(profile_axis=False))  # fmt: skip
+    assert on < 1.0 and abs(off - 90.0) < 1.0 and abs(level - 90.0) < 1.0
 
 
 def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
