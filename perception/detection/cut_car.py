@@ -3,19 +3,21 @@ and side profile.
 
 A car cut by the image border (its box touches the border) has a cut blob: its
 principal axis is the cut's, and the network's heading and centre are guesses from a
-part of the car (test split: 16 px mean centre error, 37 deg heading, against 1.3 px and
-0.7 deg on whole cars). ``complete_cut_car`` uses what is left that is certain: the
-blob's contour away from the border is the car's outline, a rectangle seen from above.
-The direction of its edges modulo 90 deg gives the body axis; of the four directions the
-one nearest the network's heading is kept, unless the blob is wider across it than the
-car can be or an axis it shows whole is not the car's size that way (a strip along the
-border as wide as the car is its end, not its side); then the heights from a visible
-end say which end it is (``profile_front``: the car's tail is high, its nose low, as in
-``Car.profile``), whatever the network thought. Along and across that axis, a
-blob end whose contour is car edge (not border) is the car's end: the centre lies half
-the car's length (width) from it, the size in pixels coming from the depth of the blob
-and the focal length. An axis whose two ends are cut keeps the network's centre
-coordinate, moved where the car still covers the blob.
+part of the car (test split, cut cars: 0.71 m mean centre error, 26 deg heading, against
+0.075 m and 2.4 deg on whole cars; docs/DETECTOR.md). ``complete_cut_car`` uses what is
+left that is certain: the blob's contour away from the border is the car's outline, a
+rectangle seen from above. The direction of its edges modulo 90 deg gives the body axis;
+of the four directions the one nearest the network's heading is kept, unless the blob is
+wider across it than the car can be or an axis it shows whole is not the car's size that
+way (a strip along the border as wide as the car is its end, not its side), or the
+blob's top fits the car's side profile better along the axis across it (a corner,
+``_profile_axis``); then the heights from a visible end say which end it is
+(``profile_front``: the car's tail is high, its nose low, as in ``Car.profile``),
+whatever the network thought. Along and across that axis, a blob end whose contour is
+car edge (not border) is the car's end: the centre lies half the car's length (width)
+from it, the size in pixels coming from the depth of the blob and the focal length. An
+axis whose two ends are cut keeps the network's centre coordinate, moved where the car
+still covers the blob.
 """
 
 from __future__ import annotations
