@@ -459,12 +459,11 @@ def _visibility_groups(gt: dict) -> dict[str, list[int]]:
         v = vis.get(im["id"])
         key = "no_car" if v is None else ("whole" if v >= WHOLE_CAR_VISIBLE else "cut")
         groups[key].append(im["id"])
-        if key == "cut":
-            groups["cut_25_95" if v >= SLIVER_VISIBLE else "sliver"].append(im["id"])
-            if v < SLIVER_VISIBLE:
-                groups["sliver_10_25" if v >= SLIVER_SPLIT_VISIBLE else "sliver_0_10"].append(
-                    im["id"]
-                )
+        if key == "cut" and v >= SLIVER_VISIBLE:
+            groups["cut_25_95"].append(im["id"])
+        elif key == "cut":
+            groups["sliver"].append(im["id"])
+            groups["sliver_10_25" if v >= SLIVER_SPLIT_VISIBLE else "sliver_0_10"].append(im["id"])
         if v is None or v >= SLIVER_VISIBLE:
             groups["min_25"].append(im["id"])
     return groups

@@ -189,21 +189,21 @@ def _profile_axis(b: _CutBlob, candidates: list[float], fitting: list[int],
     at right angles, and from its visible end the top rises as the car's tail or nose
     does only along the car."""
     alpha = candidates[fitting[0]]
-    others = [candidates[q] for q in fitting if (q - fitting[0]) % 2]
     if not config.profile_axis:
+        return alpha
+    others = [candidates[q] for q in fitting if (q - fitting[0]) % 2]
+    if not others:
         return alpha
 
     def misfit(a: float) -> float | None:
-        best = None
-        for d in (a, a + math.pi):
-            fits = _profile_misfits(b.pts, b.heights, unit(d), _ends(b, unit(d), config),
-                                    b.px_per_m, config, car)  # fmt: skip
-            if fits is not None:
-                best = min(fits) if best is None else min(best, min(fits))
-        return best
+        """The best fit along axis ``a``, from either visible end, either way round."""
+        lo, hi, lo_edge, hi_edge = _ends(b, unit(a), config)
+        seen = ((a, (lo, hi, lo_edge, hi_edge)), (a + math.pi, (-hi, -lo, hi_edge, lo_edge)))
+        fits = [_profile_misfits(b.pts, b.heights, unit(d), ends, b.px_per_m, config, car)
+                for d, ends in seen]  # fmt: skip
+        fits = [min(f) for f in fits if f is not None]
+        return min(fits) if fits else None
 
-    if not others:
-        return alpha
     cur, alt = misfit(alpha), misfit(others[0])
     if cur is not None and alt is not None and alt < cur - config.profile_axis_margin_m:
         return others[0]

@@ -3,11 +3,12 @@ the centre from the blob's extents; for cars cut by the image border, heading an
 completed from the car's known size and shape.
 
 The detector's heading head regresses (sin, cos) from a 320x240 frame: on the test
-split's whole cars its error is 2.4 deg mean (docs/DETECTOR.md). The car itself is a raised blob in
-the height map (``preprocess.height_above_ground``): the principal axis of its blob, the
-pixels more than ``min_height_m`` above the local ground round the detection's box
-(``car_blob.box_ground``; ``axis_from_ground``), gives the body axis to a fraction of a
-degree (0.3 deg median, 0.5 mean on the same cars, refined), but only modulo 180 deg.
+split's whole cars its error is 2.4 deg mean (docs/DETECTOR.md). The car itself is a
+raised blob in the height map (``preprocess.height_above_ground``): the principal axis of
+its blob, the pixels more than ``min_height_m`` above the local ground round the
+detection's box (``car_blob.box_ground``; ``axis_from_ground``), gives the body axis to a
+fraction of a degree (0.3 deg median, 0.5 mean on the same cars, refined), but only
+modulo 180 deg.
 The network resolves front from back: of the axis' two directions the one nearer its
 heading is kept, unless the blob's top along its whole length fits the car's side profile
 (high tail, low nose) the other way round (``whole_car_front``, ``whole_front``).
