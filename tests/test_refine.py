@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from uavguide.car import PRIUS
 from uavguide.perception.detection.decode import Detections
 from uavguide.perception.detection.refine import (
     DEFAULT_REFINE,
@@ -215,16 +216,49 @@ def test_a_sliver_showing_its_last_metre_gets_its_front_from_the_profile():
     assert wrapped_deg(heading) > 179.0
 
 
-@pytest.mark.parametrize("true_deg", [120.0, -120.0])
-def test_a_cars_corner_gets_its_axis_from_the_cars_profile(true_deg):
-    """A corner of a car's tail in from the left border (about 8 % of the car), the network
-    80 deg off: the two edges at right angles allow the axis either way, and the nearest
-    the network's is across the car; along the car the top rises as its tail does, so
-    the axis is the car's (``profile_axis``). With it off, or on a blob with a level top,
-    the axis stays across."""
-    on, off, level = cut_heading_errors(true_deg, (-16.0, 60.0), 80.0,
-                                        RefineConfig(profile_axis=False))  # fmt: skip
-    assert on < 1.0 and abs(off - 90.0) < 1.0 and abs(level - 90.0) < 1.0
+def prius_height(heading_deg, centre, size=(160, 120), length_px=60.0, drop_m=0.0):
+    """Height map [m] of the car description's body seen from above (``PRIUS.profile``:
+    its top along the car, flat over the top's width, sloping to the belt line at the
+    body's width), ``length_px`` the blob length, at image heading ``heading_deg`` (as
+    ``car_height``), its top ``drop_m`` lower (on val the blob's top lies under the
+    profile by 0.02-0.13 m, the median by share in view)."""
+    w, hgt = size
+    uu, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(hgt) + 0.5)
+    a, px_m = math.radians(heading_deg), length_px / DEFAULT_REFINE.blob_length_m
+    x = ((uu - centre[0]) * math.cos(a) - (vv - centre[1]) * math.sin(a)) / px_m
+    y = np.abs((uu - centre[0]) * math.sin(a) + (vv - centre[1]) * math.cos(a)) / px_m
+    st = np.asarray(PRIUS.profile)
+    top, body, flat = (np.interp(x, st[:, 0], st[:, k]) for k in (1, 2, 3))
+    belt = np.minimum(0.9, top - 0.06)
+    side = belt + (top - belt) * (body / 2 - y) / np.maximum(body / 2 - flat / 2, 1e-6)
+    inside = (np.abs(x) <= PRIUS.length_m / 2) & (y <= body / 2)
+    return np.where(inside, np.where(y <= flat / 2, top, side) - drop_m, 0.0).astype(np.float32)
+
+
+@pytest.mark.parametrize("true_deg", [120.0, -120.0, 150.0])
+@pytest.mark.parametrize("drop_m", [0.0, 0.15])
+def test_a_cars_corner_gets_its_axis_from_the_shape_of_its_top(true_deg, drop_m):
+    """A corner of a car's tail in from the left border (8-20 % of the car), the network 80
+    deg off: the two edges at right angles allow the axis either way, and the nearest the
+    network's is across the car; along the car the top rises as the tail's does, so the
+    axis is the car's (``profile_axis``), whatever the top's level (``profile_axis_shape``).
+    Comparing the heights as they are, a top 0.15 m low keeps the axis across; with the
+    rule off, or on a blob with a level top, it stays across."""
+    centre = (-16.0, 60.0)
+    h = prius_height(true_deg, centre, drop_m=drop_m)
+    box = box_of(h)
+    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    net, truth = math.radians(true_deg + 80.0), math.radians(true_deg)
+
+    def error(height, config=DEFAULT_REFINE):
+        out = complete_cut_car(height, depth_of(height), FX, box, net, np.array(centre), config)
+        return wrapped_deg(out[0] - truth)
+
+    assert error(h) < 2.0
+    assert abs(error(h, RefineConfig(profile_axis=False)) - 90.0) < 2.0
+    assert abs(error(level) - 90.0) < 2.0
+    absolute = error(h, RefineConfig(profile_axis_shape=False))
+    assert absolute < 2.0 if drop_m == 0.0 else abs(absolute - 90.0) < 2.0
 
 
 def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
@@ -277,7 +311,8 @@ def test_a_cars_end_at_the_border_is_not_taken_for_its_side():
     heading, _ = complete_cut_car(h, depth, FX, box_of(h), 0.0, np.array([80.0, 115.0]))
     axis_err = math.degrees(abs((heading - math.pi / 2 + math.pi / 2) % math.pi - math.pi / 2))
     assert axis_err < 1.0  # modulo 180 deg: the strip shows neither bonnet nor cabin
-    loose = RefineConfig(seen_tol=10.0)  # without the check the network's axis stays
+    # without the check (and the profile's axis, ``profile_axis``) the network's axis stays
+    loose = RefineConfig(seen_tol=10.0, profile_axis=False)
     heading, _ = complete_cut_car(h, depth, FX, box_of(h), 0.0, np.array([80.0, 115.0]), loose)
     assert wrapped_deg(heading) < 1.0 or wrapped_deg(heading - math.pi) < 1.0
 

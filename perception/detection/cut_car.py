@@ -121,10 +121,12 @@ def _bin_tops(idx: np.ndarray, heights: np.ndarray, x: np.ndarray, q: float, min
 
 
 def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineConfig,
-                     car: Car) -> tuple[float, float] | None:  # fmt: skip
+                     car: Car, shape: bool = False) -> tuple[float, float] | None:  # fmt: skip
     """(front along ``along``, front against it): the mean absolute difference [m] between
     the blob's top heights from a visible end and the car's side profile lying each way
-    (``profile_front`` has the arguments); None when no end is car outline or the blob
+    (``profile_front`` has the arguments); with ``shape``, of the heights less their
+    median difference from the profile (its shape, whatever the local ground's level
+    under the blob); None when no end is car outline or the blob
     shows under ``profile_min_m`` from it."""
     lo, hi, lo_edge, hi_edge = ends
     if not (lo_edge or hi_edge):
@@ -148,9 +150,11 @@ def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineC
     tops, xs = _bin_tops(idx[keep], heights[keep], x_fwd[keep], config.profile_top_q)
     if len(tops) < config.profile_min_m / b:
         return None
-    fwd = float(np.mean(np.abs(tops - car.top_height(xs))))
-    back = float(np.mean(np.abs(tops - car.top_height(-xs))))
-    return fwd, back
+    misfits = []
+    for x in (xs, -xs):
+        d = tops - car.top_height(x)
+        misfits.append(float(np.mean(np.abs(d - np.median(d) if shape else d))))
+    return misfits[0], misfits[1]
 
 
 def profile_front(pts, heights, along, ends, px_per_m: float, config: RefineConfig = DEFAULT_REFINE,
@@ -199,7 +203,8 @@ def _profile_axis(b: _CutBlob, candidates: list[float], fitting: list[int],
         """The best fit along axis ``a``, from either visible end, either way round."""
         lo, hi, lo_edge, hi_edge = _ends(b, unit(a), config)
         seen = ((a, (lo, hi, lo_edge, hi_edge)), (a + math.pi, (-hi, -lo, hi_edge, lo_edge)))
-        fits = [_profile_misfits(b.pts, b.heights, unit(d), ends, b.px_per_m, config, car)
+        fits = [_profile_misfits(b.pts, b.heights, unit(d), ends, b.px_per_m, config, car,
+                                 config.profile_axis_shape)
                 for d, ends in seen]  # fmt: skip
         fits = [min(f) for f in fits if f is not None]
         return min(fits) if fits else None

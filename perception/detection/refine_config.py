@@ -64,7 +64,12 @@ class RefineConfig:
     # along which its top fits the side profile better by profile_axis_margin_m [m mean
     # absolute] or more (``cut_car._profile_axis``; chosen on data/val_slivers)
     profile_axis: bool = True
-    profile_axis_margin_m: float = 0.03
+    profile_axis_margin_m: float = 0.01
+    # ... comparing the top's shape: its heights less their median difference from the
+    # profile. Along the true axis a cut car's top lies under the profile by a varying
+    # amount: median 0.02-0.13 m, 90th percentile |offset| 0.1-0.35 m, more the less of
+    # the car is in view (data/val_slivers, data/val_cut); off: the heights as they are
+    profile_axis_shape: bool = True
     # whole cars' centres (``whole_car_centre``)
     whole_centre: bool = True
     size_tol: float = 0.1  # the blob's extents within this share of the sizes above
