@@ -10,8 +10,8 @@ rectangle seen from above. The direction of its edges modulo 90 deg gives the bo
 of the four directions the one nearest the network's heading is kept, unless the blob is
 wider across it than the car can be or an axis it shows whole is not the car's size that
 way (a strip along the border as wide as the car is its end, not its side), or the
-blob's top fits the car's side profile better along the axis across it (a corner,
-``_profile_axis``); then the heights from a visible end say which end it is
+shape of the blob's top fits the car's side profile better along the axis across it (a
+corner, ``_profile_axis``); then the heights from a visible end say which end it is
 (``profile_front``: the car's tail is high, its nose low, as in ``Car.profile``),
 whatever the network thought. Along and across that axis, a blob end whose contour is
 car edge (not border) is the car's end: the centre lies half the car's length (width)
@@ -191,7 +191,8 @@ def _profile_axis(b: _CutBlob, candidates: list[float], fitting: list[int],
     is where the blob's top fits the car's side profile along that axis better, by
     ``profile_axis_margin_m`` or more (``profile_axis``): a corner of a car shows two edges
     at right angles, and from its visible end the top rises as the car's tail or nose
-    does only along the car."""
+    does only along the car. With ``profile_axis_shape`` the top's shape is compared (its
+    heights less their median difference from the profile), not its level."""
     alpha = candidates[fitting[0]]
     if not config.profile_axis:
         return alpha
