@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from uavguide.car import PRIUS
+from uavguide.datasets.meshes import _CAR_BELT_Z
 from uavguide.perception.detection.decode import Detections
 from uavguide.perception.detection.refine import (
     DEFAULT_REFINE,
@@ -229,7 +230,7 @@ def prius_height(heading_deg, centre, size=(160, 120), length_px=60.0, drop_m=0.
     y = np.abs((uu - centre[0]) * math.sin(a) + (vv - centre[1]) * math.cos(a)) / px_m
     st = np.asarray(PRIUS.profile)
     top, body, flat = (np.interp(x, st[:, 0], st[:, k]) for k in (1, 2, 3))
-    belt = np.minimum(0.9, top - 0.06)
+    belt = np.minimum(_CAR_BELT_Z, top - 0.06)  # as car_mesh lofts it
     side = belt + (top - belt) * (body / 2 - y) / np.maximum(body / 2 - flat / 2, 1e-6)
     inside = (np.abs(x) <= PRIUS.length_m / 2) & (y <= body / 2)
     return np.where(inside, np.where(y <= flat / 2, top, side) - drop_m, 0.0).astype(np.float32)

@@ -125,9 +125,8 @@ def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineC
     """(front along ``along``, front against it): the mean absolute difference [m] between
     the blob's top heights from a visible end and the car's side profile lying each way
     (``profile_front`` has the arguments); with ``shape``, of the heights less their
-    median difference from the profile (its shape, whatever the local ground's level
-    under the blob); None when no end is car outline or the blob
-    shows under ``profile_min_m`` from it."""
+    median difference from the profile (its shape, whatever its level); None when no
+    end is car outline or the blob shows under ``profile_min_m`` from it."""
     lo, hi, lo_edge, hi_edge = ends
     if not (lo_edge or hi_edge):
         return None

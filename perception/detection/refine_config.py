@@ -62,7 +62,8 @@ class RefineConfig:
     # (a strip along the car's side shows its flank, not its top)
     # a cut car's axis: of the two at right angles that its edges and size allow, the one
     # along which its top fits the side profile better by profile_axis_margin_m [m mean
-    # absolute] or more (``cut_car._profile_axis``; chosen on data/val_slivers)
+    # absolute] or more (``cut_car._profile_axis``; chosen on data/val_slivers and
+    # data/val_cut, docs/DETECTOR.md)
     profile_axis: bool = True
     profile_axis_margin_m: float = 0.01
     # ... comparing the top's shape: its heights less their median difference from the
