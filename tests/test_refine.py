@@ -95,6 +95,9 @@ def test_bad_config_is_refused():
 
 # a car of the refinement's blob size, 60 px long: 20 m away with fx = 60 / 4.37 * 20
 CUT_RATIO = DEFAULT_REFINE.blob_width_m / DEFAULT_REFINE.blob_length_m
+# [m] a level car top between the nose's heights and the tail's: no side profile tells
+# its front from its back
+LEVEL_TOP_M = np.float32(1.0)
 Z_M, FX = 20.0, 60.0 / DEFAULT_REFINE.blob_length_m * 20.0
 
 
@@ -185,7 +188,7 @@ def cut_heading_errors(true_deg, centre, net_off_deg, off: RefineConfig):
     with a level top (where no side profile can tell anything)."""
     h, depth, box = cut_case(true_deg, centre)
     net, truth = math.radians(true_deg + net_off_deg), math.radians(true_deg)
-    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    level = np.where(h > 0, LEVEL_TOP_M, np.float32(0.0))
     runs = ((h, depth, DEFAULT_REFINE), (h, depth, off), (level, depth_of(level), DEFAULT_REFINE))
     return tuple(wrapped_deg(complete_cut_car(hh, dd, FX, box, net, np.array(centre), cfg)[0]
                              - truth) for hh, dd, cfg in runs)  # fmt: skip
@@ -248,7 +251,7 @@ def test_a_cars_corner_gets_its_axis_from_the_shape_of_its_top(true_deg, drop_m)
     centre = (-16.0, 60.0)
     h = prius_height(true_deg, centre, drop_m=drop_m)
     box = box_of(h)
-    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    level = np.where(h > 0, LEVEL_TOP_M, np.float32(0.0))
     net, truth = math.radians(true_deg + 80.0), math.radians(true_deg)
 
     def error(height, config=DEFAULT_REFINE):
@@ -260,6 +263,26 @@ def test_a_cars_corner_gets_its_axis_from_the_shape_of_its_top(true_deg, drop_m)
     assert abs(error(level) - 90.0) < 2.0
     absolute = error(h, RefineConfig(profile_axis_shape=False))
     assert absolute < 2.0 if drop_m == 0.0 else abs(absolute - 90.0) < 2.0
+
+
+@pytest.mark.parametrize("true_deg", [0.0, 180.0])
+def test_a_cut_cars_low_top_still_tells_its_tail(true_deg):
+    """2 m of a car's tail in from the border (its front out of the frame), its top 0.2 m
+    under the profile, as cut cars' tops lie on val; the network 170 deg off. Raised by
+    ``profile_cut_lift_m`` the heights fit the tail, so the heading turns round; as they
+    are, the low tail fits neither way by the margin and the network's front stays."""
+    px_m = 60.0 / DEFAULT_REFINE.blob_length_m
+    half, seen = 0.5 * PRIUS.length_m * px_m, 2.0 * px_m
+    centre = (160.0 + half - seen, 60.0) if true_deg == 0.0 else (seen - half, 60.0)
+    h = prius_height(true_deg, centre, drop_m=0.2)
+    net, truth = math.radians(true_deg + 170.0), math.radians(true_deg)
+
+    def error(config=DEFAULT_REFINE):
+        out = complete_cut_car(h, depth_of(h), FX, box_of(h), net, np.array(centre), config)
+        return wrapped_deg(out[0] - truth)
+
+    assert error() < 1.0
+    assert error(RefineConfig(profile_cut_lift_m=0.0)) > 179.0
 
 
 def test_a_strip_of_a_cars_flank_keeps_the_networks_front():
@@ -517,7 +540,7 @@ def test_a_whole_car_gets_its_front_from_its_side_profile(true_deg):
     off = RefineConfig(whole_front=False)
     out = refine_detections(dets(box, net), h, depth_of(h), FX, off)
     assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) > 179.0
-    level = np.where(h > 0, np.float32(1.2), np.float32(0.0))
+    level = np.where(h > 0, LEVEL_TOP_M, np.float32(0.0))
     out = refine_detections(dets(box, net), level, depth_of(level), FX)
     assert wrapped_deg(float(out.headings[0]) - math.radians(true_deg)) > 179.0
 

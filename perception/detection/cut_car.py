@@ -13,7 +13,8 @@ way (a strip along the border as wide as the car is its end, not its side), or t
 shape of the blob's top fits the car's side profile better along the axis across it (a
 corner, ``_profile_axis``); then the heights from a visible end say which end it is
 (``profile_front``: the car's tail is high, its nose low, as in ``Car.profile``),
-whatever the network thought. Along and across that axis, a blob end whose contour is
+whatever the network thought (the blob's heights raised by ``profile_cut_lift_m``: a cut
+car's top lies under the profile). Along and across that axis, a blob end whose contour is
 car edge (not border) is the car's end: the centre lies half the car's length (width)
 from it, the size in pixels coming from the depth of the blob and the focal length. An
 axis whose two ends are cut keeps the network's centre coordinate, moved where the car
@@ -261,7 +262,8 @@ def complete_cut_car(
         return None
     alpha = _profile_axis(b, candidates, fitting, config)
     ends = _ends(b, unit(alpha), config)
-    if config.profile_front and profile_front(b.pts, b.heights, unit(alpha), ends,
+    lifted = b.heights + np.float32(config.profile_cut_lift_m)  # its top lies low
+    if config.profile_front and profile_front(b.pts, lifted, unit(alpha), ends,
                                               b.px_per_m, config) < 0:  # fmt: skip
         alpha += math.pi  # the network's front is the car's back
         lo, hi, lo_edge, hi_edge = ends

@@ -58,6 +58,12 @@ class RefineConfig:
     # the border shows its roof shorter than it is)
     profile_top_q: float = 90.0
     profile_margin_m: float = 0.15
+    # a cut car's heights are raised by this before its front is told: along the true axis
+    # its blob's top lies under the profile (median 0.02-0.13 m by share in view, 0.05 m
+    # at 10-60 %; data/val_slivers, data/val_cut), so a tail seen low fits the nose.
+    # Chosen on val_slivers, val_cut and val_black: 0.06 m turns one val_black car a
+    # quarter in view the wrong way round, 0.04 none (docs/DETECTOR.md)
+    profile_cut_lift_m: float = 0.04
     profile_min_width: float = 0.6  # share of the car's width the blob must span across
     # (a strip along the car's side shows its flank, not its top)
     # a cut car's axis: of the two at right angles that its edges and size allow, the one
