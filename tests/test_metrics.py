@@ -224,9 +224,14 @@ def test_quarter_in_view_and_slivers_are_headline_groups_with_counts():
     assert m["heading_error_deg_mean"] == pytest.approx(40.0 / 6)  # the headline mixes both
     assert q["AP50"] == pytest.approx(1.0) and "center_error_m_mean" in s
     assert q["heading_flips"] == 0 and s["heading_flips"] == 0
+    assert q["heading_across"] == 0 and s["heading_across"] == 0
     res[1]["heading"] += math.radians(170.0)  # a car a quarter in view taken the wrong way
     q = score_detections(gt, res, depth_lookup=flat_depth)["quarter_in_view"]
     assert q["heading_flips"] == 1 and q["heading_error_deg_mean"] == pytest.approx(170.0 / 5)
+    assert q["heading_across"] == 0  # reversed, its axis right
+    res[1]["heading"] -= math.radians(90.0)  # now 80 deg off: its axis across, not past 90
+    q = score_detections(gt, res, depth_lookup=flat_depth)["quarter_in_view"]
+    assert q["heading_across"] == 1 and q["heading_flips"] == 0
     # no sliver in the split: the group says so with its count
     gt["annotations"][0]["visible_fraction"] = 1.0
     assert score_detections(gt, res)["slivers"]["n_gt"] == 0

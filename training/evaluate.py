@@ -245,7 +245,7 @@ def _group_line(name: str, g: dict) -> str:
     return (
         f"\n  {name} cars ({g['n_gt']}): AP {_fmt(g['AP'])}  AP50 {_fmt(g['AP50'])}  recall "
         f"{_fmt(g['recall'])}  heading {_fmt(g['heading_error_deg_mean'], '.2f')} deg "
-        f"({g.get('heading_flips', 0)} reversed)  centre "
+        f"({g.get('heading_flips', 0)} reversed, {g.get('heading_across', 0)} across)  centre "
         f"{_fmt(g['center_error_m_mean'], '.3f')} m"
     )
 

@@ -178,6 +178,8 @@ def match_greedy(gts: list[dict], dets: list[dict], match_iou: float) -> list[tu
 
 
 FLIP_DEG = 90.0  # [deg] a heading error past it: the car taken the wrong way round
+# [deg] an axis error (the heading error modulo 180) past it: the car's axis taken across
+ACROSS_DEG = 45.0
 BOOTSTRAP_RESAMPLES = 2000  # for the means' 95 % intervals (``_stats``)
 
 
@@ -316,6 +318,9 @@ def _match_metrics(
     out.update(_stats(head, "heading_error_deg"))
     # front and back confused: each such car adds 90-180 deg / n to the mean
     out["heading_flips"] = sum(e > FLIP_DEG for e in head)
+    # the axis taken across (90 deg off, modulo 180): a mean over the full circle halves
+    # when a reversed car (180 deg) comes out across, so the count says which it was
+    out["heading_across"] = sum(min(e, 180.0 - e) > ACROSS_DEG for e in head)
     out.update(_stats(cpx, "center_error_px"))
     out.update(_stats(cm, "center_error_m"))
     out["n_center_m"] = len(cm)
@@ -405,7 +410,8 @@ def score_detections(
 
 
 HEADLINE_KEYS = ("AP", "AP50", "AP75", "precision", "recall", "heading_error_deg_mean",
-                 "heading_error_deg_median", "heading_flips", "center_error_m_mean", "n_gt",
+                 "heading_error_deg_median", "heading_flips", "heading_across",
+                 "center_error_m_mean", "n_gt",
                  "n_images")  # fmt: skip
 
 
