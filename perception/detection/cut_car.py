@@ -101,6 +101,12 @@ def _ends(b: _CutBlob, axis: np.ndarray, config: RefineConfig):
     return float(p.min()), float(p.max()), is_edge(q <= q.min() + 1.5), is_edge(q >= q.max() - 1.5)
 
 
+def _mirrored(ends):
+    """``_ends`` along an axis -> the same extent seen along the opposite direction."""
+    lo, hi, lo_edge, hi_edge = ends
+    return -hi, -lo, hi_edge, lo_edge
+
+
 def _bin_tops(idx: np.ndarray, heights: np.ndarray, x: np.ndarray, q: float, min_count=5):
     """Per bin ``idx`` (N,) int with ``min_count`` or more points: the ``q`` percentile of
     its ``heights`` (N,) (linear, as ``np.percentile``) and the mean of its ``x`` (N,); two
@@ -201,12 +207,14 @@ def _profile_axis(b: _CutBlob, candidates: list[float], fitting: list[int],
         return alpha
 
     def misfit(a: float) -> float | None:
-        """The best fit along axis ``a``, from either visible end, either way round."""
-        lo, hi, lo_edge, hi_edge = _ends(b, unit(a), config)
-        seen = ((a, (lo, hi, lo_edge, hi_edge)), (a + math.pi, (-hi, -lo, hi_edge, lo_edge)))
-        fits = [_profile_misfits(b.pts, b.heights, unit(d), ends, b.px_per_m, config, car,
+        """The best fit along axis ``a``, from either visible end, either way round (from
+        the far end too only when both ends are car outline: with one, both views read
+        the same end)."""
+        ends = _ends(b, unit(a), config)
+        seen = [(a, ends)] + ([(a + math.pi, _mirrored(ends))] if ends[2] and ends[3] else [])
+        fits = [_profile_misfits(b.pts, b.heights, unit(d), e, b.px_per_m, config, car,
                                  config.profile_axis_shape)
-                for d, ends in seen]  # fmt: skip
+                for d, e in seen]  # fmt: skip
         fits = [min(f) for f in fits if f is not None]
         return min(fits) if fits else None
 
@@ -266,8 +274,7 @@ def complete_cut_car(
     if config.profile_front and profile_front(b.pts, lifted, unit(alpha), ends,
                                               b.px_per_m, config) < 0:  # fmt: skip
         alpha += math.pi  # the network's front is the car's back
-        lo, hi, lo_edge, hi_edge = ends
-        ends = (-hi, -lo, hi_edge, lo_edge)  # the same extent, seen the other way
+        ends = _mirrored(ends)
     along, across = unit(alpha), unit(alpha + math.pi / 2)
 
     def centre_on(e, size_px: float, current: float) -> float:
