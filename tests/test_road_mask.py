@@ -1,4 +1,5 @@
-"""Road mask helpers: the component below the drone, hole filling, local planes, normals."""
+"""Road mask helpers: the component below the drone, hole filling, local planes, normals,
+the depth noise a frame shows."""
 
 from __future__ import annotations
 
@@ -6,11 +7,14 @@ import math
 
 import numpy as np
 
+from uavguide.datasets.noise import NoiseConfig, depth_noise, stereo_k
 from uavguide.perception import camera
 from uavguide.perception.road.mask import (
     depth_noise_sigma,
     fill_holes,
+    frame_noise_coeff,
     local_plane,
+    noise_coeff_for,
     normals_agree,
     road_component,
 )
@@ -21,6 +25,50 @@ def test_depth_noise_sigma_grows_with_the_square_of_depth():
     z = np.array([10.0, 20.0], np.float32)
     s = depth_noise_sigma(z, 1.5e-4)
     assert s.dtype == np.float32 and s[1] / s[0] == np.float32(4.0)
+
+
+def _ground_with_a_box(w=320, h=240):
+    """z-depth (H, W) of tilted ground 18 m below the camera with a 1.5 m box standing on
+    it (edges: the stereo model drops half their pixels)."""
+    K = camera.intrinsics_for(w, h).K
+    rays = camera.pixel_rays(K, w, h)
+    n = np.array([0.1, -0.05, -1.0])
+    n /= np.linalg.norm(n)
+    z = 18.0 / -(rays @ n)  # n . p + 18 = 0, p = z * ray
+    z[100:140, 150:220] -= 1.5
+    return z.astype(np.float32)
+
+
+def test_frame_noise_coeff_reads_the_stereo_law_of_whole_and_binned_frames():
+    clean = _ground_with_a_box()
+    for scale in (1, 3, 10):
+        cfg = NoiseConfig(subpixel_px=0.01 * scale)
+        k = stereo_k(cfg, camera.DEFAULT_HFOV_DEG)
+        noisy = depth_noise(clean, cfg, k, np.random.default_rng(scale))
+        est = frame_noise_coeff(noisy, noisy > 0)
+        assert abs(est / k - 1.0) < 0.1, (scale, est / k)
+        # read out binned 2x2: one value a block, its noise that of a 4-pixel mean
+        block = depth_noise(clean[1::2, 1::2], cfg, k, np.random.default_rng(scale), 0.5)
+        binned = np.repeat(np.repeat(block, 2, axis=0), 2, axis=1)
+        est = frame_noise_coeff(binned, binned > 0)
+        assert abs(est / (0.5 * k) - 1.0) < 0.1, (scale, est / k)
+    assert frame_noise_coeff(clean, clean > 0) < 1e-6  # a plane shows no noise
+    assert frame_noise_coeff(clean, np.zeros(clean.shape, bool)) is None  # nothing valid
+
+
+def test_noise_coeff_for_keeps_the_spec_unless_the_frame_is_clearly_noisier():
+    clean = _ground_with_a_box()
+    spec = stereo_k(NoiseConfig(), camera.DEFAULT_HFOV_DEG)
+    for scale, expect_own in ((0.5, False), (1, False), (2, True), (5, True)):
+        cfg = NoiseConfig(subpixel_px=0.01 * scale)
+        noisy = depth_noise(clean, cfg, stereo_k(cfg, camera.DEFAULT_HFOV_DEG),
+                            np.random.default_rng(0))  # fmt: skip
+        k = noise_coeff_for(noisy, noisy > 0, spec, margin=1.25)
+        if expect_own:
+            assert k == frame_noise_coeff(noisy, noisy > 0) and abs(k / (scale * spec) - 1) < 0.1
+        else:
+            assert k == spec
+        assert noise_coeff_for(noisy, noisy > 0, spec, margin=0.0) == spec
 
 
 def test_road_component_keeps_the_part_in_the_central_window():

@@ -89,8 +89,8 @@ def strip_frame(yaw_road=0.35, grade=0.06, width=7.0, bank=0.3, ground_step=None
     return depth, truth, T, t_dir, n_left
 
 
-def add_noise(depth, rng, dropout=0.0):
-    noisy = depth + rng.normal(size=depth.shape).astype(np.float32) * NOISE * depth**2
+def add_noise(depth, rng, dropout=0.0, scale=1.0):
+    noisy = depth + rng.normal(size=depth.shape).astype(np.float32) * scale * NOISE * depth**2
     if dropout:
         noisy[rng.random(depth.shape) < dropout] = 0.0
     return np.where(depth > 0, noisy, 0.0).astype(np.float32)
@@ -156,6 +156,23 @@ def test_strip_with_banks_noisy_with_dropouts():
     assert np.median(lateral_error(right, n_left, 3.5, -1)) < 0.15
     assert abs(np.median(seg.widths) - 7.0) < 0.25
     assert np.isnan(seg.height_above_plane[depth == 0]).all() or (depth > 0).all()
+
+
+def test_a_frame_noisier_than_the_spec_is_segmented_with_its_own_noise():
+    # The depth camera's spec says NOISE; this frame shows 2.5 times as much (another
+    # sensor, a hazy day). With the spec's sigma every band is too narrow for it.
+    depth, truth, T, _, _ = strip_frame(ground_step=0.03)
+    noisy = add_noise(depth, np.random.default_rng(4), scale=2.5)
+    seg = RoadPlaneSegmenter().segment(noisy, K, T)
+    assert seg.ok, seg.reason
+    assert iou(seg.mask, truth) >= 0.85
+    spec_only = RoadPlaneSegmenter(RoadPlaneConfig(noise_margin=0.0)).segment(noisy, K, T)
+    assert not spec_only.ok or iou(spec_only.mask, truth) < 0.5
+    # Within the margin the spec stands: the same road to the pixel.
+    noisy = add_noise(depth, np.random.default_rng(4), scale=1.1)
+    a = RoadPlaneSegmenter().segment(noisy, K, T)
+    b = RoadPlaneSegmenter(RoadPlaneConfig(noise_margin=0.0)).segment(noisy, K, T)
+    assert a.ok and np.array_equal(a.mask, b.mask) and a.plane == b.plane
 
 
 def test_road_edge_a_few_cm_above_flat_ground():

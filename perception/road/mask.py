@@ -27,6 +27,46 @@ def depth_noise_sigma(z, coeff: float):
     return coeff * z * z
 
 
+NOISE_STEP_PX = 2  # pixel step of the second differences (a 2x2-binned frame's block)
+NOISE_ROW_STEP = 4  # every 4th row: ~19k differences a 320x240 frame, ~1 % spread
+NOISE_MIN_SAMPLES = 500
+
+
+def frame_noise_coeff(z: np.ndarray, valid: np.ndarray) -> float | None:
+    """The stereo law's coefficient [1/m] that the frame's own depth shows, or None when
+    too few pixels are valid.
+
+    Second differences along rows, ``NOISE_STEP_PX`` apart, d(u - s) - 2 d(u) + d(u + s):
+    on ground that is locally plane they are the noise alone, sqrt(6) sigma for
+    independent pixels, and at the step of a 2x2-binned frame every term is another
+    block's. Divided by sqrt(6) z^2 and taken as a robust sigma (1.4826 x the median
+    absolute value), so edges, kerbs and trees do not count. On rendered frames of the
+    dev worlds it is within 5 % of the stereo model's own (0.01-0.10 px of disparity
+    error, whole and binned frames).
+    """
+    s = NOISE_STEP_PX
+    zr, vr = z[::NOISE_ROW_STEP], valid[::NOISE_ROW_STEP]
+    if zr.shape[1] <= 2 * s:
+        return None
+    a, b, c = zr[:, : -2 * s], zr[:, s:-s], zr[:, 2 * s :]
+    ok = vr[:, : -2 * s] & vr[:, s:-s] & vr[:, 2 * s :]
+    if int(ok.sum()) < NOISE_MIN_SAMPLES:
+        return None
+    bm = b[ok].astype(np.float64)
+    r = (a[ok] - 2.0 * b[ok] + c[ok]) / (math.sqrt(6.0) * bm * bm)
+    return 1.4826 * float(median(np.abs(r)))
+
+
+def noise_coeff_for(z: np.ndarray, valid: np.ndarray, spec: float, margin: float) -> float:
+    """The coefficient a segmenter uses on this frame: the sensor's ``spec`` unless the
+    frame shows more than ``margin`` times as much noise (``frame_noise_coeff``); then the
+    frame's own. ``margin`` <= 0: the spec always."""
+    if margin <= 0:
+        return spec
+    k = frame_noise_coeff(z, valid)
+    return k if k is not None and k > margin * spec else spec
+
+
 def road_component(raw: np.ndarray, center_window: float, kernel: np.ndarray | None = None):
     """The connected part of the raw mask (H, W) bool with most pixels in the central window
     (side ``center_window`` of W and H: the road below the drone), after an open and a

@@ -55,6 +55,7 @@ A view that is all one surface (share > ``max_inlier_share``) has no road edges.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -67,7 +68,15 @@ from uavguide.perception import camera
 
 from ..numeric import median
 from .edges import add_edges
-from .mask import depth_noise_sigma, fill_holes, fine_band, grow_road, normals_agree, road_component
+from .mask import (
+    depth_noise_sigma,
+    fill_holes,
+    fine_band,
+    grow_road,
+    noise_coeff_for,
+    normals_agree,
+    road_component,
+)
 from .plane import RoadSurface, fit_plane_lsq, fit_surface, orient_plane, ransac_plane
 from .segmentation import (
     REASON_NO_DEPTH,
@@ -122,6 +131,9 @@ class RoadPlaneConfig:
     ref_window_m: float = 2.5  # window of the core's local plane [m]
     fine_grid_width: int = 160  # that plane is fitted on a grid of this many columns
     noise_sigma_coeff: float = 1.5e-4  # [1/m] stereo noise sigma = coeff * z^2 (6 cm at 20 m)
+    # a frame whose depth shows more than this many times the spec's noise is segmented
+    # with its own coefficient (``mask.frame_noise_coeff``); 0 = the spec always
+    noise_margin: float = 1.25
     normal_grid_width: int = 160  # normals on a grid of at most this many columns (speed)
     normal_window_px: int = 5  # box filter over in-band points before differencing [grid px]
     normal_step_px: int = 2  # neighbour offset of the differences [grid px]
@@ -173,10 +185,11 @@ class RoadPlaneSegmenter:
             self._rays_key = key
         return self._rays
 
-    def _road_mask(self, height, valid, z, zf, vf, rays, K, plane, surf) -> np.ndarray | None:
+    def _road_mask(self, height, valid, z, zf, vf, rays, K, plane, surf,
+                   c: RoadPlaneConfig) -> np.ndarray | None:  # fmt: skip
         """Coarse band -> growth with local planes -> normals -> fine band; each step keeps
-        the connected part below the drone. None when no road is below the drone."""
-        c = self.config
+        the connected part below the drone (``c``: the frame's config). None when no road
+        is below the drone."""
         sz = depth_noise_sigma(z, c.noise_sigma_coeff).astype(
             np.float32
         )  # (H, W) per-pixel noise [m]
@@ -308,6 +321,9 @@ class RoadPlaneSegmenter:
         if n_valid < max(c.min_valid_share * h * w, 50):
             return failed_segmentation(REASON_NO_DEPTH, (h, w), t0, T=T)
         z = np.where(valid, depth, np.float32(0.0))
+        coeff = noise_coeff_for(z, valid, c.noise_sigma_coeff, c.noise_margin)
+        if coeff != c.noise_sigma_coeff:  # noisier depth than the spec's: the frame's own
+            c = dataclasses.replace(c, noise_sigma_coeff=coeff)
         rays = self.rays_for(K, h, w)
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
 
@@ -338,7 +354,7 @@ class RoadPlaneSegmenter:
         weights = [np.exp(-0.5 * rho2 / 4.0**k) * noise_w for k in range(c.surface_iters)]
         surf = fit_surface(pts, plane, weights, thr) if weights else RoadSurface.flat(plane)
         height = surf.height_image(rays, z, K)  # (H, W) [m] above the road surface
-        mask = self._road_mask(height, valid, z, zf, vf, rays, K, plane, surf)
+        mask = self._road_mask(height, valid, z, zf, vf, rays, K, plane, surf, c)
         share = 0.0 if mask is None else float(mask.sum()) / n_valid
         if mask is not None and share > c.max_inlier_share:  # a 7 m road in a 20 m view
             height[~valid] = np.nan
