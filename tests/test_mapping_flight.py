@@ -108,6 +108,16 @@ def test_batch_writes_rows_and_aggregate(tmp_path, monkeypatch, capsys):
     assert "all (3)" in capsys.readouterr().out
 
 
+def test_a_flight_that_stops_at_a_false_end_is_not_completed():
+    from uavguide.pipeline.mapping.metrics import END_TOLERANCE_M, _completed
+
+    a_map = object()
+    assert _completed("end", a_map, 0.0) and _completed("end", a_map, END_TOLERANCE_M)
+    assert not _completed("end", a_map, 588.0)  # an end seen 12 m after the start
+    assert not _completed("end", None, 0.0)  # no map built
+    assert not _completed("lost", a_map, 0.0) and not _completed("end", a_map, None)
+
+
 # ---------------------------------------------------------------- closed loop
 def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
     """With the default sensors (sitl: 0.3 m an axis) the map is in the summer estimate's

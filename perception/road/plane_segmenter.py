@@ -138,6 +138,9 @@ class RoadPlaneConfig:
     normal_window_px: int = 5  # box filter over in-band points before differencing [grid px]
     normal_step_px: int = 2  # neighbour offset of the differences [grid px]
     normal_max_angle_deg: float = 12.0  # local normal vs plane normal; 0 = no normal test
+    # ... or this many sigmas of the normals' own noise at the frame's depth noise, if
+    # larger (1.4 deg a sigma at 17 m and the spec's noise; 7 deg at 5x it); 0 = never
+    normal_sigmas: float = 3.0
     morph_kernel_px: int = 5  # open then close, elliptic kernel
     max_hole_m2: float = 0.0  # fill holes in the road up to this size [m^2] (0: keep)
     min_inlier_share: float = 0.03  # road pixels / valid pixels below this -> too few
@@ -198,7 +201,7 @@ class RoadPlaneSegmenter:
         coarse = valid & (np.abs(height) < band)
         raw = coarse
         if c.normal_max_angle_deg > 0 and not c.grow_iters:
-            raw = coarse & self._agree_full(rays, z, coarse, n32)
+            raw = coarse & self._agree_full(rays, z, coarse, n32, K, c)
         mask = road_component(raw, c.center_window, self._kernel)
         if mask is not None and c.grow_iters > 0:
             # Local planes follow a hairpin's helicoid where the global surface cannot.
@@ -208,7 +211,7 @@ class RoadPlaneSegmenter:
                 coarse = valid & reach & (np.abs(height - local_ref) < band)
                 raw = coarse
                 if c.normal_max_angle_deg > 0:
-                    raw = coarse & self._agree_full(rays, z, coarse, n32)
+                    raw = coarse & self._agree_full(rays, z, coarse, n32, K, c)
                 mask = road_component(raw, c.center_window, self._kernel)
         if mask is not None and c.height_window_px > 1:
             fine = fine_band(height, sz, raw, mask, float(median(z[mask])), K, c)
@@ -398,22 +401,36 @@ class RoadPlaneSegmenter:
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 
-    def _agree_full(self, rays, z, inband, n) -> np.ndarray:
-        """Normal test at full size, computed on a grid of at most normal_grid_width columns."""
+    def _agree_full(self, rays, z, inband, n, K, c: RoadPlaneConfig) -> np.ndarray:
+        """Normal test at full size, computed on a grid of at most normal_grid_width columns
+        (``c``: the frame's config), its angle ``normal_max_angle_deg`` or
+        ``normal_sigmas`` times the normals' own noise, whichever is larger."""
         h, w = z.shape
-        g = max(1, int(round(w / self.config.normal_grid_width)))
+        g = max(1, int(round(w / c.normal_grid_width)))
         zg, ig = z[::g, ::g], inband[::g, ::g]
-        c = self.config
         agree = normals_agree(
             rays[::g, ::g] * zg[..., None],
             ig,
             n,
             c.normal_window_px,
             c.normal_step_px,
-            c.normal_max_angle_deg,
+            max(c.normal_max_angle_deg, self._normal_noise_deg(zg, ig, g, K, c)),
         )
         if g == 1:
             return agree
         return np.repeat(np.repeat(agree, g, axis=0), g, axis=1)[:h, :w]
+
+    @staticmethod
+    def _normal_noise_deg(zg, ig, g: int, K, c: RoadPlaneConfig) -> float:
+        """``normal_sigmas`` x the noise [deg] of ``mask.normals_agree``'s normals at the
+        band's median depth: a difference of two means of ``normal_window_px``^2 points
+        (sqrt(2) sigma_z / window) across 2 ``normal_step_px`` grid steps (2 step g px,
+        that many pixels' ground length)."""
+        if c.normal_sigmas <= 0 or not ig.any():
+            return 0.0
+        z_med = float(median(zg[ig]))
+        length = 2.0 * c.normal_step_px * g * z_med / float(K[0, 0])  # [m]
+        sigma = math.sqrt(2.0) * depth_noise_sigma(z_med, c.noise_sigma_coeff) / c.normal_window_px
+        return c.normal_sigmas * math.degrees(sigma / max(length, 1e-6))
 
     # ---------------------------------------------------------------- edges

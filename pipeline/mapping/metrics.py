@@ -9,7 +9,9 @@ Metrics: ``centerline_error_mean_m`` / ``_max_m`` / ``_rms_m`` and ``coverage``
 ``flight_time_s`` (simulated), ``realtime_factor`` (simulated s per wall s of the loop;
 setup and map building are ``setup_s``/``build_s``), ``frames``, ``lost_events``,
 ``segmenter``, ``map_segmenter``, ``end_survey`` (which estimate was used and how far each
-lay past the true end), ``completed`` (the end was recognised), ``end_error_m`` (the
+lay past the true end), ``completed`` (the flight ended at the road's end: it recognised an
+end, built a map, and stopped within ``END_TOLERANCE_M`` of the true end along the road;
+a false end halfway is not a completed flight), ``end_error_m`` (the
 drone's final distance along the road to the true end), ``frames_binned`` (read out
 binned, ``flight_binning``), ``max_height_above_ground_m`` (true, the rule is 20 m),
 ``tick_ms`` / ``tick_cpu_ms`` (split per tick; CPU of the loop's own thread),
@@ -40,6 +42,9 @@ import numpy as np
 from uavguide.config import atomic_write_text
 from uavguide.perception.road.map_errors import centerline_errors
 
+# [m] a flight that stops farther than this before the true end did not map the road; the
+# flights that end at the end stop 0-1.6 m before it (world1-3, seed:41..60)
+END_TOLERANCE_M = 10.0
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
                   "height_true", "speed_cmd", "seg_ok", "z_est", "yaw_est")  # fmt: skip
 SUMMARY_KEYS = ("world", "road_length_m", "completed", "centerline_error_mean_m",
@@ -135,6 +140,12 @@ def _end_error(world, rows: np.ndarray) -> float | None:
     return float(world.length - float(s_end))
 
 
+def _completed(final_state: str, road_map, end_error: float | None) -> bool:
+    """The flight recognised an end, built a map and stopped at the true end (truth scores)."""
+    return (final_state == "end" and road_map is not None and end_error is not None
+            and end_error <= END_TOLERANCE_M)  # fmt: skip
+
+
 def _survey_scores(world, survey: dict) -> dict:
     """The end survey's record, with how far [m] past the true end (along the road's last
     direction) its first estimate, the survey mask's end and the end it settled on lay."""
@@ -186,11 +197,12 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
     sim, wall = res["flight_time_s"], res["loop_wall_s"]
     cpu = sum(timer.cpu.values())
     heights = rows[:, 9] if len(rows) else np.zeros(0)
+    end_error = _end_error(world, rows)
     return {
         "world": world.name,
         "segmenter": cfg.segmenter,
         "map_segmenter": cfg.map_segmenter,
-        "completed": res["final_state"] == "end",
+        "completed": _completed(res["final_state"], road_map, end_error),
         "final_state": res["final_state"],
         "road_length_m": float(world.length),
         "map_length_m": float(road_map.length) if road_map is not None else 0.0,
@@ -217,7 +229,7 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "frames_binned": res["frames_binned"],
         "frames_mapped": res["mapper"].n_frames,
         "lost_events": res["lost_events"],
-        "end_error_m": _end_error(world, rows),
+        "end_error_m": end_error,
         "end_survey": _survey_scores(world, res["end_survey"]),
         "end_edge": _end_edge_scores(world, res, R, t),
         "path_length_m": res["path_length_m"],
