@@ -175,6 +175,18 @@ def test_a_frame_noisier_than_the_spec_is_segmented_with_its_own_noise():
     assert a.ok and np.array_equal(a.mask, b.mask) and a.plane == b.plane
 
 
+def test_at_five_times_the_specs_noise_the_normal_test_widens_with_the_noise():
+    # Normals of 5x5-point means 0.5 m apart scatter by ~7 deg at 5x the spec's noise:
+    # a fixed 12 deg test rejects most of the road.
+    depth, truth, T, _, _ = strip_frame(ground_step=0.03)
+    noisy = add_noise(depth, np.random.default_rng(4), scale=5.0)
+    seg = RoadPlaneSegmenter().segment(noisy, K, T)
+    assert seg.ok, seg.reason
+    assert iou(seg.mask, truth) >= 0.8
+    fixed = RoadPlaneSegmenter(RoadPlaneConfig(normal_sigmas=0.0)).segment(noisy, K, T)
+    assert not fixed.ok or iou(fixed.mask, truth) < 0.5
+
+
 def test_road_edge_a_few_cm_above_flat_ground():
     """The procedural world's edge: the road 3 cm above flat ground (noise ~5 cm a pixel)."""
     rng = np.random.default_rng(3)
