@@ -5,7 +5,7 @@ and the GNSS sigma varied, one at a time, drawn as one figure.
         [--follow-set registration.yaw_prior=false]
 
 Depth noise: the stereo model's disparity error (``noise_subpixel_px``, both flights) at
-1x, 3x, 5x and 10x the default, sensors ``gnss``. GNSS: the horizontal sigma
+1x, 2x, 3x, 5x and 10x the default, sensors ``gnss``. GNSS: the horizontal sigma
 (``sensors.sigma_xy_m``, both flights) at 0.3, 1, 2 and 3 m, the rest of ``gnss`` as it is.
 Each mission goes to OUT/<variant>/ and is skipped when its metrics.json is there (a
 killed sweep resumes); OUT/sweep.csv holds a row per mission and OUT/sweep.png the plot.
@@ -22,7 +22,7 @@ from uavguide.datasets.noise import NoiseConfig
 from uavguide.pipeline.following.config import FollowConfig
 from uavguide.pipeline.mission import mapping_config, run_mission
 
-NOISE_SCALES = (1, 3, 5, 10)
+NOISE_SCALES = (1, 2, 3, 5, 10)
 SIGMAS_M = (0.3, 1.0, 2.0, 3.0)
 COLUMNS = ("variant", "axis", "value", "completed", "xt_rms_m", "xt_max_m", "map_err_mean_m",
            "aligned_mean_m", "drone_err_m", "reg_rate", "realtime")  # fmt: skip
