@@ -65,7 +65,7 @@ from ..detection.runtime import (
 )
 from ..preprocess import PREPROCESS_META
 from .edges import add_edges
-from .mask import depth_noise_sigma, noise_coeff_for
+from .mask import depth_noise_sigma
 from .plane import RoadSurface, fit_plane_lsq, fit_surface, orient_plane
 from .plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from .road_input import (
@@ -462,8 +462,7 @@ class RoadModelSegmenter:
 
         rays = self._plane.rays_for(K, h, w)  # (H, W, 3) float32, z = 1
         up = np.array([0.0, 0.0, -1.0]) if T is None else T[:3, :3].T @ np.array([0, 0, 1.0])
-        coeff = noise_coeff_for(depth, valid, c.noise_sigma_coeff, c.noise_margin)
-        plane, surface = self._fit_surface(rays, depth, road_pts, up, coeff, sections)
+        plane, surface = self._fit_surface(rays, depth, road_pts, up, sections)
         n = plane[:3].astype(np.float32)
         height = depth * (rays[..., 0] * n[0] + rays[..., 1] * n[1] + n[2]) + np.float32(plane[3])
         height[~valid] = np.nan
@@ -484,17 +483,16 @@ class RoadModelSegmenter:
         seg.time_ms = (time.perf_counter() - t0) * 1e3
         return seg
 
-    def _fit_surface(self, rays, depth, mask, up, coeff: float, surface: bool = True):
+    def _fit_surface(self, rays, depth, mask, up, surface: bool = True):
         """(plane, road surface) in the camera frame of the points of ``mask`` (H, W) bool
-        (valid depth only), their stereo noise ``coeff`` z^2 (``mask.noise_coeff_for``);
-        see the module doc. ``surface=False``: the plane's flat surface (no along-road
-        fit)."""
+        (valid depth only); see the module doc. ``surface=False``: the plane's flat surface
+        (no along-road fit)."""
         g = self.geometry
         stride = max(1, int(round(math.sqrt(mask.sum() / g.fit_points))))
         sub = mask[::stride, ::stride]
         z = depth[::stride, ::stride][sub].astype(float)  # (N,)
         pts = rays[::stride, ::stride][sub].astype(float) * z[:, None]  # (N, 3)
-        sigma = depth_noise_sigma(z, coeff)  # (N,) stereo noise [m]
+        sigma = depth_noise_sigma(z, self._plane.config.noise_sigma_coeff)  # (N,) stereo noise [m]
         wgt = 1.0 / np.maximum(sigma, 1e-3) ** 2
         plane = orient_plane(fit_plane_lsq(pts, wgt), up)
         for _ in range(2):  # drop the car (1.5 m up) and stray mask pixels, refit
