@@ -158,17 +158,23 @@ def test_strip_with_banks_noisy_with_dropouts():
     assert np.isnan(seg.height_above_plane[depth == 0]).all() or (depth > 0).all()
 
 
+def noisy_strip_ious(scale: float, without: RoadPlaneConfig) -> tuple[float, float]:
+    """IoU of the default segmenter and of ``without`` on the strip at ``scale`` x the
+    spec's noise (0 where a segmenter finds no road)."""
+    depth, truth, T, _, _ = strip_frame(ground_step=0.03)
+    noisy = add_noise(depth, np.random.default_rng(4), scale=scale)
+    segs = (RoadPlaneSegmenter().segment(noisy, K, T),
+            RoadPlaneSegmenter(without).segment(noisy, K, T))  # fmt: skip
+    return tuple(iou(s.mask, truth) if s.ok else 0.0 for s in segs)
+
+
 def test_a_frame_noisier_than_the_spec_is_segmented_with_its_own_noise():
     # The depth camera's spec says NOISE; this frame shows 2.5 times as much (another
     # sensor, a hazy day). With the spec's sigma every band is too narrow for it.
-    depth, truth, T, _, _ = strip_frame(ground_step=0.03)
-    noisy = add_noise(depth, np.random.default_rng(4), scale=2.5)
-    seg = RoadPlaneSegmenter().segment(noisy, K, T)
-    assert seg.ok, seg.reason
-    assert iou(seg.mask, truth) >= 0.85
-    spec_only = RoadPlaneSegmenter(RoadPlaneConfig(noise_margin=0.0)).segment(noisy, K, T)
-    assert not spec_only.ok or iou(spec_only.mask, truth) < 0.5
+    own, spec_only = noisy_strip_ious(2.5, RoadPlaneConfig(noise_margin=0.0))
+    assert own >= 0.85 and spec_only < 0.5
     # Within the margin the spec stands: the same road to the pixel.
+    depth, _, T, _, _ = strip_frame(ground_step=0.03)
     noisy = add_noise(depth, np.random.default_rng(4), scale=1.1)
     a = RoadPlaneSegmenter().segment(noisy, K, T)
     b = RoadPlaneSegmenter(RoadPlaneConfig(noise_margin=0.0)).segment(noisy, K, T)
@@ -178,13 +184,8 @@ def test_a_frame_noisier_than_the_spec_is_segmented_with_its_own_noise():
 def test_at_five_times_the_specs_noise_the_normal_test_widens_with_the_noise():
     # Normals of 5x5-point means 0.5 m apart scatter by ~7 deg at 5x the spec's noise:
     # a fixed 12 deg test rejects most of the road.
-    depth, truth, T, _, _ = strip_frame(ground_step=0.03)
-    noisy = add_noise(depth, np.random.default_rng(4), scale=5.0)
-    seg = RoadPlaneSegmenter().segment(noisy, K, T)
-    assert seg.ok, seg.reason
-    assert iou(seg.mask, truth) >= 0.8
-    fixed = RoadPlaneSegmenter(RoadPlaneConfig(normal_sigmas=0.0)).segment(noisy, K, T)
-    assert not fixed.ok or iou(fixed.mask, truth) < 0.5
+    widened, fixed = noisy_strip_ious(5.0, RoadPlaneConfig(normal_sigmas=0.0))
+    assert widened >= 0.8 and fixed < 0.5
 
 
 def test_road_edge_a_few_cm_above_flat_ground():
