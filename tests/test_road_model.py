@@ -63,6 +63,28 @@ def tiny_config(**kw) -> train_road.RoadTrainConfig:
     return train_road.RoadTrainConfig(**base)
 
 
+def test_depth_noise_raises_a_share_of_the_frames_to_its_scale(data):
+    from uavguide.perception.road.mask import frame_noise_coeff
+
+    cfg = tiny_config(noise_scale_max=4.0, noise_clean_share=0.3)
+    noise = train_road.DepthNoise.for_dataset(data, cfg)
+    assert noise is not None and train_road.DepthNoise.for_dataset(data, tiny_config()) is None
+    scales = np.array([noise.scale(i) for i in range(2000)])
+    assert abs(np.mean(scales == 1.0) - 0.3) < 0.05 and scales.max() <= 4.0
+    assert abs(np.median(np.log(scales[scales > 1.0])) - np.log(2.0)) < 0.1  # log-uniform
+    ds = load_dataset(data)
+    img = ds.images[0]
+    depth = ds.depth(img)
+    s = next(i for i in range(100) if noise.scale(i) > 2.5)
+    noisy = noise.apply(depth, s)
+    ratio = frame_noise_coeff(noisy, noisy > 0) / frame_noise_coeff(depth, depth > 0)
+    assert abs(ratio / noise.scale(s) - 1.0) < 0.15, (ratio, noise.scale(s))
+    assert np.array_equal(noisy == 0, depth == 0)  # no return stays no return
+    assert np.array_equal(noise.apply(depth, s), noisy)  # seeded by the frame's id
+    with pytest.raises(ValueError, match="noise_scale_max"):
+        tiny_config(noise_scale_max=0.5)
+
+
 @pytest.fixture(scope="module")
 def run(data, tmp_path_factory) -> dict:
     """A tiny training run on the rendered set, exported with parity."""

@@ -4,7 +4,9 @@ Data: every frame's depth and K go through ``road_model.road_input`` (height abo
 fitted ground and surface tilt at the network's input size, what the ONNX runtime feeds
 too) once and are kept in memory (float16, 80 KB a frame at 160x128); the target is
 ``evaluate_road.road_truth`` (road and car pixels, ``car_is_road``) at the frame's own
-resolution (76 KB at 320x240). Batches of whole frames, flipped at random (a mirrored
+resolution (76 KB at 320x240). With ``noise_scale_max`` > 1 a share of the training
+frames first gets more of the dataset's stereo noise (``DepthNoise``), so the model meets
+noisier cameras than the renderer's. Batches of whole frames, flipped at random (a mirrored
 height map is a valid scene: the camera looks straight down).
 
 Loss: BCE + soft Dice (over the batch) of the logits upsampled bilinearly to the
@@ -86,6 +88,12 @@ class RoadTrainConfig:
     bce_weight: float = 1.0
     dice_weight: float = 1.0
     augment: bool = True  # random horizontal / vertical flips
+    # Depth noise: each training frame (not the validation's) keeps its rendered noise with
+    # probability ``noise_clean_share``; the others get more of the same stereo law, to s x
+    # the rendered sigma with s log-uniform in [1, ``noise_scale_max``] (drawn once a frame,
+    # seeded by ``seed`` and the frame's id). 1 = as rendered.
+    noise_scale_max: float = 1.0
+    noise_clean_share: float = 0.5
     car_is_road: bool = True  # car pixels are road (the road surface under the car)
     threshold: float = 0.0  # logit threshold of the exported mask (probability 0.5)
     max_frames: int = 0  # training frames used (first N; 0 = all)
@@ -100,6 +108,10 @@ class RoadTrainConfig:
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
+        if self.noise_scale_max < 1.0:
+            raise ValueError(f"noise_scale_max must be >= 1, got {self.noise_scale_max}")
+        if not 0.0 <= self.noise_clean_share <= 1.0:
+            raise ValueError(f"noise_clean_share must be in [0, 1], got {self.noise_clean_share}")
 
 
 # ----------------------------------------------------------------------------- data
@@ -116,17 +128,73 @@ class RoadFrames:
         return len(self.x)
 
 
-def _prepare(ds, img, inputs, input_size, car_is_road) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class DepthNoise:
+    """More of a dataset's stereo noise for some frames (``RoadTrainConfig``'s noise keys):
+    ``k`` the law's constant of the rendered noise (sigma = k z^2, ``datasets.noise``)."""
+
+    k: float
+    scale_max: float
+    clean_share: float
+    seed: int
+
+    @classmethod
+    def for_dataset(cls, root, cfg: RoadTrainConfig) -> DepthNoise | None:
+        """The dataset's law from its dataset.yaml (the default camera's without one); None
+        when ``cfg`` adds no noise."""
+        from uavguide.datasets.noise import NoiseConfig, stereo_k
+
+        if cfg.noise_scale_max <= 1.0 or cfg.noise_clean_share >= 1.0:
+            return None
+        data = load_data_config(Path(root)).get("config", {})
+        try:
+            noise = NoiseConfig(**data.get("noise", {}))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{root}/dataset.yaml: config.noise: {e}") from e
+        if noise.model != "stereo":
+            raise ValueError(f"{root}/dataset.yaml: config.noise.model is {noise.model!r}: "
+                             "more noise of the same law needs 'stereo'")  # fmt: skip
+        k = stereo_k(noise, float(data.get("hfov_deg", 60.0)))
+        return cls(k, cfg.noise_scale_max, cfg.noise_clean_share, cfg.seed)
+
+    def scale(self, image_id: int) -> float:
+        rng = np.random.default_rng([self.seed, int(image_id)])
+        if rng.random() < self.clean_share:
+            return 1.0
+        return float(np.exp(rng.uniform(0.0, math.log(self.scale_max))))
+
+    def apply(self, depth: np.ndarray, image_id: int) -> np.ndarray:
+        """``depth`` (0 = no return) with its noise raised to ``scale(image_id)`` x."""
+        s = self.scale(image_id)
+        if s <= 1.0:
+            return depth
+        rng = np.random.default_rng([self.seed, int(image_id), 1])
+        z = depth.astype(np.float32)
+        extra = np.float32(self.k * math.sqrt(s * s - 1.0)) * z * z
+        noisy = z + extra * rng.standard_normal(z.shape, dtype=np.float32)
+        return np.where(z > 0, np.maximum(noisy, np.float32(0.0)), np.float32(0.0))
+
+
+def _prepare(ds, img, inputs, input_size, car_is_road, noise) -> tuple[np.ndarray, np.ndarray]:
     rgb = ds.rgb(img) if "rgb" in inputs else None
-    x = rm.road_input(ds.depth(img), np.asarray(img["K"], float), inputs, input_size, rgb)
+    depth = ds.depth(img)
+    if noise is not None:
+        depth = noise.apply(depth, img["id"])
+    x = rm.road_input(depth, np.asarray(img["K"], float), inputs, input_size, rgb)
     truth = road_truth(ds.mask(img), car_is_road)  # (H, W) at the frame's resolution
     return x.astype(np.float16), truth.astype(np.uint8)
 
 
 def load_frames(
-    root: str | Path, model: rm.RoadNetConfig, car_is_road=True, limit=0, workers=2
+    root: str | Path,
+    model: rm.RoadNetConfig,
+    car_is_road=True,
+    limit=0,
+    workers=2,
+    noise: DepthNoise | None = None,
 ) -> RoadFrames:
-    """Read and preprocess the first ``limit`` frames (0 = all) of a dataset folder."""
+    """Read and preprocess the first ``limit`` frames (0 = all) of a dataset folder, with
+    ``noise`` (``DepthNoise``) added to their depth first."""
     from uavguide.datasets.coco import load_dataset
 
     ds = load_dataset(root)
@@ -138,7 +206,7 @@ def load_frames(
         raise ValueError(f"dataset {root} mixes frame sizes {sorted(sizes)}")
     # PNG decoding and the ground fit release the GIL in OpenCV / numpy: threads suffice
     with ThreadPoolExecutor(max(1, workers)) as pool:
-        args = (model.inputs, model.input_size, car_is_road)
+        args = (model.inputs, model.input_size, car_is_road, noise)
         items = list(pool.map(lambda im: _prepare(ds, im, *args), images))
     x = np.stack([a for a, _ in items])
     y = np.stack([b for _, b in items])
@@ -476,7 +544,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             cv2.setNumThreads(1)
             t0 = time.perf_counter()
             m, car = cfg.model, cfg.car_is_road
-            train_frames = load_frames(args.data, m, car, cfg.max_frames)
+            noise = DepthNoise.for_dataset(args.data, cfg)
+            train_frames = load_frames(args.data, m, car, cfg.max_frames, noise=noise)
             val_frames = load_frames(args.val, m, car, cfg.val_frames) if args.val else None
             print(
                 f"loaded {len(train_frames)} training and "
