@@ -205,6 +205,24 @@ def test_shipped_model_finds_the_road(data, shipped):
     assert np.mean(ious) > 0.8, ious
 
 
+def test_noise_switch_gives_noisier_frames_to_the_noisy_model(run, data, shipped):
+    from uavguide.perception.road.noise_switch import NoiseSwitch
+
+    ds = load_dataset(data)
+    img = ds.images[0]
+    depth, K, T = ds.depth(img), np.array(img["K"]), np.array(img["T_world_cam"])
+    tiny = RoadModelSegmenter(run["onnx"])
+    switch = NoiseSwitch(shipped, tiny)
+    # at the spec's noise: the quiet model, the same segmentation to the pixel
+    assert np.array_equal(switch.segment(depth, K, T).mask, shipped.segment(depth, K, T).mask)
+    cfg = tiny_config(noise_scale_max=4.0, noise_clean_share=0.0)
+    i = next(i for i in range(50) if train_road.DepthNoise.for_dataset(data, cfg).scale(i) > 2)
+    noisy = train_road.DepthNoise.for_dataset(data, cfg).apply(depth, i)
+    assert switch.is_noisy(noisy) and not switch.is_noisy(depth)
+    assert np.array_equal(switch.segment(noisy, K, T).mask, tiny.segment(noisy, K, T).mask)
+    assert (switch.noisy_frames, switch.frames) == (1, 2)
+
+
 def test_shipped_colour_model_finds_the_road_and_needs_colour(data):
     path = resolve_model_path("models/road_segmenter_rgbd.onnx")
     if not path.is_file():

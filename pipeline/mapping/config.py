@@ -45,6 +45,10 @@ class MappingConfig:
     map_every: int = 3  # [frames]
     end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"
     learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
+    # the learned segmenter's model for frames noisier than the camera's spec (trained
+    # across noise levels; perception/road/noise_switch.py): frames within the plane
+    # segmenter's ``noise_margin`` of the spec go to ``learned_model``; "" = that alone
+    noisy_learned_model: str = ""
     # camera: 10-20 Hz, rendered small (same 60 deg field of view) for speed
     camera_hz: float = 10.0
     width: int = 320  # [px]
@@ -152,9 +156,19 @@ def make_segmenter(cfg: MappingConfig, name: str | None = None):
     from uavguide.perception.road.learned import RoadModelSegmenter
 
     try:  # the model path is resolved (and checked) by the segmenter itself
-        return RoadModelSegmenter(cfg.learned_model, plane_config=cfg.road)
+        quiet = RoadModelSegmenter(cfg.learned_model, plane_config=cfg.road)
     except (OSError, ValueError) as e:
         raise RuntimeError(f"segmenter 'learned': {e} (set learned_model=...)") from e
+    if not cfg.noisy_learned_model:
+        return quiet
+    from uavguide.perception.road.noise_switch import NoiseSwitch
+
+    try:
+        noisy = RoadModelSegmenter(cfg.noisy_learned_model, plane_config=cfg.road)
+        return NoiseSwitch(quiet, noisy, cfg.road)
+    except (OSError, ValueError) as e:
+        raise RuntimeError(f"noisy_learned_model: {e} (set noisy_learned_model=... or '' "
+                           "for none)") from e  # fmt: skip
 
 
 def map_road_config(cfg: MappingConfig) -> MappingConfig:

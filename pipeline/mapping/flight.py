@@ -415,7 +415,15 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "end_edges": end_edges,
         "measured_end": measured_end(end_edges, end_xy),
         "path_length_m": guidance.path_length,
+        # frames the flight's segmenter sent to the noisy model (noise_switch), of all
+        "noisy_model_frames": _noisy_frames(models[0]),
     }
+
+
+def _noisy_frames(model) -> list[int] | None:
+    """[noisy, all] frames of a ``NoiseSwitch`` segmenter; None for any other."""
+    n = getattr(model, "noisy_frames", None)
+    return None if n is None else [int(n), int(model.frames)]
 
 
 def _smoother(cfg: MappingConfig, estimator: PoseEstimator) -> FlightSmoother | None:

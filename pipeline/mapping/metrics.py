@@ -28,7 +28,9 @@ positions against the truth),
 estimate's frame, and absolute error cannot beat the GNSS) and ``map_alignment`` (that
 fit: shift [m] and rotation [deg]), ``end_edge`` (the map's measured end, with
 ``map_end_edge``: frames that found an end edge, the whole ones it took, and its point in
-that fit against the true end, ``past_true_end_m`` along and ``across_m``).
+that fit against the true end, ``past_true_end_m`` along and ``across_m``),
+``noisy_model_frames`` ([noisy, all] frames the flight's segmenter gave its model for
+noisier depth, ``noisy_learned_model``; None without one).
 """
 
 from __future__ import annotations
@@ -230,6 +232,7 @@ def flight_metrics(world, cfg, res: dict, road_map, build_error: str, build_s: f
         "frames_mapped": res["mapper"].n_frames,
         "lost_events": res["lost_events"],
         "end_error_m": end_error,
+        "noisy_model_frames": res.get("noisy_model_frames"),
         "end_survey": _survey_scores(world, res["end_survey"]),
         "end_edge": _end_edge_scores(world, res, R, t),
         "path_length_m": res["path_length_m"],
