@@ -5,8 +5,8 @@ fitted ground and surface tilt at the network's input size, what the ONNX runtim
 too) once and are kept in memory (float16, 80 KB a frame at 160x128); the target is
 ``evaluate_road.road_truth`` (road and car pixels, ``car_is_road``) at the frame's own
 resolution (76 KB at 320x240). With ``noise_scale_max`` > 1 a share of the training
-frames first gets more of the dataset's stereo noise (``DepthNoise``), so the model meets
-noisier cameras than the renderer's. Batches of whole frames, flipped at random (a mirrored
+and validation frames first gets more of the dataset's stereo noise (``DepthNoise``), so
+the model meets noisier cameras than the renderer's. Batches of whole frames, flipped at random (a mirrored
 height map is a valid scene: the camera looks straight down).
 
 Loss: BCE + soft Dice (over the batch) of the logits upsampled bilinearly to the
@@ -88,7 +88,7 @@ class RoadTrainConfig:
     bce_weight: float = 1.0
     dice_weight: float = 1.0
     augment: bool = True  # random horizontal / vertical flips
-    # Depth noise: each training frame (not the validation's) keeps its rendered noise with
+    # Depth noise: each training and validation frame keeps its rendered noise with
     # probability ``noise_clean_share``; the others get more of the same stereo law, to s x
     # the rendered sigma with s log-uniform in [1, ``noise_scale_max``] (drawn once a frame,
     # seeded by ``seed`` and the frame's id). 1 = as rendered.
@@ -546,7 +546,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             m, car = cfg.model, cfg.car_is_road
             noise = DepthNoise.for_dataset(args.data, cfg)
             train_frames = load_frames(args.data, m, car, cfg.max_frames, noise=noise)
-            val_frames = load_frames(args.val, m, car, cfg.val_frames) if args.val else None
+            val_frames = None
+            if args.val:
+                val_noise = DepthNoise.for_dataset(args.val, cfg)
+                val_frames = load_frames(args.val, m, car, cfg.val_frames, noise=val_noise)
             print(
                 f"loaded {len(train_frames)} training and "
                 f"{len(val_frames) if val_frames else 0} validation frames in "
