@@ -6,3 +6,4 @@
 # (docs/ROAD.md "Colour"); the camera renders colour as well as depth.
 learned_model: models/road_segmenter_rgbd.onnx
 map_segmenter: learned
+noisy_learned_model: ""  # the noisy model takes depth alone, this flight's model colour too

@@ -108,6 +108,21 @@ def test_batch_writes_rows_and_aggregate(tmp_path, monkeypatch, capsys):
     assert "all (3)" in capsys.readouterr().out
 
 
+def test_the_flights_learned_segmenter_carries_the_model_for_noisier_depth():
+    from uavguide.perception.road.learned import RoadModelSegmenter
+    from uavguide.perception.road.noise_switch import NoiseSwitch
+
+    seg = make_segmenter(MappingConfig())
+    assert isinstance(seg, NoiseSwitch) and seg.noisy.path.name == "road_segmenter_noisy.onnx"
+    alone = make_segmenter(MappingConfig(noisy_learned_model=""))
+    assert isinstance(alone, RoadModelSegmenter)
+    # the colour model has no depth-only twin: it flies alone
+    colour = make_segmenter(MappingConfig(learned_model="models/road_segmenter_rgbd.onnx"))
+    assert isinstance(colour, RoadModelSegmenter) and colour.needs_rgb
+    with pytest.raises(RuntimeError, match="noisy_learned_model"):
+        make_segmenter(MappingConfig(noisy_learned_model="models/missing.onnx"))
+
+
 def test_a_flight_that_stops_at_a_false_end_is_not_completed():
     from uavguide.pipeline.mapping.metrics import END_TOLERANCE_M, _completed
 

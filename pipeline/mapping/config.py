@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 
 from uavguide.control.drone import DroneLimits
@@ -16,6 +17,8 @@ from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneS
 from uavguide.perception.road.road_end import LipConfig
 
 SEGMENTERS = ("plane", "learned")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -46,9 +49,10 @@ class MappingConfig:
     end_segmenter: str = "learned"  # the end survey's: "plane" | "learned"
     learned_model: str = "models/road_segmenter.onnx"  # the learned segmenter's model file
     # the learned segmenter's model for frames noisier than the camera's spec (trained
-    # across noise levels; perception/road/noise_switch.py): frames within the plane
-    # segmenter's ``noise_margin`` of the spec go to ``learned_model``; "" = that alone
-    noisy_learned_model: str = ""
+    # across noise levels, models/road_segmenter_noisy.md; perception/road/noise_switch.py):
+    # frames within the plane segmenter's ``noise_margin`` of the spec go to
+    # ``learned_model``, as without it; "" = that alone
+    noisy_learned_model: str = "models/road_segmenter_noisy.onnx"
     # camera: 10-20 Hz, rendered small (same 60 deg field of view) for speed
     camera_hz: float = 10.0
     width: int = 320  # [px]
@@ -165,10 +169,14 @@ def make_segmenter(cfg: MappingConfig, name: str | None = None):
 
     try:
         noisy = RoadModelSegmenter(cfg.noisy_learned_model, plane_config=cfg.road)
-        return NoiseSwitch(quiet, noisy, cfg.road)
     except (OSError, ValueError) as e:
         raise RuntimeError(f"noisy_learned_model: {e} (set noisy_learned_model=... or '' "
                            "for none)") from e  # fmt: skip
+    if noisy.needs_rgb != quiet.needs_rgb:  # a companion of another kind of model
+        log.info("noisy_learned_model %s takes other frame planes than learned_model %s: "
+                 "not used", noisy.path.name, quiet.path.name)  # fmt: skip
+        return quiet
+    return NoiseSwitch(quiet, noisy, cfg.road)
 
 
 def map_road_config(cfg: MappingConfig) -> MappingConfig:
