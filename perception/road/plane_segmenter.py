@@ -26,9 +26,9 @@ Steps (camera frame; depth pixel (u, v) lies on the ray through (u + 0.5, v + 0.
 4. Mask. (a) Coarse band: pixels within max(``band_m``, ``band_sigmas`` noise sigmas) of
    the surface, sigma = ``noise_sigma_coeff`` z^2 (5 cm at 18 m; the frame's own
    coefficient where its depth shows more than ``noise_margin`` times that,
-   ``mask.frame_noise_coeff``), connected to the image centre. (b) Growth: on a grid of ``grow_grid_width`` columns of the smoothed depth,
-   local planes (box-filtered moments, ``grow_window_m``) grow the road out from the
-   centre; they follow a hairpin's helicoid, which no global surface does. The coarse
+   ``mask.frame_noise_coeff``), connected to the image centre. (b) Growth: on a grid
+   of ``grow_grid_width`` columns of the smoothed depth, local planes (box-filtered
+   moments, ``grow_window_m``) grow the road out from the centre; they follow a hairpin's helicoid, which no global surface does. The coarse
    band is re-taken against these local planes, with normals (cross product of
    neighbour differences of the back-projected points, smoothed over in-band pixels)
    agreeing with the plane's. (c) Fine band: the height smoothed over 9x9 pixels must
