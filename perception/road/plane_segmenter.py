@@ -26,16 +26,17 @@ Steps (camera frame; depth pixel (u, v) lies on the ray through (u + 0.5, v + 0.
 4. Mask. (a) Coarse band: pixels within max(``band_m``, ``band_sigmas`` noise sigmas) of
    the surface, sigma = ``noise_sigma_coeff`` z^2 (5 cm at 18 m; the frame's own
    coefficient where its depth shows more than ``noise_margin`` times that,
-   ``mask.frame_noise_coeff``), connected to the image centre. (b) Growth: on a grid
-   of ``grow_grid_width`` columns of the smoothed depth, local planes (box-filtered
-   moments, ``grow_window_m``) grow the road out from the centre; they follow a hairpin's helicoid, which no global surface does. The coarse
-   band is re-taken against these local planes, with normals (cross product of
-   neighbour differences of the back-projected points, smoothed over in-band pixels)
-   agreeing with the plane's. (c) Fine band: the height smoothed over 9x9 pixels must
-   agree to ~1.3 cm with the local height of the road's core (the coarse road less
-   ``core_erode_m``): the local mean, or the local plane where the road is really sloped
-   across the window. This cuts off the ground strip beside the road, a few cm lower,
-   a step below one pixel's noise. Each step keeps the connected part below the drone.
+   ``mask.frame_noise_coeff``), connected to the image centre. (b) Growth: on a grid of
+   ``grow_grid_width`` columns of the smoothed depth, local planes (box-filtered moments,
+   ``grow_window_m``) grow the road out from the centre; they follow a hairpin's
+   helicoid, which no global surface does. The coarse band is re-taken against these
+   local planes, with normals (cross product of neighbour differences of the back-
+   projected points, smoothed over in-band pixels) agreeing with the plane's. (c) Fine
+   band: the height smoothed over 9x9 pixels must agree to ~1.3 cm with the local height
+   of the road's core (the coarse road less ``core_erode_m``): the local mean, or the
+   local plane where the road is really sloped across the window. This cuts off the
+   ground strip beside the road, a few cm lower, a step below one pixel's noise. Each
+   step keeps the connected part below the drone.
 5. The plane and surface are refitted on the road pixels; ``height_above_plane`` is the
    height above that surface.
 6. Edges. The mask's principal direction (PCA) sets cross-section lines; from the one
