@@ -133,6 +133,20 @@ def test_default_recipe_matches_yaml():
     assert cfg.car_is_road
 
 
+def test_the_noisy_models_recipe_is_the_one_it_was_trained_with():
+    from uavguide.config import load_config
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(train_road.RoadTrainConfig, root / "configs" / "road_noisy.yaml")
+    assert (cfg.noise_scale_max, cfg.noise_clean_share) == (8.0, 0.25)
+    assert cfg.model == RoadNetConfig()
+    path = resolve_model_path("models/road_segmenter_noisy.onnx")
+    if not path.is_file():
+        pytest.skip("models/road_segmenter_noisy.onnx is not shipped in this checkout")
+    trained = RoadModelSegmenter(path).metadata["train_config"]
+    assert trained["noise_scale_max"] == 8.0 and trained["noise_clean_share"] == 0.25
+
+
 # ----------------------------------------------------------------------------- training
 def test_tiny_run_lowers_loss_and_exports_with_parity(run):
     out = run["out"]

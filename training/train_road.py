@@ -4,10 +4,10 @@ Data: every frame's depth and K go through ``road_model.road_input`` (height abo
 fitted ground and surface tilt at the network's input size, what the ONNX runtime feeds
 too) once and are kept in memory (float16, 80 KB a frame at 160x128); the target is
 ``evaluate_road.road_truth`` (road and car pixels, ``car_is_road``) at the frame's own
-resolution (76 KB at 320x240). With ``noise_scale_max`` > 1 a share of the training
-and validation frames first gets more of the dataset's stereo noise (``DepthNoise``), so
-the model meets noisier cameras than the renderer's. Batches of whole frames, flipped at random (a mirrored
-height map is a valid scene: the camera looks straight down).
+resolution (76 KB at 320x240). With ``noise_scale_max`` > 1 a share of the training and
+validation frames first gets more of the dataset's stereo noise (``DepthNoise``), so the
+model meets noisier cameras than the renderer's. Batches of whole frames, flipped at
+random (a mirrored height map is a valid scene: the camera looks straight down).
 
 Loss: BCE + soft Dice (over the batch) of the logits upsampled bilinearly to the
 target's resolution (what the runtime does with ``cv2.INTER_LINEAR``). AdamW (decay on
@@ -158,6 +158,7 @@ class DepthNoise:
         return cls(k, cfg.noise_scale_max, cfg.noise_clean_share, cfg.seed)
 
     def scale(self, image_id: int) -> float:
+        """The frame's noise, in multiples of the rendered: 1 or log-uniform up to the max."""
         rng = np.random.default_rng([self.seed, int(image_id)])
         if rng.random() < self.clean_share:
             return 1.0
