@@ -3,14 +3,16 @@
 Each subcommand lives in its own module as ``main(argv) -> int`` with its own argparse
 parser; this file only dispatches, so ``uavguide train --help`` shows the real options.
 Commands raise; this file prints the one-line error and picks the exit code
-(``pipeline/errors.py``: 2 usage, 1 runtime, 130 Ctrl-C). ``uavguide --debug COMMAND``
+(``pipeline/errors.py``: 2 usage, 1 runtime, 130 Ctrl-C or ``kill``). ``uavguide --debug COMMAND``
 prints the traceback too.
 """
 
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
+import threading
 import traceback
 
 from uavguide.pipeline.errors import EXIT_USAGE, classify
@@ -58,6 +60,18 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"uavguide: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return EXIT_USAGE
+    # ``kill`` as Ctrl-C: the command unwinds, closes its render process and map worker
+    # (which a SIGTERM's default would leave running) and exits 130
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if main_thread else None
+    try:
+        return _run(name, rest, debug)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(name: str, rest: list[str], debug: bool) -> int:
     try:
         module = importlib.import_module(COMMANDS[name][0])
         return int(module.main(rest) or 0)

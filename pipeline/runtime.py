@@ -179,5 +179,16 @@ class Worker:
         return Job(future, args)
 
     def shutdown(self, wait: bool = False) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=wait, cancel_futures=True)
+        """Stop the worker; ``wait=False``: its pending jobs are cancelled and the process
+        is terminated, mid-job too (the caller has what it needs, or is being stopped), so
+        this process's exit does not wait for it."""
+        if self.pool is None:
+            return
+        self.pool.shutdown(wait=wait, cancel_futures=True)
+        if not wait:
+            terminate = getattr(self.pool, "terminate_workers", None)  # Python >= 3.14
+            if terminate is not None:
+                terminate()
+            else:
+                for proc in list((getattr(self.pool, "_processes", None) or {}).values()):
+                    proc.terminate()

@@ -222,3 +222,58 @@ def test_map_file_records_its_start_and_fingerprint(tmp_path):
     del doc["fingerprint"], doc["start"], doc["road_file"]  # an older map loads
     (tmp_path / "old.json").write_text(json.dumps(doc))
     assert load_map(tmp_path / "old.json").world == "world2"
+
+
+def _children(pid: int) -> set[int]:
+    """Pids whose parent is ``pid`` (Linux /proc)."""
+    from pathlib import Path
+
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:  # a zombie is gone for this purpose
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="reads /proc")
+def test_kill_stops_a_flight_and_its_child_processes(tmp_path):
+    # A SIGTERM's default ends the flight's process alone: its render process and map
+    # worker would run on. The CLI takes it as Ctrl-C, so the flight unwinds and closes them.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "uavguide.pipeline.cli", "map", "--world", "seed:3", "--out",
+           str(tmp_path / "m"), "--set", "progress=false"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline, kids = time.monotonic() + 120, set()
+        while time.monotonic() < deadline and len(kids) < 2 and proc.poll() is None:
+            kids |= _children(proc.pid)  # the render process and the map worker
+            time.sleep(0.2)
+        assert len(kids) >= 2, f"the flight started {len(kids)} child processes"
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 130
+        assert "interrupted" in proc.stderr.read()
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and any(_alive(k) for k in kids):
+            time.sleep(0.2)
+        assert not any(_alive(k) for k in kids), "child processes outlived the flight"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
