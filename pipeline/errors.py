@@ -8,7 +8,8 @@ Commands raise; ``pipeline/cli.py`` catches and prints (``report``). The contrac
   ``ValueError``);
 - exit 1, a **runtime failure**: the command was fine but the run failed (``RunError``,
   an ``OSError`` such as a full disk, an unwritable or clashing ``--out``);
-- exit 130, **interrupted** (Ctrl-C): one line saying what was kept and how to resume;
+- exit 130, **interrupted** (Ctrl-C, or a SIGTERM: ``kill``): one line saying what was kept
+  and how to resume;
 - anything else is a bug: exit 1 with one line naming the exception.
 
 Every message is one line naming the file, field or value and what was expected; the
