@@ -39,21 +39,15 @@ def _frames(world_names, step_m: float, width: int, height: int, seed: int = 0,
             binning: int = 1):  # fmt: skip
     """(world, Frame) pairs along the true road, with depth and the truth mask
     (``binning``: ``Renderer.render``'s, as the mapping flight renders most frames)."""
-    from uavguide.angles import wrap_angle
     from uavguide.datasets.render import RenderConfig, Renderer
+    from uavguide.datasets.sampling import poses_along_road
     from uavguide.datasets.world import load_world
-    from uavguide.perception import camera
 
     rng = np.random.default_rng(seed)
     for name in world_names:
         world = load_world(name)
         renderer = Renderer(world, RenderConfig(width=width, height=height))
-        for s in np.arange(step_m, world.length - step_m, step_m):
-            x, y, z, yaw = (float(v) for v in world.road_point(s))
-            off = rng.uniform(-2.0, 2.0)
-            dyaw = np.radians(rng.uniform(-30.0, 30.0))
-            pose = camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + 17.0, 0.0, 0.0,
-                               wrap_angle(yaw + dyaw))  # fmt: skip
+        for pose in poses_along_road(world, step_m, rng):
             yield name, renderer.render(pose, rng, outputs=("depth", "rgb", "mask"),
                                         binning=binning)  # fmt: skip
 

@@ -128,3 +128,16 @@ def frame_look(cfg: DatasetConfig, rng: np.random.Generator) -> str:
     if cfg.look != "mixed":
         return cfg.look
     return "winter" if rng.random() < cfg.winter_share else "summer"
+
+
+def poses_along_road(world, step_m: float, rng: np.random.Generator, height_m: float = 17.0,
+                     max_offset_m: float = 2.0, max_yaw_deg: float = 30.0):  # fmt: skip
+    """Drone poses ``height_m`` above the true road every ``step_m`` of it (not its ends),
+    up to ``max_offset_m`` aside and yawed up to ``max_yaw_deg`` off the road, level: the
+    road benchmarks' and studies' views of a mapping flight (the truth places them)."""
+    for s in np.arange(step_m, world.length - step_m, step_m):
+        x, y, z, yaw = (float(v) for v in world.road_point(s))
+        off = rng.uniform(-max_offset_m, max_offset_m)
+        dyaw = np.radians(rng.uniform(-max_yaw_deg, max_yaw_deg))
+        yield camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + height_m, 0.0, 0.0,
+                          wrap_angle(yaw + dyaw))  # fmt: skip

@@ -5,13 +5,13 @@ the spec".
         [--scales 1,2,3,5,10] [--step 25]
 
 Frames 17 m above the true road every ``--step`` metres of each world (the drone's yaw
-off the road's by up to 30 deg, up to 2 m sideways: ``benchmarks/bench_road.py``'s
-poses; the truth places the camera and scores, nothing else), rendered at each scale of
-the stereo model's default disparity error. Per scale and segmenter: the mean IoU of the
-road mask against the rendered truth (road pixels) and its 10th percentile. Segmenters:
-the plane segmenter with the frame's own noise (the default) and with the spec's only
-(``noise_margin=0``), and each shipped learned model's network mask. The dev worlds are
-the default: the thresholds were chosen there.
+off the road's by up to 30 deg, up to 2 m sideways: ``benchmarks/bench_road.py``'s poses,
+``datasets.sampling.poses_along_road``; the truth places the camera and scores), rendered
+at each scale of the stereo model's default disparity error. Per scale and segmenter: the
+mean IoU of the road mask against the rendered truth (road pixels) and its 10th
+percentile. Segmenters: the plane segmenter with the frame's own noise (the default) and
+with the spec's only (``noise_margin=0``), and each shipped learned model's network mask.
+The dev worlds are the default: the thresholds were chosen there.
 """
 
 from __future__ import annotations
@@ -20,11 +20,10 @@ import argparse
 
 import numpy as np
 
-from uavguide.angles import wrap_angle
 from uavguide.datasets.noise import NoiseConfig
 from uavguide.datasets.render import RenderConfig, Renderer
+from uavguide.datasets.sampling import poses_along_road
 from uavguide.datasets.world import load_world
-from uavguide.perception import camera
 from uavguide.perception.road.learned import RoadModelSegmenter
 from uavguide.perception.road.plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from uavguide.rules import SEM_ROAD
@@ -48,12 +47,7 @@ def frames(world_names, step_m: float, scale: float):
     for name in world_names:
         world = load_world(name)
         renderer = Renderer(world, RenderConfig(width=320, height=240, noise=noise))
-        for s in np.arange(step_m, world.length - step_m, step_m):
-            x, y, z, yaw = (float(v) for v in world.road_point(s))
-            off = rng.uniform(-2.0, 2.0)
-            dyaw = np.radians(rng.uniform(-30.0, 30.0))
-            pose = camera.Pose(x - off * np.sin(yaw), y + off * np.cos(yaw), z + 17.0, 0.0, 0.0,
-                               wrap_angle(yaw + dyaw))  # fmt: skip
+        for pose in poses_along_road(world, step_m, rng):
             yield renderer.render(pose, rng, outputs=("depth", "rgb", "mask"))
 
 
