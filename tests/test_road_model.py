@@ -229,9 +229,10 @@ def test_noise_switch_gives_noisier_frames_to_the_noisy_model(run, data, shipped
     switch = NoiseSwitch(shipped, tiny)
     # at the spec's noise: the quiet model, the same segmentation to the pixel
     assert np.array_equal(switch.segment(depth, K, T).mask, shipped.segment(depth, K, T).mask)
-    cfg = tiny_config(noise_scale_max=4.0, noise_clean_share=0.0)
-    i = next(i for i in range(50) if train_road.DepthNoise.for_dataset(data, cfg).scale(i) > 2)
-    noisy = train_road.DepthNoise.for_dataset(data, cfg).apply(depth, i)
+    more = train_road.DepthNoise.for_dataset(
+        data, tiny_config(noise_scale_max=4.0, noise_clean_share=0.0)
+    )
+    noisy = more.apply(depth, next(i for i in range(50) if more.scale(i) > 2))
     assert switch.is_noisy(noisy) and not switch.is_noisy(depth)
     assert np.array_equal(switch.segment(noisy, K, T).mask, tiny.segment(noisy, K, T).mask)
     assert (switch.noisy_frames, switch.frames) == (1, 2)

@@ -127,13 +127,12 @@ def _bin_tops(idx: np.ndarray, heights: np.ndarray, x: np.ndarray, q: float, min
     return tops, sums / count
 
 
-def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineConfig,
-                     car: Car, shape: bool = False) -> tuple[float, float] | None:  # fmt: skip
-    """(front along ``along``, front against it): the mean absolute difference [m] between
-    the blob's top heights from a visible end and the car's side profile lying each way
-    (``profile_front`` has the arguments); with ``shape``, of the heights less their
-    median difference from the profile (its shape, whatever its level); None when no
-    end is car outline or the blob shows under ``profile_min_m`` from it."""
+def end_tops(pts, heights, along, ends, px_per_m: float, config: RefineConfig):
+    """(tops, xs): the blob's top heights from a visible end, the ``profile_top_q``
+    quantile a ``profile_bin_m`` bin (the whole length when both ends are car outline,
+    else ``profile_window_m`` of it), and each bin's body x [m] if the front lies along
+    ``along`` (``profile_front`` has the arguments); None when no end is car outline or
+    the blob shows under ``profile_min_m`` from it."""
     lo, hi, lo_edge, hi_edge = ends
     if not (lo_edge or hi_edge):
         return None
@@ -156,6 +155,19 @@ def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineC
     tops, xs = _bin_tops(idx[keep], heights[keep], x_fwd[keep], config.profile_top_q)
     if len(tops) < config.profile_min_m / b:
         return None
+    return tops, xs
+
+
+def _profile_misfits(pts, heights, along, ends, px_per_m: float, config: RefineConfig,
+                     car: Car, shape: bool = False) -> tuple[float, float] | None:  # fmt: skip
+    """(front along ``along``, front against it): the mean absolute difference [m] between
+    the blob's top heights from a visible end (``end_tops``) and the car's side profile
+    lying each way; with ``shape``, of the heights less their median difference from the
+    profile (its shape, whatever its level); None without such heights."""
+    seen = end_tops(pts, heights, along, ends, px_per_m, config)
+    if seen is None:
+        return None
+    tops, xs = seen
     misfits = []
     for x in (xs, -xs):
         d = tops - car.top_height(x)

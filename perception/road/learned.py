@@ -65,7 +65,7 @@ from ..detection.runtime import (
 )
 from ..preprocess import PREPROCESS_META
 from .edges import add_edges
-from .mask import depth_noise_sigma
+from .mask import depth_noise_sigma, valid_depth
 from .plane import RoadSurface, fit_plane_lsq, fit_surface, orient_plane
 from .plane_segmenter import RoadPlaneConfig, RoadPlaneSegmenter
 from .road_input import (
@@ -446,8 +446,7 @@ class RoadModelSegmenter:
         K = np.asarray(K, dtype=float).reshape(3, 3)
         T = None if T_world_cam is None else np.asarray(T_world_cam, dtype=float).reshape(4, 4)
         h, w = depth.shape
-        with np.errstate(invalid="ignore"):
-            valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
+        valid = valid_depth(depth, c)
         n_valid = int(valid.sum())
         if n_valid < max(c.min_valid_share * h * w, 50):
             return failed_segmentation(REASON_NO_DEPTH, (h, w), t0, T=T)

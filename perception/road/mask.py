@@ -27,6 +27,13 @@ def depth_noise_sigma(z, coeff: float):
     return coeff * z * z
 
 
+def valid_depth(depth: np.ndarray, config: RoadPlaneConfig) -> np.ndarray:
+    """(H, W) bool: the returns the segmenters use, within ``min_depth_m`` and
+    ``depth_trunc_m`` (no return and NaN: False)."""
+    with np.errstate(invalid="ignore"):
+        return (depth > config.min_depth_m) & (depth < config.depth_trunc_m)
+
+
 NOISE_STEP_PX = 2  # pixel step of the second differences (a 2x2-binned frame's block)
 NOISE_ROW_STEP = 4  # every 4th row: ~19k differences a 320x240 frame, ~1 % spread
 NOISE_MIN_SAMPLES = 500

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mask import noise_coeff_for
+from .mask import noise_coeff_for, valid_depth
 from .plane_segmenter import RoadPlaneConfig
 
 
@@ -48,10 +48,8 @@ class NoiseSwitch:
         """The frame shows more than ``noise_margin`` times the spec's depth noise."""
         c = self.config
         depth = np.asarray(depth, dtype=np.float32)
-        with np.errstate(invalid="ignore"):
-            valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
-        z = np.where(valid, depth, np.float32(0.0))
-        return noise_coeff_for(z, valid, c.noise_sigma_coeff, c.noise_margin) != c.noise_sigma_coeff
+        k = noise_coeff_for(depth, valid_depth(depth, c), c.noise_sigma_coeff, c.noise_margin)
+        return k != c.noise_sigma_coeff
 
     def segment(self, depth, K, T_world_cam=None, sections: bool = True, rgb=None):
         noisy = self.is_noisy(depth)

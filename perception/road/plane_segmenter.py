@@ -78,6 +78,7 @@ from .mask import (
     noise_coeff_for,
     normals_agree,
     road_component,
+    valid_depth,
 )
 from .plane import RoadSurface, fit_plane_lsq, fit_surface, orient_plane, ransac_plane
 from .segmentation import (
@@ -320,8 +321,7 @@ class RoadPlaneSegmenter:
         K = np.asarray(K, dtype=float).reshape(3, 3)
         T = None if T_world_cam is None else np.asarray(T_world_cam, dtype=float).reshape(4, 4)
         h, w = depth.shape
-        with np.errstate(invalid="ignore"):
-            valid = (depth > c.min_depth_m) & (depth < c.depth_trunc_m)  # NaN -> False
+        valid = valid_depth(depth, c)
         n_valid = int(valid.sum())
         if n_valid < max(c.min_valid_share * h * w, 50):
             return failed_segmentation(REASON_NO_DEPTH, (h, w), t0, T=T)
