@@ -6,8 +6,8 @@
 
 For every network box at the border that matches a labelled car (IoU 0.5) and whose
 blob (``cut_car._outline``) shows a car end along the label's true axis, the blob's top
-heights from that end (the ``profile_top_q`` quantile in ``profile_bin_m`` bins over
-``profile_window_m``, as ``profile_front`` takes them) are compared with the car's side
+heights from that end (``cut_car.end_tops``, as the profile rules take them) are
+compared with the car's side
 profile lying the true way round (``uavguide.car.Car.top_height``). Prints, per share of
 the car in view, the median of the per-car median offsets (top minus profile) and the
 median and 90th percentile of their size. ``RefineConfig.profile_axis_shape`` and
@@ -63,16 +63,10 @@ def offsets(data: Path, model: str) -> list[tuple[float, float]]:
             if b is None:
                 continue
             along = unit(-ann["heading"])  # the true body direction in (u, v)
-            lo, hi, lo_edge, hi_edge = cut_car._ends(b, along, C)
-            if not (lo_edge or hi_edge):
-                continue
-            a = b.pts @ along
-            s = ((a - lo) if lo_edge else (hi - a)) / b.px_per_m  # [m] from the visible end
-            x = s - 0.5 * C.blob_length_m if lo_edge else 0.5 * C.blob_length_m - s
-            keep = s <= C.profile_window_m
-            idx = np.floor(s / C.profile_bin_m).astype(int)
-            tops, xs = cut_car._bin_tops(idx[keep], b.heights[keep], x[keep], C.profile_top_q)
-            if len(tops) >= 2:
+            ends = cut_car._ends(b, along, C)
+            seen = cut_car.end_tops(b.pts, b.heights, along, ends, b.px_per_m, C)
+            if seen is not None:  # the profile rules' own heights
+                tops, xs = seen
                 out.append((ann["visible_fraction"], float(np.median(tops - PRIUS.top_height(xs)))))
     return out
 

@@ -225,7 +225,7 @@ def prius_height(heading_deg, centre, size=(160, 120), length_px=60.0, drop_m=0.
     its top along the car, flat over the top's width, sloping to the belt line at the
     body's width), ``length_px`` the blob length, at image heading ``heading_deg`` (as
     ``car_height``), its top ``drop_m`` lower (on val the blob's top lies under the
-    profile by 0.01-0.13 m, the median by share in view)."""
+    profile by 0.02-0.12 m, the median by share in view)."""
     w, hgt = size
     uu, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(hgt) + 0.5)
     a, px_m = math.radians(heading_deg), length_px / DEFAULT_REFINE.blob_length_m

@@ -59,8 +59,8 @@ class RefineConfig:
     profile_top_q: float = 90.0
     profile_margin_m: float = 0.15
     # a cut car's heights are raised by this before its front is told: along the true axis
-    # its blob's top lies under the profile (median 0.01-0.13 m by share in view, 0.02-0.06 m
-    # at 10-60 %; scripts/cut_top_offsets.py), so a tail seen low fits the nose.
+    # its blob's top lies under the profile (median 0.02-0.12 m by share in view below 60 %,
+    # 0.02-0.06 m at 10-60 %; scripts/cut_top_offsets.py), so a tail seen low fits the nose.
     # Chosen on val_slivers, val_cut and val_black: 0.06 m turns one val_black car a
     # quarter in view the wrong way round, 0.04 none (docs/DETECTOR.md)
     profile_cut_lift_m: float = 0.04
@@ -74,7 +74,7 @@ class RefineConfig:
     profile_axis_margin_m: float = 0.01
     # ... comparing the top's shape: its heights less their median difference from the
     # profile. Along the true axis a cut car's top lies under the profile by a varying
-    # amount: median 0.01-0.13 m, 90th percentile |offset| 0.08-0.35 m, more the less of
+    # amount: median 0.02-0.12 m, 90th percentile |offset| 0.08-0.35 m, more the less of
     # the car is in view (scripts/cut_top_offsets.py); off: the heights as they are
     profile_axis_shape: bool = True
     # whole cars' centres (``whole_car_centre``)
