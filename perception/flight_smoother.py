@@ -66,10 +66,12 @@ def _pairwise() -> LocaliserConfig:
     # One frame against another 0.3-1.2 s earlier: the same ground, so the fit is good to a
     # few cm, and dead reckoning predicts the offset to ~0.1 m (a small search). Only the
     # returns over the other frame's known cells take part (``overlap_only``). No tilt
-    # is fitted: frames that close share their INS tilt error (its tau is 10 s).
+    # is fitted: frames that close share their INS tilt error (its tau is 10 s), and one
+    # coarse minimum is refined (the search is small and ``overlap_only`` keeps the
+    # terrain's edge out of it).
     return LocaliserConfig(search_m=1.0, meas_floor_xy_m=0.03, meas_floor_z_m=0.02,
                            meas_floor_yaw_deg=0.1, gate_m=2.0, gate_yaw_deg=3.0,
-                           overlap_only=True, tilt=False)  # fmt: skip
+                           overlap_only=True, tilt=False, candidates=1)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,10 @@ constant GNSS/INS bias is a constant offset and offsets compose by adding).
 Registration (``register_frame``), method ``"heightmap"`` (the default; docs/LOCALISATION.md
 has the measurements): the frame's returns, strided to ~``max_points``, are put in the
 world with the estimate; a coarse search over (dx, dy) on a ``coarse_step_m`` grid within
-``search_m`` scores each shift by the median absolute height difference to the terrain
-(dz its median), then Gauss-Newton on the heights, r_i = H(q_i) - (z_i + dz) with q_i the
+``search_m`` scores each shift by the truncated mean absolute height difference to the
+terrain (dz its median; a wide search keeps several of its minima, ``candidates``, and
+the fit that leaves the least residual on the returns all of them see), then Gauss-Newton
+on the heights, r_i = H(q_i) - (z_i + dz) with q_i the
 shifted and turned point, refines all four with Huber weights (the car, a new snow bank),
 and with ``tilt`` a small roll and pitch about the drone too, folded into the shift they
 give the ground (``_fold_tilt``).
@@ -54,6 +56,14 @@ class LocaliserConfig:
     search_m: float = 3.0  # [m] coarse search half-width in x and y about the seed
     coarse_step_m: float = 0.5  # [m] coarse search step
     coarse_points: int = 600  # points scoring each coarse shift (a subset of max_points)
+    unique_m: float = 1.0  # [m] a second minimum of the coarse surface is this far off at least
+    # A wide search (a cold start, a restart) may hold several valleys: the best
+    # ``candidates`` coarse minima within ``candidate_ratio`` of the best's cost, on all
+    # points and on the points known at every shift, are each refined and the best fit
+    # kept (``_best_fit``); 1: the best coarse shift alone. Minima lie ``unique_m`` apart,
+    # so a warm search (0.5 m, a 3x3 grid) has one.
+    candidates: int = 3
+    candidate_ratio: float = 1.5
     iterations: int = 12  # Gauss-Newton / ICP iterations at most
     converged_m: float = 2e-3  # [m] a Gauss-Newton step below this (yaw: at 5 m) ends it
     huber_m: float = 0.15  # [m] Huber threshold of the distances to the terrain
@@ -116,13 +126,15 @@ class LocaliserConfig:
                 raise ValueError(f"LocaliserConfig.{name} = {getattr(self, name)!r}: {why}")
 
         need(self.method in METHODS, "method", f"must be one of {METHODS}")
-        for name in ("max_points", "coarse_points", "iterations", "min_points", "fail_streak"):
+        ints = ("max_points", "coarse_points", "iterations", "min_points", "fail_streak",
+                "candidates")  # fmt: skip
+        for name in ints:
             need(int(getattr(self, name)) >= 1, name, "must be >= 1")
         for name in ("search_m", "huber_m", "inlier_m", "icp_distance_m", "max_rmse_m",
                      "gate_m", "gate_yaw_deg", "tau_s", "sigma_xy_m", "sigma_z_m",
                      "sigma_yaw_deg", "meas_floor_xy_m", "meas_floor_z_m",
                      "meas_floor_yaw_deg", "gate_chi2", "coarse_step_m", "converged_m",
-                     "max_slope", "residual_var_m2"):  # fmt: skip
+                     "max_slope", "residual_var_m2", "unique_m", "candidate_ratio"):  # fmt: skip
             need(float(getattr(self, name)) > 0, name, "must be > 0")
         need(0.0 <= self.min_fitness <= 1.0, "min_fitness", "must be in [0, 1]")
         need(self.min_information >= 0, "min_information", "must be >= 0")
@@ -146,6 +158,13 @@ class Registration:
     covariance: np.ndarray | None = field(default=None, compare=False)  # (4, 4) offset cov
     time_ms: float = 0.0  # [ms] wall time of the call
     tilt: tuple[float, float] | None = None  # [rad] roll, pitch fitted and folded; None: not fitted
+    # the coarse search's cost surface (truncated mean |dh| [m]): its best shift's cost and
+    # the best other local minimum's at least ``unique_m`` away, and that minimum's
+    # distance [m] (NaN: none in the search)
+    coarse_cost: float = float("nan")
+    second_cost: float = float("nan")
+    second_m: float = float("nan")
+    search_m: float = float("nan")  # [m] the coarse search's half-width
 
 
 _LEVER_M = 5.0  # [m] a yaw's lever arm in the flat-ground test (about a frame's half-width)
@@ -166,7 +185,7 @@ def register_frame(depth: np.ndarray, K: np.ndarray, T_world_cam_est: np.ndarray
     T = np.asarray(T_world_cam_est, dtype=float)
     pts = frame_points(depth, K, T, config.max_points)
     reg = register_points(pts, T[:3, 3], terrain, config, seed_offset, yaw_sigma)
-    return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0))
+    return _with(reg, time_ms=1000.0 * (time.perf_counter() - t0), search_m=config.search_m)
 
 
 def register_points(pts: np.ndarray, pivot: np.ndarray, terrain: TerrainMap,
@@ -219,13 +238,32 @@ def _register_points(pts, pivot, terrain, cfg, seed, yaw_sigma=None) -> Registra
         if len(pts) < cfg.min_points:
             return Registration(False, f"too few returns inside the known terrain ({len(pts)}"
                                 f" < {cfg.min_points})", n_points=len(pts))  # fmt: skip
-    coarse = _coarse_search(pts, pivot, local, cfg, seed)
-    if coarse is None:
+    found = _coarse_search(pts, pivot, local, cfg, seed)
+    if found is None:
         return Registration(False, "too few returns on known terrain (coarse search)")
+    starts, surface = found
     if cfg.method == "icp":
-        return _refine_icp(pts, pivot, local, cfg, coarse)
-    prior = None if yaw_sigma is None else (float(seed[3]), float(yaw_sigma))
-    return _refine_heightmap(pts, pivot, local, cfg, coarse, prior)
+        regs = [_refine_icp(pts, pivot, local, cfg, x0) for x0 in starts]
+    else:
+        prior = None if yaw_sigma is None else (float(seed[3]), float(yaw_sigma))
+        regs = [_refine_heightmap(pts, pivot, local, cfg, x0, prior) for x0 in starts]
+    return _with(_best_fit(regs, pts, pivot, local, cfg), **surface)
+
+
+def _best_fit(regs: list[Registration], pts, pivot, terrain, cfg) -> Registration:
+    """Of the fits from several coarse minima, the accepted one whose offset leaves the
+    least truncated mean |residual| on the points on known terrain under every fit (the
+    same points for each, so more coverage does not score); the first if none is."""
+    ok = [r for r in regs if r.accepted]
+    if len(ok) < 2:
+        return ok[0] if ok else regs[0]
+    # the 4-dof offsets (a fitted tilt folded in: the ground moves as they say)
+    res = [_residuals(pts, pivot, terrain, np.asarray(r.offset, float))[0] for r in ok]
+    common = np.logical_and.reduce([np.isfinite(r) for r in res])
+    if common.sum() < cfg.min_points:
+        return ok[0]
+    cost = [np.minimum(np.abs(r[common]), cfg.inlier_m).mean() for r in res]
+    return ok[int(np.argmin(cost))]
 
 
 def _inside_known(pts, pivot, terrain: TerrainMap, seed, margin_m: float) -> np.ndarray:
@@ -256,8 +294,11 @@ def apply_offset(pts: np.ndarray, pivot: np.ndarray, offset) -> np.ndarray:
 
 
 def _coarse_search(pts, pivot, terrain, cfg, seed):
-    """Best (dx, dy, dz, dyaw) on the coarse grid about ``seed`` by median |dh|; None if
-    no shift leaves enough points on known terrain."""
+    """The coarse grid's candidate offsets (K, 4) (dx, dy, dz, dyaw), best first (the
+    best shift by median |dh|; with ``candidates`` > 1 more local minima, each at least
+    ``unique_m`` from those before and within ``candidate_ratio`` of its surface's best:
+    ``_minima``) and the surface's figures (``Registration.coarse_cost`` ...); None if no
+    shift leaves enough points on known terrain."""
     step = max(1, len(pts) // cfg.coarse_points)
     sub = apply_offset(pts[::step], pivot, (0.0, 0.0, 0.0, seed[3]))
     n = int(round(cfg.search_m / cfg.coarse_step_m))
@@ -267,10 +308,35 @@ def _coarse_search(pts, pivot, terrain, cfg, seed):
     h = terrain.height(sub[None, :, 0] + sx[:, None], sub[None, :, 1] + sy[:, None])  # (S, N)
     dh = h - sub[None, :, 2]
     ok = np.isfinite(dh)
-    count = ok.sum(axis=1)  # (S,)
-    enough = count >= max(cfg.min_points * len(sub) / max(len(pts), 1), 10)
-    if not enough.any():
+    need = max(cfg.min_points * len(sub) / max(len(pts), 1), 10)
+    cost, dz = _coarse_costs(dh, ok, need, cfg)
+    if not np.isfinite(cost).any():
         return None
+    picks = _minima(cost, sx, sy, cfg)
+    b = picks[0]
+    if cfg.candidates > 1:
+        # a frame over the terrain's edge (the road's start, where the summer terrain
+        # begins) scores shifts that move its points onto known cells better, the points
+        # off it counted at the cap: its minima on the points known at every shift join
+        common = ok.all(axis=0)
+        if common.sum() >= need:
+            cost_c, dz_c = _coarse_costs(dh[:, common], ok[:, common], need, cfg)
+            for i in _minima(cost_c, sx, sy, cfg):
+                if all(math.hypot(sx[i] - sx[j], sy[i] - sy[j]) >= cfg.unique_m for j in picks):
+                    picks.append(i)
+                    dz[i] = dz_c[i]
+    surface = {"coarse_cost": float(cost[b]), "second_cost": math.nan, "second_m": math.nan}
+    second = _second_minimum(cost, sx, sy, b, cfg)
+    if second is not None:
+        surface["second_cost"] = float(cost[second])
+        surface["second_m"] = float(math.hypot(sx[second] - sx[b], sy[second] - sy[b]))
+    return np.array([[sx[i], sy[i], dz[i], seed[3]] for i in picks]), surface
+
+
+def _coarse_costs(dh, ok, need: float, cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Per shift (rows of ``dh``, the terrain's height minus the points', NaN off known
+    terrain) its cost (inf where fewer than ``need`` points are on known terrain) and dz."""
+    count = ok.sum(axis=1)  # (S,)
     # median per shift by one sort (NaN sorts last); nanmedian loops in Python per row
     srt = np.sort(dh, axis=1)
     mid = np.clip(count // 2, 0, dh.shape[1] - 1)
@@ -279,9 +345,38 @@ def _coarse_search(pts, pivot, terrain, cfg, seed):
     # points off known terrain counted at the cap
     a = np.minimum(np.abs(dh - dz[:, None]), cfg.inlier_m)
     cost = np.where(ok, a, cfg.inlier_m).mean(axis=1)
-    cost = np.where(enough, cost, np.inf)
+    return np.where(count >= need, cost, np.inf), dz
+
+
+def _local_minima(cost) -> np.ndarray:
+    """Indices of the coarse surface's local minima (no lower among its 8 neighbours)."""
+    k = int(round(math.sqrt(len(cost))))
+    pad = np.pad(cost.reshape(k, k), 1, constant_values=np.inf)
+    nb = np.stack([pad[1 + di:1 + di + k, 1 + dj:1 + dj + k]
+                   for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj])  # fmt: skip
+    return np.flatnonzero((nb.min(axis=0).ravel() >= cost) & np.isfinite(cost))
+
+
+def _second_minimum(cost, sx, sy, b: int, cfg) -> int | None:
+    """The best local minimum of the coarse surface at least ``unique_m`` from the best
+    shift ``b``: a second valley a wrong fix would sit in (None: none)."""
+    cand = _local_minima(cost)
+    cand = cand[np.hypot(sx[cand] - sx[b], sy[cand] - sy[b]) >= cfg.unique_m]
+    return int(cand[np.argmin(cost[cand])]) if len(cand) else None
+
+
+def _minima(cost, sx, sy, cfg) -> list[int]:
+    """The best shift, then up to ``candidates - 1`` more local minima by cost, each at
+    least ``unique_m`` from those picked and within ``candidate_ratio`` of the best."""
     b = int(np.argmin(cost))
-    return np.array([sx[b], sy[b], dz[b], seed[3]])
+    picks = [b]
+    if cfg.candidates > 1:
+        for i in _local_minima(cost)[np.argsort(cost[_local_minima(cost)], kind="stable")]:
+            if len(picks) >= cfg.candidates or cost[i] > cfg.candidate_ratio * cost[b]:
+                break
+            if all(math.hypot(sx[i] - sx[j], sy[i] - sy[j]) >= cfg.unique_m for j in picks):
+                picks.append(int(i))
+    return picks
 
 
 def _residuals(pts, pivot, terrain, x):

@@ -313,3 +313,28 @@ def test_a_filter_locked_on_a_wrong_offset_restarts_from_fixes_that_agree(scene,
         assert loc.resets == 1 and gated == reset_after - 1 and err < 0.1
     else:
         assert loc.resets == 0 and err > 1.0
+
+
+# estimates (minus the truth) that pull a single coarse minimum 1.1-2.9 m off (accepted)
+EDGE_BIASES = [(0.2, -0.2, 0.5, 0.0), (-0.8, 0.5, 0.5, 0.0), (-0.2, 2.0, 0.5, 0.0),
+               (1.0, 1.0, 0.5, math.radians(1.0))]  # fmt: skip
+
+
+@pytest.mark.parametrize("bias", EDGE_BIASES)
+def test_a_cold_fix_over_the_terrains_edge_refines_the_valleys_it_holds(scene, bias):
+    """A frame 4 m before the terrain begins (the road's start in winter: the summer
+    terrain starts there) holds unknown ground. The coarse search counts the returns off
+    known terrain at the cap, so a shift moving them onto it scores better: the single
+    best coarse shift fits 1.1-2.9 m off. The minima on the returns known at every shift,
+    refined and judged on the same returns (``candidates``), find the true offset."""
+    world, renderer, terrain = scene
+    pose = true_pose(world, 146.0)
+    f = renderer.render(pose, rng=146, outputs=("depth",))
+    T_est = camera.world_from_camera(biased(pose, bias))
+    err = {}
+    for k in (1, 3):
+        cfg = LocaliserConfig(tilt=False, candidates=k)
+        reg = register_frame(f.depth, f.K, T_est, terrain, cfg)
+        assert reg.accepted, reg.reason
+        err[k] = math.hypot(reg.offset[0] + bias[0], reg.offset[1] + bias[1])
+    assert err[1] > 1.0 and err[3] < 0.2, err

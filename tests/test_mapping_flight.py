@@ -149,6 +149,9 @@ def test_flight_reaches_the_end_and_meets_error_bounds(flight, short_world):
     rows = np.genfromtxt(out / "flight.csv", delimiter=",", names=True)
     mean_err = [np.mean(rows["x_est"] - rows["x"]), np.mean(rows["y_est"] - rows["y"])]
     np.testing.assert_allclose(m["map_alignment"]["shift_m"], -np.array(mean_err), atol=0.2)
+    # x_map, y_map: the estimate as the map has it, moved by the summer smoother
+    moved = np.hypot(rows["x_map"] - rows["x_est"], rows["y_map"] - rows["y_est"])
+    assert np.all(np.isfinite(moved)) and 0.0 < moved.max() < 2.0
     assert abs(m["end_error_m"]) <= 8.0  # stopped with the road's end in view
     assert m["max_height_above_ground_m"] <= 20.0
     assert m["lost_events"] <= 2

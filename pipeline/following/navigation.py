@@ -35,7 +35,8 @@ LOCALISATIONS = ("map", "gnss")
 # offset (map minus estimate), the filter's after it, the GNSS/INS position it started from
 REGISTRATION_COLUMNS = (
     "t", "accepted", "dx", "dy", "dz", "dyaw", "filter_dx", "filter_dy", "filter_dz",
-    "filter_dyaw", "gnss_x", "gnss_y", "n_points", "rmse_m",
+    "filter_dyaw", "gnss_x", "gnss_y", "n_points", "rmse_m", "search_m", "coarse_cost",
+    "second_cost", "second_m",
 )  # fmt: skip
 
 
@@ -141,7 +142,8 @@ class DroneNavigation:
         self.registered += bool(reg.accepted)
         self.register_s += reg.time_ms / 1e3
         self.records.append((t, float(reg.accepted), *reg.offset, *self.localiser.offset,
-                             gnss_pose.x, gnss_pose.y, reg.n_points, reg.rmse_m))  # fmt: skip
+                             gnss_pose.x, gnss_pose.y, reg.n_points, reg.rmse_m, reg.search_m,
+                             reg.coarse_cost, reg.second_cost, reg.second_m))  # fmt: skip
         if not reg.accepted:
             log.debug("t=%.2f s registration refused: %s", t, reg.reason)
         self._to_map()  # now, with the new offset

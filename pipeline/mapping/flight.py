@@ -350,7 +350,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
             seg_ok = float(seg is not None and seg.ok)
             rows.append((t, st.x, st.y, st.z, st.yaw, pose_est.x, pose_est.y, cmd.state.value,
                          height, true_h, guidance.speed, seg_ok, pose_est.z,
-                         pose_est.yaw))  # fmt: skip
+                         pose_est.yaw, pose_est.x, pose_est.y))  # fmt: skip
             timer.lap("score")
             cam.finish()
             timer.lap("render")  # the wait for the frame rendering beside
@@ -396,7 +396,7 @@ def _fly(world, cfg: MappingConfig, segmenter, start_offset, render_process) -> 
         "terrain": kept.terrain,
         "smoothed": smoothed,
         "recorder": recorder,
-        "rows": np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS)),  # no truth
+        "rows": _map_frame_rows(rows, smoothed),
         "ious": ious,
         "timer": timer,
         "frames": k + 1,
@@ -433,6 +433,17 @@ def _smoother(cfg: MappingConfig, estimator: PoseEstimator) -> FlightSmoother | 
     if p.exact or not cfg.smoothing:
         return None
     return FlightSmoother.for_profile(p, cfg.smoother)
+
+
+def _map_frame_rows(rows: list, smoothed) -> np.ndarray:
+    """The flight's rows (FLIGHT_COLUMNS; no truth in them yet) with x_map, y_map: the
+    estimate moved by the smoother's correction nearest in time."""
+    out = np.array(rows, dtype=float).reshape(-1, len(FLIGHT_COLUMNS))
+    if smoothed is not None:
+        i, j = FLIGHT_COLUMNS.index("x_est"), FLIGHT_COLUMNS.index("x_map")
+        for r in out:
+            r[[j, j + 1]] = smoothed.point(r[[i, i + 1]], r[0])
+    return out
 
 
 def _smoothed_inputs(kept: MapInputs, smoothed, cfg: MappingConfig, world: str) -> MapInputs:

@@ -47,8 +47,11 @@ from uavguide.perception.road.map_errors import centerline_errors
 # [m] a flight that stops farther than this before the true end did not map the road; the
 # flights that end at the end stop 0-1.6 m before it (world1-3, seed:41..60)
 END_TOLERANCE_M = 10.0
+# x_map, y_map: the estimate in the map's frame (the summer smoother's poses, laid after the
+# flight; the estimate as it is without the smoother)
 FLIGHT_COLUMNS = ("t", "x", "y", "z", "yaw", "x_est", "y_est", "state", "height_meas",
-                  "height_true", "speed_cmd", "seg_ok", "z_est", "yaw_est")  # fmt: skip
+                  "height_true", "speed_cmd", "seg_ok", "z_est", "yaw_est", "x_map",
+                  "y_map")  # fmt: skip
 SUMMARY_KEYS = ("world", "road_length_m", "completed", "centerline_error_mean_m",
                 "centerline_error_max_m", "coverage", "road_iou_mean", "lost_events",
                 "flight_time_s", "realtime_factor")  # fmt: skip
