@@ -295,10 +295,11 @@ def apply_offset(pts: np.ndarray, pivot: np.ndarray, offset) -> np.ndarray:
 
 def _coarse_search(pts, pivot, terrain, cfg, seed):
     """The coarse grid's candidate offsets (K, 4) (dx, dy, dz, dyaw), best first (the
-    best shift by median |dh|; with ``candidates`` > 1 more local minima, each at least
-    ``unique_m`` from those before and within ``candidate_ratio`` of its surface's best:
-    ``_minima``) and the surface's figures (``Registration.coarse_cost`` ...); None if no
-    shift leaves enough points on known terrain."""
+    best shift by the truncated mean |dh - dz|, dz the median dh; with ``candidates`` > 1
+    more local minima, each at least ``unique_m`` from those before and within
+    ``candidate_ratio`` of its surface's best: ``_minima``) and the surface's figures
+    (``Registration.coarse_cost`` ...); None if no shift leaves enough points on known
+    terrain."""
     step = max(1, len(pts) // cfg.coarse_points)
     sub = apply_offset(pts[::step], pivot, (0.0, 0.0, 0.0, seed[3]))
     n = int(round(cfg.search_m / cfg.coarse_step_m))
@@ -371,7 +372,8 @@ def _minima(cost, sx, sy, cfg) -> list[int]:
     b = int(np.argmin(cost))
     picks = [b]
     if cfg.candidates > 1:
-        for i in _local_minima(cost)[np.argsort(cost[_local_minima(cost)], kind="stable")]:
+        minima = _local_minima(cost)
+        for i in minima[np.argsort(cost[minima], kind="stable")]:
             if len(picks) >= cfg.candidates or cost[i] > cfg.candidate_ratio * cost[b]:
                 break
             if all(math.hypot(sx[i] - sx[j], sy[i] - sy[j]) >= cfg.unique_m for j in picks):
