@@ -61,7 +61,7 @@ class LocaliserConfig:
     # ``candidates`` coarse minima within ``candidate_ratio`` of the best's cost, on all
     # points and on the points known at every shift, are each refined and the best fit
     # kept (``_best_fit``); 1: the best coarse shift alone. Minima lie ``unique_m`` apart,
-    # so a warm search (0.5 m, a 3x3 grid) has one.
+    # so a warm search (0.5 m, a 3x3 grid) holds two only at opposite corners.
     candidates: int = 3
     candidate_ratio: float = 1.5
     iterations: int = 12  # Gauss-Newton / ICP iterations at most
@@ -313,7 +313,8 @@ def _coarse_search(pts, pivot, terrain, cfg, seed):
     cost, dz = _coarse_costs(dh, ok, need, cfg)
     if not np.isfinite(cost).any():
         return None
-    picks = _minima(cost, sx, sy, cfg)
+    minima = _local_minima(cost)
+    picks = _minima(cost, minima, sx, sy, cfg)
     b = picks[0]
     if cfg.candidates > 1:
         # a frame over the terrain's edge (the road's start, where the summer terrain
@@ -322,12 +323,12 @@ def _coarse_search(pts, pivot, terrain, cfg, seed):
         common = ok.all(axis=0)
         if common.sum() >= need:
             cost_c, dz_c = _coarse_costs(dh[:, common], ok[:, common], need, cfg)
-            for i in _minima(cost_c, sx, sy, cfg):
+            for i in _minima(cost_c, _local_minima(cost_c), sx, sy, cfg):
                 if all(math.hypot(sx[i] - sx[j], sy[i] - sy[j]) >= cfg.unique_m for j in picks):
                     picks.append(i)
                     dz[i] = dz_c[i]
     surface = {"coarse_cost": float(cost[b]), "second_cost": math.nan, "second_m": math.nan}
-    second = _second_minimum(cost, sx, sy, b, cfg)
+    second = _second_minimum(cost, minima, sx, sy, b, cfg)
     if second is not None:
         surface["second_cost"] = float(cost[second])
         surface["second_m"] = float(math.hypot(sx[second] - sx[b], sy[second] - sy[b]))
@@ -358,21 +359,20 @@ def _local_minima(cost) -> np.ndarray:
     return np.flatnonzero((nb.min(axis=0).ravel() >= cost) & np.isfinite(cost))
 
 
-def _second_minimum(cost, sx, sy, b: int, cfg) -> int | None:
-    """The best local minimum of the coarse surface at least ``unique_m`` from the best
-    shift ``b``: a second valley a wrong fix would sit in (None: none)."""
-    cand = _local_minima(cost)
-    cand = cand[np.hypot(sx[cand] - sx[b], sy[cand] - sy[b]) >= cfg.unique_m]
+def _second_minimum(cost, minima, sx, sy, b: int, cfg) -> int | None:
+    """The best of the coarse surface's local ``minima`` at least ``unique_m`` from the
+    best shift ``b``: a second valley a wrong fix would sit in (None: none)."""
+    cand = minima[np.hypot(sx[minima] - sx[b], sy[minima] - sy[b]) >= cfg.unique_m]
     return int(cand[np.argmin(cost[cand])]) if len(cand) else None
 
 
-def _minima(cost, sx, sy, cfg) -> list[int]:
-    """The best shift, then up to ``candidates - 1`` more local minima by cost, each at
-    least ``unique_m`` from those picked and within ``candidate_ratio`` of the best."""
+def _minima(cost, minima, sx, sy, cfg) -> list[int]:
+    """The best shift, then up to ``candidates - 1`` more of the local ``minima`` by cost,
+    each at least ``unique_m`` from those picked and within ``candidate_ratio`` of the
+    best."""
     b = int(np.argmin(cost))
     picks = [b]
     if cfg.candidates > 1:
-        minima = _local_minima(cost)
         for i in minima[np.argsort(cost[minima], kind="stable")]:
             if len(picks) >= cfg.candidates or cost[i] > cfg.candidate_ratio * cost[b]:
                 break

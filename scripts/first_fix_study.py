@@ -24,7 +24,6 @@ A mission's own folder (``RUN/seed_N``) is a run as it is.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 from pathlib import Path
@@ -35,19 +34,19 @@ from scipy.spatial import cKDTree
 GOOD_M = 0.5  # [m] the filter counts as on the map from when it stays within this
 
 
-def _columns(path: Path) -> dict[str, np.ndarray]:
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+def _columns(path: Path) -> np.ndarray:
+    """A run's CSV as a structured array, a field a column."""
+    rows = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True))
+    if not rows.size:
         raise SystemExit(f"{path}: no rows")
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    return rows
 
 
 def registration_errors(run: Path) -> dict[str, np.ndarray]:
     """Per registration of ``run``: time, fused or not, and the horizontal error [m] of
     its fix and of the filter after it against the true offset."""
     flight = _columns(run / "mapping" / "flight.csv")
-    if "x_map" not in flight:
+    if "x_map" not in flight.dtype.names:
         raise SystemExit(f"{run}/mapping/flight.csv: no x_map column (a map from an older "
                          f"uavguide; run the mission again)")  # fmt: skip
     tree = cKDTree(np.column_stack([flight["x"], flight["y"]]))
